@@ -203,5 +203,5 @@ def numpy_to_sample(d: dict[str, np.ndarray], meta: dict | None = None) -> Sampl
                 kw[name] = None
                 continue
             raise ContractError(f"numpy_to_sample: field '{name}' is missing")
-        kw[name] = torch.as_tensor(np.ascontiguousarray(v)).to(dtype)
+        kw[name] = torch.as_tensor(np.array(v, copy=True)).to(dtype)
     return Sample(**kw, meta=meta or {})

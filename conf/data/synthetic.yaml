@@ -1,0 +1,38 @@
+# The embedded world (default dataset): merge episodes (the paper's showcase) plus highway lane
+# changes, rendered into a nuScenes-like 6-camera rig. Episodes are cached under cache_dir keyed
+# by a hash of everything under `synthetic` (minus splits / workers) + image_size + grid.
+_target_: inmp.data.InmpDataModule
+source: synthetic
+cache_dir: ${paths.cache_dir}
+image_size: [128, 352]          # [H, W] of the stored camera frames
+grid: {x_min: -50.0, x_max: 50.0, y_min: -50.0, y_max: 50.0, res: 0.5}   # BEV grid (inmp.grid)
+window:
+  past: 5                       # T past frames at 2 Hz (t0 - 2 s .. t0)
+  future: 8                     # F future steps at 0.5 s (4 s)
+  stride: 1                     # 2 Hz frames between successive windows
+  max_agents: 32                # N agents kept (nearest first), padded
+  route_points: 20              # P route points ...
+  route_spacing: 3.0            # ... every 3 m ahead
+  agent_margin: 2.0             # m beyond the grid within which agents are kept
+flow: false                     # teacher: true (backward DIS flow, cached on first use)
+flow_preset: ultrafast          # ultrafast | fast | medium
+batch_size: 8                   # GLOBAL batch size (divided by the world size)
+num_workers: 2
+pin_memory: false
+persistent_workers: true
+seed: 0                         # shuffling seed
+synthetic:
+  worlds:
+    - {scenario: merge}
+    - {scenario: merge, vehicles: 28, cooperative_prob: 0.3}
+    - {scenario: highway, lanes: 3, target_lane: 0}
+  world_weights: [0.4, 0.3, 0.3]
+  weathers: [clear_day, rain_day, clear_sunset, rain_sunset]
+  codec: jpg                    # jpg (small) | png (lossless)
+  jpeg_quality: 90
+  splits:                       # [first seed, count]
+    train: [0, 80]
+    val: [10000, 16]
+    test: [20000, 16]
+  gen_workers: 2                # processes generating episodes / flow
+  cache_size: 16                # episodes kept in memory per DataLoader worker

@@ -1,0 +1,14 @@
+# L^T = lambda_o L_O + lambda_p L_P;  L^S adds lambda_d (lambda_do L_DO + lambda_dp L_DP + lambda_df L_DF)
+# (paper §3.4-3.5). do / dp / df switch the distillation terms (student only).
+lambda_o: 1.0
+lambda_p: 1.0
+lambda_d: 1.0
+do: true
+dp: true
+df: true
+lambda_do: 1.0
+lambda_dp: 1.0
+lambda_df: 1.0
+# detection details
+neg_pos_ratio: 3.0       # hard-negative mining ratio for L_OC
+distill_temperature: 1.0 # L_DOC soft labels

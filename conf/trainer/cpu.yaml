@@ -1,0 +1,15 @@
+_target_: lightning.pytorch.Trainer
+accelerator: cpu
+devices: 1
+num_nodes: 1
+strategy: auto
+max_steps: 400
+max_epochs: -1
+val_check_interval: 100
+check_val_every_n_epoch: null
+log_every_n_steps: 10
+num_sanity_val_steps: 0
+gradient_clip_val: 5.0
+precision: 32-true
+deterministic: false
+enable_progress_bar: true

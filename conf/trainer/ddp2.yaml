@@ -1,0 +1,8 @@
+# 2 devices per job, correct inside `-m` multiruns (inmp.lit.ddp). Use
+# trainer.accelerator=cpu to run it with gloo on a CPU machine.
+defaults:
+  - cpu
+accelerator: auto
+devices: 2
+strategy: ddp
+sync_batchnorm: true

@@ -1,0 +1,179 @@
+"""One LightningDataModule for the teacher and the student, over any data source.
+
+``source`` picks the dataset through ``DATASET_BUILDERS``: "synthetic" (the embedded world,
+generated into an EpisodeStore by ``prepare_data``) or "nuscenes" (imported lazily, so the
+devkit is only needed there). ``batch_size`` is the GLOBAL batch size; each rank loads
+``batch_size / world_size``. ``flow=true`` (teacher) adds the backward optical flow and computes
+its cache in ``prepare_data``; the student (``flow=false``) never pays for it.
+
+Shuffling is deterministic for ``seed``: a seeded torch.Generator on one device, a
+DistributedSampler(seed=seed) under DDP (Lightning keeps a sampler that is already distributed
+and calls its ``set_epoch``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import lightning as L
+import torch
+from torch.utils.data import DataLoader, Dataset, DistributedSampler
+
+from inmp.data.sample import collate
+from inmp.grid import BevGrid
+
+SPLITS = ("train", "val", "test")
+
+
+def _plain(x):
+    """OmegaConf containers (Hydra passes them for nested config) -> dict / list."""
+    try:
+        from omegaconf import DictConfig, ListConfig, OmegaConf
+
+        if isinstance(x, (DictConfig, ListConfig)):
+            return OmegaConf.to_container(x, resolve=True)
+    except ImportError:
+        pass
+    return x
+
+
+def split_seeds(splits: dict, split: str) -> list[int]:
+    """Seeds of a split given as {split: [first_seed, count]}."""
+    if split not in splits:
+        raise ValueError(f"data.synthetic.splits has no '{split}' entry (have {sorted(splits)})")
+    first, count = splits[split]
+    return list(range(int(first), int(first) + int(count)))
+
+
+def generation_config(image_size: list, grid: dict, synthetic: dict) -> dict:
+    """The part of the data config that determines the stored episodes (the cache key)."""
+    keys = ("worlds", "world_weights", "weathers", "codec", "jpeg_quality")
+    return {"image_size": [int(s) for s in image_size], "grid": dict(grid),
+            **{k: synthetic.get(k) for k in keys}}
+
+
+class InmpDataModule(L.LightningDataModule):
+    """Args (all plain, Hydra-instantiable from conf/data/*.yaml):
+
+    source: "synthetic" | "nuscenes". cache_dir: root of the episode store.
+    image_size: [H, W]. grid: BevGrid kwargs. window: WindowConfig kwargs.
+    flow: load backward flow (teacher). flow_preset: DIS preset (ultrafast | fast | medium).
+    batch_size: GLOBAL batch size. num_workers, pin_memory, persistent_workers: DataLoader.
+    seed: shuffling seed. synthetic: {worlds, world_weights, weathers, codec, jpeg_quality,
+    splits: {train: [first_seed, count], val: ..., test: ...}, gen_workers, cache_size}.
+    nuscenes: kwargs for ``inmp.data.nuscenes.NuScenesDataset(split=..., flow=..., **nuscenes)``.
+    """
+
+    def __init__(self, source: str = "synthetic", cache_dir: str = "~/.cache/inmp",
+                 image_size: list = (128, 352), grid: dict | None = None, window: dict | None = None,
+                 flow: bool = False, flow_preset: str = "ultrafast", batch_size: int = 8,
+                 num_workers: int = 0, pin_memory: bool = False, persistent_workers: bool = True,
+                 seed: int = 0, synthetic: dict | None = None, nuscenes: dict | None = None,
+                 episode_generator: Callable | None = None):
+        super().__init__()
+        if source not in DATASET_BUILDERS:
+            raise ValueError(f"data.source must be one of {sorted(DATASET_BUILDERS)}, got {source!r}")
+        self.source = source
+        self.cache_dir = cache_dir
+        self.image_size = [int(s) for s in _plain(image_size)]
+        self.grid = _plain(grid) or {}
+        BevGrid(**self.grid)  # fail at construction on a bad grid
+        self.window = _plain(window) or {}
+        self.flow, self.flow_preset = bool(flow), flow_preset
+        self.global_batch_size = int(batch_size)
+        self.num_workers, self.pin_memory = int(num_workers), bool(pin_memory)
+        self.persistent_workers = bool(persistent_workers) and self.num_workers > 0
+        self.seed = int(seed)
+        self.synthetic = _plain(synthetic) or {}
+        self.nuscenes = _plain(nuscenes) or {}
+        self.episode_generator = episode_generator  # tests inject a fake episode generator
+        self.datasets: dict[str, Dataset] = {}
+
+    # -- sizes -----------------------------------------------------------------------------
+    def world_size(self) -> int:
+        trainer = getattr(self, "trainer", None)
+        return int(getattr(trainer, "world_size", 1) or 1) if trainer is not None else 1
+
+    @property
+    def per_device_batch_size(self) -> int:
+        ws = self.world_size()
+        if self.global_batch_size < 1 or self.global_batch_size % ws:
+            raise ValueError(
+                f"data.batch_size={self.global_batch_size} is the GLOBAL batch size and must be a "
+                f"positive multiple of the world size {ws} (devices x nodes); use e.g. "
+                f"data.batch_size={max(ws, self.global_batch_size // ws * ws)}"
+            )
+        return self.global_batch_size // ws
+
+    # -- Lightning hooks -------------------------------------------------------------------
+    def episode_store(self):
+        from inmp.data.store import EpisodeStore
+
+        gen = generation_config(self.image_size, self.grid, self.synthetic)
+        return EpisodeStore(self.cache_dir, gen, generator=self.episode_generator)
+
+    def prepare_data(self) -> None:
+        """Generate the episode store (and the flow cache iff flow); Lightning runs it on local rank 0."""
+        if self.source != "synthetic":
+            return
+        store = self.episode_store()
+        seeds = [s for sp in SPLITS if sp in self.synthetic.get("splits", {})
+                 for s in split_seeds(self.synthetic["splits"], sp)]
+        workers = int(self.synthetic.get("gen_workers", 1))
+        store.ensure(seeds, workers)
+        if self.flow:
+            from inmp.data.flow import FlowStore
+
+            FlowStore(store, self.flow_preset).ensure(seeds, workers)
+
+    def setup(self, stage: str | None = None) -> None:
+        self.per_device_batch_size  # noqa: B018 - raise early on a bad global batch size
+        wanted = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",), "predict": ("test",)}
+        for split in wanted.get(stage, SPLITS):
+            if split not in self.datasets:
+                self.datasets[split] = DATASET_BUILDERS[self.source](self, split)
+
+    def _loader(self, split: str, train: bool) -> DataLoader:
+        if split not in self.datasets:
+            self.setup({"train": "fit", "val": "validate"}.get(split, "test"))
+        ds = self.datasets[split]
+        ws = self.world_size()
+        kw: dict = {}
+        if ws > 1:
+            kw["sampler"] = DistributedSampler(ds, num_replicas=ws, rank=self.trainer.global_rank,
+                                               shuffle=train, seed=self.seed, drop_last=train)
+        elif train:
+            kw["shuffle"] = True
+            kw["generator"] = torch.Generator().manual_seed(self.seed)
+        return DataLoader(ds, batch_size=self.per_device_batch_size, collate_fn=collate,
+                          num_workers=self.num_workers, pin_memory=self.pin_memory,
+                          persistent_workers=self.persistent_workers, drop_last=train, **kw)
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader("train", train=True)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader("val", train=False)
+
+    def test_dataloader(self) -> DataLoader:
+        return self._loader("test", train=False)
+
+
+def _build_synthetic(dm: InmpDataModule, split: str) -> Dataset:
+    from inmp.data.synthetic import SyntheticDataset
+
+    return SyntheticDataset(dm.episode_store(), split_seeds(dm.synthetic.get("splits", {}), split),
+                            dm.window, flow=dm.flow, flow_preset=dm.flow_preset,
+                            cache_size=int(dm.synthetic.get("cache_size", 8)))
+
+
+def _build_nuscenes(dm: InmpDataModule, split: str) -> Dataset:
+    from inmp.data.nuscenes import NuScenesDataset
+
+    return NuScenesDataset(split=split, flow=dm.flow, **dm.nuscenes)
+
+
+DATASET_BUILDERS: dict[str, Callable[[InmpDataModule, str], Dataset]] = {
+    "synthetic": _build_synthetic,
+    "nuscenes": _build_nuscenes,
+}

@@ -1,0 +1,27 @@
+"""Evaluation metrics of the paper's §4 as torchmetrics ``Metric``s (DDP-reducible states).
+
+Detection AP (Table 1), prediction L2 / minMSD (Table 2), open-loop planning L2 / collision
+rate, and closed-loop SR / RL / time aggregation (Table 3). Plain torch + torchmetrics.
+"""
+
+from inmp.metrics._common import MetricInputError
+from inmp.metrics.closed_loop import ClosedLoopStats
+from inmp.metrics.detection import DetectionAP, average_precision, greedy_match
+from inmp.metrics.planning import PlanCollisionRate, PlanningL2, boxes_overlap, headings_from_xy
+from inmp.metrics.prediction import MinMSD, PredictionL2, constant_velocity, match_detections
+
+__all__ = [
+    "ClosedLoopStats",
+    "DetectionAP",
+    "MetricInputError",
+    "MinMSD",
+    "PlanCollisionRate",
+    "PlanningL2",
+    "PredictionL2",
+    "average_precision",
+    "boxes_overlap",
+    "constant_velocity",
+    "greedy_match",
+    "headings_from_xy",
+    "match_detections",
+]

@@ -1,0 +1,256 @@
+"""Energies of the joint prediction-planning distribution (paper §3.3, eq. 7-9).
+
+p(T | X; w) = exp(-E(T, X; w)) / Z with
+E = sum_i E_a(tau_i) + sum_{i<j} E_s(tau_i, tau_j) + E_g(tau_0)
+(each unordered pair counted once; node 0 is the SDV, nodes 1..N the actors).
+
+- E_a, the agent-specific term: an MLP over the BEV feature map F_b sampled bilinearly at each
+  candidate waypoint, concatenated with the waypoints -> one score per candidate.
+- E_s, the safety term (Sadat et al. 2019): a collision indicator (footprints, approximated by
+  circles, overlap at some step) plus a squared safety-distance violation, scaled by the SDV's
+  speed for pairs with the SDV; weighted by learnable costs.
+- E_g, the goal term: mean projected (point-to-polyline) distance of tau_0 to the route.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as Fn
+from torch import nn
+
+from inmp import PEDESTRIAN
+from inmp.grid import BevGrid
+
+
+def _inv_softplus(x: float) -> float:
+    return float(torch.log(torch.expm1(torch.tensor(float(x)))))
+
+
+class UnaryEnergy(nn.Module):
+    """E_a: cand [B, V, K, F, 3] + F_b [B, C, X, Y] -> [B, V, K].
+
+    Per waypoint the MLP sees the C bilinear F_b features (zero outside the grid), the waypoint
+    normalised to the grid ([-1, 1]), cos/sin of its yaw and its displacement from the first
+    waypoint (in units of ``rel_scale`` metres); plus one flag telling the SDV (node 0) from
+    the actors, whose energies mean different things (a cost vs a likelihood).
+    """
+
+    def __init__(self, bev_ch: int, grid: BevGrid, F: int = 8, hidden: int = 128, rel_scale: float = 20.0) -> None:
+        super().__init__()
+        self.grid, self.F, self.bev_ch, self.rel_scale = grid, F, bev_ch, rel_scale
+        self.mlp = nn.Sequential(
+            nn.Linear(F * (bev_ch + 6) + 1, hidden),
+            nn.ReLU(inplace=True),
+            nn.Linear(hidden, hidden),
+            nn.ReLU(inplace=True),
+            nn.Linear(hidden, 1),
+        )
+
+    def forward(self, F_b: torch.Tensor, cand: torch.Tensor) -> torch.Tensor:
+        B, V, K, F, _ = cand.shape
+        if F != self.F or F_b.shape[:2] != (B, self.bev_ch) or F_b.dim() != 4:
+            raise ValueError(
+                f"UnaryEnergy: F_b {tuple(F_b.shape)} / cand {tuple(cand.shape)} do not match "
+                f"[B, {self.bev_ch}, X, Y] / [B, V, K, {self.F}, 3]"
+            )
+        g = self.grid.to_normalised(cand[..., :2].to(F_b.dtype))  # [B, V, K, F, 2] (y_n, x_n)
+        feat = Fn.grid_sample(F_b, g.reshape(B, V * K, F, 2), mode="bilinear", padding_mode="zeros", align_corners=False)
+        feat = feat.permute(0, 2, 3, 1).reshape(B, V, K, F, self.bev_ch)
+        yaw = cand[..., 2:3].to(F_b.dtype)
+        rel = (cand[..., :2] - cand[..., :1, :2]).to(F_b.dtype) / self.rel_scale
+        x = torch.cat([feat, g, torch.cos(yaw), torch.sin(yaw), rel], -1).reshape(B, V, K, -1)
+        ego = torch.zeros(B, V, K, 1, dtype=x.dtype, device=x.device)
+        ego[:, 0] = 1.0
+        return self.mlp(torch.cat([x, ego], -1)).squeeze(-1)
+
+
+def waypoint_speed(traj: torch.Tensor, dt: float) -> torch.Tensor:
+    """Speed along a trajectory [..., F, 3] -> [..., F] from consecutive waypoints (the first
+    step repeats the second's, as the start point is not part of the candidate)."""
+    v = torch.linalg.vector_norm(traj[..., 1:, :2] - traj[..., :-1, :2], dim=-1) / dt
+    if v.shape[-1] == 0:
+        return torch.zeros(traj.shape[:-1], dtype=traj.dtype, device=traj.device)
+    return torch.cat([v[..., :1], v], -1)
+
+
+def footprint_circles(
+    traj: torch.Tensor, size: torch.Tensor, cls: torch.Tensor | None, n_circles: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Cover each box (w, l) by circles along its heading.
+
+    traj [B, V, K, F, 3], size [B, V, 2] (w, l), cls [B, V] -> centres [B, V, K, F, n, 2],
+    radius [B, V]. Vehicles: ``n_circles`` equal circles of radius sqrt((l/2n)^2 + (w/2)^2)
+    centred on the n equal slices of the box (they cover it); pedestrians: one circle (the
+    n slots repeat it, which leaves minimum distances unchanged).
+    """
+    w, l = size[..., 0], size[..., 1]
+    n = torch.full_like(w, float(n_circles))
+    if cls is not None:
+        n = torch.where(cls == PEDESTRIAN, torch.ones_like(n), n)
+    m = torch.arange(n_circles, device=traj.device, dtype=traj.dtype)
+    m = torch.minimum(m, n[..., None] - 1)  # pedestrians: every slot is slice 0
+    off = -l[..., None] / 2 + l[..., None] / (2 * n[..., None]) * (2 * m + 1)  # [B, V, n]
+    radius = torch.sqrt((l / (2 * n)) ** 2 + (w / 2) ** 2)
+    yaw = traj[..., 2:3]  # [B, V, K, F, 1]
+    off = off[:, :, None, None, :]
+    cx = traj[..., 0:1] + off * torch.cos(yaw)
+    cy = traj[..., 1:2] + off * torch.sin(yaw)
+    return torch.stack([cx, cy], -1), radius
+
+
+class SafetyEnergy(nn.Module):
+    """E_s(tau_i, tau_j) = w_c * collision + w_d * violation, pairwise [B, V, V, K, K].
+
+    collision = 1 if the circle footprints overlap at some step (clearance < 0), else 0;
+    violation = sum_f s_f * max(0, d_safe - clearance_f)^2 with clearance_f the smallest gap
+    between the two footprints at step f and s_f the SDV candidate's speed (m/s) at step f for
+    pairs with the SDV (node 0), 1 for actor-actor pairs. w_c, w_d are learnable (softplus).
+    The result is symmetric (E[i, j, a, b] = E[j, i, b, a]), zero on the diagonal and for
+    pairs with an invalid node. The geometric terms do not depend on learnable parameters, so
+    they are computed without autograd, in chunks of node pairs of at most ``max_elems``
+    distances, skipping pairs whose candidate sets never come within reach.
+    """
+
+    def __init__(
+        self,
+        d_safe: float = 1.0,
+        w_collision: float = 1.0,
+        w_distance: float = 0.1,
+        n_circles: int = 3,
+        dt: float = 0.5,
+        max_elems: int = 1 << 24,
+    ) -> None:
+        super().__init__()
+        if d_safe < 0 or n_circles < 1 or dt <= 0:
+            raise ValueError(f"SafetyEnergy: need d_safe >= 0, n_circles >= 1, dt > 0; got {d_safe}, {n_circles}, {dt}")
+        self.d_safe, self.n_circles, self.dt, self.max_elems = d_safe, n_circles, dt, max_elems
+        self.raw_w_c = nn.Parameter(torch.tensor(_inv_softplus(w_collision)))
+        self.raw_w_d = nn.Parameter(torch.tensor(_inv_softplus(w_distance)))
+
+    @property
+    def w_c(self) -> torch.Tensor:
+        return Fn.softplus(self.raw_w_c)
+
+    @property
+    def w_d(self) -> torch.Tensor:
+        return Fn.softplus(self.raw_w_d)
+
+    def forward(
+        self,
+        cand: torch.Tensor,
+        size: torch.Tensor,
+        valid: torch.Tensor,
+        cls: torch.Tensor | None = None,
+        ego_speed: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """cand [B, V, K, F, 3], size [B, V, 2] (w, l), valid [B, V] bool, cls [B, V] optional,
+        ego_speed [B] or [B, K, F] (default: from the SDV candidates' waypoints) -> [B, V, V, K, K]."""
+        coll, viol = self.terms(cand, size, valid, cls, ego_speed)
+        return self.w_c * coll + self.w_d * viol
+
+    @torch.no_grad()
+    def terms(self, cand, size, valid, cls=None, ego_speed=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The unweighted (collision, violation) tensors, each [B, V, V, K, K]."""
+        B, V, K, F, _ = cand.shape
+        if size.shape != (B, V, 2) or valid.shape != (B, V) or valid.dtype != torch.bool:
+            raise ValueError(f"SafetyEnergy: size must be [B, V, 2] and valid bool [B, V] for cand {tuple(cand.shape)}")
+        speed = _ego_speed(cand, ego_speed, self.dt)  # [B, K, F]
+        cen, rad = footprint_circles(cand, size.to(cand.dtype), cls, self.n_circles)
+        pairs = self._candidate_pairs(cen, rad, valid)  # [P, 3] (b, i, j), i < j
+        coll = cand.new_zeros(B, V, V, K, K)
+        viol = cand.new_zeros(B, V, V, K, K)
+        n = self.n_circles
+        chunk = max(1, self.max_elems // (F * (K * n) ** 2))
+        for s in range(0, pairs.shape[0], chunk):
+            b, i, j = pairs[s : s + chunk].unbind(-1)
+            ci = cen[b, i].permute(0, 2, 1, 3, 4).reshape(-1, F, K * n, 2)
+            cj = cen[b, j].permute(0, 2, 1, 3, 4).reshape(-1, F, K * n, 2)
+            # Centre each pair so cdist's matrix-product form keeps its precision far from the origin.
+            mid = 0.5 * (ci.mean(2, keepdim=True) + cj.mean(2, keepdim=True))
+            d = torch.cdist(ci - mid, cj - mid).view(-1, F, K, n, K, n).amin(dim=(3, 5))  # [P, F, K, K]
+            clr = d - (rad[b, i] + rad[b, j])[:, None, None, None]
+            c = (clr < 0).any(1).to(cand.dtype)
+            sq = (self.d_safe - clr).clamp_min(0.0) ** 2
+            scale = torch.where((i == 0)[:, None, None], speed[b].transpose(1, 2), torch.ones_like(speed[b]).transpose(1, 2))
+            vv = (sq * scale[..., None]).sum(1)
+            coll[b, i, j], coll[b, j, i] = c, c.transpose(1, 2)
+            viol[b, i, j], viol[b, j, i] = vv, vv.transpose(1, 2)
+        return coll, viol
+
+    def _candidate_pairs(self, cen: torch.Tensor, rad: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """Valid node pairs (b, i, j), i < j, whose candidate sets come within d_safe at some step
+        (per-step bounding boxes of all circle centres); the others have exactly zero E_s."""
+        B, V = valid.shape
+        lo = cen.amin(dim=(2, 4))  # [B, V, F, 2]
+        hi = cen.amax(dim=(2, 4))
+        gap = torch.maximum(lo[:, None] - hi[:, :, None], lo[:, :, None] - hi[:, None]).amax(-1)  # [B, V, V, F]
+        reach = (rad[:, :, None] + rad[:, None] + self.d_safe)[..., None]
+        near = (gap < reach).any(-1)
+        upper = torch.triu(torch.ones(V, V, dtype=torch.bool, device=valid.device), 1)
+        keep = near & upper & valid[:, :, None] & valid[:, None]
+        return keep.nonzero()
+
+
+def _ego_speed(cand: torch.Tensor, ego_speed: torch.Tensor | None, dt: float) -> torch.Tensor:
+    B, _, K, F, _ = cand.shape
+    if ego_speed is None:
+        return waypoint_speed(cand[:, 0], dt)
+    if ego_speed.shape == (B,):
+        return ego_speed[:, None, None].to(cand.dtype).expand(B, K, F)
+    if ego_speed.shape == (B, K, F):
+        return ego_speed.to(cand.dtype)
+    raise ValueError(f"SafetyEnergy: ego_speed must be [B] or [B, K, F] = {(B, K, F)}, got {tuple(ego_speed.shape)}")
+
+
+def goal_energy(ego_cand: torch.Tensor, route: torch.Tensor, route_valid: torch.Tensor | None = None) -> torch.Tensor:
+    """E_g: mean over the F steps of the distance from each waypoint to the route polyline.
+
+    ego_cand [B, K, F, 3 or 2], route [B, P, 2], route_valid [B, P] bool (default: all points
+    valid; repeated points, e.g. padding with the last point, are zero-length segments and
+    harmless) -> [B, K]. A route with one valid point is that point; with none, E_g = 0.
+    """
+    B, K, F = ego_cand.shape[:3]
+    if route.dim() != 3 or route.shape[0] != B or route.shape[-1] != 2:
+        raise ValueError(f"goal_energy: route must be [B, P, 2] with B={B}, got {tuple(route.shape)}")
+    P = route.shape[1]
+    if route_valid is None:
+        route_valid = torch.ones(B, P, dtype=torch.bool, device=route.device)
+    if route_valid.shape != (B, P):
+        raise ValueError(f"goal_energy: route_valid must be [B, P] = {(B, P)}, got {tuple(route_valid.shape)}")
+    route = route.to(ego_cand.dtype)
+    pts = ego_cand[..., :2].reshape(B, K * F, 1, 2)
+    if P >= 2:
+        a, b = route[:, None, :-1], route[:, None, 1:]  # [B, 1, P-1, 2]
+        seg_ok = route_valid[:, :-1] & route_valid[:, 1:]
+    else:
+        a = b = route[:, None]
+        seg_ok = route_valid
+    # Lone valid points (no valid neighbour) act as zero-length segments.
+    lone = route_valid & ~_has_valid_neighbour(route_valid)
+    ab = b - a
+    t = ((pts - a) * ab).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-12)
+    proj = a + t.clamp(0.0, 1.0)[..., None] * ab
+    d_seg = torch.linalg.vector_norm(pts - proj, dim=-1).masked_fill(~seg_ok[:, None], float("inf"))
+    d_pt = torch.linalg.vector_norm(pts - route[:, None], dim=-1).masked_fill(~lone[:, None], float("inf"))
+    d = torch.minimum(d_seg.amin(-1), d_pt.amin(-1))  # [B, K*F]
+    d = torch.where(torch.isfinite(d), d, torch.zeros_like(d))
+    return d.view(B, K, F).mean(-1)
+
+
+def _has_valid_neighbour(valid: torch.Tensor) -> torch.Tensor:
+    prev = torch.zeros_like(valid)
+    nxt = torch.zeros_like(valid)
+    prev[:, 1:] = valid[:, :-1]
+    nxt[:, :-1] = valid[:, 1:]
+    return prev | nxt
+
+
+class GoalEnergy(nn.Module):
+    """E_g with a learnable (softplus) scale: w_g * goal_energy(ego_cand, route, route_valid)."""
+
+    def __init__(self, w_goal: float = 1.0) -> None:
+        super().__init__()
+        self.raw_w_g = nn.Parameter(torch.tensor(_inv_softplus(w_goal)))
+
+    def forward(self, ego_cand: torch.Tensor, route: torch.Tensor, route_valid: torch.Tensor | None = None) -> torch.Tensor:
+        return Fn.softplus(self.raw_w_g) * goal_energy(ego_cand, route, route_valid)

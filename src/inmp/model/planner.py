@@ -1,0 +1,96 @@
+"""The planner (paper §3.3 eq. 10-13, §4.3): pick tau_0* = argmin over the SDV candidates of
+
+    f_I(tau_0)  = E_a(tau_0) + E_g(tau_0) + sum_{i, tau_i} p(tau_i | tau_0) [E_a(tau_i) + E_s(tau_0, tau_i)]
+    f_NI(tau_0) = the same with the unconditioned marginals p(tau_i)
+
+f_I (interactive, INMP) lets the SDV expect the actors to react to its plan; f_NI
+(non-interactive, NINMP) does not. Actor-actor safety terms are left out of the cost (as in the
+paper, after Liu et al. 2021) but do shape the marginals through LBP. The marginals come from
+``inmp.model.lbp`` on the joint with unary E_a (+ E_g on node 0) and pairwise E_s.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from inmp.model.lbp import conditional_marginals, lbp
+
+MODES = ("interactive", "non_interactive")
+
+
+@dataclass
+class PlanOutput:
+    """ego_index [B] int64: tau_0*; cost [B, K]: f_I or f_NI per SDV candidate;
+    marginals [B, V, K] and pair_marginals [B, V, V, K, K]: unconditioned LBP (what L_P trains);
+    conditionals [B, K, N, K]: p(tau_i | tau_0) (interactive mode only, else None);
+    prediction_probs [B, N, K]: the actor distributions the plan used (p(tau_i | tau_0*) or
+    p(tau_i)); predictions [B, N] int64: their argmax (-1 for invalid actors);
+    chosen [B, V] int64: ego_index followed by predictions (tau* of eq. 18)."""
+
+    ego_index: torch.Tensor
+    cost: torch.Tensor
+    marginals: torch.Tensor
+    pair_marginals: torch.Tensor
+    conditionals: torch.Tensor | None
+    prediction_probs: torch.Tensor
+    predictions: torch.Tensor
+    chosen: torch.Tensor
+
+
+def plan(
+    E_a: torch.Tensor,
+    E_s: torch.Tensor,
+    E_g: torch.Tensor,
+    valid: torch.Tensor,
+    mode: str = "interactive",
+    iters: int = 5,
+    damping: float = 0.5,
+    chunk: int | None = None,
+) -> PlanOutput:
+    """E_a [B, V, K], E_s [B, V, V, K, K], E_g [B, K], valid [B, V] bool (node 0, the SDV, must
+    be valid) -> PlanOutput. ``mode``: "interactive" (f_I) or "non_interactive" (f_NI)."""
+    if mode not in MODES:
+        raise ValueError(f"plan: mode must be one of {MODES}, got {mode!r}")
+    B, V, K = E_a.shape
+    if E_g.shape != (B, K):
+        raise ValueError(f"plan: E_g must be [B, K] = {(B, K)}, got {tuple(E_g.shape)}")
+    if valid.shape != (B, V) or not bool(valid[:, 0].all()):
+        raise ValueError("plan: valid must be bool [B, V] with node 0 (the SDV) valid in every sample")
+    unary = E_a.clone()
+    unary[:, 0] = unary[:, 0] + E_g
+    marg, pair = lbp(unary, E_s, valid, iters, damping)
+    actor_cost = E_a[:, None, 1:] + E_s[:, 0, 1:].transpose(1, 2)  # [B, K0, N, K]
+    if mode == "interactive":
+        cond = conditional_marginals(unary, E_s, valid, iters, damping, chunk)
+        expect = (cond * actor_cost).sum((-1, -2))
+    else:
+        cond = None
+        expect = (marg[:, None, 1:] * actor_cost).sum((-1, -2))
+    cost = E_a[:, 0] + E_g + expect
+    ego = cost.argmin(-1)
+    probs = cond[torch.arange(B), ego] if cond is not None else marg[:, 1:]
+    pred = torch.where(valid[:, 1:], probs.argmax(-1), torch.full_like(ego[:, None], -1))
+    return PlanOutput(
+        ego_index=ego,
+        cost=cost,
+        marginals=marg,
+        pair_marginals=pair,
+        conditionals=cond,
+        prediction_probs=probs,
+        predictions=pred,
+        chosen=torch.cat([ego[:, None], pred], 1),
+    )
+
+
+class Planner:
+    """Configured ``plan`` (for Hydra): Planner(mode, iters, damping, chunk)(E_a, E_s, E_g, valid)."""
+
+    def __init__(self, mode: str = "interactive", iters: int = 5, damping: float = 0.5, chunk: int | None = None) -> None:
+        if mode not in MODES:
+            raise ValueError(f"Planner: mode must be one of {MODES}, got {mode!r}")
+        self.mode, self.iters, self.damping, self.chunk = mode, iters, damping, chunk
+
+    def __call__(self, E_a: torch.Tensor, E_s: torch.Tensor, E_g: torch.Tensor, valid: torch.Tensor) -> PlanOutput:
+        return plan(E_a, E_s, E_g, valid, self.mode, self.iters, self.damping, self.chunk)

@@ -1,0 +1,193 @@
+"""Trajectory sampler (paper §3.3): K candidate trajectories per agent from its current state.
+
+Prediction and planning become classification over a discrete set: each agent (node 0 the SDV
+tau_0, nodes 1..N the actors) gets K candidates made of straight lines, circular arcs (constant
+curvature) and Euler spirals (curvature linear in arc length), each with a sampled longitudinal
+acceleration (NMP / ST-P3 practice: the speed is kept with probability ``keep_speed_prob``, else
+a ~ U(accel_range)). Heading and position are integrated numerically in torch on fine sub-steps.
+
+For training the ground truth is inserted as candidate 0 (``insert_ground_truth``) and
+U(tau_hat), the candidates close to it, is returned so the planning loss can skip them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from inmp import PEDESTRIAN
+
+STRAIGHT, ARC, SPIRAL = 0, 1, 2
+
+
+@dataclass
+class CandidateParams:
+    """Per-candidate parameters, each [B, V, K]: kind (STRAIGHT/ARC/SPIRAL, int64), accel
+    (m/s^2), kappa0 (1/m, curvature at the start) and dkappa (1/m^2, curvature change per
+    metre of arc length; non-zero only for spirals)."""
+
+    kind: torch.Tensor
+    accel: torch.Tensor
+    kappa0: torch.Tensor
+    dkappa: torch.Tensor
+
+
+class TrajectorySampler:
+    """Samples K candidates for every node.
+
+    Curvature is bounded by ``max_curvature`` and by the lateral acceleration
+    ``max_lat_accel / v0^2`` so fast agents get gentle arcs. Pedestrians (``cls == PEDESTRIAN``)
+    use their own acceleration range, curvature bound and speed cap. The last candidate of
+    every node is the constant-velocity straight line (index K-1, so inserting the ground truth
+    at index 0 keeps it).
+    """
+
+    def __init__(
+        self,
+        K: int,
+        F: int = 8,
+        dt: float = 0.5,
+        accel_range: tuple[float, float] = (-5.0, 5.0),
+        keep_speed_prob: float = 0.8,
+        max_curvature: float = 0.3,
+        max_lat_accel: float = 4.0,
+        max_speed: float = 40.0,
+        kind_probs: tuple[float, float, float] = (0.2, 0.4, 0.4),
+        ped_accel_range: tuple[float, float] = (-1.0, 1.0),
+        ped_max_curvature: float = 1.0,
+        ped_max_speed: float = 3.0,
+        substeps: int = 10,
+    ) -> None:
+        if K < 2:
+            raise ValueError(f"TrajectorySampler.K must be >= 2 (one slot is constant velocity), got {K}")
+        if F < 1 or dt <= 0 or substeps < 1:
+            raise ValueError(f"TrajectorySampler: need F >= 1, dt > 0, substeps >= 1; got {F}, {dt}, {substeps}")
+        if not 0.0 <= keep_speed_prob <= 1.0:
+            raise ValueError(f"TrajectorySampler.keep_speed_prob must be in [0, 1], got {keep_speed_prob}")
+        if len(kind_probs) != 3 or min(kind_probs) < 0 or sum(kind_probs) <= 0:
+            raise ValueError(f"TrajectorySampler.kind_probs must be 3 non-negative weights, got {kind_probs}")
+        self.K, self.F, self.dt, self.substeps = K, F, dt, substeps
+        self.accel_range, self.keep_speed_prob = accel_range, keep_speed_prob
+        self.max_curvature, self.max_lat_accel, self.max_speed = max_curvature, max_lat_accel, max_speed
+        self.kind_probs = torch.tensor(kind_probs, dtype=torch.float64) / sum(kind_probs)
+        self.ped_accel_range, self.ped_max_curvature = ped_accel_range, ped_max_curvature
+        self.ped_max_speed = ped_max_speed
+
+    def sample_params(
+        self, state: torch.Tensor, generator: torch.Generator | None = None, cls: torch.Tensor | None = None
+    ) -> CandidateParams:
+        """Draw candidate parameters. state [B, V, 4] (x, y, yaw, speed); cls [B, V] optional."""
+        _check_state(state)
+        B, V, _ = state.shape
+        shape, dev, dt = (B, V, self.K), state.device, state.dtype
+        ped = _is_ped(cls, B, V, dev)[..., None]
+
+        def u(lo, hi):
+            return lo + (hi - lo) * torch.rand(shape, generator=generator, device=dev, dtype=dt)
+
+        kind = torch.multinomial(self.kind_probs.to(dev), B * V * self.K, replacement=True, generator=generator)
+        kind = kind.view(shape)
+        keep = torch.rand(shape, generator=generator, device=dev, dtype=dt) < self.keep_speed_prob
+        a_veh = u(*self.accel_range)
+        a_ped = u(*self.ped_accel_range)
+        accel = torch.where(keep, torch.zeros_like(a_veh), torch.where(ped, a_ped, a_veh))
+
+        v0 = state[..., 3:4].clamp_min(0.0)
+        kmax_static = torch.where(ped, torch.full_like(v0, self.ped_max_curvature), torch.full_like(v0, self.max_curvature))
+        kmax = torch.minimum(kmax_static, self.max_lat_accel / v0.clamp_min(1e-3) ** 2)
+        k0 = u(-1.0, 1.0) * kmax
+        k_end = u(-1.0, 1.0) * kmax
+        # Spirals sweep from k0 to k_end over the nominal (constant-speed) path length.
+        length = (v0 * self.F * self.dt).clamp_min(1.0)
+        kappa0 = torch.where(kind == STRAIGHT, torch.zeros_like(k0), k0)
+        dkappa = torch.where(kind == SPIRAL, (k_end - k0) / length, torch.zeros_like(k0))
+        # The last slot is always the constant-velocity straight line.
+        last = torch.zeros_like(kappa0, dtype=torch.bool)
+        last[..., -1] = True
+        return CandidateParams(
+            kind=torch.where(last, torch.full_like(kind, STRAIGHT), kind),
+            accel=torch.where(last, torch.zeros_like(accel), accel),
+            kappa0=torch.where(last, torch.zeros_like(kappa0), kappa0),
+            dkappa=torch.where(last, torch.zeros_like(dkappa), dkappa),
+        )
+
+    def rollout(
+        self, state: torch.Tensor, params: CandidateParams, cls: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Integrate the candidates. state [B, V, 4] -> cand [B, V, K, F, 3] (x, y, yaw).
+
+        Speed v(t) = clamp(v0 + a t, 0, v_max) (pedestrians: their own cap); on each sub-step
+        the arc length ds is the trapezoid of the speeds, the curvature is evaluated at the
+        sub-step's mid arc length, yaw advances by kappa ds and the position by ds along the
+        mid-step heading (exact for straight lines and arcs up to the sub-step chord).
+        """
+        _check_state(state)
+        B, V, _ = state.shape
+        n = self.F * self.substeps
+        h = self.dt / self.substeps
+        t = torch.arange(n + 1, device=state.device, dtype=state.dtype) * h  # [n+1]
+        v0 = state[..., 3].clamp_min(0.0)[..., None, None]  # [B, V, 1, 1]
+        vmax = torch.where(_is_ped(cls, B, V, state.device), self.ped_max_speed, self.max_speed)
+        vmax = vmax.to(state.dtype)[..., None, None]
+        v = torch.minimum((v0 + params.accel[..., None] * t).clamp_min(0.0), vmax)  # [B, V, K, n+1]
+        ds = 0.5 * (v[..., 1:] + v[..., :-1]) * h  # [B, V, K, n]
+        s = torch.cumsum(ds, -1)
+        s_mid = s - 0.5 * ds
+        kappa = params.kappa0[..., None] + params.dkappa[..., None] * s_mid
+        dyaw = kappa * ds
+        yaw = state[..., 2][..., None, None] + torch.cumsum(dyaw, -1)
+        yaw_mid = yaw - 0.5 * dyaw
+        x = state[..., 0][..., None, None] + torch.cumsum(ds * torch.cos(yaw_mid), -1)
+        y = state[..., 1][..., None, None] + torch.cumsum(ds * torch.sin(yaw_mid), -1)
+        idx = torch.arange(1, self.F + 1, device=state.device) * self.substeps - 1
+        return torch.stack([x[..., idx], y[..., idx], yaw[..., idx]], -1)
+
+    def sample(
+        self, state: torch.Tensor, generator: torch.Generator | None = None, cls: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """state [B, V, 4] (x, y, yaw, speed), cls [B, V] optional -> cand [B, V, K, F, 3]."""
+        return self.rollout(state, self.sample_params(state, generator, cls), cls)
+
+
+def insert_ground_truth(
+    cand: torch.Tensor, gt: torch.Tensor, gt_valid: torch.Tensor, threshold: float = 1.0
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Put the ground truth at candidate index 0 and return U(tau_hat).
+
+    cand [B, V, K, F, 3], gt [B, V, F, 3], gt_valid [B, V] bool (nodes whose whole future is
+    known; reduce per-step validity before calling). Returns (cand with gt at index 0 where
+    valid, U_mask [B, V, K] bool): U = candidates whose mean L2 waypoint distance to the GT is
+    <= ``threshold`` metres, GT (index 0) included; all False for nodes without a GT.
+    """
+    if gt.shape != cand.shape[:2] + cand.shape[3:]:
+        raise ValueError(f"insert_ground_truth: gt has shape {tuple(gt.shape)}, expected {tuple(cand.shape[:2] + cand.shape[3:])}")
+    if gt_valid.shape != cand.shape[:2] or gt_valid.dtype != torch.bool:
+        raise ValueError(f"insert_ground_truth: gt_valid must be bool {tuple(cand.shape[:2])}, got {gt_valid.dtype} {tuple(gt_valid.shape)}")
+    first = torch.zeros(cand.shape[:3], dtype=torch.bool, device=cand.device)
+    first[..., 0] = True
+    put = (first & gt_valid[..., None])[..., None, None]
+    out = torch.where(put, gt[:, :, None].to(cand.dtype), cand)
+    U = trajectory_distance(out, gt[:, :, None]) <= threshold
+    return out, (U | first) & gt_valid[..., None]
+
+
+def trajectory_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """D(a, b): mean over the F steps of the L2 distance of the (x, y) waypoints.
+
+    a, b [..., F, 3 or 2] (broadcastable) -> [...].
+    """
+    return torch.linalg.vector_norm(a[..., :2] - b[..., :2], dim=-1).mean(-1)
+
+
+def _is_ped(cls: torch.Tensor | None, B: int, V: int, dev: torch.device) -> torch.Tensor:
+    if cls is None:
+        return torch.zeros(B, V, dtype=torch.bool, device=dev)
+    if cls.shape != (B, V):
+        raise ValueError(f"TrajectorySampler: cls must have shape {(B, V)}, got {tuple(cls.shape)}")
+    return cls == PEDESTRIAN
+
+
+def _check_state(state: torch.Tensor) -> None:
+    if state.dim() != 3 or state.shape[-1] != 4 or not state.is_floating_point():
+        raise ValueError(f"TrajectorySampler: state must be float [B, V, 4] (x, y, yaw, speed), got {state.dtype} {tuple(state.shape)}")

@@ -1,0 +1,77 @@
+"""Temporal fusion (paper §3.1, last paragraph): past BEV maps F_t + map features F_m -> F_b.
+
+Each past frame's map F_t lives in the ego frame at time t. It is warped into the t0 frame with
+``ego_past_poses`` (frame t -> frame t0, as FIERY: ``affine_grid`` + ``grid_sample``), the T
+warped maps are concatenated with F_m (the map backbone's output) and convolved into the BEV
+feature map F_b [B, bev_ch, X, Y] used by detection (§3.2) and planning (§3.3).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from inmp.grid import BevGrid
+
+
+def _metric_to_normalised(grid: BevGrid, like: torch.Tensor) -> torch.Tensor:
+    """3x3 map from homogeneous metric (x, y, 1) to grid_sample's (w, h, 1) = (y_n, x_n, 1)."""
+    sx = 2.0 / (grid.x_max - grid.x_min)
+    sy = 2.0 / (grid.y_max - grid.y_min)
+    return like.new_tensor(
+        [[0.0, sy, -grid.y_min * sy - 1.0], [sx, 0.0, -grid.x_min * sx - 1.0], [0.0, 0.0, 1.0]]
+    )
+
+
+def warp_theta(poses: torch.Tensor, grid: BevGrid) -> torch.Tensor:
+    """affine_grid matrices that resample maps of frame t onto the t0 grid.
+
+    poses [N, 4, 4] (frame t -> frame t0; only the planar part x, y, yaw is used) -> theta
+    [N, 2, 3]. An output cell at t0-frame point p reads the input at ``pose^-1 p``.
+    """
+    planar = torch.zeros(poses.shape[0], 3, 3, dtype=poses.dtype, device=poses.device)
+    planar[:, :2, :2] = poses[:, :2, :2]
+    planar[:, :2, 2] = poses[:, :2, 3]
+    planar[:, 2, 2] = 1.0
+    n = _metric_to_normalised(grid, poses)
+    return (n @ torch.linalg.inv(planar) @ torch.linalg.inv(n))[:, :2]
+
+
+def warp_to_t0(maps: torch.Tensor, poses: torch.Tensor, grid: BevGrid) -> torch.Tensor:
+    """Warp BEV maps [N, C, X, Y] of frame t into frame t0 with poses [N, 4, 4] (t -> t0).
+
+    Cells that see outside the frame-t grid become 0. With identity poses this is the identity.
+    """
+    theta = warp_theta(poses.to(torch.float32), grid).to(maps.dtype)
+    sampling = F.affine_grid(theta, list(maps.shape), align_corners=False)
+    return F.grid_sample(maps, sampling, mode="bilinear", padding_mode="zeros", align_corners=False)
+
+
+class TemporalFusion(nn.Module):
+    """[F_t (warped) for all T frames, F_m] -> F_b.
+
+    forward(bev [B, T, Cl, X, Y], ego_past_poses [B, T, 4, 4], map_feat [B, Cm, X, Y])
+        -> F_b [B, out_ch, X, Y].
+    A 1x1 conv first shrinks T*Cl + Cm channels so the 3x3 convs run at out_ch on the full grid.
+    """
+
+    def __init__(self, grid: BevGrid, lifted_ch: int, num_past: int, map_ch: int, out_ch: int) -> None:
+        super().__init__()
+        self.grid = grid
+        cin = lifted_ch * num_past + map_ch
+        self.net = nn.Sequential(
+            nn.Conv2d(cin, out_ch, 1, bias=False),
+            nn.BatchNorm2d(out_ch),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(out_ch, out_ch, 3, padding=1, bias=False),
+            nn.BatchNorm2d(out_ch),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(out_ch, out_ch, 3, padding=1, bias=False),
+            nn.BatchNorm2d(out_ch),
+        )
+
+    def forward(self, bev: torch.Tensor, ego_past_poses: torch.Tensor, map_feat: torch.Tensor) -> torch.Tensor:
+        B, T, Cl, X, Y = bev.shape
+        warped = warp_to_t0(bev.reshape(B * T, Cl, X, Y), ego_past_poses.reshape(B * T, 4, 4), self.grid)
+        return self.net(torch.cat([warped.view(B, T * Cl, X, Y), map_feat], 1))

@@ -1,0 +1,73 @@
+"""The run record: ``metrics.json`` in every job dir (what ``inmp.results`` reads back).
+
+Keys: ``status`` (completed | failed), ``error``, ``metrics`` (final validation / test numbers),
+``world_size``, ``seed``, ``overrides`` (the job's Hydra overrides), ``sweep``, ``job_num``,
+``experiment``, ``stage``, ``config`` (resolved), ``git_commit``, ``git_dirty``, ``versions``.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import subprocess
+from importlib import metadata
+from pathlib import Path
+
+from omegaconf import DictConfig, OmegaConf
+
+RECORD_FILE = "metrics.json"
+_PACKAGES = (
+    "inmp", "torch", "torchvision", "lightning", "hydra-core", "torchmetrics", "timm", "numpy",
+    "highway-env", "gymnasium", "opencv-python-headless", "wandb", "nuscenes-devkit",
+)
+
+
+def git_state(root: str | Path) -> tuple[str | None, bool | None]:
+    """(commit sha, dirty?) of the repository at ``root``; (None, None) outside git."""
+    try:
+        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True,
+                             text=True, check=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, timeout=10).stdout.strip() != ""
+        return sha, dirty
+    except (OSError, subprocess.SubprocessError):
+        return None, None
+
+
+def package_versions() -> dict[str, str | None]:
+    out: dict[str, str | None] = {"python": platform.python_version()}
+    for p in _PACKAGES:
+        try:
+            out[p] = metadata.version(p)
+        except metadata.PackageNotFoundError:
+            out[p] = None
+    return out
+
+
+def write_record(out: Path, cfg: DictConfig, metrics: dict, world_size: int, status: str,
+                 error: str | None = None, extra: dict | None = None) -> Path:
+    """Write ``out/metrics.json`` atomically (a half-written record is never read back)."""
+    info = cfg.get("run_info") or {}
+    sha, dirty = git_state(cfg.paths.get("root_dir", "."))
+    rec = {
+        "status": status,
+        "error": error,
+        "metrics": metrics,
+        "world_size": int(world_size),
+        "seed": int(cfg.seed),
+        "experiment": cfg.get("experiment_name"),
+        "stage": cfg.get("stage"),
+        "overrides": list(info.get("overrides") or []),
+        "sweep": info.get("sweep"),
+        "job_num": info.get("job_num"),
+        "config": OmegaConf.to_container(cfg, resolve=True),
+        "git_commit": sha,
+        "git_dirty": dirty,
+        "versions": package_versions(),
+        **(extra or {}),
+    }
+    path = Path(out) / RECORD_FILE
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(rec, indent=2, default=str))
+    tmp.replace(path)
+    return path

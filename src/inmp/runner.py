@@ -1,0 +1,203 @@
+"""One training job, from a composed config to a run record (used by ``inmp.train``).
+
+Rank 0 resolves everything that must be decided once per job (output dir, teacher checkpoint,
+wandb mode, tags) into a resolved config saved in the job dir; DDP children re-run exactly that
+file (``inmp.lit.ddp``), so every rank of job i runs job i's config.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+
+import lightning as L
+import torch
+from hydra.utils import instantiate
+from omegaconf import DictConfig, OmegaConf, open_dict
+
+from inmp.lit.ddp import JobScopedDDPStrategy, finish_job, is_ddp_child
+from inmp.record import write_record
+
+log = logging.getLogger(__name__)
+
+CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
+STAGES = ("teacher", "student", "baseline")
+DISTILL_TOGGLES = ("do", "dp", "df")
+
+
+class ConfigError(ValueError):
+    """A config value that cannot work; the message names the key and the fix."""
+
+
+def run_from_hydra(cfg: DictConfig) -> float | None:
+    """Hydra entry: pin the job's output dir and overrides, then run the job."""
+    from hydra.core.hydra_config import HydraConfig
+
+    hc = HydraConfig.get()
+    cfg = cfg.copy()
+    with open_dict(cfg):
+        cfg.paths.output_dir = hc.runtime.output_dir
+        cfg.paths.root_dir = hc.runtime.cwd
+        multirun = str(hc.mode) == "RunMode.MULTIRUN"
+        cfg.run_info = {
+            "overrides": list(hc.overrides.task),
+            "sweep": Path(hc.sweep.dir).name if multirun else None,
+            "job_num": int(hc.job.num) if multirun else 0,
+        }
+    OmegaConf.resolve(cfg)
+    metrics = run_job(cfg)
+    value = metrics.get(str(cfg.monitor)) if metrics else None
+    return float(value) if value is not None else None
+
+
+def run_child(config_path: str) -> None:
+    """A DDP rank > 0: run the job's saved, fully resolved config."""
+    run_job(OmegaConf.load(config_path))
+
+
+def check_config(cfg: DictConfig) -> None:
+    """Reject configs that cannot mean anything, before any work starts."""
+    if cfg.stage not in STAGES:
+        raise ConfigError(f"stage={cfg.stage!r} is unknown; use one of {STAGES} (set by experiment=...)")
+    if cfg.stage == "teacher":
+        on = [t for t in DISTILL_TOGGLES if cfg.loss.get(t)]
+        if on:
+            raise ConfigError(
+                f"loss.{on[0]}=true is a distillation term, but experiment={cfg.experiment_name} "
+                "trains the teacher (INMP-T), which has no teacher to distil from. Drop the "
+                f"override, or use experiment=inmp_s to train a distilled student."
+            )
+        if not cfg.model.get("use_flow", False) or not cfg.data.get("flow", False):
+            raise ConfigError("the teacher needs optical flow: set model.use_flow=true and data.flow=true")
+    if cfg.stage == "student" and distills(cfg) and cfg.teacher.ckpt is None:
+        raise ConfigError(
+            "this student has distillation terms on (loss.do/dp/df) but teacher.ckpt=null; set "
+            "teacher.ckpt=auto (train or reuse one) or a TeacherModule checkpoint path, or use "
+            "experiment=inmp_s_nd for a student without distillation"
+        )
+    if distills(cfg) and not cfg.data.get("flow", False):
+        raise ConfigError("distillation runs the teacher, which needs flow: set data.flow=true")
+
+
+def distills(cfg: DictConfig) -> bool:
+    return cfg.stage == "student" and any(bool(cfg.loss.get(t)) for t in DISTILL_TOGGLES)
+
+
+def run_job(cfg: DictConfig) -> dict:
+    """Train, validate and record one job; returns the final validation metrics."""
+    check_config(cfg)
+    out = Path(cfg.paths.output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    child = is_ddp_child()
+    if not child:
+        cfg = _prepare_rank0(cfg, out)
+    L.seed_everything(int(cfg.seed), workers=True)
+    torch.set_float32_matmul_precision("high")
+
+    from inmp.lit import build_module
+
+    datamodule = instantiate(cfg.data, _convert_="all")
+    module = build_module(cfg)
+    trainer = _build_trainer(cfg, out / ".ddp" / "config.yaml")
+    status, error = "completed", None
+    metrics: dict = {}
+    try:
+        trainer.fit(module, datamodule=datamodule, ckpt_path=_resume_path(cfg, out))
+        val = trainer.validate(module, datamodule=datamodule, verbose=False)
+        metrics = {k: float(v) for k, v in (val[0] if val else {}).items()}
+    except BaseException as exc:  # record the failure, keep what can be kept, then re-raise
+        status, error = "failed", f"{type(exc).__name__}: {exc}"
+        if trainer.global_rank == 0 and trainer.lightning_module is not None and trainer.global_step:
+            trainer.save_checkpoint(out / "checkpoints" / "crash.ckpt")
+        raise
+    finally:
+        world_size = trainer.world_size
+        if trainer.global_rank == 0 and not child:
+            write_record(out, cfg, metrics=metrics, world_size=world_size, status=status, error=error)
+        finish_job(trainer.strategy)
+    if not child:
+        _print_summary(cfg, out, metrics, world_size)
+    return metrics
+
+
+def _prepare_rank0(cfg: DictConfig, out: Path) -> DictConfig:
+    """Decide once per job what every rank must share, and save it for the DDP children."""
+    from inmp.lit.teacher import resolve_teacher
+
+    cfg = cfg.copy()
+    with open_dict(cfg):
+        if "run_info" not in cfg:
+            cfg.run_info = {"overrides": [], "sweep": None, "job_num": 0}
+        if distills(cfg):
+            cfg.teacher.ckpt = str(resolve_teacher(cfg))
+        if "wandb" in cfg.get("logger", {}):
+            _configure_wandb(cfg)
+    path = out / ".ddp" / "config.yaml"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    OmegaConf.save(cfg, path)
+    return cfg
+
+
+def _configure_wandb(cfg: DictConfig) -> None:
+    """Offline under the job dir unless an API key is available; group = sweep, tags = toggles."""
+    if "WANDB_MODE" not in os.environ and not _wandb_key_available():
+        os.environ["WANDB_MODE"] = "offline"
+    w = cfg.logger.wandb
+    w.group = w.get("group") or cfg.run_info.get("sweep") or cfg.experiment_name
+    toggles = [f"{'' if cfg.loss.get(t) else 'no-'}L_{t.upper()}" for t in DISTILL_TOGGLES]
+    w.tags = list(w.get("tags") or []) + [cfg.stage, str(cfg.planner.mode)] + (
+        toggles if cfg.stage == "student" else []
+    )
+    w.name = f"{cfg.experiment_name}-{cfg.run_info.get('job_num', 0)}"
+
+
+def _wandb_key_available() -> bool:
+    if os.environ.get("WANDB_API_KEY"):
+        return True
+    netrc = Path(os.environ.get("NETRC", Path.home() / ".netrc"))
+    return netrc.is_file() and "api.wandb.ai" in netrc.read_text(errors="ignore")
+
+
+def _build_trainer(cfg: DictConfig, child_config: Path) -> L.Trainer:
+    tcfg = OmegaConf.to_container(cfg.trainer, resolve=True)
+    loggers = [instantiate(c) for c in (cfg.get("logger") or {}).values()]
+    callbacks = [instantiate(c) for c in (cfg.get("callbacks") or {}).values()]
+    if tcfg.get("strategy") == "ddp" and _num_devices(tcfg) > 1:
+        tcfg["strategy"] = JobScopedDDPStrategy(
+            child_config=child_config, find_unused_parameters=True
+        )
+    tcfg.pop("_target_", None)
+    tcfg["default_root_dir"] = cfg.paths.output_dir
+    return L.Trainer(**tcfg, logger=loggers or False, callbacks=callbacks)
+
+
+def _num_devices(tcfg: dict) -> int:
+    d = tcfg.get("devices", 1)
+    if isinstance(d, int):
+        return d if d > 0 else max(torch.cuda.device_count(), 1)
+    if isinstance(d, (list, tuple)):
+        return len(d)
+    return 2 if str(d) == "auto" and torch.cuda.device_count() > 1 else 1
+
+
+def _resume_path(cfg: DictConfig, out: Path) -> str | None:
+    ckpt = cfg.get("ckpt_path")
+    if ckpt is None:
+        return None
+    if str(ckpt) == "last":
+        last = out / "checkpoints" / "last.ckpt"
+        if not last.is_file():
+            log.warning("ckpt_path=last but %s does not exist yet: starting from scratch", last)
+            return None
+        return str(last)
+    if not Path(ckpt).is_file():
+        raise ConfigError(f"ckpt_path={ckpt} does not exist; give a .ckpt file, 'last' or null")
+    return str(ckpt)
+
+
+def _print_summary(cfg: DictConfig, out: Path, metrics: dict, world_size: int) -> None:
+    keys = [k for k in metrics if k.startswith("val/")]
+    lines = [f"[inmp] {cfg.experiment_name} finished (world size {world_size}); outputs: {out}"]
+    lines += [f"[inmp]   {k} = {metrics[k]:.4f}" for k in sorted(keys)]
+    print("\n".join(lines), flush=True)

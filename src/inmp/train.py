@@ -1,0 +1,28 @@
+"""``python -m inmp.train``: train INMP-T / INMP-S (and baselines) with Hydra + Lightning.
+
+With no arguments this is the main job on the embedded default world: the distilled student
+(``experiment=inmp_s``), whose teacher is found or trained first (``teacher.ckpt=auto``).
+``-m`` sweeps work, also with ``trainer=ddp2`` per job (see ``inmp.lit.ddp``).
+"""
+
+from __future__ import annotations
+
+import os
+
+import hydra
+from omegaconf import DictConfig
+
+from inmp.runner import CONF_DIR, run_child, run_from_hydra
+from inmp.lit.ddp import CHILD_ENV
+
+
+@hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="train")
+def main(cfg: DictConfig) -> float | None:
+    return run_from_hydra(cfg)
+
+
+if __name__ == "__main__":
+    if CHILD_ENV in os.environ:
+        run_child(os.environ[CHILD_ENV])
+    else:
+        main()

@@ -1,0 +1,222 @@
+"""Privileged drivers for data collection and as closed-loop references.
+
+ExpertDriver reads the true state of every vehicle (and whether it is cooperative). It follows
+the lane plan of the scenario (merge: ramp -> rightmost main lane; highway: one lane at a time
+to the target lane):
+- longitudinal: IDM on the tracked lane; on a lane that ends (the ramp), IDM towards a virtual
+  stopped car before the end, so it waits there rather than run off the road;
+- gap acceptance: it changes lane only when the front and rear gaps on the next lane exceed a
+  minimum plus a time headway and both times-to-collision are long enough (a cooperative rear
+  car, which yields, needs a shorter headway); meanwhile it adapts its speed to line up with
+  the most reachable acceptable slot;
+- lateral: pure pursuit on the tracked lane's centreline (inverted for highway-env's bicycle).
+LaneKeepingPolicy is the naive reference: keeps its start lane and speed, never merges.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from inmp.world.geometry import Polyline
+from inmp.world.sim import EGO_SIZE, MAX_STEER, World
+
+ON_LANE = 2.6     # [m] |lateral offset| under which a vehicle occupies a lane
+
+
+def idm(v: float, v0: float, gap: float | None, dv: float, a_max: float = 2.5,
+        b: float = 3.5, s0: float = 2.5, headway: float = 1.0, delta: float = 4.0) -> float:
+    """Intelligent Driver Model acceleration; gap is bumper to bumper, dv = v - v_leader."""
+    acc = a_max * (1.0 - (max(v, 0.0) / max(v0, 0.1)) ** delta)
+    if gap is not None:
+        s_star = s0 + max(0.0, v * headway + v * dv / (2.0 * np.sqrt(a_max * b)))
+        acc -= a_max * (s_star / max(gap, 0.1)) ** 2
+    return float(acc)
+
+
+def pure_pursuit(ego: np.ndarray, path: Polyline, lookahead: float) -> float:
+    """Front-wheel angle steering ego [5] towards the point ``lookahead`` m ahead on path.
+
+    highway-env's bicycle turns at v sin(beta) / (L/2) with beta = atan(tan(delta) / 2); pure
+    pursuit asks for curvature 2 sin(alpha) / lookahead, so delta is solved from both.
+    """
+    s, _ = path.project(ego[None, :2])
+    tx, ty = path.point_at(s[0] + lookahead)
+    alpha = np.arctan2(ty - ego[1], tx - ego[0]) - ego[2]
+    alpha = (alpha + np.pi) % (2 * np.pi) - np.pi
+    curvature = 2.0 * np.sin(alpha) / lookahead
+    beta = np.arcsin(np.clip(curvature * EGO_SIZE[0] / 2.0, -1.0, 1.0))
+    return float(np.clip(np.arctan(2.0 * np.tan(beta)), -MAX_STEER, MAX_STEER))
+
+
+class _LaneView:
+    """The traffic on one lane, in its Frenet frame, sorted by s."""
+
+    def __init__(self, path: Polyline, traffic: dict):
+        s, d = path.project(traffic["states"][:, :2]) if len(traffic["ids"]) else (
+            np.zeros(0), np.zeros(0))
+        on = np.abs(d) < ON_LANE
+        order = np.argsort(s[on], kind="stable")
+        pick = np.flatnonzero(on)[order]
+        heading = path.heading_at(np.clip(s[pick], 0.0, path.length))
+        st = traffic["states"][pick]
+        self.s = s[pick]
+        self.v = st[:, 3] * np.cos(heading) + st[:, 4] * np.sin(heading)
+        self.length = traffic["length"][pick]
+        self.coop = traffic["cooperative"][pick]
+        self.ids = traffic["ids"][pick]
+
+    def leader(self, s_ego: float) -> int | None:
+        ahead = np.flatnonzero(self.s > s_ego)
+        return int(ahead[0]) if len(ahead) else None
+
+    def follower(self, s_ego: float) -> int | None:
+        behind = np.flatnonzero(self.s <= s_ego)
+        return int(behind[-1]) if len(behind) else None
+
+
+class ExpertDriver:
+    """Privileged merging / lane-changing driver (see the module docstring)."""
+
+    def __init__(self, world: World, desired_speed: float | None = None, min_gap: float = 2.0,
+                 front_headway: float = 0.5, rear_headway: float = 0.8,
+                 coop_rear_headway: float = 0.3, ttc_min: float = 3.0,
+                 lookahead_time: float = 1.1, end_margin: float = 12.0):
+        self.w = world
+        self.v0 = desired_speed or float(np.mean(world.cfg.speed_range)) + 2.0
+        self.min_gap, self.ttc_min = min_gap, ttc_min
+        self.front_headway, self.rear_headway = front_headway, rear_headway
+        self.coop_rear_headway = coop_rear_headway
+        self.lookahead_time, self.end_margin = lookahead_time, end_margin
+        self.plan = [world.layout.paths[name] for name in world.layout.plan]
+        self.k = 0                 # index in plan of the lane we are on
+        self.changing = False      # moving to plan[k + 1]
+        self.slot: int | None = None   # id of the car we plan to merge behind (-2: none ahead)
+
+    # -- gaps --------------------------------------------------------------------------
+    def _gap_ok(self, lane: _LaneView, s_e: float, v_e: float, relax: float = 1.0) -> bool:
+        """Front and rear gaps on ``lane`` acceptable for a lane change now."""
+        half = EGO_SIZE[0] / 2
+        f, r = lane.leader(s_e), lane.follower(s_e)
+        if f is not None:
+            gap = lane.s[f] - s_e - half - lane.length[f] / 2
+            close = v_e - lane.v[f]
+            if gap < relax * (self.min_gap + self.front_headway * v_e) or \
+                    (close > 0 and gap / close < relax * self.ttc_min):
+                return False
+        if r is not None:
+            gap = s_e - lane.s[r] - half - lane.length[r] / 2
+            close = lane.v[r] - v_e
+            hw = self.coop_rear_headway if lane.coop[r] else self.rear_headway
+            if gap < relax * (self.min_gap + hw * lane.v[r]) or \
+                    (close > 0 and gap / close < relax * self.ttc_min):
+                return False
+        return True
+
+    def _slot_acc(self, lane: _LaneView, s_e: float, v_e: float) -> float:
+        """Acceleration lining the ego up with the nearest acceptable slot on ``lane``."""
+        half = EGO_SIZE[0] / 2
+        best = None
+        for r in [None] + list(range(len(lane.s))):
+            f = 0 if r is None else (r + 1 if r + 1 < len(lane.s) else None)
+            if r is None and len(lane.s) == 0:
+                f = None
+            lo, hi, v_slot = -np.inf, np.inf, self.v0
+            if r is not None:
+                hw = self.coop_rear_headway if lane.coop[r] else self.rear_headway
+                lo = lane.s[r] + lane.length[r] / 2 + half + self.min_gap + hw * lane.v[r]
+                v_slot = lane.v[r]
+            if f is not None:
+                hi = lane.s[f] - lane.length[f] / 2 - half - self.min_gap - \
+                    self.front_headway * lane.v[f]
+                v_slot = lane.v[f] if r is None else 0.5 * (lane.v[r] + lane.v[f])
+            coop = r is not None and lane.coop[r]
+            if hi < lo and not coop:
+                continue
+            target = float(np.clip(s_e, lo, hi)) if lo <= hi else lo
+            rid = -2 if r is None else int(lane.ids[r])
+            cost = abs(target - s_e) + 2.0 * abs(v_slot - v_e) - (5.0 if coop else 0.0) - \
+                (10.0 if rid == self.slot else 0.0)
+            if best is None or cost < best[0]:
+                best = (cost, target, v_slot, rid)
+        if best is None:
+            return idm(v_e, self.v0 * 0.6, None, 0.0)
+        _, target, v_slot, self.slot = best
+        return float(np.clip(0.35 * (target - s_e) + 0.8 * (v_slot - v_e), -3.5, 2.0))
+
+    # -- control ---------------------------------------------------------------------------
+    def act(self) -> tuple[float, float]:
+        """(acceleration [m/s^2], steering [rad]) for the current world state."""
+        ego = self.w.ego_state()
+        v_e = float(np.hypot(ego[3], ego[4]))
+        traffic = self.w.traffic()
+        here = self.plan[self.k]
+        nxt = self.plan[self.k + 1] if self.k + 1 < len(self.plan) else None
+        if nxt is not None and self.changing:
+            _, d = nxt.project(ego[None, :2])
+            if abs(d[0]) < 0.5:
+                self.k, self.changing, self.slot = self.k + 1, False, None
+                here, nxt = nxt, (self.plan[self.k + 1] if self.k + 1 < len(self.plan) else None)
+        track = nxt if self.changing else here
+        lanes = [track] + ([here] if self.changing else [])
+        acc = min(self._follow(_LaneView(p, traffic), p, ego, v_e) for p in lanes)
+        if nxt is not None:
+            acc = min(acc, self._change(_LaneView(nxt, traffic), nxt, here, ego, v_e))
+        lookahead = float(np.clip(self.lookahead_time * v_e + 4.0, 6.0, 35.0))
+        return acc, pure_pursuit(ego, nxt if self.changing else here, lookahead)
+
+    def _follow(self, lane: _LaneView, path: Polyline, ego: np.ndarray, v_e: float) -> float:
+        s_e = float(path.project(ego[None, :2])[0][0])
+        f = lane.leader(s_e)
+        if f is None:
+            return idm(v_e, self.v0, None, 0.0)
+        gap = lane.s[f] - s_e - EGO_SIZE[0] / 2 - lane.length[f] / 2
+        return idm(v_e, self.v0, gap, v_e - lane.v[f])
+
+    def _change(self, lane: _LaneView, nxt: Polyline, here: Polyline, ego: np.ndarray,
+                v_e: float) -> float:
+        """Decide / abort the change to ``nxt``; returns the acceleration bound it imposes."""
+        x0, x1 = self.w.layout.change_window
+        lane_ends = here.points[-1, 0] < self.w.layout.end_x - 1.0
+        deadline = x1 - self.end_margin if lane_ends else x1
+        s_n = float(nxt.project(ego[None, :2])[0][0])
+        if self.changing:
+            d_here = abs(float(here.project(ego[None, :2])[1][0]))
+            if d_here < 2.0 and ego[0] < deadline and not self._gap_ok(lane, s_n, v_e, 0.5):
+                self.changing = False
+            else:
+                return np.inf
+        if x0 + 2.0 <= ego[0] < deadline + self.end_margin * 0.5 and \
+                self._gap_ok(lane, s_n, v_e):
+            self.changing = True
+            return np.inf
+        acc = self._slot_acc(lane, s_n, v_e) if ego[0] < deadline else np.inf
+        if lane_ends:
+            s_h = float(here.project(ego[None, :2])[0][0])
+            stop = here.length - self.end_margin - EGO_SIZE[0] / 2 - s_h
+            acc = min(acc, idm(v_e, self.v0, stop, v_e, b=3.0, s0=0.5))
+        return acc
+
+    def __call__(self, world: World) -> tuple[float, float]:
+        return self.act()
+
+
+class LaneKeepingPolicy:
+    """Naive driver: follows the lane it starts on at its start speed (IDM), never changes."""
+
+    def __init__(self, world: World):
+        self.w = world
+        self.path = world.layout.paths[world.layout.plan[0]]
+        self.v0 = max(float(np.hypot(*world.ego_state()[3:5])), 1.0)
+
+    def act(self) -> tuple[float, float]:
+        ego = self.w.ego_state()
+        v_e = float(np.hypot(ego[3], ego[4]))
+        lane = _LaneView(self.path, self.w.traffic())
+        s_e = float(self.path.project(ego[None, :2])[0][0])
+        f = lane.leader(s_e)
+        gap = None if f is None else lane.s[f] - s_e - EGO_SIZE[0] / 2 - lane.length[f] / 2
+        acc = idm(v_e, self.v0, gap, 0.0 if f is None else v_e - lane.v[f])
+        return acc, pure_pursuit(ego, self.path, float(np.clip(v_e + 4.0, 6.0, 35.0)))
+
+    def __call__(self, world: World) -> tuple[float, float]:
+        return self.act()

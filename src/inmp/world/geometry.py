@@ -1,0 +1,86 @@
+"""Small planar geometry shared by the world modules: lane polylines and oriented boxes.
+
+All coordinates are in our world frame (x forward along the road, y left).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class Polyline:
+    """A lane centreline with arc length, for Frenet projection (s along, d to the left).
+
+    points: [P, 2] float64, P >= 2, ordered along the direction of travel.
+    """
+
+    def __init__(self, points: np.ndarray):
+        pts = np.asarray(points, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[0] < 2 or pts.shape[1] != 2:
+            raise ValueError(f"Polyline points must be [P>=2, 2], got shape {pts.shape}")
+        self.points = pts
+        seg = np.diff(pts, axis=0)
+        self._seg_len = np.linalg.norm(seg, axis=1)
+        self._tangent = seg / self._seg_len[:, None]
+        self._s0 = np.concatenate([[0.0], np.cumsum(self._seg_len)])
+        self.length = float(self._s0[-1])
+
+    def project(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Frenet coordinates of points xy [N, 2] -> (s [N], d [N]); d > 0 left of travel.
+
+        Points before the start / after the end are extrapolated along the end segments, so
+        s may be negative or exceed ``length``.
+        """
+        xy = np.atleast_2d(np.asarray(xy, dtype=np.float64))
+        rel = xy[:, None, :] - self.points[None, :-1, :]                       # [N, P-1, 2]
+        t = np.einsum("npk,pk->np", rel, self._tangent)
+        lo = np.full(t.shape[1], 0.0)
+        hi = self._seg_len.copy()
+        lo[0], hi[-1] = -np.inf, np.inf
+        tc = np.clip(t, lo, hi)
+        foot = self.points[None, :-1, :] + tc[..., None] * self._tangent[None]
+        dist = np.linalg.norm(xy[:, None, :] - foot, axis=2)
+        k = np.argmin(dist, axis=1)
+        rows = np.arange(xy.shape[0])
+        tang = self._tangent[k]
+        r = rel[rows, k]
+        d = tang[:, 0] * r[:, 1] - tang[:, 1] * r[:, 0]
+        return self._s0[k] + tc[rows, k], d
+
+    def point_at(self, s: np.ndarray | float) -> np.ndarray:
+        """Centreline points at arc lengths s [...] -> [..., 2] (extrapolated past the ends)."""
+        s = np.asarray(s, dtype=np.float64)
+        k = np.clip(np.searchsorted(self._s0, s, side="right") - 1, 0, len(self._seg_len) - 1)
+        return self.points[k] + (s - self._s0[k])[..., None] * self._tangent[k]
+
+    def heading_at(self, s: np.ndarray | float) -> np.ndarray:
+        """Heading (rad, CCW from +x) of the segment at arc lengths s [...] -> [...]."""
+        s = np.asarray(s, dtype=np.float64)
+        k = np.clip(np.searchsorted(self._s0, s, side="right") - 1, 0, len(self._seg_len) - 1)
+        return np.arctan2(self._tangent[k, 1], self._tangent[k, 0])
+
+
+def box_corners(boxes: np.ndarray) -> np.ndarray:
+    """Corners of oriented boxes (x, y, yaw, length, width) [N, 5] -> [N, 4, 2]."""
+    c, s = np.cos(boxes[:, 2]), np.sin(boxes[:, 2])
+    hl, hw = boxes[:, 3] / 2, boxes[:, 4] / 2
+    local = np.stack([np.stack([hl, hw], 1), np.stack([-hl, hw], 1),
+                      np.stack([-hl, -hw], 1), np.stack([hl, -hw], 1)], 1)       # [N, 4, 2]
+    rot = np.stack([np.stack([c, -s], 1), np.stack([s, c], 1)], 1)               # [N, 2, 2]
+    return np.einsum("nij,nkj->nki", rot, local) + boxes[:, None, :2]
+
+
+def boxes_overlap(box: np.ndarray, others: np.ndarray) -> np.ndarray:
+    """Separating-axis test of one box [5] against others [N, 5] (x, y, yaw, l, w) -> [N] bool."""
+    if len(others) == 0:
+        return np.zeros(0, dtype=bool)
+    a = box_corners(box[None])[0]                                                # [4, 2]
+    b = box_corners(others)                                                      # [N, 4, 2]
+    n = len(others)
+    axes_yaw = np.stack([np.full(n, box[2]), np.full(n, box[2] + np.pi / 2),
+                         others[:, 2], others[:, 2] + np.pi / 2], 1)             # [N, 4]
+    axes = np.stack([np.cos(axes_yaw), np.sin(axes_yaw)], -1)                    # [N, 4, 2]
+    pa = np.einsum("kd,nad->nak", a, axes)                                       # [N, 4ax, 4c]
+    pb = np.einsum("nkd,nad->nak", b, axes)
+    separated = (pa.max(2) < pb.min(2)) | (pb.max(2) < pa.min(2))
+    return ~separated.any(1)

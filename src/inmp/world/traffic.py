@@ -1,0 +1,145 @@
+"""Reactive traffic: highway-env's IDM + MOBIL cars, plus a cooperative variant that yields.
+
+Everything here lives in highway-env's frame (x along the road, y to the RIGHT of travel);
+``inmp.world.sim`` converts to our frame at the boundary.
+
+The cooperative model: highway-env's MOBIL with politeness 0 never yields, so a dense merge is
+unsolvable by anything but forcing. A ``CooperativeVehicle`` with ``cooperative=True`` driving on
+the lane next to the ramp treats a merging car (a car on the ramp inside the merge window, ahead
+of or alongside it) as its IDM leader, i.e. it slows down and opens a gap in front of itself.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from highway_env.road.lane import StraightLane
+from highway_env.road.road import Road
+from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.vehicle.kinematics import Vehicle
+
+# Jam distance between bumpers (highway-env's DISTANCE_WANTED is 5 m plus one 5 m car length).
+BUMPER_GAP = 5.0
+
+
+class MergeRoad(Road):
+    """A highway-env Road that knows who is merging and where (for cooperative cars).
+
+    mergers: vehicles that want to enter ``yield_lane`` from its right side (the ego on the ramp).
+    merge_zone: (x_from, x_to) highway-env x range in which a merger is yielded to.
+    yield_lane: the main-lane id next to the ramp (None: no merge in this scenario).
+    """
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.mergers: list[Vehicle] = []
+        self.merge_zone: tuple[float, float] = (0.0, 0.0)
+        self.yield_lane: int | None = None
+        self._snapshot: np.ndarray | None = None
+
+    # highway-env's neighbour search and collision broad phase are O(N^2) Python loops; the
+    # two overrides below give the same answers with the distance tests vectorised.
+    def act(self) -> None:
+        self._snapshot = np.array([o.position for o in self.vehicles + self.objects])
+        try:
+            super().act()
+        finally:
+            self._snapshot = None
+
+    def neighbour_vehicles(self, vehicle, lane_index=None):
+        lane_index = lane_index or vehicle.lane_index
+        if not lane_index:
+            return None, None
+        lane = self.network.get_lane(lane_index)
+        if self._snapshot is None or self.neighbour_vehicles_connected_lanes or \
+                type(lane) is not StraightLane or len(self._snapshot) == 0:
+            return super().neighbour_vehicles(vehicle, lane_index)
+        others = self.vehicles + self.objects
+        rel = self._snapshot - lane.start
+        s_all, lat = rel @ lane.direction, rel @ lane.direction_lateral
+        s = float((vehicle.position - lane.start) @ lane.direction)
+        ok = (np.abs(lat) <= lane.width / 2 + 1.0) & (s_all >= -lane.VEHICLE_LENGTH) & \
+            (s_all < lane.length + lane.VEHICLE_LENGTH)
+        ok &= np.array([o is not vehicle for o in others])
+        front = np.flatnonzero(ok & (s_all >= s))
+        rear = np.flatnonzero(ok & (s_all < s))
+        v_front = others[front[np.argmin(s_all[front])]] if len(front) else None
+        v_rear = others[rear[np.argmax(s_all[rear])]] if len(rear) else None
+        return v_front, v_rear
+
+    def step(self, dt: float) -> None:
+        for vehicle in self.vehicles:
+            vehicle.step(dt)
+        objs = self.vehicles + self.objects
+        if len(objs) < 2:
+            return
+        pos = np.array([o.position for o in objs])
+        diag = np.array([o.diagonal for o in objs])
+        speed = np.array([v.speed for v in self.vehicles])
+        dist = np.linalg.norm(pos[:, None] - pos[None], axis=2)[: len(self.vehicles)]
+        near = dist <= (diag[: len(self.vehicles), None] + diag[None]) / 2 + speed[:, None] * dt
+        for i, j in zip(*np.nonzero(np.triu(near, k=1))):
+            self.vehicles[i].handle_collisions(objs[j], dt)
+
+
+class CooperativeVehicle(IDMVehicle):
+    """IDM + MOBIL car with per-vehicle size, politeness and an optional yielding behaviour.
+
+    cooperative: whether this car yields to mergers (drawn per car with cooperative_prob).
+    yield_window: a merger between ``-YIELD_BEHIND`` and ``yield_window`` metres ahead (centre
+        to centre, along x) is treated as the leader.
+    """
+
+    YIELD_BEHIND = 1.0       # [m] a merger this far behind our centre is still "alongside"
+    YIELD_DECEL_MAX = 3.5    # [m/s^2] yielding never brakes harder than this
+
+    def __init__(self, road, position, heading=0.0, speed=0.0, length=5.0, width=2.0,
+                 cooperative=False, politeness=0.0, yield_window=45.0, **kwargs):
+        # Size must be set before the parent init: it derives the collision diagonal from it.
+        self.LENGTH, self.WIDTH = float(length), float(width)
+        super().__init__(road, position, heading, speed, **kwargs)
+        self.POLITENESS = float(politeness)
+        self.cooperative = bool(cooperative)
+        self.yield_window = float(yield_window)
+        self.yielding = False
+
+    def desired_gap(self, ego_vehicle: Vehicle, front_vehicle: Vehicle = None,
+                    projected: bool = True) -> float:
+        """IDM desired centre distance; jam distance counts both real lengths (trucks)."""
+        d_star = super().desired_gap(ego_vehicle, front_vehicle, projected)
+        return d_star - self.DISTANCE_WANTED + BUMPER_GAP + 0.5 * (
+            ego_vehicle.LENGTH + front_vehicle.LENGTH)
+
+    def act(self, action=None) -> None:
+        super().act(action)
+        self.yielding = False
+        if self.crashed or not self.cooperative:
+            return
+        acc = self.yield_acceleration()
+        if acc is not None and acc < self.action["acceleration"]:
+            self.action["acceleration"] = acc
+            self.yielding = True
+
+    def yield_acceleration(self) -> float | None:
+        """IDM acceleration with the nearest merger as leader, or None if nobody to yield to."""
+        road = self.road
+        if not isinstance(road, MergeRoad) or road.yield_lane is None:
+            return None
+        if self.lane_index[2] != road.yield_lane or self.target_lane_index[2] != road.yield_lane:
+            return None
+        lane_y = self.lane.position(0.0, 0.0)[1]
+        best = None
+        for m in road.mergers:
+            ahead = m.position[0] - self.position[0]
+            in_zone = road.merge_zone[0] <= m.position[0] <= road.merge_zone[1]
+            # Right of our lane centre (hw y grows to the right) = still on / coming from the ramp.
+            if in_zone and m.position[1] > lane_y + 1.0 and \
+                    -self.YIELD_BEHIND <= ahead <= self.yield_window:
+                if best is None or ahead < best[0]:
+                    best = (ahead, m)
+        if best is None:
+            return None
+        ahead, merger = best
+        # IDM interaction term with the merger projected onto our lane at distance `ahead`.
+        acc = self.acceleration(ego_vehicle=self) - self.COMFORT_ACC_MAX * (
+            self.desired_gap(self, merger) / max(ahead, 0.1)) ** 2
+        return float(np.clip(acc, -self.YIELD_DECEL_MAX, self.ACC_MAX))

@@ -1,0 +1,164 @@
+"""The embedded world: reactive traffic, cooperation, determinism, frames, walkers, expert."""
+
+import numpy as np
+import pytest
+
+import inmp
+from inmp.world.expert import ExpertDriver, LaneKeepingPolicy
+from inmp.world.geometry import Polyline, box_corners, boxes_overlap
+from inmp.world.sim import World, WorldConfig, run_episode
+from inmp.world.types import LINE_DASHED, LINE_SOLID
+
+EMPTY = dict(vehicles=0, inflow=False, pedestrians=0, truck_prob=0.0)
+
+
+def _speed_of(world: World, agent_id: int) -> float:
+    a = world.agents()
+    st = a["states"][list(a["ids"]).index(agent_id)]
+    return float(np.hypot(st[3], st[4]))
+
+
+def _x_of(world: World, agent_id: int) -> float:
+    a = world.agents()
+    return float(a["states"][list(a["ids"]).index(agent_id), 0])
+
+
+def test_follower_reacts_to_ego_braking():
+    speeds = {}
+    for brake in (0.0, -6.0):
+        w = World(WorldConfig(scenario="highway", lanes=1, ego_speed=25.0, ego_start_x=100.0,
+                              **EMPTY), seed=0)
+        car = w.add_vehicle(0, x=40.0, speed=25.0)
+        for _ in range(30):
+            w.step(brake, 0.0)
+        speeds[brake] = _speed_of(w, car)
+        assert not w.status()["collision"]
+    assert speeds[0.0] > 21.0                      # IDM settles to its time gap, no more
+    assert speeds[-6.0] < speeds[0.0] - 8.0        # follower brakes behind the braking ego
+
+
+def test_cooperative_car_yields_to_merging_ego():
+    out = {}
+    for prob in (0.0, 1.0):
+        cfg = WorldConfig(cooperative_prob=prob, ego_start_x=130.0, ego_speed=22.0, **EMPTY)
+        w = World(cfg, seed=1)
+        car = w.add_vehicle(cfg.lanes - 1, x=122.0, speed=22.0)
+        keep = LaneKeepingPolicy(w)       # stays on the ramp, alongside-ahead of the car
+        for _ in range(20):
+            w.step(*keep.act())
+        out[prob] = (_speed_of(w, car), w.ego_state()[0] - _x_of(w, car))
+    assert out[0.0][0] > 21.5                      # politeness 0: it ignores the ramp
+    assert out[1.0][0] < out[0.0][0] - 3.0         # cooperative: slows down ...
+    assert out[1.0][1] > out[0.0][1] + 3.0         # ... and opens a gap in front of itself
+
+
+def test_same_seed_same_episode_different_seed_differs():
+    cfg = WorldConfig(duration_s=3.0, pedestrians=3)
+    a, b, c = run_episode(cfg, 3), run_episode(cfg, 3), run_episode(cfg, 4)
+    assert a.states.shape == b.states.shape and a.num_steps == 31
+    np.testing.assert_array_equal(a.states, b.states)
+    np.testing.assert_array_equal(a.valid, b.valid)
+    np.testing.assert_array_equal(a.color, b.color)
+    assert a.states.shape != c.states.shape or not np.array_equal(a.states, c.states)
+    assert a.cls[0] == inmp.VEHICLE and a.valid[:, 0].all()
+    assert set(np.unique(a.cls)) == {inmp.VEHICLE, inmp.PEDESTRIAN}
+    assert a.command.shape == (a.num_steps,) and a.command[0] == 1    # on the ramp: go left
+
+
+def test_frames_left_is_positive_y():
+    w = World(WorldConfig(scenario="highway", lanes=3, **EMPTY), seed=0)
+    left, right = w.add_vehicle(0, 60.0, 20.0), w.add_vehicle(2, 60.0, 20.0)
+    w.step(0.0, 0.0)
+    a = w.agents()
+    y = dict(zip(a["ids"].tolist(), a["states"][:, 1]))
+    assert y[left] == pytest.approx(0.0) and y[right] == pytest.approx(-8.0)
+    assert w.lane_name([60.0, 0.0]) == "main/0" and w.lane_name([60.0, -8.0]) == "main/2"
+    m = World(WorldConfig(**EMPTY), seed=0)
+    mains = [ln for ln in m.road.lanes if ln.kind == "main"]
+    ramps = [ln for ln in m.road.lanes if ln.kind in ("ramp", "merge")]
+    assert max(ln.centreline[:, 1].max() for ln in ramps) < min(
+        ln.centreline[:, 1].min() for ln in mains)                   # ramp on the right
+    y0 = m.ego_state()[1]
+    for _ in range(10):
+        m.step(0.0, 0.2)                                              # steer left
+    e = m.ego_state()
+    assert e[2] > 0.1 and e[4] > 0.5 and e[1] > y0                    # yaw, vy, y all grow
+
+
+def test_unknown_scenario_names_field_and_choices():
+    with pytest.raises(ValueError, match=r"scenario.*'merge'.*'highway'"):
+        WorldConfig(scenario="roundabout")
+    with pytest.raises(ValueError, match="target_lane"):
+        WorldConfig(scenario="highway", lanes=2, target_lane=5)
+
+
+def test_road_geometry_merge():
+    w = World(WorldConfig(**EMPTY), seed=0)
+    by_name = {ln.name: ln for ln in w.road.lanes}
+    assert by_name["main/1/pre"].right_line == LINE_SOLID
+    assert by_name["main/1/merge"].right_line == LINE_DASHED
+    assert by_name["ramp/merge"].kind == "merge" and by_name["ramp/merge"].left_line == LINE_DASHED
+    assert by_name["ramp/approach"].left_line == LINE_SOLID and by_name["main/0"].left_line == LINE_SOLID
+    step = np.linalg.norm(np.diff(by_name["main/0"].centreline, axis=0), axis=1)
+    assert np.allclose(step, 2.0, atol=0.05)
+    assert np.allclose(w.route[:, 1], -4.0) and w.route[0, 0] == pytest.approx(120.0)
+    assert len(w.road.merge_areas) == 1 and len(w.road.sidewalks) == 2
+
+
+def test_pedestrians_walk_on_sidewalks_unless_crossing():
+    def run(prob):
+        cfg = WorldConfig(scenario="highway", vehicles=0, pedestrians=8, crossing_prob=prob,
+                          duration_s=10.0)
+        w = World(cfg, seed=2)
+        on_road = 0
+        for _ in range(60):
+            w.step(0.0, 0.0)
+            a = w.agents()
+            ped = a["states"][a["cls"] == inmp.PEDESTRIAN]
+            for xy in ped[:, :2]:
+                side = [s for s in w.layout.sidewalks
+                        if 0.0 <= (xy[1] - np.interp(xy[0], s.xs, s.y_edge)) * s.side - 0.5 <= 3.0]
+                on_road += w.lane_name(xy) is not None
+                assert side or prob > 0                                # walkers stay on a walk
+        return a, on_road
+    a, on_road = run(0.0)
+    assert (a["cls"] == inmp.PEDESTRIAN).sum() == 8 and on_road == 0
+    assert np.allclose(a["size"][a["cls"] == inmp.PEDESTRIAN][:, 2], 1.75, atol=0.16)
+    _, on_road = run(1.0)
+    assert on_road > 0                                                 # crossers enter the road
+
+
+def test_expert_merges_lane_keeping_does_not():
+    cfg = WorldConfig(pedestrians=0)
+    ep = run_episode(cfg, seed=5)
+    assert ep.info["success"] and not ep.info["collision"] and ep.info["steps"] < 200
+    assert ep.states[-1, 0, 0] >= 250.0 and ep.states[-1, 0, 1] > -6.0  # on the main road
+    lk = run_episode(cfg, seed=5, policy=LaneKeepingPolicy)
+    assert not lk.info["success"] and lk.info["offroad"]
+
+
+def test_box_overlap_matches_point_sampling():
+    rng = np.random.default_rng(0)
+    boxes = np.concatenate([rng.uniform(-3, 3, (60, 2)), rng.uniform(-np.pi, np.pi, (60, 1)),
+                            rng.uniform(1, 5, (60, 1)), rng.uniform(0.5, 2, (60, 1))], 1)
+    ref = np.array([0.0, 0.0, 0.3, 4.0, 1.8])
+    got = boxes_overlap(ref, boxes)
+    # Brute force: dense samples of each box tested for containment in the reference box.
+    u = np.stack(np.meshgrid(np.linspace(-.5, .5, 41), np.linspace(-.5, .5, 41)), -1).reshape(-1, 2)
+    for b, g in zip(boxes, got):
+        c, s = np.cos(b[2]), np.sin(b[2])
+        pts = (u * b[3:5]) @ np.array([[c, s], [-s, c]]) + b[:2]
+        rel = (pts - ref[:2]) @ np.array([[np.cos(.3), -np.sin(.3)], [np.sin(.3), np.cos(.3)]])
+        inside = (np.abs(rel[:, 0]) <= 2.0) & (np.abs(rel[:, 1]) <= 0.9)
+        if inside.any():
+            assert g
+    assert got.sum() > 10 and (~got).sum() > 10
+    assert np.allclose(box_corners(ref[None])[0].mean(0), 0.0)
+
+
+def test_polyline_projection():
+    line = Polyline(np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 10.0]]))
+    s, d = line.project(np.array([[5.0, 2.0], [-3.0, -1.0], [20.0, 0.0]]))
+    assert s[:2] == pytest.approx([5.0, -3.0]) and d[:2] == pytest.approx([2.0, -1.0])
+    assert s[2] == pytest.approx(10 + 5 * np.sqrt(2)) and d[2] == pytest.approx(-5 * np.sqrt(2))
+    assert line.point_at(10 + np.sqrt(2)) == pytest.approx([11.0, 1.0])
