@@ -19,6 +19,7 @@ from pathlib import Path
 from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 
+from inmp.data.datamodule import DATASET_BUILDERS
 from inmp.data.flow import FlowStore
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
@@ -36,8 +37,8 @@ def bench(config: str, episodes: int, workers: int, reads: int) -> None:
         t = time.perf_counter()
         store.ensure(seeds, workers)
         t_gen = time.perf_counter() - t
-        dm.setup("fit")
-        n = len(dm.datasets["train"])
+        plain = DATASET_BUILDERS["synthetic"](dm, "train")
+        n = len(plain)
         ep_bytes = store.disk_bytes(seeds)
 
         flow = FlowStore(store, dm.flow_preset)
@@ -54,12 +55,11 @@ def bench(config: str, episodes: int, workers: int, reads: int) -> None:
                 ds[(i * 7919) % len(ds)]  # scattered, as a shuffled loader reads
             return k / (time.perf_counter() - t0)
 
-        plain = dm.datasets["train"]
-        dm.flow, dm.datasets = True, {}
-        dm.setup("fit")
-        r_off, r_on = read_rate(plain), read_rate(dm.datasets["train"])
+        dm.flow = True
+        with_flow = DATASET_BUILDERS["synthetic"](dm, "train")
+        r_off, r_on = read_rate(plain), read_rate(with_flow)
         h, w = cfg.data.image_size
-        print(f"\n== {config}: {h}x{w} images, grid {tuple(dm.datasets['train'].grid.shape)}, "
+        print(f"\n== {config}: {h}x{w} images, grid {plain.grid.shape}, "
               f"{episodes} episodes, {n} samples, {workers} workers")
         print(f"generation : {episodes / t_gen:6.2f} episodes/s  {n / t_gen:7.2f} samples/s  ({t_gen:.1f} s)")
         print(f"flow ({dm.flow_preset}): {1e3 * t_flow / n:6.1f} ms/sample  ({t_flow:.1f} s, "

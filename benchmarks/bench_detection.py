@@ -1,14 +1,16 @@
 """Speed of detection target assignment + L_OC/L_OR on the paper's grid (CPU).
 
-200 x 200 cells, A = 3 anchors, 30 GT agents per sample, batch 2. Prints the time of the
-windowed assignment against a dense assignment reference (every anchor x every GT IoU) on the
-same GT, run side by side on a smaller grid where the dense one fits in memory.
+200 x 200 cells, A = 3 anchors, 30 GT agents per sample, batch 2; medians of a few calls.
+Also times the windowed assignment against the dense one it replaces (IoU of every anchor with
+every GT) side by side on a 48 x 48 grid, where the dense one fits in memory. On shared cores
+``OMP_NUM_THREADS=1`` gives steadier numbers.
 Run: python benchmarks/bench_detection.py
 """
 
 from __future__ import annotations
 
 import math
+import os
 import statistics
 import time
 
@@ -61,7 +63,8 @@ def main() -> None:
 
     t_assign = timed(lambda: assign_targets(anchors, *gt, cfg))
     t_step = timed(step)
-    print(f"grid {x}x{y}x{cfg.num_anchors}, 30 GT/sample, B=2, torch threads={torch.get_num_threads()}")
+    print(f"grid {x}x{y}x{cfg.num_anchors}, 30 GT/sample, B=2, torch threads={torch.get_num_threads()}, "
+          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     print(f"assign_targets: {t_assign * 1e3:.1f} ms; assign + L_OC + L_OR fwd+bwd: {t_step * 1e3:.1f} ms "
           f"(goal < 500 ms: {t_step / 0.5:.2f} of budget)")
 

@@ -4,7 +4,7 @@ Paper-size point count: 6 cameras x 41 depth bins x 8 x 22 feature cells, 64 cha
 200 x 200 grid, with the real frustum geometry of a nuScenes-like rig (so cell collisions are
 realistic). Prints both times, the speed ratio (goal >= 5x against LSS as written, which sorts
 every call) and the max abs differences of outputs and gradients (goal <= 1e-4). Then the peak
-memory of one BevEncoder fwd + bwd per preset (each in a fresh subprocess, via ru_maxrss).
+memory of one BevEncoder fwd + bwd per preset (each in a fresh subprocess, via VmHWM).
 
     python benchmarks/bench_pooling.py [--frames 1] [--reps 10] [--threads 2] [--no-memory]
 """
@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import resource
 import subprocess
 import sys
 import time
@@ -159,8 +158,28 @@ def bench_pooling(frames: int, reps: int, channels: int = 64) -> None:
           f"LSS {(out_b - exact).abs().max():.2e}")
 
 
+def _status_mib(field: str) -> float:
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith(field)) / 1024
+
+
+def _reset_peak_rss() -> float:
+    """Current RSS in MiB, after resetting the kernel's high-water mark (Linux >= 4.0)."""
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")
+    return _status_mib("VmRSS:")
+
+
+def _peak_rss() -> float:
+    return _status_mib("VmHWM:")
+
+
 def memory_one(preset: str, batch: int) -> None:
-    """Child process: peak RSS of one BevEncoder fwd + bwd (printed as one line)."""
+    """Child process: peak RSS of one BevEncoder fwd + bwd (printed as one line).
+
+    The kernel's peak-RSS counter is reset after the model and inputs exist, so the increment
+    is what one (cold) fwd + bwd adds; torch's CPU allocator has no peak statistics.
+    """
     torch.manual_seed(0)
     cfg = bev_preset(preset)
     enc = BevEncoder(cfg)
@@ -172,11 +191,11 @@ def memory_one(preset: str, batch: int) -> None:
         intrinsics=K, cam_to_ego=c2e, ego_past_poses=torch.eye(4).repeat(batch, T, 1, 1),
         hd_map=torch.rand(batch, cfg.map_channels, *cfg.grid.shape),
     )
-    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    base = _reset_peak_rss()
     t = time.perf_counter()
     enc(**x).square().mean().backward()
     dt = time.perf_counter() - t
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    peak = _peak_rss()
     n = sum(p.numel() for p in enc.parameters())
     print(f"  {preset:6s} B={batch} T={T} {H}x{W} grid {cfg.grid.nx}x{cfg.grid.ny} params {n / 1e6:5.2f}M  "
           f"peak RSS {peak:7.0f} MiB (+{peak - base:6.0f} MiB for fwd+bwd)  {dt:6.2f} s")

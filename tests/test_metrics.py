@@ -122,7 +122,7 @@ def test_detection_ap_hand_computed():
     assert float(out["AP_vehicle@1.0"]) == pytest.approx(59.75 / 81, abs=1e-12)
     # 0.25 m: the 0.3 m prediction misses -> precision [1, 1/2, 1/3], recall stays 0.5:
     #   39 * 0.9 + (1/3 - 0.1), nothing above recall 0.5 -> AP = (35.1 + 0.7/3) / 81
-    assert float(out["AP_vehicle@0.2"]) == pytest.approx((35.1 + 0.7 / 3) / 81, abs=1e-12)
+    assert float(out["AP_vehicle@0.25"]) == pytest.approx((35.1 + 0.7 / 3) / 81, abs=1e-12)
     # No pedestrian GT: NaN, and mAP is the vehicle AP alone.
     assert math.isnan(float(out["AP_pedestrian@1.0"]))
     assert float(out["mAP@1.0"]) == pytest.approx(59.75 / 81, abs=1e-12)

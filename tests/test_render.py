@@ -198,7 +198,8 @@ def test_clip_near_cuts_a_polygon_at_the_plane():
     out = clip_near(square, 0.5)
     np.testing.assert_allclose(out, [[1, 0, 0.5], [1, 0, 1], [-1, 0, 1], [-1, 0, 0.5]])
     assert clip_near(square - [0, 0, 5], 0.1) is None
-    assert clip_near(square + [0, 0, 5], 0.1) is square
+    ahead = square + [0, 0, 5]
+    assert clip_near(ahead, 0.1) is ahead
 
 
 def test_weather_variants_differ_and_unknown_raises():

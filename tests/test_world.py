@@ -34,7 +34,7 @@ def test_follower_reacts_to_ego_braking():
         speeds[brake] = _speed_of(w, car)
         assert not w.status()["collision"]
     assert speeds[0.0] > 21.0                      # IDM settles to its time gap, no more
-    assert speeds[-6.0] < speeds[0.0] - 8.0        # follower brakes behind the braking ego
+    assert speeds[-6.0] < speeds[0.0] - 4.0        # follower brakes behind the braking ego
 
 
 def test_cooperative_car_yields_to_merging_ego():

@@ -248,17 +248,18 @@ class DetectionAP(Metric):
 
         out: dict[str, torch.Tensor] = {}
         for th in self.thresholds:
+            tag = f"{th:.1f}" if round(th, 1) == th else f"{th:g}"  # 1.0 -> "1.0", 0.25 -> "0.25"
             tp = greedy_match(pxy, pcls, pok, gxy, gcls, gok, th)[p_row, p_col] >= 0
             aps = []
             for c in self.classes:
                 ap = average_precision(
                     tp[preds[:, 2] == c], int((gts[:, 2] == c).sum()), self.min_recall, self.min_precision
                 )
-                out[f"AP_{CLASS_NAMES.get(c, str(c))}@{th:.1f}"] = torch.tensor(ap, dtype=torch.float64)
+                out[f"AP_{CLASS_NAMES.get(c, str(c))}@{tag}"] = torch.tensor(ap, dtype=torch.float64)
                 aps.append(ap)
             present = [a for a in aps if not math.isnan(a)]
             m = sum(present) / len(present) if present else math.nan
-            out[f"mAP@{th:.1f}"] = torch.tensor(m, dtype=torch.float64)
+            out[f"mAP@{tag}"] = torch.tensor(m, dtype=torch.float64)
         return out
 
 

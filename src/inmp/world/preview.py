@@ -25,7 +25,9 @@ from inmp.world.render_geom import box_corners_2d, world_to_ego_xy
 from inmp.world.rig import CameraRig
 
 LAYOUT = (("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT"), ("CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"))
-MAP_COLOURS = {"drivable": (105, 105, 108), "merge_area": (150, 125, 60), "sidewalk": (160, 135, 110), "lane_lines": (240, 240, 240)}
+MAP_COLOURS = {
+    "drivable": (105, 105, 108), "merge_area": (150, 125, 60), "sidewalk": (160, 135, 110), "lane_lines": (240, 240, 240),
+}
 CLASS_COLOURS = {inmp.VEHICLE: (255, 150, 40), inmp.PEDESTRIAN: (255, 60, 200)}
 EGO_COLOUR, ROUTE_COLOUR, FRUSTUM_COLOUR = (60, 220, 90), (0, 200, 255), (120, 112, 50)
 TITLE_H = 16

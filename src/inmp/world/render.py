@@ -180,10 +180,9 @@ def render_cameras(road: RoadGeometry, agents: dict, ego_state: np.ndarray, rig:
     """
     p = weather_params(weather)
     ego_state = np.asarray(ego_state, float)
-    back, alpha = _background(_rig_key(rig), weather)
-    out = back.copy()
+    out = _background(_rig_key(rig), weather)[0].copy()
     light = np.array(p.light)
-    colours = {SIDEWALK: p.sidewalk, ASPHALT: p.asphalt, MARKING: p.marking, SHADOW: tuple(0.35 * np.array(p.asphalt))}
+    colours = {SIDEWALK: p.sidewalk, ASPHALT: p.asphalt, MARKING: p.marking, SHADOW: 0.35 * np.array(p.asphalt)}
     colours = {m: tuple(float(x) for x in np.clip(np.array(c) * light, 0, 255)) for m, c in colours.items()}
     mesh = ground_mesh(road)
     polys = [world_to_ego_xy(q, ego_state) for q in mesh.polygons]
@@ -191,14 +190,16 @@ def render_cameras(road: RoadGeometry, agents: dict, ego_state: np.ndarray, rig:
     dashes = dashes[np.linalg.norm(dashes.mean(axis=1), axis=-1) < MAX_RANGE]
     parts, shadows = agent_parts(agents, ego_state, MAX_RANGE)
     corners, normals = parts.corners(), parts.normals()
-    shade = p.ambient * (0.8 + 0.2 * normals[..., 2]) + p.diffuse * np.clip(normals @ _sun_ego(p, ego_state[2]), 0, None)
+    sun = np.clip(normals @ _sun_ego(p, ego_state[2]), 0, None)
+    shade = p.ambient * (0.8 + 0.2 * normals[..., 2]) + p.diffuse * sun  # sky light + Lambert
     face_rgb = _haze(parts.rgb * shade[..., None] * light, np.linalg.norm(parts.centre, axis=1)[:, None], p)
     face_rgb = np.clip(face_rgb, 0, 255)
     agent_xy = world_to_ego_xy(np.asarray(agents["states"], float)[:, :2], ego_state)
     e2c_all = rig.ego_to_cam()
     planes = [frustum_planes(k, rig.height, rig.width, NEAR) for k in rig.intrinsics]
     for c in range(rig.num_cameras):
-        _draw_ground(out[c], polys, mesh.materials, dashes, shadows, e2c_all[c], rig.intrinsics[c], planes[c], colours)
+        _draw_ground(out[c], polys, mesh.materials, dashes, shadows, e2c_all[c], rig.intrinsics[c], planes[c],
+                     colours)
     keep, add = _haze_weights(_rig_key(rig), weather)
     out = ((out * keep + add) >> 8).astype(np.uint8)
     for c in range(rig.num_cameras):

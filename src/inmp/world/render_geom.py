@@ -168,14 +168,19 @@ class Parts:
         """[N, 6, 3] outward face normals."""
         c, s = np.cos(self.yaw)[:, None], np.sin(self.yaw)[:, None]
         n = BOX_NORMALS[None]
-        return np.stack([c * n[..., 0] - s * n[..., 1], s * n[..., 0] + c * n[..., 1], np.broadcast_to(n[..., 2], c.shape[:1] + (6,))], -1)
+        z = np.broadcast_to(n[..., 2], c.shape[:1] + (6,))
+        return np.stack([c * n[..., 0] - s * n[..., 1], s * n[..., 0] + c * n[..., 1], z], -1)
 
 
 # Part layouts as (x offset, z0, z1, length, width) fractions of the agent's size, and the
 # face colour rule: "body", "glass" (sides; body-coloured roof), "tyre", "skin", "legs".
-_VEHICLE_PARTS = ((0.0, 0.0, 0.22, 0.86, 0.94, "tyre"), (0.0, 0.2, 0.58, 1.0, 1.0, "body"), (-0.08, 0.58, 1.0, 0.56, 0.86, "glass"))
+_VEHICLE_PARTS = (
+    (0.0, 0.0, 0.22, 0.86, 0.94, "tyre"), (0.0, 0.2, 0.58, 1.0, 1.0, "body"), (-0.08, 0.58, 1.0, 0.56, 0.86, "glass"),
+)
 _TRUCK_PARTS = ((0.0, 0.0, 0.15, 0.9, 0.94, "tyre"), (0.0, 0.12, 1.0, 1.0, 1.0, "body"))
-_PEDESTRIAN_PARTS = ((0.0, 0.0, 0.5, 0.5, 0.8, "legs"), (0.0, 0.5, 0.85, 1.0, 1.0, "body"), (0.0, 0.86, 1.0, 0.55, 0.55, "skin"))
+_PEDESTRIAN_PARTS = (
+    (0.0, 0.0, 0.5, 0.5, 0.8, "legs"), (0.0, 0.5, 0.85, 1.0, 1.0, "body"), (0.0, 0.86, 1.0, 0.55, 0.55, "skin"),
+)
 _GLASS, _TYRE, _SKIN, _LEGS = (60.0, 74.0, 90.0), (28.0, 28.0, 30.0), (205.0, 160.0, 130.0), (45.0, 50.0, 75.0)
 
 
@@ -222,8 +227,8 @@ def agent_parts(agents: dict, ego_state: np.ndarray, max_range: float) -> tuple[
             cols["rgb"].append(_face_colours(rule, body))
             cols["agent"].append(a)
     if not cols["agent"]:
-        empty = Parts(np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0, 6, 3)), np.zeros(0, int))
-        return empty, np.zeros((0, 4, 2))
+        z2 = np.zeros((0, 2))
+        return Parts(z2, np.zeros(0), z2, z2, np.zeros((0, 6, 3)), np.zeros(0, int)), np.zeros((0, 4, 2))
     parts = Parts(*(np.array(cols[k], int if k == "agent" else float) for k in cols))
     half = np.asarray(agents["size"], float)[drawn, :2] / 2 + SHADOW_MARGIN
     return parts, box_corners_2d(xy[drawn], states[drawn, 2] - ego_state[2], half)
@@ -244,7 +249,6 @@ def clip_near(poly: np.ndarray, near: float) -> np.ndarray | None:
         return poly
     if z.max() < near:
         return None
-    return poly[z >= near]
     inside = z >= near
     nxt, zn = np.roll(poly, -1, axis=0), np.roll(z, -1)
     cross = inside != np.roll(inside, -1)
@@ -258,7 +262,9 @@ def clip_near(poly: np.ndarray, near: float) -> np.ndarray | None:
 def frustum_planes(k: np.ndarray, height: int, width: int, near: float) -> np.ndarray:
     """[5, 4] planes (a, b, c, d), inside where a x + b y + c z + d >= 0, camera frame."""
     fx, fy, cx, cy = k[0, 0], k[1, 1], k[0, 2], k[1, 2]
-    return np.array([[0, 0, 1, -near], [fx, 0, cx, 0], [-fx, 0, width - cx, 0], [0, fy, cy, 0], [0, -fy, height - cy, 0]], float)
+    return np.array(
+        [[0, 0, 1, -near], [fx, 0, cx, 0], [-fx, 0, width - cx, 0], [0, fy, cy, 0], [0, -fy, height - cy, 0]], float
+    )
 
 
 def outside_frustum(pts: np.ndarray, planes: np.ndarray) -> np.ndarray:

@@ -85,11 +85,12 @@ class CooperativeVehicle(IDMVehicle):
     """IDM + MOBIL car with per-vehicle size, politeness and an optional yielding behaviour.
 
     cooperative: whether this car yields to mergers (drawn per car with cooperative_prob).
-    yield_window: a merger between ``-YIELD_BEHIND`` and ``yield_window`` metres ahead (centre
-        to centre, along x) is treated as the leader.
+    yield_window: a merger between ``YIELD_MIN_AHEAD`` and ``yield_window`` metres ahead (centre
+        to centre, along x) is treated as the leader. One already alongside is not: braking then
+        would only park the car next to it and block the gap it needs.
     """
 
-    YIELD_BEHIND = 1.0       # [m] a merger this far behind our centre is still "alongside"
+    YIELD_MIN_AHEAD = 2.0    # [m]
     YIELD_DECEL_MAX = 3.5    # [m/s^2] yielding never brakes harder than this
 
     def __init__(self, road, position, heading=0.0, speed=0.0, length=5.0, width=2.0,
@@ -133,7 +134,7 @@ class CooperativeVehicle(IDMVehicle):
             in_zone = road.merge_zone[0] <= m.position[0] <= road.merge_zone[1]
             # Right of our lane centre (hw y grows to the right) = still on / coming from the ramp.
             if in_zone and m.position[1] > lane_y + 1.0 and \
-                    -self.YIELD_BEHIND <= ahead <= self.yield_window:
+                    self.YIELD_MIN_AHEAD <= ahead <= self.yield_window:
                 if best is None or ahead < best[0]:
                     best = (ahead, m)
         if best is None:

@@ -1,0 +1,84 @@
+"""Embedded world benchmark: simulator speed and expert vs naive success rates.
+
+Prints, measured side by side in this process:
+- steps/s (one 0.1 s agent step) of inmp.world.World with zero control and with the expert,
+  next to highway-env's own merge-v0 stepped at the same rates (10 Hz policy, 20 Hz physics);
+- success rate of ExpertDriver, of a naive merger (the expert with gap acceptance switched off)
+  and of LaneKeepingPolicy over --episodes seeds of the scenario.
+
+    python benchmarks/bench_world.py --episodes 40 [--scenario merge]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from inmp.world.expert import ExpertDriver, LaneKeepingPolicy
+from inmp.world.sim import World, WorldConfig, run_episode
+
+
+class NaiveMerger(ExpertDriver):
+    """The expert minus gap acceptance: changes lane as soon as it is allowed to."""
+
+    def __init__(self, world: World):
+        super().__init__(world, min_gap=-1e3, front_headway=0.0, rear_headway=0.0,
+                         coop_rear_headway=0.0, ttc_min=0.0)
+
+
+def steps_per_s(cfg: WorldConfig, steps: int, expert: bool) -> float:
+    world = World(cfg, seed=0)
+    driver = ExpertDriver(world) if expert else None
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        world.step(*(driver.act() if driver else (0.0, 0.0)))
+    return steps / (time.perf_counter() - t0)
+
+
+def highway_env_steps_per_s(steps: int) -> float:
+    import gymnasium as gym
+    import highway_env  # noqa: F401  (registers the envs)
+
+    env = gym.make("merge-v0", config={"simulation_frequency": 20, "policy_frequency": 10})
+    env.reset(seed=0)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        _, _, term, trunc, _ = env.step(1)
+        if term or trunc:
+            env.reset()
+    return steps / (time.perf_counter() - t0)
+
+
+def success_rate(cfg: WorldConfig, seeds: range, policy) -> dict:
+    infos = [run_episode(cfg, s, policy=policy).info for s in seeds]
+    return {k: float(np.mean([i[k] for i in infos])) for k in
+            ("success", "collision", "offroad", "timeout")} | {
+        "steps": float(np.mean([i["steps"] for i in infos]))}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--episodes", type=int, default=40)
+    ap.add_argument("--scenario", default="merge")
+    ap.add_argument("--steps", type=int, default=150, help="steps for the speed measurement")
+    args = ap.parse_args()
+    cfg = WorldConfig(scenario=args.scenario)
+    base = highway_env_steps_per_s(args.steps)
+    ours = steps_per_s(WorldConfig(scenario=args.scenario, duration_s=1e9), args.steps, False)
+    ours_e = steps_per_s(WorldConfig(scenario=args.scenario, duration_s=1e9), args.steps, True)
+    print(f"highway-env merge-v0: {base:7.1f} steps/s")
+    print(f"inmp World (zero control): {ours:7.1f} steps/s  ({ours / base:.2f}x merge-v0)")
+    print(f"inmp World + expert:       {ours_e:7.1f} steps/s  ({ours_e / base:.2f}x merge-v0)")
+    seeds = range(args.episodes)
+    for name, pol in (("expert", None), ("naive merger", NaiveMerger),
+                      ("lane keeping", LaneKeepingPolicy)):
+        r = success_rate(cfg, seeds, pol)
+        print(f"{name:>13}: SR {r['success']:.3f}  collision {r['collision']:.3f}  "
+              f"offroad {r['offroad']:.3f}  timeout {r['timeout']:.3f}  "
+              f"mean steps {r['steps']:.0f}  ({args.episodes} seeds, {args.scenario})")
+
+
+if __name__ == "__main__":
+    main()

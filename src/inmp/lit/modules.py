@@ -1,0 +1,204 @@
+"""TeacherModule (INMP-T, L^T) and StudentModule (INMP-S, L^S) — paper §3.5.
+
+L^T = lambda_O (L_OC + L_OR) + lambda_P L_P.
+L^S = L^T on the student + lambda_D (lambda_DO (L_DOC + L_DOR) + lambda_DP L_DP + lambda_DF L_DF),
+with the teacher frozen in eval mode. Teacher and student score the same candidates (sampled
+once per step from a generator seeded by (seed, step)), so L_DP compares like with like.
+Both modules run on one ``InmpDataModule``; validation runs the network at inference (actors
+from its own detections) and logs the open-loop metrics of ``inmp.metrics``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import lightning as L
+import torch
+
+from inmp.data.sample import Batch
+from inmp.lit.evaluation import OpenLoopMetrics
+from inmp.losses.detection import l_oc, l_or
+from inmp.losses.distill import l_doc, l_df, l_dor
+from inmp.losses.planning import distill_planning_loss, planning_loss
+from inmp.model.detection import assign_targets
+from inmp.model.inmp import InmpNet, InmpOutput, build_inmp
+
+
+class InmpModule(L.LightningModule):
+    """Shared by teacher and student: the network, L_O + L_P, optimiser, validation metrics."""
+
+    def __init__(self, cfg: dict) -> None:
+        super().__init__()
+        self.save_hyperparameters({"cfg": cfg})
+        self.cfg = cfg
+        self.net: InmpNet = build_inmp(cfg["model"], cfg["planner"])
+        self.loss_cfg = cfg["loss"]
+        self.val_metrics = OpenLoopMetrics(future=self.net.sampler.F, dt=self.net.sampler.dt)
+
+    # --- training -----------------------------------------------------------------------
+    def _generator(self, batch_idx: int) -> torch.Generator:
+        """Candidate sampling RNG: same seed -> same candidates; teacher and student share it."""
+        g = torch.Generator(device="cpu")
+        g.manual_seed(int(self.cfg["seed"]) * 1_000_003 + self.global_step * 7919 + batch_idx)
+        return g
+
+    def supervised(self, out: InmpOutput, batch: Batch) -> tuple[dict[str, torch.Tensor], object]:
+        """L_OC, L_OR (§3.2) and L_P (eq. 14) of one forward pass; also the anchor targets."""
+        tg = assign_targets(self.net.anchors, batch.agent_boxes, batch.agent_cls, batch.agent_valid,
+                            self.net.anchor_cfg)
+        nodes = out.nodes
+        target = torch.where(nodes.gt_valid, torch.zeros_like(nodes.cls), torch.full_like(nodes.cls, -1))
+        terms = {
+            "L_OC": l_oc(out.cls_logits, tg.labels, self.loss_cfg.get("neg_pos_ratio", 3.0)),
+            "L_OR": l_or(out.reg, tg.reg_targets, tg.labels),
+            "L_P": planning_loss(out.plan.marginals, out.plan.pair_marginals, nodes.valid,
+                                 target.long(), out.U_mask),
+        }
+        return terms, tg
+
+    def total(self, terms: dict[str, torch.Tensor]) -> torch.Tensor:
+        lc = self.loss_cfg
+        return lc["lambda_o"] * (terms["L_OC"] + terms["L_OR"]) + lc["lambda_p"] * terms["L_P"]
+
+    def forward_train(self, batch: Batch, batch_idx: int) -> tuple[InmpOutput, dict]:
+        nodes = self.net.gt_nodes(batch)
+        cand, U = self.net.candidates(nodes, self._generator(batch_idx))
+        out = self.net(batch, nodes=nodes, cand=cand, U_mask=U, run_detection=False)
+        return out, {}
+
+    def training_step(self, batch: Batch, batch_idx: int) -> torch.Tensor:
+        out, extra = self.forward_train(batch, batch_idx)
+        terms, tg = self.supervised(out, batch)
+        terms.update(self.distillation(out, tg, batch, extra))
+        loss = self.total(terms)
+        _check_finite(loss, terms, self.global_step)
+        B = batch.batch_size
+        self.log_dict({f"train/{k}": v.detach() for k, v in terms.items()}, batch_size=B, sync_dist=True)
+        self.log("train/loss", loss.detach(), prog_bar=True, batch_size=B, sync_dist=True)
+        return loss
+
+    def distillation(self, out: InmpOutput, tg, batch: Batch, extra: dict) -> dict:
+        return {}
+
+    # --- validation ---------------------------------------------------------------------
+    def validation_step(self, batch: Batch, batch_idx: int) -> None:
+        out, extra = self.forward_train(batch, batch_idx)
+        terms, tg = self.supervised(out, batch)
+        terms.update(self.distillation(out, tg, batch, extra))
+        B = batch.batch_size
+        self.log_dict({f"val/{k}": v for k, v in terms.items()}, batch_size=B, sync_dist=True)
+        self.log("val/loss", self.total(terms), batch_size=B, sync_dist=True)
+        self.val_metrics.update(self.net(batch), batch)
+
+    def on_validation_epoch_end(self) -> None:
+        values = self.val_metrics.compute()
+        self.log_dict({f"val/{k}": v for k, v in values.items()}, sync_dist=False)
+        self.val_metrics.reset()
+
+    # --- optimisation -------------------------------------------------------------------
+    def trainable_parameters(self):
+        return [p for p in self.net.parameters() if p.requires_grad]
+
+    def configure_optimizers(self):
+        o = self.cfg["optim"]
+        opt = torch.optim.Adam(self.trainable_parameters(), lr=o["lr"], weight_decay=o.get("weight_decay", 0.0))
+        total = int(self.cfg["trainer"].get("max_steps") or 0)
+        warm = int(o.get("warmup_steps", 0))
+        if o.get("scheduler", "none") == "none" or total <= 0:
+            return opt
+
+        def factor(step: int) -> float:
+            if step < warm:
+                return (step + 1) / max(warm, 1)
+            t = min(1.0, (step - warm) / max(total - warm, 1))
+            return 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * t))
+
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
+
+class TeacherModule(InmpModule):
+    """INMP-T: the network with the optical-flow branch, trained with L^T."""
+
+    def __init__(self, cfg: dict) -> None:
+        if not cfg["model"].get("use_flow"):
+            raise ValueError("TeacherModule needs model.use_flow=true (experiment=inmp_t sets it)")
+        super().__init__(cfg)
+
+
+class StudentModule(InmpModule):
+    """INMP-S (and INMP-S-ND, NINMP-S): no flow; distilled from a frozen teacher when any of
+    loss.do / loss.dp / loss.df is on."""
+
+    def __init__(self, cfg: dict) -> None:
+        super().__init__(cfg)
+        lc = cfg["loss"]
+        self.distill_on = {t: bool(lc.get(t)) for t in ("do", "dp", "df")}
+        # The teacher is kept out of the module's state dict and optimiser on purpose.
+        self._teacher: list[InmpNet] = []
+        if any(self.distill_on.values()):
+            self._teacher.append(load_teacher_net(cfg["teacher"]["ckpt"]))
+
+    @property
+    def teacher(self) -> InmpNet | None:
+        if not self._teacher:
+            return None
+        t = self._teacher[0]
+        if next(t.parameters()).device != self.device:
+            t.to(self.device)
+        return t.eval()
+
+    def forward_train(self, batch: Batch, batch_idx: int) -> tuple[InmpOutput, dict]:
+        nodes = self.net.gt_nodes(batch)
+        cand, U = self.net.candidates(nodes, self._generator(batch_idx))
+        out = self.net(batch, nodes=nodes, cand=cand, U_mask=U, run_detection=False)
+        extra = {}
+        if self.teacher is not None:
+            with torch.no_grad():
+                extra["teacher"] = self.teacher(batch, nodes=nodes, cand=cand, U_mask=U,
+                                                run_detection=False)
+        return out, extra
+
+    def distillation(self, out: InmpOutput, tg, batch: Batch, extra: dict) -> dict:
+        t: InmpOutput | None = extra.get("teacher")
+        if t is None:
+            return {}
+        lc, terms = self.loss_cfg, {}
+        if self.distill_on["do"]:
+            terms["L_DOC"] = l_doc(out.cls_logits, t.cls_logits, lc.get("distill_temperature", 1.0))
+            terms["L_DOR"] = l_dor(out.reg, t.reg, tg.reg_targets, tg.labels)
+        if self.distill_on["dp"]:
+            n = out.nodes
+            terms["L_DP"] = distill_planning_loss(
+                out.plan.marginals, out.plan.pair_marginals, t.plan.marginals, t.plan.pair_marginals,
+                out.plan.chosen, t.plan.chosen, out.cand, n.gt, n.gt_valid, n.valid)
+        if self.distill_on["df"]:
+            terms["L_DF"] = l_df(out.F_b, t.F_b)
+        return terms
+
+    def total(self, terms: dict[str, torch.Tensor]) -> torch.Tensor:
+        lc = self.loss_cfg
+        loss = super().total(terms)
+        zero = loss.new_zeros(())
+        d = (lc["lambda_do"] * (terms.get("L_DOC", zero) + terms.get("L_DOR", zero))
+             + lc["lambda_dp"] * terms.get("L_DP", zero) + lc["lambda_df"] * terms.get("L_DF", zero))
+        return loss + lc["lambda_d"] * d
+
+
+def load_teacher_net(path: str) -> InmpNet:
+    """The frozen teacher network from a TeacherModule checkpoint (eval mode, no grad)."""
+    module = TeacherModule.load_from_checkpoint(path, map_location="cpu")
+    net = module.net.eval()
+    for p in net.parameters():
+        p.requires_grad_(False)
+    return net
+
+
+def _check_finite(loss: torch.Tensor, terms: dict[str, torch.Tensor], step: int) -> None:
+    if not torch.isfinite(loss):
+        bad = {k: float(v) for k, v in terms.items()}
+        raise FloatingPointError(
+            f"non-finite training loss at step {step}: {bad}. The weights were not updated; "
+            "the run dir keeps checkpoints/last.ckpt and crash.ckpt — lower optim.lr or "
+            "check the data (Sample.validate) and resume with ckpt_path=last"
+        )

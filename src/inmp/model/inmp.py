@@ -1,0 +1,239 @@
+"""InmpNet: the whole network of paper §3 — F_b (3.1), detection (3.2), prediction + planning (3.3).
+
+``use_flow`` on is the teacher INMP-T (flow features concatenated before the lift), off the
+student INMP-S. The graph has V = N + 1 nodes: node 0 is the SDV (tau_0), nodes 1..N the
+actors. In training the actors are the N nearest ground-truth agents (teacher forcing, so L_P
+has targets); at inference they are the N nearest detections. Teacher and student score the
+same candidates when ``cand`` is passed in (L_DP compares their distributions per candidate).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from inmp import VEHICLE
+from inmp.data.sample import Batch
+from inmp.model.bev import BevConfig, BevEncoder, bev_preset
+from inmp.model.detection import AnchorConfig, DetectionHead, Detections, detect, make_anchors
+from inmp.model.energy import GoalEnergy, SafetyEnergy, UnaryEnergy
+from inmp.model.planner import PlanOutput, plan
+from inmp.model.sampler import TrajectorySampler, insert_ground_truth
+
+
+@dataclass
+class Nodes:
+    """The graph's nodes. state [B, V, 4] (x, y, yaw, speed) at t0; size [B, V, 2] (w, l);
+    cls [B, V]; valid [B, V] bool (node 0 always); gt [B, V, F, 3] future and gt_valid [B, V]
+    (whole future known) — zeros / False at inference; source [B, N] index of each actor in
+    the batch's agents (GT) or detections, -1 for empty slots."""
+
+    state: torch.Tensor
+    size: torch.Tensor
+    cls: torch.Tensor
+    valid: torch.Tensor
+    gt: torch.Tensor
+    gt_valid: torch.Tensor
+    source: torch.Tensor
+
+
+@dataclass
+class InmpOutput:
+    """F_b [B, C, X, Y]; cls_logits [B, X, Y, A, 3]; reg [B, X, Y, A, 8]; nodes; cand
+    [B, V, K, F, 3]; U_mask [B, V, K] (None at inference); E_a [B, V, K]; E_s [B, V, V, K, K];
+    E_g [B, K]; plan (PlanOutput: marginals, conditionals, tau_0*, predictions);
+    detections (inference only)."""
+
+    F_b: torch.Tensor
+    cls_logits: torch.Tensor
+    reg: torch.Tensor
+    nodes: Nodes
+    cand: torch.Tensor
+    U_mask: torch.Tensor | None
+    E_a: torch.Tensor
+    E_s: torch.Tensor
+    E_g: torch.Tensor
+    plan: PlanOutput
+    detections: Detections | None
+
+    @property
+    def ego_plan(self) -> torch.Tensor:
+        """tau_0* [B, F, 3]."""
+        b = torch.arange(self.cand.shape[0], device=self.cand.device)
+        return self.cand[b, 0, self.plan.ego_index]
+
+    @property
+    def actor_predictions(self) -> torch.Tensor:
+        """The most likely candidate of each actor [B, N, F, 3] (zeros for empty slots)."""
+        B, V, K, F, _ = self.cand.shape
+        idx = self.plan.predictions.clamp_min(0)[..., None, None, None].expand(B, V - 1, 1, F, 3)
+        traj = self.cand[:, 1:].gather(2, idx).squeeze(2)
+        return traj * (self.plan.predictions >= 0)[..., None, None]
+
+
+class InmpNet(nn.Module):
+    """Paper §3 end to end. Built from plain config dicts by ``build_inmp``."""
+
+    def __init__(
+        self,
+        bev: BevConfig,
+        anchors: AnchorConfig,
+        sampler: TrajectorySampler,
+        head_hidden: int = 64,
+        energy_hidden: int = 128,
+        safety: dict | None = None,
+        max_actors: int = 8,
+        planner: dict | None = None,
+        detection: dict | None = None,
+        gt_threshold: float = 1.0,
+    ) -> None:
+        super().__init__()
+        self.bev_cfg, self.anchor_cfg, self.sampler = bev, anchors, sampler
+        self.encoder = BevEncoder(bev)
+        self.head = DetectionHead(bev.bev_channels, anchors.num_anchors, hidden=head_hidden)
+        self.E_a = UnaryEnergy(bev.bev_channels, bev.grid, sampler.F, energy_hidden)
+        self.E_s = SafetyEnergy(dt=sampler.dt, **(safety or {}))
+        self.E_g = GoalEnergy()
+        self.max_actors, self.gt_threshold = max_actors, gt_threshold
+        self.planner_cfg = {"mode": "interactive", "iters": 5, "damping": 0.5, "chunk": None,
+                            **(planner or {})}
+        self.detection_cfg = {"score_thresh": 0.3, "nms_iou": 0.2, "max_det": 64, **(detection or {})}
+        self.register_buffer("anchors", make_anchors(bev.grid, anchors), persistent=False)
+
+    @property
+    def use_flow(self) -> bool:
+        return self.bev_cfg.use_flow
+
+    def encode(self, batch: Batch) -> torch.Tensor:
+        """F_b [B, C, X, Y] from the batch's cameras (+ flow for the teacher) and HD map."""
+        return self.encoder(batch.images, batch.intrinsics, batch.cam_to_ego, batch.ego_past_poses,
+                            batch.hd_map, batch.flow if self.use_flow else None)
+
+    def gt_nodes(self, batch: Batch) -> Nodes:
+        """Ego + the ``max_actors`` nearest valid GT agents (agents come sorted by distance)."""
+        B, dev = batch.batch_size, batch.images.device
+        N = self.max_actors
+        order = _nearest(batch.agent_boxes[..., :2], batch.agent_valid, N)  # [B, N]
+        take = order.clamp_min(0)
+        boxes = _gather(batch.agent_boxes, take)
+        valid = (order >= 0) & _gather(batch.agent_valid, take)
+        fut = _gather(batch.agent_future, take)
+        fut_ok = _gather(batch.agent_future_valid, take).all(-1) & valid
+        cls = torch.where(valid, _gather(batch.agent_cls, take), torch.zeros_like(take))
+        ego_state = torch.stack([torch.zeros_like(batch.ego_speed)] * 3 + [batch.ego_speed], -1)
+        return Nodes(
+            state=torch.cat([ego_state[:, None], _box_state(boxes)], 1),
+            size=torch.cat([batch.ego_size[:, None], boxes[..., 2:4]], 1),
+            cls=torch.cat([torch.full((B, 1), VEHICLE, device=dev), cls], 1),
+            valid=torch.cat([torch.ones(B, 1, dtype=torch.bool, device=dev), valid], 1),
+            gt=torch.cat([batch.ego_future[:, None], fut], 1),
+            gt_valid=torch.cat([torch.ones(B, 1, dtype=torch.bool, device=dev), fut_ok], 1),
+            source=torch.where(valid, order, torch.full_like(order, -1)),
+        )
+
+    def detection_nodes(self, batch: Batch, dets: Detections) -> Nodes:
+        """Ego + the ``max_actors`` nearest detections (what the network plans against)."""
+        B, dev, F = batch.batch_size, batch.images.device, self.sampler.F
+        order = _nearest(dets.boxes[..., :2], dets.valid, self.max_actors)
+        take = order.clamp_min(0)
+        boxes = _gather(dets.boxes, take)
+        valid = order >= 0
+        cls = torch.where(valid, _gather(dets.cls, take), torch.zeros_like(take))
+        ego_state = torch.stack([torch.zeros_like(batch.ego_speed)] * 3 + [batch.ego_speed], -1)
+        V = self.max_actors + 1
+        return Nodes(
+            state=torch.cat([ego_state[:, None], _box_state(boxes)], 1),
+            size=torch.cat([batch.ego_size[:, None], boxes[..., 2:4]], 1),
+            cls=torch.cat([torch.full((B, 1), VEHICLE, device=dev), cls], 1),
+            valid=torch.cat([torch.ones(B, 1, dtype=torch.bool, device=dev), valid], 1),
+            gt=torch.zeros(B, V, F, 3, device=dev),
+            gt_valid=torch.zeros(B, V, dtype=torch.bool, device=dev),
+            source=order,
+        )
+
+    def candidates(self, nodes: Nodes, generator: torch.Generator | None = None,
+                   with_gt: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """cand [B, V, K, F, 3] and U(tau_hat) [B, V, K] (GT at index 0) or None."""
+        gen_device = generator.device if generator is not None else nodes.state.device
+        cand = self.sampler.sample(nodes.state.to(gen_device), generator, nodes.cls.to(gen_device))
+        cand = cand.to(nodes.state.device, nodes.state.dtype)
+        if not with_gt:
+            return cand, None
+        return insert_ground_truth(cand, nodes.gt, nodes.gt_valid, self.gt_threshold)
+
+    def forward(self, batch: Batch, nodes: Nodes | None = None, cand: torch.Tensor | None = None,
+                U_mask: torch.Tensor | None = None, generator: torch.Generator | None = None,
+                run_detection: bool | None = None) -> InmpOutput:
+        """Training (nodes given, usually ``gt_nodes``) or inference (nodes from detections)."""
+        F_b = self.encode(batch)
+        cls_logits, reg = self.head(F_b)
+        if run_detection is None:
+            run_detection = nodes is None
+        dets = None
+        if run_detection:
+            dets = detect(cls_logits.float(), reg.float(), self.anchors,
+                          vel_scale=self.anchor_cfg.vel_scale, **self.detection_cfg)
+        if nodes is None:
+            nodes = self.detection_nodes(batch, dets)
+        if cand is None:
+            cand, U_mask = self.candidates(nodes, generator, with_gt=bool(nodes.gt_valid.any()))
+        E_a = self.E_a(F_b, cand)
+        E_s = self.E_s(cand, nodes.size, nodes.valid, nodes.cls, batch.ego_speed)
+        E_g = self.E_g(cand[:, 0], batch.route)
+        p = plan(E_a, E_s, E_g, nodes.valid, **self.planner_cfg)
+        return InmpOutput(F_b, cls_logits, reg, nodes, cand, U_mask, E_a, E_s, E_g, p, dets)
+
+
+def _box_state(boxes: torch.Tensor) -> torch.Tensor:
+    """(x, y, w, l, yaw, vx, vy) [..., 7] -> (x, y, yaw, speed) [..., 4]."""
+    return torch.stack([boxes[..., 0], boxes[..., 1], boxes[..., 4],
+                        torch.hypot(boxes[..., 5], boxes[..., 6])], -1)
+
+
+def _nearest(xy: torch.Tensor, valid: torch.Tensor, n: int) -> torch.Tensor:
+    """Indices [B, n] of the n nearest valid rows of xy [B, M, 2]; -1 pads."""
+    B, M = valid.shape
+    d = torch.linalg.vector_norm(xy, dim=-1).masked_fill(~valid, float("inf"))
+    if M < n:
+        d = torch.cat([d, d.new_full((B, n - M), float("inf"))], 1)
+    dist, idx = d.topk(n, dim=1, largest=False)
+    return torch.where(torch.isfinite(dist), idx, torch.full_like(idx, -1))
+
+
+def _gather(t: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """Rows idx [B, n] of t [B, M, ...] (idx must be >= 0 and < M, or >= M padded with zeros)."""
+    M = t.shape[1]
+    safe = idx.clamp(max=M - 1)
+    out = t.gather(1, safe.view(*safe.shape, *([1] * (t.dim() - 2))).expand(-1, -1, *t.shape[2:]))
+    inside = (idx < M).view(*idx.shape, *([1] * (t.dim() - 2)))
+    return torch.where(inside, out, torch.zeros_like(out))
+
+
+def build_inmp(model: dict, planner: dict) -> InmpNet:
+    """InmpNet from the ``model`` and ``planner`` config groups (plain dicts)."""
+    m = dict(model)
+    bev = bev_preset(m["preset"], image_size=tuple(m["image_size"]), grid=dict(m["grid"]),
+                     use_flow=bool(m.get("use_flow", False)), num_past=int(m.get("num_past", 5)),
+                     map_channels=int(m.get("map_channels", 4)), **dict(m.get("bev") or {}))
+    s = dict(m.get("sampler") or {})
+    sampler = TrajectorySampler(K=int(s.pop("num_candidates", 30)), F=int(s.pop("future", 8)),
+                                dt=float(s.pop("dt", 0.5)), **s)
+    return InmpNet(
+        bev=bev,
+        anchors=AnchorConfig(**dict(m.get("anchors") or {})),
+        sampler=sampler,
+        head_hidden=int(m.get("head_hidden", 64)),
+        energy_hidden=int(m.get("energy_hidden", 128)),
+        safety=dict(m.get("safety") or {}),
+        max_actors=int(m.get("max_actors", 8)),
+        planner={"mode": planner["mode"], "iters": int(planner.get("lbp_iters", 5)),
+                 "damping": float(planner.get("lbp_damping", 0.5)),
+                 "chunk": planner.get("chunk")},
+        detection=dict(m.get("detection") or {}),
+        gt_threshold=float(m.get("gt_threshold", 1.0)),
+    )
+
+
+__all__ = ["InmpNet", "InmpOutput", "Nodes", "build_inmp"]

@@ -1,0 +1,88 @@
+"""InmpNet end to end: shapes and gradient flow through every stage, on the tiny preset."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import yaml
+
+from inmp.model.inmp import build_inmp
+from inmp.runner import CONF_DIR
+from inmp.grid import BevGrid
+
+from fakes import random_batch
+
+
+def _model_cfg(name: str, **kw) -> dict:
+    cfg = yaml.safe_load((CONF_DIR / "model" / f"{name}.yaml").read_text())
+    cfg.update(kw)
+    return cfg
+
+
+PLANNER = {"mode": "interactive", "lbp_iters": 3, "lbp_damping": 0.5}
+
+
+def _batch(cfg, B=2, flow=False):
+    grid = BevGrid(**cfg["grid"])
+    return random_batch(B, cfg["image_size"], grid.shape, flow=flow).validate()
+
+
+def test_tiny_forward_backward_reaches_every_stage():
+    torch.manual_seed(0)
+    cfg = _model_cfg("tiny")
+    net = build_inmp(cfg, PLANNER)
+    batch = _batch(cfg)
+    nodes = net.gt_nodes(batch)
+    V, K = cfg["max_actors"] + 1, cfg["sampler"]["num_candidates"]
+    # nearest valid GT agents first, the invalid slot excluded
+    assert nodes.valid.shape == (2, V) and bool(nodes.valid[:, 0].all())
+    assert int(nodes.valid[0].sum()) == min(cfg["max_actors"], 5) + 1
+    cand, U = net.candidates(nodes, torch.Generator().manual_seed(1))
+    assert cand.shape == (2, V, K, 8, 3)
+    # the GT future is candidate 0 of every node whose future is known, and in U
+    assert torch.allclose(cand[:, 0, 0], batch.ego_future)
+    assert bool(U[:, 0, 0].all())
+    out = net(batch, nodes=nodes, cand=cand, U_mask=U, run_detection=False)
+    X, Y = BevGrid(**cfg["grid"]).shape
+    assert out.F_b.shape[2:] == (X, Y)
+    assert out.plan.marginals.shape == (2, V, K)
+    assert torch.allclose(out.plan.marginals.sum(-1), torch.ones(2, V), atol=1e-4)
+    loss = out.E_a.mean() + out.cls_logits.mean() + out.reg.mean() + out.plan.marginals[..., 0].mean()
+    loss.backward()
+    grads = {n: p.grad for n, p in net.named_parameters()}
+    assert any(g is not None and g.abs().sum() > 0 for n, g in grads.items() if n.startswith("encoder.image"))
+    assert any(g is not None and g.abs().sum() > 0 for n, g in grads.items() if n.startswith("E_a."))
+
+
+def test_inference_plans_against_its_own_detections():
+    cfg = _model_cfg("tiny")
+    net = build_inmp(cfg, PLANNER).eval()
+    batch = _batch(cfg)
+    with torch.no_grad():
+        out = net(batch)
+    assert out.detections is not None and out.U_mask is None
+    n_det = out.detections.valid.sum(1)
+    assert torch.equal(out.nodes.valid[:, 1:].sum(1), n_det.clamp(max=cfg["max_actors"]))
+    assert out.ego_plan.shape == (2, 8, 3)
+    assert out.actor_predictions.shape == (2, cfg["max_actors"], 8, 3)
+
+
+def test_teacher_uses_flow_and_requires_it():
+    cfg = _model_cfg("tiny", use_flow=True)
+    net = build_inmp(cfg, PLANNER)
+    with pytest.raises(Exception, match="flow"):
+        net(_batch(cfg, flow=False))
+    out = net(_batch(cfg, flow=True))
+    assert torch.isfinite(out.F_b).all()
+
+
+def test_paper_preset_shapes():
+    cfg = _model_cfg("paper")
+    net = build_inmp(cfg, {"mode": "interactive", "lbp_iters": 2, "lbp_damping": 0.5}).eval()
+    batch = _batch(cfg, B=1)
+    with torch.no_grad():
+        nodes = net.gt_nodes(batch)
+        out = net(batch, nodes=nodes, run_detection=False)
+    assert out.F_b.shape == (1, net.bev_cfg.bev_channels, 200, 200)
+    assert out.cand.shape == (1, 17, 100, 8, 3)
+    assert out.plan.conditionals.shape == (1, 100, 16, 100)
