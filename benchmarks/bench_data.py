@@ -16,6 +16,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import cv2
+import torch
 from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 
@@ -64,7 +66,7 @@ def bench(config: str, episodes: int, workers: int, reads: int) -> None:
         print(f"generation : {episodes / t_gen:6.2f} episodes/s  {n / t_gen:7.2f} samples/s  ({t_gen:.1f} s)")
         print(f"flow ({dm.flow_preset}): {1e3 * t_flow / n:6.1f} ms/sample  ({t_flow:.1f} s, "
               f"{t_flow / t_gen:.2f}x generation time)")
-        print(f"reading    : {r_off:6.1f} samples/s flow off, {r_on:6.1f} samples/s flow on (1 process)")
+        print(f"reading    : {r_off:6.1f} samples/s flow off, {r_on:6.1f} samples/s flow on (1 process, 1 thread)")
         print(f"disk       : {ep_bytes / n * 1000 / 2**20:7.1f} MiB per 1000 samples (episodes), "
               f"+ {flow_bytes / n * 1000 / 2**20:.1f} MiB flow; {ep_bytes / episodes / 2**20:.2f} MiB/episode")
 
@@ -76,6 +78,8 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--reads", type=int, default=60)
     args = ap.parse_args()
+    torch.set_num_threads(1)  # as in a DataLoader worker / a generation process
+    cv2.setNumThreads(1)
     for c in args.configs:
         bench(c, args.episodes, args.workers, args.reads)
 

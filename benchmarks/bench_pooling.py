@@ -112,7 +112,9 @@ def bench_pooling(frames: int, reps: int, channels: int = 64) -> None:
     # inmp: LiftSplat.forward's layout, one dump cell per frame. LSS: dropped points are filtered.
     cells = torch.cat([rig_cells + f * (X * Y + 1) for f in range(frames)])
     n_cells = frames * (X * Y + 1)
-    lss_cells = torch.cat([torch.where(rig_valid, rig_cells + f * X * Y, frames * X * Y) for f in range(frames)])
+    lss_cells = torch.cat(
+        [torch.where(rig_valid, rig_cells + f * X * Y, frames * X * Y) for f in range(frames)]
+    )
     valid = rig_valid.repeat(frames)
     P = cells.numel()
     g = torch.Generator().manual_seed(0)
@@ -151,7 +153,8 @@ def bench_pooling(frames: int, reps: int, channels: int = 64) -> None:
     print(f"  index_add_ (cached indices)   fwd+bwd {ta * 1e3:7.2f} ms ({ma * 1e3:7.2f})")
     print(f"  LSS cumsum (sort every call)  fwd+bwd {tb * 1e3:7.2f} ms ({mb * 1e3:7.2f})   "
           f"ratio {tb / ta:5.2f}x (goal >= 5x)")
-    print(f"  LSS cumsum (presorted)        fwd+bwd {tc * 1e3:7.2f} ms ({mc * 1e3:7.2f})   ratio {tc / ta:5.2f}x")
+    print(f"  LSS cumsum (presorted)        fwd+bwd {tc * 1e3:7.2f} ms ({mc * 1e3:7.2f})   "
+          f"ratio {tc / ta:5.2f}x")
     print(f"  max |index_add - LSS|  out {(out_a - out_b).abs().max():.2e}  grad "
           f"{(grad_a[valid] - grad_b[valid]).abs().max():.2e} (goal <= 1e-4)")
     print(f"  max |x - float64 sum|  index_add {(out_a - exact).abs().max():.2e}  "

@@ -225,8 +225,20 @@ def test_bad_inputs_raise_clear_errors():
         enc(**{**x, "images": x["images"][..., :80]})
     with pytest.raises(ValueError, match="map_channels"):
         enc(**{**x, "hd_map": x["hd_map"][:, :2]})
+    with pytest.raises(ValueError, match="ego_past_poses"):
+        enc(**{**x, "ego_past_poses": x["ego_past_poses"][:, :1]})
     with pytest.raises(ValueError, match="divisible by stride"):
         bev_preset("tiny", image_size=(30, 88))
+
+
+def test_channels_last_gives_same_result():
+    torch.manual_seed(0)
+    plain = BevEncoder(bev_preset("tiny", num_past=2)).eval()
+    fast = BevEncoder(bev_preset("tiny", num_past=2, channels_last=True)).eval()
+    fast.load_state_dict(plain.state_dict())
+    x = _inputs(plain.cfg)
+    with torch.no_grad():
+        torch.testing.assert_close(fast(**x), plain(**x), atol=1e-4, rtol=1e-4)
 
 
 def test_weights_path_loads_local_state_dict(tmp_path):
@@ -236,7 +248,8 @@ def test_weights_path_loads_local_state_dict(tmp_path):
     torch.save(full.state_dict(), path)
     enc = FusedEncoder(name, 2, 8, 4, 8, weights_path=path)  # 2-channel stem is adapted
     got = enc.trunk.model.state_dict()
-    torch.testing.assert_close(got["blocks.0.0.conv_dw.weight"], full.state_dict()["blocks.0.0.conv_dw.weight"])
+    key = "blocks.0.0.conv_dw.weight"
+    torch.testing.assert_close(got[key], full.state_dict()[key])
     assert got["conv_stem.weight"].shape[1] == 2
     with pytest.raises(WeightsError, match="does not exist"):
         FusedEncoder(name, 3, 8, 4, 8, weights_path=tmp_path / "nope.pth")

@@ -238,6 +238,9 @@ def test_shuffle_is_seeded(tmp_path):
     assert first != _order(c) and sorted(first) == sorted(_order(c))
     x, y = next(iter(a.train_dataloader())), next(iter(b.train_dataloader()))
     assert torch.equal(x.images, y.images) and torch.equal(x.agent_boxes, y.agent_boxes)
+    workers = make_dm(tmp_path, batch_size=3, num_workers=2)  # per-worker caches, same data
+    z = next(iter(workers.train_dataloader()))
+    assert _order(workers) == first and torch.equal(z.images, x.images) and torch.equal(z.route, x.route)
 
 
 def test_ddp_batch_size_and_sampler(tmp_path):

@@ -162,3 +162,13 @@ def test_polyline_projection():
     assert s[:2] == pytest.approx([5.0, -3.0]) and d[:2] == pytest.approx([2.0, -1.0])
     assert s[2] == pytest.approx(10 + 5 * np.sqrt(2)) and d[2] == pytest.approx(-5 * np.sqrt(2))
     assert line.point_at(10 + np.sqrt(2)) == pytest.approx([11.0, 1.0])
+
+
+def test_windowed_projection_matches_brute_force():
+    xs = np.linspace(0.0, 100.0, 51)
+    fast = Polyline(np.stack([xs, 3.0 * np.sin(xs / 15.0)], 1))
+    slow = Polyline(fast.points)
+    slow._x_monotone = False                                           # all segments searched
+    q = np.random.default_rng(0).uniform([-10.0, -8.0], [110.0, 8.0], (300, 2))
+    for got, ref in zip(fast.project(q), slow.project(q)):
+        np.testing.assert_allclose(got, ref, atol=1e-9)

@@ -13,3 +13,6 @@ gradient_clip_val: 5.0
 precision: 32-true
 deterministic: false
 enable_progress_bar: true
+limit_train_batches: null
+limit_val_batches: null
+limit_test_batches: null

@@ -7,6 +7,7 @@ file (``inmp.lit.ddp``), so every rank of job i runs job i's config.
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 from pathlib import Path
@@ -76,6 +77,13 @@ def check_config(cfg: DictConfig) -> None:
             "teacher.ckpt=auto (train or reuse one) or a TeacherModule checkpoint path, or use "
             "experiment=inmp_s_nd for a student without distillation"
         )
+    devices = _num_devices(OmegaConf.to_container(cfg.trainer, resolve=True))
+    world = devices * int(cfg.trainer.get("num_nodes", 1) or 1)
+    if int(cfg.data.batch_size) % world:
+        raise ConfigError(
+            f"data.batch_size={cfg.data.batch_size} is the global batch size and must divide by "
+            f"the world size {world} (trainer.devices x trainer.num_nodes); use a multiple of {world}"
+        )
     if distills(cfg) and not cfg.data.get("flow", False):
         raise ConfigError("distillation runs the teacher, which needs flow: set data.flow=true")
 
@@ -106,6 +114,7 @@ def run_job(cfg: DictConfig) -> dict:
         trainer.fit(module, datamodule=datamodule, ckpt_path=_resume_path(cfg, out))
         val = trainer.validate(module, datamodule=datamodule, verbose=False)
         metrics = {k: float(v) for k, v in (val[0] if val else {}).items()}
+        _write_rank_marker(out, trainer, cfg)
     except BaseException as exc:  # record the failure, keep what can be kept, then re-raise
         status, error = "failed", f"{type(exc).__name__}: {exc}"
         if trainer.global_rank == 0 and trainer.lightning_module is not None and trainer.global_step:
@@ -168,6 +177,8 @@ def _build_trainer(cfg: DictConfig, child_config: Path) -> L.Trainer:
             child_config=child_config, find_unused_parameters=True
         )
     tcfg.pop("_target_", None)
+    if tcfg.get("accelerator") == "cpu":
+        tcfg["sync_batchnorm"] = False  # torch's SyncBatchNorm is GPU-only; gloo runs plain BN
     tcfg["default_root_dir"] = cfg.paths.output_dir
     return L.Trainer(**tcfg, logger=loggers or False, callbacks=callbacks)
 
@@ -194,6 +205,16 @@ def _resume_path(cfg: DictConfig, out: Path) -> str | None:
     if not Path(ckpt).is_file():
         raise ConfigError(f"ckpt_path={ckpt} does not exist; give a .ckpt file, 'last' or null")
     return str(ckpt)
+
+
+def _write_rank_marker(out: Path, trainer: L.Trainer, cfg: DictConfig) -> None:
+    """``.ddp/rank<r>.json``: which process ran which job config (the DDP proof in the tests)."""
+    marker = {"rank": trainer.global_rank, "world_size": trainer.world_size, "pid": os.getpid(),
+              "seed": int(cfg.seed), "loss": OmegaConf.to_container(cfg.loss, resolve=True),
+              "global_step": trainer.global_step}
+    path = out / ".ddp" / f"rank{trainer.global_rank}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(marker))
 
 
 def _print_summary(cfg: DictConfig, out: Path, metrics: dict, world_size: int) -> None:

@@ -24,6 +24,9 @@ import numpy as np
 from inmp.data.store import EpisodeStore, StoreError, read_sidecar, run_parallel, write_entry
 
 FLOW_VERSION = 1
+# Stored flow is rounded to 1/16 px (error <= 1/32 px, far below DIS's accuracy): the float16
+# files then compress ~4x better (measured 3.2 MB -> 0.84 MB for 8 frames at 128x352).
+FLOW_QUANTUM = 1.0 / 16.0
 PRESETS = {
     "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
     "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
@@ -45,13 +48,16 @@ def backward_flow(curr: np.ndarray, prev: np.ndarray, dis: cv2.DISOpticalFlow) -
 
 
 def episode_flow(frames: list[np.ndarray], preset: str = "ultrafast") -> np.ndarray:
-    """Flow of every 2 Hz frame of an episode. frames: K x [C, H, W, 3] -> [K, C, 2, H, W] float16."""
+    """Flow of every 2 Hz frame of an episode, rounded to FLOW_QUANTUM.
+
+    frames: K x [C, H, W, 3] uint8 -> [K, C, 2, H, W] float16."""
     dis = make_dis(preset)
     c, h, w, _ = frames[0].shape
     out = np.zeros((len(frames), c, 2, h, w), np.float16)
     for k in range(1, len(frames)):
         for cam in range(c):
-            out[k, cam] = backward_flow(frames[k][cam], frames[k - 1][cam], dis)
+            o = backward_flow(frames[k][cam], frames[k - 1][cam], dis)
+            out[k, cam] = np.round(o / FLOW_QUANTUM) * FLOW_QUANTUM
     return out
 
 

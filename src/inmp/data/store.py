@@ -149,11 +149,15 @@ class StoredEpisode:
     def num_frames(self) -> int:
         return int(self.frame_steps.shape[0])
 
-    def frames(self, k: int) -> np.ndarray:
-        """[C, H, W, 3] uint8 RGB images of 2 Hz frame k."""
+    def frames(self, k: int, out: np.ndarray | None = None) -> np.ndarray:
+        """[C, H, W, 3] uint8 RGB images of 2 Hz frame k (decoded into ``out`` if given)."""
         off = self.jpeg_offsets[k]
-        imgs = [cv2.imdecode(self.jpeg[off[c] : off[c + 1]], cv2.IMREAD_COLOR) for c in range(len(off) - 1)]
-        return np.stack(imgs)[..., ::-1]
+        for c in range(len(off) - 1):
+            bgr = cv2.imdecode(self.jpeg[off[c] : off[c + 1]], cv2.IMREAD_COLOR)
+            if out is None:
+                out = np.empty((len(off) - 1,) + bgr.shape, np.uint8)
+            cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=out[c])
+        return out
 
     def hd_map(self, k: int) -> np.ndarray:
         """[M, X, Y] float32 in {0, 1}, in the ego frame of 2 Hz frame k."""

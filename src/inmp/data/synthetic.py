@@ -125,7 +125,11 @@ class SyntheticDataset(torch.utils.data.Dataset):
         se = self.episode(seed)
         ks = list(range(k - self.cfg.past + 1, k + 1))
         d = window_geometry(se.episode, step, self.cfg, self.grid)
-        d["images"] = np.stack([se.frames(j) for j in ks]).transpose(0, 1, 4, 2, 3)
+        h, w = self.store.gen_cfg["image_size"]
+        imgs = np.empty((len(ks), len(se.intrinsics), h, w, 3), np.uint8)
+        for t, j in enumerate(ks):
+            se.frames(j, out=imgs[t])
+        d["images"] = imgs.transpose(0, 1, 4, 2, 3)
         d["hd_map"] = se.hd_map(k)
         d["intrinsics"] = se.intrinsics
         d["cam_to_ego"] = se.cam_to_ego

@@ -95,6 +95,20 @@ class InmpModule(L.LightningModule):
         self.log_dict({f"val/{k}": v for k, v in values.items()}, sync_dist=False)
         self.val_metrics.reset()
 
+    # --- inference (closed loop, evaluation) -------------------------------------------
+    @torch.no_grad()
+    def plan(self, batch: Batch) -> dict[str, torch.Tensor]:
+        """One planning step at inference: ``ego_plan`` [B, F, 3] (tau_0*, t0 ego frame) plus
+        ``boxes`` / ``scores`` / ``cls`` / ``valid`` of the detections and ``predictions``
+        [B, N, F, 3] of the actors planned against (``actor_boxes`` [B, N, 7])."""
+        out = self.net(batch)
+        d = out.detections
+        src = out.nodes.source.clamp_min(0)
+        actor_boxes = d.boxes.gather(1, src[..., None].expand(-1, -1, 7))
+        return {"ego_plan": out.ego_plan, "boxes": d.boxes, "scores": d.scores, "cls": d.cls,
+                "valid": d.valid, "predictions": out.actor_predictions,
+                "actor_boxes": actor_boxes, "actor_valid": out.nodes.valid[:, 1:]}
+
     # --- optimisation -------------------------------------------------------------------
     def trainable_parameters(self):
         return [p for p in self.net.parameters() if p.requires_grad]

@@ -114,7 +114,9 @@ class LiftSplat(nn.Module):
         """Calibrations whose pillar indices are currently cached (<= cache_size)."""
         return len(self._cache)
 
-    def cells_for_rig(self, intrinsics: torch.Tensor, cam_to_ego: torch.Tensor, device: torch.device) -> torch.Tensor:
+    def cells_for_rig(
+        self, intrinsics: torch.Tensor, cam_to_ego: torch.Tensor, device: torch.device
+    ) -> torch.Tensor:
         """Pillar index of every frustum point of one rig: [C * D * h * w] int64 on ``device``.
 
         intrinsics [C, 3, 3] and cam_to_ego [C, 4, 4] of one batch element.
@@ -269,7 +271,10 @@ class BevEncoder(nn.Module):
         super().__init__()
         self.cfg = cfg
         bins = depth_bins(*cfg.depth)
-        same = lambda name: cfg.weights_path if name == cfg.image_backbone else None  # noqa: E731
+
+        def same(name: str) -> str | None:  # one checkpoint fits every backbone of its architecture
+            return cfg.weights_path if name == cfg.image_backbone else None
+
         self.image_encoder = ImageEncoder(
             cfg.image_backbone, cfg.stride, cfg.context_channels, len(bins), cfg.fuse_channels,
             cfg.pretrained, cfg.weights_path,
@@ -283,7 +288,9 @@ class BevEncoder(nn.Module):
             cfg.map_backbone, cfg.map_channels, cfg.map_stride, cfg.map_feature_channels,
             2 * cfg.map_feature_channels, cfg.grid.shape, cfg.pretrained, same(cfg.map_backbone),
         )
-        self.lift_splat = LiftSplat(cfg.grid, cfg.image_size, cfg.feat_size, bins, cfg.z_bounds, cfg.cache_size)
+        self.lift_splat = LiftSplat(
+            cfg.grid, cfg.image_size, cfg.feat_size, bins, cfg.z_bounds, cfg.cache_size
+        )
         self.temporal = TemporalFusion(
             cfg.grid, cfg.lifted_channels, cfg.num_past, cfg.map_feature_channels, cfg.bev_channels
         )
@@ -292,26 +299,45 @@ class BevEncoder(nn.Module):
         if cfg.channels_last:
             self.to(memory_format=torch.channels_last)
 
-    def _check(self, images: torch.Tensor, hd_map: torch.Tensor, flow: torch.Tensor | None) -> None:
+    def _check(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_ego: torch.Tensor,
+               ego_past_poses: torch.Tensor, hd_map: torch.Tensor, flow: torch.Tensor | None) -> None:
         cfg = self.cfg
         if images.dim() != 6 or images.dtype != torch.uint8:
-            raise ValueError(f"images must be [B, T, C, 3, H, W] uint8, got {tuple(images.shape)} {images.dtype}")
-        _, T, C, _, H, W = images.shape
+            raise ValueError(
+                f"images must be [B, T, C, 3, H, W] uint8, got {tuple(images.shape)} {images.dtype}"
+            )
+        B, T, C, _, H, W = images.shape
         if C != cfg.num_cameras:
-            raise ValueError(f"images have {C} cameras, the model was built for {cfg.num_cameras} (model.num_cameras)")
+            raise ValueError(
+                f"images have {C} cameras, the model was built for {cfg.num_cameras} "
+                "(BevConfig.num_cameras)"
+            )
         if (H, W) != cfg.image_size:
             raise ValueError(
-                f"images are {H}x{W}, the model was built for {cfg.image_size}; set model.image_size "
+                f"images are {H}x{W}, the model was built for {cfg.image_size}; set BevConfig.image_size "
                 "to the data's image size"
             )
         if T != cfg.num_past:
             raise ValueError(f"images have T={T} frames, the model was built for num_past={cfg.num_past}")
+        for name, v, want in (
+            ("intrinsics", intrinsics, (B, C, 3, 3)),
+            ("cam_to_ego", cam_to_ego, (B, C, 4, 4)),
+            ("ego_past_poses", ego_past_poses, (B, T, 4, 4)),
+        ):
+            if tuple(v.shape) != want:
+                raise ValueError(f"{name} has shape {tuple(v.shape)}, expected {want} to match images")
         if hd_map.shape[1] != cfg.map_channels:
-            raise ValueError(f"hd_map has {hd_map.shape[1]} channels, the model expects map_channels={cfg.map_channels}")
+            raise ValueError(
+                f"hd_map has {hd_map.shape[1]} channels, the model expects map_channels={cfg.map_channels}"
+            )
         if cfg.use_flow and flow is None:
-            raise ValueError("use_flow=True (teacher) but flow is None; set data.flow=true so batches carry flow")
+            raise ValueError(
+                "use_flow=True (teacher) but flow is None; set data.flow=true so batches carry flow"
+            )
         if cfg.use_flow and flow.shape[:3] + flow.shape[4:] != images.shape[:3] + images.shape[4:]:
-            raise ValueError(f"flow has shape {tuple(flow.shape)}, expected [B, T, C, 2, H, W] matching images")
+            raise ValueError(
+                f"flow has shape {tuple(flow.shape)}, expected [B, T, C, 2, H, W] matching images"
+            )
 
     def _layout(self, x: torch.Tensor) -> torch.Tensor:
         return x.contiguous(memory_format=torch.channels_last) if self.cfg.channels_last else x
@@ -335,7 +361,7 @@ class BevEncoder(nn.Module):
     def forward(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_ego: torch.Tensor,
                 ego_past_poses: torch.Tensor, hd_map: torch.Tensor,
                 flow: torch.Tensor | None = None) -> torch.Tensor:
-        self._check(images, hd_map, flow)
+        self._check(images, intrinsics, cam_to_ego, ego_past_poses, hd_map, flow)
         maps = self.frame_maps(images, intrinsics, cam_to_ego, flow if self.cfg.use_flow else None)
         map_feat = self.map_encoder(self._layout(hd_map.float()))
         return self.temporal(maps, ego_past_poses, map_feat)

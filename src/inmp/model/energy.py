@@ -54,14 +54,21 @@ class UnaryEnergy(nn.Module):
                 f"[B, {self.bev_ch}, X, Y] / [B, V, K, {self.F}, 3]"
             )
         g = self.grid.to_normalised(cand[..., :2].to(F_b.dtype))  # [B, V, K, F, 2] (y_n, x_n)
-        feat = Fn.grid_sample(F_b, g.reshape(B, V * K, F, 2), mode="bilinear", padding_mode="zeros", align_corners=False)
-        feat = feat.permute(0, 2, 3, 1).reshape(B, V, K, F, self.bev_ch)
+        feat = sample_bev(F_b, self.grid, cand[..., :2])
         yaw = cand[..., 2:3].to(F_b.dtype)
         rel = (cand[..., :2] - cand[..., :1, :2]).to(F_b.dtype) / self.rel_scale
         x = torch.cat([feat, g, torch.cos(yaw), torch.sin(yaw), rel], -1).reshape(B, V, K, -1)
         ego = torch.zeros(B, V, K, 1, dtype=x.dtype, device=x.device)
         ego[:, 0] = 1.0
         return self.mlp(torch.cat([x, ego], -1)).squeeze(-1)
+
+
+def sample_bev(F_b: torch.Tensor, grid: BevGrid, xy: torch.Tensor) -> torch.Tensor:
+    """Bilinear F_b [B, C, X, Y] at metric points xy [B, ..., 2] -> [B, ..., C] (zero outside)."""
+    B, C = F_b.shape[:2]
+    g = grid.to_normalised(xy.to(F_b.dtype)).reshape(B, -1, 1, 2)
+    feat = Fn.grid_sample(F_b, g, mode="bilinear", padding_mode="zeros", align_corners=False)  # [B, C, P, 1]
+    return feat[..., 0].transpose(1, 2).reshape(*xy.shape[:-1], C)
 
 
 def waypoint_speed(traj: torch.Tensor, dt: float) -> torch.Tensor:

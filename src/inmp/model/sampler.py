@@ -59,8 +59,8 @@ class TrajectorySampler:
         ped_max_speed: float = 3.0,
         substeps: int = 10,
     ) -> None:
-        if K < 2:
-            raise ValueError(f"TrajectorySampler.K must be >= 2 (one slot is constant velocity), got {K}")
+        if K < 1:
+            raise ValueError(f"TrajectorySampler.K must be >= 1, got {K}")
         if F < 1 or dt <= 0 or substeps < 1:
             raise ValueError(f"TrajectorySampler: need F >= 1, dt > 0, substeps >= 1; got {F}, {dt}, {substeps}")
         if not 0.0 <= keep_speed_prob <= 1.0:
@@ -94,8 +94,10 @@ class TrajectorySampler:
         accel = torch.where(keep, torch.zeros_like(a_veh), torch.where(ped, a_ped, a_veh))
 
         v0 = state[..., 3:4].clamp_min(0.0)
+        # Lateral acceleration bound at the fastest speed the candidate reaches.
+        v_top = torch.maximum(v0, v0 + accel * self.F * self.dt)
         kmax_static = torch.where(ped, torch.full_like(v0, self.ped_max_curvature), torch.full_like(v0, self.max_curvature))
-        kmax = torch.minimum(kmax_static, self.max_lat_accel / v0.clamp_min(1e-3) ** 2)
+        kmax = torch.minimum(kmax_static, self.max_lat_accel / v_top.clamp_min(1e-3) ** 2)
         k0 = u(-1.0, 1.0) * kmax
         k_end = u(-1.0, 1.0) * kmax
         # Spirals sweep from k0 to k_end over the nominal (constant-speed) path length.
@@ -119,8 +121,8 @@ class TrajectorySampler:
 
         Speed v(t) = clamp(v0 + a t, 0, v_max) (pedestrians: their own cap); on each sub-step
         the arc length ds is the trapezoid of the speeds, the curvature is evaluated at the
-        sub-step's mid arc length, yaw advances by kappa ds and the position by ds along the
-        mid-step heading (exact for straight lines and arcs up to the sub-step chord).
+        sub-step's mid arc length, yaw advances by dyaw = kappa ds and the position by the
+        chord ds * sinc(dyaw / 2) along the mid-step heading (exact for lines and arcs).
         """
         _check_state(state)
         B, V, _ = state.shape
@@ -138,8 +140,9 @@ class TrajectorySampler:
         dyaw = kappa * ds
         yaw = state[..., 2][..., None, None] + torch.cumsum(dyaw, -1)
         yaw_mid = yaw - 0.5 * dyaw
-        x = state[..., 0][..., None, None] + torch.cumsum(ds * torch.cos(yaw_mid), -1)
-        y = state[..., 1][..., None, None] + torch.cumsum(ds * torch.sin(yaw_mid), -1)
+        chord = ds * torch.sinc(dyaw / (2 * torch.pi))  # torch.sinc(x) = sin(pi x) / (pi x)
+        x = state[..., 0][..., None, None] + torch.cumsum(chord * torch.cos(yaw_mid), -1)
+        y = state[..., 1][..., None, None] + torch.cumsum(chord * torch.sin(yaw_mid), -1)
         idx = torch.arange(1, self.F + 1, device=state.device) * self.substeps - 1
         return torch.stack([x[..., idx], y[..., idx], yaw[..., idx]], -1)
 

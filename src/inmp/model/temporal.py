@@ -71,7 +71,9 @@ class TemporalFusion(nn.Module):
             nn.BatchNorm2d(out_ch),
         )
 
-    def forward(self, bev: torch.Tensor, ego_past_poses: torch.Tensor, map_feat: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, bev: torch.Tensor, ego_past_poses: torch.Tensor, map_feat: torch.Tensor
+    ) -> torch.Tensor:
         B, T, Cl, X, Y = bev.shape
         warped = warp_to_t0(bev.reshape(B * T, Cl, X, Y), ego_past_poses.reshape(B * T, 4, 4), self.grid)
         return self.net(torch.cat([warped.view(B, T * Cl, X, Y), map_feat], 1))

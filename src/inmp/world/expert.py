@@ -112,8 +112,11 @@ class ExpertDriver:
                 return False
         return True
 
-    def _slot_acc(self, lane: _LaneView, s_e: float, v_e: float) -> float:
-        """Acceleration lining the ego up with the nearest acceptable slot on ``lane``."""
+    def _slot_acc(self, lane: _LaneView, s_e: float, v_e: float, ahead_limit: float) -> float:
+        """Acceleration lining the ego up with the nearest acceptable slot on ``lane``.
+
+        ahead_limit: furthest s reachable without passing our own lane's leader.
+        """
         half = EGO_SIZE[0] / 2
         best = None
         for r in [None] + list(range(len(lane.s))):
@@ -130,9 +133,13 @@ class ExpertDriver:
                     self.front_headway * lane.v[f]
                 v_slot = lane.v[f] if r is None else 0.5 * (lane.v[r] + lane.v[f])
             coop = r is not None and lane.coop[r]
-            if hi < lo and not coop:
+            if (hi < lo and not coop) or lo > ahead_limit:
                 continue
-            target = float(np.clip(s_e, lo, hi)) if lo <= hi else lo
+            hi = min(hi, ahead_limit)
+            # Aim at the slot's middle: its edges are exactly the acceptance thresholds.
+            target = float(np.clip(s_e, lo + 0.25 * (hi - lo), hi - 0.25 * (hi - lo))) \
+                if np.isfinite(hi - lo) and lo <= hi else float(np.clip(s_e, lo, hi)) \
+                if lo <= hi else lo
             rid = -2 if r is None else int(lane.ids[r])
             cost = abs(target - s_e) + 2.0 * abs(v_slot - v_e) - (5.0 if coop else 0.0) - \
                 (10.0 if rid == self.slot else 0.0)
@@ -185,15 +192,24 @@ class ExpertDriver:
                 self.changing = False
             else:
                 return np.inf
+        # Urgency: thresholds relax linearly to 60 % over the last 40 m before the deadline.
+        relax = float(np.clip(0.6 + 0.4 * (deadline - ego[0]) / 40.0, 0.6, 1.0))
         if x0 + 2.0 <= ego[0] < deadline + self.end_margin * 0.5 and \
-                self._gap_ok(lane, s_n, v_e):
+                self._gap_ok(lane, s_n, v_e, relax):
             self.changing = True
             return np.inf
-        acc = self._slot_acc(lane, s_n, v_e) if ego[0] < deadline else np.inf
+        own = _LaneView(here, self.w.traffic())
+        s_h = float(here.project(ego[None, :2])[0][0])
+        f = own.leader(s_h)
+        limit = np.inf if f is None else s_n + own.s[f] - s_h - own.length[f] / 2 - \
+            EGO_SIZE[0] / 2 - self.min_gap
+        acc = self._slot_acc(lane, s_n, v_e, limit) if ego[0] < deadline else np.inf
         if lane_ends:
-            s_h = float(here.project(ego[None, :2])[0][0])
             stop = here.length - self.end_margin - EGO_SIZE[0] / 2 - s_h
-            acc = min(acc, idm(v_e, self.v0, stop, v_e, b=3.0, s0=0.5))
+            # Brake for the lane's end as late as comfortable, to keep speed for merging.
+            need = v_e ** 2 / (2.0 * max(stop, 0.1))
+            if need > 2.5 or stop < 1.0:
+                acc = min(acc, -need)
         return acc
 
     def __call__(self, world: World) -> tuple[float, float]:

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
+WINDOW = 3   # segments either side of the x-bracketing one searched by Polyline.project
+
 
 class Polyline:
     """A lane centreline with arc length, for Frenet projection (s along, d to the left).
@@ -24,6 +26,7 @@ class Polyline:
         self._tangent = seg / self._seg_len[:, None]
         self._s0 = np.concatenate([[0.0], np.cumsum(self._seg_len)])
         self.length = float(self._s0[-1])
+        self._x_monotone = bool(np.all(np.diff(pts[:, 0]) > 0))
 
     def project(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Frenet coordinates of points xy [N, 2] -> (s [N], d [N]); d > 0 left of travel.
@@ -32,20 +35,26 @@ class Polyline:
         s may be negative or exceed ``length``.
         """
         xy = np.atleast_2d(np.asarray(xy, dtype=np.float64))
-        rel = xy[:, None, :] - self.points[None, :-1, :]                       # [N, P-1, 2]
-        t = np.einsum("npk,pk->np", rel, self._tangent)
-        lo = np.full(t.shape[1], 0.0)
-        hi = self._seg_len.copy()
-        lo[0], hi[-1] = -np.inf, np.inf
+        n_seg = len(self._seg_len)
+        if self._x_monotone and n_seg > 2 * WINDOW + 1:
+            # Only segments near the point's x can be nearest on our gently curved lanes.
+            k0 = np.searchsorted(self.points[:, 0], xy[:, 0]) - 1
+            seg = np.clip(k0[:, None] + np.arange(-WINDOW, WINDOW + 1), 0, n_seg - 1)
+        else:
+            seg = np.broadcast_to(np.arange(n_seg), (xy.shape[0], n_seg))
+        start = self.points[seg]                                               # [N, K, 2]
+        tang = self._tangent[seg]
+        rel = xy[:, None, :] - start
+        t = np.einsum("nkd,nkd->nk", rel, tang)
+        lo = np.where(seg == 0, -np.inf, 0.0)
+        hi = np.where(seg == n_seg - 1, np.inf, self._seg_len[seg])
         tc = np.clip(t, lo, hi)
-        foot = self.points[None, :-1, :] + tc[..., None] * self._tangent[None]
-        dist = np.linalg.norm(xy[:, None, :] - foot, axis=2)
+        dist = np.linalg.norm(rel - tc[..., None] * tang, axis=2)
         k = np.argmin(dist, axis=1)
         rows = np.arange(xy.shape[0])
-        tang = self._tangent[k]
-        r = rel[rows, k]
-        d = tang[:, 0] * r[:, 1] - tang[:, 1] * r[:, 0]
-        return self._s0[k] + tc[rows, k], d
+        tk, rk = tang[rows, k], rel[rows, k]
+        d = tk[:, 0] * rk[:, 1] - tk[:, 1] * rk[:, 0]
+        return self._s0[seg[rows, k]] + tc[rows, k], d
 
     def point_at(self, s: np.ndarray | float) -> np.ndarray:
         """Centreline points at arc lengths s [...] -> [..., 2] (extrapolated past the ends)."""

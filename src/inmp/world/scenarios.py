@@ -110,7 +110,7 @@ def build_layout(cfg) -> Layout:
         sidewalks = [Sidewalk(left_edge[:, 0], left_edge[:, 1], +1),
                      Sidewalk(right[:, 0], right[:, 1], -1)]
         return Layout(RoadGeometry(lanes, [], [s.polygon() for s in sidewalks]), net, paths, w,
-                      plan, (0.0, cfg.target_x), cfg.road_length - 30.0, cfg.road_length,
+                      plan, (0.0, cfg.target_x), cfg.target_x + cfg.goal_margin, cfg.road_length,
                       paths[plan[-1]].points.astype(np.float32),
                       (cfg.ego_start_x, -ego_lane * w, 0.0), None, sidewalks)
 

@@ -32,7 +32,7 @@ class WorldConfig:
     scenario: str = "merge"           # "merge" | "highway"
     duration_s: float = 20.0          # episode time limit
     sim_hz: int = 10                  # agent state rate (episodes record at this rate)
-    substeps: int = 2                 # highway-env integration steps per agent step
+    substeps: int = 1                 # highway-env integration steps per agent step
     lanes: int = 2                    # main-road lanes
     lane_width: float = 4.0
     vehicles: int = 20                # initial traffic cars (density)
@@ -44,7 +44,7 @@ class WorldConfig:
     merge_start: float = 120.0        # merge: x where the ramp meets the main road
     converge_length: float = 50.0     # merge: length of the ramp's bend before merge_start
     ramp_length: float = 110.0        # merge: length of the section where merging is possible
-    goal_margin: float = 20.0         # merge: goal is this far past the ramp end
+    goal_margin: float = 20.0         # goal: this far past the ramp end (merge) or target_x
     ego_start_x: float = 30.0
     ego_speed: float = 20.0
     ego_lane: int | None = None       # highway: start lane (None: rightmost)

@@ -1,0 +1,176 @@
+"""Energies: E_a samples F_b where it should, E_s against a loop-by-loop reference, E_g geometry."""
+
+import math
+
+import pytest
+import torch
+
+from inmp import PEDESTRIAN, VEHICLE
+from inmp.grid import BevGrid
+from inmp.model.energy import (
+    GoalEnergy,
+    SafetyEnergy,
+    UnaryEnergy,
+    footprint_circles,
+    goal_energy,
+    sample_bev,
+)
+from inmp.model.sampler import TrajectorySampler
+
+GRID = BevGrid(-20.0, 20.0, -10.0, 10.0, 0.5)  # 80 x 40, deliberately not square
+VEH = [1.8, 4.5]
+
+
+def straight(x0, y0, v, F=8, dt=0.5, yaw=0.0):
+    """[F, 3] constant-velocity line."""
+    t = torch.arange(1, F + 1, dtype=torch.float64) * dt
+    return torch.stack([x0 + v * t * math.cos(yaw), y0 + v * t * math.sin(yaw), torch.full_like(t, yaw)], -1)
+
+
+def test_sample_bev_reads_the_cell_under_each_point():
+    xs, ys = GRID.cell_centres()
+    F_b = torch.stack(
+        [torch.tensor(xs)[:, None].expand(GRID.nx, GRID.ny), torch.tensor(ys)[None].expand(GRID.nx, GRID.ny)]
+    )[None].float()
+    pts = torch.tensor([[[3.3, -2.1], [-15.0, 7.7], [0.0, 0.0]]])
+    out = sample_bev(F_b, GRID, pts)
+    assert out.shape == (1, 3, 2)
+    torch.testing.assert_close(out, pts)  # a linear field is reproduced by bilinear sampling
+    assert torch.all(sample_bev(F_b, GRID, torch.tensor([[[30.0, 0.0], [0.0, -15.0]]])) == 0)
+
+
+def test_unary_energy_shape_and_locality():
+    torch.manual_seed(0)
+    net = UnaryEnergy(4, GRID, F=8, hidden=16)
+    cand = torch.stack([straight(0, 0, 1.0), straight(-15, -5, 0.5)])[None, :, None].float()  # [1, 2, 1, 8, 3]
+    cand = cand.expand(2, 2, 3, 8, 3).contiguous()
+    F_b = torch.randn(2, 4, GRID.nx, GRID.ny)
+    e = net(F_b, cand)
+    assert e.shape == (2, 2, 3)
+    F2 = F_b.clone()
+    F2[:, :, : GRID.nx // 4] += 5.0  # x < -10 m: under node 1's path only
+    e2 = net(F2, cand)
+    assert torch.allclose(e2[:, 0], e[:, 0]) and (e2[:, 1] - e[:, 1]).abs().min() > 1e-4
+    F_b.requires_grad_(True)
+    net(F_b, cand).sum().backward()
+    assert F_b.grad.abs().sum() > 0 and all(p.grad is not None for p in net.parameters())
+    with pytest.raises(ValueError, match="UnaryEnergy"):
+        net(F_b[:, :3], cand)
+
+
+def test_footprint_circles_cover_the_box():
+    traj = straight(0, 0, 0.0, F=1)[None, None, None]  # [1, 1, 1, 1, 3] at the origin, yaw 0
+    cen, r = footprint_circles(traj.expand(1, 2, 1, 1, 3), torch.tensor([[VEH, [0.6, 0.6]]]), torch.tensor([[VEHICLE, PEDESTRIAN]]), 3)
+    torch.testing.assert_close(cen[0, 0, 0, 0, :, 0], torch.tensor([-1.5, 0.0, 1.5], dtype=torch.float64))
+    assert torch.all(cen[0, 1] == 0)
+    assert abs(r[0, 1].item() - math.hypot(0.3, 0.3)) < 1e-6
+    # Every corner of the vehicle box lies inside some circle.
+    for cx, cy in [(2.25, 0.9), (-2.25, -0.9), (0.75, 0.9)]:
+        d = torch.hypot(cen[0, 0, 0, 0, :, 0] - cx, cen[0, 0, 0, 0, :, 1] - cy)
+        assert d.min() <= r[0, 0] + 1e-6
+
+
+def reference_terms(cand, size, valid, cls, d_safe, n, dt):
+    """Loop-by-loop E_s terms (collision, speed-weighted squared violation)."""
+    B, V, K, F, _ = cand.shape
+    cen, rad = footprint_circles(cand, size, cls, n)
+    coll = torch.zeros(B, V, V, K, K, dtype=cand.dtype)
+    viol = torch.zeros_like(coll)
+    for b in range(B):
+        for i in range(V):
+            for j in range(V):
+                if i == j or not (valid[b, i] and valid[b, j]):
+                    continue
+                for a in range(K):
+                    for c in range(K):
+                        for f in range(F):
+                            d = min(
+                                math.dist(cen[b, i, a, f, p].tolist(), cen[b, j, c, f, q].tolist()) for p in range(n) for q in range(n)
+                            )
+                            clr = d - rad[b, i].item() - rad[b, j].item()
+                            coll[b, i, j, a, c] = max(coll[b, i, j, a, c].item(), float(clr < 0))
+                            if 0 in (i, j):
+                                ego = cand[b, 0, a if i == 0 else c]
+                                g = max(f, 1)
+                                s = math.dist(ego[g, :2].tolist(), ego[g - 1, :2].tolist()) / dt
+                            else:
+                                s = 1.0
+                            viol[b, i, j, a, c] += s * max(0.0, d_safe - clr) ** 2
+    return coll, viol
+
+
+def test_safety_terms_match_reference():
+    g = torch.Generator().manual_seed(0)
+    state = torch.tensor([[[0.0, 0.0, 0.0, 8.0], [6.0, 2.5, 0.3, 6.0], [3.0, -3.0, 2.0, 1.0], [0, 0, 0, 0]]], dtype=torch.float64)
+    cand = TrajectorySampler(K=3, F=4).sample(state, g)
+    size = torch.tensor([[VEH, VEH, [0.6, 0.6], VEH]], dtype=torch.float64)
+    cls = torch.tensor([[VEHICLE, VEHICLE, PEDESTRIAN, VEHICLE]])
+    valid = torch.tensor([[True, True, True, False]])
+    E = SafetyEnergy(d_safe=2.0)
+    coll, viol = E.terms(cand, size, valid, cls)
+    rc, rv = reference_terms(cand, size, valid, cls, 2.0, 3, 0.5)
+    torch.testing.assert_close(coll, rc)
+    torch.testing.assert_close(viol, rv)
+    assert coll.sum() > 0 and viol.sum() > 0  # the scene does interact
+    # Chunking changes nothing.
+    small = SafetyEnergy(d_safe=2.0, max_elems=1)
+    torch.testing.assert_close(small.terms(cand, size, valid, cls)[1], viol)
+    e = E(cand, size, valid, cls)
+    torch.testing.assert_close(e, e.transpose(1, 2).transpose(-1, -2))
+    assert torch.all(e[:, 3] == 0) and torch.all(e[:, :, 3] == 0)
+
+
+def pair_energy(gap, ego_speed=10.0, d_safe=2.0, other_x=0.0):
+    """Ego and one car side by side (lateral centre distance ``gap``), same speed."""
+    cand = torch.stack([straight(0, 0, ego_speed), straight(other_x, gap, ego_speed)])[None, :, None]
+    E = SafetyEnergy(d_safe=d_safe, w_collision=1.0, w_distance=1.0)
+    size = torch.tensor([[VEH, VEH]], dtype=torch.float64)
+    return E.terms(cand, size, torch.ones(1, 2, dtype=torch.bool))
+
+
+def test_collision_indicator_and_safety_distance():
+    c, v = pair_energy(gap=1.0)
+    assert c[0, 0, 1, 0, 0] == 1
+    c, v = pair_energy(gap=30.0)
+    assert c[0, 0, 1, 0, 0] == 0 and v[0, 0, 1, 0, 0] == 0
+    r = math.hypot(4.5 / 6, 0.9)  # circle radius of a 1.8 x 4.5 car
+    gaps = [2 * r + 1.5, 2 * r + 1.0, 2 * r + 0.5]  # no collision, inside d_safe = 2 m
+    vs = [pair_energy(gap)[1][0, 0, 1, 0, 0].item() for gap in gaps]
+    assert all(pair_energy(gap)[0][0, 0, 1, 0, 0] == 0 for gap in gaps)
+    assert 0 < vs[0] < vs[1] < vs[2]
+    # Squared violation, summed over 8 steps, scaled by the ego speed 10 m/s.
+    assert abs(vs[1] - 8 * 10.0 * 1.0**2) < 1e-6
+    slow = pair_energy(gaps[1], ego_speed=5.0)[1][0, 0, 1, 0, 0].item()
+    assert abs(slow - vs[1] / 2) < 1e-6
+
+
+def test_safety_weights_are_learnable():
+    cand = torch.stack([straight(0, 0, 10.0), straight(0, 1.0, 10.0), straight(0, 3.0, 10.0)])[None, :, None]
+    E = SafetyEnergy(w_collision=2.0, w_distance=0.5)
+    assert abs(E.w_c.item() - 2.0) < 1e-6 and abs(E.w_d.item() - 0.5) < 1e-6
+    out = E(cand, torch.tensor([[VEH, VEH, VEH]], dtype=torch.float64), torch.ones(1, 3, dtype=torch.bool))
+    out.sum().backward()
+    assert E.raw_w_c.grad > 0 and E.raw_w_d.grad > 0
+
+
+def test_goal_energy_geometry():
+    route = torch.tensor([[[0.0, 0.0], [20.0, 0.0], [40.0, 0.0]]], dtype=torch.float64)
+    cand = torch.stack([straight(0, y, 4.0) for y in (0.0, 1.0, -2.5)])[None]  # [1, 3, 8, 3]
+    e = goal_energy(cand, route)
+    torch.testing.assert_close(e, torch.tensor([[0.0, 1.0, 2.5]], dtype=torch.float64))
+    # A bent route: a point on its second leg is 0 away; past the end, the distance to the end.
+    bent = torch.tensor([[[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]]], dtype=torch.float64)
+    pts = torch.tensor([[[[10.0, 5.0, 0.0], [10.0, 13.0, 0.0]]]], dtype=torch.float64)
+    torch.testing.assert_close(goal_energy(pts, bent), torch.tensor([[1.5]], dtype=torch.float64))
+    # Padding: invalid trailing points are ignored; a single valid point is a point.
+    padded = torch.tensor([[[0.0, 0.0], [20.0, 0.0], [0.0, 50.0], [0.0, 50.0]]], dtype=torch.float64)
+    ok = torch.tensor([[True, True, False, False]])
+    torch.testing.assert_close(goal_energy(cand, padded, ok), e)
+    one = torch.tensor([[True, False, False, False]])
+    pt = torch.tensor([[[[3.0, 4.0, 0.0]]]], dtype=torch.float64)
+    torch.testing.assert_close(goal_energy(pt, padded, one), torch.tensor([[5.0]], dtype=torch.float64))
+    assert goal_energy(pt, padded, torch.zeros_like(one)).item() == 0
+    scaled = GoalEnergy(w_goal=3.0)(cand, route)
+    torch.testing.assert_close(scaled, 3.0 * e, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="route"):
+        goal_energy(cand, route[0])

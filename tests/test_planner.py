@@ -1,0 +1,204 @@
+"""Planner f_I / f_NI (eq. 13, §4.3) and the planning losses L_P (eq. 14), L_DP (eq. 18).
+
+The merge scene is the paper's showcase in miniature: the SDV can merge now (colliding unless
+the car in the target lane yields) or stay (high goal cost). f_I expects the yield conditioned
+on the merge and merges; f_NI sees the unconditioned marginal, which favours keep-speed, and
+stays.
+"""
+
+import math
+
+import pytest
+import torch
+
+from inmp.losses.planning import chosen_distance, distill_planning_loss, planning_loss, soft_planning_loss
+from inmp.model.energy import SafetyEnergy
+from inmp.model.lbp import exact_marginals, lbp
+from inmp.model.planner import Planner, plan
+
+VEH = [1.8, 4.5]
+T = torch.arange(1, 9, dtype=torch.float64) * 0.5
+
+
+def traj(x, y, start):
+    """[F, 3] from waypoints, yaw along the motion from ``start`` (x, y)."""
+    dx = torch.diff(x, prepend=torch.tensor([start[0]], dtype=x.dtype))
+    dy = torch.diff(y, prepend=torch.tensor([start[1]], dtype=y.dtype))
+    return torch.stack([x, y, torch.atan2(dy, dx)], -1)
+
+
+def merge_scene():
+    """SDV candidates: 0 merge now (to y=3.5 in 2 s), 1 stay at 10 m/s, 2 stay at 9 m/s.
+    Other car (left lane, 4 m behind): 0 keep 10 m/s, 1 yield (brake 3 m/s^2)."""
+    ego = torch.stack(
+        [
+            traj(10 * T, 3.5 * torch.clamp(T / 2, max=1.0), (0, 0)),
+            traj(10 * T, 0 * T, (0, 0)),
+            traj(9 * T, 0 * T, (0, 0)),
+        ]
+    )
+    yield_x = -4 + 10 * torch.minimum(T, torch.tensor(10 / 3)) - 1.5 * torch.minimum(T, torch.tensor(10 / 3)) ** 2
+    other = torch.stack([traj(-4 + 10 * T, 3.5 + 0 * T, (-4, 3.5)), traj(yield_x, 3.5 + 0 * T, (-4, 3.5))])
+    other = torch.cat([other, other[-1:]])  # K = 3 for both nodes: a duplicate yield slot
+    cand = torch.stack([ego, other])[None]  # [1, 2, 3, 8, 3]
+    E_s = SafetyEnergy(d_safe=0.2, w_collision=10.0, w_distance=1e-3)
+    coll, _ = E_s.terms(cand, torch.tensor([[VEH, VEH]], dtype=torch.float64), torch.ones(1, 2, dtype=torch.bool))
+    pair = E_s(cand, torch.tensor([[VEH, VEH]], dtype=torch.float64), torch.ones(1, 2, dtype=torch.bool)).detach()
+    E_a = torch.tensor([[[0.0, 0.0, 0.0], [0.0, 2.0, 1e3]]], dtype=torch.float64)  # slot 2 of the car: impossible
+    E_g = torch.tensor([[0.0, 2.1, 2.1]], dtype=torch.float64)
+    return cand, coll, E_a, pair, E_g
+
+
+def test_merge_scene_geometry():
+    _, coll, _, pair, _ = merge_scene()
+    # Only merge + keep-speed collides.
+    assert coll[0, 0, 1, 0, 0] == 1 and coll[0, 0, 1].sum() == 1
+    assert pair[0, 0, 1, 0, 0] >= 10.0 and pair[0, 0, 1, 0, 1:].abs().max() < 1e-6
+    assert pair[0, 0, 1, 1:].abs().max() < 1e-6
+
+
+def test_interactive_merges_non_interactive_stays():
+    _, _, E_a, E_s, E_g = merge_scene()
+    valid = torch.ones(1, 2, dtype=torch.bool)
+    fi = plan(E_a, E_s, E_g, valid, mode="interactive")
+    fni = plan(E_a, E_s, E_g, valid, mode="non_interactive")
+    assert fi.ego_index.item() == 0  # merge: the other car is expected to yield to it
+    assert fi.predictions.item() == 1
+    assert fi.conditionals[0, 0, 0, 1] > 0.99  # p(yield | merge)
+    assert fni.ego_index.item() in (1, 2)  # stay: merging looks dangerous
+    assert fni.marginals[0, 1, 0] > 0.5 and fni.predictions.item() == 0  # p(keep) > p(yield)
+    assert fni.conditionals is None
+    # The costs are eq. 13 with the exact conditionals / marginals (a 2-node graph).
+    bm, _, bc = exact_marginals(E_a + torch.stack([E_g, 0 * E_g], 1), E_s, valid)
+    act = E_a[:, None, 1:] + E_s[:, 0, 1:].transpose(1, 2)
+    torch.testing.assert_close(fi.cost, E_a[:, 0] + E_g + (bc * act).sum((-1, -2)))
+    torch.testing.assert_close(fni.cost, E_a[:, 0] + E_g + (bm[:, None, 1:] * act).sum((-1, -2)))
+    assert fi.cost[0, 0] < fi.cost[0, 1:].min() and fni.cost[0, 0] > fni.cost[0, 1:].min()
+
+
+def random_energies(B, V, K, seed):
+    g = torch.Generator().manual_seed(seed)
+    E_a = torch.randn(B, V, K, dtype=torch.float64, generator=g)
+    P = torch.rand(B, V, V, K, K, dtype=torch.float64, generator=g) * 2
+    P = 0.5 * (P + P.transpose(1, 2).transpose(-1, -2)) * (1 - torch.eye(V, dtype=torch.float64))[None, :, :, None, None]
+    return E_a, P, torch.rand(B, K, dtype=torch.float64, generator=g)
+
+
+def test_plan_matches_enumeration_with_two_actors_and_masks_invalid():
+    E_a, E_s, E_g = random_energies(2, 4, 3, 0)
+    valid = torch.tensor([[True, True, True, False], [True, False, True, True]])
+    out = Planner("interactive")(E_a, E_s, E_g, valid)
+    unary = E_a.clone()
+    unary[:, 0] += E_g
+    _, _, bc = exact_marginals(unary, E_s, valid)  # 2 valid actors: clamped LBP is exact
+    act = E_a[:, None, 1:] + E_s[:, 0, 1:].transpose(1, 2)
+    ref = E_a[:, 0] + E_g + (bc * act).sum((-1, -2))
+    torch.testing.assert_close(out.cost, ref)
+    torch.testing.assert_close(out.ego_index, ref.argmin(-1))
+    assert out.predictions[0, 2] == -1 and out.predictions[1, 0] == -1
+    assert out.chosen.shape == (2, 4) and torch.equal(out.chosen[:, 0], out.ego_index)
+    assert out.marginals.shape == (2, 4, 3) and out.pair_marginals.shape == (2, 4, 4, 3, 3)
+    with pytest.raises(ValueError, match="mode"):
+        plan(E_a, E_s, E_g, valid, mode="interactve")
+    with pytest.raises(ValueError, match="SDV"):
+        plan(E_a, E_s, E_g, valid & torch.tensor([False, True, True, True]))
+
+
+# ---------------------------------------------------------------- L_P and L_DP
+
+
+def one_hot_marginals(idx, K):
+    """Marginals and pair marginals of the point mass on the joint assignment idx [B, V]."""
+    m = torch.nn.functional.one_hot(idx, K).double()
+    pm = m[:, :, None, :, None] * m[:, None, :, None, :]
+    V = idx.shape[1]
+    return m, pm * (1 - torch.eye(V, dtype=torch.float64))[None, :, :, None, None]
+
+
+def test_planning_loss_zero_at_gt_and_log_k_when_uniform():
+    B, V, K = 2, 3, 5
+    tgt = torch.zeros(B, V, dtype=torch.int64)
+    valid = torch.ones(B, V, dtype=torch.bool)
+    m, pm = one_hot_marginals(tgt, K)
+    assert planning_loss(m, pm, valid, tgt).item() == pytest.approx(0.0, abs=1e-12)
+    u = torch.full((B, V, K), 1 / K, dtype=torch.float64)
+    pu = torch.full((B, V, V, K, K), 1 / K**2, dtype=torch.float64)
+    assert planning_loss(u, pu, valid, tgt).item() == pytest.approx(math.log(K) + math.log(K**2))
+    # U(tau_hat) = {0, 1, 2}: two near-GT candidates leave the normalisation.
+    U = torch.zeros(B, V, K, dtype=torch.bool)
+    U[..., :3] = True
+    assert planning_loss(u, pu, valid, tgt, U).item() == pytest.approx(math.log(3) + math.log(9))
+    # Nodes without a GT (-1) or invalid ones are skipped, not counted as zeros.
+    t2 = tgt.clone()
+    t2[:, 2] = -1
+    v2 = valid.clone()
+    v2[:, 1] = False
+    assert planning_loss(u, pu, v2, t2).item() == pytest.approx(math.log(K))  # one node, no pair
+
+
+def test_planning_loss_ignores_candidates_in_U():
+    B, V, K = 1, 3, 6
+    g = torch.Generator().manual_seed(0)
+    unary = torch.randn(B, V, K, dtype=torch.float64, generator=g, requires_grad=True)
+    pair = torch.rand(B, V, V, K, K, dtype=torch.float64, generator=g)
+    pair = 0.5 * (pair + pair.transpose(1, 2).transpose(-1, -2))
+    valid = torch.ones(B, V, dtype=torch.bool)
+    tgt = torch.tensor([[0, 2, 4]])
+    U = torch.zeros(B, V, K, dtype=torch.bool)
+    U[0, 0, [0, 1]] = True
+    U[0, 1, [2, 3, 5]] = True
+    # Node terms: with marginals = softmax(logits) the gradient on U' logits is exactly zero.
+    logits = torch.randn(B, V, K, dtype=torch.float64, generator=g, requires_grad=True)
+    m = torch.softmax(logits, -1)
+    zero_pairs = torch.zeros(B, V, V, K, K, dtype=torch.float64)
+    planning_loss(m, zero_pairs, valid, tgt, U).backward()
+    Up = U & ~torch.nn.functional.one_hot(tgt, K).bool()
+    assert logits.grad[Up].abs().max() < 1e-12 and logits.grad[~Up].abs().min() > 1e-6
+    # Through LBP: gradients reach the energies; moving mass inside U' leaves the loss.
+    mm, pm = lbp(unary, pair, valid, iters=4)
+    loss = planning_loss(mm, pm, valid, tgt, U)
+    loss.backward()
+    assert torch.isfinite(unary.grad).all() and unary.grad.abs().sum() > 0
+    shuffled = mm.detach().clone()
+    shuffled[0, 1, 3], shuffled[0, 1, 5] = mm[0, 1, 5].item(), mm[0, 1, 3].item()
+    node_only = planning_loss(shuffled, zero_pairs + 1.0, valid, tgt, U)
+    assert node_only.item() == pytest.approx(planning_loss(mm.detach(), zero_pairs + 1.0, valid, tgt, U).item())
+
+
+def test_soft_planning_loss_is_minimal_at_the_teacher():
+    B, V, K = 1, 3, 4
+    E_a, P, _ = random_energies(B, V, K, 1)
+    valid = torch.ones(B, V, dtype=torch.bool)
+    q, qp = lbp(E_a, P, valid)
+    at_q = soft_planning_loss(q, qp, q, qp, valid).item()
+    for s in range(3):
+        g = torch.Generator().manual_seed(s)
+        p, pp = lbp(E_a + 0.3 * torch.randn(B, V, K, dtype=torch.float64, generator=g), P, valid)
+        assert soft_planning_loss(p, pp, q, qp, valid).item() > at_q
+
+
+def test_distill_planning_loss_gate_and_no_teacher_gradient():
+    B, V, K = 2, 2, 3
+    cand = torch.zeros(B, V, K, 8, 3, dtype=torch.float64)
+    cand[..., 1] = torch.arange(K, dtype=torch.float64)[:, None]  # candidate k is k metres left
+    gt = torch.zeros(B, V, 8, 3, dtype=torch.float64)  # GT = candidate 0
+    gt_valid = torch.ones(B, V, dtype=torch.bool)
+    valid = torch.ones(B, V, dtype=torch.bool)
+    E_a, P, _ = random_energies(B, V, K, 2)
+    student_u = E_a.clone().requires_grad_(True)
+    teacher_u = (E_a + 1.0).requires_grad_(True)
+    sm, spm = lbp(student_u, P, valid)
+    tm, tpm = lbp(teacher_u, P, valid)
+    teacher_choice = torch.tensor([[0, 0], [0, 2]])
+    student_choice = torch.tensor([[1, 0], [0, 1]])  # sample 0: further than teacher; sample 1: closer
+    torch.testing.assert_close(chosen_distance(cand, student_choice, gt, gt_valid), torch.tensor([1.0, 1.0], dtype=torch.float64))
+    loss = distill_planning_loss(sm, spm, tm, tpm, student_choice, teacher_choice, cand, gt, gt_valid, valid)
+    per = soft_planning_loss(sm, spm, tm, tpm, valid, reduction="none")
+    torch.testing.assert_close(loss, per[0] / 2)
+    loss.backward()
+    assert teacher_u.grad is None and student_u.grad[0].abs().sum() > 0
+    assert student_u.grad[1].abs().max() == 0  # the gated-off sample gets nothing
+    closer = distill_planning_loss(sm, spm, tm, tpm, teacher_choice, student_choice, cand, gt, gt_valid, valid)
+    assert closer.item() == pytest.approx(per[1].item() / 2)
+    none = distill_planning_loss(sm, spm, tm, tpm, teacher_choice, teacher_choice, cand, gt, gt_valid, valid)
+    assert none.item() == 0.0

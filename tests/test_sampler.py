@@ -1,0 +1,128 @@
+"""Trajectory sampler: geometry of lines / arcs / spirals against closed forms, GT insertion."""
+
+import math
+
+import pytest
+import torch
+
+from inmp import PEDESTRIAN, VEHICLE
+from inmp.model.sampler import ARC, SPIRAL, STRAIGHT, CandidateParams, TrajectorySampler, insert_ground_truth
+
+STATE = torch.tensor([[[0.0, 0.0, 0.0, 10.0], [5.0, -3.0, 0.7, 4.0], [-2.0, 1.0, -2.0, 0.0]]], dtype=torch.float64)
+
+
+def params(kind, accel, k0, dk):
+    t = lambda v: torch.tensor(v, dtype=torch.float64).view(1, 1, -1)  # noqa: E731
+    return CandidateParams(kind=torch.tensor(kind).view(1, 1, -1), accel=t(accel), kappa0=t(k0), dkappa=t(dk))
+
+
+def test_shapes_and_determinism():
+    s = TrajectorySampler(K=30, F=6, dt=0.5)
+    a = s.sample(STATE, torch.Generator().manual_seed(3))
+    b = s.sample(STATE, torch.Generator().manual_seed(3))
+    c = s.sample(STATE, torch.Generator().manual_seed(4))
+    assert a.shape == (1, 3, 30, 6, 3)
+    assert torch.equal(a, b) and not torch.equal(a, c)
+
+
+def test_sampled_parameter_statistics():
+    s = TrajectorySampler(K=400, max_curvature=0.3, max_lat_accel=4.0)
+    st = STATE.expand(8, 3, 4)
+    p = s.sample_params(st, torch.Generator().manual_seed(0))
+    kept = (p.accel[..., :-1] == 0).double().mean()
+    assert abs(kept - 0.8) < 0.02
+    moving = p.accel[p.accel != 0]
+    assert moving.min() >= -5 and moving.max() <= 5 and moving.std() > 2
+    for k in (STRAIGHT, ARC, SPIRAL):
+        assert (p.kind == k).any()
+    assert torch.all(p.kappa0[p.kind == STRAIGHT] == 0) and torch.all(p.dkappa[p.kind != SPIRAL] == 0)
+    # Curvature bounded by the lateral-acceleration limit at 10 m/s: 4 / 100.
+    assert p.kappa0[:, 0].abs().max() <= 0.04 + 1e-12
+    assert p.kappa0[:, 2].abs().max() <= 0.3 + 1e-12  # static agent: the plain bound
+    # The last candidate is the constant-velocity line.
+    assert torch.all(p.kind[..., -1] == STRAIGHT) and torch.all(p.accel[..., -1] == 0)
+
+
+def test_straight_lines_have_constant_heading():
+    s = TrajectorySampler(K=3, F=8)
+    c = s.rollout(STATE[:, 1:2], params([0, 0, 0], [0.0, 2.0, -1.0], [0.0] * 3, [0.0] * 3))
+    x0, y0, yaw0 = STATE[0, 1, :3]
+    assert torch.allclose(c[..., 2], yaw0.expand_as(c[..., 2]))
+    # Collinear along the heading, and at constant speed exactly v * t ahead.
+    lateral = -(c[..., 0] - x0) * math.sin(yaw0) + (c[..., 1] - y0) * math.cos(yaw0)
+    assert lateral.abs().max() < 1e-9
+    along = (c[0, 0, 0, :, 0] - x0) * math.cos(yaw0) + (c[0, 0, 0, :, 1] - y0) * math.sin(yaw0)
+    t = torch.arange(1, 9, dtype=torch.float64) * 0.5
+    assert torch.allclose(along, 4.0 * t)
+    along_acc = (c[0, 0, 1, :, 0] - x0) * math.cos(yaw0) + (c[0, 0, 1, :, 1] - y0) * math.sin(yaw0)
+    assert torch.allclose(along_acc, 4.0 * t + 0.5 * 2.0 * t**2)
+
+
+@pytest.mark.parametrize("k", [0.05, -0.2])
+def test_arcs_have_constant_curvature(k):
+    s = TrajectorySampler(K=2, F=8)
+    c = s.rollout(STATE[:, 1:2], params([1, 1], [0.0, 1.5], [k, k], [0.0, 0.0]))[0, 0]
+    x0, y0, yaw0 = STATE[0, 1, :3].tolist()
+    cx, cy = x0 - math.sin(yaw0) / k, y0 + math.cos(yaw0) / k
+    r = torch.hypot(c[..., 0] - cx, c[..., 1] - cy)
+    assert (r - 1 / abs(k)).abs().max() < 1e-9
+    # Heading change per arc length is k: at constant speed s = v t.
+    t = torch.arange(1, 9, dtype=torch.float64) * 0.5
+    assert torch.allclose(c[0, :, 2] - yaw0, k * 4.0 * t, atol=1e-9)
+
+
+def test_spirals_have_curvature_linear_in_arc_length():
+    s = TrajectorySampler(K=1, F=8, substeps=10)
+    k0, dk = 0.02, 0.004
+    c = s.rollout(STATE[:, 1:2], params([2], [0.0], [k0], [dk]))[0, 0, 0]
+    sl = 4.0 * torch.arange(1, 9, dtype=torch.float64) * 0.5
+    yaw0 = STATE[0, 1, 2].item()
+    assert torch.allclose(c[:, 2] - yaw0, k0 * sl + 0.5 * dk * sl**2, atol=1e-9)
+    # Positions: the Fresnel-type integral, against a 50x finer integration.
+    fine = TrajectorySampler(K=1, F=8, substeps=500).rollout(STATE[:, 1:2], params([2], [0.0], [k0], [dk]))[0, 0, 0]
+    assert (c[:, :2] - fine[:, :2]).abs().max() < 1e-3
+
+
+def test_speed_never_negative_and_braking_stops():
+    s = TrajectorySampler(K=1, F=8)
+    c = s.rollout(STATE[:, 1:2], params([0], [-5.0], [0.0], [0.0]))[0, 0, 0]
+    x0, y0, yaw0 = STATE[0, 1, :3].tolist()
+    along = (c[:, 0] - x0) * math.cos(yaw0) + (c[:, 1] - y0) * math.sin(yaw0)
+    assert torch.all(along[1:] - along[:-1] >= -1e-12)
+    assert abs(along[-1].item() - 4.0**2 / (2 * 5.0)) < 1e-6  # stops after v^2 / 2a = 1.6 m
+    sampled = TrajectorySampler(K=200).sample(STATE, torch.Generator().manual_seed(1))
+    step = sampled[..., 1:, :2] - sampled[..., :-1, :2]
+    mid = 0.5 * (sampled[..., 1:, 2] + sampled[..., :-1, 2])
+    heading = torch.stack([torch.cos(mid), torch.sin(mid)], -1)
+    assert ((step * heading).sum(-1) >= -1e-9).all()  # never drives backwards
+
+
+def test_pedestrians_are_slow():
+    s = TrajectorySampler(K=300, F=8, ped_max_speed=3.0, ped_accel_range=(-1.0, 1.0))
+    st = torch.tensor([[[0.0, 0.0, 0.0, 1.4], [0.0, 0.0, 0.0, 1.4]]])
+    cls = torch.tensor([[VEHICLE, PEDESTRIAN]])
+    p = s.sample_params(st, torch.Generator().manual_seed(0), cls)
+    assert p.accel[0, 1].abs().max() <= 1.0 and p.accel[0, 0].abs().max() > 1.0
+    c = s.rollout(st, p, cls)
+    speed = torch.linalg.vector_norm(c[0, :, :, 1:, :2] - c[0, :, :, :-1, :2], dim=-1) / 0.5
+    assert speed[1].max() <= 3.0 + 1e-4 and speed[0].max() > 3.0
+    with pytest.raises(ValueError, match="cls"):
+        s.sample(st, None, cls[:, :1])
+
+
+def test_insert_ground_truth_and_U():
+    s = TrajectorySampler(K=50, F=8)
+    cand = s.sample(STATE.float(), torch.Generator().manual_seed(0))
+    gt = cand[:, :, 7].clone()  # node's candidate 7 becomes the GT ...
+    gt[:, :, :, 1] += 0.3  # ... shifted 0.3 m sideways
+    gt_valid = torch.tensor([[True, True, False]])
+    out, U = insert_ground_truth(cand, gt, gt_valid, threshold=1.0)
+    assert out.shape == cand.shape and U.shape == (1, 3, 50) and U.dtype == torch.bool
+    assert torch.equal(out[0, :2, 0], gt[0, :2]) and torch.equal(out[0, 2], cand[0, 2])
+    assert torch.equal(out[:, :, 1:], cand[:, :, 1:])
+    assert U[0, 0, 0] and U[0, 1, 0] and U[0, 0, 7] and U[0, 1, 7]
+    assert not U[0, 2].any()
+    d = torch.linalg.vector_norm(out[0, :2, :, :, :2] - gt[0, :2, None, :, :2], dim=-1).mean(-1)
+    assert torch.equal(U[0, :2], d <= 1.0)
+    with pytest.raises(ValueError, match="gt_valid"):
+        insert_ground_truth(cand, gt, gt_valid.float())
