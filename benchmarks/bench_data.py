@@ -37,15 +37,18 @@ def bench(config: str, episodes: int, workers: int, reads: int) -> None:
         store = dm.episode_store()
         seeds = list(range(episodes))
         t = time.perf_counter()
-        store.ensure(seeds, workers)
-        t_gen = time.perf_counter() - t
+        store.ensure(seeds[:2], 1)  # in this process: the per-core rate, no pool start-up
+        t_one = (time.perf_counter() - t) / 2
+        t = time.perf_counter()
+        store.ensure(seeds, workers)  # the rest in a spawn pool, start-up included
+        t_pool = time.perf_counter() - t
         plain = DATASET_BUILDERS["synthetic"](dm, "train")
         n = len(plain)
         ep_bytes = store.disk_bytes(seeds)
 
         flow = FlowStore(store, dm.flow_preset)
         t = time.perf_counter()
-        flow.ensure(seeds, workers)
+        flow.ensure(seeds, 1)
         t_flow = time.perf_counter() - t
         flow_bytes = sum(flow.path(s).stat().st_size for s in seeds)
 
@@ -63,9 +66,11 @@ def bench(config: str, episodes: int, workers: int, reads: int) -> None:
         h, w = cfg.data.image_size
         print(f"\n== {config}: {h}x{w} images, grid {plain.grid.shape}, "
               f"{episodes} episodes, {n} samples, {workers} workers")
-        print(f"generation : {episodes / t_gen:6.2f} episodes/s  {n / t_gen:7.2f} samples/s  ({t_gen:.1f} s)")
-        print(f"flow ({dm.flow_preset}): {1e3 * t_flow / n:6.1f} ms/sample  ({t_flow:.1f} s, "
-              f"{t_flow / t_gen:.2f}x generation time)")
+        per_ep = n / episodes
+        print(f"generation : {1 / t_one:6.2f} episodes/s  {per_ep / t_one:7.2f} samples/s per core (in-process); "
+              f"pool of {workers}: {(episodes - 2) * per_ep / t_pool:7.2f} samples/s incl. start-up ({t_pool:.1f} s)")
+        print(f"flow ({dm.flow_preset}): {1e3 * t_flow / n:6.1f} ms/sample  ({t_flow:.1f} s for {episodes} episodes, "
+              f"{t_flow / (t_one * episodes):.2f}x generation time)")
         print(f"reading    : {r_off:6.1f} samples/s flow off, {r_on:6.1f} samples/s flow on (1 process, 1 thread)")
         print(f"disk       : {ep_bytes / n * 1000 / 2**20:7.1f} MiB per 1000 samples (episodes), "
               f"+ {flow_bytes / n * 1000 / 2**20:.1f} MiB flow; {ep_bytes / episodes / 2**20:.2f} MiB/episode")

@@ -2,8 +2,9 @@
 
 B=1, N=16 actors (V=17), K=100, F=8, a small F_b. Prints per-stage ms (median of --reps runs
 after a warm-up), the total, the peak RSS increase, and the conditionals' float32-vs-float64
-difference (the conditionals are the full clamped LBP, so there is no approximation error to
-report; LBP's loopy error is measured against enumeration in tests/test_lbp.py).
+difference (the default conditionals are the full clamped LBP, so there is no approximation
+error to report; LBP's loopy error is measured against enumeration in tests/test_lbp.py), and
+the time and error (vs the full clamped LBP) of the optional "frozen" conditionals.
 
     python benchmarks/bench_planning.py [--reps 5] [--spread 30] [--threads 2]
 """
@@ -72,7 +73,7 @@ def main() -> None:
         stage("E_a (MLP over F_b)", lambda: unary_net(F_b, cand))
         stage("E_s (safety)", lambda: safety(cand, size, valid))
         stage("E_g (goal)", lambda: goal_energy(cand[:, 0], route))
-        stage("LBP + conditionals + f_I", lambda: plan(out["E_a (MLP over F_b)"], out["E_s (safety)"], out["E_g (goal)"], valid))
+        stage("LBP + conditionals + f_I", lambda: plan(out["E_a (MLP over F_b)"], out["E_s (safety)"], out["E_g (goal)"], valid, pairs=False))
         return out
 
     with torch.no_grad():
@@ -92,9 +93,17 @@ def main() -> None:
             t1 = time.perf_counter()
             c32 = conditional_marginals(unary, E_s, valid)
             t2 = time.perf_counter()
+            frozen = conditional_marginals(unary, E_s, valid, method="frozen")
+            t3 = time.perf_counter()
             split.setdefault("  of which LBP (unconditioned)", []).append((t1 - t0) * 1e3)
             split.setdefault("  of which conditionals (clamped LBP)", []).append((t2 - t1) * 1e3)
+            split.setdefault("  [option] frozen conditionals", []).append((t3 - t2) * 1e3)
         c64 = conditional_marginals(unary.double(), E_s.double(), valid)
+        pm_t = []
+        for _ in range(args.reps):
+            t0 = time.perf_counter()
+            lbp(unary, E_s, valid, pairs=True)
+            pm_t.append((time.perf_counter() - t0) * 1e3)
     interacting = int((E_s.abs().amax((-1, -2)) > 0).sum().item()) // 2
     print(f"B=1 N={args.N} K={args.K} F=8 F_b={args.bev_ch}x{grid.nx}x{grid.ny} threads={torch.get_num_threads()} "
           f"spread=+-{args.spread} m, interacting node pairs {interacting}/{(args.N + 1) * args.N // 2}")
@@ -108,7 +117,9 @@ def main() -> None:
                 print(f"{sub:40s} {statistics.median(st):8.1f} ms")
     print(f"{'total':40s} {total:8.1f} ms")
     print(f"peak RSS increase {peak:.0f} MB")
+    print(f"LBP with pair marginals (training) {statistics.median(pm_t):.1f} ms")
     print(f"conditionals fp32 vs fp64 max abs diff {(c32.double() - c64).abs().max().item():.2e} (full clamped LBP, no approximation)")
+    print(f"[option] frozen conditionals vs full clamped LBP: max abs diff {(frozen - c32).abs().max().item():.2e}")
 
 
 if __name__ == "__main__":

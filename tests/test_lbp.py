@@ -8,8 +8,15 @@ damping 0.5; max abs error vs enumeration):
   V=5, scale 0.5: marginals 6.0e-4, pair marginals 3.2e-3
 Conditionals p(tau_i | tau_0): clamping the SDV leaves the actor graph, so 1 or 2 actors are
 exact (<= 1e-15); 3 actors (V=4) at scale 0.5: 1.5e-4, scale 2.0: 5.5e-3. The conditionals are
-the FULL clamped LBP (actor-actor messages included; no approximation), so the planner's only
-error is LBP's own loopiness. Tolerance used below for weak coupling (scale 0.5): 1e-2.
+the FULL clamped LBP (actor-actor messages included; no approximation) by default, so the
+planner's only error is LBP's own loopiness. Tolerance used below for weak coupling (scale
+0.5): 1e-2.
+
+The optional "frozen" approximation (actor-actor messages from the unconditioned LBP, not
+re-run per SDV candidate), max abs error vs the full clamped LBP, same 16 graphs:
+  V=3 (2 actors): 5.2e-3 at scale 0.5, 7.1e-2 at scale 2.0
+  V=4 (3 actors): 5.8e-3 / 9.4e-2;  V=5 (4 actors): 7.9e-3 / 1.1e-1
+It is exact when the actors do not interact with each other.
 """
 
 import pytest
@@ -90,6 +97,18 @@ def test_conditionals_three_actors_within_loopy_tolerance_and_chunking():
     c = conditional_marginals(u, P, val, iters=5)
     assert (c - bc).abs().max() < LOOPY_TOL
     torch.testing.assert_close(conditional_marginals(u, P, val, iters=5, chunk=3), c)
+
+
+def test_frozen_conditionals_exact_without_actor_coupling_and_close_when_weak():
+    u, P, val = random_graph(4, 4, 4, 2.0, 10)
+    P[:, 1:, 1:] = 0  # actors interact only with the SDV
+    _, _, bc = exact_marginals(u, P, val)
+    assert (conditional_marginals(u, P, val, method="frozen") - bc).abs().max() <= 1e-10
+    u, P, val = random_graph(16, 4, 4, 0.5, 0)
+    err = (conditional_marginals(u, P, val, method="frozen") - conditional_marginals(u, P, val)).abs().max()
+    assert 1e-4 < err < 2e-2  # an approximation, and a close one under weak coupling
+    with pytest.raises(ValueError, match="method"):
+        conditional_marginals(u, P, val, method="mean_field")
 
 
 def test_conditional_differs_from_unconditioned():

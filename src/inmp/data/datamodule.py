@@ -61,7 +61,8 @@ class InmpDataModule(L.LightningDataModule):
     batch_size: GLOBAL batch size. num_workers, pin_memory, persistent_workers: DataLoader.
     seed: shuffling seed. synthetic: {worlds, world_weights, weathers, codec, jpeg_quality,
     splits: {train: [first_seed, count], val: ..., test: ...}, gen_workers, cache_size}.
-    nuscenes: kwargs for ``inmp.data.nuscenes.NuScenesDataset(split=..., flow=..., **nuscenes)``.
+    nuscenes: kwargs for ``inmp.data.nuscenes.NuScenesDataset(split, image_size, grid, window, flow,
+    flow_preset, **nuscenes)`` (dataroot, version, ...; keys here override the shared ones).
     """
 
     def __init__(self, source: str = "synthetic", cache_dir: str = "~/.cache/inmp",
@@ -124,7 +125,8 @@ class InmpDataModule(L.LightningDataModule):
         if self.flow:
             from inmp.data.flow import FlowStore
 
-            FlowStore(store, self.flow_preset).ensure(seeds, workers)
+            # in-process: DIS takes ~5 ms per 6-camera frame at 128x352, less than a pool start-up
+            FlowStore(store, self.flow_preset).ensure(seeds, workers=1)
 
     def setup(self, stage: str | None = None) -> None:
         self.per_device_batch_size  # noqa: B018 - raise early on a bad global batch size
@@ -170,7 +172,9 @@ def _build_synthetic(dm: InmpDataModule, split: str) -> Dataset:
 def _build_nuscenes(dm: InmpDataModule, split: str) -> Dataset:
     from inmp.data.nuscenes import NuScenesDataset
 
-    return NuScenesDataset(split=split, flow=dm.flow, **dm.nuscenes)
+    common = {"image_size": dm.image_size, "grid": dm.grid, "window": dm.window, "flow": dm.flow,
+              "flow_preset": dm.flow_preset}
+    return NuScenesDataset(split=split, **{**common, **dm.nuscenes})
 
 
 DATASET_BUILDERS: dict[str, Callable[[InmpDataModule, str], Dataset]] = {

@@ -114,8 +114,10 @@ class SafetyEnergy(nn.Module):
     pairs with the SDV (node 0), 1 for actor-actor pairs. w_c, w_d are learnable (softplus).
     The result is symmetric (E[i, j, a, b] = E[j, i, b, a]), zero on the diagonal and for
     pairs with an invalid node. The geometric terms do not depend on learnable parameters, so
-    they are computed without autograd, in chunks of node pairs of at most ``max_elems``
-    distances, skipping pairs whose candidate sets never come within reach.
+    they are computed without autograd, coarse to fine: node pairs whose candidate sets never
+    come within reach are skipped, then box-centre distances (one matrix product) select the
+    (candidate pair, step) entries that can matter, and only those get the exact
+    circle-by-circle distances; node pairs go in chunks of at most ``max_elems`` entries.
     """
 
     def __init__(
@@ -163,25 +165,32 @@ class SafetyEnergy(nn.Module):
             raise ValueError(f"SafetyEnergy: size must be [B, V, 2] and valid bool [B, V] for cand {tuple(cand.shape)}")
         speed = _ego_speed(cand, ego_speed, self.dt)  # [B, K, F]
         cen, rad = footprint_circles(cand, size.to(cand.dtype), cls, self.n_circles)
+        pos = cand[..., :2]
+        # Circle centres lie within `off` of the box centre, so centre distance >= off_i + off_j
+        # + r_i + r_j + d_safe means zero E_s (0.1 m margin for the fp32 matrix-product form).
+        off = torch.linalg.vector_norm(cen - pos[..., None, :], dim=-1).amax(dim=(2, 3, 4))  # [B, V]
+        reach = off + rad
         pairs = self._candidate_pairs(cen, rad, valid)  # [P, 3] (b, i, j), i < j
         coll = cand.new_zeros(B, V, V, K, K)
         viol = cand.new_zeros(B, V, V, K, K)
-        n = self.n_circles
-        chunk = max(1, self.max_elems // (F * (K * n) ** 2))
+        chunk = max(1, self.max_elems // (F * K * K))
         for s in range(0, pairs.shape[0], chunk):
             b, i, j = pairs[s : s + chunk].unbind(-1)
-            ci = cen[b, i].permute(0, 2, 1, 3, 4).reshape(-1, F, K * n, 2)
-            cj = cen[b, j].permute(0, 2, 1, 3, 4).reshape(-1, F, K * n, 2)
-            # Centre each pair so cdist's matrix-product form keeps its precision far from the origin.
-            mid = 0.5 * (ci.mean(2, keepdim=True) + cj.mean(2, keepdim=True))
-            d = torch.cdist(ci - mid, cj - mid).view(-1, F, K, n, K, n).amin(dim=(3, 5))  # [P, F, K, K]
-            clr = d - (rad[b, i] + rad[b, j])[:, None, None, None]
-            c = (clr < 0).any(1).to(cand.dtype)
-            sq = (self.d_safe - clr).clamp_min(0.0) ** 2
-            scale = torch.where((i == 0)[:, None, None], speed[b].transpose(1, 2), torch.ones_like(speed[b]).transpose(1, 2))
-            vv = (sq * scale[..., None]).sum(1)
-            coll[b, i, j], coll[b, j, i] = c, c.transpose(1, 2)
-            viol[b, i, j], viol[b, j, i] = vv, vv.transpose(1, 2)
+            P = b.shape[0]
+            pi, pj = pos[b, i].transpose(1, 2), pos[b, j].transpose(1, 2)  # [P, F, K, 2]
+            mid = 0.5 * (pi.mean(2, keepdim=True) + pj.mean(2, keepdim=True))
+            lim = (reach[b, i] + reach[b, j] + self.d_safe + 0.1)[:, None, None, None]
+            p, f, a, c = (_sq_dist(pi - mid, pj - mid) < lim**2).nonzero(as_tuple=True)
+            bp, ip, jp = b[p], i[p], j[p]
+            diff = cen[bp, ip, a, f][:, :, None] - cen[bp, jp, c, f][:, None]  # [M, n, n, 2]
+            clr = torch.linalg.vector_norm(diff, dim=-1).amin(dim=(-1, -2)) - rad[bp, ip] - rad[bp, jp]
+            scale = torch.where(ip == 0, speed[bp, a, f], torch.ones_like(clr))
+            flat = (p * K + a) * K + c
+            col = cand.new_zeros(P * K * K).index_add_(0, flat, (clr < 0).to(cand.dtype)).clamp_max_(1.0)
+            vio = cand.new_zeros(P * K * K).index_add_(0, flat, scale * (self.d_safe - clr).clamp_min(0.0) ** 2)
+            col, vio = col.view(P, K, K), vio.view(P, K, K)
+            coll[b, i, j], coll[b, j, i] = col, col.transpose(1, 2)
+            viol[b, i, j], viol[b, j, i] = vio, vio.transpose(1, 2)
         return coll, viol
 
     def _candidate_pairs(self, cen: torch.Tensor, rad: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -196,6 +205,15 @@ class SafetyEnergy(nn.Module):
         upper = torch.triu(torch.ones(V, V, dtype=torch.bool, device=valid.device), 1)
         keep = near & upper & valid[:, :, None] & valid[:, None]
         return keep.nonzero()
+
+
+def _sq_dist(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Squared distances [..., Ka, Kb] of points a [..., Ka, 2] and b [..., Kb, 2], as one
+    batched matrix product of augmented vectors (|a|^2 + |b|^2 - 2 a.b)."""
+    one = torch.ones_like(a[..., :1])
+    A = torch.cat([a, (a * a).sum(-1, keepdim=True), one], -1)
+    Bm = torch.cat([-2 * b, torch.ones_like(b[..., :1]), (b * b).sum(-1, keepdim=True)], -1)
+    return A @ Bm.transpose(-1, -2)
 
 
 def _ego_speed(cand: torch.Tensor, ego_speed: torch.Tensor | None, dt: float) -> torch.Tensor:

@@ -10,6 +10,7 @@ the SDV). Sum-product messages, log space, synchronous and damped:
                                                         uniform start holds nothing to keep)
 
 so on a tree (e.g. 2 nodes) one sweep reaches the exact fixed point and damping keeps it.
+Messages are kept up to an additive constant per message (constants cancel in every belief).
 The log-sum-exp over x_i is evaluated as a matrix product in the exp domain, shifted by the
 max of h and the column min of E so nothing overflows; rows whose sum underflows (the shifted
 terms all below ~1e-30) fall back to the exact log-sum-exp. Invalid nodes send uniform (zero)
@@ -17,8 +18,9 @@ messages and get zero beliefs.
 
 Conditionals p(tau_i | tau_0) clamp the SDV to each of its K candidates in turn — its pairwise
 term becomes an extra unary -E_0i(k, x_i) on every actor — and run LBP over the actors, batched
-over the K ego candidates. This is the full clamped LBP (actor-actor messages included), not an
-approximation; it costs one batched matrix product per sweep.
+over the K ego candidates. This full clamped LBP (actor-actor messages included) is the
+default; it costs one batched matrix product per sweep. A cheaper "frozen" approximation
+(actor-actor messages taken from the unconditioned LBP) is available.
 """
 
 from __future__ import annotations
@@ -26,6 +28,11 @@ from __future__ import annotations
 import torch
 
 _TINY = 1e-30
+
+
+def _check_schedule(iters: int, damping: float) -> None:
+    if iters < 1 or not 0.0 <= damping < 1.0:
+        raise ValueError(f"lbp: need iters >= 1 and damping in [0, 1); got {iters}, {damping}")
 
 
 def _check(unary: torch.Tensor, pairwise: torch.Tensor, valid: torch.Tensor) -> None:
@@ -98,22 +105,23 @@ def lbp(
     valid: torch.Tensor,
     iters: int = 5,
     damping: float = 0.5,
-) -> tuple[torch.Tensor, torch.Tensor]:
+    pairs: bool = True,
+) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Marginals of p(T) ∝ exp(-sum_i unary_i - sum_{i<j} pairwise_ij).
 
     unary [B, V, K], pairwise [B, V, V, K, K] (symmetric: pairwise[i, j, a, b] =
     pairwise[j, i, b, a]; the diagonal is ignored), valid [B, V] bool ->
-    (marginals [B, V, K], pair_marginals [B, V, V, K, K]); rows of invalid nodes, pairs with an
-    invalid node and the diagonal are zero. Differentiable.
+    (marginals [B, V, K], pair_marginals [B, V, V, K, K], or None when ``pairs`` is False);
+    rows of invalid nodes, pairs with an invalid node and the diagonal are zero. Differentiable.
     """
     _check(unary, pairwise, valid)
-    if iters < 1 or not 0.0 <= damping < 1.0:
-        raise ValueError(f"lbp: need iters >= 1 and damping in [0, 1); got {iters}, {damping}")
+    _check_schedule(iters, damping)
     B, V, K = unary.shape
-    kernel = _PairKernel(pairwise, valid)
     u = unary[:, :, None]
-    m = _run(u, kernel, iters, damping)
+    m = _run(u, _PairKernel(pairwise, valid), iters, damping)
     marg = _beliefs(u, m, valid)[:, :, 0]
+    if not pairs:
+        return marg, None
     M = m[:, :, :, 0]
     h = (M.sum(2) - unary)[:, :, None] - M  # h_{i->j}(x_i): [B, V(i), V(j), K]
     logp = h[..., :, None] + h.transpose(1, 2)[..., None, :] - pairwise
@@ -130,21 +138,35 @@ def conditional_marginals(
     iters: int = 5,
     damping: float = 0.5,
     chunk: int | None = None,
+    method: str = "clamped",
 ) -> torch.Tensor:
     """p(tau_i | tau_0 = k) for every SDV candidate k: -> [B, K0, N, K] (i = actors 1..N).
 
-    Same inputs as ``lbp``. For each k the SDV is clamped (unary_i += pairwise[0, i, k, :])
-    and LBP runs on the actors with their pairwise terms, all K0 problems in one batch;
-    ``chunk`` bounds how many ego candidates go through at once (memory ~ chunk * N^2 * K).
+    Same inputs as ``lbp``. ``method``:
+    - "clamped" (default, the paper's model): for each k the SDV is clamped
+      (unary_i += pairwise[0, i, k, :]) and LBP runs on the actors with their pairwise terms,
+      all K0 problems in one batch; ``chunk`` bounds how many ego candidates go through at
+      once (memory ~ chunk * N^2 * K).
+    - "frozen" (approximation, ~K0 times cheaper): the actor-actor messages are those of the
+      unconditioned LBP and are not re-run per SDV candidate:
+      p(tau_i | k) ∝ exp(-unary_i - pairwise[0, i, k]) * prod_{j >= 1, j != i} m_{j->i}.
+      Exact without actor-actor coupling; its error otherwise is measured in tests/test_lbp.py.
     Rows of invalid actors are zero.
     """
     _check(unary, pairwise, valid)
-    if iters < 1 or not 0.0 <= damping < 1.0:
-        raise ValueError(f"conditional_marginals: need iters >= 1 and damping in [0, 1); got {iters}, {damping}")
+    _check_schedule(iters, damping)
     B, V, K = unary.shape
     N = V - 1
     if N == 0:
         return unary.new_zeros(B, K, 0, K)
+    if method == "frozen":
+        M = _run(unary[:, :, None], _PairKernel(pairwise, valid), iters, damping)[:, :, :, 0]
+        incoming = M[:, 1:, 1:].sum(2)  # [B, N, K]: messages from the other actors only
+        logit = (incoming - unary[:, 1:])[:, None] - pairwise[:, 0, 1:].transpose(1, 2)  # [B, K0, N, K]
+        p = torch.softmax(logit, -1)
+        return torch.where(valid[:, None, 1:, None], p, torch.zeros_like(p))
+    if method != "clamped":
+        raise ValueError(f"conditional_marginals: method must be 'clamped' or 'frozen', got {method!r}")
     kernel = _PairKernel(pairwise[:, 1:, 1:], valid[:, 1:])
     chunk = K if chunk is None else max(1, int(chunk))
     out = []

@@ -23,7 +23,8 @@ MODES = ("interactive", "non_interactive")
 @dataclass
 class PlanOutput:
     """ego_index [B] int64: tau_0*; cost [B, K]: f_I or f_NI per SDV candidate;
-    marginals [B, V, K] and pair_marginals [B, V, V, K, K]: unconditioned LBP (what L_P trains);
+    marginals [B, V, K] and pair_marginals [B, V, V, K, K] (None if not asked for):
+    unconditioned LBP (what L_P trains);
     conditionals [B, K, N, K]: p(tau_i | tau_0) (interactive mode only, else None);
     prediction_probs [B, N, K]: the actor distributions the plan used (p(tau_i | tau_0*) or
     p(tau_i)); predictions [B, N] int64: their argmax (-1 for invalid actors);
@@ -32,7 +33,7 @@ class PlanOutput:
     ego_index: torch.Tensor
     cost: torch.Tensor
     marginals: torch.Tensor
-    pair_marginals: torch.Tensor
+    pair_marginals: torch.Tensor | None
     conditionals: torch.Tensor | None
     prediction_probs: torch.Tensor
     predictions: torch.Tensor
@@ -48,9 +49,14 @@ def plan(
     iters: int = 5,
     damping: float = 0.5,
     chunk: int | None = None,
+    conditional: str = "clamped",
+    pairs: bool = True,
 ) -> PlanOutput:
     """E_a [B, V, K], E_s [B, V, V, K, K], E_g [B, K], valid [B, V] bool (node 0, the SDV, must
-    be valid) -> PlanOutput. ``mode``: "interactive" (f_I) or "non_interactive" (f_NI)."""
+    be valid) -> PlanOutput. ``mode``: "interactive" (f_I) or "non_interactive" (f_NI).
+    ``conditional``: "clamped" (full clamped LBP) or "frozen" (approximation, see
+    ``conditional_marginals``); ``pairs=False`` skips the pair marginals (inference only;
+    L_P needs them)."""
     if mode not in MODES:
         raise ValueError(f"plan: mode must be one of {MODES}, got {mode!r}")
     B, V, K = E_a.shape
@@ -60,10 +66,10 @@ def plan(
         raise ValueError("plan: valid must be bool [B, V] with node 0 (the SDV) valid in every sample")
     unary = E_a.clone()
     unary[:, 0] = unary[:, 0] + E_g
-    marg, pair = lbp(unary, E_s, valid, iters, damping)
+    marg, pair = lbp(unary, E_s, valid, iters, damping, pairs)
     actor_cost = E_a[:, None, 1:] + E_s[:, 0, 1:].transpose(1, 2)  # [B, K0, N, K]
     if mode == "interactive":
-        cond = conditional_marginals(unary, E_s, valid, iters, damping, chunk)
+        cond = conditional_marginals(unary, E_s, valid, iters, damping, chunk, conditional)
         expect = (cond * actor_cost).sum((-1, -2))
     else:
         cond = None
@@ -85,12 +91,19 @@ def plan(
 
 
 class Planner:
-    """Configured ``plan`` (for Hydra): Planner(mode, iters, damping, chunk)(E_a, E_s, E_g, valid)."""
+    """Configured ``plan`` (for Hydra): Planner(mode, iters, ...)(E_a, E_s, E_g, valid)."""
 
-    def __init__(self, mode: str = "interactive", iters: int = 5, damping: float = 0.5, chunk: int | None = None) -> None:
+    def __init__(
+        self,
+        mode: str = "interactive",
+        iters: int = 5,
+        damping: float = 0.5,
+        chunk: int | None = None,
+        conditional: str = "clamped",
+    ) -> None:
         if mode not in MODES:
             raise ValueError(f"Planner: mode must be one of {MODES}, got {mode!r}")
-        self.mode, self.iters, self.damping, self.chunk = mode, iters, damping, chunk
+        self.kw = dict(mode=mode, iters=iters, damping=damping, chunk=chunk, conditional=conditional)
 
-    def __call__(self, E_a: torch.Tensor, E_s: torch.Tensor, E_g: torch.Tensor, valid: torch.Tensor) -> PlanOutput:
-        return plan(E_a, E_s, E_g, valid, self.mode, self.iters, self.damping, self.chunk)
+    def __call__(self, E_a: torch.Tensor, E_s: torch.Tensor, E_g: torch.Tensor, valid: torch.Tensor, pairs: bool = True) -> PlanOutput:
+        return plan(E_a, E_s, E_g, valid, pairs=pairs, **self.kw)

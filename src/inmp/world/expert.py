@@ -167,7 +167,7 @@ class ExpertDriver:
         lanes = [track] + ([here] if self.changing else [])
         acc = min(self._follow(_LaneView(p, traffic), p, ego, v_e) for p in lanes)
         if nxt is not None:
-            acc = min(acc, self._change(_LaneView(nxt, traffic), nxt, here, ego, v_e))
+            acc = min(acc, self._change(traffic, nxt, here, ego, v_e))
         lookahead = float(np.clip(self.lookahead_time * v_e + 4.0, 6.0, 35.0))
         return acc, pure_pursuit(ego, nxt if self.changing else here, lookahead)
 
@@ -179,9 +179,10 @@ class ExpertDriver:
         gap = lane.s[f] - s_e - EGO_SIZE[0] / 2 - lane.length[f] / 2
         return idm(v_e, self.v0, gap, v_e - lane.v[f])
 
-    def _change(self, lane: _LaneView, nxt: Polyline, here: Polyline, ego: np.ndarray,
+    def _change(self, traffic: dict, nxt: Polyline, here: Polyline, ego: np.ndarray,
                 v_e: float) -> float:
         """Decide / abort the change to ``nxt``; returns the acceleration bound it imposes."""
+        lane = _LaneView(nxt, traffic)
         x0, x1 = self.w.layout.change_window
         lane_ends = here.points[-1, 0] < self.w.layout.end_x - 1.0
         deadline = x1 - self.end_margin if lane_ends else x1
@@ -198,11 +199,12 @@ class ExpertDriver:
                 self._gap_ok(lane, s_n, v_e, relax):
             self.changing = True
             return np.inf
-        own = _LaneView(here, self.w.traffic())
+        own = _LaneView(here, traffic)
         s_h = float(here.project(ego[None, :2])[0][0])
         f = own.leader(s_h)
+        # Our own IDM keeps ~(2.5 m + 1 s) behind our leader: slots beyond are unreachable.
         limit = np.inf if f is None else s_n + own.s[f] - s_h - own.length[f] / 2 - \
-            EGO_SIZE[0] / 2 - self.min_gap
+            EGO_SIZE[0] / 2 - 2.5 - v_e
         acc = self._slot_acc(lane, s_n, v_e, limit) if ego[0] < deadline else np.inf
         if lane_ends:
             stop = here.length - self.end_margin - EGO_SIZE[0] / 2 - s_h

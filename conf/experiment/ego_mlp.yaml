@@ -1,0 +1,25 @@
+# @package _global_
+# Ego-status floor: an MLP on the ego's past states, speed and one-hot command, no cameras.
+# If a camera planner does not beat it, it is not using its images (arXiv 2312.03031).
+stage: baseline
+# checkpoint selection: baselines have no detection AP; lower planning L2 is better
+monitor: val/plan_L2@4.0s
+callbacks:
+  checkpoint:
+    mode: min
+data:
+  flow: false
+loss:
+  do: false
+  dp: false
+  df: false
+teacher:
+  ckpt: null
+experiment_name: ego_mlp
+baseline:
+  name: ego_mlp
+  hidden: 128
+  scale: 10.0
+  out_scale: 10.0
+  dropout: 0.0
+  loss: smooth_l1

@@ -1,0 +1,30 @@
+# @package _global_
+# VTP (Cai et al. 2019, vision-based trajectory planning), Table 3: the CIL CNN on each of the
+# T past front frames, an LSTM over time, + speed, command branches regressing F waypoints.
+stage: baseline
+# checkpoint selection: baselines have no detection AP; lower planning L2 is better
+monitor: val/plan_L2@4.0s
+callbacks:
+  checkpoint:
+    mode: min
+data:
+  flow: false
+loss:
+  do: false
+  dp: false
+  df: false
+teacher:
+  ckpt: null
+experiment_name: vtp
+baseline:
+  name: vtp
+  backbone: mobilenetv3_small_100
+  stride: 16
+  feat_dim: 128
+  speed_dim: 32
+  hidden: 128                       # also the LSTM's width
+  branch_hidden: 64
+  scale: 10.0
+  out_scale: 10.0
+  dropout: 0.0
+  loss: smooth_l1

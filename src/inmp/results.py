@@ -1,0 +1,196 @@
+"""Run and sweep directories -> tidy pandas DataFrames and the paper's tables (for notebooks).
+
+A run dir is any directory holding ``metrics.json`` (the training record, ``inmp.record``),
+``eval.json`` (``python -m inmp.evaluate``) or a Hydra ``.hydra/`` of a training job; they are
+found recursively under the given roots, so single runs, sweep dirs and whole output trees work.
+
+``collect(*roots) -> Results(runs, failures)``:
+
+- ``runs``: one row per run dir: run_dir, sweep, job_num, experiment, variant (the letter of a
+  ``+ablation=X`` override, else None), seed, stage, status, error, source, then one column per
+  metric. Metrics from ``eval.json`` win over the training-time validation metrics of
+  ``metrics.json`` (whose ``val/`` prefix is dropped); ``source`` says which were used
+  ("eval", "train", "eval+train" or None).
+- ``failures``: run_dir, experiment, seed, file, error for every failed job: a record with
+  status failed, an unreadable or truncated json, or a training job dir without its record.
+  Each is also reported with a warning; the rest still builds.
+
+The tables (``table1_detection`` .. ``table4_ablation``) live in ``inmp.results_tables``.
+
+    python -m inmp.results DIR [DIR ...] [--table 1|2|3|4|all] [--markdown]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import pandas as pd
+from omegaconf import OmegaConf
+
+from inmp.record import RECORD_FILE
+from inmp.results_tables import (  # noqa: F401  (re-exported: the public API of inmp.results)
+    PAPER_NAMES, TABLES, TITLES, mean_ci, table1_detection, table2_prediction, table3_closed_loop,
+    table4_ablation, to_markdown,
+)
+
+EVAL_FILE = "eval.json"
+ID_COLUMNS = ("run_dir", "sweep", "job_num", "experiment", "variant", "seed", "stage", "status",
+              "error", "source")
+FAILURE_COLUMNS = ("run_dir", "experiment", "seed", "file", "error")
+_ABLATION = re.compile(r"^\+{0,2}ablation=(\w+)$")
+
+
+class ResultsWarning(UserWarning):
+    """A run dir that could not be read or whose job failed (the tables leave it out)."""
+
+
+@dataclass
+class Results:
+    """``runs`` (one row per run dir) and ``failures`` (one row per failed job or bad file)."""
+
+    runs: pd.DataFrame
+    failures: pd.DataFrame
+
+
+def find_run_dirs(*roots: str | Path) -> list[Path]:
+    """Directories under ``roots`` (included) with metrics.json, eval.json or a training job's .hydra/."""
+    found: set[Path] = set()
+    for root in map(Path, roots):
+        if not root.is_dir():
+            raise FileNotFoundError(f"results dir {root} does not exist; pass a run, sweep or outputs dir")
+        for name in (RECORD_FILE, EVAL_FILE):
+            found.update(p.parent for p in root.rglob(name) if p.is_file())
+        found.update(p.parent for p in root.rglob(".hydra") if _is_training_job(p))
+    return sorted(found)
+
+
+def _is_training_job(hydra_dir: Path) -> bool:
+    """Whether a .hydra/ belongs to ``python -m inmp.train`` (evaluate jobs have their own)."""
+    try:
+        return OmegaConf.load(hydra_dir / "hydra.yaml").hydra.job.name == "train"
+    except Exception:  # noqa: BLE001 - any unreadable hydra.yaml means "not a job we know"
+        return False
+
+
+def _read_json(path: Path) -> tuple[dict | None, str | None]:
+    """(record, None) or (None, why it could not be read)."""
+    try:
+        rec = json.loads(path.read_text())
+    except FileNotFoundError:
+        return None, f"{path.name} is missing (the job was killed, or is still running)"
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        return None, f"{path.name} is unreadable or truncated ({type(exc).__name__}: {exc})"
+    if not isinstance(rec, dict):
+        return None, f"{path.name} holds a {type(rec).__name__}, not a record object"
+    return rec, None
+
+
+def variant_of(overrides) -> str | None:
+    """The Table 4 variant letter of a job's Hydra overrides (``+ablation=b`` -> "b")."""
+    for o in overrides or []:
+        m = _ABLATION.match(str(o).strip())
+        if m:
+            return m.group(1)
+    return None
+
+
+def _numeric(metrics: dict, prefix: str = "") -> dict[str, float]:
+    """The numeric entries of a metrics dict (None -> NaN), ``prefix`` stripped from the keys."""
+    out = {}
+    for k, v in (metrics or {}).items():
+        if v is None or (isinstance(v, (int, float)) and not isinstance(v, bool)):
+            out[k.removeprefix(prefix)] = float("nan") if v is None else float(v)
+    return out
+
+
+def load_run(run_dir: str | Path) -> tuple[dict, list[dict]]:
+    """One run dir -> (its row, its failures)."""
+    run_dir = Path(run_dir)
+    rec, rec_err = _read_json(run_dir / RECORD_FILE)
+    ev, ev_err = _read_json(run_dir / EVAL_FILE) if (run_dir / EVAL_FILE).exists() else (None, None)
+    if rec is None and ev is not None:
+        rec_err = None  # an evaluation of a checkpoint outside a training run dir
+    rec = rec or {}
+    cfg = (ev or {}).get("config") or {}
+    row = {
+        "run_dir": str(run_dir), "sweep": rec.get("sweep"), "job_num": rec.get("job_num"),
+        "experiment": rec.get("experiment") or (ev or {}).get("experiment"),
+        "variant": variant_of(rec.get("overrides")), "seed": rec.get("seed", cfg.get("seed")),
+        "stage": rec.get("stage"), "status": rec.get("status"), "error": rec.get("error"),
+    }
+    failures = []
+
+    def fail(file: str, error: str) -> None:
+        failures.append({"run_dir": str(run_dir), "experiment": row["experiment"], "seed": row["seed"],
+                         "file": file, "error": error})
+
+    if rec_err:
+        row.update(status="failed", error=rec_err)
+        fail(RECORD_FILE, rec_err)
+    elif rec and rec.get("status") != "completed":
+        fail(RECORD_FILE, str(rec.get("error") or f"status={rec.get('status')!r}"))
+    train = _numeric(rec.get("metrics"), "val/")
+    evals = {}
+    if ev_err:
+        fail(EVAL_FILE, ev_err)
+    elif ev is not None and ev.get("status") != "completed":
+        fail(EVAL_FILE, f"evaluation ({ev.get('kind')}) failed: {ev.get('error')}")
+    elif ev is not None:
+        evals = _numeric(ev.get("metrics"))
+        if row["status"] is None:
+            row["status"] = "completed"
+    used_train = bool(set(train) - set(evals))
+    row["source"] = ("eval+train" if used_train else "eval") if evals else ("train" if train else None)
+    row.update(train)
+    row.update(evals)
+    return row, failures
+
+
+def collect(*roots: str | Path, warn: bool = True) -> Results:
+    """Every run dir under ``roots`` -> Results(runs, failures); a bad dir never stops the rest."""
+    rows, failures = [], []
+    for d in find_run_dirs(*roots):
+        row, fails = load_run(d)
+        rows.append(row)
+        failures += fails
+    if warn:
+        for f in failures:
+            warnings.warn(f"{f['run_dir']}: {f['file']}: {f['error']}", ResultsWarning, stacklevel=2)
+    runs = pd.DataFrame(rows, columns=None if rows else list(ID_COLUMNS))
+    for c in ID_COLUMNS:
+        if c not in runs:
+            runs[c] = None
+    metric_cols = sorted(c for c in runs.columns if c not in ID_COLUMNS)
+    return Results(runs[list(ID_COLUMNS) + metric_cols], pd.DataFrame(failures, columns=list(FAILURE_COLUMNS)))
+
+
+def all_tables(runs: pd.DataFrame) -> dict[str, pd.DataFrame]:
+    """{"1": Table 1, ..., "4": Table 4} of a runs DataFrame."""
+    return {k: f(runs) for k, f in TABLES.items()}
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description="Print the paper's tables from run / sweep dirs.")
+    ap.add_argument("dirs", nargs="+", type=Path, help="run, sweep or outputs directories")
+    ap.add_argument("--table", default="all", choices=(*TABLES, "all"))
+    ap.add_argument("--markdown", action="store_true", help="GitHub markdown instead of plain text")
+    args = ap.parse_args(argv)
+    res = collect(*args.dirs, warn=False)
+    keys = list(TABLES) if args.table == "all" else [args.table]
+    with pd.option_context("display.width", 200, "display.max_columns", 50, "display.precision", 2):
+        for k in keys:
+            t = TABLES[k](res.runs)
+            print(f"## {TITLES[k]}\n\n{to_markdown(t) if args.markdown else t.to_string()}\n")
+        print(f"{len(res.runs)} run dirs, {len(res.failures)} failures")
+        if len(res.failures):
+            print(to_markdown(res.failures.set_index("run_dir")) if args.markdown
+                  else res.failures.to_string(index=False))
+
+
+if __name__ == "__main__":
+    main()

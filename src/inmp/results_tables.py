@@ -1,0 +1,208 @@
+"""The paper's Tables 1-4 (§4) from a runs DataFrame (``inmp.results.collect``), ours beside the paper's.
+
+Every table keeps the paper's rows in the paper's order, whether or not we have runs for them
+(ours are then NaN with ``n`` = 0), plus rows of ours the paper lacks (the constant-velocity
+floor in Table 2, Ego-MLP in Table 3 when present). For each metric M the columns are:
+
+- ``M``: our mean over the completed runs of the row (one run per seed),
+- ``M ±95%``: half-width of the 95 % Student-t interval over those runs (NaN for n < 2),
+- ``M [paper, nuScenes]`` / ``M [paper, CARLA]``: the published number. The paper's numbers were
+  measured on nuScenes (Tables 1-2) and CARLA (Tables 3-4); ours on whatever data the runs used
+  (by default the embedded world), so they are a reference, not a like-for-like comparison.
+
+Units follow the paper: AP, mAP, SR and RL in percent (the records hold fractions, so ours are
+multiplied by 100), L2 / minMSD in metres, Time in seconds per planning step.
+
+Runs and rows: a run counts for the row of its experiment. Table 4's (a) and (e) are the same
+configs as INMP-S-ND and INMP-S (the paper's numbers coincide), so runs of ``+ablation=a`` / ``e``
+also count for those rows in Tables 1-3 and plain ``inmp_s_nd`` / ``inmp_s`` runs count for
+(a) / (e); the variants (b)-(d) appear in Table 4 only.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+PAPER_NAMES = {
+    "inmp_t": "INMP-T", "inmp_s": "INMP-S", "inmp_s_nd": "INMP-S-ND", "ninmp_s": "NINMP-S",
+    "cil": "CIL", "vtp": "VTP", "ego_mlp": "Ego-MLP",
+}
+# Table 4 variant -> the Tables 1-3 experiment with the same config.
+VARIANT_EXPERIMENT = {"a": "inmp_s_nd", "e": "inmp_s"}
+# Table 4 loss toggles (L_DO, L_DP, L_DF) of each variant, as in conf/ablation/*.yaml.
+VARIANT_TOGGLES = {
+    "a": (False, False, False), "b": (True, True, False), "c": (True, False, True),
+    "d": (False, True, True), "e": (True, True, True),
+}
+CHECK, DASH = "\u2713", "\u2013"
+
+# t_{0.975, df} for df = 1..30; above, the Cornish-Fisher expansion (error < 1e-5 at df = 30).
+_T975 = (12.706205, 4.302653, 3.182446, 2.776445, 2.570582, 2.446912, 2.364624, 2.306004,
+         2.262157, 2.228139, 2.200985, 2.178813, 2.160369, 2.144787, 2.131450, 2.119905,
+         2.109816, 2.100922, 2.093024, 2.085963, 2.079614, 2.073873, 2.068658, 2.063899,
+         2.059539, 2.055529, 2.051831, 2.048407, 2.045230, 2.042272)
+_Z975 = 1.959963984540054
+
+
+def t_quantile_975(df: int) -> float:
+    """The 0.975 quantile of Student's t with ``df`` >= 1 degrees of freedom."""
+    if df < 1:
+        raise ValueError(f"t_quantile_975: df={df} must be >= 1 (need at least 2 runs)")
+    if df <= len(_T975):
+        return _T975[df - 1]
+    z = _Z975
+    g1 = (z**3 + z) / 4
+    g2 = (5 * z**5 + 16 * z**3 + 3 * z) / 96
+    g3 = (3 * z**7 + 19 * z**5 + 17 * z**3 - 15 * z) / 384
+    return z + g1 / df + g2 / df**2 + g3 / df**3
+
+
+def mean_ci(values) -> tuple[float, float, int]:
+    """(mean, 95 % t-interval half-width, n) of the finite values; NaN half-width for n < 2."""
+    v = np.asarray(pd.to_numeric(pd.Series(values, dtype=object), errors="coerce"), float)
+    v = v[np.isfinite(v)]
+    n = int(v.size)
+    if n == 0:
+        return math.nan, math.nan, 0
+    if n == 1:
+        return float(v[0]), math.nan, 1
+    return float(v.mean()), t_quantile_975(n - 1) * float(v.std(ddof=1)) / math.sqrt(n), n
+
+
+@dataclass(frozen=True)
+class Metric:
+    """One table column: ``key`` in the runs DataFrame, printed as ``label``, times ``scale``."""
+
+    key: str
+    label: str
+    scale: float = 1.0
+
+
+@dataclass(frozen=True)
+class Row:
+    """One table row: the runs it pools (experiments, Table 4 variants) and the paper's numbers."""
+
+    name: str
+    experiments: tuple[str, ...] = ()
+    variants: tuple[str, ...] = ()
+    paper: tuple[float, ...] | None = None
+    fields: tuple[tuple[str, str], ...] = ()
+    only_if_present: bool = False
+
+
+def completed(df: pd.DataFrame) -> pd.DataFrame:
+    """The runs that finished (failed jobs are in ``failures``, never averaged)."""
+    return df[df["status"] == "completed"] if len(df) else df
+
+
+def select_runs(df: pd.DataFrame, row: Row) -> pd.DataFrame:
+    """Completed runs of ``row``: its experiments without a Table 4 variant (or with the variant
+    of the same config), plus runs of its variants."""
+    df = completed(df)
+    if not len(df):
+        return df
+    variant = df["variant"]
+    same_cfg = variant.isna() | variant.map(lambda v: VARIANT_EXPERIMENT.get(v)).eq(df["experiment"])
+    by_exp = df["experiment"].isin(row.experiments) & same_cfg
+    return df[by_exp | variant.isin(row.variants)]
+
+
+def build_table(df: pd.DataFrame, rows: list[Row], metrics: list[Metric], paper_label: str) -> pd.DataFrame:
+    """One paper table: per row ``n`` (runs with any of the metrics) and, per metric, mean,
+    ±95 % and the paper's value."""
+    out = []
+    for row in rows:
+        runs = select_runs(df, row)
+        if row.only_if_present and not len(runs):
+            continue
+        cols = runs.reindex(columns=[m.key for m in metrics]).apply(pd.to_numeric, errors="coerce")
+        # n: the runs that measured something here (a run without closed-loop eval is not one)
+        rec: dict = {"Approach": row.name, **dict(row.fields), "n": int(cols.notna().any(axis=1).sum())}
+        for k, m in enumerate(metrics):
+            mean, half, _ = mean_ci(cols[m.key])
+            rec[m.label] = mean * m.scale
+            rec[f"{m.label} ±95%"] = half * m.scale
+            rec[f"{m.label} [paper, {paper_label}]"] = math.nan if row.paper is None else row.paper[k]
+        out.append(rec)
+    return pd.DataFrame(out).set_index("Approach")
+
+
+def _ours(*exps: str, paper: tuple, **kw) -> list[Row]:
+    return [Row(PAPER_NAMES[e], experiments=(e,), variants=tuple(v for v, x in VARIANT_EXPERIMENT.items() if x == e),
+                paper=p, **kw) for e, p in zip(exps, paper)]
+
+
+def table1_detection(df: pd.DataFrame) -> pd.DataFrame:
+    """Table 1: AP_vehicle, AP_pedestrian, mAP at 1 m (%), paper's numbers on nuScenes."""
+    rows = [Row("MonoDIS", paper=(45.67, 36.70, 41.19)), Row("CenterNet", paper=(52.06, 37.85, 44.96)),
+            Row("FCOS3D", paper=(51.34, 39.21, 45.28))]
+    rows += _ours("inmp_s_nd", "inmp_s", "inmp_t",
+                  paper=((49.79, 38.95, 44.37), (52.58, 40.63, 46.61), (53.81, 40.34, 47.08)))
+    metrics = [Metric("AP_vehicle@1.0", "AP_vehicle (%)", 100.0),
+               Metric("AP_pedestrian@1.0", "AP_pedestrian (%)", 100.0), Metric("mAP@1.0", "mAP (%)", 100.0)]
+    return build_table(df, rows, metrics, "nuScenes")
+
+
+def table2_prediction(df: pd.DataFrame) -> pd.DataFrame:
+    """Table 2: L2 at 4 s and minMSD (m), paper's numbers on nuScenes, plus our constant-velocity
+    floor (``cv_L2``: constant-velocity extrapolation of the same matched agents, pooled over the
+    runs of the three INMP rows; it has no samples, hence no minMSD)."""
+    lidar, vision = (("Type", "LiDAR-based"),), (("Type", "Vision-based"),)
+    rows = [Row("NMP", paper=(2.36, 3.22), fields=lidar), Row("ESP", paper=(2.15, 2.93), fields=lidar),
+            Row("DSDNet", paper=(2.04, 2.65), fields=lidar)]
+    rows += _ours("inmp_s_nd", "inmp_s", "inmp_t", paper=((2.29, 3.10), (2.07, 2.68), (1.95, 2.59)),
+                  fields=vision)
+    metrics = [Metric("L2", "L2 (m)"), Metric("minMSD", "minMSD (m)")]
+    table = build_table(df, rows, metrics, "nuScenes")
+    floor = Row("Constant velocity (floor)", experiments=("inmp_s_nd", "inmp_s", "inmp_t"),
+                variants=tuple(VARIANT_EXPERIMENT), fields=(("Type", "ours, on the same agents"),))
+    cv = build_table(df.rename(columns={"L2": "_model_L2", "cv_L2": "L2", "minMSD": "_model_minMSD"}),
+                     [floor], metrics, "nuScenes")
+    return pd.concat([table, cv])
+
+
+def table3_closed_loop(df: pd.DataFrame) -> pd.DataFrame:
+    """Table 3: SR, RL (%) and Time (s, median per planning step), paper's numbers in CARLA
+    (their Time on an RTX 2080 Ti)."""
+    rows = _ours("cil", "vtp", "ninmp_s", "inmp_s_nd", "inmp_s", "inmp_t",
+                 paper=((60.72, 82.97, 0.07), (76.11, 80.89, 0.08), (80.94, 82.31, 0.05),
+                        (81.39, 85.63, 0.06), (91.28, 93.96, 0.06), (92.33, 95.20, 0.21)))
+    rows.append(Row(PAPER_NAMES["ego_mlp"], experiments=("ego_mlp",), only_if_present=True))
+    metrics = [Metric("SR", "SR (%)", 100.0), Metric("RL", "RL (%)", 100.0), Metric("time_median", "Time (s)")]
+    return build_table(df, rows, metrics, "CARLA")
+
+
+def table4_ablation(df: pd.DataFrame) -> pd.DataFrame:
+    """Table 4: INMP-S with distillation terms off, SR (%), paper's numbers in CARLA."""
+    paper = {"a": 81.39, "b": 89.61, "c": 83.39, "d": 87.83, "e": 91.28}
+    rows = []
+    for v, toggles in VARIANT_TOGGLES.items():
+        marks = tuple((name, CHECK if on else DASH) for name, on in zip(("L_DO", "L_DP", "L_DF"), toggles))
+        exps = tuple(e for w, e in VARIANT_EXPERIMENT.items() if w == v)
+        rows.append(Row(f"({v}) INMP-S", experiments=exps, variants=(v,), paper=(paper[v],), fields=marks))
+    return build_table(df, rows, [Metric("SR", "SR (%)", 100.0)], "CARLA")
+
+
+TABLES = {"1": table1_detection, "2": table2_prediction, "3": table3_closed_loop, "4": table4_ablation}
+TITLES = {
+    "1": "Table 1: object detection (AP at 1 m)", "2": "Table 2: trajectory prediction",
+    "3": "Table 3: closed-loop driving", "4": "Table 4: distillation ablation (closed loop)",
+}
+
+
+def to_markdown(table: pd.DataFrame, digits: int = 2) -> str:
+    """A GitHub-markdown rendering (no ``tabulate`` needed); NaN prints as an empty cell."""
+    t = table.reset_index()
+
+    def cell(v) -> str:
+        if isinstance(v, float):
+            return "" if math.isnan(v) else f"{v:.{digits}f}"
+        return str(v)
+
+    lines = ["| " + " | ".join(map(str, t.columns)) + " |", "|" + "---|" * len(t.columns)]
+    lines += ["| " + " | ".join(cell(v) for v in r) + " |" for r in t.itertuples(index=False)]
+    return "\n".join(lines)

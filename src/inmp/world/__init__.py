@@ -1,0 +1,1 @@
+"""The embedded world: highway-env traffic, walkers, expert, 6-camera renderer and HD map."""

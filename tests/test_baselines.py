@@ -1,0 +1,171 @@
+"""Baseline planners (paper §4.3): CIL, VTP, the ego-status MLP, and their Lightning module."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from dataclasses import replace
+
+import pytest
+import torch
+
+from fakes import random_batch
+from inmp.lit.baselines import BaselineModule, build_baseline_module
+from inmp.model.baselines import BaselineConfig, build_baseline
+
+IMG, MAP, F, T = (32, 88), (32, 32), 8, 5
+
+
+def small(name: str) -> BaselineConfig:
+    return BaselineConfig(name=name, backbone="mobilenetv3_small_050", feat_dim=16, speed_dim=8,
+                          hidden=32, branch_hidden=16, future=F, num_past=T, image_size=IMG)
+
+
+def job_cfg(name: str, **baseline) -> dict:
+    return {"baseline": {"name": name, "backbone": "mobilenetv3_small_050", "feat_dim": 16,
+                         "speed_dim": 8, "hidden": 32, "branch_hidden": 16, "loss": "l1", **baseline}
+            if name != "ego_mlp" else {"name": name, "hidden": 32, "loss": "l1", **baseline},
+            "model": {"image_size": list(IMG), "num_past": T, "sampler": {"future": F, "dt": 0.5}},
+            "optim": {"lr": 1e-3, "scheduler": "none"}, "trainer": {"max_steps": 10}, "seed": 0}
+
+
+def net_inputs(b):
+    return b.images, b.ego_past, b.ego_speed, b.command
+
+
+def commanded_batch(B: int = 3, seed: int = 0):
+    """A fake batch whose expert turns with the command: follow straight, left +y, right -y."""
+    b = random_batch(B, IMG, MAP, T=T, F=F, seed=seed)
+    b.command = torch.arange(B) % 3
+    t = torch.arange(1, F + 1) * 0.5
+    lateral = torch.tensor([0.0, 1.0, -1.0])[b.command]
+    b.ego_future[..., 1] = lateral[:, None] * 0.3 * t**2
+    b.ego_past[..., 0] = -4.0 * torch.arange(T - 1, -1, -1) * 0.5  # came from behind at 4 m/s
+    return b
+
+
+@pytest.mark.parametrize("name", ["cil", "vtp"])
+def test_branch_selected_by_command_equals_that_branch_run_by_hand(name):
+    torch.manual_seed(0)
+    net = build_baseline(small(name)).eval()
+    b = commanded_batch(3)
+    with torch.no_grad():
+        out = net(*net_inputs(b))
+        h = net.embed(b.images, b.ego_past, b.ego_speed)
+        by_hand = torch.stack([net.branches.branch(h[i:i + 1], int(k))[0] for i, k in enumerate(b.command)])
+        other = net(b.images, b.ego_past, b.ego_speed, (b.command + 1) % 3)
+    assert out.shape == (3, F, 2)
+    torch.testing.assert_close(out, by_hand)
+    assert (out - other).abs().amax(dim=(1, 2)).min() > 1e-4  # every sample changed
+
+
+def test_ego_mlp_shape_and_command_changes_output():
+    torch.manual_seed(0)
+    net = build_baseline(small("ego_mlp")).eval()
+    b = commanded_batch(3)
+    with torch.no_grad():
+        out = net(*net_inputs(b))
+        other = net(b.images, b.ego_past, b.ego_speed, (b.command + 1) % 3)
+    assert out.shape == (3, F, 2)
+    assert (out - other).abs().amax(dim=(1, 2)).min() > 1e-4
+
+
+def test_which_pixels_each_network_reads():
+    """ego_mlp reads no image; CIL only the front camera at t0; VTP also the past front frames."""
+    torch.manual_seed(0)
+    b = commanded_batch(2)
+    new_images = random_batch(2, IMG, MAP, T=T, F=F, seed=7).images
+    past_front_changed = b.images.clone()
+    past_front_changed[:, 0, 0] = new_images[:, 0, 0]
+    side_cams_changed = b.images.clone()
+    side_cams_changed[:, :, 1:] = new_images[:, :, 1:]
+
+    def run(net, images):
+        with torch.no_grad():
+            return net(images, b.ego_past, b.ego_speed, b.command)
+
+    nets = {n: build_baseline(small(n)).eval() for n in ("cil", "vtp", "ego_mlp")}
+    base = {n: run(net, b.images) for n, net in nets.items()}
+    torch.testing.assert_close(run(nets["ego_mlp"], new_images), base["ego_mlp"], rtol=0, atol=0)
+    assert (run(nets["cil"], new_images) - base["cil"]).abs().max() > 1e-4
+    torch.testing.assert_close(run(nets["cil"], past_front_changed), base["cil"], rtol=0, atol=0)
+    assert (run(nets["vtp"], past_front_changed) - base["vtp"]).abs().max() > 1e-4
+    for n in ("cil", "vtp"):
+        torch.testing.assert_close(run(nets[n], side_cams_changed), base[n], rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("name", ["cil", "vtp", "ego_mlp"])
+def test_a_few_steps_overfit_a_fixed_batch(name):
+    torch.manual_seed(0)
+    module = build_baseline_module(job_cfg(name))
+    b = commanded_batch(3)
+    opt = torch.optim.Adam(module.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(40):
+        loss = module.plan_loss(module(b), b)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    assert losses[-1] < 0.4 * losses[0], losses[::8]
+
+
+def test_plan_returns_waypoints_with_headings_between_them():
+    torch.manual_seed(0)
+    module = BaselineModule(job_cfg("cil")).eval()
+    b = commanded_batch(3)
+    plan = module.plan(b)["ego_plan"]
+    assert plan.shape == (3, F, 3)
+    xy = module(b).detach()
+    torch.testing.assert_close(plan[..., :2], xy)
+    prev = torch.cat([torch.zeros(3, 1, 2), xy[:, :-1]], 1)
+    for i in range(3):
+        for f in range(F):
+            dx, dy = (xy[i, f] - prev[i, f]).tolist()
+            assert math.isclose(float(plan[i, f, 2]), math.atan2(dy, dx), abs_tol=1e-5)
+
+
+def test_bad_configs_name_the_key():
+    with pytest.raises(ValueError, match="baseline.name='nope'"):
+        build_baseline(replace(small("cil"), name="nope"))
+    cfg = job_cfg("cil")
+    del cfg["baseline"]["name"]
+    with pytest.raises(ValueError, match="baseline.name"):
+        BaselineModule(cfg)
+    with pytest.raises(ValueError, match="baseline.loss"):
+        BaselineModule(job_cfg("cil", loss="l3"))
+    wrong = random_batch(1, (64, 176), MAP, T=T, F=F)
+    with pytest.raises(ValueError, match="model.image_size"):
+        BaselineModule(job_cfg("cil")).plan(wrong)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["cil", "vtp", "ego_mlp"])
+def test_cli_trains_each_baseline_and_keeps_the_lowest_l2_checkpoint(name, tmp_path_factory):
+    root = tmp_path_factory.getbasetemp() / "baselines_cli"  # one data cache for the three runs
+    root.mkdir(exist_ok=True)
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("WANDB", "LOCAL_RANK", "MASTER_"))}
+    env.update(INMP_OUTPUT_ROOT=str(root / "outputs"), INMP_CACHE_DIR=str(root / "cache"),
+               OMP_NUM_THREADS="1", HYDRA_FULL_ERROR="1", HOME=str(root))
+    run = root / name
+    args = [f"experiment={name}", "data=synthetic_tiny", "model=tiny", "logger=csv",
+            "trainer.max_steps=3", "trainer.val_check_interval=3", "data.batch_size=2",
+            "data.num_workers=0", "trainer.limit_val_batches=2", f"hydra.run.dir={run}"]
+    proc = subprocess.run([sys.executable, "-m", "inmp.train", *args], env=env, cwd=root,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    rec = json.loads((run / "metrics.json").read_text())
+    assert rec["status"] == "completed" and rec["stage"] == "baseline"
+    m = rec["metrics"]
+    assert 0.0 < m["val/plan_L2@4.0s"] < 100.0 and 0.0 <= m["val/plan_collision_rate"] <= 1.0
+    ckpt_cfg = rec["config"]["callbacks"]["checkpoint"]
+    assert ckpt_cfg["monitor"] == "val/plan_L2@4.0s" and ckpt_cfg["mode"] == "min"
+    best = list((run / "checkpoints").glob("best-*.ckpt"))
+    assert len(best) == 1
+    module = BaselineModule.load_from_checkpoint(best[0], map_location="cpu").eval()
+    assert module.cfg["baseline"]["name"] == name
+    plan = module.plan(random_batch(2, IMG, MAP, T=T, F=F))["ego_plan"]
+    assert plan.shape == (2, F, 3) and bool(torch.isfinite(plan).all())
