@@ -310,7 +310,7 @@ def test_real_world_tiny_config(tmp_path):
 
     conf = Path(__file__).resolve().parents[1] / "conf"
     with initialize_config_dir(str(conf), version_base=None):
-        cfg = compose(None, overrides=["+data=synthetic_tiny", f"+paths.cache_dir={tmp_path}",
+        cfg = compose(None, overrides=["+data=synthetic_tiny", "+model=tiny", f"+paths.cache_dir={tmp_path}",
                                        "data.synthetic.splits={train:[0,1],val:[10000,1],test:[20000,1]}"])
     dm = instantiate(cfg.data)
     dm.prepare_data()

@@ -98,6 +98,10 @@ def test_plan_matches_enumeration_with_two_actors_and_masks_invalid():
     assert out.predictions[0, 2] == -1 and out.predictions[1, 0] == -1
     assert out.chosen.shape == (2, 4) and torch.equal(out.chosen[:, 0], out.ego_index)
     assert out.marginals.shape == (2, 4, 3) and out.pair_marginals.shape == (2, 4, 4, 3, 3)
+    # Options: the frozen conditionals and skipping the pair marginals (inference).
+    fast = plan(E_a, E_s, E_g, valid, conditional="frozen", pairs=False)
+    assert fast.pair_marginals is None and fast.conditionals.shape == out.conditionals.shape
+    torch.testing.assert_close(fast.marginals, out.marginals)
     with pytest.raises(ValueError, match="mode"):
         plan(E_a, E_s, E_g, valid, mode="interactve")
     with pytest.raises(ValueError, match="SDV"):

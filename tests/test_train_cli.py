@@ -92,7 +92,7 @@ def test_ddp_inside_multirun_runs_each_job_on_its_own_ranks(env, tmp_path):
     for job, dp in (("0", True), ("1", False)):
         rec = record(sweep / job)
         assert rec["world_size"] == 2 and rec["config"]["loss"]["dp"] is dp
-        assert f"loss.dp={str(dp).lower()}" in rec["overrides"]
+        assert f"loss.dp={dp}".lower() in [o.lower() for o in rec["overrides"]]
         ranks = [json.loads((sweep / job / ".ddp" / f"rank{r}.json").read_text()) for r in (0, 1)]
         assert ranks[0]["pid"] != ranks[1]["pid"]  # two real processes
         assert all(r["loss"]["dp"] is dp and r["world_size"] == 2 for r in ranks)

@@ -3,8 +3,8 @@
 # Windows: keyframes (2 Hz) with 5 past / 8 future keyframes in the same scene; the rest are skipped.
 _target_: inmp.data.InmpDataModule
 source: nuscenes
-image_size: [128, 352]      # [H, W] the images are resized to (LSS)
-grid: {x_min: -50.0, x_max: 50.0, y_min: -50.0, y_max: 50.0, res: 0.5}
+image_size: ${model.image_size}   # [H, W] the images are resized to (the network preset's)
+grid: ${model.grid}
 window:
   past: 5
   future: 8

@@ -4,8 +4,8 @@
 _target_: inmp.data.InmpDataModule
 source: synthetic
 cache_dir: ${paths.cache_dir}
-image_size: [128, 352]          # [H, W] of the stored camera frames
-grid: {x_min: -50.0, x_max: 50.0, y_min: -50.0, y_max: 50.0, res: 0.5}   # BEV grid (inmp.grid)
+image_size: ${model.image_size}   # [H, W] of the stored camera frames (the network preset's)
+grid: ${model.grid}               # BEV grid of the map raster (inmp.grid), as the network's
 window:
   past: 5                       # T past frames at 2 Hz (t0 - 2 s .. t0)
   future: 8                     # F future steps at 0.5 s (4 s)

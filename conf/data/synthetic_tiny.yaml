@@ -1,18 +1,16 @@
-# Tests / smoke runs: a few short, sparse episodes, 32x88 images, a 32x32 grid at 1.5 m.
+# Tests / smoke runs: a few short episodes (use with model=tiny: 32x88 images, 32x32 grid).
 defaults:
   - synthetic
   - _self_
 
-image_size: [32, 88]
-grid: {x_min: -24.0, x_max: 24.0, y_min: -24.0, y_max: 24.0, res: 1.5}
 window: {past: 5, future: 8, stride: 1, max_agents: 8, route_points: 20, route_spacing: 3.0, agent_margin: 2.0}
 batch_size: 2
 num_workers: 0
 persistent_workers: false
 synthetic:
   worlds:
-    - {scenario: merge, duration_s: 8.0, vehicles: 6, pedestrians: 2}
-    - {scenario: highway, duration_s: 8.0, vehicles: 6, pedestrians: 2, lanes: 2, target_lane: 0}
+    - {scenario: merge, duration_s: 8.0, vehicles: 16, pedestrians: 4}
+    - {scenario: highway, duration_s: 8.0, vehicles: 16, pedestrians: 4, lanes: 2, target_lane: 0}
   world_weights: [0.5, 0.5]
   splits: {train: [0, 3], val: [10000, 2], test: [20000, 2]}
   gen_workers: 1

@@ -27,6 +27,6 @@ baseline:
   hidden: 128
   branch_hidden: 64
   scale: 10.0                       # inputs: m and m/s divided by it
-  out_scale: 10.0                   # waypoints: network output times it (m)
+  step_scale: 10.0                  # m per 0.5 s step; waypoints = cumsum(output * it)
   dropout: 0.0
   loss: smooth_l1                   # l1 | smooth_l1, against ego_future[..., :2]

@@ -20,6 +20,6 @@ baseline:
   name: ego_mlp
   hidden: 128
   scale: 10.0
-  out_scale: 10.0
+  step_scale: 10.0
   dropout: 0.0
   loss: smooth_l1

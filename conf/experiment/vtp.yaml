@@ -25,6 +25,6 @@ baseline:
   hidden: 128                       # also the LSTM's width
   branch_hidden: 64
   scale: 10.0
-  out_scale: 10.0
+  step_scale: 10.0
   dropout: 0.0
   loss: smooth_l1

@@ -46,7 +46,8 @@ def run_from_hydra(cfg: DictConfig) -> float | None:
             "sweep": Path(hc.sweep.dir).name if multirun else None,
             "job_num": int(hc.job.num) if multirun else 0,
         }
-    OmegaConf.resolve(cfg)
+    # Left unresolved on purpose: a teacher trained from inside this job re-points
+    # paths.output_dir, and its checkpoint / logger dirs must follow.
     metrics = run_job(cfg)
     value = metrics.get(str(cfg.monitor)) if metrics else None
     return float(value) if value is not None else None
@@ -144,7 +145,7 @@ def _prepare_rank0(cfg: DictConfig, out: Path) -> DictConfig:
             _configure_wandb(cfg)
     path = out / ".ddp" / "config.yaml"
     path.parent.mkdir(parents=True, exist_ok=True)
-    OmegaConf.save(cfg, path)
+    OmegaConf.save(cfg, path, resolve=True)
     return cfg
 
 

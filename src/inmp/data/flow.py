@@ -66,7 +66,8 @@ def _write_flow(path: Path, store: EpisodeStore, seed: int, preset: str) -> None
     cv2.setNumThreads(1)
     se = store.load(seed)
     flow = episode_flow([se.frames(k) for k in range(se.num_frames)], preset)
-    write_entry(path, {f"k{k}": f for k, f in enumerate(flow)}, {"seed": seed, "num_frames": len(flow)})
+    write_entry(path, {f"k{k}": f for k, f in enumerate(flow)}, {"seed": seed, "num_frames": len(flow)},
+                level=6)
 
 
 class FlowStore:

@@ -104,6 +104,14 @@ class Batch(Sample):
                 kw[k] = v.to(device, non_blocking=True)
         return Batch(**kw)
 
+    def pin_memory(self) -> "Batch":
+        """Called by DataLoader(pin_memory=True) for custom batch types."""
+        kw = {f.name: getattr(self, f.name) for f in fields(self)}
+        for k, v in kw.items():
+            if isinstance(v, torch.Tensor):
+                kw[k] = v.pin_memory()
+        return Batch(**kw)
+
     @property
     def batch_size(self) -> int:
         return int(self.images.shape[0])

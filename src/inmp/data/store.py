@@ -58,12 +58,18 @@ def _json_default(o):
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
-def write_entry(path: Path, arrays: dict[str, np.ndarray], meta: dict, compressed: bool = True) -> None:
-    """Atomically write ``path`` (.npz) then its sidecar ``path.json`` (size, sha1, meta)."""
+def write_entry(path: Path, arrays: dict[str, np.ndarray], meta: dict, level: int = 1) -> None:
+    """Atomically write ``path`` (an .npz, deflate ``level``) then its sidecar ``path.json``.
+
+    Episodes use level 1: their JPEG payload does not compress further. Flow uses 6 (numpy's
+    default): measured 2.3x slower than 1 but 25 % fewer bytes."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     with open(tmp, "wb") as f:
-        (np.savez_compressed if compressed else np.savez)(f, **arrays)
+        with zipfile.ZipFile(f, "w", zipfile.ZIP_DEFLATED, compresslevel=level) as z:
+            for name, a in arrays.items():
+                with z.open(f"{name}.npy", "w", force_zip64=True) as member:
+                    np.lib.format.write_array(member, np.asanyarray(a), allow_pickle=False)
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
@@ -80,8 +86,8 @@ def sidecar(path: Path) -> Path:
 def read_sidecar(path: Path, full: bool) -> dict | None:
     """The sidecar of a complete, intact entry, else None (missing / size or sha1 mismatch).
 
-    ``full`` also re-hashes the file and opens the zip directory (ensure-time check); without
-    it only the size is compared (load-time check, cheap).
+    ``full`` also re-hashes the file against the sha1 taken right after it was written
+    (ensure-time check); without it only the size is compared (load-time check, cheap).
     """
     side_p = sidecar(path)
     if not path.exists() or not side_p.exists():
@@ -92,15 +98,8 @@ def read_sidecar(path: Path, full: bool) -> dict | None:
         return None
     if side.get("format") != FORMAT_VERSION or side.get("size") != path.stat().st_size:
         return None
-    if full:
-        if _sha1_file(path) != side.get("sha1"):
-            return None
-        try:
-            with zipfile.ZipFile(path) as z:
-                if z.testzip() is not None:
-                    return None
-        except zipfile.BadZipFile:
-            return None
+    if full and _sha1_file(path) != side.get("sha1"):
+        return None
     return side
 
 

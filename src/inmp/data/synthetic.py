@@ -129,15 +129,29 @@ class SyntheticDataset(torch.utils.data.Dataset):
         imgs = np.empty((len(ks), len(se.intrinsics), h, w, 3), np.uint8)
         for t, j in enumerate(ks):
             se.frames(j, out=imgs[t])
-        d["images"] = imgs.transpose(0, 1, 4, 2, 3)
-        d["hd_map"] = se.hd_map(k)
-        d["intrinsics"] = se.intrinsics
-        d["cam_to_ego"] = se.cam_to_ego
-        if self.flow is not None:
-            d["flow"] = self.flow.load(seed, ks)
+        flow = self.flow.load(seed, ks) if self.flow is not None else None
         meta = {"source": "synthetic", "episode": seed, "t0": step, "weather": se.weather,
                 "scenario": se.episode.info.get("scenario", "")}
-        s = numpy_to_sample(d, meta)
-        # numpy_to_sample's np.ascontiguousarray turns 0-d fields into [1]; the contract wants []
-        s.ego_speed, s.command = s.ego_speed.reshape(()), s.command.reshape(())
-        return s.validate(num_cameras=len(se.intrinsics))
+        return assemble_sample(d, imgs, se.hd_map(k), se.intrinsics, se.cam_to_ego, flow, meta)
+
+
+def assemble_sample(geometry: dict[str, np.ndarray], images: np.ndarray, hd_map: np.ndarray,
+                    intrinsics: np.ndarray, cam_to_ego: np.ndarray, flow: np.ndarray | None,
+                    meta: dict) -> Sample:
+    """A validated Sample from ``window_geometry``'s fields plus the sensors of the window.
+
+    images: [T, C, H, W, 3] uint8 RGB; hd_map: [M, X, Y]; intrinsics [C, 3, 3]; cam_to_ego
+    [C, 4, 4]; flow: [T, C, 2, H, W] or None. Shared with the closed-loop observer, which builds
+    Samples from a live world exactly as this dataset does.
+    """
+    d = dict(geometry)
+    d["images"] = images.transpose(0, 1, 4, 2, 3)
+    d["hd_map"] = hd_map
+    d["intrinsics"] = intrinsics
+    d["cam_to_ego"] = cam_to_ego
+    if flow is not None:
+        d["flow"] = flow
+    s = numpy_to_sample(d, meta)
+    # numpy_to_sample's np.ascontiguousarray turns 0-d fields into [1]; the contract wants []
+    s.ego_speed, s.command = s.ego_speed.reshape(()), s.command.reshape(())
+    return s.validate(num_cameras=len(intrinsics))

@@ -14,8 +14,10 @@ outputs controls (steer, throttle, brake); here all planners output waypoints so
 closed-loop tracker drives them all and open-loop L2 compares like with like. Heading is not
 regressed: it is the direction between consecutive waypoints (``inmp.metrics.headings_from_xy``).
 
-Scales: positions and speeds enter divided by ``scale`` (m, m/s) and waypoints leave multiplied
-by ``out_scale`` (m), so a freshly initialised network starts in the right range.
+Output parametrisation: a head regresses F per-step displacements in units of ``step_scale``
+metres (about the distance driven in one 0.5 s step at highway speed) and the waypoints are
+their cumulative sum, so every regression target is O(1) whatever the horizon; positions and
+speeds enter divided by ``scale`` (m, m/s).
 """
 
 from __future__ import annotations
@@ -55,7 +57,7 @@ class BaselineConfig:
     num_past: int = 5
     image_size: tuple[int, int] = (64, 176)
     scale: float = 10.0
-    out_scale: float = 10.0
+    step_scale: float = 10.0
     dropout: float = 0.0
 
     def __post_init__(self) -> None:
@@ -67,6 +69,11 @@ class BaselineConfig:
 def _mlp(cin: int, hidden: int, cout: int, dropout: float = 0.0) -> nn.Sequential:
     return nn.Sequential(nn.Linear(cin, hidden), nn.ReLU(inplace=True), nn.Dropout(dropout),
                          nn.Linear(hidden, cout))
+
+
+def waypoints(raw: torch.Tensor, step_scale: float) -> torch.Tensor:
+    """Head output [B, F * 2] -> waypoints [B, F, 2]: the cumulative sum of scaled steps."""
+    return (raw.view(raw.shape[0], -1, 2) * step_scale).cumsum(1)
 
 
 def check_input(name: str, v: torch.Tensor, want: tuple, hint: str) -> None:
@@ -105,14 +112,14 @@ class CommandBranches(nn.Module):
     needs no unused-parameter search) and the gradient reaches only the commanded head.
     """
 
-    def __init__(self, cin: int, hidden: int, future: int, out_scale: float, dropout: float = 0.0) -> None:
+    def __init__(self, cin: int, hidden: int, future: int, step_scale: float, dropout: float = 0.0) -> None:
         super().__init__()
-        self.future, self.out_scale = future, out_scale
+        self.future, self.step_scale = future, step_scale
         self.heads = nn.ModuleList(_mlp(cin, hidden, future * 2, dropout) for _ in range(NUM_COMMANDS))
 
     def branch(self, h: torch.Tensor, k: int) -> torch.Tensor:
         """Waypoints [B, F, 2] of head ``k`` (COMMANDS[k]) for every sample."""
-        return self.heads[k](h).view(-1, self.future, 2) * self.out_scale
+        return waypoints(self.heads[k](h), self.step_scale)
 
     def forward(self, h: torch.Tensor, command: torch.Tensor) -> torch.Tensor:
         check_command(command, h.shape[0])
@@ -148,7 +155,7 @@ class CilNet(nn.Module):
         self.cnn, self.speed = FrontCnn(cfg), SpeedMlp(cfg)
         vis = cfg.feat_dim if visual_dim is None else visual_dim
         self.joint = nn.Sequential(nn.Linear(vis + cfg.speed_dim, cfg.hidden), nn.ReLU(inplace=True))
-        self.branches = CommandBranches(cfg.hidden, cfg.branch_hidden, cfg.future, cfg.out_scale, cfg.dropout)
+        self.branches = CommandBranches(cfg.hidden, cfg.branch_hidden, cfg.future, cfg.step_scale, cfg.dropout)
 
     def embed(self, images: torch.Tensor, ego_past: torch.Tensor, ego_speed: torch.Tensor) -> torch.Tensor:
         """The joint feature [B, hidden] the branches read; images [B, T, C, 3, H, W]."""
@@ -200,7 +207,7 @@ class EgoMlpNet(nn.Module):
         x = torch.cat([pos, ego_past[..., 2:3]], -1).flatten(1)
         x = torch.cat([x, ego_speed.float().view(B, 1) / c.scale,
                        F.one_hot(command.long(), NUM_COMMANDS).float()], 1)
-        return self.net(x).view(B, c.future, 2) * c.out_scale
+        return waypoints(self.net(x), c.step_scale)
 
 
 BASELINES: dict[str, type[nn.Module]] = {"cil": CilNet, "vtp": VtpNet, "ego_mlp": EgoMlpNet}

@@ -182,8 +182,9 @@ class SafetyEnergy(nn.Module):
             lim = (reach[b, i] + reach[b, j] + self.d_safe + 0.1)[:, None, None, None]
             p, f, a, c = (_sq_dist(pi - mid, pj - mid) < lim**2).nonzero(as_tuple=True)
             bp, ip, jp = b[p], i[p], j[p]
-            diff = cen[bp, ip, a, f][:, :, None] - cen[bp, jp, c, f][:, None]  # [M, n, n, 2]
-            clr = torch.linalg.vector_norm(diff, dim=-1).amin(dim=(-1, -2)) - rad[bp, ip] - rad[bp, jp]
+            ci, cj = cen[bp, ip, a, f], cen[bp, jp, c, f]  # [M, n, 2]
+            d = torch.hypot(ci[:, :, None, 0] - cj[:, None, :, 0], ci[:, :, None, 1] - cj[:, None, :, 1])
+            clr = d.flatten(1).amin(-1) - rad[bp, ip] - rad[bp, jp]
             scale = torch.where(ip == 0, speed[bp, a, f], torch.ones_like(clr))
             flat = (p * K + a) * K + c
             col = cand.new_zeros(P * K * K).index_add_(0, flat, (clr < 0).to(cand.dtype)).clamp_max_(1.0)

@@ -180,7 +180,8 @@ class InmpNet(nn.Module):
         if cand is None:
             cand, U_mask = self.candidates(nodes, generator, with_gt=bool(nodes.gt_valid.any()))
         E_a = self.E_a(F_b, cand)
-        E_s = self.E_s(cand, nodes.size, nodes.valid, nodes.cls, batch.ego_speed)
+        # ego_speed None: the safety violation scales with each SDV candidate's own speed
+        E_s = self.E_s(cand, nodes.size, nodes.valid, nodes.cls, None)
         E_g = self.E_g(cand[:, 0], batch.route)
         p = plan(E_a, E_s, E_g, nodes.valid, **self.planner_cfg)
         return InmpOutput(F_b, cls_logits, reg, nodes, cand, U_mask, E_a, E_s, E_g, p, dets)

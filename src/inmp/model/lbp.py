@@ -5,7 +5,7 @@ and log psi_ij = -E_pair[i, j] lives on the fully connected graph of the V = N+1
 the SDV). Sum-product messages, log space, synchronous and damped:
 
     h_{i->j}(x_i) = -E_i(x_i) + sum_{k != i, j} m_{k->i}(x_i)
-    m_{i->j}(x_j) = log sum_{x_i} exp(h_{i->j}(x_i) - E_ij(x_i, x_j))      (normalised)
+    m_{i->j}(x_j) = log sum_{x_i} exp(h_{i->j}(x_i) - E_ij(x_i, x_j))
     m <- (1 - damping) * m_new + damping * m_old       (the first sweep is undamped: the
                                                         uniform start holds nothing to keep)
 
@@ -13,8 +13,8 @@ so on a tree (e.g. 2 nodes) one sweep reaches the exact fixed point and damping 
 Messages are kept up to an additive constant per message (constants cancel in every belief).
 The log-sum-exp over x_i is evaluated as a matrix product in the exp domain, shifted by the
 max of h and the column min of E so nothing overflows; rows whose sum underflows (the shifted
-terms all below ~1e-30) fall back to the exact log-sum-exp. Invalid nodes send uniform (zero)
-messages and get zero beliefs.
+terms all below ~1e-30) fall back to the exact log-sum-exp. Messages to or from invalid nodes
+are uniform (constant over x), so they change nothing; invalid nodes get zero beliefs.
 
 Conditionals p(tau_i | tau_0) clamp the SDV to each of its K candidates in turn — its pairwise
 term becomes an extra unary -E_0i(k, x_i) on every actor — and run LBP over the actors, batched
@@ -212,5 +212,5 @@ def exact_marginals(
                     pm[b, i, j] = flat.view(K, K)
         if nodes and nodes[0] == 0:
             for j in nodes[1:]:
-                cond[b, :, j - 1] = pm[b, 0, j] / marg[b, 0][:, None].clamp_min(1e-300)
+                cond[b, :, j - 1] = pm[b, 0, j] / marg[b, 0][:, None].clamp_min(torch.finfo(marg.dtype).tiny)
     return marg, pm, cond

@@ -1,0 +1,106 @@
+"""Checkpoints to evaluate: reading one, rebuilding its module, finding them in run / sweep dirs.
+
+A run dir is the job dir of ``python -m inmp.train`` (``metrics.json`` + ``checkpoints/``); a
+sweep dir holds run dirs (``0/``, ``1/``, ...). The module kind is the training stage saved in
+``ckpt["hyper_parameters"]["cfg"]["stage"]``.
+"""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import torch
+
+from inmp.record import RECORD_FILE
+
+STAGES = ("teacher", "student", "baseline")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint argument that cannot be evaluated; the message names the fix."""
+
+
+def read_checkpoint(path: str | Path) -> dict:
+    """The checkpoint dict of ``path``, checked to come from ``python -m inmp.train``."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"ckpt={path} does not exist; give a .ckpt file, a run dir, a sweep "
+                              "dir, or expert / lane_keep")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # corrupt, truncated or not a torch file at all
+        raise CheckpointError(f"ckpt={path} cannot be read as a torch checkpoint ({exc})") from exc
+    cfg = (ckpt.get("hyper_parameters") or {}).get("cfg") if isinstance(ckpt, dict) else None
+    stage = cfg.get("stage") if isinstance(cfg, dict) else None
+    if stage not in STAGES or "state_dict" not in ckpt:
+        raise CheckpointError(
+            f"ckpt={path} is not an inmp training checkpoint: it lacks hyper_parameters.cfg.stage "
+            f"(one of {STAGES}) or a state_dict; use a checkpoints/*.ckpt written by python -m "
+            "inmp.train")
+    return ckpt
+
+
+def module_from_checkpoint(ckpt: dict, device: str = "cpu"):
+    """The LightningModule of a checkpoint dict, weights loaded, eval mode, on ``device``.
+
+    A distilled student is rebuilt without its teacher (loss.do/dp/df off): inference and the
+    open-loop metrics never use it, and its checkpoint path need not exist here.
+    """
+    cfg = copy.deepcopy(ckpt["hyper_parameters"]["cfg"])
+    stage = cfg["stage"]
+    if stage == "baseline":
+        from inmp.lit.baselines import BaselineModule as cls
+    else:
+        from inmp.lit.modules import StudentModule, TeacherModule
+
+        cls = TeacherModule if stage == "teacher" else StudentModule
+        if stage == "student":
+            cfg["loss"] = {**cfg["loss"], "do": False, "dp": False, "df": False}
+    module = cls(cfg)
+    module.load_state_dict(ckpt["state_dict"])
+    return module.to(device).eval()
+
+
+def load_module(path: str | Path, device: str = "cpu"):
+    """(module, training cfg) of the checkpoint at ``path``."""
+    ckpt = read_checkpoint(path)
+    return module_from_checkpoint(ckpt, device), ckpt["hyper_parameters"]["cfg"]
+
+
+def run_dir_of(ckpt: Path) -> Path:
+    """The run dir holding a checkpoint (``<run>/checkpoints/x.ckpt`` -> ``<run>``)."""
+    return ckpt.parent.parent if ckpt.parent.name == "checkpoints" else ckpt.parent
+
+
+def best_checkpoint(run_dir: Path) -> Path:
+    """The run's best checkpoint (newest ``best-*.ckpt``), else ``last.ckpt``."""
+    from inmp.lit.teacher import TeacherError, _best_or_last
+
+    try:
+        return _best_or_last(run_dir / "checkpoints")
+    except TeacherError:
+        raise CheckpointError(f"ckpt={run_dir} is a run dir without checkpoints/best-*.ckpt or "
+                              "checkpoints/last.ckpt; did its training finish?") from None
+
+
+def _is_run_dir(d: Path) -> bool:
+    return (d / RECORD_FILE).is_file() or (d / "checkpoints").is_dir()
+
+
+def resolve_targets(spec: str | Path) -> list[tuple[Path, Path]]:
+    """(checkpoint, run dir) pairs for a .ckpt file, a run dir or a sweep dir of run dirs."""
+    p = Path(spec).expanduser()
+    if p.is_file():
+        return [(p, run_dir_of(p))]
+    if not p.is_dir():
+        raise CheckpointError(f"ckpt={p} does not exist; give a .ckpt file, a run dir, a sweep "
+                              "dir, or expert / lane_keep")
+    if _is_run_dir(p):
+        return [(best_checkpoint(p), p)]
+    runs = sorted((d for d in p.iterdir() if d.is_dir() and _is_run_dir(d)),
+                  key=lambda d: (not d.name.isdigit(), int(d.name) if d.name.isdigit() else 0, d.name))
+    if not runs:
+        raise CheckpointError(f"ckpt={p} is a directory with neither checkpoints/ (a run dir) nor "
+                              "run dirs inside (a sweep dir)")
+    return [(best_checkpoint(d), d) for d in runs]

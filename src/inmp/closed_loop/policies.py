@@ -1,0 +1,194 @@
+"""Drivers for the closed-loop benchmark (paper §4.3): one interface for every planner.
+
+A ``Policy`` is reset at the start of an episode and asked ``act(world) -> (acceleration,
+steering)`` once per simulation step (10 Hz). It records, per planning step, ``plan_times``
+(total inference time), ``net_times`` (the network's forward, ``module.plan``) and
+``flow_times`` (optical flow, teacher only), in seconds.
+
+- ``ExpertPolicy``: the privileged ``ExpertDriver`` (true states, gap acceptance) — the upper
+  bound; every step is a planning step.
+- ``LaneKeepPolicy``: ``LaneKeepingPolicy``, keeps its start lane and never merges — the floor.
+- ``NetworkPolicy``: any module with ``plan(batch) -> {"ego_plan": [B, F, 3], ...}`` (INMP-T,
+  INMP-S variants, CIL / VTP / ego-MLP baselines). Every ``sim_hz / replan_hz`` steps it builds
+  the Sample of the current t0 (``LiveObserver``: the dataset's own construction), runs the
+  network and hands tau_0* to a ``PlanTracker`` that drives it at 10 Hz. The plan time counts
+  the Sample assembly (geometry, map raster, tensors), the flow and the network; rendering the
+  cameras is the simulated sensor and is timed apart (``render_times``).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from inmp.closed_loop.control import PlanTracker, TrackerConfig, plan_to_world
+from inmp.closed_loop.observation import LiveObserver
+from inmp.data.sample import collate
+from inmp.world.expert import ExpertDriver, LaneKeepingPolicy
+from inmp.world.sim import World
+
+POLICY_KINDS = ("expert", "lane_keep", "network")
+
+
+class Policy:
+    """Base: reset(world) per episode, act(world) -> (acc [m/s^2], steer [rad]) per step."""
+
+    name = "policy"
+
+    def reset(self, world: World) -> None:
+        self.plan_times: list[float] = []
+        self.net_times: list[float] = []
+        self.flow_times: list[float] = []
+        self.render_times: list[float] = []
+
+    def act(self, world: World) -> tuple[float, float]:
+        raise NotImplementedError
+
+    def overlay(self) -> dict:
+        """What the policy last planned, world frame, for videos: plan [F, 3], predictions
+        [N, F, 2] + pred_valid [N], det_boxes [D, 7] (x, y, w, l, yaw, vx, vy). May be empty."""
+        return {}
+
+
+class _DriverPolicy(Policy):
+    """A privileged driver of ``inmp.world.expert`` built on the episode's world."""
+
+    driver_cls: type = ExpertDriver
+
+    def __init__(self, **params):
+        self.params = params
+
+    def reset(self, world: World) -> None:
+        super().reset(world)
+        self.driver = self.driver_cls(world, **self.params)
+
+    def act(self, world: World) -> tuple[float, float]:
+        t = time.perf_counter()
+        acc, steer = self.driver.act()
+        self.plan_times.append(time.perf_counter() - t)
+        return acc, steer
+
+
+class ExpertPolicy(_DriverPolicy):
+    name = "expert"
+    driver_cls = ExpertDriver
+
+
+class LaneKeepPolicy(_DriverPolicy):
+    name = "lane_keep"
+    driver_cls = LaneKeepingPolicy
+
+
+def episode_weather(weathers: list[str], seed: int) -> str:
+    """The weather of closed-loop episode ``seed``: a seeded draw from ``weathers``."""
+    return str(weathers[int(np.random.default_rng([int(seed), 4303]).integers(len(weathers)))])
+
+
+class NetworkPolicy(Policy):
+    """A learned planner in the loop (see the module docstring).
+
+    module: a Teacher / Student / Baseline module in eval mode. data_cfg: the checkpoint's
+    ``data`` config. replan_hz: planning rate (sim_hz must be a multiple). weathers: drawn per
+    episode (default: the data config's ``synthetic.weathers``). Candidate sampling is seeded
+    with the episode seed, so an episode is reproducible.
+    """
+
+    def __init__(self, module, data_cfg: dict, replan_hz: float = 2.0,
+                 weathers: list[str] | None = None, tracker: TrackerConfig | None = None,
+                 device: str = "cpu", name: str = "network"):
+        self.module, self.data_cfg = module, data_cfg
+        self.replan_hz, self.device, self.name = float(replan_hz), device, name
+        self.weathers = list(weathers or (data_cfg.get("synthetic") or {}).get("weathers")
+                             or ["clear_day"])
+        self.tracker_cfg = tracker or TrackerConfig()
+        self.use_flow = bool(getattr(getattr(module, "net", None), "use_flow", False))
+        sampler = (module.cfg.get("model") or {}).get("sampler") or {}
+        self.plan_dt = float(sampler.get("dt", 0.5))
+
+    def reset(self, world: World) -> None:
+        super().reset(world)
+        every = world.cfg.sim_hz / self.replan_hz
+        if self.replan_hz <= 0 or abs(every - round(every)) > 1e-6:
+            raise ValueError(f"closed_loop.replan_hz={self.replan_hz} must divide the simulation "
+                             f"rate sim_hz={world.cfg.sim_hz} (e.g. 2, 5 or 10)")
+        self.every = int(round(every))
+        self.observer = LiveObserver(self.data_cfg, episode_weather(self.weathers, world.seed))
+        self.tracker = PlanTracker(self.tracker_cfg, world.dt)
+        self.last: dict = {}
+        torch.manual_seed(world.seed)
+
+    def act(self, world: World) -> tuple[float, float]:
+        self.observer.record(world)
+        if self.observer.step % self.every == 0:
+            self._replan(world)
+        return self.tracker.control(world.ego_state(), world.t)
+
+    def _replan(self, world: World) -> None:
+        sample = self.observer.sample(world, flow=self.use_flow)
+        timings = self.observer.timings
+        batch = collate([sample]).to(self.device)
+        t = time.perf_counter()
+        out = self.module.plan(batch)
+        plan = out["ego_plan"][0].double().cpu().numpy()
+        net = time.perf_counter() - t
+        self.net_times.append(net)
+        self.render_times.append(timings["render"])
+        if self.use_flow:
+            self.flow_times.append(timings["flow"])
+        self.plan_times.append(timings["assemble"] + timings["flow"] + net)
+        pose = world.ego_state()[:3]
+        self.tracker.set_plan(plan, pose, world.t, self.plan_dt)
+        self.last = {"pose": pose, "out": {k: v[0].cpu() for k, v in out.items()}}
+
+    def overlay(self) -> dict:
+        if not self.last:
+            return {}
+        pose, out = self.last["pose"], self.last["out"]
+        res = {"plan": plan_to_world(out["ego_plan"].double().numpy(), pose)}
+        if "predictions" in out:
+            pred = out["predictions"].double().numpy()
+            res["predictions"] = np.stack([plan_to_world(p, pose)[:, :2] for p in pred]) \
+                if len(pred) else np.zeros((0, pred.shape[1], 2))
+            res["pred_valid"] = out["actor_valid"].numpy()
+        if "boxes" in out:
+            b = out["boxes"].double().numpy()
+            xy = plan_to_world(np.concatenate([b[:, :2], b[:, 4:5]], 1), pose)
+            res["det_boxes"] = np.concatenate([xy[:, :2], b[:, 2:4], xy[:, 2:3], b[:, 5:7]], 1)
+            res["det_boxes"] = res["det_boxes"][out["valid"].numpy()]
+        return res
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """A picklable recipe for a policy, built inside each worker process (which loads the
+    checkpoint itself). kind: expert | lane_keep | network (needs ckpt)."""
+
+    kind: str
+    ckpt: str | None = None
+    replan_hz: float = 2.0
+    weathers: tuple[str, ...] | None = None
+    tracker: tuple[tuple[str, float], ...] = field(default_factory=tuple)
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        if self.kind not in POLICY_KINDS:
+            raise ValueError(f"policy kind {self.kind!r} is unknown; use one of {POLICY_KINDS}")
+        if self.kind == "network" and not self.ckpt:
+            raise ValueError("a network policy needs ckpt=<path of a .ckpt>")
+        TrackerConfig(**dict(self.tracker))
+
+    def __call__(self) -> Policy:
+        if self.kind == "expert":
+            return ExpertPolicy()
+        if self.kind == "lane_keep":
+            return LaneKeepPolicy()
+        from inmp.closed_loop.checkpoint import load_module
+
+        module, cfg = load_module(self.ckpt, self.device)
+        return NetworkPolicy(module, cfg["data"], self.replan_hz,
+                             list(self.weathers) if self.weathers else None,
+                             TrackerConfig(**dict(self.tracker)), self.device,
+                             name=str(cfg.get("experiment_name", "network")))

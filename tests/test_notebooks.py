@@ -1,0 +1,137 @@
+"""The analysis notebooks run on a results dir (nbclient, as CI does) and are committed clean;
+plus the pictures they are made of (inmp.viz) and their logger callback (inmp.lit.media)."""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import nbformat
+import numpy as np
+import pytest
+import torch
+from nbclient import NotebookClient
+
+from fakes import random_batch
+from inmp.grid import BevGrid
+from test_results import make_results_dir
+
+NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
+NAMES = ("tables.ipynb", "qualitative.ipynb")
+
+
+@pytest.fixture(scope="module")
+def results_dir(tmp_path_factory) -> Path:
+    return make_results_dir(tmp_path_factory.mktemp("results"))
+
+
+def _execute(name: str, results_dir: Path, monkeypatch) -> nbformat.NotebookNode:
+    nb = nbformat.read(NOTEBOOKS / name, as_version=4)
+    # the kernel inherits this environment: the results dir, and this interpreter's python first
+    monkeypatch.setenv("INMP_RESULTS_DIR", str(results_dir))
+    monkeypatch.setenv("INMP_CACHE_DIR", str(results_dir / "cache"))
+    monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
+    monkeypatch.setenv("PATH", f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}")
+    NotebookClient(nb, timeout=120, kernel_name="python3", allow_errors=False,
+                   resources={"metadata": {"path": str(NOTEBOOKS)}}).execute()
+    return nb
+
+
+def _outputs(nb) -> list:
+    return [o for c in nb.cells if c.cell_type == "code" for o in c.outputs]
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_committed_notebooks_have_no_outputs(name):
+    nb = nbformat.read(NOTEBOOKS / name, as_version=4)
+    nbformat.validate(nb)
+    code = [c for c in nb.cells if c.cell_type == "code"]
+    assert code[0].metadata.get("tags") == ["parameters"]
+    assert 'RESULTS_DIR = os.environ.get("INMP_RESULTS_DIR", "../outputs")' in code[0].source
+    for c in code:
+        assert c.outputs == [] and c.execution_count is None, f"{name}: strip the outputs before committing"
+
+
+def test_tables_notebook_runs(results_dir, monkeypatch):
+    nb = _execute("tables.ipynb", results_dir, monkeypatch)
+    outs = _outputs(nb)
+    assert not [o for o in outs if o.output_type == "error"]
+    pngs = [o for o in outs if "image/png" in o.get("data", {})]
+    assert len(pngs) == 2  # SR per Table 4 variant, SR per Table 3 approach
+    html = "".join(o.get("data", {}).get("text/html", "") for o in outs)
+    for row in ("NINMP-S", "INMP-S-ND", "INMP-T", "CIL", "VTP", "(a) INMP-S", "(e) INMP-S", "FCOS3D", "DSDNet"):
+        assert row in html
+    assert "non-finite loss" in html and "truncated" in html  # the failures table
+    text = "".join(o.get("text", "") for o in outs)
+    assert "26 run dirs" in text and "3 failed" in text
+
+
+def test_qualitative_notebook_runs_on_ground_truth(results_dir, monkeypatch):
+    nb = _execute("qualitative.ipynb", results_dir, monkeypatch)
+    outs = _outputs(nb)
+    assert not [o for o in outs if o.output_type == "error"]
+    assert "checkpoint: None" in "".join(o.get("text", "") for o in outs)
+    assert len([o for o in outs if "image/png" in o.get("data", {})]) == 2 + 1 + 1  # 2 BEV, cameras, strip
+
+
+def test_bev_image_draws_boxes_and_plan_where_they_are():
+    from inmp import viz
+    from inmp.world.preview import CLASS_COLOURS, EGO_COLOUR
+
+    grid = BevGrid(-24.0, 24.0, -24.0, 24.0, 1.5)
+    batch = random_batch(1, (32, 88), grid.shape)
+    batch.hd_map.zero_()
+    batch.agent_valid[:] = False
+    batch.agent_valid[0, 0] = True
+    batch.agent_boxes[0, 0] = torch.tensor([12.0, 8.0, 2.0, 5.0, 0.0, 0.0, 0.0])  # ahead, on the left
+    batch.ego_future.zero_()  # keep the ego's green to its box
+    img = viz.bev_image(batch, grid, 0, legend=False, size=4.0)
+    assert img.dtype == np.uint8 and img.shape == (400, 400, 3)
+
+    def where(img: np.ndarray, rgb) -> np.ndarray:
+        """Mean (row, col) of the pixels of colour ``rgb``."""
+        ys, xs = np.nonzero(np.abs(img.astype(int) - np.array(rgb)).sum(-1) < 30)
+        assert len(ys), f"no pixel of colour {rgb}"
+        return np.array([ys.mean(), xs.mean()])
+
+    car, ego = where(img, CLASS_COLOURS[1]), where(img, EGO_COLOUR)
+    assert car[0] < ego[0] - 20 and car[1] < ego[1] - 10  # forward is up, left is left
+    plan = {"boxes": batch.agent_boxes, "cls": batch.agent_cls, "valid": batch.agent_valid,
+            "scores": torch.ones(1, 6), "actor_boxes": batch.agent_boxes[:, :1],
+            "actor_valid": torch.ones(1, 1, dtype=torch.bool), "predictions": batch.agent_future[:, :1],
+            "ego_plan": torch.tensor([[[2.0 * k, -1.5 * k, 0.0] for k in range(1, 9)]])}
+    red = where(viz.bev_image(batch, grid, 0, plan, legend=False, size=4.0), viz.PLAN_COLOUR)
+    assert red[0] < ego[0] - 10 and red[1] > ego[1] + 10  # the plan goes forward and to the right
+
+
+def test_media_callback_writes_png_and_logs_images(tmp_path):
+    from inmp.lit.media import BevMediaCallback, log_video
+
+    class ImageLogger:
+        def __init__(self):
+            self.calls = []
+
+        def log_image(self, key, images, step=None, **kw):
+            self.calls.append((key, images[0].shape, step, kw["caption"]))
+
+    wandb_like, csv_like = ImageLogger(), SimpleNamespace(save_dir=str(tmp_path))
+    grid = {"x_min": -24.0, "x_max": 24.0, "y_min": -24.0, "y_max": 24.0, "res": 1.5}
+    trainer = SimpleNamespace(sanity_checking=False, is_global_zero=True, global_step=7,
+                              loggers=[wandb_like, csv_like], default_root_dir=str(tmp_path),
+                              datamodule=SimpleNamespace(grid=grid))
+    cb = BevMediaCallback(every_n_val_steps=2, size=2.0)
+    batch = random_batch(2, (32, 88), (32, 32))
+    for i in range(3):
+        cb.on_validation_batch_end(trainer, SimpleNamespace(), None, batch, i)
+    assert [c[0] for c in wandb_like.calls] == ["val/bev", "val/bev"]  # batches 1 and 3
+    assert wandb_like.calls[0][1][2] == 3 and wandb_like.calls[0][2] == 7
+    assert sorted(p.name for p in (tmp_path / "media").iterdir()) == [
+        "val_bev_step0000007_v00001.png", "val_bev_step0000007_v00003.png"]
+    frames = np.zeros((4, 32, 48, 3), np.uint8)
+    frames[:, :, :24] = 255
+    path = log_video(csv_like, frames, "eval/closed_loop")
+    assert path == tmp_path / "media" / "eval_closed_loop.mp4" and path.stat().st_size > 0
+    with pytest.raises(ValueError, match=r"\[T, H, W, 3\] uint8"):
+        log_video(None, frames[..., 0], "x", out_dir=tmp_path)

@@ -1,0 +1,246 @@
+"""inmp.results: run dirs -> runs / failures DataFrames -> the paper's Tables 1-4.
+
+The fake results tree (``make_results_dir``, also used by test_notebooks.py) holds records as
+``inmp.record.write_record`` and ``inmp.evaluate`` write them: a closed-loop sweep over four
+experiments x 3 seeds, a Table 4 ablation sweep, one CIL run with an eval.json only, a failed
+job, a truncated metrics.json and a killed job (a .hydra/ without its record).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from inmp.results import ResultsWarning, collect, find_run_dirs, variant_of
+from inmp.results_tables import (
+    CHECK, DASH, mean_ci, t_quantile_975, table1_detection, table2_prediction, table3_closed_loop,
+    table4_ablation, to_markdown,
+)
+
+# SR per seed 0, 1, 2 of each experiment of the closed-loop sweep.
+SR = {"ninmp_s": (0.6, 0.7, 0.8), "inmp_s_nd": (0.7, 0.7, 0.7), "inmp_s": (0.8, 0.9, 1.0), "inmp_t": (0.9, 1.0, 1.0)}
+# SR per seed 0, 1 of the ablation variants (b)-(d); (a) and (e) pool with inmp_s_nd / inmp_s.
+SR_ABL = {"a": (0.5, 0.6), "b": (0.8, 0.85), "c": (0.6, 0.65), "d": (0.7, 0.75), "e": (0.95, 1.0)}
+T2 = 4.302653  # t_{0.975, 2}
+
+
+def _data_config(cache_dir: Path) -> dict:
+    """The resolved synthetic_tiny data config (one short val episode) the records carry."""
+    return {
+        "_target_": "inmp.data.InmpDataModule", "source": "synthetic", "cache_dir": str(cache_dir),
+        "image_size": [32, 88], "grid": {"x_min": -24.0, "x_max": 24.0, "y_min": -24.0, "y_max": 24.0, "res": 1.5},
+        "window": {"past": 5, "future": 8, "stride": 1, "max_agents": 8, "route_points": 20,
+                   "route_spacing": 3.0, "agent_margin": 2.0},
+        "flow": False, "batch_size": 2, "num_workers": 0, "persistent_workers": False, "seed": 0,
+        "synthetic": {"worlds": [{"scenario": "merge", "duration_s": 8.0, "vehicles": 6, "pedestrians": 2}],
+                      "weathers": ["clear_day"], "codec": "jpg", "jpeg_quality": 90,
+                      "splits": {"train": [0, 3], "val": [10000, 2]}, "gen_workers": 1, "cache_size": 2},
+    }
+
+
+def _record(exp: str, seed: int, overrides: list[str], sweep: str | None, job: int, data: dict,
+            status: str = "completed", error: str | None = None, metrics: dict | None = None) -> dict:
+    return {"status": status, "error": error, "metrics": metrics or {}, "world_size": 1, "seed": seed,
+            "experiment": exp, "stage": "student" if exp != "inmp_t" else "teacher", "overrides": overrides,
+            "sweep": sweep, "job_num": job, "config": {"seed": seed, "experiment_name": exp, "data": data},
+            "git_commit": "0" * 40, "git_dirty": False, "versions": {"python": "3.11"}}
+
+
+def _eval(exp: str, metrics: dict, status: str = "completed", error: str | None = None) -> dict:
+    return {"status": status, "error": error, "kind": "all", "ckpt": "checkpoints/last.ckpt",
+            "experiment": exp, "metrics": metrics, "episodes": 20, "seeds": list(range(20)), "config": {}}
+
+
+def _write(d: Path, name: str, obj: dict) -> None:
+    d.mkdir(parents=True, exist_ok=True)
+    (d / name).write_text(json.dumps(obj))
+
+
+def _train_metrics(k: float) -> dict:
+    return {"val/mAP@1.0": 0.30 + k, "val/AP_vehicle@1.0": 0.40 + k, "val/AP_pedestrian@1.0": 0.20 + k,
+            "val/L2": 2.0 + k, "val/cv_L2": 3.0 + k, "val/minMSD": 2.5 + k, "val/loss": 1.0}
+
+
+def make_results_dir(root: Path) -> Path:
+    """Write the fake results tree under ``root`` (see the module docstring); returns root."""
+    data = _data_config(root / "cache")
+    main = root / "closed_loop_main" / "multiruns" / "2024-01-01_00-00-00"
+    job = 0
+    for exp, srs in SR.items():
+        for seed, sr in enumerate(srs):
+            d = main / str(job)
+            _write(d, "metrics.json", _record(exp, seed, [f"experiment={exp}", f"seed={seed}"],
+                                              main.name, job, data, metrics=_train_metrics(0.01 * seed)))
+            # eval.json's open-loop numbers win over metrics.json's val/ ones (mAP 0.5 + 0.1 seed)
+            _write(d, "eval.json", _eval(exp, {"SR": sr, "RL": 0.9, "time_median": 0.05 + 0.01 * seed,
+                                               "mAP@1.0": 0.5 + 0.1 * seed}))
+            job += 1
+    abl = root / "ablation_distill" / "multiruns" / "2024-01-02_00-00-00"
+    job = 0
+    for v, srs in SR_ABL.items():
+        for seed, sr in enumerate(srs):
+            exp = "inmp_s_nd" if v == "a" else "inmp_s"
+            d = abl / str(job)
+            _write(d, "metrics.json", _record(exp, seed, [f"+ablation={v}", f"seed={seed}"], abl.name, job, data))
+            _write(d, "eval.json", _eval(exp, {"SR": sr, "RL": 0.8, "time_median": 0.06}))
+            job += 1
+    # a failed job, a truncated record, a job killed before writing its record
+    _write(abl / str(job), "metrics.json", _record("inmp_s", 2, ["+ablation=b", "seed=2"], abl.name, job, data,
+                                                   status="failed", error="FloatingPointError: non-finite loss"))
+    trunc = abl / str(job + 1)
+    trunc.mkdir()
+    (trunc / "metrics.json").write_text(json.dumps(_record("inmp_s", 2, ["+ablation=c"], abl.name, job + 1, data))[:120])
+    killed = abl / str(job + 2) / ".hydra"
+    killed.mkdir(parents=True)
+    (killed / "hydra.yaml").write_text("hydra:\n  job:\n    name: train\n    num: 12\n")
+    # a baseline evaluated from a checkpoint outside a training run (eval.json only)
+    _write(root / "evaluate" / "cil_ckpt", "eval.json", _eval("cil", {"SR": 0.55, "RL": 0.7, "time_median": 0.01}))
+    return root
+
+
+@pytest.fixture
+def results(tmp_path):
+    make_results_dir(tmp_path)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        res = collect(tmp_path)
+    return res, caught, tmp_path
+
+
+def _hw(values) -> float:
+    v = np.asarray(values, float)
+    return T2 * v.std(ddof=1) / math.sqrt(len(v))
+
+
+def test_t_quantile_matches_scipy():
+    stats = pytest.importorskip("scipy.stats")
+    for df in (1, 2, 5, 29, 30, 31, 45, 100, 1000):
+        assert t_quantile_975(df) == pytest.approx(stats.t.ppf(0.975, df), abs=2e-5)
+
+
+def test_mean_ci_by_hand():
+    mean, half, n = mean_ci([0.8, 0.9, 1.0])
+    assert (mean, n) == (pytest.approx(0.9), 3)
+    assert half == pytest.approx(T2 * 0.1 / math.sqrt(3))
+    mean, half, n = mean_ci([0.7, float("nan")])
+    assert (mean, n) == (0.7, 1) and math.isnan(half)
+    assert all(math.isnan(x) for x in mean_ci([])[:2])
+
+
+def test_collect_rows_failures_and_warnings(results):
+    res, caught, root = results
+    runs, fails = res.runs, res.failures
+    assert len(runs) == 12 + 10 + 3 + 1
+    assert len(fails) == 3
+    by_file = {Path(r).name: (f, e) for r, f, e in zip(fails.run_dir, fails.file, fails.error)}
+    assert "non-finite loss" in by_file["10"][1]
+    assert "truncated" in by_file["11"][1]
+    assert "missing" in by_file["12"][1]
+    assert {str(w.message).split(":")[0] for w in caught if issubclass(w.category, ResultsWarning)} == set(fails.run_dir)
+    assert set(runs.loc[runs.run_dir.isin(fails.run_dir), "status"]) == {"failed"}
+    ok = runs[runs.status == "completed"]
+    assert len(ok) == 23
+    job0 = ok[ok.run_dir.str.endswith("2024-01-01_00-00-00/0")].iloc[0]
+    # eval wins over train-time validation, train-only metrics stay, the val/ prefix is gone
+    assert job0["mAP@1.0"] == pytest.approx(0.5) and job0["L2"] == pytest.approx(2.0)
+    assert job0["source"] == "eval+train" and job0["experiment"] == "ninmp_s" and job0["seed"] == 0
+    cil = ok[ok.experiment == "cil"].iloc[0]
+    assert cil["source"] == "eval" and cil["SR"] == pytest.approx(0.55)
+    assert sorted(ok.variant.dropna().unique()) == list("abcde")
+
+
+def test_variant_of_overrides():
+    assert variant_of(["seed=1", "+ablation=d"]) == "d"
+    assert variant_of(["ablation=b"]) == "b"
+    assert variant_of(["experiment=inmp_s"]) is None and variant_of(None) is None
+
+
+def test_table3_means_and_intervals(results):
+    runs = results[0].runs
+    t3 = table3_closed_loop(runs)
+    assert list(t3.index) == ["CIL", "VTP", "NINMP-S", "INMP-S-ND", "INMP-S", "INMP-T"]
+    # INMP-S pools its 3 sweep runs and the 2 (e) ablation runs (same config)
+    s = list(SR["inmp_s"]) + list(SR_ABL["e"])
+    assert t3.loc["INMP-S", "n"] == 5
+    assert t3.loc["INMP-S", "SR (%)"] == pytest.approx(100 * np.mean(s))
+    assert t3.loc["INMP-S", "SR (%) ±95%"] == pytest.approx(
+        100 * t_quantile_975(4) * np.std(s, ddof=1) / math.sqrt(5))
+    assert t3.loc["INMP-T", "SR (%)"] == pytest.approx(100 * np.mean(SR["inmp_t"]))
+    assert t3.loc["INMP-T", "SR (%) ±95%"] == pytest.approx(100 * _hw(SR["inmp_t"]))
+    assert t3.loc["NINMP-S", "SR (%)"] == pytest.approx(70.0)
+    assert t3.loc["NINMP-S", "Time (s)"] == pytest.approx(0.06)
+    assert t3.loc["CIL", "n"] == 1 and math.isnan(t3.loc["CIL", "SR (%) ±95%"])
+    assert t3.loc["VTP", "n"] == 0 and math.isnan(t3.loc["VTP", "SR (%)"])
+    assert t3.loc["VTP", "SR (%) [paper, CARLA]"] == 76.11
+    assert t3.loc["INMP-T", "Time (s) [paper, CARLA]"] == 0.21
+
+
+def test_table3_only_sweep_runs_exact_numbers(results):
+    """The brief's worked example: seeds with SR 0.8, 0.9, 1.0 -> mean 90 %, half-width
+    t_{0.975,2} s / sqrt(3)."""
+    runs = results[0].runs
+    t3 = table3_closed_loop(runs[runs.variant.isna()])
+    assert t3.loc["INMP-S", "SR (%)"] == pytest.approx(90.0)
+    assert t3.loc["INMP-S", "SR (%) ±95%"] == pytest.approx(100 * 4.303 * 0.1 / math.sqrt(3), rel=1e-4)
+
+
+def test_table4_variants(results):
+    t4 = table4_ablation(results[0].runs)
+    assert list(t4.index) == [f"({v}) INMP-S" for v in "abcde"]
+    assert list(t4.loc["(b) INMP-S", ["L_DO", "L_DP", "L_DF"]]) == [CHECK, CHECK, DASH]
+    assert list(t4.loc["(a) INMP-S", ["L_DO", "L_DP", "L_DF"]]) == [DASH] * 3
+    # (b): its 2 runs only (the failed and truncated (b)/(c) jobs are left out)
+    assert t4.loc["(b) INMP-S", "n"] == 2
+    assert t4.loc["(b) INMP-S", "SR (%)"] == pytest.approx(82.5)
+    assert t4.loc["(b) INMP-S", "SR (%) ±95%"] == pytest.approx(100 * t_quantile_975(1) * np.std([0.8, 0.85], ddof=1) / math.sqrt(2))
+    # (a) pools the INMP-S-ND sweep runs (same config)
+    a = list(SR_ABL["a"]) + list(SR["inmp_s_nd"])
+    assert t4.loc["(a) INMP-S", "SR (%)"] == pytest.approx(100 * np.mean(a))
+    assert t4.loc["(e) INMP-S", "SR (%) [paper, CARLA]"] == 91.28
+
+
+def test_tables_1_2_rows_and_values(results):
+    runs = results[0].runs
+    t1 = table1_detection(runs)
+    assert list(t1.index) == ["MonoDIS", "CenterNet", "FCOS3D", "INMP-S-ND", "INMP-S", "INMP-T"]
+    assert t1.loc["INMP-T", "mAP (%)"] == pytest.approx(60.0)  # eval's 0.5, 0.6, 0.7
+    assert t1.loc["INMP-T", "mAP (%) ±95%"] == pytest.approx(100 * _hw([0.5, 0.6, 0.7]))
+    assert t1.loc["INMP-T", "AP_vehicle (%)"] == pytest.approx(41.0)  # train's 0.40, 0.41, 0.42
+    assert t1.loc["FCOS3D", "mAP (%) [paper, nuScenes]"] == 45.28 and t1.loc["FCOS3D", "n"] == 0
+    t2 = table2_prediction(runs)
+    assert list(t2.index) == ["NMP", "ESP", "DSDNet", "INMP-S-ND", "INMP-S", "INMP-T", "Constant velocity (floor)"]
+    assert t2.loc["INMP-S", "L2 (m)"] == pytest.approx(2.01)
+    assert t2.loc["Constant velocity (floor)", "L2 (m)"] == pytest.approx(3.01)  # 9 runs, 3.00..3.02
+    assert t2.loc["Constant velocity (floor)", "n"] == 9
+    assert math.isnan(t2.loc["Constant velocity (floor)", "minMSD (m)"])
+    assert t2.loc["DSDNet", "Type"] == "LiDAR-based" and t2.loc["DSDNet", "L2 (m) [paper, nuScenes]"] == 2.04
+
+
+def test_empty_dir_gives_paper_rows(tmp_path):
+    res = collect(tmp_path)
+    assert res.runs.empty and res.failures.empty
+    t3 = table3_closed_loop(res.runs)
+    assert list(t3.index) == ["CIL", "VTP", "NINMP-S", "INMP-S-ND", "INMP-S", "INMP-T"]
+    assert t3["n"].eq(0).all() and t3["SR (%)"].isna().all()
+    assert len(table4_ablation(res.runs)) == 5 and len(table1_detection(res.runs)) == 6
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        find_run_dirs(tmp_path / "nope")
+
+
+def test_markdown_and_cli(results):
+    _, _, root = results
+    md = to_markdown(table4_ablation(collect(root, warn=False).runs))
+    assert md.splitlines()[0].startswith("| Approach | L_DO | L_DP | L_DF | n | SR (%)")
+    assert "| (b) INMP-S | ✓ | ✓ | – | 2 | 82.50 |" in md
+    out = subprocess.run([sys.executable, "-m", "inmp.results", str(root), "--table", "3", "--markdown"],
+                         capture_output=True, text=True, timeout=120, check=True).stdout
+    assert "Table 3: closed-loop driving" in out and "Table 1" not in out
+    assert "| INMP-S | 5 | 93.00 |" in out
+    assert "26 run dirs, 3 failures" in out
