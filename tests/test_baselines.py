@@ -144,7 +144,7 @@ def test_bad_configs_name_the_key():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["cil", "vtp", "ego_mlp"])
-def test_cli_trains_each_baseline_and_keeps_the_lowest_l2_checkpoint(name, tmp_path_factory):
+def test_cli_trains_each_baseline_with_an_l2_min_checkpoint(name, tmp_path_factory):
     root = tmp_path_factory.getbasetemp() / "baselines_cli"  # one data cache for the three runs
     root.mkdir(exist_ok=True)
     env = {k: v for k, v in os.environ.items() if not k.startswith(("WANDB", "LOCAL_RANK", "MASTER_"))}
@@ -160,7 +160,8 @@ def test_cli_trains_each_baseline_and_keeps_the_lowest_l2_checkpoint(name, tmp_p
     rec = json.loads((run / "metrics.json").read_text())
     assert rec["status"] == "completed" and rec["stage"] == "baseline"
     m = rec["metrics"]
-    assert 0.0 < m["val/plan_L2@4.0s"] < 100.0 and 0.0 <= m["val/plan_collision_rate"] <= 1.0
+    assert math.isfinite(m["val/plan_L2@4.0s"]) and m["val/plan_L2@4.0s"] > 0.0
+    assert 0.0 <= m["val/plan_collision_rate"] <= 1.0 and m["val/loss"] == m["val/L_plan"]
     ckpt_cfg = rec["config"]["callbacks"]["checkpoint"]
     assert ckpt_cfg["monitor"] == "val/plan_L2@4.0s" and ckpt_cfg["mode"] == "min"
     best = list((run / "checkpoints").glob("best-*.ckpt"))

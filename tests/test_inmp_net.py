@@ -86,3 +86,18 @@ def test_paper_preset_shapes():
     assert out.F_b.shape == (1, net.bev_cfg.bev_channels, 200, 200)
     assert out.cand.shape == (1, 17, 100, 8, 3)
     assert out.plan.conditionals.shape == (1, 100, 16, 100)
+
+
+def test_grad_frames_changes_cost_not_values():
+    cfg = _model_cfg("tiny")
+    torch.manual_seed(0)
+    full = build_inmp(cfg, PLANNER).eval()  # eval: BatchNorm uses running stats in both
+    torch.manual_seed(0)
+    part = build_inmp({**cfg, "bev": {"grad_frames": 1}}, PLANNER).eval()
+    part.load_state_dict(full.state_dict())
+    batch = _batch(cfg)
+    a, b = full.encode(batch), part.encode(batch)
+    assert torch.allclose(a, b, atol=1e-5)
+    b.sum().backward()
+    g = [p.grad for n, p in part.named_parameters() if n.startswith("encoder.image")]
+    assert any(x is not None and x.abs().sum() > 0 for x in g)

@@ -135,3 +135,41 @@ def test_media_callback_writes_png_and_logs_images(tmp_path):
     assert path == tmp_path / "media" / "eval_closed_loop.mp4" and path.stat().st_size > 0
     with pytest.raises(ValueError, match=r"\[T, H, W, 3\] uint8"):
         log_video(None, frames[..., 0], "x", out_dir=tmp_path)
+
+
+def test_load_module_plans_without_the_teacher(tmp_path):
+    """A distilled student's checkpoint loads without its teacher and its plan is drawn."""
+    import copy
+
+    import lightning
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf, open_dict
+
+    from inmp import viz
+    from inmp.lit.modules import StudentModule
+    from inmp.runner import CONF_DIR
+
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        cfg = compose(config_name="train", overrides=["experiment=inmp_s_nd", "data=synthetic_tiny", "model=tiny"])
+    with open_dict(cfg):
+        cfg.paths = {"root_dir": str(tmp_path), "output_dir": str(tmp_path), "cache_dir": str(tmp_path / "cache")}
+    cfg = OmegaConf.to_container(cfg, resolve=True)
+    module = StudentModule(cfg)
+    distilled = copy.deepcopy(cfg)
+    distilled["loss"].update(do=True, dp=True, df=True)
+    distilled["teacher"]["ckpt"] = str(tmp_path / "no_such_teacher.ckpt")
+    ckpt = tmp_path / "run" / "checkpoints" / "last.ckpt"
+    ckpt.parent.mkdir(parents=True)
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": {"cfg": distilled},
+                "pytorch-lightning_version": lightning.__version__}, ckpt)
+    assert viz.find_checkpoint(tmp_path) == ckpt
+    loaded = viz.load_module(ckpt)
+    assert isinstance(loaded, StudentModule) and loaded.teacher is None and not loaded.training
+    grid = BevGrid(**cfg["data"]["grid"])
+    batch = random_batch(1, cfg["data"]["image_size"], grid.shape)
+    torch.manual_seed(0)  # inference samples the candidates from the global RNG
+    plan = loaded.plan(batch)
+    torch.manual_seed(0)
+    torch.testing.assert_close(plan["ego_plan"], module.eval().plan(batch)["ego_plan"])
+    red = np.abs(viz.bev_image(batch, grid, 0, plan, legend=False).astype(int) - np.array(viz.PLAN_COLOUR)).sum(-1) < 30
+    assert red.sum() > 20  # tau_0* is drawn

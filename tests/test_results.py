@@ -244,3 +244,23 @@ def test_markdown_and_cli(results):
     assert "Table 3: closed-loop driving" in out and "Table 1" not in out
     assert "| INMP-S | 5 | 93.00 |" in out
     assert "26 run dirs, 3 failures" in out
+
+
+def test_failed_eval_keeps_training_metrics_and_ego_mlp_row_appears(tmp_path):
+    data = _data_config(tmp_path / "cache")
+    run = tmp_path / "runs" / "inmp_t"
+    _write(run, "metrics.json", _record("inmp_t", 0, ["(teacher for)", "+ablation=b"], "teachers", 0, data,
+                                        metrics=_train_metrics(0.0)))
+    _write(run, "eval.json", _eval("inmp_t", {}, status="failed", error="RuntimeError: simulator crashed"))
+    _write(tmp_path / "runs" / "ego", "eval.json", _eval("ego_mlp", {"SR": 0.4, "RL": 0.5, "time_median": 0.002}))
+    with pytest.warns(ResultsWarning, match="simulator crashed"):
+        res = collect(tmp_path)
+    row = res.runs[res.runs.experiment == "inmp_t"].iloc[0]
+    assert row["status"] == "completed" and row["source"] == "train" and row["mAP@1.0"] == pytest.approx(0.3)
+    assert row["variant"] is None  # an auto-trained teacher carries its student's overrides
+    assert table1_detection(res.runs).loc["INMP-T", "n"] == 1
+    assert list(res.failures.file) == ["eval.json"]
+    t3 = table3_closed_loop(res.runs)
+    assert t3.index[-1] == "Ego-MLP" and t3.loc["Ego-MLP", "SR (%)"] == pytest.approx(40.0)
+    assert math.isnan(t3.loc["Ego-MLP", "SR (%) [paper, CARLA]"])
+    assert t3.loc["INMP-T", "n"] == 0  # no closed-loop numbers from the failed evaluation

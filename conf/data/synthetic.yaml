@@ -16,7 +16,7 @@ window:
   agent_margin: 2.0             # m beyond the grid within which agents are kept
 flow: false                     # teacher: true (backward DIS flow, cached on first use)
 flow_preset: ultrafast          # ultrafast | fast | medium
-batch_size: 8                   # GLOBAL batch size (divided by the world size)
+batch_size: 4                   # GLOBAL batch size (divided by the world size)
 num_workers: 2
 pin_memory: false
 persistent_workers: true

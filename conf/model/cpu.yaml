@@ -5,7 +5,8 @@ image_size: [64, 176]
 grid: {x_min: -32.0, x_max: 32.0, y_min: -32.0, y_max: 32.0, res: 1.0}
 num_past: 5
 map_channels: 4
-bev: {}
+bev:
+  grad_frames: 1      # past frames lifted without autograd (2.5x faster steps on CPU)
 head_hidden: 48
 energy_hidden: 64
 max_actors: 8

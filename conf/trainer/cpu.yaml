@@ -3,9 +3,9 @@ accelerator: cpu
 devices: 1
 num_nodes: 1
 strategy: auto
-max_steps: 400
+max_steps: 150
 max_epochs: -1
-val_check_interval: 100
+val_check_interval: 75
 check_val_every_n_epoch: null
 log_every_n_steps: 10
 num_sanity_val_steps: 0
@@ -14,5 +14,5 @@ precision: 32-true
 deterministic: false
 enable_progress_bar: true
 limit_train_batches: null
-limit_val_batches: null
+limit_val_batches: 12
 limit_test_batches: null

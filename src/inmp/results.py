@@ -120,7 +120,9 @@ def load_run(run_dir: str | Path) -> tuple[dict, list[dict]]:
     row = {
         "run_dir": str(run_dir), "sweep": rec.get("sweep"), "job_num": rec.get("job_num"),
         "experiment": rec.get("experiment") or (ev or {}).get("experiment"),
-        "variant": variant_of(rec.get("overrides")), "seed": rec.get("seed", cfg.get("seed")),
+        # a teacher trained for a student (teacher.ckpt=auto) records that student's overrides
+        "variant": None if rec.get("stage") == "teacher" else variant_of(rec.get("overrides")),
+        "seed": rec.get("seed", cfg.get("seed")),
         "stage": rec.get("stage"), "status": rec.get("status"), "error": rec.get("error"),
     }
     failures = []
@@ -180,7 +182,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--table", default="all", choices=(*TABLES, "all"))
     ap.add_argument("--markdown", action="store_true", help="GitHub markdown instead of plain text")
     args = ap.parse_args(argv)
-    res = collect(*args.dirs, warn=False)
+    try:
+        res = collect(*args.dirs, warn=False)
+    except FileNotFoundError as exc:
+        ap.error(str(exc))
     keys = list(TABLES) if args.table == "all" else [args.table]
     with pd.option_context("display.width", 200, "display.max_columns", 50, "display.precision", 2):
         for k in keys:

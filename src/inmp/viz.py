@@ -92,7 +92,7 @@ def draw_bev(ax, batch: Batch, b: int, grid: BevGrid, plan: dict | None = None) 
     ax.imshow(map_rgb(hd), origin="lower", extent=(grid.y_min, grid.y_max, grid.x_min, grid.x_max),
               interpolation="nearest")
     valid, boxes, cls = _np(batch.agent_valid[b]), _np(batch.agent_boxes[b]), _np(batch.agent_cls[b])
-    _draw_boxes(ax, boxes[valid], cls[valid], fill=True, lw=0.5, alpha=0.9)
+    _draw_boxes(ax, boxes[valid], cls[valid], fill=True, lw=0.5)
     fut, fut_valid = _np(batch.agent_future[b]), _np(batch.agent_future_valid[b])
     for n in np.flatnonzero(valid):
         pts = np.concatenate([boxes[n, None, :2], fut[n, fut_valid[n], :2]])
@@ -203,6 +203,28 @@ def strip_figure(frames: np.ndarray, titles: list[str] | None = None, height: fl
     return fig
 
 
+def find_episode_video(root: str | Path) -> Path | None:
+    """The newest closed-loop episode video (``inmp.evaluate``'s ``episode_<seed>.mp4``) under root."""
+    videos = list(Path(root).rglob("episode_*.mp4"))
+    return max(videos, key=lambda p: p.stat().st_mtime) if videos else None
+
+
+def video_frames(path: str | Path, n: int = 5) -> np.ndarray:
+    """``n`` evenly spaced frames [n, H, W, 3] uint8 RGB of a video file."""
+    import cv2
+
+    cap = cv2.VideoCapture(str(path))
+    frames = []
+    ok, f = cap.read()
+    while ok:
+        frames.append(cv2.cvtColor(f, cv2.COLOR_BGR2RGB))
+        ok, f = cap.read()
+    cap.release()
+    if not frames:
+        raise ValueError(f"video_frames: no frame could be read from {path}")
+    return np.stack([frames[int(i)] for i in np.linspace(0, len(frames) - 1, n).round()])
+
+
 def metric_bars(table, label: str, title: str | None = None) -> Figure:
     """Bars of our mean ``label`` per table row with the ±95 % interval as error bars, and the
     paper's number as a black cross (columns as built by ``inmp.results_tables``)."""
@@ -292,7 +314,8 @@ def data_config_from_runs(root: str | Path) -> dict | None:
 
 
 def default_data_config(name: str = "synthetic_tiny") -> dict:
-    """``conf/data/<name>.yaml`` resolved, episodes cached under $INMP_CACHE_DIR (or ~/.cache/inmp)."""
+    """``conf/data/<name>.yaml`` resolved, episodes cached under $INMP_CACHE_DIR (or ~/.cache/inmp),
+    without flow (no model to feed: ground truth only)."""
     import os
 
     from hydra import compose, initialize_config_dir
@@ -304,4 +327,4 @@ def default_data_config(name: str = "synthetic_tiny") -> dict:
         cfg = compose(config_name="train", overrides=[f"data={name}"])
     with open_dict(cfg):
         cfg.paths.cache_dir = os.environ.get("INMP_CACHE_DIR", str(Path("~/.cache/inmp").expanduser()))
-    return OmegaConf.to_container(cfg.data, resolve=True)
+    return {**OmegaConf.to_container(cfg.data, resolve=True), "flow": False}

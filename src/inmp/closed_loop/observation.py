@@ -11,7 +11,7 @@ that ``SyntheticDataset`` would have cut from a stored episode:
   checkpoint's image size, the nuScenes-like rig and the episode's weather, passed through the
   dataset's image codec (JPEG q90 by default) so the pixels are distributed as in training;
 - the HD map raster ``render_hdmap`` at t0 on the data config's BEV grid;
-- the teacher's backward flow (``inmp.data.flow.episode_flow``, the dataset's preset and
+- the teacher's backward flow (``inmp.data.flow``: the dataset's DIS preset, call order and
   quantisation) between each past frame and the frame 0.5 s before it.
 
 Differences from a training window, on purpose: the future is unknown (agent_future zero and
@@ -29,7 +29,7 @@ import time
 import cv2
 import numpy as np
 
-from inmp.data.flow import episode_flow
+from inmp.data.flow import FLOW_QUANTUM, backward_flow, make_dis
 from inmp.data.sample import Sample
 from inmp.data.store import encode_frames
 from inmp.data.synthetic import assemble_sample
@@ -60,7 +60,9 @@ class LiveObserver:
         self.rig = CameraRig.nuscenes_like(h, w)
         syn = data_cfg.get("synthetic") or {}
         self.codec, self.quality = syn.get("codec", "jpg"), int(syn.get("jpeg_quality", 90))
-        self.flow_preset = data_cfg.get("flow_preset", "ultrafast")
+        # One DIS object per episode, fed frame after frame as ``episode_flow`` feeds it: DIS
+        # keeps state between calls (a fresh one differs by ~0.1 px on average).
+        self._dis = make_dis(data_cfg.get("flow_preset", "ultrafast"))
         self.weather = weather
         self.frames: list[dict] = []
         self.commands: list[int] = []
@@ -78,11 +80,15 @@ class LiveObserver:
     def step(self) -> int:
         return len(self.frames) - 1
 
-    def camera_images(self, step: int, seed: int) -> np.ndarray:
-        """[C, H, W, 3] uint8 of recorded step ``step`` after the dataset's codec (cached)."""
+    def camera_images(self, step: int, seed: int, r: int) -> np.ndarray:
+        """[C, H, W, 3] uint8 of recorded step ``step`` after the dataset's codec (cached).
+
+        A step on the 2 Hz grid (every r-th) gets the sensor noise of the stored frame
+        ``step // r`` (``generate_episode``'s seeding), any other step its own stream."""
         if step not in self._images:
             f = self.frames[step]
-            rng = np.random.default_rng([int(seed), int(step), 7])
+            key = [int(seed), step // r, 7] if step % r == 0 else [int(seed), int(step), 8]
+            rng = np.random.default_rng(key)
             cams = render_cameras(self._road, f, f["states"][0], self.rig, self.weather, rng)
             buf, off = encode_frames([cams], self.codec, self.quality)
             self._images[step] = np.stack([
@@ -97,8 +103,10 @@ class LiveObserver:
                 c, (h, w) = self.rig.num_cameras, (self.rig.height, self.rig.width)
                 self._flow[step] = np.zeros((c, 2, h, w), np.float32)
             else:
-                pair = [self.camera_images(step - r, seed), self.camera_images(step, seed)]
-                self._flow[step] = episode_flow(pair, self.flow_preset)[1].astype(np.float32)
+                prev, curr = self.camera_images(step - r, seed, r), self.camera_images(step, seed, r)
+                o = np.stack([backward_flow(c, p, self._dis) for c, p in zip(curr, prev)])
+                self._flow[step] = (np.round(o / FLOW_QUANTUM) * FLOW_QUANTUM).astype(np.float16) \
+                    .astype(np.float32)
         return self._flow[step]
 
     def sample(self, world: World, flow: bool = False) -> Sample:
@@ -112,7 +120,7 @@ class LiveObserver:
         past = [steps[j * r] for j in range(cfg.past)]
 
         t = time.perf_counter()
-        images = np.stack([self.camera_images(s, world.seed) for s in past])
+        images = np.stack([self.camera_images(s, world.seed, r) for s in past])
         self.timings["render"] = time.perf_counter() - t
 
         t = time.perf_counter()

@@ -43,7 +43,8 @@ class BaselineConfig:
     reduction of its shallower pooled level (the deeper one is 2 * stride). feat_dim: the image
     feature per frame. speed_dim: the speed MLP's output. hidden: the joint layer (and the VTP
     LSTM / ego MLP width). branch_hidden: the hidden layer of each command branch. future: F.
-    num_past: T (the ego MLP's input length). image_size: [H, W] the CNN is built for.
+    num_past: T (the ego MLP's input length). image_size: [H, W] the CNN is built for. scale,
+    step_scale: input / output units (module docstring). dropout: inside the output heads.
     """
 
     name: str = "cil"

@@ -184,6 +184,7 @@ class BevConfig:
     flow_scale: flow in pixels is divided by it before the flow backbone. weights_path: a local
     timm state dict for ``image_backbone``, also loaded into the flow / map backbones that use
     the same architecture. cache_size: calibrations whose pillar indices are kept.
+    grad_frames: how many of the newest frames are lifted with autograd (None: all).
     """
 
     grid: BevGrid = field(default_factory=BevGrid)
@@ -208,6 +209,7 @@ class BevConfig:
     weights_path: str | None = None
     channels_last: bool = False
     cache_size: int = 64
+    grad_frames: int | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.grid, Mapping):  # from Hydra / YAML
@@ -344,7 +346,24 @@ class BevEncoder(nn.Module):
 
     def frame_maps(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_ego: torch.Tensor,
                    flow: torch.Tensor | None = None) -> torch.Tensor:
-        """The per-frame BEV maps F_t [B, T, Cl, X, Y], each in its own frame's ego frame."""
+        """The per-frame BEV maps F_t [B, T, Cl, X, Y], each in its own frame's ego frame.
+
+        With ``grad_frames`` = k, only the k newest frames are lifted with autograd; older ones
+        go through the same (shared) backbone without it, as BEVDet4D / SOLOFusion do for
+        history frames. Backward then costs k / T of the full one; values are unchanged.
+        """
+        T, k = images.shape[1], self.cfg.grad_frames
+        if k is None or k >= T or not torch.is_grad_enabled():
+            return self._frame_maps(images, intrinsics, cam_to_ego, flow)
+        with torch.no_grad():
+            old = self._frame_maps(images[:, : T - k], intrinsics, cam_to_ego,
+                                   None if flow is None else flow[:, : T - k])
+        new = self._frame_maps(images[:, T - k:], intrinsics, cam_to_ego,
+                               None if flow is None else flow[:, T - k:])
+        return torch.cat([old, new], 1)
+
+    def _frame_maps(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_ego: torch.Tensor,
+                    flow: torch.Tensor | None) -> torch.Tensor:
         B, T, C, _, H, W = images.shape
         x = (images.reshape(B * T * C, 3, H, W).float() / 255.0 - self.mean) / self.std
         f, logits = self.image_encoder(self._layout(x))

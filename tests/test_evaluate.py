@@ -1,0 +1,146 @@
+"""``python -m inmp.evaluate``: a tiny trained INMP-S end to end, the references, bad input."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from inmp.closed_loop.checkpoint import CheckpointError, resolve_targets
+from inmp.evaluate import EvaluationError, evaluate
+from inmp.runner import CONF_DIR
+
+OPEN_LOOP_KEYS = ("AP_vehicle@1.0", "mAP@1.0", "L2", "cv_L2", "minMSD", "plan_L2@4.0s",
+                  "plan_collision_rate")
+CLOSED_LOOP_KEYS = ("SR", "RL", "collision_rate", "time_median", "time_p90", "net_time_median",
+                    "flow_time_median", "episodes")
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory) -> dict:
+    root = tmp_path_factory.mktemp("evaluate")
+    e = {k: v for k, v in os.environ.items() if not k.startswith(("WANDB", "LOCAL_RANK", "MASTER_"))}
+    e.update(INMP_OUTPUT_ROOT=str(root / "outputs"), INMP_CACHE_DIR=str(root / "cache"),
+             OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1", HOME=str(root))
+    return e
+
+
+def run(env: dict, module: str, *args: str, timeout: int = 600) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", module, *args], env=env, capture_output=True,
+                          text=True, timeout=timeout, cwd=str(Path(env["INMP_OUTPUT_ROOT"]).parent))
+
+
+@pytest.fixture(scope="module")
+def trained(env) -> Path:
+    """A tiny INMP-S-ND after 3 steps: bad at driving, but every code path runs."""
+    run_dir = Path(env["INMP_OUTPUT_ROOT"]) / "tiny_run"
+    proc = run(env, "inmp.train", "experiment=inmp_s_nd", "data=synthetic_tiny", "model=tiny",
+               "logger=csv", "trainer.max_steps=3", "trainer.val_check_interval=3",
+               "data.batch_size=2", "data.num_workers=0", "trainer.limit_val_batches=2",
+               f"hydra.run.dir={run_dir}")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return run_dir
+
+
+def compose_eval(*overrides: str):
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+        return compose("evaluate", overrides=list(overrides))
+
+
+@pytest.mark.slow
+def test_evaluate_all_on_a_run_dir_writes_eval_json(env, trained):
+    proc = run(env, "inmp.evaluate", f"ckpt={trained}", "eval=all", "closed_loop.episodes=2",
+               "closed_loop.duration_s=6", "closed_loop.workers=2")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rec = json.loads((trained / "eval.json").read_text())
+    assert rec["status"] == "completed" and rec["error"] is None
+    assert rec["kind"] == "student" and rec["experiment"] == "inmp_s_nd"
+    assert Path(rec["ckpt"]).parent == trained / "checkpoints" and rec["ckpt"].endswith(".ckpt")
+    m = rec["metrics"]
+    assert set(OPEN_LOOP_KEYS + CLOSED_LOOP_KEYS) <= set(m) and not any(k.startswith("val/") for k in m)
+    assert m["episodes"] == 2 and rec["seeds"] == [30000, 30001]
+    assert 0.0 <= m["SR"] <= 1.0 and 0.0 <= m["RL"] <= 1.0 and m["plan_L2@4.0s"] > 0
+    assert m["flow_time_median"] is None and m["net_time_median"] > 0  # a student has no flow
+    assert m["time_median"] >= m["net_time_median"]
+    for ep in rec["episodes"]:
+        assert ep["steps"] <= 60 and ep["scenario"] == "merge"
+        # 2 Hz replanning at 10 Hz simulation: steps 0, 5, 10, ...
+        assert len(ep["plan_times"]) == len(ep["net_times"]) == math.ceil(ep["steps"] / 5)
+        assert ep["success"] == (not (ep["collision"] or ep["offroad"] or ep["timeout"]))
+    assert "SR" in proc.stdout and "inmp_s_nd" in proc.stdout  # the printed table
+
+
+@pytest.mark.slow
+def test_references_as_a_multirun_get_their_own_eval_json(env):
+    proc = run(env, "inmp.evaluate", "-m", "ckpt=expert,lane_keep", "eval=closed_loop",
+               "closed_loop.episodes=1", "closed_loop.workers=1", "closed_loop.seed_start=30003")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    sweeps = list((Path(env["INMP_OUTPUT_ROOT"]) / "evaluate" / "multiruns").iterdir())
+    assert len(sweeps) == 1
+    recs = {r["kind"]: r for r in (json.loads((sweeps[0] / j / "eval.json").read_text()) for j in "01")}
+    assert recs["expert"]["metrics"]["SR"] == 1.0 and recs["lane_keep"]["metrics"]["SR"] == 0.0
+    assert recs["lane_keep"]["metrics"]["offroad_rate"] == 1.0
+    assert recs["expert"]["metrics"]["net_time_median"] is None
+    assert recs["expert"]["seeds"] == [30003]
+
+
+@pytest.mark.slow
+def test_open_loop_on_a_sweep_dir_evaluates_every_job(env, trained, tmp_path):
+    sweep = tmp_path / "sweep"
+    sweep.mkdir()
+    (sweep / "0").symlink_to(trained, target_is_directory=True)
+    cfg = compose_eval(f"ckpt={sweep}", "eval=open_loop", "output_name=eval_open.json",
+                       "open_loop.limit_batches=1", "open_loop.split=test")
+    (rec,) = evaluate(cfg, tmp_path / "hydra_out")
+    assert rec["status"] == "completed" and rec["episodes"] == []
+    assert set(OPEN_LOOP_KEYS) <= set(rec["metrics"]) and "SR" not in rec["metrics"]
+    assert json.loads((trained / "eval_open.json").read_text())["config"]["open_loop"]["split"] == "test"
+
+
+def test_resolve_targets_picks_best_then_last_and_walks_sweeps(tmp_path):
+    for job, names in (("0", ["last.ckpt", "best-7.ckpt"]), ("1", ["last.ckpt"]), ("10", ["last.ckpt"])):
+        (tmp_path / job / "checkpoints").mkdir(parents=True)
+        for n in names:
+            (tmp_path / job / "checkpoints" / n).write_bytes(b"")
+    (tmp_path / "notes").mkdir()
+    got = resolve_targets(tmp_path)
+    assert [(c.name, d.name) for c, d in got] == [("best-7.ckpt", "0"), ("last.ckpt", "1"),
+                                                   ("last.ckpt", "10")]
+    assert resolve_targets(tmp_path / "1") == [(tmp_path / "1/checkpoints/last.ckpt", tmp_path / "1")]
+    f = tmp_path / "0/checkpoints/best-7.ckpt"
+    assert resolve_targets(f) == [(f, tmp_path / "0")]
+    with pytest.raises(CheckpointError, match="neither checkpoints/"):
+        resolve_targets(tmp_path / "notes")
+
+
+def test_bad_inputs_raise_one_clear_error(tmp_path):
+    junk = tmp_path / "random.ckpt"
+    torch.save({"weights": torch.zeros(3)}, junk)
+    cases = [
+        (f"ckpt={junk}", "lacks hyper_parameters.cfg.stage"),
+        (f"ckpt={tmp_path / 'missing.ckpt'}", "does not exist"),
+        ("ckpt=expert closed_loop.scenarios=[{scenario:foo}]", r"closed_loop.scenarios\[0\].*'foo' is unknown"),
+        ("ckpt=expert closed_loop.scenarios=[{scenario:merge,lanez:2}]", r"unknown field\(s\) \['lanez'\]"),
+        ("ckpt=expert eval=open_loop", "use eval=closed_loop"),
+        ("ckpt=expert closed_loop.replan_hz=3", "replan_hz=3.0 must divide"),
+        ("ckpt=expert closed_loop.episodes=0", "episodes=0 must be >= 1"),
+    ]
+    for overrides, message in cases:
+        with pytest.raises((CheckpointError, EvaluationError), match=message):
+            evaluate(compose_eval(*overrides.split()), tmp_path / "out")
+    assert not (tmp_path / "out").exists()  # nothing written for rejected input
+
+
+@pytest.mark.slow
+def test_bad_input_exits_nonzero_with_the_message(env, trained):
+    proc = run(env, "inmp.evaluate", f"ckpt={trained}", "closed_loop.seed_start=1")
+    assert proc.returncode != 0
+    assert "overlap the checkpoint's data.synthetic.splits.train" in proc.stderr
+    assert "closed_loop.seed_start=30000" in proc.stderr
