@@ -148,16 +148,19 @@ def test_expert_succeeds_and_lane_keeper_fails_in_the_loop():
     assert [e["seed"] for e in expert] == [30000, 30001]
     for e in expert:
         assert e["success"] and e["goal"] and not (e["collision"] or e["offroad"] or e["timeout"])
-        assert 0 < e["on_route_time"] < e["drive_time"] == pytest.approx(e["steps"] * 0.1)
+        # ramp, then the target lane: on the route all along (a 0.1 s step may be on a lane border)
+        assert e["drive_time"] == pytest.approx(e["steps"] * 0.1)
+        assert e["on_route_time"] >= e["drive_time"] - 0.5
         assert len(e["plan_times"]) == e["steps"] and e["net_times"] == [] and e["final_x"] > 250
     (k,) = keeper
-    # it stays on the ramp until the ramp ends under it: off the road, never on the route
-    assert not k["success"] and k["offroad"] and not k["timeout"] and k["on_route_time"] == 0.0
+    # it stays on the ramp (the route's first lane) until the ramp ends under it: off the road
+    assert not k["success"] and k["offroad"] and not k["timeout"]
+    assert 0 < k["on_route_time"] <= k["drive_time"]
     stats = ClosedLoopStats()
     stats.update(expert + keeper)
     out = stats.compute()
     assert float(out["SR"]) == pytest.approx(2 / 3) and float(out["offroad_rate"]) == pytest.approx(1 / 3)
-    rl = sum(e["on_route_time"] for e in expert) / sum(e["drive_time"] for e in expert + keeper)
+    rl = sum(e["on_route_time"] for e in expert + keeper) / sum(e["drive_time"] for e in expert + keeper)
     assert float(out["RL"]) == pytest.approx(rl)
 
 

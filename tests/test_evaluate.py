@@ -57,7 +57,7 @@ def compose_eval(*overrides: str):
 @pytest.mark.slow
 def test_evaluate_all_on_a_run_dir_writes_eval_json(env, trained):
     proc = run(env, "inmp.evaluate", f"ckpt={trained}", "eval=all", "closed_loop.episodes=2",
-               "closed_loop.duration_s=6", "closed_loop.workers=2")
+               "closed_loop.duration_s=6", "closed_loop.workers=1")
     assert proc.returncode == 0, proc.stderr[-3000:]
     rec = json.loads((trained / "eval.json").read_text())
     assert rec["status"] == "completed" and rec["error"] is None
@@ -129,7 +129,7 @@ def test_bad_inputs_raise_one_clear_error(tmp_path):
         ("ckpt=expert closed_loop.scenarios=[{scenario:foo}]", r"closed_loop.scenarios\[0\].*'foo' is unknown"),
         ("ckpt=expert closed_loop.scenarios=[{scenario:merge,lanez:2}]", r"unknown field\(s\) \['lanez'\]"),
         ("ckpt=expert eval=open_loop", "use eval=closed_loop"),
-        ("ckpt=expert closed_loop.replan_hz=3", "replan_hz=3.0 must divide"),
+        ("ckpt=expert closed_loop.replan_hz=3", "replan_hz=3 must divide"),
         ("ckpt=expert closed_loop.episodes=0", "episodes=0 must be >= 1"),
     ]
     for overrides, message in cases:

@@ -23,7 +23,7 @@ def _shift(img: np.ndarray, du: int, dv: int) -> np.ndarray:
 def test_known_shift_gives_eq2_sign(preset):
     prev = _texture()
     curr = _shift(prev, 3, -2)  # I_t(u, v) = I_{t-1}(u - 3, v + 2)
-    o = backward_flow(curr, prev, make_dis(preset))
+    o = backward_flow(curr, prev, preset)
     assert o.shape == (2, 96, 160) and o.dtype == np.float32
     inner = o[:, 12:-12, 12:-12]  # away from the wrapped border
     # eq. 2: I_t(u, v) = I_{t-1}(u + O1, v + O2)  =>  O = (-3, +2)
@@ -51,3 +51,12 @@ def test_episode_flow_layout():
 def test_unknown_preset():
     with pytest.raises(ValueError, match="data.flow_preset must be one of"):
         make_dis("slowest")
+
+
+def test_flow_of_a_pair_does_not_depend_on_earlier_calls():
+    rng = np.random.default_rng(3)
+    a, b, c = (rng.integers(0, 255, (48, 64, 3), dtype=np.uint8) for _ in range(3))
+    b = np.roll(a, 2, axis=1)
+    fresh = backward_flow(b, a)
+    backward_flow(c, b)  # an unrelated pair in between
+    assert np.array_equal(backward_flow(b, a), fresh)

@@ -61,6 +61,8 @@ def test_inference_plans_against_its_own_detections():
     with torch.no_grad():
         out = net(batch)
     assert out.detections is not None and out.U_mask is None
+    # no ground truth leaks into inference: the expert's future is not among the candidates
+    assert not torch.isclose(out.cand[:, 0], batch.ego_future[:, None]).all(-1).all(-1).any()
     n_det = out.detections.valid.sum(1)
     assert torch.equal(out.nodes.valid[:, 1:].sum(1), n_det.clamp(max=cfg["max_actors"]))
     assert out.ego_plan.shape == (2, 8, 3)

@@ -101,7 +101,12 @@ def test_road_geometry_merge():
     assert by_name["ramp/approach"].left_line == LINE_SOLID and by_name["main/0"].left_line == LINE_SOLID
     step = np.linalg.norm(np.diff(by_name["main/0"].centreline, axis=0), axis=1)
     assert np.allclose(step, 2.0, atol=0.05)
-    assert np.allclose(w.route[:, 1], -4.0) and w.route[0, 0] == pytest.approx(120.0)
+    # the route starts at the ego on the ramp, follows it to the merge start (x = 120), then
+    # blends over 40 m into the rightmost main lane (y = -4) and stays there
+    assert w.route[0, 0] <= w.ego_state()[0] and w.route[0, 1] < -8.0
+    on_main = w.route[:, 0] >= 160.0
+    assert np.allclose(w.route[on_main, 1], -4.0) and w.route[-1, 0] == pytest.approx(450.0)
+    assert np.all(np.diff(w.route[:, 0]) > 0)
     assert len(w.road.merge_areas) == 1 and len(w.road.sidewalks) == 2
 
 

@@ -40,6 +40,8 @@ def run_from_hydra(cfg: DictConfig) -> float | None:
     with open_dict(cfg):
         cfg.paths.output_dir = hc.runtime.output_dir
         cfg.paths.root_dir = hc.runtime.cwd
+        for key in ("output_root", "cache_dir"):
+            cfg.paths[key] = str(Path(hc.runtime.cwd, str(cfg.paths[key])).resolve())
         multirun = str(hc.mode) == "RunMode.MULTIRUN"
         cfg.run_info = {
             "overrides": list(hc.overrides.task),

@@ -75,10 +75,10 @@ def run_dir_of(ckpt: Path) -> Path:
 
 def best_checkpoint(run_dir: Path) -> Path:
     """The run's best checkpoint (newest ``best-*.ckpt``), else ``last.ckpt``."""
-    from inmp.lit.teacher import TeacherError, _best_or_last
+    from inmp.lit.teacher import TeacherError, best_or_last
 
     try:
-        return _best_or_last(run_dir / "checkpoints")
+        return best_or_last(run_dir / "checkpoints")
     except TeacherError:
         raise CheckpointError(f"ckpt={run_dir} is a run dir without checkpoints/best-*.ckpt or "
                               "checkpoints/last.ckpt; did its training finish?") from None

@@ -5,7 +5,7 @@
 that ``SyntheticDataset`` would have cut from a stored episode:
 
 - geometry from ``inmp.data.windows.window_geometry`` on the recorded history turned into an
-  ``Episode`` (``inmp.world.sim._to_episode``): past ego poses, ego past / speed / size, route,
+  ``Episode`` (``inmp.world.sim.to_episode``): past ego poses, ego past / speed / size, route,
   command, all in the t0 ego frame of the same ``data.window`` config;
 - cameras rendered with ``render_cameras`` at the past frames t0 - (T-1) * 0.5 s .. t0 with the
   checkpoint's image size, the nuScenes-like rig and the episode's weather, passed through the
@@ -29,7 +29,7 @@ import time
 import cv2
 import numpy as np
 
-from inmp.data.flow import FLOW_QUANTUM, backward_flow, make_dis
+from inmp.data.flow import frame_flow, make_dis
 from inmp.data.sample import Sample
 from inmp.data.store import encode_frames
 from inmp.data.synthetic import assemble_sample
@@ -38,7 +38,7 @@ from inmp.grid import BevGrid
 from inmp.world.hdmap import render_hdmap
 from inmp.world.render import render_cameras
 from inmp.world.rig import CameraRig
-from inmp.world.sim import World, _to_episode
+from inmp.world.sim import World, to_episode
 
 _BLANKED = ("agent_boxes", "agent_cls", "agent_valid", "agent_past", "agent_past_valid",
             "agent_future", "agent_future_valid", "ego_future")
@@ -62,7 +62,8 @@ class LiveObserver:
         self.codec, self.quality = syn.get("codec", "jpg"), int(syn.get("jpeg_quality", 90))
         # One DIS object per episode, fed frame after frame as ``episode_flow`` feeds it: DIS
         # keeps state between calls (a fresh one differs by ~0.1 px on average).
-        self._dis = make_dis(data_cfg.get("flow_preset", "ultrafast"))
+        self._flow_preset = data_cfg.get("flow_preset", "ultrafast")
+        make_dis(self._flow_preset)  # fail early on a bad preset name
         self.weather = weather
         self.frames: list[dict] = []
         self.commands: list[int] = []
@@ -104,9 +105,7 @@ class LiveObserver:
                 self._flow[step] = np.zeros((c, 2, h, w), np.float32)
             else:
                 prev, curr = self.camera_images(step - r, seed, r), self.camera_images(step, seed, r)
-                o = np.stack([backward_flow(c, p, self._dis) for c, p in zip(curr, prev)])
-                self._flow[step] = (np.round(o / FLOW_QUANTUM) * FLOW_QUANTUM).astype(np.float16) \
-                    .astype(np.float32)
+                self._flow[step] = frame_flow(curr, prev, self._flow_preset).astype(np.float32)
         return self._flow[step]
 
     def sample(self, world: World, flow: bool = False) -> Sample:
@@ -132,7 +131,7 @@ class LiveObserver:
         # and every future field is blanked below.
         held = [self.frames[s] for s in steps] + [self.frames[t0]] * (cfg.future * r)
         cmds = [self.commands[s] for s in steps] + [self.commands[t0]] * (cfg.future * r)
-        geom = window_geometry(_to_episode(world, held, cmds), span, cfg, self.grid)
+        geom = window_geometry(to_episode(world, held, cmds), span, cfg, self.grid)
         for name in _BLANKED:
             geom[name] = np.zeros_like(geom[name])
         hd_map = render_hdmap(world.road, self.frames[t0]["states"][0], self.grid)

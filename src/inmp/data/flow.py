@@ -40,24 +40,34 @@ def make_dis(preset: str = "ultrafast") -> cv2.DISOpticalFlow:
     return cv2.DISOpticalFlow_create(PRESETS[preset])
 
 
-def backward_flow(curr: np.ndarray, prev: np.ndarray, dis: cv2.DISOpticalFlow) -> np.ndarray:
-    """O_t of eq. 2 from RGB frames I_t = curr, I_{t-1} = prev ([H, W, 3] uint8) -> [2, H, W] float32."""
+def backward_flow(curr: np.ndarray, prev: np.ndarray, preset: str = "ultrafast") -> np.ndarray:
+    """O_t of eq. 2 from RGB frames I_t = curr, I_{t-1} = prev ([H, W, 3] uint8) -> [2, H, W] float32.
+
+    A fresh DIS object per pair (~10 us): a reused one carries state between calls, which made
+    the flow of a frame depend on what was computed before it (~0.1 px)."""
     g1 = cv2.cvtColor(curr, cv2.COLOR_RGB2GRAY)
     g0 = cv2.cvtColor(prev, cv2.COLOR_RGB2GRAY)
-    return dis.calc(g1, g0, None).transpose(2, 0, 1)
+    return make_dis(preset).calc(g1, g0, None).transpose(2, 0, 1)
+
+
+def frame_flow(curr: np.ndarray, prev: np.ndarray, preset: str = "ultrafast") -> np.ndarray:
+    """Backward flow of every camera, rounded to FLOW_QUANTUM (what the caches store).
+
+    curr, prev: [C, H, W, 3] uint8 -> [C, 2, H, W] float16."""
+    o = np.stack([backward_flow(np.ascontiguousarray(c), np.ascontiguousarray(p), preset)
+                  for c, p in zip(curr, prev)])
+    return (np.round(o / FLOW_QUANTUM) * FLOW_QUANTUM).astype(np.float16)
 
 
 def episode_flow(frames: list[np.ndarray], preset: str = "ultrafast") -> np.ndarray:
-    """Flow of every 2 Hz frame of an episode, rounded to FLOW_QUANTUM.
+    """Flow of every 2 Hz frame of an episode (frame 0 is zero).
 
     frames: K x [C, H, W, 3] uint8 -> [K, C, 2, H, W] float16."""
-    dis = make_dis(preset)
+    make_dis(preset)  # validates the preset name up front
     c, h, w, _ = frames[0].shape
     out = np.zeros((len(frames), c, 2, h, w), np.float16)
     for k in range(1, len(frames)):
-        for cam in range(c):
-            o = backward_flow(frames[k][cam], frames[k - 1][cam], dis)
-            out[k, cam] = np.round(o / FLOW_QUANTUM) * FLOW_QUANTUM
+        out[k] = frame_flow(frames[k], frames[k - 1], preset)
     return out
 
 

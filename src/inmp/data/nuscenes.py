@@ -280,9 +280,7 @@ class NuScenesDataset(torch.utils.data.Dataset):
 
     def _flow(self, first: dict, images: np.ndarray) -> np.ndarray:
         """Backward DIS flow [T, C, 2, H, W]; frame 0 uses the keyframe before the window (zero at a scene start)."""
-        from inmp.data.flow import backward_flow, make_dis
-
-        dis = make_dis(self.flow_preset)
+        from inmp.data.flow import backward_flow
         prev = None
         if first["prev"]:
             before = self.nusc.get("sample", first["prev"])
@@ -293,5 +291,5 @@ class NuScenesDataset(torch.utils.data.Dataset):
             for c in range(len(CAMERA_NAMES)):
                 if k > 0 or prev is not None:
                     p = hwc[k - 1, c] if k > 0 else prev[c].transpose(1, 2, 0)
-                    out[k, c] = backward_flow(np.ascontiguousarray(hwc[k, c]), np.ascontiguousarray(p), dis)
+                    out[k, c] = backward_flow(np.ascontiguousarray(hwc[k, c]), np.ascontiguousarray(p), self.flow_preset)
         return out

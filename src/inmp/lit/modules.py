@@ -88,7 +88,7 @@ class InmpModule(L.LightningModule):
         B = batch.batch_size
         self.log_dict({f"val/{k}": v for k, v in terms.items()}, batch_size=B, sync_dist=True)
         self.log("val/loss", self.total(terms), batch_size=B, sync_dist=True)
-        self.val_metrics.update(self.net(batch), batch)
+        self.val_metrics.update(self.net(batch, generator=self._generator(batch_idx)), batch)
 
     def on_validation_epoch_end(self) -> None:
         values = self.val_metrics.compute()
@@ -100,8 +100,9 @@ class InmpModule(L.LightningModule):
     def plan(self, batch: Batch) -> dict[str, torch.Tensor]:
         """One planning step at inference: ``ego_plan`` [B, F, 3] (tau_0*, t0 ego frame) plus
         ``boxes`` / ``scores`` / ``cls`` / ``valid`` of the detections and ``predictions``
-        [B, N, F, 3] of the actors planned against (``actor_boxes`` [B, N, 7])."""
-        out = self.net(batch)
+        [B, N, F, 3] of the actors planned against (``actor_boxes`` [B, N, 7]). The candidates
+        come from a generator seeded with the run's seed: the same input gives the same plan."""
+        out = self.net(batch, generator=torch.Generator().manual_seed(int(self.cfg["seed"])))
         d = out.detections
         src = out.nodes.source.clamp_min(0)
         actor_boxes = d.boxes.gather(1, src[..., None].expand(-1, -1, 7))

@@ -88,12 +88,12 @@ def resolve_teacher(cfg: DictConfig) -> Path:
         from inmp.runner import run_job
 
         run_job(tcfg)
-        path = _best_or_last(tdir / "checkpoints")
+        path = best_or_last(tdir / "checkpoints")
         done.write_text(json.dumps({"ckpt": str(path), "key": tdir.name}))
         return path
 
 
-def _best_or_last(ckpt_dir: Path) -> Path:
+def best_or_last(ckpt_dir: Path) -> Path:
     best = sorted(ckpt_dir.glob("best-*.ckpt"), key=lambda p: p.stat().st_mtime)
     if best:
         return best[-1]

@@ -112,46 +112,23 @@ class InmpNet(nn.Module):
                             batch.hd_map, batch.flow if self.use_flow else None)
 
     def gt_nodes(self, batch: Batch) -> Nodes:
-        """Ego + the ``max_actors`` nearest valid GT agents (agents come sorted by distance)."""
-        B, dev = batch.batch_size, batch.images.device
-        N = self.max_actors
-        order = _nearest(batch.agent_boxes[..., :2], batch.agent_valid, N)  # [B, N]
+        """Ego + the ``max_actors`` nearest valid GT agents, with their futures (teacher forcing)."""
+        order = _nearest(batch.agent_boxes[..., :2], batch.agent_valid, self.max_actors)
         take = order.clamp_min(0)
-        boxes = _gather(batch.agent_boxes, take)
         valid = (order >= 0) & _gather(batch.agent_valid, take)
-        fut = _gather(batch.agent_future, take)
         fut_ok = _gather(batch.agent_future_valid, take).all(-1) & valid
-        cls = torch.where(valid, _gather(batch.agent_cls, take), torch.zeros_like(take))
-        ego_state = torch.stack([torch.zeros_like(batch.ego_speed)] * 3 + [batch.ego_speed], -1)
-        return Nodes(
-            state=torch.cat([ego_state[:, None], _box_state(boxes)], 1),
-            size=torch.cat([batch.ego_size[:, None], boxes[..., 2:4]], 1),
-            cls=torch.cat([torch.full((B, 1), VEHICLE, device=dev), cls], 1),
-            valid=torch.cat([torch.ones(B, 1, dtype=torch.bool, device=dev), valid], 1),
-            gt=torch.cat([batch.ego_future[:, None], fut], 1),
-            gt_valid=torch.cat([torch.ones(B, 1, dtype=torch.bool, device=dev), fut_ok], 1),
-            source=torch.where(valid, order, torch.full_like(order, -1)),
-        )
+        return _nodes(batch, _gather(batch.agent_boxes, take), _gather(batch.agent_cls, take), valid,
+                      torch.where(valid, order, torch.full_like(order, -1)),
+                      _gather(batch.agent_future, take), fut_ok, ego_gt=True)
 
     def detection_nodes(self, batch: Batch, dets: Detections) -> Nodes:
         """Ego + the ``max_actors`` nearest detections (what the network plans against)."""
-        B, dev, F = batch.batch_size, batch.images.device, self.sampler.F
         order = _nearest(dets.boxes[..., :2], dets.valid, self.max_actors)
         take = order.clamp_min(0)
-        boxes = _gather(dets.boxes, take)
-        valid = order >= 0
-        cls = torch.where(valid, _gather(dets.cls, take), torch.zeros_like(take))
-        ego_state = torch.stack([torch.zeros_like(batch.ego_speed)] * 3 + [batch.ego_speed], -1)
-        V = self.max_actors + 1
-        return Nodes(
-            state=torch.cat([ego_state[:, None], _box_state(boxes)], 1),
-            size=torch.cat([batch.ego_size[:, None], boxes[..., 2:4]], 1),
-            cls=torch.cat([torch.full((B, 1), VEHICLE, device=dev), cls], 1),
-            valid=torch.cat([torch.ones(B, 1, dtype=torch.bool, device=dev), valid], 1),
-            gt=torch.zeros(B, V, F, 3, device=dev),
-            gt_valid=torch.zeros(B, V, dtype=torch.bool, device=dev),
-            source=order,
-        )
+        B, N, F = batch.batch_size, self.max_actors, self.sampler.F
+        none = torch.zeros(B, N, dtype=torch.bool, device=order.device)
+        return _nodes(batch, _gather(dets.boxes, take), _gather(dets.cls, take), order >= 0, order,
+                      dets.boxes.new_zeros(B, N, F, 3), none, ego_gt=False)
 
     def candidates(self, nodes: Nodes, generator: torch.Generator | None = None,
                    with_gt: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -185,6 +162,25 @@ class InmpNet(nn.Module):
         E_g = self.E_g(cand[:, 0], batch.route)
         p = plan(E_a, E_s, E_g, nodes.valid, **self.planner_cfg)
         return InmpOutput(F_b, cls_logits, reg, nodes, cand, U_mask, E_a, E_s, E_g, p, dets)
+
+
+def _nodes(batch: Batch, boxes: torch.Tensor, cls: torch.Tensor, valid: torch.Tensor,
+           source: torch.Tensor, fut: torch.Tensor, fut_ok: torch.Tensor, ego_gt: bool) -> Nodes:
+    """Node 0 = the SDV at the origin with the batch's speed and size, then the actors.
+    ``ego_gt``: whether the SDV's expert future is known (training) or not (inference)."""
+    B, dev = batch.batch_size, boxes.device
+    ones = torch.ones(B, 1, dtype=torch.bool, device=dev)
+    ego = torch.stack([torch.zeros_like(batch.ego_speed)] * 3 + [batch.ego_speed], -1)
+    return Nodes(
+        state=torch.cat([ego[:, None], _box_state(boxes)], 1),
+        size=torch.cat([batch.ego_size[:, None], boxes[..., 2:4]], 1),
+        cls=torch.cat([torch.full((B, 1), VEHICLE, device=dev),
+                       torch.where(valid, cls, torch.zeros_like(cls))], 1),
+        valid=torch.cat([ones, valid], 1),
+        gt=torch.cat([batch.ego_future[:, None], fut], 1),
+        gt_valid=torch.cat([ones & ego_gt, fut_ok], 1),
+        source=source,
+    )
 
 
 def _box_state(boxes: torch.Tensor) -> torch.Tensor:

@@ -244,8 +244,8 @@ class World:
         return "ramp" if name.startswith("ramp") else "/".join(name.split("/")[:2])
 
     def on_route(self) -> bool:
-        """Ego centre lies on the route's lane."""
-        return self._main_lane_of(self.ego_state()[:2]) == self.layout.plan[-1]
+        """Ego centre lies on one of the route's lanes (merge: the ramp, then the target lane)."""
+        return self._main_lane_of(self.ego_state()[:2]) in self.layout.plan
 
     def command(self) -> int:
         """High-level command from the route: 0 follow, 1 change left, 2 change right."""
@@ -301,10 +301,10 @@ def run_episode(cfg: WorldConfig, seed: int, policy=None) -> Episode:
         world.step(*policy(world))
         frames.append(world.agents())
         commands.append(world.command())
-    return _to_episode(world, frames, commands)
+    return to_episode(world, frames, commands)
 
 
-def _to_episode(world: World, frames: list[dict], commands: list[int]) -> Episode:
+def to_episode(world: World, frames: list[dict], commands: list[int]) -> Episode:
     ids = np.unique(np.concatenate([f["ids"] for f in frames]))
     col = {int(i): k for k, i in enumerate(ids)}
     S, A = len(frames), len(ids)
