@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 
 from inmp.data.sample import Batch
-from inmp.lit.modules import InmpModule, _check_finite
+from inmp.lit.modules import check_finite, make_optimizer
 from inmp.metrics import PlanCollisionRate, PlanningL2, headings_from_xy
 from inmp.model.baselines import BaselineConfig, build_baseline
 
@@ -75,7 +75,7 @@ class BaselineModule(L.LightningModule):
 
     def training_step(self, batch: Batch, batch_idx: int) -> torch.Tensor:
         loss = self.plan_loss(self(batch), batch)
-        _check_finite(loss, {"L_plan": loss}, self.global_step)
+        check_finite(loss, {"L_plan": loss}, self.global_step)
         B = batch.batch_size
         self.log("train/L_plan", loss.detach(), batch_size=B, sync_dist=True)
         self.log("train/loss", loss.detach(), prog_bar=True, batch_size=B, sync_dist=True)
@@ -103,11 +103,9 @@ class BaselineModule(L.LightningModule):
         """One planning step at inference: ``ego_plan`` [B, F, 3] (x, y, yaw), t0 ego frame."""
         return {"ego_plan": with_headings(self(batch))}
 
-    def trainable_parameters(self):
-        return [p for p in self.net.parameters() if p.requires_grad]
-
     # Adam + warm-up / cosine from cfg["optim"], exactly as the main model trains.
-    configure_optimizers = InmpModule.configure_optimizers
+    def configure_optimizers(self):
+        return make_optimizer(self.cfg, [p for p in self.net.parameters() if p.requires_grad])
 
 
 def with_headings(xy: torch.Tensor) -> torch.Tensor:

@@ -71,7 +71,7 @@ class InmpModule(L.LightningModule):
         terms, tg = self.supervised(out, batch)
         terms.update(self.distillation(out, tg, batch, extra))
         loss = self.total(terms)
-        _check_finite(loss, terms, self.global_step)
+        check_finite(loss, terms, self.global_step)
         B = batch.batch_size
         self.log_dict({f"train/{k}": v.detach() for k, v in terms.items()}, batch_size=B, sync_dist=True)
         self.log("train/loss", loss.detach(), prog_bar=True, batch_size=B, sync_dist=True)
@@ -115,21 +115,7 @@ class InmpModule(L.LightningModule):
         return [p for p in self.net.parameters() if p.requires_grad]
 
     def configure_optimizers(self):
-        o = self.cfg["optim"]
-        opt = torch.optim.Adam(self.trainable_parameters(), lr=o["lr"], weight_decay=o.get("weight_decay", 0.0))
-        total = int(self.cfg["trainer"].get("max_steps") or 0)
-        warm = int(o.get("warmup_steps", 0))
-        if o.get("scheduler", "none") == "none" or total <= 0:
-            return opt
-
-        def factor(step: int) -> float:
-            if step < warm:
-                return (step + 1) / max(warm, 1)
-            t = min(1.0, (step - warm) / max(total - warm, 1))
-            return 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * t))
-
-        sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
-        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+        return make_optimizer(self.cfg, self.trainable_parameters())
 
 
 class TeacherModule(InmpModule):
@@ -200,6 +186,25 @@ class StudentModule(InmpModule):
         return loss + lc["lambda_d"] * d
 
 
+def make_optimizer(cfg: dict, params) -> dict | torch.optim.Optimizer:
+    """Adam (paper §4.1: lr 1e-4) with optional linear warm-up + cosine decay to 5% per step."""
+    o = cfg["optim"]
+    opt = torch.optim.Adam(params, lr=o["lr"], weight_decay=o.get("weight_decay", 0.0))
+    total = int(cfg["trainer"].get("max_steps") or 0)
+    warm = int(o.get("warmup_steps", 0))
+    if o.get("scheduler", "none") == "none" or total <= 0:
+        return opt
+
+    def factor(step: int) -> float:
+        if step < warm:
+            return (step + 1) / max(warm, 1)
+        t = min(1.0, (step - warm) / max(total - warm, 1))
+        return 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * t))
+
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
+    return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
+
 def load_teacher_net(path: str) -> InmpNet:
     """The frozen teacher network from a TeacherModule checkpoint (eval mode, no grad)."""
     module = TeacherModule.load_from_checkpoint(path, map_location="cpu")
@@ -209,7 +214,7 @@ def load_teacher_net(path: str) -> InmpNet:
     return net
 
 
-def _check_finite(loss: torch.Tensor, terms: dict[str, torch.Tensor], step: int) -> None:
+def check_finite(loss: torch.Tensor, terms: dict[str, torch.Tensor], step: int) -> None:
     if not torch.isfinite(loss):
         bad = {k: float(v) for k, v in terms.items()}
         raise FloatingPointError(
