@@ -9,11 +9,14 @@ Per model preset (conf/model/<preset>.yaml), batch 1, eval mode, ``torch.no_grad
   decoding + actor selection, and planning (sampler + E_a + E_s + E_g + LBP + conditionals + f_I).
 Goals: student / teacher <= 1/4 (paper: 0.06 s vs 0.21 s on a 2080 Ti); planning <= 20 % of the
 student at the paper preset (N = 16, K = 100). Student and teacher are timed alternately in
-the same process (median of --repeats after a warm-up), so machine load hits both alike.
+the same process (--repeats after a warm-up), so machine load hits both alike; the table
+gives the best of the repeats (load from other processes only adds time) and the medians.
 
 Peak memory of one training step (student forward + L_OC + L_OR + L_P, backward, Adam step,
-batch 2) per --memory-presets, each in a fresh subprocess: ru_maxrss minus the RSS after
-building the model, optimiser and batch.
+batch 2) per --memory-presets, each in a fresh subprocess: peak RSS minus the RSS after
+building the model, optimiser and batch. The peak is VmHWM (/proc/self/status), not
+ru_maxrss: a child's ru_maxrss starts at its parent's peak across fork + exec (measured: a
+71 MiB step read as 742 MiB when spawned from this benchmark after the latency part).
 
     python benchmarks/bench_latency.py [--presets cpu,paper] [--repeats 5]
         [--memory-presets tiny,cpu,paper] [--threads 2]
@@ -25,13 +28,13 @@ import argparse
 import importlib.util
 import json
 import os
-import resource
 import statistics
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 import yaml
@@ -104,8 +107,8 @@ def timed(fn) -> float:
     return time.perf_counter() - t
 
 
-def bench_preset(preset: str, repeats: int) -> dict:
-    """Median seconds of student / teacher parts over ``repeats`` alternating runs."""
+def bench_preset(preset: str, repeats: int) -> dict[str, list[float]]:
+    """Seconds of the student / teacher parts in each of ``repeats`` alternating runs."""
     torch.manual_seed(0)
     student = build_inmp(model_cfg(preset, False), PLANNER).eval()
     teacher = build_inmp(model_cfg(preset, True), PLANNER).eval()
@@ -126,14 +129,15 @@ def bench_preset(preset: str, repeats: int) -> dict:
             if r:
                 for k, v in rec.items():
                     runs.setdefault(k, []).append(v)
-    med = {k: statistics.median(v) for k, v in runs.items()}
-    med["teacher"] = med["teacher_net"] + med["teacher_flow"]
-    return med
+    runs["teacher"] = [n + f for n, f in zip(runs["teacher_net"], runs["teacher_flow"])]
+    return runs
 
 
-def rss_mb() -> float:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+def status_mb(field: str) -> float:
+    """A /proc/self/status memory field (VmRSS, VmHWM) in MiB."""
+    with open("/proc/self/status") as f:
+        line = next(line for line in f if line.startswith(field + ":"))
+    return int(line.split()[1]) / 1024
 
 
 def memory_child(preset: str) -> dict:
@@ -147,14 +151,14 @@ def memory_child(preset: str) -> dict:
     module = InmpModule(cfg).train()
     opt = torch.optim.Adam(module.trainable_parameters(), lr=1e-4)
     batch = make_batch(cfg["model"], 2, flow=False)
-    base = rss_mb()
+    base = status_mb("VmRSS")
     t = time.perf_counter()
     out, _ = module.forward_train(batch, 0)
     terms, _ = module.supervised(out, batch)
     module.total(terms).backward()
     opt.step()
     step_s = time.perf_counter() - t
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    peak = status_mb("VmHWM")
     return {"preset": preset, "rss_after_build_mb": base, "peak_mb": peak, "step_mb": peak - base,
             "step_s": step_s}
 
@@ -174,29 +178,34 @@ def main() -> None:
     ap.add_argument("--memory-child", help=argparse.SUPPRESS)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    cv2.setNumThreads(args.threads)
     if args.memory_child:
         print(json.dumps(memory_child(args.memory_child)))
         return
-    print(f"torch threads {args.threads}, load average {os.getloadavg()} (shared machine)")
-    print(f"{'preset':7} {'student':>9} {'teacher':>9} {'T net':>9} {'T flow':>9} {'S/T':>6} "
-          f"{'enc+head':>9} {'detect':>8} {'planning':>9} {'plan %':>7}   (ms, median of {args.repeats})")
+    print(f"torch threads {args.threads}, {args.repeats} repeats, load average "
+          f"{tuple(round(x, 2) for x in os.getloadavg())} (shared machine)")
+    print(f"{'preset':7} {'':6} {'student':>9} {'teacher':>9} {'T net':>9} {'T flow':>8} {'S/T':>6} "
+          f"{'enc+head':>9} {'detect':>7} {'planning':>9} {'plan %':>7}   (ms)")
     for preset in [p for p in args.presets.split(",") if p]:
-        m = bench_preset(preset, args.repeats)
-        ms = {k: 1e3 * v for k, v in m.items()}
-        print(f"{preset:7} {ms['student']:9.1f} {ms['teacher']:9.1f} {ms['teacher_net']:9.1f} "
-              f"{ms['teacher_flow']:9.1f} {m['student'] / m['teacher']:6.3f} {ms['encode_head']:9.1f} "
-              f"{ms['detect']:8.1f} {ms['planning']:9.1f} {100 * m['planning'] / m['student']:6.1f}%",
-              flush=True)
-    print("goals: S/T <= 0.25; plan % <= 20 at the paper preset (planning / student end to end)")
+        runs = bench_preset(preset, args.repeats)
+        for stat, fn in (("best", min), ("median", statistics.median)):
+            m = {k: fn(v) for k, v in runs.items()}
+            ms = {k: 1e3 * v for k, v in m.items()}
+            print(f"{preset:7} {stat:6} {ms['student']:9.1f} {ms['teacher']:9.1f} {ms['teacher_net']:9.1f} "
+                  f"{ms['teacher_flow']:8.1f} {m['student'] / m['teacher']:6.3f} {ms['encode_head']:9.1f} "
+                  f"{ms['detect']:7.1f} {ms['planning']:9.1f} {100 * m['planning'] / m['split_total']:6.1f}%",
+                  flush=True)
+    print("goals: S/T <= 0.25; plan % <= 20 at the paper preset "
+          "(plan % = planning / (enc+head + detect + planning) of the same split runs)")
     mem = [p for p in args.memory_presets.split(",") if p]
     if mem:
-        print(f"training step (student, batch 2, fwd + bwd + Adam), fresh process per preset:")
+        print("training step (student, batch 2, fwd + bwd + Adam), fresh process per preset (MiB):")
         print(f"{'preset':7} {'RSS built':>10} {'peak':>9} {'step +MiB':>10} {'step s':>8}")
         for preset in mem:
             r = memory(preset, args.threads)
             print(f"{preset:7} {r['rss_after_build_mb']:10.0f} {r['peak_mb']:9.0f} {r['step_mb']:10.0f} "
                   f"{r['step_s']:8.2f}", flush=True)
-    print(f"load average at the end {os.getloadavg()}")
+    print(f"load average at the end {tuple(round(x, 2) for x in os.getloadavg())}")
 
 
 if __name__ == "__main__":

@@ -58,6 +58,7 @@ def test_inference_plans_against_its_own_detections():
     cfg = _model_cfg("tiny")
     net = build_inmp(cfg, PLANNER).eval()
     batch = _batch(cfg)
+    batch.ego_future[..., 1] = 0.3 * torch.arange(1, 9)  # not a constant-velocity line
     with torch.no_grad():
         out = net(batch)
     assert out.detections is not None and out.U_mask is None

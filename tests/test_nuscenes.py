@@ -250,6 +250,7 @@ def test_hydra_config_builds_the_datamodule(root, monkeypatch):
     conf = Path(__file__).resolve().parents[1] / "conf" / "data"
     with initialize_config_dir(str(conf), version_base="1.3"):
         cfg = compose("nuscenes", overrides=["nuscenes.version=v1.0-mini", "image_size=[48,80]", "window.max_agents=8",
+                                             "grid={x_min:-24.0,x_max:24.0,y_min:-24.0,y_max:24.0,res:1.5}",
                                              "batch_size=2", "num_workers=0"])
     dm = hydra.utils.instantiate(cfg)
     dm.setup("fit")

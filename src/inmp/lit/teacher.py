@@ -5,6 +5,10 @@ planner, the teacher's loss weights, optimiser, steps and seed — and keeps it 
 ``paths.teachers_dir/<key>``. The first job that needs it trains it while holding a file lock;
 jobs that ask at the same time wait and then reuse it. A teacher dir killed mid-training is
 resumed from its last checkpoint. An explicit path is checked for kind and compatibility.
+
+When the ranks come from outside Lightning (SLURM tasks, torchrun), every rank runs the job
+and cannot train the teacher in it: ``auto`` then only reuses a finished teacher, and otherwise
+fails naming the command (``train_first_command``) that trains it into its keyed dir first.
 """
 
 from __future__ import annotations
@@ -12,11 +16,15 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
+import shlex
 from pathlib import Path
 
 import torch
 from filelock import FileLock
 from omegaconf import DictConfig, OmegaConf, open_dict
+
+from inmp.record import RECORD_FILE
 
 log = logging.getLogger(__name__)
 
@@ -24,6 +32,10 @@ DONE_FILE = "TEACHER_DONE.json"
 # keys of the data config that change how batches are served, not what the teacher learns
 _DATA_SERVING_KEYS = ("batch_size", "num_workers", "cache_dir", "pin_memory", "persistent_workers",
                       "flow")
+# student overrides that the teacher run must not get (distillation, its own seed, the experiment)
+_STUDENT_ONLY = ("experiment", "seed", "ckpt_path", "teacher", "model.use_flow", "data.flow",
+                 "loss.do", "loss.dp", "loss.df", "loss.lambda_d", "loss.lambda_do", "loss.lambda_dp",
+                 "loss.lambda_df", "loss.distill_temperature")
 
 
 class TeacherError(ValueError):
@@ -77,20 +89,82 @@ def resolve_teacher(cfg: DictConfig) -> Path:
     tdir = Path(tcfg.paths.output_dir)
     tdir.mkdir(parents=True, exist_ok=True)
     with FileLock(str(tdir) + ".lock"):
-        done = tdir / DONE_FILE
-        if done.is_file():
-            path = Path(json.loads(done.read_text())["ckpt"])
-            if path.is_file():
-                log.info("reusing teacher %s", path)
-                return path
-            log.warning("teacher record %s points at a missing checkpoint: retraining", done)
+        path = _finished_teacher(tdir)
+        if path is not None:
+            return path
+        ranks = external_world_size()
+        if ranks > 1:
+            raise TeacherError(
+                f"teacher.ckpt=auto: the teacher for this data + model config is not trained yet "
+                f"({tdir}), and this job's {ranks} ranks were started outside Lightning (SLURM "
+                "tasks / torchrun), so every rank runs it: one would train the teacher while the "
+                "others wait on its lock and rank 0's DDP waits for them (deadlock). Train the "
+                f"teacher first, then rerun this job unchanged:\n  {train_first_command(cfg, tdir)}"
+            )
         log.info("training the teacher once into %s", tdir)
         from inmp.runner import run_job
 
         run_job(tcfg)
         path = best_or_last(tdir / "checkpoints")
-        done.write_text(json.dumps({"ckpt": str(path), "key": tdir.name}))
+        (tdir / DONE_FILE).write_text(json.dumps({"ckpt": str(path), "key": tdir.name}))
         return path
+
+
+def external_world_size() -> int:
+    """Ranks started outside Lightning: SLURM_NTASKS under srun, WORLD_SIZE under a launcher
+    that sets LOCAL_RANK (torchrun); 1 otherwise. ``inmp.lit.ddp`` clears its own LOCAL_RANK
+    after every job, so one seen here was set from outside."""
+    from lightning.fabric.plugins.environments import SLURMEnvironment
+
+    if SLURMEnvironment.detect():
+        return int(os.environ.get("SLURM_NTASKS", "1"))
+    if "LOCAL_RANK" in os.environ:
+        return int(os.environ.get("WORLD_SIZE", "1"))
+    return 1
+
+
+def train_first_command(cfg: DictConfig, tdir: Path) -> str:
+    """The SLURM command that trains this student's teacher into ``tdir``, where ``auto`` finds it."""
+    keep = [o for o in cfg.run_info.get("overrides", []) if not _student_only(o)]
+    args = ["experiment=inmp_t", *keep, f"seed={int(cfg.teacher.seed)}", "hydra/launcher=slurm",
+            f"hydra.sweep.dir={tdir}", "hydra.sweep.subdir=."]
+    return "python -m inmp.train -m " + " ".join(shlex.quote(a) for a in args)
+
+
+def _student_only(override: str) -> bool:
+    key = override.split("=", 1)[0].lstrip("+~")
+    return key in _STUDENT_ONLY or key.startswith(("teacher.", "hydra.", "hydra/"))
+
+
+def _finished_teacher(tdir: Path) -> Path | None:
+    """The checkpoint of a finished teacher in ``tdir``: its TEACHER_DONE.json, else the
+    completed run record of ``train_first_command`` (adopted once its config proves to give
+    this key); None when there is none."""
+    done = tdir / DONE_FILE
+    if done.is_file():
+        path = Path(json.loads(done.read_text())["ckpt"])
+        if path.is_file():
+            log.info("reusing teacher %s", path)
+            return path
+        log.warning("teacher record %s points at a missing checkpoint: retraining", done)
+        return None
+    record = tdir / RECORD_FILE
+    rec = json.loads(record.read_text()) if record.is_file() else {}
+    if rec.get("status") != "completed" or rec.get("stage") != "teacher":
+        return None
+    run_cfg = OmegaConf.create(rec["config"])
+    with open_dict(run_cfg):
+        run_cfg.teacher.seed = int(rec["seed"])  # a teacher run trains with its own seed
+    if teacher_key(run_cfg) != tdir.name:
+        raise TeacherError(
+            f"{record} is a teacher trained with another config than this student needs (its "
+            f"key is {teacher_key(run_cfg)}, not {tdir.name}); move {tdir} away and train it "
+            "again with the same data / model / planner / optim / trainer.max_steps overrides"
+        )
+    path = best_or_last(tdir / "checkpoints")
+    done.write_text(json.dumps({"ckpt": str(path), "key": tdir.name}))
+    log.info("adopting the finished teacher run %s", tdir)
+    return path
 
 
 def best_or_last(ckpt_dir: Path) -> Path:

@@ -185,6 +185,7 @@ def make_vehicle(road, rng: np.random.Generator, cfg, lane_id: int, x: float,
                              cooperative=bool(rng.random() < cfg.cooperative_prob),
                              politeness=cfg.politeness, target_speed=target)
     car.DELTA = float(rng.uniform(*CooperativeVehicle.DELTA_RANGE))
+    car.TIME_WANTED = float(cfg.time_headway)
     car.size, car.color = size, colour
     return car
 

@@ -23,6 +23,7 @@ EGO_SIZE = np.array([4.6, 1.9, 1.5])
 EGO_COLOR = np.array([230, 230, 235], dtype=np.uint8)
 MAX_STEER = 0.6          # [rad] front-wheel angle
 ACC_RANGE = (-8.0, 4.0)  # [m/s^2]
+UNSAFE_BRAKE = 4.5       # [m/s^2] a follower forced to brake harder for the ego: unsafe merge
 
 
 @dataclass
@@ -50,6 +51,7 @@ class WorldConfig:
     ego_lane: int | None = None       # highway: start lane (None: rightmost)
     cooperative_prob: float = 0.5     # chance a main-road car yields to a merging car
     politeness: float = 0.0           # MOBIL politeness of all cars
+    time_headway: float = 1.5         # IDM time gap of traffic [s] (with vehicles: the density)
     pedestrians: int = 6              # walkers on sidewalks
     crossing_prob: float = 0.0        # chance a walker crosses the road
     target_lane: int = 0              # highway: lane index (from the left) to reach ...
@@ -132,6 +134,7 @@ class World:
         self._inflow_gap = self._draw_inflow_gaps()
         self._lane_lines = [Polyline(lane.centreline) for lane in self.road.lanes]
         self._reached_target = False
+        self._unsafe = False
         self._status = self._compute_status()
 
     # -- simulation -----------------------------------------------------------------------
@@ -187,6 +190,9 @@ class World:
             self.ego.action["acceleration"] = max(acc, -self.ego.speed / h)
             self.hw.step(h)
             self.ego.speed = max(self.ego.speed, 0.0)
+            self._unsafe = self._unsafe or any(
+                getattr(v, "merger_leader", None) is self.ego and v.required_decel() > UNSAFE_BRAKE
+                for v in self.hw.vehicles[1:])
         self.hw.vehicles = [self.ego] + [v for v in self.hw.vehicles[1:]
                                          if v.position[0] < self.cfg.road_length]
         self._inflow()
@@ -278,11 +284,13 @@ class World:
                 ego[0] >= self.layout.goal_x
         timeout = self.t >= self.cfg.duration_s - 1e-9
         return {"collision": collision, "offroad": offroad, "goal": bool(goal),
-                "timeout": bool(timeout),
+                "timeout": bool(timeout), "unsafe": self._unsafe,
                 "done": bool(collision or offroad or goal or timeout)}
 
     def status(self) -> dict:
-        """Outcome flags after the last step: collision, offroad, goal, timeout, done."""
+        """Outcome flags after the last step: collision, offroad, goal, timeout, done, and
+        unsafe (not part of done): some car has had to brake harder than UNSAFE_BRAKE to avoid
+        the ego after it cut in (see inmp.world.traffic)."""
         return dict(self._status)
 
 
@@ -321,7 +329,7 @@ def to_episode(world: World, frames: list[dict], commands: list[int]) -> Episode
     st = world.status()
     info = {"scenario": world.cfg.scenario, "seed": world.seed, "success": st["goal"],
             "collision": st["collision"], "offroad": st["offroad"], "goal": st["goal"],
-            "timeout": st["timeout"], "steps": S - 1}
+            "timeout": st["timeout"], "unsafe": st["unsafe"], "steps": S - 1}
     return Episode(dt=world.dt, states=states, valid=valid, cls=cls, size=size, color=color,
                    route=world.route.astype(np.float32), command=np.array(commands, np.int64),
                    road=world.road, info=info)

@@ -7,6 +7,12 @@ The cooperative model: highway-env's MOBIL with politeness 0 never yields, so a 
 unsolvable by anything but forcing. A ``CooperativeVehicle`` with ``cooperative=True`` driving on
 the lane next to the ramp treats a merging car (a car on the ramp inside the merge window, ahead
 of or alongside it) as its IDM leader, i.e. it slows down and opens a gap in front of itself.
+
+The others are inattentive to cut-ins: highway-env's IDM would brake at up to 6 m/s^2 for
+anyone who cuts in, which makes a careless merge as safe as a careful one. A non-cooperative
+car whose leader becomes a merger first keeps its previous acceleration for ``REACTION_TIME``,
+then brakes for it at most ``CUTIN_DECEL_MAX`` for ``CUTIN_BRAKE_TIME``, and only then falls
+back to plain IDM. A merge into a short gap ahead of such a car therefore ends in a collision.
 """
 
 from __future__ import annotations
@@ -92,6 +98,9 @@ class CooperativeVehicle(IDMVehicle):
 
     YIELD_MIN_AHEAD = 2.0    # [m]
     YIELD_DECEL_MAX = 3.5    # [m/s^2] yielding never brakes harder than this
+    REACTION_TIME = 0.8      # [s] a cut-in merger is ignored this long (non-cooperative cars)
+    CUTIN_DECEL_MAX = 3.5    # [m/s^2] ... then braked for at most this hard ...
+    CUTIN_BRAKE_TIME = 2.5   # [s] ... for this long
 
     def __init__(self, road, position, heading=0.0, speed=0.0, length=5.0, width=2.0,
                  cooperative=False, politeness=0.0, yield_window=45.0, **kwargs):
@@ -102,6 +111,9 @@ class CooperativeVehicle(IDMVehicle):
         self.cooperative = bool(cooperative)
         self.yield_window = float(yield_window)
         self.yielding = False
+        self.merger_leader: Vehicle | None = None   # the merger we follow now, if any
+        self.cutin_age = 0.0     # [s] how long merger_leader has been our leader
+        self._held_acc = 0.0     # acceleration before the cut-in, kept over the reaction time
 
     def desired_gap(self, ego_vehicle: Vehicle, front_vehicle: Vehicle = None,
                     projected: bool = True) -> float:
@@ -111,14 +123,61 @@ class CooperativeVehicle(IDMVehicle):
             ego_vehicle.LENGTH + front_vehicle.LENGTH)
 
     def act(self, action=None) -> None:
+        previous = float(self.action.get("acceleration", 0.0))
         super().act(action)
         self.yielding = False
-        if self.crashed or not self.cooperative:
+        if self.crashed:
+            return
+        leader = self._leading_merger()
+        if leader is not self.merger_leader:
+            self.merger_leader, self.cutin_age, self._held_acc = leader, 0.0, previous
+        if not self.cooperative:
+            if leader is not None:
+                self._react_to_cutin()
             return
         acc = self.yield_acceleration()
         if acc is not None and acc < self.action["acceleration"]:
             self.action["acceleration"] = acc
             self.yielding = True
+
+    def change_lane_policy(self) -> None:
+        # MOBIL would move a yielding car to the faster lane, away from the merger it yields to.
+        if not (self.cooperative and self.yield_acceleration() is not None):
+            super().change_lane_policy()
+
+    def step(self, dt: float) -> None:
+        super().step(dt)
+        if self.merger_leader is not None:
+            self.cutin_age += dt
+
+    def required_decel(self) -> float:
+        """[m/s^2] constant braking that stops our closing on merger_leader ``BUMPER_GAP / 2``
+        behind it (0 if not closing or no merger ahead): what a cut-in forces on us."""
+        m = self.merger_leader
+        if m is None:
+            return 0.0
+        gap = self.lane_distance_to(m) - 0.5 * (self.LENGTH + m.LENGTH) - 0.5 * BUMPER_GAP
+        closing = self.speed - m.speed * np.cos(m.heading - self.heading)
+        return 0.0 if closing <= 0.0 else float(closing ** 2 / (2.0 * max(gap, 0.1)))
+
+    def _leading_merger(self) -> Vehicle | None:
+        """The merger that is our IDM leader on our lane now, or None."""
+        road = self.road
+        mergers = getattr(road, "mergers", ())
+        lane = self.lane
+        near = [m for m in mergers if 0.0 < m.position[0] - self.position[0] < 100.0 and
+                abs(lane.local_coordinates(m.position)[1]) <= lane.width / 2 + 1.0]
+        if not near:
+            return None
+        front, _ = road.neighbour_vehicles(self, self.lane_index)
+        return front if any(front is m for m in near) else None
+
+    def _react_to_cutin(self) -> None:
+        """Delayed, bounded braking for a merger that just became our leader."""
+        if self.cutin_age < self.REACTION_TIME:
+            self.action["acceleration"] = self._held_acc
+        elif self.cutin_age < self.REACTION_TIME + self.CUTIN_BRAKE_TIME:
+            self.action["acceleration"] = max(self.action["acceleration"], -self.CUTIN_DECEL_MAX)
 
     def yield_acceleration(self) -> float | None:
         """IDM acceleration with the nearest merger as leader, or None if nobody to yield to."""
