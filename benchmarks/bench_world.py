@@ -3,10 +3,13 @@
 Prints, measured side by side in this process:
 - steps/s (one 0.1 s agent step) of inmp.world.World with zero control and with the expert,
   next to highway-env's own merge-v0 stepped at the same rates (10 Hz policy, 20 Hz physics);
-- success rate of ExpertDriver, of a naive merger (the expert with gap acceptance switched off)
-  and of LaneKeepingPolicy over --episodes seeds of the scenario.
+- success rate of ExpertDriver, of a careless merger (the expert with gap acceptance switched
+  off) and of LaneKeepingPolicy over --episodes seeds from --seed-start, side by side. On the
+  default merge the careless merger must fail clearly more often than the expert: only waiting
+  for a gap / a cooperative car that yields gets in safely. "unsafe": a follower was forced to
+  brake harder than 4.5 m/s^2 (not a failure).
 
-    python benchmarks/bench_world.py --episodes 40 [--scenario merge]
+    python benchmarks/bench_world.py --episodes 40 [--seed-start 30000] [--scenario merge]
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from inmp.world.sim import World, WorldConfig, run_episode
 
 
 class NaiveMerger(ExpertDriver):
-    """The expert minus gap acceptance: changes lane as soon as it is allowed to."""
+    """The careless merger: the expert minus gap acceptance; changes lane as soon as allowed."""
 
     def __init__(self, world: World):
         super().__init__(world, min_gap=-1e3, front_headway=0.0, rear_headway=0.0,
@@ -54,13 +57,14 @@ def highway_env_steps_per_s(steps: int) -> float:
 def success_rate(cfg: WorldConfig, seeds: range, policy) -> dict:
     infos = [run_episode(cfg, s, policy=policy).info for s in seeds]
     return {k: float(np.mean([i[k] for i in infos])) for k in
-            ("success", "collision", "offroad", "timeout")} | {
+            ("success", "collision", "offroad", "timeout", "unsafe")} | {
         "steps": float(np.mean([i["steps"] for i in infos]))}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--episodes", type=int, default=40)
+    ap.add_argument("--seed-start", type=int, default=0)
     ap.add_argument("--scenario", default="merge")
     ap.add_argument("--steps", type=int, default=150, help="steps for the speed measurement")
     args = ap.parse_args()
@@ -71,13 +75,14 @@ def main() -> None:
     print(f"highway-env merge-v0: {base:7.1f} steps/s")
     print(f"inmp World (zero control): {ours:7.1f} steps/s  ({ours / base:.2f}x merge-v0)")
     print(f"inmp World + expert:       {ours_e:7.1f} steps/s  ({ours_e / base:.2f}x merge-v0)")
-    seeds = range(args.episodes)
-    for name, pol in (("expert", None), ("naive merger", NaiveMerger),
+    seeds = range(args.seed_start, args.seed_start + args.episodes)
+    print(f"{args.scenario}: {args.episodes} episodes each, seeds {seeds[0]}..{seeds[-1]}")
+    for name, pol in (("expert", None), ("careless merger", NaiveMerger),
                       ("lane keeping", LaneKeepingPolicy)):
         r = success_rate(cfg, seeds, pol)
-        print(f"{name:>13}: SR {r['success']:.3f}  collision {r['collision']:.3f}  "
+        print(f"{name:>15}: SR {r['success']:.3f}  collision {r['collision']:.3f}  "
               f"offroad {r['offroad']:.3f}  timeout {r['timeout']:.3f}  "
-              f"mean steps {r['steps']:.0f}  ({args.episodes} seeds, {args.scenario})")
+              f"unsafe {r['unsafe']:.3f}  mean steps {r['steps']:.0f}", flush=True)
 
 
 if __name__ == "__main__":

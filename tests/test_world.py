@@ -4,9 +4,10 @@ import numpy as np
 import pytest
 
 import inmp
-from inmp.world.expert import ExpertDriver, LaneKeepingPolicy
+from inmp.world.expert import ExpertDriver, LaneKeepingPolicy, pure_pursuit
 from inmp.world.geometry import Polyline, box_corners, boxes_overlap
 from inmp.world.sim import World, WorldConfig, run_episode
+from inmp.world.traffic import CooperativeVehicle
 from inmp.world.types import LINE_DASHED, LINE_SOLID
 
 EMPTY = dict(vehicles=0, inflow=False, pedestrians=0, truck_prob=0.0)
@@ -50,6 +51,34 @@ def test_cooperative_car_yields_to_merging_ego():
     assert out[0.0][0] > 21.5                      # politeness 0: it ignores the ramp
     assert out[1.0][0] < out[0.0][0] - 3.0         # cooperative: slows down ...
     assert out[1.0][1] > out[0.0][1] + 3.0         # ... and opens a gap in front of itself
+
+
+def _cut_in(behind: float, cooperative: bool) -> dict:
+    """Ego on the merge lane at 14 m/s steers straight into a one-lane 21 m/s stream with a car
+    ``behind`` m (centre to centre) behind it: the careless merge; status after 4 s."""
+    w = World(WorldConfig(lanes=1, ego_start_x=125.0, ego_speed=14.0, **EMPTY), seed=0)
+    w.add_vehicle(0, x=125.0 - behind, speed=21.0, cooperative=cooperative)
+    path = w.layout.paths[w.layout.plan[-1]]
+    for _ in range(40):
+        w.step(0.0, pure_pursuit(w.ego_state(), path, 15.0))
+        if w.status()["done"]:
+            break
+    return w.status()
+
+
+def test_careless_cut_in_collides_unless_the_car_behind_cooperates(monkeypatch):
+    for behind in (17.0, 20.0):
+        assert _cut_in(behind, cooperative=False)["collision"]      # late, capped braking
+        coop = _cut_in(behind, cooperative=True)                    # it yields in advance
+        assert not coop["collision"] and not coop["unsafe"]
+    near = _cut_in(24.0, cooperative=False)
+    assert near["unsafe"] and not near["collision"] and not near["done"]   # a forced hard brake
+    far = _cut_in(40.0, cooperative=False)
+    assert not far["collision"] and not far["unsafe"]               # a real gap is fine
+    # The cause is the reaction model: highway-env's instant 6 m/s^2 IDM braking would cope.
+    monkeypatch.setattr(CooperativeVehicle, "REACTION_TIME", 0.0)
+    monkeypatch.setattr(CooperativeVehicle, "CUTIN_DECEL_MAX", 6.0)
+    assert not _cut_in(17.0, cooperative=False)["collision"]
 
 
 def test_same_seed_same_episode_different_seed_differs():

@@ -80,13 +80,15 @@ class ExpertDriver:
     def __init__(self, world: World, desired_speed: float | None = None, min_gap: float = 2.0,
                  front_headway: float = 0.5, rear_headway: float = 0.8,
                  coop_rear_headway: float = 0.3, ttc_min: float = 3.0,
-                 lookahead_time: float = 1.1, end_margin: float = 12.0):
+                 lookahead_time: float = 1.1, end_margin: float = 12.0,
+                 slot_reach: float = 60.0):
         self.w = world
         self.v0 = desired_speed or float(np.mean(world.cfg.speed_range)) + 2.0
         self.min_gap, self.ttc_min = min_gap, ttc_min
         self.front_headway, self.rear_headway = front_headway, rear_headway
         self.coop_rear_headway = coop_rear_headway
         self.lookahead_time, self.end_margin = lookahead_time, end_margin
+        self.slot_reach = slot_reach
         self.plan = [world.layout.paths[name] for name in world.layout.plan]
         self.k = 0                 # index in plan of the lane we are on
         self.changing = False      # moving to plan[k + 1]
@@ -115,7 +117,9 @@ class ExpertDriver:
     def _slot_acc(self, lane: _LaneView, s_e: float, v_e: float, ahead_limit: float) -> float:
         """Acceleration lining the ego up with the nearest acceptable slot on ``lane``.
 
-        ahead_limit: furthest s reachable without passing our own lane's leader.
+        ahead_limit: furthest s reachable without passing our own lane's leader. Slots further
+        than ``slot_reach`` are ignored (in a dense stream the tail slot is far behind: waiting
+        for it would stop the ego); without a slot the ego matches the stream's speed.
         """
         half = EGO_SIZE[0] / 2
         best = None
@@ -140,13 +144,18 @@ class ExpertDriver:
             target = float(np.clip(s_e, lo + 0.25 * (hi - lo), hi - 0.25 * (hi - lo))) \
                 if np.isfinite(hi - lo) and lo <= hi else float(np.clip(s_e, lo, hi)) \
                 if lo <= hi else lo
+            if abs(target - s_e) > self.slot_reach:
+                continue
             rid = -2 if r is None else int(lane.ids[r])
             cost = abs(target - s_e) + 2.0 * abs(v_slot - v_e) - (5.0 if coop else 0.0) - \
                 (10.0 if rid == self.slot else 0.0)
             if best is None or cost < best[0]:
                 best = (cost, target, v_slot, rid)
         if best is None:
-            return idm(v_e, self.v0 * 0.6, None, 0.0)
+            if len(lane.s) == 0:
+                return idm(v_e, self.v0 * 0.6, None, 0.0)
+            v_near = lane.v[np.argmin(np.abs(lane.s - s_e))]
+            return float(np.clip(0.8 * (v_near - v_e), -3.5, 2.0))
         _, target, v_slot, self.slot = best
         return float(np.clip(0.35 * (target - s_e) + 0.8 * (v_slot - v_e), -3.5, 2.0))
 
@@ -210,7 +219,7 @@ class ExpertDriver:
             stop = here.length - self.end_margin - EGO_SIZE[0] / 2 - s_h
             # Brake for the lane's end as late as comfortable, to keep speed for merging.
             need = v_e ** 2 / (2.0 * max(stop, 0.1))
-            if need > 2.5 or stop < 1.0:
+            if need > 4.0 or stop < 1.0:
                 acc = min(acc, -need)
         return acc
 

@@ -170,8 +170,12 @@ def vehicle_appearance(rng: np.random.Generator, truck_prob: float) -> tuple[np.
 
 
 def make_vehicle(road, rng: np.random.Generator, cfg, lane_id: int, x: float,
-                 speed: float | None = None) -> CooperativeVehicle:
+                 speed: float | None = None, noncoop_run: int = 0) -> CooperativeVehicle:
     """One traffic car on main lane ``lane_id`` at x (highway-env frame), with its looks attached.
+
+    noncoop_run: how many non-cooperative cars directly precede it on its lane; at
+    ``cfg.max_noncoop_run`` it is made cooperative (unless cooperative_prob is 0): long
+    non-yielding runs would leave even a patient merger without a way in.
 
     Attributes added for the World: size [3], color [3] uint8 (``agent_id`` is set by the World).
     """
@@ -182,7 +186,8 @@ def make_vehicle(road, rng: np.random.Generator, cfg, lane_id: int, x: float,
     target = v * (0.8 if truck else 1.0)
     car = CooperativeVehicle(road, lane.position(x, 0.0), lane.heading_at(x), min(v, target),
                              length=size[0], width=size[1],
-                             cooperative=bool(rng.random() < cfg.cooperative_prob),
+                             cooperative=bool(rng.random() < cfg.cooperative_prob) or (
+                                 cfg.cooperative_prob > 0 and noncoop_run >= cfg.max_noncoop_run),
                              politeness=cfg.politeness, target_speed=target)
     car.DELTA = float(rng.uniform(*CooperativeVehicle.DELTA_RANGE))
     car.TIME_WANTED = float(cfg.time_headway)
@@ -204,9 +209,11 @@ def spawn_traffic(road, layout: Layout, cfg, rng: np.random.Generator) -> list[C
             continue
         spacing = span / k
         xs = (np.arange(k) + 0.5) * spacing + rng.uniform(-0.2, 0.2, k) * spacing
+        run = 0
         for x in xs:
             # Keep the highway ego's own spot free (the merge ego is on the ramp).
             if abs(-lane_id * cfg.lane_width - ego_y) < 1.0 and abs(x - ego_x) < 15.0:
                 continue
-            cars.append(make_vehicle(road, rng, cfg, lane_id, float(x)))
+            cars.append(make_vehicle(road, rng, cfg, lane_id, float(x), noncoop_run=run))
+            run = 0 if cars[-1].cooperative else run + 1
     return cars

@@ -36,7 +36,7 @@ class WorldConfig:
     substeps: int = 1                 # highway-env integration steps per agent step
     lanes: int = 2                    # main-road lanes
     lane_width: float = 4.0
-    vehicles: int = 20                # initial traffic cars (density)
+    vehicles: int = 28                # initial traffic cars (density)
     spawn_fraction: float = 0.8       # they are spread over this fraction of the road
     inflow: bool = True               # new cars enter at x = 0 to keep the density
     speed_range: tuple = (20.0, 28.0) # initial / desired speeds of traffic
@@ -50,8 +50,9 @@ class WorldConfig:
     ego_speed: float = 20.0
     ego_lane: int | None = None       # highway: start lane (None: rightmost)
     cooperative_prob: float = 0.5     # chance a main-road car yields to a merging car
+    max_noncoop_run: int = 3          # ... but at most this many non-yielding cars in a row
     politeness: float = 0.0           # MOBIL politeness of all cars
-    time_headway: float = 1.5         # IDM time gap of traffic [s] (with vehicles: the density)
+    time_headway: float = 1.0         # IDM time gap of traffic [s] (with vehicles: the density)
     pedestrians: int = 6              # walkers on sidewalks
     crossing_prob: float = 0.0        # chance a walker crosses the road
     target_lane: int = 0              # highway: lane index (from the left) to reach ...
@@ -173,7 +174,13 @@ class World:
             if last is None or last.position[0] - 0.5 * last.LENGTH > self._inflow_gap[lane_id]:
                 speed = None if last is None else float(min(
                     last.speed + 1.0, self._inflow_rng.uniform(*self.cfg.speed_range)))
-                self._add(make_vehicle(self.hw, self._inflow_rng, self.cfg, lane_id, 0.0, speed))
+                run = 0
+                for v in sorted(on_lane, key=lambda v: v.position[0]):
+                    if v.cooperative:
+                        break
+                    run += 1
+                self._add(make_vehicle(self.hw, self._inflow_rng, self.cfg, lane_id, 0.0, speed,
+                                       noncoop_run=run))
                 self._inflow_gap[lane_id] = self._draw_inflow_gaps()[lane_id]
 
     def step(self, acceleration: float, steering: float) -> None:
