@@ -10,3 +10,7 @@ checkpoint:
 lr_monitor:
   _target_: lightning.pytorch.callbacks.LearningRateMonitor
   logging_interval: step
+# a BEV picture (map, GT, detections, predictions, plan) to wandb / <run>/media/ (inmp.lit.media)
+media:
+  _target_: inmp.lit.media.BevMediaCallback
+  every_n_val_steps: 50

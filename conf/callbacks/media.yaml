@@ -3,7 +3,7 @@
 # under <output_dir>/media/ when a logger cannot take images (CSV).
 #   python -m inmp.train callbacks=media
 #   python -m inmp.train callbacks=media callbacks.media.every_n_val_steps=10
-# To have it on by default instead, add the `media:` block below to conf/callbacks/default.yaml.
+# (callbacks=default already has it every 50 validation batches; this file tunes it.)
 defaults:
   - default
   - _self_
