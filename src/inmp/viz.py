@@ -102,13 +102,14 @@ def draw_bev(ax, batch: Batch, b: int, grid: BevGrid, plan: dict | None = None) 
     ax.add_patch(Polygon(_box_polygons(ego)[0], closed=True, facecolor=_c(EGO_COLOUR), edgecolor="white", lw=0.5))
     _path(ax, _np(batch.route[b]), color=_c(ROUTE_COLOUR), lw=1.0, alpha=0.8)
     _path(ax, np.concatenate([np.zeros((1, 3)), _np(batch.ego_future[b])]), color=_c(EGO_COLOUR), lw=1.5, ls="--")
-    if plan is not None:
+    if plan is not None and "valid" in plan:  # baselines plan without detecting
         dv = _np(plan["valid"][b]).astype(bool)
         _draw_boxes(ax, _np(plan["boxes"][b])[dv], _np(plan["cls"][b])[dv], fill=False, lw=1.2, ls="--")
         av = _np(plan["actor_valid"][b]).astype(bool)
         start, pred = _np(plan["actor_boxes"][b]), _np(plan["predictions"][b])
         for n in np.flatnonzero(av):
             _path(ax, np.concatenate([start[n, None, :2], pred[n, :, :2]]), color="yellow", lw=1.0, ls=":")
+    if plan is not None:
         _path(ax, np.concatenate([np.zeros((1, 3)), _np(plan["ego_plan"][b])]), color=_c(PLAN_COLOUR), lw=2.2)
     ax.set_xlim(grid.y_max, grid.y_min)  # +y (left) on the left
     ax.set_ylim(grid.x_min, grid.x_max)
