@@ -150,14 +150,11 @@ class StudentModule(InmpModule):
         return t.eval()
 
     def forward_train(self, batch: Batch, batch_idx: int) -> tuple[InmpOutput, dict]:
-        nodes = self.net.gt_nodes(batch)
-        cand, U = self.net.candidates(nodes, self._generator(batch_idx))
-        out = self.net(batch, nodes=nodes, cand=cand, U_mask=U, run_detection=False)
-        extra = {}
-        if self.teacher is not None:
+        out, extra = super().forward_train(batch, batch_idx)
+        if self.teacher is not None:  # the same actors and candidates as the student
             with torch.no_grad():
-                extra["teacher"] = self.teacher(batch, nodes=nodes, cand=cand, U_mask=U,
-                                                run_detection=False)
+                extra["teacher"] = self.teacher(batch, nodes=out.nodes, cand=out.cand,
+                                                U_mask=out.U_mask, run_detection=False)
         return out, extra
 
     def distillation(self, out: InmpOutput, tg, batch: Batch, extra: dict) -> dict:
