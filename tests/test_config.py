@@ -59,3 +59,9 @@ def test_ablation_variants_set_the_toggles(tmp_path):
         cfg = _compose(["experiment=inmp_s", f"+ablation={v}"], tmp_path)
         assert (cfg.loss.do, cfg.loss.dp, cfg.loss.df) == (do, dp, df)
         check_config(cfg)
+
+
+def test_debug_fast_shortens_the_run(tmp_path):
+    cfg = _compose(["debug=fast", "data=synthetic_tiny", "model=tiny"], tmp_path)
+    assert cfg.trainer.max_steps == 4 and cfg.trainer.limit_val_batches == 2
+    check_config(cfg)
