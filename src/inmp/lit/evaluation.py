@@ -21,7 +21,7 @@ from inmp.metrics import (
     constant_velocity,
     match_detections,
 )
-from inmp.model.inmp import InmpOutput, _gather
+from inmp.model.inmp import InmpOutput, gather_rows
 
 MINMSD_SAMPLES, MINMSD_AGENTS = 12, 5
 
@@ -47,7 +47,7 @@ class OpenLoopMetrics(nn.Module):
                        batch.agent_valid)
         # the detections that became actors, in node order
         src = out.nodes.source
-        nb = {k: _gather(getattr(d, k), src.clamp_min(0)) for k in ("boxes", "scores", "cls")}
+        nb = {k: gather_rows(getattr(d, k), src.clamp_min(0)) for k in ("boxes", "scores", "cls")}
         nvalid = src >= 0
         match = match_detections(nb["boxes"], nb["scores"], nb["cls"], nvalid, batch.agent_boxes,
                                  batch.agent_cls, batch.agent_valid)

@@ -21,7 +21,7 @@ from inmp.losses.detection import l_oc, l_or
 from inmp.losses.distill import l_doc, l_df, l_dor
 from inmp.losses.planning import distill_planning_loss, planning_loss
 from inmp.model.detection import assign_targets
-from inmp.model.inmp import InmpNet, InmpOutput, build_inmp
+from inmp.model.inmp import InmpNet, InmpOutput, build_inmp, gather_rows
 
 
 class InmpModule(L.LightningModule):
@@ -66,10 +66,15 @@ class InmpModule(L.LightningModule):
         out = self.net(batch, nodes=nodes, cand=cand, U_mask=U, run_detection=False)
         return out, {}
 
-    def training_step(self, batch: Batch, batch_idx: int) -> torch.Tensor:
+    def loss_terms(self, batch: Batch, batch_idx: int) -> dict[str, torch.Tensor]:
+        """Every loss term of one teacher-forced forward (supervised + distillation)."""
         out, extra = self.forward_train(batch, batch_idx)
         terms, tg = self.supervised(out, batch)
         terms.update(self.distillation(out, tg, batch, extra))
+        return terms
+
+    def training_step(self, batch: Batch, batch_idx: int) -> torch.Tensor:
+        terms = self.loss_terms(batch, batch_idx)
         loss = self.total(terms)
         check_finite(loss, terms, self.global_step)
         B = batch.batch_size
@@ -82,9 +87,7 @@ class InmpModule(L.LightningModule):
 
     # --- validation ---------------------------------------------------------------------
     def validation_step(self, batch: Batch, batch_idx: int) -> None:
-        out, extra = self.forward_train(batch, batch_idx)
-        terms, tg = self.supervised(out, batch)
-        terms.update(self.distillation(out, tg, batch, extra))
+        terms = self.loss_terms(batch, batch_idx)
         B = batch.batch_size
         self.log_dict({f"val/{k}": v for k, v in terms.items()}, batch_size=B, sync_dist=True)
         self.log("val/loss", self.total(terms), batch_size=B, sync_dist=True)
@@ -104,8 +107,7 @@ class InmpModule(L.LightningModule):
         come from a generator seeded with the run's seed: the same input gives the same plan."""
         out = self.net(batch, generator=torch.Generator().manual_seed(int(self.cfg["seed"])))
         d = out.detections
-        src = out.nodes.source.clamp_min(0)
-        actor_boxes = d.boxes.gather(1, src[..., None].expand(-1, -1, 7))
+        actor_boxes = gather_rows(d.boxes, out.nodes.source.clamp_min(0))
         return {"ego_plan": out.ego_plan, "boxes": d.boxes, "scores": d.scores, "cls": d.cls,
                 "valid": d.valid, "predictions": out.actor_predictions,
                 "actor_boxes": actor_boxes, "actor_valid": out.nodes.valid[:, 1:]}

@@ -115,11 +115,11 @@ class InmpNet(nn.Module):
         """Ego + the ``max_actors`` nearest valid GT agents, with their futures (teacher forcing)."""
         order = _nearest(batch.agent_boxes[..., :2], batch.agent_valid, self.max_actors)
         take = order.clamp_min(0)
-        valid = (order >= 0) & _gather(batch.agent_valid, take)
-        fut_ok = _gather(batch.agent_future_valid, take).all(-1) & valid
-        return _nodes(batch, _gather(batch.agent_boxes, take), _gather(batch.agent_cls, take), valid,
+        valid = (order >= 0) & gather_rows(batch.agent_valid, take)
+        fut_ok = gather_rows(batch.agent_future_valid, take).all(-1) & valid
+        return _nodes(batch, gather_rows(batch.agent_boxes, take), gather_rows(batch.agent_cls, take), valid,
                       torch.where(valid, order, torch.full_like(order, -1)),
-                      _gather(batch.agent_future, take), fut_ok, ego_gt=True)
+                      gather_rows(batch.agent_future, take), fut_ok, ego_gt=True)
 
     def detection_nodes(self, batch: Batch, dets: Detections) -> Nodes:
         """Ego + the ``max_actors`` nearest detections (what the network plans against)."""
@@ -127,7 +127,7 @@ class InmpNet(nn.Module):
         take = order.clamp_min(0)
         B, N, F = batch.batch_size, self.max_actors, self.sampler.F
         none = torch.zeros(B, N, dtype=torch.bool, device=order.device)
-        return _nodes(batch, _gather(dets.boxes, take), _gather(dets.cls, take), order >= 0, order,
+        return _nodes(batch, gather_rows(dets.boxes, take), gather_rows(dets.cls, take), order >= 0, order,
                       dets.boxes.new_zeros(B, N, F, 3), none, ego_gt=False)
 
     def candidates(self, nodes: Nodes, generator: torch.Generator | None = None,
@@ -199,7 +199,7 @@ def _nearest(xy: torch.Tensor, valid: torch.Tensor, n: int) -> torch.Tensor:
     return torch.where(torch.isfinite(dist), idx, torch.full_like(idx, -1))
 
 
-def _gather(t: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+def gather_rows(t: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """Rows idx [B, n] of t [B, M, ...] (idx must be >= 0 and < M, or >= M padded with zeros)."""
     M = t.shape[1]
     safe = idx.clamp(max=M - 1)
