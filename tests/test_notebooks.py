@@ -27,11 +27,11 @@ def results_dir(tmp_path_factory) -> Path:
     return make_results_dir(tmp_path_factory.mktemp("results"))
 
 
-def _execute(name: str, results_dir: Path, monkeypatch) -> nbformat.NotebookNode:
+def _execute(name: str, results_dir: Path, monkeypatch, cache_dir: Path | None = None) -> nbformat.NotebookNode:
     nb = nbformat.read(NOTEBOOKS / name, as_version=4)
     # the kernel inherits this environment: the results dir, and this interpreter's python first
     monkeypatch.setenv("INMP_RESULTS_DIR", str(results_dir))
-    monkeypatch.setenv("INMP_CACHE_DIR", str(results_dir / "cache"))
+    monkeypatch.setenv("INMP_CACHE_DIR", str(cache_dir or results_dir / "cache"))
     monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
     monkeypatch.setenv("PATH", f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}")
     NotebookClient(nb, timeout=120, kernel_name="python3", allow_errors=False,

@@ -246,12 +246,26 @@ def metric_bars(table, label: str, title: str | None = None) -> Figure:
 
 
 # --- inputs for the qualitative notebook -------------------------------------------------------
-def find_checkpoint(root: str | Path) -> Path | None:
-    """The newest usable checkpoint under ``root`` (best-* before last; crash.ckpt never)."""
+def find_checkpoint(root: str | Path, stages: tuple[str, ...] = ("student", "teacher")) -> Path | None:
+    """The newest usable checkpoint under ``root`` of a run whose stage is in ``stages`` (a sweep
+    that also trained baselines still shows an INMP); best-* before last; crash.ckpt never."""
     ckpts = [p for p in Path(root).rglob("*.ckpt") if p.name != "crash.ckpt"]
-    if not ckpts:
+    ckpts.sort(key=lambda p: (p.name.startswith("best"), p.stat().st_mtime), reverse=True)
+    return next((p for p in ckpts if checkpoint_stage(p) in stages), None)
+
+
+def checkpoint_stage(ckpt: Path) -> str | None:
+    """The ``stage`` of a checkpoint: from its run dir's record when there is one (cheap), else
+    from the checkpoint's hyper-parameters."""
+    record = ckpt.parent.parent / "metrics.json"
+    try:
+        return json.loads(record.read_text())["stage"]
+    except (OSError, ValueError, KeyError):
+        pass
+    try:
+        return torch.load(ckpt, map_location="cpu", weights_only=False)["hyper_parameters"]["cfg"].get("stage")
+    except Exception:  # noqa: BLE001 - unreadable or foreign checkpoint: not one we can draw
         return None
-    return max(ckpts, key=lambda p: (p.name.startswith("best"), p.stat().st_mtime))
 
 
 def load_module(ckpt: str | Path):
