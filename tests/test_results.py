@@ -214,6 +214,9 @@ def test_tables_1_2_rows_and_values(results):
     assert t1.loc["INMP-T", "mAP (%) ±95%"] == pytest.approx(100 * _hw([0.5, 0.6, 0.7]))
     assert t1.loc["INMP-T", "AP_vehicle (%)"] == pytest.approx(41.0)  # train's 0.40, 0.41, 0.42
     assert t1.loc["FCOS3D", "mAP (%) [paper, nuScenes]"] == 45.28 and t1.loc["FCOS3D", "n"] == 0
+    # looser thresholds are ours only: no paper column, and they do not shift the paper's values
+    assert "AP_vehicle@4m (%)" in t1 and not [c for c in t1 if c.startswith("AP_vehicle@4m") and "paper" in c]
+    assert t1.loc["FCOS3D", "AP_pedestrian (%) [paper, nuScenes]"] == 39.21
     t2 = table2_prediction(runs)
     assert list(t2.index) == ["NMP", "ESP", "DSDNet", "INMP-S-ND", "INMP-S", "INMP-T", "Constant velocity (floor)"]
     assert t2.loc["INMP-S", "L2 (m)"] == pytest.approx(2.01)

@@ -81,6 +81,7 @@ class Metric:
     key: str
     label: str
     scale: float = 1.0
+    in_paper: bool = True  # False: ours only (no paper column), e.g. a looser AP threshold
 
 
 @dataclass(frozen=True)
@@ -123,11 +124,13 @@ def build_table(df: pd.DataFrame, rows: list[Row], metrics: list[Metric], paper_
         cols = runs.reindex(columns=[m.key for m in metrics]).apply(pd.to_numeric, errors="coerce")
         # n: the runs that measured something here (a run without closed-loop eval is not one)
         rec: dict = {"Approach": row.name, **dict(row.fields), "n": int(cols.notna().any(axis=1).sum())}
-        for k, m in enumerate(metrics):
+        paper = iter(row.paper or ())
+        for m in metrics:
             mean, half, _ = mean_ci(cols[m.key])
             rec[m.label] = mean * m.scale
             rec[f"{m.label} ±95%"] = half * m.scale
-            rec[f"{m.label} [paper, {paper_label}]"] = math.nan if row.paper is None else row.paper[k]
+            if m.in_paper:
+                rec[f"{m.label} [paper, {paper_label}]"] = next(paper, math.nan)
         out.append(rec)
     return pd.DataFrame(out).set_index("Approach")
 
@@ -138,13 +141,16 @@ def _ours(*exps: str, paper: tuple, **kw) -> list[Row]:
 
 
 def table1_detection(df: pd.DataFrame) -> pd.DataFrame:
-    """Table 1: AP_vehicle, AP_pedestrian, mAP at 1 m (%), paper's numbers on nuScenes."""
+    """Table 1: AP_vehicle, AP_pedestrian, mAP at 1 m (%), paper's numbers on nuScenes; plus our
+    vehicle AP at 2 m and 4 m (the paper reports 1 m only), which short runs reach first."""
     rows = [Row("MonoDIS", paper=(45.67, 36.70, 41.19)), Row("CenterNet", paper=(52.06, 37.85, 44.96)),
             Row("FCOS3D", paper=(51.34, 39.21, 45.28))]
     rows += _ours("inmp_s_nd", "inmp_s", "inmp_t",
                   paper=((49.79, 38.95, 44.37), (52.58, 40.63, 46.61), (53.81, 40.34, 47.08)))
     metrics = [Metric("AP_vehicle@1.0", "AP_vehicle (%)", 100.0),
-               Metric("AP_pedestrian@1.0", "AP_pedestrian (%)", 100.0), Metric("mAP@1.0", "mAP (%)", 100.0)]
+               Metric("AP_pedestrian@1.0", "AP_pedestrian (%)", 100.0), Metric("mAP@1.0", "mAP (%)", 100.0),
+               Metric("AP_vehicle@2.0", "AP_vehicle@2m (%)", 100.0, in_paper=False),
+               Metric("AP_vehicle@4.0", "AP_vehicle@4m (%)", 100.0, in_paper=False)]
     return build_table(df, rows, metrics, "nuScenes")
 
 
