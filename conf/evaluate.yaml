@@ -20,6 +20,9 @@ experiment_name: eval
 ckpt: ???
 device: cpu                 # cpu | cuda
 output_name: eval.json      # written in the checkpoint's run dir (expert / lane_keep: Hydra's output dir)
+# auto: also log to wandb (metrics, episode table, the video_seed episode's video) when the
+# checkpoint's training run used logger=wandb | on | off
+wandb: auto
 
 open_loop:
   split: val                # val | test split of the checkpoint's own data config

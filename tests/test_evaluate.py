@@ -144,3 +144,43 @@ def test_bad_input_exits_nonzero_with_the_message(env, trained):
     assert proc.returncode != 0
     assert "overlap the checkpoint's data.synthetic.splits.train" in proc.stderr
     assert "closed_loop.seed_start=30000" in proc.stderr
+
+
+@pytest.mark.slow
+def test_wandb_gets_the_metrics_the_episodes_and_the_video(env, trained, tmp_path):
+    """wandb=on (offline without a key): a run ``<train name>-eval`` in the training run's group
+    with eval/* in its summary, the episode table and the video_seed episode's mp4."""
+    proc = run(env, "inmp.evaluate", f"ckpt={trained}", "eval=closed_loop", "closed_loop.episodes=1",
+               "closed_loop.duration_s=3", "closed_loop.workers=1", "closed_loop.video_seed=30000",
+               "output_name=eval_wandb.json", "wandb=on")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    (run_dir,) = (trained / "wandb").glob("offline-run-*")
+    rec = json.loads((trained / "eval_wandb.json").read_text())
+    # offline runs keep their records in the run's .wandb log (protobuf; no summary json until
+    # `wandb sync`): the keys and strings are stored verbatim
+    (log,) = run_dir.glob("run-*.wandb")
+    raw = log.read_bytes()
+    for key in ("eval/SR", "eval/RL", "eval/time_median", "eval/episodes", "eval/closed_loop_video"):
+        assert key.encode() in raw, key
+    assert b"inmp_s_nd-0-eval" in raw and b"video-file" in raw  # <experiment>-<job num>-eval
+    files = run_dir / "files"
+    (video,) = (files / "media" / "videos").rglob("*.mp4")
+    assert video.read_bytes() == (trained / "episode_30000.mp4").read_bytes()
+    (table,) = (files / "media" / "table").rglob("*.table.json")
+    t = json.loads(table.read_text())
+    assert t["columns"][:2] == ["seed", "scenario"] and t["data"][0][0] == 30000
+    assert t["data"][0][2] == rec["episodes"][0]["success"]
+    assert f"wandb run: {run_dir}" in proc.stdout
+
+
+@pytest.mark.slow
+def test_wandb_auto_follows_the_training_logger(env, trained):
+    """The tiny run trained with logger=csv: auto logs nothing; a bad value is one clear error."""
+    before = set((trained / "wandb").glob("*")) if (trained / "wandb").exists() else set()
+    proc = run(env, "inmp.evaluate", f"ckpt={trained}", "eval=open_loop", "open_loop.limit_batches=1",
+               "output_name=eval_auto.json")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    after = set((trained / "wandb").glob("*")) if (trained / "wandb").exists() else set()
+    assert after == before and "wandb run" not in proc.stdout
+    bad = run(env, "inmp.evaluate", f"ckpt={trained}", "wandb=maybe")
+    assert bad.returncode != 0 and "wandb=maybe must be one of" in bad.stderr

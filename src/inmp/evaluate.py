@@ -11,6 +11,7 @@
 ``expert`` / ``lane_keep`` (closed-loop references). Each result goes to ``eval.json`` in the
 checkpoint's run dir (references: the Hydra output dir): {"status", "error", "kind", "ckpt",
 "experiment", "metrics", "episodes", "seeds", "config"}; metric keys carry no "val/" prefix.
+``wandb=auto|on|off``: also a wandb run beside the training run (``inmp.lit.eval_logging``).
 """
 
 from __future__ import annotations
@@ -24,6 +25,8 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from inmp.closed_loop.checkpoint import module_from_checkpoint, read_checkpoint, resolve_targets
+from inmp.lit.eval_logging import MODES as WANDB_MODES
+from inmp.lit.eval_logging import log_evaluation, wants_wandb
 from inmp.runner import CONF_DIR
 
 MODES = ("open_loop", "closed_loop")
@@ -188,6 +191,8 @@ def evaluate_target(cfg: DictConfig, ckpt: str, out_dir: Path, modes: list[str])
         tmp = path.with_suffix(".tmp")
         tmp.write_text(json.dumps(_clean(rec), indent=1, default=str))
         tmp.replace(path)
+    if wants_wandb(str(cfg.wandb), train_cfg):
+        print(f"[inmp.evaluate] wandb run: {log_evaluation(_clean(rec), train_cfg, out_dir)}", flush=True)
     return rec
 
 
@@ -207,6 +212,9 @@ def print_table(records: list[dict]) -> None:
 def evaluate(cfg: DictConfig, output_dir: Path) -> list[dict]:
     """Evaluate ``cfg.ckpt`` (every job of a sweep dir); returns the records written."""
     modes = eval_modes(cfg)
+    if str(cfg.get("wandb")) not in WANDB_MODES:
+        raise EvaluationError(f"wandb={cfg.get('wandb')} must be one of {WANDB_MODES} (auto: log to wandb "
+                              "when the checkpoint's training run did)")
     if cfg.ckpt is None or str(cfg.ckpt) == "":
         raise EvaluationError("ckpt is required: ckpt=<.ckpt | run dir | sweep dir | expert | lane_keep>")
     spec = str(cfg.ckpt)

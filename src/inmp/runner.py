@@ -153,15 +153,30 @@ def _prepare_rank0(cfg: DictConfig, out: Path) -> DictConfig:
 
 def _configure_wandb(cfg: DictConfig) -> None:
     """Offline under the job dir unless an API key is available; group = sweep, tags = toggles."""
+    wandb_offline_without_key()
+    w = cfg.logger.wandb
+    w.group, w.name, w.tags = wandb_identity(cfg)
+
+
+def wandb_identity(cfg) -> tuple[str, str, list[str]]:
+    """(group, name, tags) of a training job's wandb run: group = the sweep (else the experiment),
+    name = ``<experiment>-<job num>``, tags = stage, planner mode and distillation toggles. ``cfg``
+    is a job config, as a DictConfig or the plain dict a checkpoint keeps."""
+    w = (cfg.get("logger") or {}).get("wandb") or {}
+    info = cfg.get("run_info") or {}
+    group = w.get("group") or info.get("sweep") or cfg["experiment_name"]
+    loss = cfg["loss"]
+    toggles = [f"{'' if loss.get(t) else 'no-'}L_{t.upper()}" for t in DISTILL_TOGGLES]
+    tags = [t for t in (w.get("tags") or []) if t not in toggles] + \
+        [cfg["stage"], str(cfg["planner"]["mode"])] + (toggles if cfg["stage"] == "student" else [])
+    return group, f"{cfg['experiment_name']}-{info.get('job_num', 0)}", list(dict.fromkeys(tags))
+
+
+def wandb_offline_without_key() -> None:
+    """wandb offline (under the job dir; ``wandb sync`` later) unless WANDB_MODE is set or an API
+    key is available, so a machine without an account never waits on the network."""
     if "WANDB_MODE" not in os.environ and not _wandb_key_available():
         os.environ["WANDB_MODE"] = "offline"
-    w = cfg.logger.wandb
-    w.group = w.get("group") or cfg.run_info.get("sweep") or cfg.experiment_name
-    toggles = [f"{'' if cfg.loss.get(t) else 'no-'}L_{t.upper()}" for t in DISTILL_TOGGLES]
-    w.tags = list(w.get("tags") or []) + [cfg.stage, str(cfg.planner.mode)] + (
-        toggles if cfg.stage == "student" else []
-    )
-    w.name = f"{cfg.experiment_name}-{cfg.run_info.get('job_num', 0)}"
 
 
 def _wandb_key_available() -> bool:
