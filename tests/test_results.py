@@ -20,7 +20,7 @@ import pytest
 
 from inmp.results import ResultsWarning, collect, find_run_dirs, variant_of
 from inmp.results_tables import (
-    CHECK, DASH, mean_ci, t_quantile_975, table1_detection, table2_prediction, table3_closed_loop,
+    CHECK, DASH, VARIANT_TOGGLES, mean_ci, t_quantile_975, table1_detection, table2_prediction, table3_closed_loop,
     table4_ablation, to_markdown,
 )
 
@@ -45,11 +45,18 @@ def _data_config(cache_dir: Path) -> dict:
     }
 
 
+def _config(exp: str, seed: int, data: dict, variant: str | None) -> dict:
+    """What tells the runs apart in a real record: experiment, seed, loss toggles, planner."""
+    on = VARIANT_TOGGLES[variant] if variant else (exp in ("inmp_s", "ninmp_s"),) * 3
+    return {"seed": seed, "experiment_name": exp, "data": data, "paths": {"output_dir": f"/out/{exp}/{seed}"},
+            "loss": dict(zip(("do", "dp", "df"), on)), "planner": {"mode": "non_interactive" if exp == "ninmp_s" else "interactive"}}
+
+
 def _record(exp: str, seed: int, overrides: list[str], sweep: str | None, job: int, data: dict,
             status: str = "completed", error: str | None = None, metrics: dict | None = None) -> dict:
     return {"status": status, "error": error, "metrics": metrics or {}, "world_size": 1, "seed": seed,
             "experiment": exp, "stage": "student" if exp != "inmp_t" else "teacher", "overrides": overrides,
-            "sweep": sweep, "job_num": job, "config": {"seed": seed, "experiment_name": exp, "data": data},
+            "sweep": sweep, "job_num": job, "config": _config(exp, seed, data, variant_of(overrides)),
             "git_commit": "0" * 40, "git_dirty": False, "versions": {"python": "3.11"}}
 
 
@@ -85,7 +92,7 @@ def make_results_dir(root: Path) -> Path:
     abl = root / "ablation_distill" / "multiruns" / "2024-01-02_00-00-00"
     job = 0
     for v, srs in SR_ABL.items():
-        for seed, sr in enumerate(srs):
+        for seed, sr in enumerate(srs, start=3):  # seeds the main sweep has not: no duplicates
             exp = "inmp_s_nd" if v == "a" else "inmp_s"
             d = abl / str(job)
             _write(d, "metrics.json", _record(exp, seed, [f"+ablation={v}", f"seed={seed}"], abl.name, job, data))
@@ -267,3 +274,30 @@ def test_failed_eval_keeps_training_metrics_and_ego_mlp_row_appears(tmp_path):
     assert t3.index[-1] == "Ego-MLP" and t3.loc["Ego-MLP", "SR (%)"] == pytest.approx(40.0)
     assert math.isnan(t3.loc["Ego-MLP", "SR (%) [paper, CARLA]"])
     assert t3.loc["INMP-T", "n"] == 0  # no closed-loop numbers from the failed evaluation
+
+
+def test_the_same_config_and_seed_counts_once(results):
+    """A teacher that a student sweep trained (teacher.ckpt=auto) is the inmp_t job of the same
+    sweep with another run dir; an ablation (a) job is an INMP-S-ND job. Each pair is averaged once
+    (the evaluated run kept), and a bookkeeping-only difference does not make a new config."""
+    _, _, root = results
+    data = _data_config(root / "cache")
+    teacher = _record("inmp_t", 0, ["(teacher for)", "experiment=inmp_s"], "teachers", 0, data,
+                      metrics=_train_metrics(0.5))
+    teacher["config"]["paths"] = {"output_dir": "/elsewhere"}
+    _write(root / "teachers" / "abc123", "metrics.json", teacher)
+    abl = root / "ablation_distill" / "multiruns" / "2024-01-03_00-00-00" / "0"
+    _write(abl, "metrics.json", _record("inmp_s_nd", 1, ["+ablation=a", "seed=1"], abl.parent.name, 0, data))
+    res = collect(root, warn=False)
+    runs = res.runs.set_index("run_dir")
+    main = root / "closed_loop_main" / "multiruns" / "2024-01-01_00-00-00"
+    assert runs.loc[str(root / "teachers" / "abc123"), "duplicate_of"] == str(main / "9")  # inmp_t seed 0
+    assert runs.loc[str(abl), "duplicate_of"] == str(main / "4")  # inmp_s_nd seed 1, evaluated
+    assert runs["duplicate_of"].notna().sum() == 2
+    t1 = table1_detection(res.runs)
+    assert t1.loc["INMP-T", "n"] == 3 and t1.loc["INMP-T", "AP_vehicle (%)"] == pytest.approx(41.0)
+    assert table4_ablation(res.runs).loc["(a) INMP-S", "n"] == 3 + 2  # 3 sweep seeds + (a) at seeds 3, 4
+    # another seed is another run
+    other = _record("inmp_t", 7, ["(teacher for)"], "teachers", 0, data, metrics=_train_metrics(0.5))
+    _write(root / "teachers" / "def456", "metrics.json", other)
+    assert table1_detection(collect(root, warn=False).runs).loc["INMP-T", "n"] == 4

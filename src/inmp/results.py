@@ -11,6 +11,9 @@ found recursively under the given roots, so single runs, sweep dirs and whole ou
   metric. Metrics from ``eval.json`` win over the training-time validation metrics of
   ``metrics.json`` (whose ``val/`` prefix is dropped); ``source`` says which were used
   ("eval", "train", "eval+train" or None).
+  ``duplicate_of``: the run dir kept for the same training config and seed (``run_fingerprint``),
+  e.g. the teacher a student sweep trained (``teacher.ckpt=auto``) and the ``inmp_t`` job of the
+  same sweep; the tables average each config-and-seed once (the evaluated one, else the newest).
 - ``failures``: run_dir, experiment, seed, file, error for every failed job: a record with
   status failed, an unreadable or truncated json, or a training job dir without its record.
   Each is also reported with a warning; the rest still builds.
@@ -23,6 +26,7 @@ The tables (``table1_detection`` .. ``table4_ablation``) live in ``inmp.results_
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import re
 import warnings
@@ -40,7 +44,7 @@ from inmp.results_tables import (  # noqa: F401  (re-exported: the public API of
 
 EVAL_FILE = "eval.json"
 ID_COLUMNS = ("run_dir", "sweep", "job_num", "experiment", "variant", "seed", "stage", "status",
-              "error", "source")
+              "error", "source", "duplicate_of")
 FAILURE_COLUMNS = ("run_dir", "experiment", "seed", "file", "error")
 _ABLATION = re.compile(r"^\+{0,2}ablation=(\w+)$")
 
@@ -90,6 +94,44 @@ def _read_json(path: Path) -> tuple[dict | None, str | None]:
     return rec, None
 
 
+# config keys that say where and how a run was stored or logged, not what it trained
+_BOOKKEEPING = ("task_name", "ckpt_path", "tags", "logger", "callbacks", "paths", "run_info")
+_BOOKKEEPING_IN = {"data": ("cache_dir", "num_workers", "pin_memory", "persistent_workers"),
+                   "trainer": ("enable_progress_bar", "log_every_n_steps"), "teacher": ("ckpt",)}
+
+
+def run_fingerprint(config: dict | None) -> str | None:
+    """Hash of a training record's resolved config without its bookkeeping keys: two run dirs
+    with the same fingerprint trained the same model (seed included). None without a config."""
+    if not config:
+        return None
+    blob = {k: v for k, v in config.items() if k not in _BOOKKEEPING}
+    for group, keys in _BOOKKEEPING_IN.items():
+        if isinstance(blob.get(group), dict):
+            blob[group] = {k: v for k, v in blob[group].items() if k not in keys}
+    return hashlib.sha1(json.dumps(blob, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def mark_duplicates(rows: list[dict], fingerprints: list[str | None]) -> None:
+    """Set ``duplicate_of`` on every row but one per fingerprint: the kept one has an evaluation,
+    else it completed, else it is the newest run dir."""
+    groups: dict[str, list[int]] = {}
+    for i, fp in enumerate(fingerprints):
+        if fp is not None:
+            groups.setdefault(fp, []).append(i)
+    for members in groups.values():
+        if len(members) < 2:
+            continue
+        def rank(i: int) -> tuple:
+            r = rows[i]
+            return (str(r.get("source") or "").startswith("eval"), r.get("status") == "completed",
+                    Path(r["run_dir"]).stat().st_mtime)
+        keep = max(members, key=rank)
+        for i in members:
+            if i != keep:
+                rows[i]["duplicate_of"] = rows[keep]["run_dir"]
+
+
 def variant_of(overrides) -> str | None:
     """The Table 4 variant letter of a job's Hydra overrides (``+ablation=b`` -> "b")."""
     for o in overrides or []:
@@ -109,7 +151,7 @@ def _numeric(metrics: dict, prefix: str = "") -> dict[str, float]:
 
 
 def load_run(run_dir: str | Path) -> tuple[dict, list[dict]]:
-    """One run dir -> (its row, its failures)."""
+    """One run dir -> (its row, its failures); the row's ``_config`` is the training config."""
     run_dir = Path(run_dir)
     rec, rec_err = _read_json(run_dir / RECORD_FILE)
     ev, ev_err = _read_json(run_dir / EVAL_FILE) if (run_dir / EVAL_FILE).exists() else (None, None)
@@ -124,6 +166,7 @@ def load_run(run_dir: str | Path) -> tuple[dict, list[dict]]:
         "variant": None if rec.get("stage") == "teacher" else variant_of(rec.get("overrides")),
         "seed": rec.get("seed", cfg.get("seed")),
         "stage": rec.get("stage"), "status": rec.get("status"), "error": rec.get("error"),
+        "duplicate_of": None, "_config": rec.get("config"),
     }
     failures = []
 
@@ -160,6 +203,7 @@ def collect(*roots: str | Path, warn: bool = True) -> Results:
         row, fails = load_run(d)
         rows.append(row)
         failures += fails
+    mark_duplicates(rows, [run_fingerprint(r.pop("_config")) for r in rows])
     if warn:
         for f in failures:
             warnings.warn(f"{f['run_dir']}: {f['file']}: {f['error']}", ResultsWarning, stacklevel=2)

@@ -97,8 +97,14 @@ class Row:
 
 
 def completed(df: pd.DataFrame) -> pd.DataFrame:
-    """The runs that finished (failed jobs are in ``failures``, never averaged)."""
-    return df[df["status"] == "completed"] if len(df) else df
+    """The runs that finished, each training config and seed once (failed jobs are in
+    ``failures``, never averaged; ``duplicate_of`` marks the repeats)."""
+    if not len(df):
+        return df
+    keep = df["status"] == "completed"
+    if "duplicate_of" in df:
+        keep &= df["duplicate_of"].isna()
+    return df[keep]
 
 
 def select_runs(df: pd.DataFrame, row: Row) -> pd.DataFrame:
