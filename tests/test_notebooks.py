@@ -72,7 +72,9 @@ def test_qualitative_notebook_runs_on_ground_truth(results_dir, monkeypatch):
     nb = _execute("qualitative.ipynb", results_dir, monkeypatch)
     outs = _outputs(nb)
     assert not [o for o in outs if o.output_type == "error"]
-    assert "checkpoint: None" in "".join(o.get("text", "") for o in outs)
+    text = "".join(o.get("text", "") for o in outs)
+    assert "checkpoint: None" in text
+    assert "no closed-loop episode with a video from each of ['ninmp_s', 'inmp_s']" in text  # Fig. 5
     assert len([o for o in outs if "image/png" in o.get("data", {})]) == 2 + 1 + 1  # 2 BEV, cameras, strip
 
 

@@ -70,10 +70,13 @@ def test_notebooks_run_on_the_sweep(sweep, env, monkeypatch):  # noqa: F811
     assert f"{len(EXPERIMENTS) * len(SEEDS)} run dirs" in "".join(o.get("text", "") for o in outs)
     assert len([o for o in outs if "image/png" in o.get("data", {})]) == 2
 
+    monkeypatch.setenv("INMP_COMPARE", ",".join(EXPERIMENTS))  # both drove seed 30000 on video
     nb = _execute("qualitative.ipynb", sweep, monkeypatch, cache_dir=Path(env["INMP_CACHE_DIR"]))
     outs = _outputs(nb)
     text = "".join(o.get("text", "") for o in outs)
     assert not [o for o in outs if o.output_type == "error"]
     # the INMP-S-ND checkpoint, not a baseline's: its detections and plan are drawn
     assert "checkpoint: " + str(sweep) in text and "cannot load" not in text
-    assert len([o for o in outs if "image/png" in o.get("data", {})]) == 2 + 1 + 1
+    # 2 BEV, the cameras, the newest episode's strip, then one strip per COMPARE experiment
+    assert len([o for o in outs if "image/png" in o.get("data", {})]) == 2 + 1 + 1 + len(EXPERIMENTS)
+    assert "no closed-loop episode" not in text

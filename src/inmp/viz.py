@@ -210,6 +210,33 @@ def find_episode_video(root: str | Path) -> Path | None:
     return max(videos, key=lambda p: p.stat().st_mtime) if videos else None
 
 
+def episode_videos(root: str | Path) -> dict[int, dict[str, Path]]:
+    """{episode seed: {experiment: the newest video of it}} of the ``episode_<seed>.mp4`` files
+    under root; the experiment is read from the record beside the video (metrics.json, else an
+    evaluate json). For comparing drivers on the same episode (the paper's Fig. 5)."""
+    out: dict[int, dict[str, Path]] = {}
+    for video in sorted(Path(root).rglob("episode_*.mp4"), key=lambda p: p.stat().st_mtime):
+        try:
+            seed = int(video.stem.split("_", 1)[1])
+        except ValueError:
+            continue
+        exp = _experiment_beside(video.parent)
+        if exp is not None:
+            out.setdefault(seed, {})[exp] = video
+    return out
+
+
+def _experiment_beside(run_dir: Path) -> str | None:
+    for record in [run_dir / "metrics.json", *sorted(run_dir.glob("eval*.json"))]:
+        try:
+            exp = json.loads(record.read_text()).get("experiment")
+        except (OSError, ValueError, AttributeError):
+            continue
+        if exp:
+            return str(exp)
+    return None
+
+
 def video_frames(path: str | Path, n: int = 5) -> np.ndarray:
     """``n`` evenly spaced frames [n, H, W, 3] uint8 RGB of a video file."""
     import cv2
