@@ -16,6 +16,7 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from inmp.results import ResultsWarning, collect, find_run_dirs, variant_of
@@ -249,11 +250,17 @@ def test_markdown_and_cli(results):
     md = to_markdown(table4_ablation(collect(root, warn=False).runs))
     assert md.splitlines()[0].startswith("| Approach | L_DO | L_DP | L_DF | n | SR (%)")
     assert "| (b) INMP-S | ✓ | ✓ | – | 2 | 82.50 |" in md
-    out = subprocess.run([sys.executable, "-m", "inmp.results", str(root), "--table", "3", "--markdown"],
-                         capture_output=True, text=True, timeout=120, check=True).stdout
+    save = root.parent / "saved"
+    out = subprocess.run([sys.executable, "-m", "inmp.results", str(root), "--table", "3", "--markdown",
+                          "--save", str(save)], capture_output=True, text=True, timeout=120, check=True).stdout
     assert "Table 3: closed-loop driving" in out and "Table 1" not in out
     assert "| INMP-S | 5 | 93.00 |" in out
     assert "26 run dirs, 3 failures" in out
+    assert sorted(p.name for p in save.iterdir()) == ["failures.csv", "runs.csv", "table3.csv", "table3.md"]
+    t3 = pd.read_csv(save / "table3.csv", index_col="Approach")
+    assert t3.loc["INMP-S", "n"] == 5 and t3.loc["INMP-S", "SR (%)"] == pytest.approx(93.0)
+    assert "| INMP-S | 5 | 93.00 |" in (save / "table3.md").read_text()
+    assert len(pd.read_csv(save / "runs.csv")) == 26 and len(pd.read_csv(save / "failures.csv")) == 3
 
 
 def test_failed_eval_keeps_training_metrics_and_ego_mlp_row_appears(tmp_path):

@@ -20,7 +20,7 @@ found recursively under the given roots, so single runs, sweep dirs and whole ou
 
 The tables (``table1_detection`` .. ``table4_ablation``) live in ``inmp.results_tables``.
 
-    python -m inmp.results DIR [DIR ...] [--table 1|2|3|4|all] [--markdown]
+    python -m inmp.results DIR [DIR ...] [--table 1|2|3|4|all] [--markdown] [--save OUT_DIR]
 """
 
 from __future__ import annotations
@@ -225,6 +225,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("dirs", nargs="+", type=Path, help="run, sweep or outputs directories")
     ap.add_argument("--table", default="all", choices=(*TABLES, "all"))
     ap.add_argument("--markdown", action="store_true", help="GitHub markdown instead of plain text")
+    ap.add_argument("--save", type=Path, metavar="DIR",
+                    help="also write table<N>.csv / table<N>.md, runs.csv and failures.csv there")
     args = ap.parse_args(argv)
     try:
         res = collect(*args.dirs, warn=False)
@@ -232,9 +234,16 @@ def main(argv: list[str] | None = None) -> None:
         ap.error(str(exc))
     keys = list(TABLES) if args.table == "all" else [args.table]
     with pd.option_context("display.width", 200, "display.max_columns", 50, "display.precision", 2):
+        if args.save:
+            args.save.mkdir(parents=True, exist_ok=True)
+            res.runs.to_csv(args.save / "runs.csv", index=False)
+            res.failures.to_csv(args.save / "failures.csv", index=False)
         for k in keys:
             t = TABLES[k](res.runs)
             print(f"## {TITLES[k]}\n\n{to_markdown(t) if args.markdown else t.to_string()}\n")
+            if args.save:
+                t.to_csv(args.save / f"table{k}.csv")
+                (args.save / f"table{k}.md").write_text(f"## {TITLES[k]}\n\n{to_markdown(t)}\n")
         print(f"{len(res.runs)} run dirs, {len(res.failures)} failures")
         if len(res.failures):
             print(to_markdown(res.failures.set_index("run_dir")) if args.markdown
