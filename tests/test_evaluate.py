@@ -184,3 +184,20 @@ def test_wandb_auto_follows_the_training_logger(env, trained):
     assert after == before and "wandb run" not in proc.stdout
     bad = run(env, "inmp.evaluate", f"ckpt={trained}", "wandb=maybe")
     assert bad.returncode != 0 and "wandb=maybe must be one of" in bad.stderr
+
+
+def test_wandb_mode_follows_the_training_logger_and_reads_yaml_bools():
+    from omegaconf import OmegaConf
+
+    from inmp.evaluate import wandb_mode
+    from inmp.lit.eval_logging import wants_wandb
+
+    wandb_run = {"logger": {"wandb": {"project": "inmp"}, "csv": {}}}
+    assert wants_wandb("auto", wandb_run) and not wants_wandb("auto", {"logger": {"csv": {}}})
+    assert not wants_wandb("auto", None) and not wants_wandb("auto", {"logger": None})  # references
+    assert wants_wandb("on", None) and not wants_wandb("off", wandb_run)
+    assert wandb_mode(OmegaConf.create("wandb: on")) == "on"  # YAML 1.1 reads a bare on as true
+    assert wandb_mode(OmegaConf.create({"wandb": False})) == "off"
+    assert wandb_mode(OmegaConf.create({})) == "auto"
+    with pytest.raises(EvaluationError, match="wandb=maybe must be one of"):
+        wandb_mode(OmegaConf.create({"wandb": "maybe"}))

@@ -175,3 +175,32 @@ def test_load_module_plans_without_the_teacher(tmp_path):
     torch.testing.assert_close(plan["ego_plan"], module.eval().plan(batch)["ego_plan"])
     red = np.abs(viz.bev_image(batch, grid, 0, plan, legend=False).astype(int) - np.array(viz.PLAN_COLOUR)).sum(-1) < 30
     assert red.sum() > 20  # tau_0* is drawn
+
+
+def test_episode_videos_by_seed_and_experiment(tmp_path):
+    """Fig. 5's input: videos keyed by seed and experiment; a Table 4 (b)-(d) job records
+    experiment inmp_s but is not INMP-S; (e) is; an eval-only dir names its experiment in eval.json."""
+    import json
+    import time
+
+    from inmp import viz
+
+    def job(name: str, exp: str, overrides: list[str], seeds: tuple[int, ...], record: str = "metrics.json"):
+        d = tmp_path / name
+        d.mkdir()
+        (d / record).write_text(json.dumps({"experiment": exp, "overrides": overrides}))
+        for s in seeds:
+            (d / f"episode_{s}.mp4").write_bytes(b"\0")
+            time.sleep(0.01)
+        return d
+
+    job("ni", "ninmp_s", ["experiment=ninmp_s"], (30000, 30001))
+    job("b", "inmp_s", ["+ablation=b"], (30000,))
+    e = job("e", "inmp_s", ["+ablation=e"], (30000,))
+    job("cil", "cil", [], (30002,), record="eval.json")
+    (tmp_path / "stray").mkdir()
+    (tmp_path / "stray" / "episode_30000.mp4").write_bytes(b"\0")  # no record: whose?
+    (tmp_path / "ni" / "episode_x.mp4").write_bytes(b"\0")  # not a seed
+    videos = viz.episode_videos(tmp_path)
+    assert {s: sorted(v) for s, v in videos.items()} == {30000: ["inmp_s", "ninmp_s"], 30001: ["ninmp_s"], 30002: ["cil"]}
+    assert videos[30000]["inmp_s"] == e / "episode_30000.mp4"

@@ -308,3 +308,41 @@ def test_the_same_config_and_seed_counts_once(results):
     other = _record("inmp_t", 7, ["(teacher for)"], "teachers", 0, data, metrics=_train_metrics(0.5))
     _write(root / "teachers" / "def456", "metrics.json", other)
     assert table1_detection(collect(root, warn=False).runs).loc["INMP-T", "n"] == 4
+    # the teacher of NINMP-S students plans with f_NI: not the paper's INMP-T
+    ni = _record("inmp_t", 8, ["(teacher for)", "experiment=ninmp_s"], "teachers", 0, data, metrics=_train_metrics(0.5))
+    ni["config"]["planner"]["mode"] = "non_interactive"
+    _write(root / "teachers" / "ghi789", "metrics.json", ni)
+    res = collect(root, warn=False)
+    assert res.runs.set_index("run_dir").loc[str(root / "teachers" / "ghi789"), "experiment"] == "ninmp_t"
+    assert table1_detection(res.runs).loc["INMP-T", "n"] == 4
+
+
+def test_fingerprints_of_real_configs(tmp_path):
+    """On composed configs (no training): the teacher ``teacher.ckpt=auto`` trains for INMP-S is
+    the ``inmp_t`` job with the same seed; NINMP-S's teacher (f_NI) is not; ablation (a) / (e) are
+    INMP-S-ND / INMP-S; a resumed foreign checkpoint or an explicit teacher is another run."""
+    from omegaconf import OmegaConf, open_dict
+
+    from inmp.lit.teacher import teacher_config
+    from inmp.results import run_fingerprint
+    from test_config import _compose
+
+    def record_config(*overrides: str, teacher_for: bool = False) -> dict:
+        cfg = _compose([*overrides, "trainer.max_steps=300"], tmp_path)
+        with open_dict(cfg):
+            cfg.run_info = {"overrides": list(overrides), "sweep": "s", "job_num": 3}
+        return OmegaConf.to_container(teacher_config(cfg) if teacher_for else cfg, resolve=True)
+
+    fp = lambda *o, **kw: run_fingerprint(record_config(*o, **kw))  # noqa: E731
+    job = fp("experiment=inmp_t", "seed=0")
+    assert fp("experiment=inmp_s", "seed=4", teacher_for=True) == job  # the student's seed is not the teacher's
+    assert fp("experiment=ninmp_s", teacher_for=True) != job
+    assert fp("experiment=inmp_s", "teacher.seed=1", teacher_for=True) == fp("experiment=inmp_t", "seed=1")
+    assert fp("experiment=inmp_t", "seed=1") != job
+    assert fp("experiment=inmp_s", "+ablation=a") == fp("experiment=inmp_s_nd")
+    assert fp("experiment=inmp_s", "+ablation=e") == fp("experiment=inmp_s")
+    assert fp("experiment=inmp_s", "+ablation=b") != fp("experiment=inmp_s")
+    assert fp("experiment=inmp_t", "ckpt_path=last") == job
+    assert fp("experiment=inmp_t", "ckpt_path=/other/run/last.ckpt") != job
+    assert fp("experiment=inmp_s", "teacher.ckpt=/mine/teacher.ckpt") != fp("experiment=inmp_s")
+    assert fp("experiment=inmp_t", "logger=csv", "data.num_workers=0", "tags=[x]") == job

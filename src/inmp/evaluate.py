@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from pathlib import Path
 
 import hydra
@@ -41,6 +42,16 @@ class EvaluationError(ValueError):
 
 
 # --- config checks ---------------------------------------------------------------------------
+def wandb_mode(cfg: DictConfig) -> str:
+    """``cfg.wandb`` as auto | on | off (YAML reads a bare on / off as a bool)."""
+    mode = cfg.get("wandb", "auto")
+    mode = {True: "on", False: "off"}.get(mode, mode) if isinstance(mode, bool) else str(mode)
+    if mode not in WANDB_MODES:
+        raise EvaluationError(f"wandb={mode} must be one of {WANDB_MODES} (auto: log to wandb when "
+                              "the checkpoint's training run did)")
+    return mode
+
+
 def eval_modes(cfg: DictConfig) -> list[str]:
     modes = list(cfg.eval.modes)
     bad = [m for m in modes if m not in MODES]
@@ -191,8 +202,12 @@ def evaluate_target(cfg: DictConfig, ckpt: str, out_dir: Path, modes: list[str])
         tmp = path.with_suffix(".tmp")
         tmp.write_text(json.dumps(_clean(rec), indent=1, default=str))
         tmp.replace(path)
-    if wants_wandb(str(cfg.wandb), train_cfg):
-        print(f"[inmp.evaluate] wandb run: {log_evaluation(_clean(rec), train_cfg, out_dir)}", flush=True)
+    if wants_wandb(wandb_mode(cfg), train_cfg):
+        try:  # the evaluation is done and written: a dashboard problem must not undo it
+            print(f"[inmp.evaluate] wandb run: {log_evaluation(_clean(rec), train_cfg, out_dir)}", flush=True)
+        except Exception as exc:  # noqa: BLE001
+            warnings.warn(f"{path} is written, but logging it to wandb failed: {type(exc).__name__}: {exc}",
+                          stacklevel=2)
     return rec
 
 
@@ -212,9 +227,7 @@ def print_table(records: list[dict]) -> None:
 def evaluate(cfg: DictConfig, output_dir: Path) -> list[dict]:
     """Evaluate ``cfg.ckpt`` (every job of a sweep dir); returns the records written."""
     modes = eval_modes(cfg)
-    if str(cfg.get("wandb")) not in WANDB_MODES:
-        raise EvaluationError(f"wandb={cfg.get('wandb')} must be one of {WANDB_MODES} (auto: log to wandb "
-                              "when the checkpoint's training run did)")
+    wandb_mode(cfg)
     if cfg.ckpt is None or str(cfg.ckpt) == "":
         raise EvaluationError("ckpt is required: ckpt=<.ckpt | run dir | sweep dir | expert | lane_keep>")
     spec = str(cfg.ckpt)

@@ -94,42 +94,62 @@ def _read_json(path: Path) -> tuple[dict | None, str | None]:
     return rec, None
 
 
-# config keys that say where and how a run was stored or logged, not what it trained
-_BOOKKEEPING = ("task_name", "ckpt_path", "tags", "logger", "callbacks", "paths", "run_info")
+# config keys that say where and how a run was stored or logged, not what it trained (unlike
+# the teacher key, batch_size and flow stay: they change what a student trains on)
+_BOOKKEEPING = ("task_name", "tags", "logger", "callbacks", "paths", "run_info")
 _BOOKKEEPING_IN = {"data": ("cache_dir", "num_workers", "pin_memory", "persistent_workers"),
-                   "trainer": ("enable_progress_bar", "log_every_n_steps"), "teacher": ("ckpt",)}
+                   "trainer": ("enable_progress_bar", "log_every_n_steps")}
+_BOOKKEEPING_SYNTHETIC = ("gen_workers", "cache_size")
 
 
 def run_fingerprint(config: dict | None) -> str | None:
     """Hash of a training record's resolved config without its bookkeeping keys: two run dirs
-    with the same fingerprint trained the same model (seed included). None without a config."""
+    with the same fingerprint trained the same model (seed included). None without a config.
+
+    A teacher's own ``teacher`` group (what it would distil from) says nothing about it; a
+    student's ``teacher.ckpt`` counts by its key dir under ``paths.teachers_dir`` (the same
+    auto-trained teacher under another output root is the same teacher); ``ckpt_path`` counts
+    unless it is null or ``last`` (resuming the run's own checkpoint)."""
     if not config:
         return None
     blob = {k: v for k, v in config.items() if k not in _BOOKKEEPING}
     for group, keys in _BOOKKEEPING_IN.items():
         if isinstance(blob.get(group), dict):
             blob[group] = {k: v for k, v in blob[group].items() if k not in keys}
+    if isinstance((blob.get("data") or {}).get("synthetic"), dict):
+        blob["data"]["synthetic"] = {k: v for k, v in blob["data"]["synthetic"].items()
+                                     if k not in _BOOKKEEPING_SYNTHETIC}
+    if blob.get("ckpt_path") in (None, "last"):
+        blob.pop("ckpt_path", None)
+    if blob.get("stage") == "teacher":
+        blob.pop("teacher", None)
+    elif isinstance(blob.get("teacher"), dict) and blob["teacher"].get("ckpt"):
+        tdir = str((config.get("paths") or {}).get("teachers_dir") or "")
+        ckpt = str(blob["teacher"]["ckpt"])
+        if tdir and ckpt.startswith(tdir.rstrip("/") + "/"):
+            blob["teacher"] = {**blob["teacher"], "ckpt": ckpt[len(tdir.rstrip("/")) + 1:]}
     return hashlib.sha1(json.dumps(blob, sort_keys=True, default=str).encode()).hexdigest()
 
 
 def mark_duplicates(rows: list[dict], fingerprints: list[str | None]) -> None:
-    """Set ``duplicate_of`` on every row but one per fingerprint: the kept one has an evaluation,
-    else it completed, else it is the newest run dir."""
+    """Set ``duplicate_of`` on every row but one per fingerprint: the kept one completed, then has
+    an evaluation, then has the newest record."""
     groups: dict[str, list[int]] = {}
     for i, fp in enumerate(fingerprints):
         if fp is not None:
             groups.setdefault(fp, []).append(i)
+
+    def rank(i: int) -> tuple:
+        r, record = rows[i], Path(rows[i]["run_dir"]) / RECORD_FILE
+        return (r.get("status") == "completed", str(r.get("source") or "").startswith("eval"),
+                record.stat().st_mtime if record.exists() else 0.0)
+
     for members in groups.values():
-        if len(members) < 2:
-            continue
-        def rank(i: int) -> tuple:
-            r = rows[i]
-            return (str(r.get("source") or "").startswith("eval"), r.get("status") == "completed",
-                    Path(r["run_dir"]).stat().st_mtime)
-        keep = max(members, key=rank)
-        for i in members:
-            if i != keep:
-                rows[i]["duplicate_of"] = rows[keep]["run_dir"]
+        if len(members) > 1:
+            keep = max(members, key=rank)
+            for i in members:
+                if i != keep:
+                    rows[i]["duplicate_of"] = rows[keep]["run_dir"]
 
 
 def variant_of(overrides) -> str | None:
@@ -150,6 +170,14 @@ def _numeric(metrics: dict, prefix: str = "") -> dict[str, float]:
     return out
 
 
+def _experiment(rec: dict, ev: dict | None) -> str | None:
+    """The record's experiment; a teacher planning with f_NI (trained for NINMP-S students by
+    ``teacher.ckpt=auto``) is ``ninmp_t``, not the paper's INMP-T, and in no table."""
+    exp = rec.get("experiment") or (ev or {}).get("experiment")
+    planner = ((rec.get("config") or {}).get("planner") or {}).get("mode")
+    return "ninmp_t" if exp == "inmp_t" and planner == "non_interactive" else exp
+
+
 def load_run(run_dir: str | Path) -> tuple[dict, list[dict]]:
     """One run dir -> (its row, its failures); the row's ``_config`` is the training config."""
     run_dir = Path(run_dir)
@@ -161,7 +189,7 @@ def load_run(run_dir: str | Path) -> tuple[dict, list[dict]]:
     cfg = (ev or {}).get("config") or {}
     row = {
         "run_dir": str(run_dir), "sweep": rec.get("sweep"), "job_num": rec.get("job_num"),
-        "experiment": rec.get("experiment") or (ev or {}).get("experiment"),
+        "experiment": _experiment(rec, ev),
         # a teacher trained for a student (teacher.ckpt=auto) records that student's overrides
         "variant": None if rec.get("stage") == "teacher" else variant_of(rec.get("overrides")),
         "seed": rec.get("seed", cfg.get("seed")),

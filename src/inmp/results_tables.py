@@ -130,6 +130,9 @@ def build_table(df: pd.DataFrame, rows: list[Row], metrics: list[Metric], paper_
         cols = runs.reindex(columns=[m.key for m in metrics]).apply(pd.to_numeric, errors="coerce")
         # n: the runs that measured something here (a run without closed-loop eval is not one)
         rec: dict = {"Approach": row.name, **dict(row.fields), "n": int(cols.notna().any(axis=1).sum())}
+        if row.paper is not None and len(row.paper) != sum(m.in_paper for m in metrics):
+            raise ValueError(f"{row.name}: {len(row.paper)} paper numbers for "
+                             f"{[m.label for m in metrics if m.in_paper]}")
         paper = iter(row.paper or ())
         for m in metrics:
             mean, half, _ = mean_ci(cols[m.key])

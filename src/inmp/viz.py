@@ -221,9 +221,22 @@ def episode_videos(root: str | Path) -> dict[int, dict[str, Path]]:
         except ValueError:
             continue
         exp = _experiment_beside(video.parent)
-        if exp is not None:
+        if exp is not None and not _is_variant_only(video.parent):
             out.setdefault(seed, {})[exp] = video
     return out
+
+
+def _is_variant_only(run_dir: Path) -> bool:
+    """A Table 4 (b)-(d) job: it records experiment inmp_s but is not the paper's INMP-S."""
+    from inmp.results import variant_of
+    from inmp.results_tables import VARIANT_EXPERIMENT
+
+    try:
+        overrides = json.loads((run_dir / "metrics.json").read_text()).get("overrides")
+    except (OSError, ValueError, AttributeError):
+        return False
+    v = variant_of(overrides)
+    return v is not None and v not in VARIANT_EXPERIMENT
 
 
 def _experiment_beside(run_dir: Path) -> str | None:
@@ -274,8 +287,9 @@ def metric_bars(table, label: str, title: str | None = None) -> Figure:
 
 # --- inputs for the qualitative notebook -------------------------------------------------------
 def find_checkpoint(root: str | Path, stages: tuple[str, ...] = ("student", "teacher")) -> Path | None:
-    """The newest usable checkpoint under ``root`` of a run whose stage is in ``stages`` (a sweep
-    that also trained baselines still shows an INMP); best-* before last; crash.ckpt never."""
+    """A checkpoint under ``root`` of a run whose stage is in ``stages`` (a sweep that also
+    trained baselines still shows an INMP): the newest best-*, else the newest other; never
+    crash.ckpt."""
     ckpts = [p for p in Path(root).rglob("*.ckpt") if p.name != "crash.ckpt"]
     ckpts.sort(key=lambda p: (p.name.startswith("best"), p.stat().st_mtime), reverse=True)
     return next((p for p in ckpts if checkpoint_stage(p) in stages), None)
@@ -284,23 +298,25 @@ def find_checkpoint(root: str | Path, stages: tuple[str, ...] = ("student", "tea
 def checkpoint_stage(ckpt: Path) -> str | None:
     """The ``stage`` of a checkpoint: from its run dir's record when there is one (cheap), else
     from the checkpoint's hyper-parameters."""
-    record = ckpt.parent.parent / "metrics.json"
+    from inmp.closed_loop.checkpoint import CheckpointError, read_checkpoint, run_dir_of
+
     try:
-        return json.loads(record.read_text())["stage"]
-    except (OSError, ValueError, KeyError):
+        return json.loads((run_dir_of(ckpt) / "metrics.json").read_text())["stage"]
+    except (OSError, ValueError, KeyError, TypeError):
         pass
     try:
-        return torch.load(ckpt, map_location="cpu", weights_only=False)["hyper_parameters"]["cfg"].get("stage")
-    except Exception:  # noqa: BLE001 - unreadable or foreign checkpoint: not one we can draw
+        return read_checkpoint(ckpt)["hyper_parameters"]["cfg"]["stage"]
+    except CheckpointError:  # unreadable or foreign: not one we can draw
         return None
 
 
 def load_module(ckpt: str | Path):
     """TeacherModule / StudentModule of a checkpoint, in eval mode on CPU. A distilled student is
     loaded without its teacher (planning does not need it)."""
+    from inmp.closed_loop.checkpoint import read_checkpoint
     from inmp.lit.modules import StudentModule, TeacherModule
 
-    cfg = torch.load(ckpt, map_location="cpu", weights_only=False)["hyper_parameters"]["cfg"]
+    cfg = read_checkpoint(ckpt)["hyper_parameters"]["cfg"]
     stage = cfg.get("stage")
     if stage not in ("teacher", "student"):
         raise ValueError(f"load_module: {ckpt} is a stage={stage!r} checkpoint; only teacher / "
