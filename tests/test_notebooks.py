@@ -204,3 +204,29 @@ def test_episode_videos_by_seed_and_experiment(tmp_path):
     videos = viz.episode_videos(tmp_path)
     assert {s: sorted(v) for s, v in videos.items()} == {30000: ["inmp_s", "ninmp_s"], 30001: ["ninmp_s"], 30002: ["cil"]}
     assert videos[30000]["inmp_s"] == e / "episode_30000.mp4"
+
+
+def test_find_checkpoint_prefers_the_experiment_then_best_then_newest(tmp_path):
+    import json
+    import time
+
+    from inmp import viz
+
+    def run(name: str, stage: str, exp: str, overrides: list[str], ckpts: tuple[str, ...]) -> Path:
+        d = tmp_path / name
+        (d / "checkpoints").mkdir(parents=True)
+        (d / "metrics.json").write_text(json.dumps({"stage": stage, "experiment": exp, "overrides": overrides}))
+        for c in ckpts:
+            (d / "checkpoints" / c).write_bytes(b"\0")
+            time.sleep(0.01)
+        return d / "checkpoints"
+
+    s = run("s", "student", "inmp_s", ["experiment=inmp_s"], ("best-100.ckpt", "last.ckpt"))
+    t = run("t", "teacher", "inmp_t", [], ("last.ckpt",))
+    d = run("d", "student", "inmp_s", ["+ablation=d"], ("best-150.ckpt", "crash.ckpt"))
+    run("cil", "baseline", "cil", [], ("best-200.ckpt",))  # newest, but not drawable
+    assert viz.find_checkpoint(tmp_path) == d / "best-150.ckpt"  # best-* before a newer last, crash never
+    assert viz.find_checkpoint(tmp_path, prefer="inmp_s") == s / "best-100.ckpt"  # not the (d) job
+    assert viz.find_checkpoint(tmp_path, prefer="inmp_t") == t / "last.ckpt"
+    assert viz.find_checkpoint(tmp_path, prefer="ego_mlp") == d / "best-150.ckpt"  # none: any INMP
+    assert viz.find_checkpoint(tmp_path, stages=("baseline",)) == tmp_path / "cil" / "checkpoints" / "best-200.ckpt"

@@ -286,12 +286,20 @@ def metric_bars(table, label: str, title: str | None = None) -> Figure:
 
 
 # --- inputs for the qualitative notebook -------------------------------------------------------
-def find_checkpoint(root: str | Path, stages: tuple[str, ...] = ("student", "teacher")) -> Path | None:
+def find_checkpoint(root: str | Path, stages: tuple[str, ...] = ("student", "teacher"),
+                    prefer: str | None = None) -> Path | None:
     """A checkpoint under ``root`` of a run whose stage is in ``stages`` (a sweep that also
-    trained baselines still shows an INMP): the newest best-*, else the newest other; never
-    crash.ckpt."""
+    trained baselines still shows an INMP); runs of experiment ``prefer`` first (not a Table 4
+    (b)-(d) job, which records inmp_s too); then the newest best-*, else the newest other;
+    never crash.ckpt."""
+    from inmp.closed_loop.checkpoint import run_dir_of
+
+    def preferred(ckpt: Path) -> bool:
+        run = run_dir_of(ckpt)
+        return prefer is not None and _experiment_beside(run) == prefer and not _is_variant_only(run)
+
     ckpts = [p for p in Path(root).rglob("*.ckpt") if p.name != "crash.ckpt"]
-    ckpts.sort(key=lambda p: (p.name.startswith("best"), p.stat().st_mtime), reverse=True)
+    ckpts.sort(key=lambda p: (preferred(p), p.name.startswith("best"), p.stat().st_mtime), reverse=True)
     return next((p for p in ckpts if checkpoint_stage(p) in stages), None)
 
 
