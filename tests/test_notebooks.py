@@ -230,3 +230,23 @@ def test_find_checkpoint_prefers_the_experiment_then_best_then_newest(tmp_path):
     assert viz.find_checkpoint(tmp_path, prefer="inmp_t") == t / "last.ckpt"
     assert viz.find_checkpoint(tmp_path, prefer="ego_mlp") == d / "best-150.ckpt"  # none: any INMP
     assert viz.find_checkpoint(tmp_path, stages=("baseline",)) == tmp_path / "cil" / "checkpoints" / "best-200.ckpt"
+
+
+def test_metric_bars_clip_rate_intervals_to_0_100():
+    import pandas as pd
+    from matplotlib.collections import LineCollection
+
+    from inmp import viz
+
+    t = pd.DataFrame({"SR (%)": [10.0, 95.0, 0.0], "SR (%) ±95%": [150.0, 20.0, float("nan")],
+                      "SR (%) [paper, CARLA]": [80.0, 90.0, float("nan")]}, index=["a", "b", "c"])
+    ax = viz.metric_bars(t, "SR (%)").axes[0]
+    (bars,) = [c for c in ax.collections if isinstance(c, LineCollection)]
+    ys = np.concatenate([np.asarray(seg).reshape(-1, 2)[:, 1] for seg in bars.get_segments()])
+    ys = ys[np.isfinite(ys)]  # row c has no interval
+    assert ys.min() == 0.0 and ys.max() == 100.0  # 10 ± 150 -> [0, 100]; 95 ± 20 -> [75, 100]
+    assert sorted({round(y, 6) for y in ys}) == [0.0, 75.0, 100.0]
+    # other metrics keep their symmetric interval
+    t2 = pd.DataFrame({"L2 (m)": [2.0], "L2 (m) ±95%": [3.0]}, index=["a"])
+    (bars,) = [c for c in viz.metric_bars(t2, "L2 (m)").axes[0].collections if isinstance(c, LineCollection)]
+    assert sorted(bars.get_segments()[0][:, 1]) == [-1.0, 5.0]

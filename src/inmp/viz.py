@@ -273,8 +273,13 @@ def metric_bars(table, label: str, title: str | None = None) -> Figure:
     x = np.arange(len(table))
     fig = Figure(figsize=(1.1 * len(table) + 2, 3.2), dpi=100, layout="constrained")
     ax = fig.add_subplot()
-    ax.bar(x, table[label].to_numpy(float), yerr=table[f"{label} ±95%"].to_numpy(float), capsize=4,
-           color="tab:blue", alpha=0.8, label="ours: mean ± 95 % CI over seeds")
+    mean, half = table[label].to_numpy(float), table[f"{label} ±95%"].to_numpy(float)
+    lo, hi = mean - half, mean + half
+    if label.endswith("(%)"):  # a t-interval of few seeds can leave [0, 100]; a rate cannot
+        lo, hi = np.clip(lo, 0.0, 100.0), np.clip(hi, 0.0, 100.0)
+    ax.bar(x, mean, yerr=np.stack([mean - lo, hi - mean]), capsize=4, color="tab:blue", alpha=0.8,
+           label="ours: mean, 95 % CI over seeds (clipped to [0, 100])" if label.endswith("(%)")
+           else "ours: mean ± 95 % CI over seeds")
     if paper is not None:
         ax.scatter(x, table[paper].to_numpy(float), marker="x", color="black", zorder=3,
                    label=paper.split("[", 1)[1].rstrip("]"))
