@@ -226,21 +226,30 @@ def episode_videos(root: str | Path) -> dict[int, dict[str, Path]]:
     return out
 
 
+def _run_record(run_dir: Path) -> dict:
+    """A run dir's training record (metrics.json); {} when it has none or it is unreadable."""
+    try:
+        rec = json.loads((run_dir / "metrics.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    return rec if isinstance(rec, dict) else {}
+
+
 def _is_variant_only(run_dir: Path) -> bool:
     """A Table 4 (b)-(d) job: it records experiment inmp_s but is not the paper's INMP-S."""
     from inmp.results import variant_of
     from inmp.results_tables import VARIANT_EXPERIMENT
 
-    try:
-        overrides = json.loads((run_dir / "metrics.json").read_text()).get("overrides")
-    except (OSError, ValueError, AttributeError):
-        return False
-    v = variant_of(overrides)
+    v = variant_of(_run_record(run_dir).get("overrides"))
     return v is not None and v not in VARIANT_EXPERIMENT
 
 
 def _experiment_beside(run_dir: Path) -> str | None:
-    for record in [run_dir / "metrics.json", *sorted(run_dir.glob("eval*.json"))]:
+    """The experiment of a run dir's training record, else of an evaluate json beside it."""
+    exp = _run_record(run_dir).get("experiment")
+    if exp:
+        return str(exp)
+    for record in sorted(run_dir.glob("eval*.json")):
         try:
             exp = json.loads(record.read_text()).get("experiment")
         except (OSError, ValueError, AttributeError):
@@ -313,10 +322,9 @@ def checkpoint_stage(ckpt: Path) -> str | None:
     from the checkpoint's hyper-parameters."""
     from inmp.closed_loop.checkpoint import CheckpointError, read_checkpoint, run_dir_of
 
-    try:
-        return json.loads((run_dir_of(ckpt) / "metrics.json").read_text())["stage"]
-    except (OSError, ValueError, KeyError, TypeError):
-        pass
+    stage = _run_record(run_dir_of(ckpt)).get("stage")
+    if stage:
+        return stage
     try:
         return read_checkpoint(ckpt)["hyper_parameters"]["cfg"]["stage"]
     except CheckpointError:  # unreadable or foreign: not one we can draw

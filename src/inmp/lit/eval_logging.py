@@ -21,9 +21,8 @@ EPISODE_COLUMNS = ("seed", "scenario", "success", "collision", "offroad", "timeo
 
 
 def wants_wandb(mode: str, train_cfg: dict | None) -> bool:
-    """``auto``: when the checkpoint's training run logged to wandb; ``on`` / ``off``: always / never."""
-    if mode not in MODES:
-        raise ValueError(f"wandb={mode!r} must be one of {MODES}")
+    """``auto`` (of ``MODES``, checked by ``inmp.evaluate.wandb_mode``): when the checkpoint's
+    training run logged to wandb; ``on`` / ``off``: always / never."""
     if mode != "auto":
         return mode == "on"
     return "wandb" in ((train_cfg or {}).get("logger") or {})
