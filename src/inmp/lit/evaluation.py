@@ -41,7 +41,7 @@ class OpenLoopMetrics(nn.Module):
         self._gen = torch.Generator().manual_seed(0)
 
     @torch.no_grad()
-    def update(self, out: InmpOutput, batch: Batch) -> None:
+    def update(self, out: InmpOutput, batch: Batch, out_gt: InmpOutput | None = None) -> None:
         d = out.detections
         self.ap.update(d.boxes, d.scores, d.cls, d.valid, batch.agent_boxes, batch.agent_cls,
                        batch.agent_valid)

@@ -91,7 +91,12 @@ class InmpModule(L.LightningModule):
         B = batch.batch_size
         self.log_dict({f"val/{k}": v for k, v in terms.items()}, batch_size=B, sync_dist=True)
         self.log("val/loss", self.total(terms), batch_size=B, sync_dist=True)
-        self.val_metrics.update(self.net(batch, generator=self._generator(batch_idx)), batch)
+        out = self.net(batch, generator=self._generator(batch_idx))
+        # The same candidates' planner with privileged perception (GT actors, no GT inserted)
+        # separates prediction / planning errors from detection errors.
+        out_gt = self.net(batch, nodes=self.net.gt_actor_nodes(batch), run_detection=False,
+                          F_b=out.F_b, generator=self._generator(batch_idx))
+        self.val_metrics.update(out, batch, out_gt=out_gt)
 
     def on_validation_epoch_end(self) -> None:
         values = self.val_metrics.compute()
@@ -100,16 +105,30 @@ class InmpModule(L.LightningModule):
 
     # --- inference (closed loop, evaluation) -------------------------------------------
     @torch.no_grad()
-    def plan(self, batch: Batch) -> dict[str, torch.Tensor]:
+    def plan(self, batch: Batch, perception: str = "learned") -> dict[str, torch.Tensor]:
         """One planning step at inference: ``ego_plan`` [B, F, 3] (tau_0*, t0 ego frame) plus
         ``boxes`` / ``scores`` / ``cls`` / ``valid`` of the detections and ``predictions``
         [B, N, F, 3] of the actors planned against (``actor_boxes`` [B, N, 7]). The candidates
-        come from a generator seeded with the run's seed: the same input gives the same plan."""
-        out = self.net(batch, generator=torch.Generator().manual_seed(int(self.cfg["seed"])))
-        d = out.detections
-        actor_boxes = gather_rows(d.boxes, out.nodes.source.clamp_min(0))
-        return {"ego_plan": out.ego_plan, "boxes": d.boxes, "scores": d.scores, "cls": d.cls,
-                "valid": d.valid, "predictions": out.actor_predictions,
+        come from a generator seeded with the run's seed: the same input gives the same plan.
+
+        perception: ``learned`` plans against the network's own detections; ``gt`` against
+        the batch's GT agents (exact present state; their futures must not be in the batch)
+        and skips detection: the boxes returned are then the GT agents'."""
+        gen = torch.Generator().manual_seed(int(self.cfg["seed"]))
+        if perception == "learned":
+            out = self.net(batch, generator=gen)
+            d = out.detections
+            boxes, scores, cls, valid = d.boxes, d.scores, d.cls, d.valid
+        elif perception == "gt":
+            out = self.net(batch, nodes=self.net.gt_actor_nodes(batch), run_detection=False,
+                           generator=gen)
+            boxes, cls, valid = batch.agent_boxes, batch.agent_cls, batch.agent_valid
+            scores = valid.to(boxes.dtype)
+        else:
+            raise ValueError(f"perception={perception!r} must be learned or gt")
+        actor_boxes = gather_rows(boxes, out.nodes.source.clamp_min(0))
+        return {"ego_plan": out.ego_plan, "boxes": boxes, "scores": scores, "cls": cls,
+                "valid": valid, "predictions": out.actor_predictions,
                 "actor_boxes": actor_boxes, "actor_valid": out.nodes.valid[:, 1:]}
 
     # --- optimisation -------------------------------------------------------------------

@@ -121,6 +121,21 @@ class InmpNet(nn.Module):
                       torch.where(valid, order, torch.full_like(order, -1)),
                       gather_rows(batch.agent_future, take), fut_ok, ego_gt=True)
 
+    def gt_actor_nodes(self, batch: Batch) -> Nodes:
+        """Privileged perception: the GT agents' exact present state as the actors, but no
+        future for anyone (no GT candidate is inserted), as the planner would see them at
+        inference with a perfect detector."""
+        n = self.gt_nodes(batch)
+        return Nodes(n.state, n.size, n.cls, n.valid, torch.zeros_like(n.gt),
+                     torch.zeros_like(n.gt_valid), n.source)
+
+    def set_planner_mode(self, mode: str) -> None:
+        """interactive (f_I, eq. 13) | non_interactive (f_NI): the cost at inference only, so
+        one checkpoint can be evaluated both ways."""
+        if mode not in ("interactive", "non_interactive"):
+            raise ValueError(f"planner.mode={mode!r} must be interactive or non_interactive")
+        self.planner_cfg["mode"] = mode
+
     def detection_nodes(self, batch: Batch, dets: Detections) -> Nodes:
         """Ego + the ``max_actors`` nearest detections (what the network plans against)."""
         order = _nearest(dets.boxes[..., :2], dets.valid, self.max_actors)
@@ -142,9 +157,11 @@ class InmpNet(nn.Module):
 
     def forward(self, batch: Batch, nodes: Nodes | None = None, cand: torch.Tensor | None = None,
                 U_mask: torch.Tensor | None = None, generator: torch.Generator | None = None,
-                run_detection: bool | None = None) -> InmpOutput:
-        """Training (nodes given, usually ``gt_nodes``) or inference (nodes from detections)."""
-        F_b = self.encode(batch)
+                run_detection: bool | None = None, F_b: torch.Tensor | None = None) -> InmpOutput:
+        """Training (nodes given, usually ``gt_nodes``) or inference (nodes from detections).
+        ``F_b`` of an earlier forward on the same batch skips the encoder."""
+        if F_b is None:
+            F_b = self.encode(batch)
         cls_logits, reg = self.head(F_b)
         if run_detection is None:
             run_detection = nodes is None

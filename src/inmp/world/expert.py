@@ -10,6 +10,10 @@ to the target lane):
   car, which yields, needs a shorter headway); meanwhile it adapts its speed to line up with
   the most reachable acceptable slot;
 - lateral: pure pursuit on the tracked lane's centreline (inverted for highway-env's bicycle).
+With ``interactive=False`` it is the non-interactive reference: it treats every car as
+non-cooperative (no shorter rear headway, no preference for a cooperative car's slot), i.e. it
+plans as if nobody reacted to it. The SR gap between the two bounds what an interactive planner
+(f_I) can gain over a non-interactive one (f_NI) in this world.
 LaneKeepingPolicy is the naive reference: keeps its start lane and speed, never merges.
 """
 
@@ -81,8 +85,9 @@ class ExpertDriver:
                  front_headway: float = 0.5, rear_headway: float = 0.8,
                  coop_rear_headway: float = 0.3, ttc_min: float = 3.0,
                  lookahead_time: float = 1.1, end_margin: float = 12.0,
-                 slot_reach: float = 60.0):
+                 slot_reach: float = 60.0, interactive: bool = True):
         self.w = world
+        self.interactive = bool(interactive)
         self.v0 = desired_speed or float(np.mean(world.cfg.speed_range)) + 2.0
         self.min_gap, self.ttc_min = min_gap, ttc_min
         self.front_headway, self.rear_headway = front_headway, rear_headway
@@ -165,6 +170,8 @@ class ExpertDriver:
         ego = self.w.ego_state()
         v_e = float(np.hypot(ego[3], ego[4]))
         traffic = self.w.traffic()
+        if not self.interactive:
+            traffic = dict(traffic, cooperative=np.zeros_like(traffic["cooperative"]))
         here = self.plan[self.k]
         nxt = self.plan[self.k + 1] if self.k + 1 < len(self.plan) else None
         if nxt is not None and self.changing:

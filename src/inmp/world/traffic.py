@@ -5,8 +5,13 @@ Everything here lives in highway-env's frame (x along the road, y to the RIGHT o
 
 The cooperative model: highway-env's MOBIL with politeness 0 never yields, so a dense merge is
 unsolvable by anything but forcing. A ``CooperativeVehicle`` with ``cooperative=True`` driving on
-the lane next to the ramp treats a merging car (a car on the ramp inside the merge window, ahead
-of or alongside it) as its IDM leader, i.e. it slows down and opens a gap in front of itself.
+the lane next to the ramp yields to a merging car (inside the merge window, ahead of it) that
+*commits*: one that noses in, i.e. has moved at least ``COMMIT_OFFSET`` from the ramp centre
+towards the main lane. Once it has seen that for ``COOP_REACTION_TIME`` it treats the merger as
+its IDM leader, i.e. it slows down and opens a gap in front of itself, and keeps doing so while
+the merger stays at least ``COMMIT_RELEASE`` off the ramp centre (hysteresis). Yielding therefore
+responds to the merger's action, not its position: a car that waits on the ramp is never let in,
+and in dense traffic it times out (Bench4Merge's critique of position-triggered yielding).
 
 The others are inattentive to cut-ins: highway-env's IDM would brake at up to 6 m/s^2 for
 anyone who cuts in, which makes a careless merge as safe as a careful one. A non-cooperative
@@ -97,6 +102,9 @@ class CooperativeVehicle(IDMVehicle):
     """
 
     YIELD_MIN_AHEAD = 2.0    # [m]
+    COMMIT_OFFSET = 0.6      # [m] a merger this far off the ramp centre towards us commits
+    COMMIT_RELEASE = 0.3     # [m] ... and stays committed until back within this
+    COOP_REACTION_TIME = 0.3 # [s] a commitment is noticed after this long
     YIELD_DECEL_MAX = 3.5    # [m/s^2] yielding never brakes harder than this
     REACTION_TIME = 0.8      # [s] a cut-in merger is ignored this long (non-cooperative cars)
     CUTIN_DECEL_MAX = 3.5    # [m/s^2] ... then braked for at most this hard ...
@@ -111,6 +119,7 @@ class CooperativeVehicle(IDMVehicle):
         self.cooperative = bool(cooperative)
         self.yield_window = float(yield_window)
         self.yielding = False
+        self.commit_age: dict[int, float] = {}   # id(merger) -> [s] how long it has committed
         self.merger_leader: Vehicle | None = None   # the merger we follow now, if any
         self.cutin_age = 0.0     # [s] how long merger_leader has been our leader
         self._held_acc = 0.0     # acceleration before the cut-in, kept over the reaction time
@@ -149,6 +158,33 @@ class CooperativeVehicle(IDMVehicle):
         super().step(dt)
         if self.merger_leader is not None:
             self.cutin_age += dt
+        if self.cooperative:
+            self._update_commitments(dt)
+
+    def _commit_offset(self, merger: Vehicle) -> float | None:
+        """[m] how far ``merger`` is off the ramp centre towards the yield lane (None if there is
+        no ramp beside our lane). The ramp's merge lane lies one lane width right of ours."""
+        road = self.road
+        if not isinstance(road, MergeRoad) or road.yield_lane is None or \
+                self.lane_index[2] != road.yield_lane:
+            return None
+        ramp_y = self.lane.position(0.0, 0.0)[1] + self.lane.width
+        return float(ramp_y - merger.position[1])
+
+    def _update_commitments(self, dt: float) -> None:
+        mergers = getattr(self.road, "mergers", ())
+        for m in mergers:
+            off = self._commit_offset(m)
+            age = self.commit_age.get(id(m))
+            if off is None or off < (self.COMMIT_RELEASE if age is not None else
+                                     self.COMMIT_OFFSET):
+                self.commit_age.pop(id(m), None)
+            else:
+                self.commit_age[id(m)] = (age or 0.0) + dt
+
+    def committed(self, merger: Vehicle) -> bool:
+        """Whether we have noticed ``merger`` committing to the merge (see the module doc)."""
+        return self.commit_age.get(id(merger), -1.0) >= self.COOP_REACTION_TIME
 
     def required_decel(self) -> float:
         """[m/s^2] constant braking that stops our closing on merger_leader ``BUMPER_GAP / 2``
@@ -180,7 +216,8 @@ class CooperativeVehicle(IDMVehicle):
             self.action["acceleration"] = max(self.action["acceleration"], -self.CUTIN_DECEL_MAX)
 
     def yield_acceleration(self) -> float | None:
-        """IDM acceleration with the nearest merger as leader, or None if nobody to yield to."""
+        """IDM acceleration with the nearest committed merger as leader, or None if nobody to
+        yield to."""
         road = self.road
         if not isinstance(road, MergeRoad) or road.yield_lane is None:
             return None
@@ -192,7 +229,7 @@ class CooperativeVehicle(IDMVehicle):
             ahead = m.position[0] - self.position[0]
             in_zone = road.merge_zone[0] <= m.position[0] <= road.merge_zone[1]
             # Right of our lane centre (hw y grows to the right) = still on / coming from the ramp.
-            if in_zone and m.position[1] > lane_y + 1.0 and \
+            if in_zone and m.position[1] > lane_y + 1.0 and self.committed(m) and \
                     self.YIELD_MIN_AHEAD <= ahead <= self.yield_window:
                 if best is None or ahead < best[0]:
                     best = (ahead, m)
