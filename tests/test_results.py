@@ -21,8 +21,8 @@ import pytest
 
 from inmp.results import ResultsWarning, collect, find_run_dirs, variant_of
 from inmp.results_tables import (
-    CHECK, DASH, VARIANT_TOGGLES, mean_ci, t_quantile_975, table1_detection, table2_prediction, table3_closed_loop,
-    table4_ablation, to_markdown,
+    CHECK, DASH, VARIANT_TOGGLES, mean_ci, t_quantile_975, table1_detection, table2_prediction,
+    table2b_prediction_floors, table3_closed_loop, table4_ablation, table_planning, to_markdown,
 )
 
 # SR per seed 0, 1, 2 of each experiment of the closed-loop sweep.
@@ -71,9 +71,18 @@ def _write(d: Path, name: str, obj: dict) -> None:
     (d / name).write_text(json.dumps(obj))
 
 
+# The open-loop floors of inmp.lit.evaluation (value at seed 0; seed s adds 0.01 * s, agents excepted).
+FLOORS = {"cv_gt_L2@4.0s": 3.5, "best_cand_L2@4.0s": 1.0, "random_cand_L2@4.0s": 6.0, "L2_agents": 10.0,
+          "gt_actor_L2@4.0s": 1.8, "gt_actor_cv_gt_L2@4.0s": 3.2, "gt_actor_best_cand_L2@4.0s": 0.9,
+          "gt_actor_random_cand_L2@4.0s": 5.5, "gt_actor_L2_agents": 12.0, "plan_L2@4.0s": 1.6,
+          "gt_actor_plan_L2@4.0s": 1.4, "ego_cv_L2@4.0s": 2.2, "ego_best_cand_L2@4.0s": 0.7,
+          "ego_random_cand_L2@4.0s": 7.0}
+
+
 def _train_metrics(k: float) -> dict:
+    floors = {f"val/{key}": v + (0.0 if key.endswith("_agents") else k) for key, v in FLOORS.items()}
     return {"val/mAP@1.0": 0.30 + k, "val/AP_vehicle@1.0": 0.40 + k, "val/AP_pedestrian@1.0": 0.20 + k,
-            "val/L2": 2.0 + k, "val/cv_L2": 3.0 + k, "val/minMSD": 2.5 + k, "val/loss": 1.0}
+            "val/L2": 2.0 + k, "val/cv_L2": 3.0 + k, "val/minMSD": 2.5 + k, "val/loss": 1.0, **floors}
 
 
 def make_results_dir(root: Path) -> Path:
@@ -226,12 +235,44 @@ def test_tables_1_2_rows_and_values(results):
     assert "AP_vehicle@4m (%)" in t1 and not [c for c in t1 if c.startswith("AP_vehicle@4m") and "paper" in c]
     assert t1.loc["FCOS3D", "AP_pedestrian (%) [paper, nuScenes]"] == 39.21
     t2 = table2_prediction(runs)
-    assert list(t2.index) == ["NMP", "ESP", "DSDNet", "INMP-S-ND", "INMP-S", "INMP-T", "Constant velocity (floor)"]
+    assert list(t2.index) == ["NMP", "ESP", "DSDNet", "INMP-S-ND", "INMP-S", "INMP-T", "Constant velocity (floor)",
+                              "Constant velocity from GT (floor)"]
     assert t2.loc["INMP-S", "L2 (m)"] == pytest.approx(2.01)
     assert t2.loc["Constant velocity (floor)", "L2 (m)"] == pytest.approx(3.01)  # 9 runs, 3.00..3.02
     assert t2.loc["Constant velocity (floor)", "n"] == 9
     assert math.isnan(t2.loc["Constant velocity (floor)", "minMSD (m)"])
+    assert t2.loc["Constant velocity from GT (floor)", "L2 (m)"] == pytest.approx(3.51)
+    assert t2.loc["Constant velocity from GT (floor)", "n"] == 9
+    assert "detections" in t2.loc["Constant velocity (floor)", "Type"]
+    assert "GT state" in t2.loc["Constant velocity from GT (floor)", "Type"]
     assert t2.loc["DSDNet", "Type"] == "LiDAR-based" and t2.loc["DSDNet", "L2 (m) [paper, nuScenes]"] == 2.04
+
+
+def test_table2b_floors_per_model_and_set(results):
+    t = table2b_prediction_floors(results[0].runs)
+    assert list(t.index) == [f"{m} ({s})" for m in ("INMP-S-ND", "INMP-S", "INMP-T")
+                             for s in ("matched detections", "GT actors")]
+    det, gt = t.loc["INMP-S (matched detections)"], t.loc["INMP-S (GT actors)"]
+    assert det["n"] == 3 and det["Actors"] == "matched detections" and gt["Actors"] == "GT actors"
+    # seeds 0-2 add 0, 0.01, 0.02: every mean is the seed-0 value + 0.01, agents excepted
+    assert [det[c] for c in ("Model L2 (m)", "CV from detections (m)", "CV from GT (m)", "Best candidate (m)",
+                             "Random candidate (m)")] == pytest.approx([2.01, 3.01, 3.51, 1.01, 6.01])
+    assert [gt[c] for c in ("Model L2 (m)", "CV from GT (m)", "Best candidate (m)",
+                            "Random candidate (m)")] == pytest.approx([1.81, 3.21, 0.91, 5.51])
+    assert math.isnan(gt["CV from detections (m)"])  # no detections with GT actors
+    assert det["Agents"] == 10 and gt["Agents"] == 12 and det["Best candidate (m) ±95%"] == pytest.approx(
+        _hw([1.0, 1.01, 1.02]))
+    assert not [c for c in t if "paper" in c]
+
+
+def test_planning_table_plan_beside_its_floors(results):
+    t = table_planning(results[0].runs)
+    assert list(t.index) == ["NINMP-S", "INMP-S-ND", "INMP-S", "INMP-T", "CIL"]  # CIL: eval-only run
+    row = t.loc["INMP-T"]
+    assert [row[c] for c in ("Plan L2 (m)", "Plan L2, GT actors (m)", "Ego CV (m)", "Best ego candidate (m)",
+                             "Random ego candidate (m)")] == pytest.approx([1.61, 1.41, 2.21, 0.71, 7.01])
+    assert row["n"] == 3 and t.loc["CIL", "n"] == 0 and math.isnan(t.loc["CIL", "Plan L2 (m)"])
+    assert not [c for c in t if "paper" in c]
 
 
 def test_empty_dir_gives_paper_rows(tmp_path):
@@ -241,6 +282,7 @@ def test_empty_dir_gives_paper_rows(tmp_path):
     assert list(t3.index) == ["CIL", "VTP", "NINMP-S", "INMP-S-ND", "INMP-S", "INMP-T"]
     assert t3["n"].eq(0).all() and t3["SR (%)"].isna().all()
     assert len(table4_ablation(res.runs)) == 5 and len(table1_detection(res.runs)) == 6
+    assert len(table2b_prediction_floors(res.runs)) == 6 and table_planning(res.runs)["n"].eq(0).all()
     with pytest.raises(FileNotFoundError, match="does not exist"):
         find_run_dirs(tmp_path / "nope")
 

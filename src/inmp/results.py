@@ -18,9 +18,10 @@ found recursively under the given roots, so single runs, sweep dirs and whole ou
   status failed, an unreadable or truncated json, or a training job dir without its record.
   Each is also reported with a warning; the rest still builds.
 
-The tables (``table1_detection`` .. ``table4_ablation``) live in ``inmp.results_tables``.
+The tables (``table1_detection`` .. ``table4_ablation``, plus ours only: ``table2b_prediction_floors``
+and ``table_planning``) live in ``inmp.results_tables``.
 
-    python -m inmp.results DIR [DIR ...] [--table 1|2|3|4|all] [--markdown] [--save OUT_DIR]
+    python -m inmp.results DIR [DIR ...] [--table 1|2|2b|plan|3|4|all] [--markdown] [--save OUT_DIR]
 """
 
 from __future__ import annotations
@@ -38,8 +39,8 @@ from omegaconf import OmegaConf
 
 from inmp.record import RECORD_FILE
 from inmp.results_tables import (  # noqa: F401  (re-exported: the public API of inmp.results)
-    PAPER_NAMES, TABLES, TITLES, mean_ci, table1_detection, table2_prediction, table3_closed_loop,
-    table4_ablation, to_markdown,
+    PAPER_NAMES, TABLES, TITLES, mean_ci, table1_detection, table2_prediction, table2b_prediction_floors,
+    table3_closed_loop, table4_ablation, table_planning, to_markdown,
 )
 
 EVAL_FILE = "eval.json"
@@ -244,7 +245,7 @@ def collect(*roots: str | Path, warn: bool = True) -> Results:
 
 
 def all_tables(runs: pd.DataFrame) -> dict[str, pd.DataFrame]:
-    """{"1": Table 1, ..., "4": Table 4} of a runs DataFrame."""
+    """{"1": Table 1, "2": Table 2, "2b": its floors, "plan": planning, "3", "4"} of a runs DataFrame."""
     return {k: f(runs) for k, f in TABLES.items()}
 
 

@@ -2,8 +2,12 @@
 
 Every table keeps the paper's rows in the paper's order, whether or not we have runs for them
 (ours are then NaN with ``n`` = 0), plus rows of ours the paper lacks (the constant-velocity
-floor in Table 2; Ego-MLP and the expert / lane-keeping references of ``inmp.evaluate`` in
-Table 3 when present). For each metric M the columns are:
+floors in Table 2; Ego-MLP and the expert / lane-keeping references of ``inmp.evaluate`` in
+Table 3 when present). Two tables are ours only (``inmp.lit.evaluation`` defines their keys):
+Table 2b, each model's L2 at 4 s beside its floors (constant velocity from the same detections
+and from GT state, best and random candidate) on matched detections and with GT actors, and
+the planning table, plan L2 at 4 s beside the ego's floors and the GT-actor plan. For each
+metric M the columns are:
 
 - ``M``: our mean over the completed runs of the row (one run per seed),
 - ``M ±95%``: half-width of the 95 % Student-t interval over those runs (NaN for n < 2),
@@ -23,7 +27,7 @@ also count for those rows in Tables 1-3 and plain ``inmp_s_nd`` / ``inmp_s`` run
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pandas as pd
@@ -40,6 +44,8 @@ VARIANT_TOGGLES = {
     "d": (False, True, True), "e": (True, True, True),
 }
 CHECK, DASH = "\u2713", "\u2013"
+# The INMP rows (Tables 1-2): the models with detections and predicted actors.
+INMP = ("inmp_s_nd", "inmp_s", "inmp_t")
 
 # t_{0.975, df} for df = 1..30; above, the Cornish-Fisher expansion (error < 1e-5 at df = 30).
 _T975 = (12.706205, 4.302653, 3.182446, 2.776445, 2.570582, 2.446912, 2.364624, 2.306004,
@@ -164,9 +170,11 @@ def table1_detection(df: pd.DataFrame) -> pd.DataFrame:
 
 
 def table2_prediction(df: pd.DataFrame) -> pd.DataFrame:
-    """Table 2: L2 at 4 s and minMSD (m), paper's numbers on nuScenes, plus our constant-velocity
-    floor (``cv_L2``: constant-velocity extrapolation of the same matched agents, pooled over the
-    runs of the three INMP rows; it has no samples, hence no minMSD)."""
+    """Table 2: L2 at 4 s and minMSD (m), paper's numbers on nuScenes, plus our two
+    constant-velocity floors on the same matched agents, each pooled over the runs of the three
+    INMP rows (no samples, hence no minMSD): from the same detections' boxes (``cv_L2``) and from
+    the matched GT agents' own state (``cv_gt_L2@4.0s``). Per model, with the candidate floors
+    and the GT-actor set: Table 2b."""
     lidar, vision = (("Type", "LiDAR-based"),), (("Type", "Vision-based"),)
     rows = [Row("NMP", paper=(2.36, 3.22), fields=lidar), Row("ESP", paper=(2.15, 2.93), fields=lidar),
             Row("DSDNet", paper=(2.04, 2.65), fields=lidar)]
@@ -174,11 +182,55 @@ def table2_prediction(df: pd.DataFrame) -> pd.DataFrame:
                   fields=vision)
     metrics = [Metric("L2", "L2 (m)"), Metric("minMSD", "minMSD (m)")]
     table = build_table(df, rows, metrics, "nuScenes")
-    floor = Row("Constant velocity (floor)", experiments=("inmp_s_nd", "inmp_s", "inmp_t"),
-                variants=tuple(VARIANT_EXPERIMENT), fields=(("Type", "ours, on the same agents"),))
-    cv = build_table(df.rename(columns={"L2": "_model_L2", "cv_L2": "L2", "minMSD": "_model_minMSD"}),
-                     [floor], metrics, "nuScenes")
-    return pd.concat([table, cv])
+    floors = []
+    for name, key, kind in (("Constant velocity (floor)", "cv_L2", "their detections"),
+                            ("Constant velocity from GT (floor)", "cv_gt_L2@4.0s", "their GT state")):
+        floor = Row(name, experiments=INMP, variants=tuple(VARIANT_EXPERIMENT),
+                    fields=(("Type", f"ours, same agents: CV of {kind}"),))
+        floors.append(build_table(df.drop(columns=["L2", "minMSD"], errors="ignore").rename(columns={key: "L2"}),
+                                  [floor], metrics, "nuScenes"))
+    return pd.concat([table, *floors])
+
+
+# Table 2b: per prediction set, the key of each column (None: not measured on that set).
+FLOOR_COLUMNS = ("Model L2 (m)", "CV from detections (m)", "CV from GT (m)", "Best candidate (m)",
+                 "Random candidate (m)", "Agents")
+FLOOR_KEYS = {
+    "matched detections": ("L2", "cv_L2", "cv_gt_L2@4.0s", "best_cand_L2@4.0s", "random_cand_L2@4.0s",
+                           "L2_agents"),
+    "GT actors": ("gt_actor_L2@4.0s", None, "gt_actor_cv_gt_L2@4.0s", "gt_actor_best_cand_L2@4.0s",
+                  "gt_actor_random_cand_L2@4.0s", "gt_actor_L2_agents"),
+}
+_NOT_MEASURED = "_not_measured"
+
+
+def table2b_prediction_floors(df: pd.DataFrame) -> pd.DataFrame:
+    """Table 2b (ours): each INMP model's prediction L2 at 4 s (m) beside its floors, on two
+    agent sets: the matched detections of Table 2, and the GT actors (the same network planning
+    against the GT agents' exact present state). ``Agents``: agents scored per run."""
+    parts = []
+    for actors, keys in FLOOR_KEYS.items():
+        rows = [replace(r, name=f"{r.name} ({actors})", paper=None, fields=(("Actors", actors),))
+                for r in _ours(*INMP, paper=(None,) * len(INMP))]
+        metrics = [Metric(k or _NOT_MEASURED, label, in_paper=False) for k, label in zip(keys, FLOOR_COLUMNS)]
+        parts.append(build_table(df, rows, metrics, "nuScenes"))
+    # each model's two sets side by side
+    return pd.concat([pd.concat([p.iloc[[i]] for p in parts]) for i in range(len(INMP))])
+
+
+def table_planning(df: pd.DataFrame) -> pd.DataFrame:
+    """Open-loop planning (ours): plan L2 at 4 s to the expert (m) beside its floors: the plan of
+    the same network with GT actors, the ego's constant velocity, and the best and a random of
+    the ego's candidates (the sampler's ceiling and a no-skill scorer). Baselines have no
+    candidates (their floors are NaN) and appear when present."""
+    rows = [replace(r, paper=None) for r in _ours("ninmp_s", *INMP, paper=(None,) * 4)]
+    rows += [Row(PAPER_NAMES[e], experiments=(e,), only_if_present=True) for e in ("cil", "vtp", "ego_mlp")]
+    metrics = [Metric("plan_L2@4.0s", "Plan L2 (m)", in_paper=False),
+               Metric("gt_actor_plan_L2@4.0s", "Plan L2, GT actors (m)", in_paper=False),
+               Metric("ego_cv_L2@4.0s", "Ego CV (m)", in_paper=False),
+               Metric("ego_best_cand_L2@4.0s", "Best ego candidate (m)", in_paper=False),
+               Metric("ego_random_cand_L2@4.0s", "Random ego candidate (m)", in_paper=False)]
+    return build_table(df, rows, metrics, "")
 
 
 def table3_closed_loop(df: pd.DataFrame) -> pd.DataFrame:
@@ -206,9 +258,12 @@ def table4_ablation(df: pd.DataFrame) -> pd.DataFrame:
     return build_table(df, rows, [Metric("SR", "SR (%)", 100.0)], "CARLA")
 
 
-TABLES = {"1": table1_detection, "2": table2_prediction, "3": table3_closed_loop, "4": table4_ablation}
+TABLES = {"1": table1_detection, "2": table2_prediction, "2b": table2b_prediction_floors,
+          "plan": table_planning, "3": table3_closed_loop, "4": table4_ablation}
 TITLES = {
     "1": "Table 1: object detection (AP at 1 m)", "2": "Table 2: trajectory prediction",
+    "2b": "Table 2b: prediction L2 at 4 s and its floors (ours)",
+    "plan": "Open-loop planning: plan L2 at 4 s and its floors (ours)",
     "3": "Table 3: closed-loop driving", "4": "Table 4: distillation ablation (closed loop)",
 }
 

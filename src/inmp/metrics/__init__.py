@@ -25,3 +25,9 @@ __all__ = [
     "headings_from_xy",
     "match_detections",
 ]
+
+# Floors of the open-loop metrics (``inmp.lit.evaluation.OpenLoopMetrics``).
+from inmp.metrics.planning import ego_constant_velocity  # noqa: E402
+from inmp.metrics.prediction import best_candidate, invert_index, random_candidate  # noqa: E402
+
+__all__ += ["best_candidate", "ego_constant_velocity", "invert_index", "random_candidate"]

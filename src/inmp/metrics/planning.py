@@ -7,6 +7,9 @@ Two L2 conventions, named apart because papers mix them:
 Collision: the plan's ego footprint (w across, l along the plan heading at each step) is
 tested against every valid GT agent's future box at the same step with a separating-axis
 test; ``plan_collision_rate@{t}s`` is the fraction of samples colliding at any step up to t.
+
+``ego_constant_velocity`` is the plan L2's floor without any learning: straight ahead at the
+ego's current speed (the t0 ego frame has the ego at the origin heading along +x).
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ import torch
 from torchmetrics import Metric
 
 from inmp.metrics._common import check_shape, horizon_name
+from inmp.metrics.prediction import constant_velocity
 
 # Below this step length (m) a 2-D plan keeps its previous heading: atan2 of ~0 is noise.
 _MIN_STEP_FOR_HEADING = 1e-3
@@ -61,6 +65,13 @@ def headings_from_xy(xy: torch.Tensor) -> torch.Tensor:
         last = torch.where(moving[:, f], ang[:, f], last)
         out[:, f] = last
     return out
+
+
+def ego_constant_velocity(speed: torch.Tensor, num_steps: int, dt: float = 0.5) -> torch.Tensor:
+    """The ego going straight along x at its current speed: speed [B] (m/s) -> [B, F, 2]."""
+    boxes = speed.new_zeros(*speed.shape, 7)  # (x, y, w, l, yaw, vx, vy): at the origin, heading +x
+    boxes[..., 5] = speed
+    return constant_velocity(boxes, num_steps, dt)
 
 
 class PlanningL2(Metric):

@@ -12,6 +12,11 @@ nearest not-yet-taken valid GT agent of the same class whose centre (BEV x, y at
 (``inmp.metrics.detection.greedy_match``). A matched GT agent contributes at future step f
 when its ``gt_future_valid[f]`` is set; unmatched GT agents and false-positive detections
 contribute nothing (their effect is measured by AP).
+
+Floors and ceilings of a predictor that picks one of K sampled candidates (each scored with
+``PredictionL2`` on the same agents as the model): ``constant_velocity`` (no learning at all),
+``random_candidate`` (a scorer with no skill) and ``best_candidate`` (the candidate nearest
+the GT at the last step: no scorer over that candidate set can do better at t = F * dt).
 """
 
 from __future__ import annotations
@@ -72,6 +77,55 @@ def constant_velocity(boxes: torch.Tensor, num_steps: int, dt: float = 0.5) -> t
         )
     t = torch.arange(1, num_steps + 1, dtype=boxes.dtype, device=boxes.device) * dt
     return boxes[..., None, 0:2] + boxes[..., None, 5:7] * t[:, None]
+
+
+def invert_index(idx: torch.Tensor, size: int) -> torch.Tensor:
+    """Inverse of a one-to-one partial index map, -1 where nothing points.
+
+    idx [B, n] long with values in [-1, size) (-1: none; the others distinct per row) ->
+    [B, size] long with out[b, idx[b, i]] = i. E.g. each actor node's source agent
+    (``Nodes.source``) -> each GT agent's node, or each GT agent's matched detection
+    (``match_detections``) -> each detection's GT agent.
+    """
+    out = torch.full((idx.shape[0], size), -1, dtype=torch.long, device=idx.device)
+    b, i = (idx >= 0).nonzero(as_tuple=True)
+    out[b, idx[b, i]] = i
+    return out
+
+
+def _take_candidate(cand: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+    """cand [..., K, F, 2+], k [...] long -> the x, y of candidate k [..., F, 2]."""
+    F = cand.shape[-2]
+    idx = k[..., None, None, None].expand(*k.shape, 1, F, 2)
+    return cand[..., :2].gather(-3, idx).squeeze(-3)
+
+
+def best_candidate(cand: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """The candidate nearest ``target`` at the last step (the sampler's ceiling at t = F * dt).
+
+    cand [..., K, F, 2+], target [..., F, 2+] -> [..., F, 2] (x, y); ties: the lower index.
+    Only the last step is minimised, so earlier steps of the result are no ceiling.
+    """
+    if cand.dim() < 3 or cand.shape[:-3] != target.shape[:-2] or cand.shape[-2] != target.shape[-2]:
+        raise MetricInputError(
+            f"best_candidate: cand {tuple(cand.shape)} must be [..., K, F, 2+] and target "
+            f"{tuple(target.shape)} [..., F, 2+] with the same leading dims and F"
+        )
+    err = (cand[..., -1, :2].double() - target[..., None, -1, :2].double()).norm(dim=-1)  # [..., K]
+    return _take_candidate(cand, err.argmin(-1))
+
+
+def random_candidate(cand: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+    """One candidate drawn uniformly per leading index (a scorer with no skill).
+
+    cand [..., K, F, 2+] -> [..., F, 2] (x, y). One draw per leading index whether or not that
+    row is used later, so the stream (and the result) depends on shapes and seed only; drawn on
+    the generator's device, so a seed gives the same choice on CPU and GPU.
+    """
+    if cand.dim() < 3:
+        raise MetricInputError(f"random_candidate: cand {tuple(cand.shape)} must be [..., K, F, 2+]")
+    k = torch.randint(cand.shape[-3], cand.shape[:-3], generator=generator, device=generator.device)
+    return _take_candidate(cand, k.to(cand.device))
 
 
 class PredictionL2(Metric):
