@@ -27,7 +27,7 @@ teacher:
   ckpt: auto
   seed: 0
 optim:
-  lr: 1.0e-4          # paper §4.1 (Adam)
+  lr: 1.0e-3          # Adam; the paper's 1e-4 (§4.1) is for pretrained backbones: from scratch it barely moves L_P in 300 steps
   weight_decay: 0.0
   scheduler: cosine   # cosine | none
   warmup_steps: 20

@@ -11,7 +11,7 @@ window:
   future: 8                     # F future steps at 0.5 s (4 s)
   stride: 1                     # 2 Hz frames between successive windows
   max_agents: 32                # N agents kept (nearest first), padded
-  route_points: 20              # P route points ...
+  route_points: 40              # P route points (longer than 4 s at 28 m/s, or E_g rewards braking) ...
   route_spacing: 3.0            # ... every 3 m ahead
   agent_margin: 2.0             # m beyond the grid within which agents are kept
 flow: false                     # teacher: true (backward DIS flow, cached on first use)

@@ -11,11 +11,25 @@ head_hidden: 48
 energy_hidden: 64
 max_actors: 8
 gt_threshold: 1.0
+# The sampler prior is fitted to the embedded world (val windows, min over candidates of L2 at
+# 4 s to the expert's future: 4.9 m with the NMP defaults, 1.4 m with these): highway traffic
+# drifts little laterally (max_lat_accel 1 m/s^2) and rarely brakes hard; the SDV brakes on
+# the ramp and accelerates into gaps, so it gets its own wider, mostly-accelerating prior.
 sampler:
-  num_candidates: 32
+  num_candidates: 64
   future: 8
   dt: 0.5
-anchors: {}
+  accel_range: [-2.0, 2.0]
+  keep_speed_prob: 0.8
+  max_lat_accel: 1.0
+  stratified: true          # Latin hypercube over a node's candidates
+  ego:
+    accel_range: [-5.0, 3.0]
+    keep_speed_prob: 0.1
+    max_lat_accel: 1.0
+# velocities regressed as v / 10 (raw m/s were 91 % of the initial L_OR)
+anchors:
+  vel_scale: 10.0
 safety: {}
 detection:
   score_thresh: 0.2

@@ -28,7 +28,8 @@ from tqdm.auto import tqdm
 
 from inmp.world.types import Episode, Lane, RoadGeometry
 
-FORMAT_VERSION = 3  # 2: merge route follows the ramp, stateless DIS flow; 3: late cut-in reactions
+FORMAT_VERSION = 4  # 2: merge route follows the ramp, stateless DIS flow; 3: late cut-in reactions;
+#                    4: cooperative cars yield only to a committing merger
 FRAME_HZ = 2.0  # camera frames and HD maps are stored at 2 Hz (the paper's 0.5 s steps)
 
 

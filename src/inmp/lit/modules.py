@@ -19,7 +19,8 @@ from inmp.data.sample import Batch
 from inmp.lit.evaluation import OpenLoopMetrics
 from inmp.losses.detection import l_oc, l_or
 from inmp.losses.distill import l_doc, l_df, l_dor
-from inmp.losses.planning import distill_planning_loss, planning_loss
+from inmp.losses.planning import (distance_targets, distill_planning_loss, planning_loss,
+                                  soft_planning_loss)
 from inmp.model.detection import assign_targets
 from inmp.model.inmp import InmpNet, InmpOutput, build_inmp, gather_rows
 
@@ -46,15 +47,27 @@ class InmpModule(L.LightningModule):
         """L_OC, L_OR (§3.2) and L_P (eq. 14) of one forward pass; also the anchor targets."""
         tg = assign_targets(self.net.anchors, batch.agent_boxes, batch.agent_cls, batch.agent_valid,
                             self.net.anchor_cfg)
-        nodes = out.nodes
-        target = torch.where(nodes.gt_valid, torch.zeros_like(nodes.cls), torch.full_like(nodes.cls, -1))
         terms = {
             "L_OC": l_oc(out.cls_logits, tg.labels, self.loss_cfg.get("neg_pos_ratio", 3.0)),
             "L_OR": l_or(out.reg, tg.reg_targets, tg.labels),
-            "L_P": planning_loss(out.plan.marginals, out.plan.pair_marginals, nodes.valid,
-                                 target.long(), out.U_mask),
+            "L_P": self.l_p(out),
         }
         return terms, tg
+
+    def l_p(self, out: InmpOutput) -> torch.Tensor:
+        """L_P (eq. 14) with the GT candidate as the target (``loss.p_target: hard``, the
+        paper's) or distance-aware soft targets over all candidates (``soft``)."""
+        nodes, kind = out.nodes, self.loss_cfg.get("p_target", "hard")
+        if kind == "soft":
+            q, q_pair = distance_targets(out.cand, nodes.gt, nodes.gt_valid,
+                                         float(self.loss_cfg.get("p_temperature", 1.0)))
+            return soft_planning_loss(out.plan.marginals, out.plan.pair_marginals, q, q_pair,
+                                      nodes.valid & nodes.gt_valid)
+        if kind != "hard":
+            raise ValueError(f"loss.p_target={kind!r} must be hard or soft")
+        target = torch.where(nodes.gt_valid, torch.zeros_like(nodes.cls), torch.full_like(nodes.cls, -1))
+        return planning_loss(out.plan.marginals, out.plan.pair_marginals, nodes.valid,
+                             target.long(), out.U_mask)
 
     def total(self, terms: dict[str, torch.Tensor]) -> torch.Tensor:
         lc = self.loss_cfg

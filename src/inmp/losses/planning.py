@@ -12,6 +12,10 @@ normalised by its number of terms (valid nodes, valid unordered pairs). Targets 
   and for a pair the excluded joint assignments are those with x_i in U'_i or x_j in U'_j.
   So near-GT candidates are neither pushed down nor counted as competitors.
 - soft: teacher marginals q (distillation): H = -sum_x q(x) log p(x), no exclusion.
+- distance-aware (``p_target: soft``): q_i(x) = softmax_x(-D(x, tau_hat_i) / T) over node i's
+  candidates, D the mean L2 waypoint distance, and q_ij = q_i q_j for pairs. The GT as the only
+  positive teaches "GT vs the rest", but at inference the GT is not among the candidates; these
+  targets teach the ranking of the *sampled* candidates by their distance to the GT.
 
 L_DP = L_P(T^T, T^S) (soft, teacher detached) in the samples where the student's chosen
 trajectories are further from the GT than the teacher's,
@@ -100,6 +104,19 @@ def soft_planning_loss(
     pair = -(qp * _log(pair_marginals)).sum((-1, -2))
     pair_ok = valid[:, :, None] & valid[:, None] & _upper(V, valid.device)
     return _reduce(node, valid, pair, pair_ok, reduction)
+
+
+def distance_targets(cand: torch.Tensor, gt: torch.Tensor, gt_valid: torch.Tensor,
+                     temperature: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Distance-aware targets (module docstring): cand [B, V, K, F, 3], gt [B, V, F, 3], gt_valid
+    [B, V] -> (q [B, V, K], q_pair [B, V, V, K, K]); nodes without a GT get uniform rows (they
+    are masked out of the loss by ``valid``)."""
+    if temperature <= 0:
+        raise ValueError(f"loss.p_temperature must be > 0 (metres), got {temperature}")
+    d = trajectory_distance(cand, gt[:, :, None])
+    q = torch.softmax(-d / temperature, -1)
+    q = torch.where(gt_valid[..., None], q, torch.full_like(q, 1.0 / q.shape[-1]))
+    return q.detach(), (q[:, :, None, :, None] * q[:, None, :, None, :]).detach()
 
 
 def chosen_distance(cand: torch.Tensor, chosen: torch.Tensor, gt: torch.Tensor, gt_valid: torch.Tensor) -> torch.Tensor:

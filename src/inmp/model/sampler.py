@@ -38,9 +38,12 @@ class TrajectorySampler:
 
     Curvature is bounded by ``max_curvature`` and by the lateral acceleration
     ``max_lat_accel / v0^2`` so fast agents get gentle arcs. Pedestrians (``cls == PEDESTRIAN``)
-    use their own acceleration range, curvature bound and speed cap. The last candidate of
+    use their own acceleration range, curvature bound and speed cap. ``stratified`` draws the
+    acceleration and curvatures of a node's K candidates by Latin hypercube. The last candidate of
     every node is the constant-velocity straight line (index K-1, so inserting the ground truth
-    at index 0 keeps it).
+    at index 0 keeps it). ``ego``: overrides of these parameters for node 0, the SDV (whose
+    motion, e.g. braking on the ramp and accelerating into a gap, differs from the traffic's);
+    None samples the SDV like every actor.
     """
 
     def __init__(
@@ -58,6 +61,8 @@ class TrajectorySampler:
         ped_max_curvature: float = 1.0,
         ped_max_speed: float = 3.0,
         substeps: int = 10,
+        stratified: bool = False,
+        ego: dict | None = None,
     ) -> None:
         if K < 1:
             raise ValueError(f"TrajectorySampler.K must be >= 1, got {K}")
@@ -73,6 +78,16 @@ class TrajectorySampler:
         self.kind_probs = torch.tensor(kind_probs, dtype=torch.float64) / sum(kind_probs)
         self.ped_accel_range, self.ped_max_curvature = ped_accel_range, ped_max_curvature
         self.ped_max_speed = ped_max_speed
+        self.stratified = bool(stratified)
+        self.ego = None
+        if ego:
+            own = dict(accel_range=accel_range, keep_speed_prob=keep_speed_prob,
+                       max_curvature=max_curvature, max_lat_accel=max_lat_accel,
+                       max_speed=max_speed, kind_probs=kind_probs, stratified=stratified)
+            bad = sorted(set(ego) - set(own))
+            if bad:
+                raise ValueError(f"model.sampler.ego: unknown key(s) {bad}; valid: {sorted(own)}")
+            self.ego = TrajectorySampler(K, F, dt, substeps=substeps, **{**own, **dict(ego)})
 
     def sample_params(
         self, state: torch.Tensor, generator: torch.Generator | None = None, cls: torch.Tensor | None = None
@@ -84,7 +99,13 @@ class TrajectorySampler:
         ped = _is_ped(cls, B, V, dev)[..., None]
 
         def u(lo, hi):
-            return lo + (hi - lo) * torch.rand(shape, generator=generator, device=dev, dtype=dt)
+            r = torch.rand(shape, generator=generator, device=dev, dtype=dt)
+            if self.stratified:
+                # Latin hypercube over the K candidates: one draw per 1/K stratum, shuffled, so
+                # a node's K values cover the range evenly (fewer near-duplicates, smaller gaps).
+                perm = torch.rand(shape, generator=generator, device=dev, dtype=dt).argsort(-1)
+                r = (perm.to(dt) + r) / self.K
+            return lo + (hi - lo) * r
 
         kind = torch.multinomial(self.kind_probs.to(dev), B * V * self.K, replacement=True, generator=generator)
         kind = kind.view(shape)
@@ -150,7 +171,11 @@ class TrajectorySampler:
         self, state: torch.Tensor, generator: torch.Generator | None = None, cls: torch.Tensor | None = None
     ) -> torch.Tensor:
         """state [B, V, 4] (x, y, yaw, speed), cls [B, V] optional -> cand [B, V, K, F, 3]."""
-        return self.rollout(state, self.sample_params(state, generator, cls), cls)
+        cand = self.rollout(state, self.sample_params(state, generator, cls), cls)
+        if self.ego is None:
+            return cand
+        ego = self.ego.sample(state[:, :1], generator, None if cls is None else cls[:, :1])
+        return torch.cat([ego, cand[:, 1:]], 1)
 
 
 def insert_ground_truth(
