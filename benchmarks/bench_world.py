@@ -3,10 +3,12 @@
 Prints, measured side by side in this process:
 - steps/s (one 0.1 s agent step) of inmp.world.World with zero control and with the expert,
   next to highway-env's own merge-v0 stepped at the same rates (10 Hz policy, 20 Hz physics);
-- success rate of ExpertDriver, of a careless merger (the expert with gap acceptance switched
-  off) and of LaneKeepingPolicy over --episodes seeds from --seed-start, side by side. On the
-  default merge the careless merger must fail clearly more often than the expert: only waiting
-  for a gap / a cooperative car that yields gets in safely. "unsafe": a follower was forced to
+- success rate of ExpertDriver, of its non-interactive copy (``interactive=False``: it treats
+  every car as non-cooperative), of a careless merger (the expert with gap acceptance switched
+  off) and of LaneKeepingPolicy over --episodes seeds from --seed-start, side by side, with
+  Wilson 95 % intervals and the paired discordant counts of the two experts. On the default
+  merge cooperative cars yield only to a merger that commits, so the expert that counts on
+  them must beat the non-interactive one clearly, and the careless merger collides. "unsafe": a follower was forced to
   brake harder than 4.5 m/s^2 (not a failure).
 
     python benchmarks/bench_world.py --episodes 40 [--seed-start 30000] [--scenario merge]
@@ -21,6 +23,13 @@ import numpy as np
 
 from inmp.world.expert import ExpertDriver, LaneKeepingPolicy
 from inmp.world.sim import World, WorldConfig, run_episode
+
+
+class NonInteractiveExpert(ExpertDriver):
+    """The privileged expert that plans as if nobody yielded (``ckpt=expert_ni``)."""
+
+    def __init__(self, world: World):
+        super().__init__(world, interactive=False)
 
 
 class NaiveMerger(ExpertDriver):
@@ -54,11 +63,19 @@ def highway_env_steps_per_s(steps: int) -> float:
     return steps / (time.perf_counter() - t0)
 
 
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of a rate k / n."""
+    p = k / n
+    mid, half = p + z * z / (2 * n), z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return (mid - half) / (1 + z * z / n), (mid + half) / (1 + z * z / n)
+
+
 def success_rate(cfg: WorldConfig, seeds: range, policy) -> dict:
     infos = [run_episode(cfg, s, policy=policy).info for s in seeds]
     return {k: float(np.mean([i[k] for i in infos])) for k in
             ("success", "collision", "offroad", "timeout", "unsafe")} | {
-        "steps": float(np.mean([i["steps"] for i in infos]))}
+        "steps": float(np.mean([i["steps"] for i in infos])),
+        "per_episode": [bool(i["success"]) for i in infos]}
 
 
 def main() -> None:
@@ -77,12 +94,17 @@ def main() -> None:
     print(f"inmp World + expert:       {ours_e:7.1f} steps/s  ({ours_e / base:.2f}x merge-v0)")
     seeds = range(args.seed_start, args.seed_start + args.episodes)
     print(f"{args.scenario}: {args.episodes} episodes each, seeds {seeds[0]}..{seeds[-1]}")
-    for name, pol in (("expert", None), ("careless merger", NaiveMerger),
-                      ("lane keeping", LaneKeepingPolicy)):
-        r = success_rate(cfg, seeds, pol)
-        print(f"{name:>15}: SR {r['success']:.3f}  collision {r['collision']:.3f}  "
-              f"offroad {r['offroad']:.3f}  timeout {r['timeout']:.3f}  "
+    runs = {}
+    for name, pol in (("expert", None), ("expert_ni", NonInteractiveExpert),
+                      ("careless merger", NaiveMerger), ("lane keeping", LaneKeepingPolicy)):
+        r = runs[name] = success_rate(cfg, seeds, pol)
+        lo, hi = wilson(sum(r["per_episode"]), len(seeds))
+        print(f"{name:>15}: SR {r['success']:.3f} [{lo:.3f}, {hi:.3f}]  collision "
+              f"{r['collision']:.3f}  offroad {r['offroad']:.3f}  timeout {r['timeout']:.3f}  "
               f"unsafe {r['unsafe']:.3f}  mean steps {r['steps']:.0f}", flush=True)
+    a, b = (np.array(runs[k]["per_episode"]) for k in ("expert", "expert_ni"))
+    print(f"expert vs expert_ni, same seeds: only expert {int((a & ~b).sum())}, only "
+          f"expert_ni {int((~a & b).sum())} (discordant pairs)")
 
 
 if __name__ == "__main__":

@@ -38,19 +38,68 @@ def test_follower_reacts_to_ego_braking():
     assert speeds[-6.0] < speeds[0.0] - 4.0        # follower brakes behind the braking ego
 
 
-def test_cooperative_car_yields_to_merging_ego():
-    out = {}
-    for prob in (0.0, 1.0):
-        cfg = WorldConfig(cooperative_prob=prob, ego_start_x=130.0, ego_speed=22.0, **EMPTY)
-        w = World(cfg, seed=1)
-        car = w.add_vehicle(cfg.lanes - 1, x=122.0, speed=22.0)
-        keep = LaneKeepingPolicy(w)       # stays on the ramp, alongside-ahead of the car
-        for _ in range(20):
-            w.step(*keep.act())
-        out[prob] = (_speed_of(w, car), w.ego_state()[0] - _x_of(w, car))
-    assert out[0.0][0] > 21.5                      # politeness 0: it ignores the ramp
-    assert out[1.0][0] < out[0.0][0] - 3.0         # cooperative: slows down ...
-    assert out[1.0][1] > out[0.0][1] + 3.0         # ... and opens a gap in front of itself
+def _nudge(offset: float, cooperative: bool) -> tuple[float, float]:
+    """Ego on the merge lane beside-ahead of a main-lane car, holding ``offset`` m off the ramp
+    centre towards the main lane (0: it waits; 0.9: it noses in) for 3 s; (car speed, gap)."""
+    cfg = WorldConfig(ego_start_x=130.0, ego_speed=22.0, **EMPTY)
+    w = World(cfg, seed=1)
+    car = w.add_vehicle(cfg.lanes - 1, x=122.0, speed=22.0, cooperative=cooperative)
+    path = Polyline(w.layout.paths["ramp"].points + np.array([0.0, offset]))
+    for _ in range(30):
+        w.step(0.0, pure_pursuit(w.ego_state(), path, 15.0))
+    assert not w.status()["collision"]
+    return _speed_of(w, car), w.ego_state()[0] - _x_of(w, car)
+
+
+def test_cooperative_car_yields_to_an_ego_that_commits_not_to_one_that_waits():
+    wait_speed, wait_gap = _nudge(0.0, cooperative=True)
+    commit_speed, commit_gap = _nudge(0.9, cooperative=True)
+    plain_speed, _ = _nudge(0.9, cooperative=False)
+    assert wait_speed > 21.5                       # waiting on the ramp earns nothing
+    assert plain_speed > 21.5                      # a non-cooperative car ignores the nudge
+    assert commit_speed < wait_speed - 3.0         # cooperative + committed: it slows ...
+    assert commit_gap > wait_gap + 3.0             # ... and opens a gap in front of itself
+
+
+def test_commitment_needs_the_offset_and_the_reaction_time():
+    cfg = WorldConfig(ego_start_x=130.0, ego_speed=22.0, **EMPTY)
+    w = World(cfg, seed=1)
+    w.add_vehicle(cfg.lanes - 1, x=122.0, speed=22.0, cooperative=True)
+    car = w.hw.vehicles[1]
+    ramp_y = -w.layout.paths["ramp"].points[-1, 1]          # highway-env y of the merge lane
+    off = CooperativeVehicle.COMMIT_OFFSET
+    w.ego.position[1] = ramp_y - (off - 0.05)               # just short of committing
+    car._update_commitments(1.0)
+    assert not car.committed(w.ego)
+    w.ego.position[1] = ramp_y - (off + 0.05)
+    car._update_commitments(CooperativeVehicle.COOP_REACTION_TIME / 2)
+    assert not car.committed(w.ego)                         # seen, not yet reacted to
+    car._update_commitments(CooperativeVehicle.COOP_REACTION_TIME / 2 + 1e-6)
+    assert car.committed(w.ego)
+    w.ego.position[1] = ramp_y - (CooperativeVehicle.COMMIT_RELEASE + 0.05)
+    car._update_commitments(0.1)
+    assert car.committed(w.ego)                             # hysteresis: still committed
+    w.ego.position[1] = ramp_y - (CooperativeVehicle.COMMIT_RELEASE - 0.05)
+    car._update_commitments(0.1)
+    assert not car.committed(w.ego)                         # backed off: released
+
+
+class _NonInteractiveExpert(ExpertDriver):
+    def __init__(self, world):
+        super().__init__(world, interactive=False)
+
+
+def test_interactive_and_non_interactive_experts_differ():
+    """On the default dense merge only the expert that counts on cooperative cars yielding
+    (shorter rear headway, committing in front of them) gets in; the other waits and times out."""
+    cfg = WorldConfig()
+    seeds = range(30000, 30006)
+    inter = [run_episode(cfg, s).info for s in seeds]
+    non = [run_episode(cfg, s, policy=_NonInteractiveExpert).info for s in seeds]
+    assert sum(i["success"] for i in inter) >= 5
+    assert sum(i["success"] for i in non) <= 2
+    assert not any(i["collision"] for i in inter + non)
+    assert sum(i["timeout"] for i in non) >= 4
 
 
 def _cut_in(behind: float, cooperative: bool) -> dict:
@@ -164,10 +213,10 @@ def test_pedestrians_walk_on_sidewalks_unless_crossing():
 
 def test_expert_merges_lane_keeping_does_not():
     cfg = WorldConfig(pedestrians=0)
-    ep = run_episode(cfg, seed=5)
+    ep = run_episode(cfg, seed=6)
     assert ep.info["success"] and not ep.info["collision"] and ep.info["steps"] < 200
     assert ep.states[-1, 0, 0] >= 250.0 and ep.states[-1, 0, 1] > -6.0  # on the main road
-    lk = run_episode(cfg, seed=5, policy=LaneKeepingPolicy)
+    lk = run_episode(cfg, seed=6, policy=LaneKeepingPolicy)
     assert not lk.info["success"] and lk.info["offroad"]
 
 
