@@ -16,10 +16,22 @@ hydra:
 task_name: evaluate
 experiment_name: eval
 # a .ckpt file | a run dir (its best checkpoint, else last.ckpt) | a sweep dir (every job in it)
-# | expert (the privileged ExpertDriver) | lane_keep (the lane keeper), closed-loop only
+# | expert (the privileged ExpertDriver) | expert_ni (the same, interactive=False: treats every
+# car as non-cooperative) | lane_keep (the lane keeper); the references are closed-loop only
 ckpt: ???
 device: cpu                 # cpu | cuda
-output_name: eval.json      # written in the checkpoint's run dir (expert / lane_keep: Hydra's output dir)
+# learned: the network plans against its own detections (the benchmark) | gt: against the GT
+# agents' present state (boxes, classes, past tracks; every future stays hidden). Closed loop;
+# open loop only records it (its validation already logs the GT-actor planner's metrics).
+perception: learned
+# null: the checkpoint's own planner (planner.mode of its training) | interactive (f_I) |
+# non_interactive (f_NI), set after loading; INMP checkpoints only (not the baselines)
+planner_mode: null
+# written in the checkpoint's run dir (references: Hydra's output dir). null: eval<suffix>.json,
+# suffix _gt / _interactive / _non_interactive / _paired for each non-default mode (e.g.
+# eval_gt_paired.json), so modes never overwrite each other; eval.json is the default mode
+# (what inmp.results reads). Videos get the same suffix: episode_<seed><suffix>.mp4.
+output_name: null
 # auto: also log to wandb (metrics, episode table, the video_seed episode's video) when the
 # checkpoint's training run used logger=wandb | on | off
 wandb: auto
@@ -43,3 +55,9 @@ closed_loop:
   weathers: null            # null: the checkpoint's data.synthetic.weathers, drawn per episode
   video_seed: null          # this episode is also written as episode_<seed>.mp4 beside eval.json
   tracker: {}               # inmp.closed_loop.control.TrackerConfig fields
+  # true (with eval=closed_loop): drive the checkpoint in both planner modes, interactive (A)
+  # and non_interactive (B), on identical seeds (ckpt=expert: expert vs expert_ni) and pair
+  # them: per-arm metrics, per-episode success, discordant counts b (only A succeeded) / c
+  # (only B), McNemar's exact p and a paired bootstrap interval of SR_A - SR_B
+  compare_modes: false
+  paired: {n_boot: 10000, seed: 0, level: 0.95}   # the bootstrap: resamples, its seed, level

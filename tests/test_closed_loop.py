@@ -189,3 +189,100 @@ def test_policy_spec_rejects_bad_input():
     with pytest.raises(ValueError, match="tracker.speed_horizon"):
         PolicySpec("expert", tracker=(("speed_horizon", 0.0),))
     assert math.isclose(PolicySpec("expert").replan_hz, 2.0)
+
+
+def test_gt_perception_keeps_the_present_ground_truth_and_blanks_every_future(stored):
+    """perception=gt: the agents' present-time GT is the dataset's (and the world's own agents,
+    re-derived here by hand); agent_future / ego_future stay blank."""
+    seed, step = 31, 20
+    ds = SyntheticDataset(stored, [seed], WINDOW)
+    ref = ds[{s: i for i, (_, _, s) in enumerate(ds.index)}[step]]
+    world_kw, weather = draw_world(TINY_DATA, seed)
+    world = World(WorldConfig.from_dict(world_kw), seed)
+    driver = ExpertDriver(world)
+    data_cfg = {"image_size": TINY_DATA["image_size"], "grid": TINY_DATA["grid"], "window": WINDOW}
+    obs = LiveObserver(data_cfg, weather, perception="gt")
+    blind = LiveObserver(data_cfg, weather)  # the benchmark's learned perception, same history
+    for _ in range(step + 1):
+        obs.record(world)
+        blind.record(world)
+        if obs.step < step:
+            world.step(*driver.act())
+    live = obs.sample(world)
+    for name in ("agent_boxes", "agent_cls", "agent_valid", "agent_past", "agent_past_valid"):
+        torch.testing.assert_close(getattr(live, name), getattr(ref, name), atol=1e-5, rtol=0, msg=name)
+    assert not bool(live.agent_future_valid.any()) and float(live.agent_future.abs().sum()) == 0
+    assert float(live.ego_future.abs().sum()) == 0
+    # by hand from world.agents(): every non-ego agent inside the grid (+ margin), each valid box
+    # its true position / heading / size / class in the ego frame
+    ag, pose = world.agents(), world.ego_state()[:3]
+    rel = to_frame_xyyaw(pose, ag["states"][:, :3].astype(np.float64))
+    g, m = TINY_DATA["grid"], WINDOW["agent_margin"]
+    inside = ((rel[:, 0] >= g["x_min"] - m) & (rel[:, 0] < g["x_max"] + m)
+              & (rel[:, 1] >= g["y_min"] - m) & (rel[:, 1] < g["y_max"] + m))
+    inside[0] = False
+    boxes, valid = live.agent_boxes.double().numpy(), live.agent_valid.numpy()
+    assert 0 < int(valid.sum()) == min(int(inside.sum()), WINDOW["max_agents"])
+    for box, c in zip(boxes[valid], live.agent_cls.numpy()[valid]):
+        k = int(np.argmin(np.linalg.norm(rel[:, :2] - box[:2], axis=1)))
+        assert inside[k] and np.linalg.norm(rel[k, :2] - box[:2]) < 1e-3
+        assert abs(np.angle(np.exp(1j * (rel[k, 2] - box[4])))) < 1e-4
+        np.testing.assert_allclose(box[2:4], ag["size"][k, [1, 0]], atol=1e-5)  # width, length
+        assert int(c) == int(ag["cls"][k])
+    # the learned-perception observer of the same history blanks all of it
+    assert not bool(blind.sample(world).agent_valid.any())
+    with pytest.raises(ValueError, match=r"perception='radar' must be one of \('learned', 'gt'\)"):
+        LiveObserver(data_cfg, weather, perception="radar")
+
+
+def test_expert_ni_is_the_non_interactive_expert_in_the_loop():
+    from inmp.closed_loop.policies import ExpertNIPolicy, ExpertPolicy
+
+    world = World(WorldConfig(), 30000)
+    ni, ex = ExpertNIPolicy(), ExpertPolicy()
+    ni.reset(world)
+    ex.reset(World(WorldConfig(), 30000))
+    assert ni.driver.interactive is False and ex.driver.interactive is True
+    rec = run_one(PolicySpec("expert_ni"), WorldConfig(), 30000, max_steps=15)
+    assert rec["policy"] == "expert_ni" and rec["planner_mode"] == "non_interactive"
+    assert rec["perception"] == "privileged" and rec["steps"] == 15 and len(rec["plan_times"]) == 15
+
+
+def test_modes_reach_the_policy_and_are_rejected_where_they_do_not_apply():
+    from types import SimpleNamespace
+
+    from fakes import random_batch
+    from inmp.closed_loop.modes import apply_planner_mode
+    from inmp.lit.baselines import BaselineModule
+
+    with pytest.raises(ValueError, match="privileged reference driver"):
+        PolicySpec("expert_ni", perception="gt")
+    with pytest.raises(ValueError, match="privileged reference driver"):
+        PolicySpec("expert", planner_mode="interactive")
+    with pytest.raises(ValueError, match=r"planner_mode='f_ni' must be null"):
+        PolicySpec("network", ckpt="x.ckpt", planner_mode="f_ni")
+    # distinct modes are distinct cache keys of the runner's per-process policy cache
+    a = PolicySpec("network", ckpt="x.ckpt", planner_mode="interactive")
+    assert a != PolicySpec("network", ckpt="x.ckpt", planner_mode="non_interactive")
+    assert hash(a) == hash(PolicySpec("network", ckpt="x.ckpt", planner_mode="interactive"))
+
+    class Net:
+        planner_cfg = {"mode": "interactive"}
+
+        def set_planner_mode(self, mode):
+            self.planner_cfg = {"mode": mode}
+
+    module = SimpleNamespace(net=Net())
+    assert apply_planner_mode(module, None) == "interactive"
+    assert apply_planner_mode(module, "non_interactive") == "non_interactive"
+    assert module.net.planner_cfg["mode"] == "non_interactive"
+    cfg = {"baseline": {"name": "ego_mlp", "hidden": 16, "loss": "l1"},
+           "model": {"image_size": [32, 88], "num_past": 5, "sampler": {"future": 8, "dt": 0.5}},
+           "optim": {"lr": 1e-3, "scheduler": "none"}, "seed": 0}
+    baseline = BaselineModule(cfg).eval()
+    assert apply_planner_mode(baseline, None) is None
+    with pytest.raises(ValueError, match="planner_mode=interactive needs an INMP checkpoint"):
+        apply_planner_mode(baseline, "interactive")
+    batch = random_batch(2, (32, 88), (32, 32))
+    torch.testing.assert_close(baseline.plan(batch, perception="gt")["ego_plan"],
+                               baseline.plan(batch)["ego_plan"])  # accepted, and ignored

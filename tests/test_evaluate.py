@@ -92,6 +92,42 @@ def test_references_as_a_multirun_get_their_own_eval_json(env):
 
 
 @pytest.mark.slow
+def test_planner_modes_of_one_checkpoint_paired_on_identical_seeds(trained, tmp_path):
+    """eval=paired perception=gt on the tiny INMP-S-ND: f_I and f_NI drive identical seeds with
+    GT actors; a single-mode run of f_NI reproduces its arm episode for episode, in its own file."""
+    short = ("closed_loop.episodes=2", "closed_loop.max_steps=6", "closed_loop.workers=1",
+             "closed_loop.paired.n_boot=200", "wandb=off")
+    (rec,) = evaluate(compose_eval(f"ckpt={trained}", "eval=paired", "perception=gt", *short),
+                      tmp_path / "hydra")
+    saved = json.loads((trained / "eval_gt_paired.json").read_text())
+    assert saved["status"] == "completed" and saved["perception"] == "gt"
+    assert saved["config"]["perception"] == "gt" and saved["planner_mode"] is None
+    arms = saved["arms"]
+    assert list(arms) == ["interactive", "non_interactive"]
+    eps = {a: [e for e in saved["episodes"] if e["arm"] == a] for a in arms}
+    assert [e["seed"] for e in eps["interactive"]] == [e["seed"] for e in eps["non_interactive"]] \
+        == saved["paired"]["seeds"] == [30000, 30001]
+    for a in arms:
+        assert arms[a]["planner_mode"] == a and arms[a]["perception"] == "gt"
+        assert {(e["planner_mode"], e["perception"]) for e in eps[a]} == {(a, "gt")}
+        assert all(len(e["net_times"]) == 2 for e in eps[a])  # replans at steps 0 and 5
+        assert {"SR", "SR_lo", "SR_hi", "collision_rate"} <= set(arms[a]["metrics"])
+    p = saved["paired"]
+    assert p["success_A"] == [int(e["success"]) for e in eps["interactive"]]
+    assert p["b"] == sum(x and not y for x, y in zip(p["success_A"], p["success_B"]))
+    assert 0.0 <= p["p_value"] <= 1.0 and p["SR_diff_lo"] <= p["SR_diff"] <= p["SR_diff_hi"]
+
+    (single,) = evaluate(compose_eval(f"ckpt={trained}", "eval=closed_loop", "perception=gt",
+                                      "planner_mode=non_interactive", *short), tmp_path / "hydra")
+    saved1 = json.loads((trained / "eval_gt_non_interactive.json").read_text())
+    assert saved1["planner_mode"] == "non_interactive" and saved1["perception"] == "gt"
+    for e1, e2 in zip(saved1["episodes"], eps["non_interactive"]):
+        assert (e1["seed"], e1["steps"], e1["final_x"], e1["success"]) == \
+            (e2["seed"], e2["steps"], e2["final_x"], e2["success"])
+    assert "arms" not in single and single["metrics"]["episodes"] == 2
+
+
+@pytest.mark.slow
 def test_open_loop_on_a_sweep_dir_evaluates_every_job(env, trained, tmp_path):
     sweep = tmp_path / "sweep"
     sweep.mkdir()
@@ -102,6 +138,40 @@ def test_open_loop_on_a_sweep_dir_evaluates_every_job(env, trained, tmp_path):
     assert rec["status"] == "completed" and rec["episodes"] == []
     assert set(OPEN_LOOP_KEYS) <= set(rec["metrics"]) and "SR" not in rec["metrics"]
     assert json.loads((trained / "eval_open.json").read_text())["config"]["open_loop"]["split"] == "test"
+
+
+def test_expert_ni_and_the_paired_experts_on_the_same_seeds(tmp_path):
+    """ckpt=expert_ni runs; eval=paired on ckpt=expert drives expert and expert_ni on identical
+    seeds and writes eval_paired.json with per-arm metrics and the paired statistics."""
+    short = ("eval=closed_loop", "closed_loop.episodes=1", "closed_loop.max_steps=20",
+             "closed_loop.workers=1", "closed_loop.seed_start=30004", "wandb=off")
+    (ni,) = evaluate(compose_eval("ckpt=expert_ni", *short), tmp_path / "ni")
+    saved = json.loads((tmp_path / "ni" / "eval.json").read_text())
+    assert saved["kind"] == saved["experiment"] == "expert_ni" and saved["status"] == "completed"
+    assert saved["planner_mode"] == "non_interactive" and saved["perception"] == "privileged"
+    ep = saved["episodes"][0]
+    assert ep["policy"] == "expert_ni" and ep["steps"] == 20 and ep["timeout"]
+    m = saved["metrics"]
+    assert m["SR"] == 0.0 and m["SR_lo"] == 0.0 and m["SR_hi"] == pytest.approx(3.8416 / 4.8416)
+
+    (rec,) = evaluate(compose_eval("ckpt=expert", "eval=paired", "closed_loop.episodes=2",
+                                   "closed_loop.max_steps=20", "closed_loop.workers=1",
+                                   "closed_loop.paired.n_boot=300", "wandb=off"), tmp_path / "pair")
+    saved = json.loads((tmp_path / "pair" / "eval_paired.json").read_text())
+    assert not (tmp_path / "pair" / "eval.json").exists()
+    assert saved["config"]["closed_loop"]["compare_modes"] is True
+    p = saved["paired"]
+    assert (p["A"], p["B"], p["seeds"], saved["seeds"]) == ("expert", "expert_ni", [30000, 30001],
+                                                           [30000, 30001])
+    by_arm = {a: [e for e in saved["episodes"] if e["arm"] == a] for a in ("expert", "expert_ni")}
+    for arm, mode in (("expert", "interactive"), ("expert_ni", "non_interactive")):
+        assert [e["seed"] for e in by_arm[arm]] == [30000, 30001]
+        assert {e["policy"] for e in by_arm[arm]} == {arm} and saved["arms"][arm]["planner_mode"] == mode
+        assert p[f"success_{'A' if arm == 'expert' else 'B'}"] == [int(e["success"]) for e in by_arm[arm]]
+        assert saved["metrics"][f"{arm}/SR"] == saved["arms"][arm]["metrics"]["SR"]
+    assert p["b"] + p["c"] + p["both"] + p["neither"] == 2 and p["n_boot"] == 300
+    assert saved["metrics"]["paired/p_value"] == p["p_value"]
+    assert rec["paired"]["SR_diff"] == pytest.approx(p["SR_A"] - p["SR_B"])
 
 
 def test_resolve_targets_picks_best_then_last_and_walks_sweeps(tmp_path):
@@ -123,6 +193,9 @@ def test_resolve_targets_picks_best_then_last_and_walks_sweeps(tmp_path):
 def test_bad_inputs_raise_one_clear_error(tmp_path):
     junk = tmp_path / "random.ckpt"
     torch.save({"weights": torch.zeros(3)}, junk)
+    baseline = tmp_path / "cil.ckpt"  # rejected before its (absent) weights are ever loaded
+    torch.save({"hyper_parameters": {"cfg": {"stage": "baseline", "experiment_name": "cil"}},
+                "state_dict": {}}, baseline)
     cases = [
         (f"ckpt={junk}", "lacks hyper_parameters.cfg.stage"),
         (f"ckpt={tmp_path / 'missing.ckpt'}", "does not exist"),
@@ -131,6 +204,18 @@ def test_bad_inputs_raise_one_clear_error(tmp_path):
         ("ckpt=expert eval=open_loop", "use eval=closed_loop"),
         ("ckpt=expert closed_loop.replan_hz=3", "replan_hz=3 must divide"),
         ("ckpt=expert closed_loop.episodes=0", "episodes=0 must be >= 1"),
+        ("ckpt=expert perception=lidar", r"perception='lidar' must be one of \('learned', 'gt'\)"),
+        ("ckpt=expert planner_mode=greedy", r"planner_mode='greedy' must be null .* \('interactive', "
+                                            r"'non_interactive'\)"),
+        ("ckpt=expert_ni perception=gt", "privileged reference driver"),
+        ("ckpt=expert planner_mode=non_interactive", "privileged reference driver"),
+        ("ckpt=lane_keep eval=paired", "lane_keep has no non-interactive counterpart"),
+        ("ckpt=expert closed_loop.compare_modes=true", "use eval=closed_loop"),  # eval=all
+        ("ckpt=expert eval=paired planner_mode=interactive", "conflicts with closed_loop.compare_modes"),
+        ("ckpt=expert eval=closed_loop closed_loop.compare_modes=yes", "must be true or false"),
+        ("ckpt=expert eval=paired closed_loop.paired.level=95", "0 < level < 1"),
+        (f"ckpt={baseline} planner_mode=interactive", "is a baseline .* use planner_mode=null"),
+        (f"ckpt={baseline} eval=paired", "closed_loop.compare_modes=true needs an INMP checkpoint"),
     ]
     for overrides, message in cases:
         with pytest.raises((CheckpointError, EvaluationError), match=message):

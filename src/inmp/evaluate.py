@@ -7,10 +7,27 @@
   checkpoint as a ``NetworkPolicy`` (``inmp.closed_loop``) -> SR, RL, failure rates and the
   inference time per planning step (total, network, flow).
 
-``ckpt`` is a .ckpt, a run dir (its best checkpoint, else last), a sweep dir (every job) or
-``expert`` / ``lane_keep`` (closed-loop references). Each result goes to ``eval.json`` in the
-checkpoint's run dir (references: the Hydra output dir): {"status", "error", "kind", "ckpt",
-"experiment", "metrics", "episodes", "seeds", "config"}; metric keys carry no "val/" prefix.
+``ckpt`` is a .ckpt, a run dir (its best checkpoint, else last), a sweep dir (every job) or a
+closed-loop reference: ``expert`` (the privileged ExpertDriver), ``expert_ni`` (the same,
+``interactive=False``: treats every car as non-cooperative) or ``lane_keep``.
+
+Modes of a learned planner (``inmp.closed_loop.modes``), closed loop:
+- ``perception=learned|gt``: its own detections (the benchmark) or the GT agents' present
+  state (no future); open loop only records it (validation already logs the GT-actor metrics);
+- ``planner_mode=null|interactive|non_interactive``: the checkpoint's own planner or f_I / f_NI
+  set after loading (open and closed loop; an error for the baselines, which have none);
+- ``closed_loop.compare_modes=true`` (eval=closed_loop): both planner modes on identical seeds
+  (ckpt=expert: expert vs expert_ni), paired (``inmp.closed_loop.compare``): per-arm metrics,
+  per-episode success, McNemar's exact p and a paired bootstrap interval of SR_A - SR_B.
+
+Each result goes to ``output_name`` in the checkpoint's run dir (references: the Hydra output
+dir); null: ``eval<suffix>.json``, suffix ``_gt`` / ``_interactive`` / ``_non_interactive`` /
+``_paired`` for the non-default modes (``modes.output_suffix``), so modes never overwrite each
+other and ``eval.json`` (which ``inmp.results`` reads) stays the default mode. Fields:
+{"status", "error", "kind", "ckpt", "experiment", "perception", "planner_mode" (in effect; a
+paired record: null, see "arms"), "metrics", "episodes", "seeds", "config"} and, paired,
+"arms" {label: {"perception", "planner_mode", "metrics"}} and "paired" (``paired_result``);
+metric keys carry no "val/" prefix (paired: ``<arm>/<metric>``, ``paired/<stat>``).
 ``wandb=auto|on|off``: also a wandb run beside the training run (``inmp.lit.eval_logging``).
 """
 
@@ -19,19 +36,22 @@ from __future__ import annotations
 import json
 import math
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
 import hydra
-import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from inmp.closed_loop.checkpoint import module_from_checkpoint, read_checkpoint, resolve_targets
+from inmp.closed_loop.modes import (PLANNER_MODES, apply_planner_mode, check_perception,
+                                    check_planner_mode, output_suffix)
 from inmp.lit.eval_logging import MODES as WANDB_MODES
 from inmp.lit.eval_logging import log_evaluation, wants_wandb
 from inmp.runner import CONF_DIR
 
 MODES = ("open_loop", "closed_loop")
-REFERENCES = ("expert", "lane_keep")
+REFERENCES = ("expert", "expert_ni", "lane_keep")  # closed-loop reference drivers, no checkpoint
+REFERENCE_PLANNER = {"expert": "interactive", "expert_ni": "non_interactive", "lane_keep": None}
 SPLITS = ("val", "test")
 TABLE_KEYS = ("SR", "RL", "collision_rate", "time_median", "net_time_median", "mAP@1.0", "L2",
               "minMSD", "plan_L2@4.0s")
@@ -59,6 +79,77 @@ def eval_modes(cfg: DictConfig) -> list[str]:
         raise EvaluationError(f"eval.modes={modes} must be a non-empty subset of {MODES}; use "
                               "eval=open_loop, eval=closed_loop or eval=all")
     return modes
+
+
+@dataclass(frozen=True)
+class EvalSettings:
+    """The checked evaluation modes of a config (see the module docstring)."""
+
+    perception: str            # learned | gt
+    planner_mode: str | None   # None: the checkpoint's own
+    compare: bool              # closed_loop.compare_modes: both planner modes, paired
+    output_name: str           # the result file's name in each out dir
+    video_suffix: str          # "" in the default mode, else e.g. "_gt" (episode_<seed>_gt.mp4)
+
+
+def eval_settings(cfg: DictConfig, modes: list[str]) -> EvalSettings:
+    """perception, planner_mode, closed_loop.compare_modes / paired and output_name of ``cfg``;
+    one EvaluationError naming the key and its valid values for a bad one."""
+    try:
+        perception = check_perception(cfg.get("perception", "learned"))
+        planner_mode = check_planner_mode(cfg.get("planner_mode"))
+    except ValueError as exc:
+        raise EvaluationError(str(exc)) from None
+    cl = cfg.closed_loop
+    compare = cl.get("compare_modes", False)
+    if not isinstance(compare, bool):
+        raise EvaluationError(f"closed_loop.compare_modes={compare!r} must be true or false")
+    if compare:
+        if planner_mode is not None:
+            raise EvaluationError(f"planner_mode={planner_mode} conflicts with closed_loop."
+                                  "compare_modes=true, which drives both planner modes "
+                                  f"{PLANNER_MODES}; use planner_mode=null")
+        if modes != ["closed_loop"]:
+            raise EvaluationError("closed_loop.compare_modes=true pairs closed-loop episodes; "
+                                  "use eval=closed_loop")
+        pb = cl.get("paired") or {}
+        if int(pb.get("n_boot", 10000)) < 1 or not 0.0 < float(pb.get("level", 0.95)) < 1.0:
+            raise EvaluationError(f"closed_loop.paired={dict(pb)} needs n_boot >= 1 and "
+                                  "0 < level < 1, e.g. {n_boot: 10000, seed: 0, level: 0.95}")
+    suffix = output_suffix(perception, planner_mode)
+    name = cfg.get("output_name") or f"eval{output_suffix(perception, planner_mode, compare)}.json"
+    return EvalSettings(perception, planner_mode, compare, str(name), suffix)
+
+
+def check_target(ckpt: str, stage: str | None, st: EvalSettings) -> None:
+    """The modes ``st`` make sense for ``ckpt`` (a reference) or a checkpoint of ``stage``."""
+    if ckpt in REFERENCES:
+        if st.perception != "learned" or st.planner_mode is not None:
+            raise EvaluationError(f"ckpt={ckpt} is a privileged reference driver (it reads the "
+                                  "world's true state): perception / planner_mode apply to "
+                                  "checkpoints only; leave perception=learned planner_mode=null "
+                                  "(ckpt=expert_ni is the non-interactive expert)")
+        if st.compare and ckpt == "lane_keep":
+            raise EvaluationError("closed_loop.compare_modes=true: lane_keep has no "
+                                  "non-interactive counterpart; use ckpt=expert (expert vs "
+                                  "expert_ni) or a network checkpoint (f_I vs f_NI)")
+    elif stage == "baseline" and (st.planner_mode is not None or st.compare):
+        key = f"planner_mode={st.planner_mode}" if st.planner_mode else "closed_loop.compare_modes=true"
+        raise EvaluationError(f"{key} needs an INMP checkpoint (teacher / student); ckpt={ckpt} is "
+                              "a baseline (CIL / VTP / ego-MLP), which plans without actors and "
+                              "has no interactive / non-interactive planner: use planner_mode=null "
+                              "closed_loop.compare_modes=false")
+
+
+def planner_mode_in_effect(ckpt: str, train_cfg: dict | None, st: EvalSettings) -> str | None:
+    """The planner mode a (non-paired) evaluation drives with; None where there is none."""
+    if st.compare:
+        return None  # per arm, in the record's "arms"
+    if ckpt in REFERENCES:
+        return REFERENCE_PLANNER[ckpt]
+    if train_cfg.get("stage") == "baseline":
+        return None
+    return st.planner_mode or (train_cfg.get("planner") or {}).get("mode")
 
 
 def world_configs(cl: DictConfig) -> list:
@@ -131,17 +222,10 @@ def open_loop_metrics(module, train_cfg: dict, ol: DictConfig, device: str, root
 
 
 def closed_loop_metrics(episodes: list[dict]) -> dict:
-    """SR, RL, failure rates, time median / p90 (``ClosedLoopStats``) + network / flow medians."""
-    from inmp.metrics.closed_loop import ClosedLoopStats
+    """SR (+ SR_lo / SR_hi, Wilson 95 %), RL, failure rates, times: ``inmp.closed_loop.compare``."""
+    from inmp.closed_loop.compare import closed_loop_metrics as metrics
 
-    stats = ClosedLoopStats()
-    stats.update(episodes)
-    out = {k: float(v) for k, v in stats.compute().items()}
-    out["episodes"] = int(out["episodes"])
-    for key in ("net", "flow"):
-        times = [t for e in episodes for t in e[f"{key}_times"]]
-        out[f"{key}_time_median"] = float(np.median(times)) if times else None
-    return out
+    return metrics(episodes)
 
 
 def _clean(x):
@@ -155,11 +239,10 @@ def _clean(x):
     return x
 
 
-def evaluate_target(cfg: DictConfig, ckpt: str, out_dir: Path, modes: list[str]) -> dict:
-    """Evaluate one checkpoint (or reference driver) and write ``out_dir/<output_name>``."""
-    from inmp.closed_loop.policies import PolicySpec
-    from inmp.closed_loop.runner import run_closed_loop
-
+def evaluate_target(cfg: DictConfig, ckpt: str, out_dir: Path, modes: list[str],
+                    st: EvalSettings | None = None) -> dict:
+    """Evaluate one checkpoint (or reference driver) and write ``out_dir/<st.output_name>``."""
+    st = st or eval_settings(cfg, modes)
     cl = cfg.closed_loop
     reference = ckpt in REFERENCES
     loaded = None if reference else read_checkpoint(ckpt)
@@ -167,38 +250,36 @@ def evaluate_target(cfg: DictConfig, ckpt: str, out_dir: Path, modes: list[str])
     if reference and modes == ["open_loop"]:
         raise EvaluationError(f"ckpt={ckpt} is a closed-loop reference driver without open-loop "
                               "metrics; use eval=closed_loop")
+    check_target(ckpt, None if reference else train_cfg["stage"], st)
     worlds = world_configs(cl) if "closed_loop" in modes else []
     seeds = episode_seeds(cl, train_cfg) if "closed_loop" in modes else []
     rec = {"status": "failed", "error": None, "kind": ckpt if reference else train_cfg["stage"],
            "ckpt": ckpt if reference else str(Path(ckpt).resolve()),
            "experiment": ckpt if reference else train_cfg.get("experiment_name"),
+           "perception": "privileged" if reference else st.perception,
+           "planner_mode": planner_mode_in_effect(ckpt, train_cfg, st),
            "metrics": {}, "episodes": [], "seeds": seeds,
-           "config": {"modes": modes, "device": cfg.device,
+           "config": {"modes": modes, "device": cfg.device, "perception": st.perception,
+                      "planner_mode": st.planner_mode, "output_name": st.output_name,
                       **{k: OmegaConf.to_container(cfg[k], resolve=True) for k in MODES}}}
+    path = out_dir / st.output_name
     try:
         if "open_loop" in modes and not reference:
             module = module_from_checkpoint(loaded, cfg.device)
+            apply_planner_mode(module, st.planner_mode)
             rec["metrics"].update(open_loop_metrics(module, train_cfg, cfg.open_loop, cfg.device, out_dir))
             del module
         del loaded  # closed-loop workers load the checkpoint themselves
         if "closed_loop" in modes:
-            tracker = tuple(sorted(OmegaConf.to_container(cl.tracker, resolve=True).items())) \
-                if cl.tracker else ()
-            spec = PolicySpec(ckpt if reference else "network", None if reference else str(ckpt),
-                              float(cl.replan_hz), tuple(cl.weathers) if cl.weathers else None,
-                              tracker, str(cfg.device))
-            episodes = run_closed_loop(spec, worlds, seeds, int(cl.workers),
-                                       int(cl.max_steps) if cl.max_steps else None,
-                                       cl.video_seed, out_dir)
-            rec["episodes"] = episodes
-            rec["metrics"].update(closed_loop_metrics(episodes))
+            res = _closed_loop(cfg, ckpt, st, worlds, seeds, out_dir)
+            rec["metrics"].update(res.pop("metrics"))  # beside the open-loop ones
+            rec.update(res)
         rec["status"] = "completed"
     except Exception as exc:
         rec["error"] = f"{type(exc).__name__}: {exc}"
         raise
     finally:
         out_dir.mkdir(parents=True, exist_ok=True)
-        path = out_dir / str(cfg.output_name)
         tmp = path.with_suffix(".tmp")
         tmp.write_text(json.dumps(_clean(rec), indent=1, default=str))
         tmp.replace(path)
@@ -211,36 +292,85 @@ def evaluate_target(cfg: DictConfig, ckpt: str, out_dir: Path, modes: list[str])
     return rec
 
 
+def _closed_loop(cfg: DictConfig, ckpt: str, st: EvalSettings, worlds: list, seeds: list[int],
+                 out_dir: Path) -> dict:
+    """The closed-loop part of a record: {"metrics", "episodes"} (+ "arms", "paired")."""
+    from inmp.closed_loop.compare import compare_arms, run_paired
+    from inmp.closed_loop.policies import PolicySpec
+    from inmp.closed_loop.runner import run_closed_loop
+
+    cl = cfg.closed_loop
+    reference = ckpt in REFERENCES
+    tracker = tuple(sorted(OmegaConf.to_container(cl.tracker, resolve=True).items())) \
+        if cl.tracker else ()
+    spec = PolicySpec(ckpt if reference else "network", None if reference else str(ckpt),
+                      float(cl.replan_hz), tuple(cl.weathers) if cl.weathers else None,
+                      tracker, str(cfg.device),
+                      perception="learned" if reference else st.perception,
+                      planner_mode=None if reference else st.planner_mode)
+    max_steps = int(cl.max_steps) if cl.max_steps else None
+    if not st.compare:
+        episodes = run_closed_loop(spec, worlds, seeds, int(cl.workers), max_steps, cl.video_seed,
+                                   out_dir, st.video_suffix)
+        return {"metrics": closed_loop_metrics(episodes), "episodes": episodes}
+    pb = cl.get("paired") or {}
+    res = run_paired(compare_arms(spec), worlds, seeds, int(cl.workers), max_steps, cl.video_seed,
+                     out_dir, st.video_suffix, int(pb.get("n_boot", 10000)),
+                     int(pb.get("seed", 0)), float(pb.get("level", 0.95)))
+    return {"metrics": res["metrics"], "episodes": res["episodes"], "arms": res["arms"],
+            "paired": res["paired"]}
+
+
+def _table_rows(rec: dict) -> list[tuple[str, dict]]:
+    """(experiment label, metrics) rows of a record: one per arm of a paired record."""
+    if rec.get("arms"):
+        return [(f"{rec['experiment']}[{label}]", arm["metrics"]) for label, arm in rec["arms"].items()]
+    cfg = rec.get("config") or {}  # only the modes asked for: the default mode stays unlabelled
+    modes = [m for m in (cfg.get("perception"), cfg.get("planner_mode")) if m and m != "learned"]
+    return [(f"{rec['experiment']}[{','.join(modes)}]" if modes else str(rec["experiment"]),
+             rec["metrics"])]
+
+
 def print_table(records: list[dict]) -> None:
-    """One row per evaluated checkpoint, the headline metrics as columns ("-": undefined)."""
+    """One row per evaluated checkpoint (per arm, paired), the headline metrics as columns
+    ("-": undefined); then one line per paired comparison."""
     records = [_clean(r) for r in records]
-    keys = [k for k in TABLE_KEYS if any(r["metrics"].get(k) is not None for r in records)]
+    rows_m = [(label, str(r["kind"]), r["status"], m) for r in records for label, m in _table_rows(r)]
+    keys = [k for k in TABLE_KEYS if any(m.get(k) is not None for *_, m in rows_m)]
     head = ["experiment", "kind", "status"] + keys
-    rows = [[str(r["experiment"]), str(r["kind"]), r["status"]] +
-            [("-" if r["metrics"].get(k) is None else f"{r['metrics'][k]:.4g}") for k in keys]
-            for r in records]
+    rows = [[label, kind, status] + [("-" if m.get(k) is None else f"{m[k]:.4g}") for k in keys]
+            for label, kind, status, m in rows_m]
     widths = [max(len(h), *(len(row[i]) for row in rows)) for i, h in enumerate(head)]
     for line in [head] + rows:
         print("[inmp.evaluate] " + "  ".join(c.ljust(w) for c, w in zip(line, widths)), flush=True)
+    for r in records:
+        if p := r.get("paired"):
+            print(f"[inmp.evaluate] {r['experiment']} paired on {p['n']} seeds: SR {p['A']} "
+                  f"{p['SR_A']:.3f} vs {p['B']} {p['SR_B']:.3f}, diff {p['SR_diff']:+.3f} "
+                  f"[{p['SR_diff_lo']:+.3f}, {p['SR_diff_hi']:+.3f}] ({100 * p['level']:.0f} % "
+                  f"paired bootstrap), only {p['A']} b={p['b']}, only {p['B']} c={p['c']}, "
+                  f"McNemar exact p={p['p_value']:.4g}", flush=True)
 
 
 def evaluate(cfg: DictConfig, output_dir: Path) -> list[dict]:
     """Evaluate ``cfg.ckpt`` (every job of a sweep dir); returns the records written."""
     modes = eval_modes(cfg)
     wandb_mode(cfg)
+    st = eval_settings(cfg, modes)
     if cfg.ckpt is None or str(cfg.ckpt) == "":
-        raise EvaluationError("ckpt is required: ckpt=<.ckpt | run dir | sweep dir | expert | lane_keep>")
+        raise EvaluationError("ckpt is required: ckpt=<.ckpt | run dir | sweep dir | "
+                              + " | ".join(REFERENCES) + ">")
     spec = str(cfg.ckpt)
     targets = [(spec, output_dir)] if spec in REFERENCES else \
         [(str(c), d) for c, d in resolve_targets(spec)]
     records, errors = [], []
     for ckpt, out_dir in targets:
-        print(f"[inmp.evaluate] {ckpt} -> {out_dir / str(cfg.output_name)}", flush=True)
+        print(f"[inmp.evaluate] {ckpt} -> {out_dir / st.output_name}", flush=True)
         if len(targets) == 1:
-            records.append(evaluate_target(cfg, ckpt, out_dir, modes))
+            records.append(evaluate_target(cfg, ckpt, out_dir, modes, st))
             continue
         try:  # a sweep: one bad job must not hide the others
-            records.append(evaluate_target(cfg, ckpt, out_dir, modes))
+            records.append(evaluate_target(cfg, ckpt, out_dir, modes, st))
         except Exception as exc:
             errors.append(f"{ckpt}: {type(exc).__name__}: {exc}")
     if records:

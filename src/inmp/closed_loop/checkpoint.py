@@ -26,7 +26,7 @@ def read_checkpoint(path: str | Path) -> dict:
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"ckpt={path} does not exist; give a .ckpt file, a run dir, a sweep "
-                              "dir, or expert / lane_keep")
+                              "dir, or a reference: expert / expert_ni / lane_keep")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as exc:  # corrupt, truncated or not a torch file at all
@@ -95,7 +95,7 @@ def resolve_targets(spec: str | Path) -> list[tuple[Path, Path]]:
         return [(p, run_dir_of(p))]
     if not p.is_dir():
         raise CheckpointError(f"ckpt={p} does not exist; give a .ckpt file, a run dir, a sweep "
-                              "dir, or expert / lane_keep")
+                              "dir, or a reference: expert / expert_ni / lane_keep")
     if _is_run_dir(p):
         return [(best_checkpoint(p), p)]
     runs = sorted((d for d in p.iterdir() if d.is_dir() and _is_run_dir(d)),

@@ -15,8 +15,12 @@ that ``SyntheticDataset`` would have cut from a stored episode:
   quantisation) between each past frame and the frame 0.5 s before it.
 
 Differences from a training window, on purpose: the future is unknown (agent_future zero and
-invalid, ego_future zero), and the agents' ground truth (boxes, classes, past tracks) is blanked
-too, so a planner can only act on what it perceives. At the episode start fewer than T past
+invalid, ego_future zero), and with ``perception="learned"`` (the benchmark) the agents' ground
+truth (boxes, classes, past tracks) is blanked too, so a planner can only act on what it
+perceives. ``perception="gt"`` keeps the agents' present-time ground truth (agent_boxes,
+agent_cls, agent_valid, agent_past, agent_past_valid: exactly the dataset's), for planning
+against perfect perception (``InmpModule.plan(batch, perception="gt")``); the future stays
+blanked either way, so no planner ever sees where anyone will be. At the episode start fewer than T past
 frames exist: the window is padded by repeating the first frame (cameras, poses and agents
 alike), i.e. the scene is treated as static before t = 0; its flow is then zero, as the
 dataset's first frame.
@@ -29,6 +33,7 @@ import time
 import cv2
 import numpy as np
 
+from inmp.closed_loop.modes import check_perception
 from inmp.data.flow import frame_flow, make_dis
 from inmp.data.sample import Sample
 from inmp.data.store import encode_frames
@@ -40,20 +45,25 @@ from inmp.world.render import render_cameras
 from inmp.world.rig import CameraRig
 from inmp.world.sim import World, to_episode
 
-_BLANKED = ("agent_boxes", "agent_cls", "agent_valid", "agent_past", "agent_past_valid",
-            "agent_future", "agent_future_valid", "ego_future")
+# Never observable: the future. Observable only with perception="gt": the agents' present GT.
+_FUTURE = ("agent_future", "agent_future_valid", "ego_future")
+_PRESENT_GT = ("agent_boxes", "agent_cls", "agent_valid", "agent_past", "agent_past_valid")
 
 
 class LiveObserver:
     """Rolling history of one episode -> contract Samples at the current time.
 
     data_cfg: the checkpoint's ``data`` config (image_size, grid, window, flow_preset,
-    synthetic.codec / jpeg_quality). Call ``record(world)`` once per sim step (before acting),
-    then ``sample(world, flow)`` at planning steps. ``timings`` of the last sample: render
-    (the simulated sensors, not inference), flow, assemble (geometry + map + tensors).
+    synthetic.codec / jpeg_quality). perception: ``learned`` blanks the agents' ground truth,
+    ``gt`` keeps their present state (see the module docstring). Call ``record(world)`` once
+    per sim step (before acting), then ``sample(world, flow)`` at planning steps. ``timings``
+    of the last sample: render (the simulated sensors, not inference), flow, assemble
+    (geometry + map + tensors).
     """
 
-    def __init__(self, data_cfg: dict, weather: str = "clear_day"):
+    def __init__(self, data_cfg: dict, weather: str = "clear_day", perception: str = "learned"):
+        self.perception = check_perception(perception)
+        self._blanked = _FUTURE + (_PRESENT_GT if self.perception == "learned" else ())
         self.window = WindowConfig(**(data_cfg.get("window") or {}))
         self.grid = BevGrid(**data_cfg["grid"])
         h, w = (int(s) for s in data_cfg["image_size"])
@@ -128,11 +138,11 @@ class LiveObserver:
 
         t = time.perf_counter()
         # The future is unknown: window_geometry needs one, so the present is held for F steps
-        # and every future field is blanked below.
+        # and every future field is blanked below (the agents' GT too, unless perception=gt).
         held = [self.frames[s] for s in steps] + [self.frames[t0]] * (cfg.future * r)
         cmds = [self.commands[s] for s in steps] + [self.commands[t0]] * (cfg.future * r)
         geom = window_geometry(to_episode(world, held, cmds), span, cfg, self.grid)
-        for name in _BLANKED:
+        for name in self._blanked:
             geom[name] = np.zeros_like(geom[name])
         hd_map = render_hdmap(world.road, self.frames[t0]["states"][0], self.grid)
         meta = {"source": "closed_loop", "episode": world.seed, "t0": t0, "weather": self.weather,

@@ -7,13 +7,21 @@ steering)`` once per simulation step (10 Hz). It records, per planning step, ``p
 
 - ``ExpertPolicy``: the privileged ``ExpertDriver`` (true states, gap acceptance) — the upper
   bound; every step is a planning step.
+- ``ExpertNIPolicy``: the same driver with ``interactive=False``: it treats every car as
+  non-cooperative (plans as if nobody reacted to it) — the non-interactive reference; the SR
+  gap to ``ExpertPolicy`` bounds what f_I can gain over f_NI in this world.
 - ``LaneKeepPolicy``: ``LaneKeepingPolicy``, keeps its start lane and never merges — the floor.
 - ``NetworkPolicy``: any module with ``plan(batch) -> {"ego_plan": [B, F, 3], ...}`` (INMP-T,
   INMP-S variants, CIL / VTP / ego-MLP baselines). Every ``sim_hz / replan_hz`` steps it builds
   the Sample of the current t0 (``LiveObserver``: the dataset's own construction), runs the
   network and hands tau_0* to a ``PlanTracker`` that drives it at 10 Hz. The plan time counts
   the Sample assembly (geometry, map raster, tensors), the flow and the network; rendering the
-  cameras is the simulated sensor and is timed apart (``render_times``).
+  cameras is the simulated sensor and is timed apart (``render_times``). ``perception``
+  (learned | gt, ``inmp.closed_loop.modes``) picks what it observes and plans against;
+  ``planner_mode`` (None | interactive | non_interactive) overrides the checkpoint's f_I / f_NI.
+
+Every policy names its ``perception`` (``privileged`` for the drivers that read the world's
+true state) and ``planner_mode`` (None where it has none); episode records carry both.
 """
 
 from __future__ import annotations
@@ -25,18 +33,22 @@ import numpy as np
 import torch
 
 from inmp.closed_loop.control import PlanTracker, TrackerConfig, plan_to_world
+from inmp.closed_loop.modes import apply_planner_mode, check_perception, check_planner_mode
 from inmp.closed_loop.observation import LiveObserver
 from inmp.data.sample import collate
 from inmp.world.expert import ExpertDriver, LaneKeepingPolicy
 from inmp.world.sim import World
 
-POLICY_KINDS = ("expert", "lane_keep", "network")
+POLICY_KINDS = ("expert", "expert_ni", "lane_keep", "network")
+REFERENCE_KINDS = POLICY_KINDS[:-1]  # privileged drivers: no checkpoint, no perception / planner modes
 
 
 class Policy:
     """Base: reset(world) per episode, act(world) -> (acc [m/s^2], steer [rad]) per step."""
 
     name = "policy"
+    perception: str = "privileged"
+    planner_mode: str | None = None
 
     def reset(self, world: World) -> None:
         self.plan_times: list[float] = []
@@ -75,6 +87,18 @@ class _DriverPolicy(Policy):
 class ExpertPolicy(_DriverPolicy):
     name = "expert"
     driver_cls = ExpertDriver
+    planner_mode = "interactive"
+
+
+class ExpertNIPolicy(_DriverPolicy):
+    """``ExpertDriver(interactive=False)``: the privileged non-interactive reference."""
+
+    name = "expert_ni"
+    driver_cls = ExpertDriver
+    planner_mode = "non_interactive"
+
+    def __init__(self) -> None:
+        super().__init__(interactive=False)
 
 
 class LaneKeepPolicy(_DriverPolicy):
@@ -93,12 +117,18 @@ class NetworkPolicy(Policy):
     module: a Teacher / Student / Baseline module in eval mode. data_cfg: the checkpoint's
     ``data`` config. replan_hz: planning rate (sim_hz must be a multiple). weathers: drawn per
     episode (default: the data config's ``synthetic.weathers``). Candidate sampling is seeded
-    with the episode seed, so an episode is reproducible.
+    with the episode seed, so an episode is reproducible. perception: learned | gt (passed to
+    ``LiveObserver`` and ``module.plan``). planner_mode: None keeps the checkpoint's planner,
+    interactive / non_interactive sets it (``module.net.set_planner_mode``; an error for a
+    module without planner modes, i.e. a baseline).
     """
 
     def __init__(self, module, data_cfg: dict, replan_hz: float = 2.0,
                  weathers: list[str] | None = None, tracker: TrackerConfig | None = None,
-                 device: str = "cpu", name: str = "network"):
+                 device: str = "cpu", name: str = "network", perception: str = "learned",
+                 planner_mode: str | None = None):
+        self.perception = check_perception(perception)
+        self.planner_mode = apply_planner_mode(module, planner_mode)  # the mode in effect
         self.module, self.data_cfg = module, data_cfg
         self.replan_hz, self.device, self.name = float(replan_hz), device, name
         self.weathers = list(weathers or (data_cfg.get("synthetic") or {}).get("weathers")
@@ -115,7 +145,8 @@ class NetworkPolicy(Policy):
             raise ValueError(f"closed_loop.replan_hz={self.replan_hz} must divide the simulation "
                              f"rate sim_hz={world.cfg.sim_hz} (e.g. 2, 5 or 10)")
         self.every = int(round(every))
-        self.observer = LiveObserver(self.data_cfg, episode_weather(self.weathers, world.seed))
+        self.observer = LiveObserver(self.data_cfg, episode_weather(self.weathers, world.seed),
+                                     self.perception)
         self.tracker = PlanTracker(self.tracker_cfg, world.dt)
         self.last: dict = {}
         torch.manual_seed(world.seed)
@@ -131,7 +162,7 @@ class NetworkPolicy(Policy):
         timings = self.observer.timings
         batch = collate([sample]).to(self.device)
         t = time.perf_counter()
-        out = self.module.plan(batch)
+        out = self.module.plan(batch, perception=self.perception)
         plan = out["ego_plan"][0].double().cpu().numpy()
         net = time.perf_counter() - t
         self.net_times.append(net)
@@ -164,7 +195,10 @@ class NetworkPolicy(Policy):
 @dataclass(frozen=True)
 class PolicySpec:
     """A picklable recipe for a policy, built inside each worker process (which loads the
-    checkpoint itself). kind: expert | lane_keep | network (needs ckpt)."""
+    checkpoint itself). kind: expert | expert_ni | lane_keep | network (needs ckpt).
+    perception / planner_mode: a network's modes (``inmp.closed_loop.modes``); the references
+    are privileged and take neither. Both are fields, so the per-process policy cache
+    (``inmp.closed_loop.runner``) never hands one mode's policy to another."""
 
     kind: str
     ckpt: str | None = None
@@ -172,17 +206,26 @@ class PolicySpec:
     weathers: tuple[str, ...] | None = None
     tracker: tuple[tuple[str, float], ...] = field(default_factory=tuple)
     device: str = "cpu"
+    perception: str = "learned"
+    planner_mode: str | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in POLICY_KINDS:
             raise ValueError(f"policy kind {self.kind!r} is unknown; use one of {POLICY_KINDS}")
         if self.kind == "network" and not self.ckpt:
             raise ValueError("a network policy needs ckpt=<path of a .ckpt>")
+        check_perception(self.perception)
+        check_planner_mode(self.planner_mode)
+        if self.kind in REFERENCE_KINDS and (self.perception != "learned" or self.planner_mode):
+            raise ValueError(f"{self.kind} is a privileged reference driver (it reads the world's "
+                             "true state): perception / planner_mode apply to networks only")
         TrackerConfig(**dict(self.tracker))
 
     def __call__(self) -> Policy:
         if self.kind == "expert":
             return ExpertPolicy()
+        if self.kind == "expert_ni":
+            return ExpertNIPolicy()
         if self.kind == "lane_keep":
             return LaneKeepPolicy()
         from inmp.closed_loop.checkpoint import load_module
@@ -191,4 +234,5 @@ class PolicySpec:
         return NetworkPolicy(module, cfg["data"], self.replan_hz,
                              list(self.weathers) if self.weathers else None,
                              TrackerConfig(**dict(self.tracker)), self.device,
-                             name=str(cfg.get("experiment_name", "network")))
+                             name=str(cfg.get("experiment_name", "network")),
+                             perception=self.perception, planner_mode=self.planner_mode)

@@ -72,6 +72,8 @@ def drive(world: World, policy: Policy, max_steps: int | None = None,
         "seed": world.seed,
         "scenario": world.cfg.scenario,
         "policy": policy.name,
+        "perception": policy.perception,
+        "planner_mode": policy.planner_mode,
         "final_x": float(ego[0]),
         "mean_speed": float(ego[0] - world.layout.ego_start[0]) / max(steps * world.dt, 1e-9),
         "wall_time": time.perf_counter() - t,
@@ -103,19 +105,22 @@ def _init_worker() -> None:
 
 def run_closed_loop(policy_factory: Callable[[], Policy], world_cfgs: Sequence[WorldConfig],
                     seeds: Sequence[int], workers: int = 1, max_steps: int | None = None,
-                    video_seed: int | None = None, video_dir: str | Path = ".") -> list[dict]:
+                    video_seed: int | None = None, video_dir: str | Path = ".",
+                    video_suffix: str = "") -> list[dict]:
     """Episode records (see ``drive``) for every seed, in seed order.
 
     policy_factory: picklable, hashable callable returning a fresh Policy (e.g. PolicySpec).
     workers <= 1 runs in this process. video_seed: that episode is also written to
-    ``video_dir/episode_<seed>.mp4``.
+    ``video_dir/episode_<seed><video_suffix>.mp4`` (the suffix keeps the videos of different
+    evaluation modes of one run dir apart, e.g. ``_gt``).
     """
     if not world_cfgs:
         raise ValueError("run_closed_loop needs at least one world config")
     seeds = [int(s) for s in seeds]
     jobs = []
     for i, seed in enumerate(seeds):
-        video = str(Path(video_dir) / f"episode_{seed}.mp4") if seed == video_seed else None
+        video = str(Path(video_dir) / f"episode_{seed}{video_suffix}.mp4") \
+            if seed == video_seed else None
         jobs.append((policy_factory, world_cfgs[i % len(world_cfgs)], seed, max_steps, video))
     out: list[dict | None] = [None] * len(jobs)
     bar = tqdm(total=len(jobs), desc="closed loop", unit="ep", dynamic_ncols=True)

@@ -99,8 +99,13 @@ class BaselineModule(L.LightningModule):
         self.plan_col.reset()
 
     @torch.no_grad()
-    def plan(self, batch: Batch) -> dict[str, torch.Tensor]:
-        """One planning step at inference: ``ego_plan`` [B, F, 3] (x, y, yaw), t0 ego frame."""
+    def plan(self, batch: Batch, perception: str = "learned") -> dict[str, torch.Tensor]:
+        """One planning step at inference: ``ego_plan`` [B, F, 3] (x, y, yaw), t0 ego frame.
+
+        perception (learned | gt) is accepted for ``InmpModule.plan``'s API and otherwise
+        ignored: a baseline plans from cameras and ego state, never from actors."""
+        if perception not in ("learned", "gt"):
+            raise ValueError(f"perception={perception!r} must be learned or gt")
         return {"ego_plan": with_headings(self(batch))}
 
     # Adam + warm-up / cosine from cfg["optim"], exactly as the main model trains.

@@ -26,6 +26,11 @@ __all__ = [
     "match_detections",
 ]
 
+# Paired comparison of two drivers on the same closed-loop episodes (plain numpy).
+from inmp.metrics.paired import mcnemar_exact, paired_bootstrap_diff, wilson_interval  # noqa: E402
+
+__all__ += ["mcnemar_exact", "paired_bootstrap_diff", "wilson_interval"]
+
 # Floors of the open-loop metrics (``inmp.lit.evaluation.OpenLoopMetrics``).
 from inmp.metrics.planning import ego_constant_velocity  # noqa: E402
 from inmp.metrics.prediction import best_candidate, invert_index, random_candidate  # noqa: E402
