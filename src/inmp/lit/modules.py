@@ -63,6 +63,8 @@ class InmpModule(L.LightningModule):
                                          float(self.loss_cfg.get("p_temperature", 1.0)))
             return soft_planning_loss(out.plan.marginals, out.plan.pair_marginals, q, q_pair,
                                       nodes.valid & nodes.gt_valid)
+        if out.U_mask is None:
+            raise ValueError("loss.p_target=hard needs the GT inserted among the candidates")
         if kind != "hard":
             raise ValueError(f"loss.p_target={kind!r} must be hard or soft")
         target = torch.where(nodes.gt_valid, torch.zeros_like(nodes.cls), torch.full_like(nodes.cls, -1))
@@ -75,7 +77,10 @@ class InmpModule(L.LightningModule):
 
     def forward_train(self, batch: Batch, batch_idx: int) -> tuple[InmpOutput, dict]:
         nodes = self.net.gt_nodes(batch)
-        cand, U = self.net.candidates(nodes, self._generator(batch_idx))
+        # Soft targets need no GT among the candidates: training then sees the candidate set
+        # that inference sees (the GT is never sampled).
+        hard = self.loss_cfg.get("p_target", "hard") == "hard"
+        cand, U = self.net.candidates(nodes, self._generator(batch_idx), with_gt=hard)
         out = self.net(batch, nodes=nodes, cand=cand, U_mask=U, run_detection=False)
         return out, {}
 
