@@ -104,3 +104,51 @@ def test_grad_frames_changes_cost_not_values():
     b.sum().backward()
     g = [p.grad for n, p in part.named_parameters() if n.startswith("encoder.image")]
     assert any(x is not None and x.abs().sum() > 0 for x in g)
+
+
+def test_gt_perception_nodes_are_the_gt_agents_without_futures():
+    """perception=gt: the actors are the nearest GT agents with their exact present state, and
+    no future (no GT candidate) for anyone, the SDV included."""
+    cfg = _model_cfg("tiny")
+    net = build_inmp(cfg, PLANNER).eval()
+    batch = _batch(cfg)
+    batch.ego_future[..., 1] = 0.3 * torch.arange(1, 9)  # not a constant-velocity line
+    nodes = net.gt_actor_nodes(batch)
+    assert not nodes.gt_valid.any() and not nodes.gt.any()
+    for b in range(batch.batch_size):
+        for n, src in enumerate(nodes.source[b].tolist()):
+            if src < 0:
+                assert not nodes.valid[b, n + 1]
+                continue
+            box = batch.agent_boxes[b, src]
+            assert nodes.valid[b, n + 1] and batch.agent_valid[b, src]
+            expect = torch.stack([box[0], box[1], box[4], torch.hypot(box[5], box[6])])
+            assert torch.allclose(nodes.state[b, n + 1], expect)
+            assert torch.equal(nodes.size[b, n + 1], box[2:4])
+            assert nodes.cls[b, n + 1] == batch.agent_cls[b, src]
+        # the nearest valid agents, as many as fit
+        d = torch.linalg.vector_norm(batch.agent_boxes[b, :, :2], dim=-1)
+        d[~batch.agent_valid[b]] = float("inf")
+        k = min(int(batch.agent_valid[b].sum()), cfg["max_actors"])
+        assert set(nodes.source[b][:k].tolist()) == set(d.argsort()[:k].tolist())
+    with torch.no_grad():
+        out = net(batch, nodes=nodes, run_detection=False)
+    assert out.U_mask is None and out.detections is None
+    assert not torch.isclose(out.cand[:, 0], batch.ego_future[:, None]).all(-1).all(-1).any()
+
+
+def test_planner_mode_switch_changes_only_the_cost():
+    cfg = _model_cfg("tiny")
+    net = build_inmp(cfg, PLANNER).eval()
+    batch = _batch(cfg)
+    outs = {}
+    for mode in ("interactive", "non_interactive"):
+        net.set_planner_mode(mode)
+        with torch.no_grad():
+            outs[mode] = net(batch, generator=torch.Generator().manual_seed(0))
+    a, b = outs["interactive"], outs["non_interactive"]
+    assert torch.equal(a.cand, b.cand) and torch.equal(a.E_a, b.E_a)
+    assert torch.allclose(a.plan.marginals, b.plan.marginals)
+    assert a.plan.conditionals is not None and b.plan.conditionals is None
+    with pytest.raises(ValueError, match="planner.mode"):
+        net.set_planner_mode("greedy")

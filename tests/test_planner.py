@@ -206,3 +206,23 @@ def test_distill_planning_loss_gate_and_no_teacher_gradient():
     assert closer.item() == pytest.approx(per[1].item() / 2)
     none = distill_planning_loss(sm, spm, tm, tpm, teacher_choice, teacher_choice, cand, gt, gt_valid, valid)
     assert none.item() == 0.0
+
+
+def test_distance_targets_are_a_softmax_of_the_distance_to_the_gt():
+    from inmp.losses.planning import distance_targets
+
+    F = 4
+    t = torch.arange(1, F + 1, dtype=torch.float32)
+    gt = torch.stack([t, torch.zeros(F), torch.zeros(F)], -1)           # along x
+    # three candidates at constant lateral offsets 0, 1 and 3 m: D = 0, 1, 3
+    cand = torch.stack([gt + torch.tensor([0.0, off, 0.0]) for off in (0.0, 1.0, 3.0)])
+    cand = cand[None, None].expand(1, 2, 3, F, 3)
+    gt_b = gt[None, None].expand(1, 2, F, 3)
+    q, qp = distance_targets(cand, gt_b, torch.tensor([[True, False]]), temperature=2.0)
+    w = torch.exp(-torch.tensor([0.0, 1.0, 3.0]) / 2.0)
+    assert torch.allclose(q[0, 0], w / w.sum())
+    assert torch.allclose(q[0, 1], torch.full((3,), 1 / 3))            # no GT: uniform
+    assert torch.allclose(qp[0, 0, 1], torch.outer(q[0, 0], q[0, 1]))
+    assert torch.allclose(qp.sum((-1, -2)), torch.ones(1, 2, 2))
+    with pytest.raises(ValueError, match="p_temperature"):
+        distance_targets(cand, gt_b, torch.tensor([[True, True]]), temperature=0.0)

@@ -126,3 +126,27 @@ def test_insert_ground_truth_and_U():
     assert torch.equal(U[0, :2], d <= 1.0)
     with pytest.raises(ValueError, match="gt_valid"):
         insert_ground_truth(cand, gt, gt_valid.float())
+
+
+def test_stratified_draws_one_value_per_stratum():
+    K = 16
+    s = TrajectorySampler(K=K, accel_range=(-4.0, 4.0), keep_speed_prob=0.0, stratified=True)
+    state = torch.tensor([[[0.0, 0.0, 0.0, 10.0]] * 3])
+    p = s.sample_params(state, torch.Generator().manual_seed(0))
+    acc = p.accel[0, :, :-1]                        # the last slot is constant velocity
+    strata = torch.floor((acc + 4.0) / 8.0 * K).long()
+    for row in strata:                              # K-1 distinct strata of the K
+        assert len(set(row.tolist())) == K - 1
+
+
+def test_ego_gets_its_own_prior():
+    s = TrajectorySampler(K=200, accel_range=(-1.0, 1.0), keep_speed_prob=0.0, kind_probs=(1, 0, 0),
+                          ego={"accel_range": (2.0, 3.0)})
+    state = torch.tensor([[[0.0, 0.0, 0.0, 10.0], [5.0, 0.0, 0.0, 10.0]]])
+    cand = s.sample(state, torch.Generator().manual_seed(0))
+    x_end = cand[0, :, :-1, -1, 0]
+    # 4 s at 10 m/s plus a t^2 / 2 with a in [2, 3] (ego) or [-1, 1] (actor)
+    assert (x_end[0] >= 40.0 + 16.0 - 1e-3).all() and (x_end[0] <= 40.0 + 24.0 + 1e-3).all()
+    assert (x_end[1] - 5.0 <= 48.0 + 1e-3).all() and (x_end[1] - 5.0 >= 32.0 - 1e-3).all()
+    with pytest.raises(ValueError, match="model.sampler.ego"):
+        TrajectorySampler(K=4, ego={"acel_range": (0, 1)})
