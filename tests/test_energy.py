@@ -45,17 +45,35 @@ def test_unary_energy_shape_and_locality():
     cand = torch.stack([straight(0, 0, 1.0), straight(-15, -5, 0.5)])[None, :, None].float()  # [1, 2, 1, 8, 3]
     cand = cand.expand(2, 2, 3, 8, 3).contiguous()
     F_b = torch.randn(2, 4, GRID.nx, GRID.ny)
-    e = net(F_b, cand)
+    state = torch.tensor([[0.0, 0.0, 0.0, 2.0], [-15.0, -5.0, 0.0, 1.0]]).expand(2, 2, 4)
+    e = net(F_b, cand, state)
     assert e.shape == (2, 2, 3)
     F2 = F_b.clone()
     F2[:, :, : GRID.nx // 4] += 5.0  # x < -10 m: under node 1's path only
-    e2 = net(F2, cand)
+    e2 = net(F2, cand, state)
     assert torch.allclose(e2[:, 0], e[:, 0]) and (e2[:, 1] - e[:, 1]).abs().min() > 1e-4
     F_b.requires_grad_(True)
-    net(F_b, cand).sum().backward()
+    net(F_b, cand, state).sum().backward()
     assert F_b.grad.abs().sum() > 0 and all(p.grad is not None for p in net.parameters())
     with pytest.raises(ValueError, match="UnaryEnergy"):
-        net(F_b[:, :3], cand)
+        net(F_b[:, :3], cand, state)
+    with pytest.raises(ValueError, match="node state"):
+        net(F_b, cand)
+
+
+def test_unary_kinematic_features_in_the_node_frame():
+    """An actor heading +90 deg at 2 m/s whose candidate runs 1 m/s faster and drifts 1 m left
+    of its heading: lead over CV = t m, lateral = +1 m, heading change 0."""
+    net = UnaryEnergy(4, GRID, F=8, hidden=16)
+    t = torch.arange(1, 9) * 0.5
+    x0, y0 = 3.0, -2.0
+    cand = torch.stack([x0 - torch.ones(8), y0 + 3.0 * t, torch.full((8,), math.pi / 2)], -1)
+    state = torch.tensor([[[x0, y0, math.pi / 2, 2.0]]])
+    kin, speed = net._kinematic(cand[None, None, None], state)
+    assert torch.allclose(kin[0, 0, 0, :, 0], t / 5.0, atol=1e-5)
+    assert torch.allclose(kin[0, 0, 0, :, 1], torch.full((8,), 1.0 / 2.0), atol=1e-5)
+    assert torch.allclose(kin[0, 0, 0, :, 2], torch.zeros(8), atol=1e-5)
+    assert torch.allclose(speed, torch.tensor(0.1))
 
 
 def test_footprint_circles_cover_the_box():

@@ -27,26 +27,38 @@ def _inv_softplus(x: float) -> float:
 
 
 class UnaryEnergy(nn.Module):
-    """E_a: cand [B, V, K, F, 3] + F_b [B, C, X, Y] -> [B, V, K].
+    """E_a: cand [B, V, K, F, 3] + F_b [B, C, X, Y] + node state [B, V, 4] -> [B, V, K].
 
     Per waypoint the MLP sees the C bilinear F_b features (zero outside the grid), the waypoint
     normalised to the grid ([-1, 1]), cos/sin of its yaw and its displacement from the first
     waypoint (in units of ``rel_scale`` metres); plus one flag telling the SDV (node 0) from
     the actors, whose energies mean different things (a cost vs a likelihood).
+
+    ``kinematic`` adds the candidate's motion in its node's own t0 frame, normalised to O(1):
+    the longitudinal lead over the constant-velocity extrapolation (/ ``lon_scale``), the
+    lateral offset (/ ``lat_scale``), the heading change (/ ``yaw_scale``), and the node's speed
+    (/ ``speed_scale``). Candidates of one node differ by a few metres, i.e. by ~0.05 in grid
+    units, so without these features the MLP must grow large weights before it can rank them
+    at all (measured: L_P barely left its uniform value in 130 steps).
     """
 
-    def __init__(self, bev_ch: int, grid: BevGrid, F: int = 8, hidden: int = 128, rel_scale: float = 20.0) -> None:
+    def __init__(self, bev_ch: int, grid: BevGrid, F: int = 8, hidden: int = 128, rel_scale: float = 20.0,
+                 kinematic: bool = True, dt: float = 0.5, lon_scale: float = 5.0,
+                 lat_scale: float = 2.0, yaw_scale: float = 0.2, speed_scale: float = 20.0) -> None:
         super().__init__()
         self.grid, self.F, self.bev_ch, self.rel_scale = grid, F, bev_ch, rel_scale
+        self.kinematic, self.dt = bool(kinematic), float(dt)
+        self.scales = (lon_scale, lat_scale, yaw_scale, speed_scale)
+        per_wp = bev_ch + 6 + (3 if self.kinematic else 0)
         self.mlp = nn.Sequential(
-            nn.Linear(F * (bev_ch + 6) + 1, hidden),
+            nn.Linear(F * per_wp + 1 + (1 if self.kinematic else 0), hidden),
             nn.ReLU(inplace=True),
             nn.Linear(hidden, hidden),
             nn.ReLU(inplace=True),
             nn.Linear(hidden, 1),
         )
 
-    def forward(self, F_b: torch.Tensor, cand: torch.Tensor) -> torch.Tensor:
+    def forward(self, F_b: torch.Tensor, cand: torch.Tensor, state: torch.Tensor | None = None) -> torch.Tensor:
         B, V, K, F, _ = cand.shape
         if F != self.F or F_b.shape[:2] != (B, self.bev_ch) or F_b.dim() != 4:
             raise ValueError(
@@ -57,10 +69,33 @@ class UnaryEnergy(nn.Module):
         feat = sample_bev(F_b, self.grid, cand[..., :2])
         yaw = cand[..., 2:3].to(F_b.dtype)
         rel = (cand[..., :2] - cand[..., :1, :2]).to(F_b.dtype) / self.rel_scale
-        x = torch.cat([feat, g, torch.cos(yaw), torch.sin(yaw), rel], -1).reshape(B, V, K, -1)
+        parts = [feat, g, torch.cos(yaw), torch.sin(yaw), rel]
+        extra = []
+        if self.kinematic:
+            if state is None or state.shape != (B, V, 4):
+                raise ValueError(f"UnaryEnergy(kinematic=True) needs the node state [B, V, 4] = "
+                                 f"{(B, V, 4)}, got {None if state is None else tuple(state.shape)}")
+            kin, speed = self._kinematic(cand.to(F_b.dtype), state.to(F_b.dtype))
+            parts.append(kin)
+            extra.append(speed)
+        x = torch.cat(parts, -1).reshape(B, V, K, -1)
         ego = torch.zeros(B, V, K, 1, dtype=x.dtype, device=x.device)
         ego[:, 0] = 1.0
-        return self.mlp(torch.cat([x, ego], -1)).squeeze(-1)
+        return self.mlp(torch.cat([x, ego, *extra], -1)).squeeze(-1)
+
+    def _kinematic(self, cand: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """cand [B, V, K, F, 3], state [B, V, 4] -> per-waypoint (lon lead, lat, dyaw) [B, V, K,
+        F, 3] and the node speed [B, V, K, 1], both normalised (see the class docstring)."""
+        lon_s, lat_s, yaw_s, v_s = self.scales
+        x0, y0, yaw0, v0 = (state[..., i, None, None] for i in range(4))  # [B, V, 1, 1]
+        dx, dy = cand[..., 0] - x0, cand[..., 1] - y0
+        c, s = torch.cos(yaw0), torch.sin(yaw0)
+        t = torch.arange(1, self.F + 1, dtype=cand.dtype, device=cand.device) * self.dt
+        lon = (c * dx + s * dy - v0 * t) / lon_s
+        lat = (-s * dx + c * dy) / lat_s
+        dyaw = torch.remainder(cand[..., 2] - yaw0 + torch.pi, 2 * torch.pi) - torch.pi
+        speed = (state[..., 3:4, None] / v_s).expand(-1, -1, cand.shape[2], 1)
+        return torch.stack([lon, lat, dyaw / yaw_s], -1), speed
 
 
 def sample_bev(F_b: torch.Tensor, grid: BevGrid, xy: torch.Tensor) -> torch.Tensor:

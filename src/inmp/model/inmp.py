@@ -88,12 +88,14 @@ class InmpNet(nn.Module):
         planner: dict | None = None,
         detection: dict | None = None,
         gt_threshold: float = 1.0,
+        unary: dict | None = None,
     ) -> None:
         super().__init__()
         self.bev_cfg, self.anchor_cfg, self.sampler = bev, anchors, sampler
         self.encoder = BevEncoder(bev)
         self.head = DetectionHead(bev.bev_channels, anchors.num_anchors, hidden=head_hidden)
-        self.E_a = UnaryEnergy(bev.bev_channels, bev.grid, sampler.F, energy_hidden)
+        self.E_a = UnaryEnergy(bev.bev_channels, bev.grid, sampler.F, energy_hidden,
+                               dt=sampler.dt, **(unary or {}))
         self.E_s = SafetyEnergy(dt=sampler.dt, **(safety or {}))
         self.E_g = GoalEnergy()
         self.max_actors, self.gt_threshold = max_actors, gt_threshold
@@ -173,7 +175,7 @@ class InmpNet(nn.Module):
             nodes = self.detection_nodes(batch, dets)
         if cand is None:
             cand, U_mask = self.candidates(nodes, generator, with_gt=bool(nodes.gt_valid.any()))
-        E_a = self.E_a(F_b, cand)
+        E_a = self.E_a(F_b, cand, nodes.state)
         # ego_speed None: the safety violation scales with each SDV candidate's own speed
         E_s = self.E_s(cand, nodes.size, nodes.valid, nodes.cls, None)
         E_g = self.E_g(cand[:, 0], batch.route)
@@ -247,6 +249,7 @@ def build_inmp(model: dict, planner: dict) -> InmpNet:
                  "chunk": planner.get("chunk")},
         detection=dict(m.get("detection") or {}),
         gt_threshold=float(m.get("gt_threshold", 1.0)),
+        unary=dict(m.get("unary") or {}),
     )
 
 
