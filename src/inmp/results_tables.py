@@ -240,9 +240,11 @@ def table3_closed_loop(df: pd.DataFrame) -> pd.DataFrame:
                  paper=((60.72, 82.97, 0.07), (76.11, 80.89, 0.08), (80.94, 82.31, 0.05),
                         (81.39, 85.63, 0.06), (91.28, 93.96, 0.06), (92.33, 95.20, 0.21)))
     rows.append(Row(PAPER_NAMES["ego_mlp"], experiments=("ego_mlp",), only_if_present=True))
-    # inmp.evaluate's closed-loop references (ckpt=expert | lane_keep), ours only
+    # inmp.evaluate's closed-loop references (ckpt=expert | expert_ni | lane_keep), ours only
     rows += [Row(name, experiments=(exp,), only_if_present=True)
-             for exp, name in (("expert", "Expert (privileged)"), ("lane_keep", "Lane keeping"))]
+             for exp, name in (("expert", "Expert (privileged)"),
+                               ("expert_ni", "Expert, non-interactive (privileged)"),
+                               ("lane_keep", "Lane keeping"))]
     metrics = [Metric("SR", "SR (%)", 100.0), Metric("RL", "RL (%)", 100.0), Metric("time_median", "Time (s)")]
     return build_table(df, rows, metrics, "CARLA")
 
