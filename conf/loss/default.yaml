@@ -12,7 +12,7 @@ lambda_df: 1.0
 # L_P targets: hard (the paper's: the GT candidate, U(tau_hat) excluded) | soft (distance-aware
 # softmax(-D(tau, tau_hat) / p_temperature) over all candidates, teaches ranking the sampled ones)
 p_target: soft
-p_temperature: 1.0       # [m]
+p_temperature: 0.5       # [m] (1.0: the SDV target spreads over ~18 of 64 candidates)
 # detection details
 neg_pos_ratio: 3.0       # hard-negative mining ratio for L_OC
 distill_temperature: 1.0 # L_DOC soft labels

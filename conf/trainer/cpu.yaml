@@ -3,7 +3,7 @@ accelerator: cpu
 devices: 1
 num_nodes: 1
 strategy: auto
-max_steps: 600
+max_steps: 700
 max_epochs: -1
 val_check_interval: 200
 check_val_every_n_epoch: null
