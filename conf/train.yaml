@@ -31,6 +31,15 @@ optim:
   weight_decay: 0.0
   scheduler: cosine   # cosine | none
   warmup_steps: 20
+# A single run ends with a closed-loop evaluation of its checkpoint on held-out seeds and the
+# targets report (inmp.targets); 0 episodes skips it, sweeps (-m) always skip it. The tests set
+# INMP_FINAL_EVAL_EPISODES=0 (tests/conftest.py).
+final_eval:
+  closed_loop_episodes: ${oc.decode:${oc.env:INMP_FINAL_EVAL_EPISODES,40}}
+  seed_start: 30000
 # validation metric that picks the "best" checkpoint
-monitor: val/mAP@1.0
+# (the planner's open-loop error: detection AP at 1 m stays ~0 for hundreds of CPU steps, and a
+# monitor that never improves leaves best-*.ckpt at the first validation)
+monitor: val/plan_L2@4.0s
+monitor_mode: min   # min | max
 tags: []

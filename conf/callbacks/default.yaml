@@ -3,7 +3,7 @@ checkpoint:
   dirpath: ${paths.output_dir}/checkpoints
   filename: "best-{step}"
   monitor: ${monitor}
-  mode: max
+  mode: ${monitor_mode}
   save_last: true
   save_top_k: 1
   auto_insert_metric_name: false

@@ -4,6 +4,7 @@
 stage: baseline
 # checkpoint selection: baselines have no detection AP; lower planning L2 is better
 monitor: val/plan_L2@4.0s
+monitor_mode: min
 callbacks:
   checkpoint:
     mode: min

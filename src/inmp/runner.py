@@ -51,8 +51,40 @@ def run_from_hydra(cfg: DictConfig) -> float | None:
     # Left unresolved on purpose: a teacher trained from inside this job re-points
     # paths.output_dir, and its checkpoint / logger dirs must follow.
     metrics = run_job(cfg)
+    if not multirun and metrics:
+        final_report(cfg, Path(hc.runtime.output_dir), metrics)
     value = metrics.get(str(cfg.monitor)) if metrics else None
     return float(value) if value is not None else None
+
+
+def final_report(cfg: DictConfig, out: Path, metrics: dict) -> None:
+    """A single run (e.g. the main job) ends with a closed-loop evaluation of its checkpoint on
+    held-out seeds (``final_eval``; ``inmp.evaluate`` writes ``eval.json``) and the targets
+    report of ``inmp.targets``. Sweeps skip both: evaluate a sweep dir with ``inmp.evaluate``."""
+    import subprocess
+    import sys
+
+    from inmp.targets import merge_metrics, report
+
+    fe = cfg.get("final_eval") or {}
+    episodes = int(fe.get("closed_loop_episodes", 0) or 0)
+    closed = None
+    if episodes > 0 and cfg.stage in ("student", "teacher", "baseline"):
+        cmd = [sys.executable, "-m", "inmp.evaluate", f"ckpt={out}", "eval=closed_loop",
+               f"closed_loop.episodes={episodes}", f"closed_loop.seed_start={int(fe.seed_start)}",
+               "wandb=off", f"hydra.run.dir={out / 'final_eval'}"]
+        print(f"[inmp] final closed-loop evaluation: {' '.join(cmd[1:])}", flush=True)
+        if subprocess.run(cmd).returncode == 0:
+            rec = json.loads((out / "eval.json").read_text())
+            closed = rec.get("metrics") or {}
+        else:
+            print("[inmp] the final closed-loop evaluation failed; the run itself is complete "
+                  "(rerun the command above)", flush=True)
+    lines = [f"[inmp] targets ({cfg.experiment_name}; open loop: val split"
+             + (f", closed loop: {episodes} held-out episodes from seed {int(fe.seed_start)})"
+                if closed is not None else ")")]
+    lines += ["[inmp]   " + line for line in report(merge_metrics(metrics, closed))]
+    print("\n".join(lines), flush=True)
 
 
 def run_child(config_path: str) -> None:

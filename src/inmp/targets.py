@@ -1,0 +1,87 @@
+"""The main job's report card: each target of the model that learns, its value and its floor.
+
+``python -m inmp.train`` ends with this table (``runner``), from the final validation metrics
+(open loop, val split) and, when ``final_eval.closed_loop_episodes > 0``, from a closed-loop
+evaluation of the trained checkpoint on held-out seeds (``inmp.evaluate``, its ``eval.json``).
+A target is "met", "MISSED" or "n/a" (not measured by this job, e.g. the ego-status-only
+baseline, which needs its own run: ``python -m inmp.train experiment=ego_mlp``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Target:
+    """``key`` compared with ``bound`` (a number) or ``factor`` x the metric ``relative_to``;
+    ``floors``: metric keys printed beside it. ``higher``: the metric must be >= the bound."""
+
+    name: str
+    key: str
+    higher: bool
+    bound: float | None = None
+    relative_to: str | None = None
+    factor: float = 1.0
+    floors: tuple[str, ...] = ()
+
+
+# Keys of the open-loop validation metrics (no "val/" prefix) and of eval.json's closed loop.
+TARGETS = (
+    Target("closed loop SR (dense merge)", "SR", True, bound=0.60, floors=("SR_lo", "SR_hi")),
+    Target("closed loop collision rate", "collision_rate", False, bound=0.10),
+    Target("SR above the ego-status MLP", "SR", True, relative_to="ego_mlp/SR"),
+    Target("plan L2@4s (m)", "plan_L2@4.0s", False, bound=3.0,
+           floors=("ego_cv_L2@4.0s", "ego_random_cand_L2@4.0s", "ego_best_cand_L2@4.0s",
+                   "gt_actor_plan_L2@4.0s")),
+    Target("SDV candidates: best L2@4s (m)", "ego_best_cand_L2@4.0s", False, bound=1.5,
+           floors=("ego_random_cand_L2@4.0s",)),
+    Target("prediction L2@4s, matched (m)", "L2@4.0s", False, relative_to="cv_L2@4.0s", factor=0.9,
+           floors=("cv_L2@4.0s", "cv_gt_L2@4.0s", "best_cand_L2@4.0s", "random_cand_L2@4.0s")),
+    Target("prediction L2@4s, GT actors (m)", "gt_actor_L2@4.0s", False,
+           relative_to="gt_actor_cv_gt_L2@4.0s",
+           floors=("gt_actor_cv_gt_L2@4.0s", "gt_actor_best_cand_L2@4.0s",
+                   "gt_actor_random_cand_L2@4.0s")),
+    Target("vehicle AP@2m", "AP_vehicle@2.0", True, bound=0.50),
+    Target("vehicle AP@1m", "AP_vehicle@1.0", True, bound=0.25),
+)
+
+
+def _num(x) -> float:
+    try:
+        return float(x)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def check(target: Target, metrics: dict) -> tuple[float, float, str]:
+    """(value, threshold, verdict) of one target on a flat metric dict."""
+    value = _num(metrics.get(target.key))
+    if target.relative_to is not None:
+        threshold = target.factor * _num(metrics.get(target.relative_to))
+    else:
+        threshold = float(target.bound)
+    if math.isnan(value) or math.isnan(threshold):
+        return value, threshold, "n/a"
+    ok = value >= threshold if target.higher else value <= threshold
+    return value, threshold, "met" if ok else "MISSED"
+
+
+def report(metrics: dict, targets: tuple[Target, ...] = TARGETS) -> list[str]:
+    """One line per target: name, value, the threshold it needs, the verdict, its floors."""
+    lines = []
+    for t in targets:
+        value, threshold, verdict = check(t, metrics)
+        rel = ">=" if t.higher else "<="
+        floors = ", ".join(f"{k} {_num(metrics.get(k)):.3f}" for k in t.floors)
+        lines.append(f"{t.name:<34} {value:8.3f}  needs {rel} {threshold:7.3f}  {verdict:<6}"
+                     + (f"  [{floors}]" if floors else ""))
+    return lines
+
+
+def merge_metrics(validation: dict, closed_loop: dict | None) -> dict:
+    """Validation metrics (``val/`` prefix dropped) and closed-loop metrics in one dict."""
+    out = {k[4:] if k.startswith("val/") else k: v for k, v in validation.items()}
+    out.update(closed_loop or {})
+    return out

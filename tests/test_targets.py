@@ -1,0 +1,30 @@
+"""The main job's targets report: verdicts against fixed bounds and against floors."""
+
+import math
+
+from inmp.targets import TARGETS, Target, check, merge_metrics, report
+
+
+def test_fixed_and_relative_bounds():
+    lo = Target("plan", "plan_L2@4.0s", higher=False, bound=3.0)
+    assert check(lo, {"plan_L2@4.0s": 2.5}) == (2.5, 3.0, "met")
+    assert check(lo, {"plan_L2@4.0s": 3.5})[2] == "MISSED"
+    rel = Target("pred", "L2@4.0s", higher=False, relative_to="cv_L2@4.0s", factor=0.9)
+    assert check(rel, {"L2@4.0s": 1.7, "cv_L2@4.0s": 2.0}) == (1.7, 1.8, "met")
+    assert check(rel, {"L2@4.0s": 1.9, "cv_L2@4.0s": 2.0})[2] == "MISSED"
+    hi = Target("sr", "SR", higher=True, relative_to="ego_mlp/SR")
+    value, threshold, verdict = check(hi, {"SR": 0.7})
+    assert verdict == "n/a" and math.isnan(threshold)          # the baseline was not run
+
+
+def test_report_merges_validation_and_closed_loop():
+    m = merge_metrics({"val/plan_L2@4.0s": 2.0, "val/ego_cv_L2@4.0s": 9.0}, {"SR": 0.65})
+    assert m["plan_L2@4.0s"] == 2.0 and m["SR"] == 0.65
+    lines = report(m)
+    assert len(lines) == len(TARGETS)
+    sr = next(line for line in lines if line.startswith("closed loop SR"))
+    assert "met" in sr and "0.650" in sr
+    plan = next(line for line in lines if line.startswith("plan L2"))
+    assert "met" in plan and "ego_cv_L2@4.0s 9.000" in plan
+    ap = next(line for line in lines if line.startswith("vehicle AP@1m"))
+    assert "n/a" in ap
