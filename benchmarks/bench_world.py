@@ -21,6 +21,7 @@ import time
 
 import numpy as np
 
+from inmp.metrics.paired import wilson_interval
 from inmp.world.expert import ExpertDriver, LaneKeepingPolicy
 from inmp.world.sim import World, WorldConfig, run_episode
 
@@ -63,13 +64,6 @@ def highway_env_steps_per_s(steps: int) -> float:
     return steps / (time.perf_counter() - t0)
 
 
-def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """Wilson score interval of a rate k / n."""
-    p = k / n
-    mid, half = p + z * z / (2 * n), z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
-    return (mid - half) / (1 + z * z / n), (mid + half) / (1 + z * z / n)
-
-
 def success_rate(cfg: WorldConfig, seeds: range, policy) -> dict:
     infos = [run_episode(cfg, s, policy=policy).info for s in seeds]
     return {k: float(np.mean([i[k] for i in infos])) for k in
@@ -98,7 +92,7 @@ def main() -> None:
     for name, pol in (("expert", None), ("expert_ni", NonInteractiveExpert),
                       ("careless merger", NaiveMerger), ("lane keeping", LaneKeepingPolicy)):
         r = runs[name] = success_rate(cfg, seeds, pol)
-        lo, hi = wilson(sum(r["per_episode"]), len(seeds))
+        lo, hi = wilson_interval(sum(r["per_episode"]), len(seeds))
         print(f"{name:>15}: SR {r['success']:.3f} [{lo:.3f}, {hi:.3f}]  collision "
               f"{r['collision']:.3f}  offroad {r['offroad']:.3f}  timeout {r['timeout']:.3f}  "
               f"unsafe {r['unsafe']:.3f}  mean steps {r['steps']:.0f}", flush=True)
