@@ -70,7 +70,9 @@ def final_report(cfg: DictConfig, out: Path, metrics: dict) -> None:
     episodes = int(fe.get("closed_loop_episodes", 0) or 0)
     closed = None
     if episodes > 0 and cfg.stage in ("student", "teacher", "baseline"):
-        cmd = [sys.executable, "-m", "inmp.evaluate", f"ckpt={out}", "eval=closed_loop",
+        # the final weights (last.ckpt), not the best-by-monitor checkpoint of the run dir
+        cmd = [sys.executable, "-m", "inmp.evaluate", f"ckpt={out / 'checkpoints' / 'last.ckpt'}",
+               "eval=closed_loop",
                f"closed_loop.episodes={episodes}", f"closed_loop.seed_start={int(fe.seed_start)}",
                "wandb=off", f"hydra.run.dir={out / 'final_eval'}"]
         print(f"[inmp] final closed-loop evaluation: {' '.join(cmd[1:])}", flush=True)
@@ -147,6 +149,9 @@ def run_job(cfg: DictConfig) -> dict:
     metrics: dict = {}
     try:
         trainer.fit(module, datamodule=datamodule, ckpt_path=_resume_path(cfg, out))
+        # Lightning refreshes last.ckpt only when a top-k checkpoint is saved: with a monitor
+        # that stopped improving it keeps an old step. The final weights always go to disk.
+        trainer.save_checkpoint(out / "checkpoints" / "last.ckpt")
         val = trainer.validate(module, datamodule=datamodule, verbose=False)
         metrics = {k: float(v) for k, v in (val[0] if val else {}).items()}
         _write_rank_marker(out, trainer, cfg)
