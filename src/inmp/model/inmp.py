@@ -89,6 +89,7 @@ class InmpNet(nn.Module):
         detection: dict | None = None,
         gt_threshold: float = 1.0,
         unary: dict | None = None,
+        goal_weight: float = 1.0,
     ) -> None:
         super().__init__()
         self.bev_cfg, self.anchor_cfg, self.sampler = bev, anchors, sampler
@@ -97,7 +98,7 @@ class InmpNet(nn.Module):
         self.E_a = UnaryEnergy(bev.bev_channels, bev.grid, sampler.F, energy_hidden,
                                dt=sampler.dt, **(unary or {}))
         self.E_s = SafetyEnergy(dt=sampler.dt, **(safety or {}))
-        self.E_g = GoalEnergy()
+        self.E_g = GoalEnergy(goal_weight)
         self.max_actors, self.gt_threshold = max_actors, gt_threshold
         self.planner_cfg = {"mode": "interactive", "iters": 5, "damping": 0.5, "chunk": None,
                             **(planner or {})}
@@ -250,6 +251,7 @@ def build_inmp(model: dict, planner: dict) -> InmpNet:
         detection=dict(m.get("detection") or {}),
         gt_threshold=float(m.get("gt_threshold", 1.0)),
         unary=dict(m.get("unary") or {}),
+        goal_weight=float(m.get("goal_weight", 1.0)),
     )
 
 

@@ -1,0 +1,74 @@
+"""Closed-loop SR of one checkpoint as a function of the goal-term weight w_g of E_g, side by side.
+
+E_g's weight is learned (``GoalEnergy``, softplus, initialised by ``model.goal_weight``), but in
+a few hundred CPU steps it barely moves (1.0 -> 0.96 in the 700-step main job) while E_a is still
+noisy: the SDV then leaves the ramp in its bend instead of following the route. This script
+overrides w_g at inference (nothing is retrained) and drives the same held-out seeds with each
+weight and planner mode, printing SR (95 % Wilson interval), collision / off-road / timeout rates
+and, per weight, the paired f_I vs f_NI discordant counts with McNemar's exact p.
+
+    python benchmarks/bench_goal_weight.py --ckpt RUN/checkpoints/last.ckpt --weights 1,10 \
+        --episodes 40 --seed-start 31000
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from inmp.closed_loop.policies import PolicySpec
+from inmp.closed_loop.runner import run_closed_loop
+from inmp.metrics.paired import mcnemar_exact, wilson_interval
+from inmp.world.sim import WorldConfig
+
+
+@dataclass(frozen=True)
+class GoalWeightSpec:
+    """A picklable network policy with w_g set to ``weight`` (<= 0: the checkpoint's own)."""
+
+    ckpt: str
+    weight: float
+    mode: str
+
+    def __call__(self):
+        import torch
+
+        policy = PolicySpec("network", ckpt=self.ckpt, planner_mode=self.mode)()
+        if self.weight > 0:
+            raw = math.log(math.expm1(self.weight))  # softplus^-1
+            policy.module.net.E_g.raw_w_g.data = torch.tensor(raw)
+        return policy
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--ckpt", required=True)
+    ap.add_argument("--weights", default="0,10", help="comma list; 0 = the checkpoint's own w_g")
+    ap.add_argument("--modes", default="interactive,non_interactive")
+    ap.add_argument("--episodes", type=int, default=40)
+    ap.add_argument("--seed-start", type=int, default=31000)
+    ap.add_argument("--workers", type=int, default=2)
+    args = ap.parse_args()
+    seeds = range(args.seed_start, args.seed_start + args.episodes)
+    print(f"{args.ckpt}: dense merge, seeds {seeds[0]}..{seeds[-1]} (n={len(seeds)})")
+    for w in (float(x) for x in args.weights.split(",")):
+        success = {}
+        for mode in args.modes.split(","):
+            eps = run_closed_loop(GoalWeightSpec(args.ckpt, w, mode), [WorldConfig()], seeds,
+                                  workers=args.workers)
+            success[mode] = np.array([e["success"] for e in eps], bool)
+            lo, hi = wilson_interval(int(success[mode].sum()), len(eps))
+            rates = {k: np.mean([e[k] for e in eps]) for k in ("collision", "offroad", "timeout")}
+            print(f"w_g {'own' if w <= 0 else w:>4} {mode:>15}: SR {success[mode].mean():.3f} "
+                  f"[{lo:.3f}, {hi:.3f}]  " + "  ".join(f"{k} {v:.3f}" for k, v in rates.items()),
+                  flush=True)
+        if {"interactive", "non_interactive"} <= set(success):
+            m = mcnemar_exact(success["interactive"], success["non_interactive"])
+            print(f"w_g {'own' if w <= 0 else w:>4} f_I vs f_NI paired: {m}")
+
+
+if __name__ == "__main__":
+    main()
