@@ -27,6 +27,11 @@ sampler:
     accel_range: [-5.0, 3.0]
     keep_speed_prob: 0.1
     max_lat_accel: 1.0
+# Init of E_g's learned weight (softplus). At 1.0 it stays ~1 for hundreds of CPU steps while
+# E_a is noisy, and the SDV leaves the ramp's bend (95 % off road in closed loop); the same
+# 700-step checkpoint with w_g = 10 at inference: SR 52.5 % on 40 held-out seeds, no off road
+# (benchmarks/bench_goal_weight.py). Adopted from that evidence; not yet trained with.
+goal_weight: 10.0
 # velocities regressed as v / 10 (raw m/s were 91 % of the initial L_OR)
 anchors:
   vel_scale: 10.0
