@@ -14,7 +14,6 @@ and, per weight, the paired f_I vs f_NI discordant counts with McNemar's exact p
 from __future__ import annotations
 
 import argparse
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,12 +33,9 @@ class GoalWeightSpec:
     mode: str
 
     def __call__(self):
-        import torch
-
         policy = PolicySpec("network", ckpt=self.ckpt, planner_mode=self.mode)()
         if self.weight > 0:
-            raw = math.log(math.expm1(self.weight))  # softplus^-1
-            policy.module.net.E_g.raw_w_g.data = torch.tensor(raw)
+            policy.module.net.E_g.set_weight(self.weight)
         return policy
 
 

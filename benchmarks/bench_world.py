@@ -22,15 +22,8 @@ import time
 import numpy as np
 
 from inmp.metrics.paired import wilson_interval
-from inmp.world.expert import ExpertDriver, LaneKeepingPolicy
+from inmp.world.expert import ExpertDriver, LaneKeepingPolicy, NonInteractiveExpert
 from inmp.world.sim import World, WorldConfig, run_episode
-
-
-class NonInteractiveExpert(ExpertDriver):
-    """The privileged expert that plans as if nobody yielded (``ckpt=expert_ni``)."""
-
-    def __init__(self, world: World):
-        super().__init__(world, interactive=False)
 
 
 class NaiveMerger(ExpertDriver):

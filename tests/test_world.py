@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import inmp
-from inmp.world.expert import ExpertDriver, LaneKeepingPolicy, pure_pursuit
+from inmp.world.expert import LaneKeepingPolicy, NonInteractiveExpert, pure_pursuit
 from inmp.world.geometry import Polyline, box_corners, boxes_overlap
 from inmp.world.sim import World, WorldConfig, run_episode
 from inmp.world.traffic import CooperativeVehicle
@@ -84,18 +84,13 @@ def test_commitment_needs_the_offset_and_the_reaction_time():
     assert not car.committed(w.ego)                         # backed off: released
 
 
-class _NonInteractiveExpert(ExpertDriver):
-    def __init__(self, world):
-        super().__init__(world, interactive=False)
-
-
 def test_interactive_and_non_interactive_experts_differ():
     """On the default dense merge only the expert that counts on cooperative cars yielding
     (shorter rear headway, committing in front of them) gets in; the other waits and times out."""
     cfg = WorldConfig()
     seeds = range(30000, 30006)
     inter = [run_episode(cfg, s).info for s in seeds]
-    non = [run_episode(cfg, s, policy=_NonInteractiveExpert).info for s in seeds]
+    non = [run_episode(cfg, s, policy=NonInteractiveExpert).info for s in seeds]
     assert sum(i["success"] for i in inter) >= 5
     assert sum(i["success"] for i in non) <= 2
     assert not any(i["collision"] for i in inter + non)

@@ -313,5 +313,10 @@ class GoalEnergy(nn.Module):
         super().__init__()
         self.raw_w_g = nn.Parameter(torch.tensor(_inv_softplus(w_goal)))
 
+    def set_weight(self, w_goal: float) -> None:
+        """Overwrite w_g (e.g. to probe a trained planner at another goal weight)."""
+        with torch.no_grad():
+            self.raw_w_g.fill_(_inv_softplus(w_goal))
+
     def forward(self, ego_cand: torch.Tensor, route: torch.Tensor, route_valid: torch.Tensor | None = None) -> torch.Tensor:
         return Fn.softplus(self.raw_w_g) * goal_energy(ego_cand, route, route_valid)

@@ -234,6 +234,13 @@ class ExpertDriver:
         return self.act()
 
 
+class NonInteractiveExpert(ExpertDriver):
+    """``ExpertDriver(interactive=False)`` as a policy class for ``run_episode``."""
+
+    def __init__(self, world: World, **params):
+        super().__init__(world, interactive=False, **params)
+
+
 class LaneKeepingPolicy:
     """Naive driver: follows the lane it starts on at its start speed (IDM), never changes."""
 
