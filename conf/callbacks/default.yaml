@@ -4,7 +4,7 @@ checkpoint:
   filename: "best-{step}"
   monitor: ${monitor}
   mode: ${monitor_mode}
-  save_last: true
+  save_last: false     # last.ckpt is written by last_checkpoint, at every validation
   save_top_k: 1
   auto_insert_metric_name: false
 lr_monitor:
@@ -14,3 +14,11 @@ lr_monitor:
 media:
   _target_: inmp.lit.media.BevMediaCallback
   every_n_val_steps: 50
+# checkpoints/last.ckpt at every validation, whatever the monitor does (inmp.lit.guards)
+last_checkpoint:
+  _target_: inmp.lit.guards.LastCheckpoint
+  dirpath: ${paths.output_dir}/checkpoints
+# stops at the first non-finite loss / gradient / weight; crash.ckpt keeps the last finite state
+finite_guard:
+  _target_: inmp.lit.guards.FiniteGuard
+  dirpath: ${paths.output_dir}/checkpoints

@@ -47,6 +47,7 @@ from inmp.closed_loop.modes import (PLANNER_MODES, apply_planner_mode, check_per
                                     check_planner_mode, output_suffix)
 from inmp.lit.eval_logging import MODES as WANDB_MODES
 from inmp.lit.eval_logging import log_evaluation, wants_wandb
+from inmp.record import is_completed
 from inmp.runner import CONF_DIR
 
 MODES = ("open_loop", "closed_loop")
@@ -280,6 +281,11 @@ def evaluate_target(cfg: DictConfig, ckpt: str, out_dir: Path, modes: list[str],
         raise
     finally:
         out_dir.mkdir(parents=True, exist_ok=True)
+        if rec["status"] != "completed" and is_completed(path):
+            # a failed rerun must not replace a good result: it goes beside it
+            path = path.with_name(f"{path.stem}.failed.json")
+            print(f"[inmp.evaluate] {out_dir / st.output_name} is kept; this failure is recorded "
+                  f"in {path}", flush=True)
         tmp = path.with_suffix(".tmp")
         tmp.write_text(json.dumps(_clean(rec), indent=1, default=str))
         tmp.replace(path)
@@ -361,12 +367,14 @@ def evaluate(cfg: DictConfig, output_dir: Path) -> list[dict]:
         raise EvaluationError("ckpt is required: ckpt=<.ckpt | run dir | sweep dir | "
                               + " | ".join(REFERENCES) + ">")
     spec = str(cfg.ckpt)
+    errors: list[str] = []  # a sweep: one bad job must not hide the others
     targets = [(spec, output_dir)] if spec in REFERENCES else \
-        [(str(c), d) for c, d in resolve_targets(spec)]
-    records, errors = [], []
+        [(str(c), d) for c, d in resolve_targets(spec, skipped=errors)]
+    total = len(targets) + len(errors)
+    records = []
     for ckpt, out_dir in targets:
         print(f"[inmp.evaluate] {ckpt} -> {out_dir / st.output_name}", flush=True)
-        if len(targets) == 1:
+        if total == 1:
             records.append(evaluate_target(cfg, ckpt, out_dir, modes, st))
             continue
         try:  # a sweep: one bad job must not hide the others
@@ -376,7 +384,7 @@ def evaluate(cfg: DictConfig, output_dir: Path) -> list[dict]:
     if records:
         print_table(records)
     if errors:
-        raise EvaluationError(f"{len(errors)} of {len(targets)} evaluations failed:\n" + "\n".join(errors))
+        raise EvaluationError(f"{len(errors)} of {total} evaluations failed:\n" + "\n".join(errors))
     return records
 
 

@@ -44,29 +44,48 @@ def package_versions() -> dict[str, str | None]:
     return out
 
 
+def is_completed(path: str | Path) -> bool:
+    """Does the json record at ``path`` (``metrics.json``, ``eval.json``) say completed?"""
+    try:
+        return json.loads(Path(path).read_text()).get("status") == "completed"
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
 def write_record(out: Path, cfg: DictConfig, metrics: dict, world_size: int, status: str,
-                 error: str | None = None, extra: dict | None = None) -> Path:
-    """Write ``out/metrics.json`` atomically (a half-written record is never read back)."""
+                 error: str | None = None, extra: dict | None = None,
+                 name: str | Path = RECORD_FILE) -> Path:
+    """Write ``out/<name>`` (``metrics.json``) atomically: a half-written record is never read
+    back. ``extra`` adds keys (a failure's ``traceback``)."""
     info = cfg.get("run_info") or {}
     sha, dirty = git_state(cfg.paths.get("root_dir", "."))
+    try:  # a failure record must be written even when the config is what failed
+        config = OmegaConf.to_container(cfg, resolve=True)
+    except Exception:  # noqa: BLE001
+        config = OmegaConf.to_container(cfg, resolve=False)
+    try:
+        seed = int(cfg.seed)
+    except (TypeError, ValueError):
+        seed = cfg.get("seed")
     rec = {
         "status": status,
         "error": error,
         "metrics": metrics,
         "world_size": int(world_size),
-        "seed": int(cfg.seed),
+        "seed": seed,
         "experiment": cfg.get("experiment_name"),
         "stage": cfg.get("stage"),
         "overrides": list(info.get("overrides") or []),
         "sweep": info.get("sweep"),
         "job_num": info.get("job_num"),
-        "config": OmegaConf.to_container(cfg, resolve=True),
+        "config": config,
         "git_commit": sha,
         "git_dirty": dirty,
         "versions": package_versions(),
         **(extra or {}),
     }
-    path = Path(out) / RECORD_FILE
+    path = Path(out) / name
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(rec, indent=2, default=str))
     tmp.replace(path)

@@ -37,6 +37,7 @@ from pathlib import Path
 import pandas as pd
 from omegaconf import OmegaConf
 
+from inmp.jobguard import GUARD_DIR
 from inmp.record import RECORD_FILE
 from inmp.results_tables import (  # noqa: F401  (re-exported: the public API of inmp.results)
     PAPER_NAMES, TABLES, TITLES, mean_ci, table1_detection, table2_prediction, table2b_prediction_floors,
@@ -71,7 +72,8 @@ def find_run_dirs(*roots: str | Path) -> list[Path]:
         for name in (RECORD_FILE, EVAL_FILE):
             found.update(p.parent for p in root.rglob(name) if p.is_file())
         found.update(p.parent for p in root.rglob(".hydra") if _is_training_job(p))
-    return sorted(found)
+    # a backup of a completed run kept while a new job runs in its dir is not a run of its own
+    return sorted(d for d in found if GUARD_DIR not in d.parts)
 
 
 def _is_training_job(hydra_dir: Path) -> bool:

@@ -10,6 +10,8 @@ from __future__ import annotations
 import json
 import logging
 import os
+import sys
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import lightning as L
@@ -17,8 +19,10 @@ import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf, open_dict
 
+from inmp.jobguard import RunDirGuard, check_config_values, check_resume, failure_info, failure_path
 from inmp.lit.ddp import JobScopedDDPStrategy, finish_job, is_ddp_child
-from inmp.record import write_record
+from inmp.lit.guards import CRASH_FLAG
+from inmp.record import RECORD_FILE, write_record
 
 log = logging.getLogger(__name__)
 
@@ -96,6 +100,7 @@ def run_child(config_path: str) -> None:
 
 def check_config(cfg: DictConfig) -> None:
     """Reject configs that cannot mean anything, before any work starts."""
+    check_config_values(cfg, ConfigError)
     if cfg.stage not in STAGES:
         raise ConfigError(f"stage={cfg.stage!r} is unknown; use one of {STAGES} (set by experiment=...)")
     if cfg.stage == "teacher":
@@ -129,14 +134,57 @@ def distills(cfg: DictConfig) -> bool:
     return cfg.stage == "student" and any(bool(cfg.loss.get(t)) for t in DISTILL_TOGGLES)
 
 
+@dataclass
+class _Job:
+    """What a job has built so far (a failure is recorded with whatever exists)."""
+
+    cfg: DictConfig
+    trainer: L.Trainer | None = None
+    metrics: dict = field(default_factory=dict)
+
+
 def run_job(cfg: DictConfig) -> dict:
-    """Train, validate and record one job; returns the final validation metrics."""
-    check_config(cfg)
-    out = Path(cfg.paths.output_dir)
+    """Train, validate and record one job; returns the final validation metrics.
+
+    Every failure, also one before the trainer exists, leaves a record (error + traceback in
+    ``metrics.json`` and ``train.log``); a failure in a dir that holds a completed run leaves
+    that run as it was and records itself under ``failures/`` (``inmp.jobguard``)."""
+    out = Path(str(cfg.paths.output_dir))
     out.mkdir(parents=True, exist_ok=True)
     child = is_ddp_child()
+    writes = not child and _launch_rank() == 0  # the process that owns the run dir's files
+    guard = RunDirGuard(out)
+    if writes:
+        guard.protect()
+    job = _Job(cfg)
+    failed = True
+    try:
+        _train(job, out, child)
+        failed = False
+    except BaseException as exc:
+        _record_failure(job, out, guard, exc, writes)
+        raise
+    finally:
+        if job.trainer is not None:
+            finish_job(job.trainer.strategy)
+        finish_wandb(failed)
+    world_size = job.trainer.world_size if job.trainer is not None else 1
+    if writes and job.trainer.global_rank == 0:
+        write_record(out, job.cfg, metrics=job.metrics, world_size=world_size, status="completed")
+        guard.discard()
     if not child:
-        cfg = _prepare_rank0(cfg, out)
+        _print_summary(job.cfg, out, job.metrics, world_size)
+    return job.metrics
+
+
+def _train(job: _Job, out: Path, child: bool) -> None:
+    cfg = job.cfg
+    check_config(cfg)
+    resume = _resume_path(cfg, out)
+    if resume and not child:
+        check_resume(resume, OmegaConf.to_container(cfg, resolve=True), ConfigError)
+    if not child:
+        cfg = job.cfg = _prepare_rank0(cfg, out, resumed=resume is not None)
     L.seed_everything(int(cfg.seed), workers=True)
     torch.set_float32_matmul_precision("high")
 
@@ -144,33 +192,56 @@ def run_job(cfg: DictConfig) -> dict:
 
     datamodule = instantiate(cfg.data, _convert_="all")
     module = build_module(cfg)
-    trainer = _build_trainer(cfg, out / ".ddp" / "config.yaml")
-    status, error = "completed", None
-    metrics: dict = {}
-    try:
-        trainer.fit(module, datamodule=datamodule, ckpt_path=_resume_path(cfg, out))
-        # Lightning refreshes last.ckpt only when a top-k checkpoint is saved: with a monitor
-        # that stopped improving it keeps an old step. The final weights always go to disk.
-        trainer.save_checkpoint(out / "checkpoints" / "last.ckpt")
-        val = trainer.validate(module, datamodule=datamodule, verbose=False)
-        metrics = {k: float(v) for k, v in (val[0] if val else {}).items()}
-        _write_rank_marker(out, trainer, cfg)
-    except BaseException as exc:  # record the failure, keep what can be kept, then re-raise
-        status, error = "failed", f"{type(exc).__name__}: {exc}"
-        if trainer.global_rank == 0 and trainer.lightning_module is not None and trainer.global_step:
+    trainer = job.trainer = _build_trainer(cfg, out / ".ddp" / "config.yaml")
+    trainer.fit(module, datamodule=datamodule, ckpt_path=resume)
+    # the final weights always go to disk, also when the last step is not a validation step
+    trainer.save_checkpoint(out / "checkpoints" / "last.ckpt")
+    val = trainer.validate(module, datamodule=datamodule, verbose=False)
+    job.metrics = {k: float(v) for k, v in (val[0] if val else {}).items()}
+    _write_rank_marker(out, trainer, cfg)
+
+
+def _record_failure(job: _Job, out: Path, guard: RunDirGuard, exc: BaseException,
+                    writes: bool) -> None:
+    """Keep what can be kept (crash.ckpt, the completed run) and write the failure record."""
+    trainer = job.trainer
+    if (trainer is not None and trainer.global_rank == 0 and trainer.lightning_module is not None
+            and trainer.global_step and not getattr(exc, CRASH_FLAG, False)):
+        try:
             trainer.save_checkpoint(out / "checkpoints" / "crash.ckpt")
-        raise
-    finally:
-        world_size = trainer.world_size
-        if trainer.global_rank == 0 and not child:
-            write_record(out, cfg, metrics=metrics, world_size=world_size, status=status, error=error)
-        finish_job(trainer.strategy)
-    if not child:
-        _print_summary(cfg, out, metrics, world_size)
-    return metrics
+        except Exception as save_exc:  # noqa: BLE001 -- the record below matters more
+            log.error("could not write crash.ckpt: %s", save_exc)
+    info = failure_info(exc)
+    log.error("job failed: %s\n%s", info["error"], info["traceback"])
+    if not writes or (trainer is not None and trainer.global_rank != 0):
+        return
+    name = failure_path(out).relative_to(out) if guard.active else RECORD_FILE
+    world_size = trainer.world_size if trainer is not None else 1
+    path = write_record(out, job.cfg, metrics={}, world_size=world_size, status="failed",
+                        error=info["error"], extra={"traceback": info["traceback"]}, name=name)
+    if guard.active:
+        guard.restore()
+        log.error("%s keeps its completed run (metrics.json, csv/, .hydra/, checkpoints/); "
+                  "this failure is recorded in %s", out, path)
 
 
-def _prepare_rank0(cfg: DictConfig, out: Path) -> DictConfig:
+def _launch_rank() -> int:
+    """This process's rank when ranks were started outside Lightning (SLURM, torchrun)."""
+    for var in ("RANK", "SLURM_PROCID"):
+        if os.environ.get(var, "").isdigit():
+            return int(os.environ[var])
+    return 0
+
+
+def finish_wandb(failed: bool) -> None:
+    """End this job's wandb run, so the next job in the process (the student after an
+    auto-trained teacher, job i+1 of a sweep) starts its own instead of logging into it."""
+    wandb = sys.modules.get("wandb")
+    if wandb is not None and getattr(wandb, "run", None) is not None:
+        wandb.finish(exit_code=1 if failed else 0)
+
+
+def _prepare_rank0(cfg: DictConfig, out: Path, resumed: bool = False) -> DictConfig:
     """Decide once per job what every rank must share, and save it for the DDP children."""
     from inmp.lit.teacher import resolve_teacher
 
@@ -181,18 +252,28 @@ def _prepare_rank0(cfg: DictConfig, out: Path) -> DictConfig:
         if distills(cfg):
             cfg.teacher.ckpt = str(resolve_teacher(cfg))
         if "wandb" in cfg.get("logger", {}):
-            _configure_wandb(cfg)
+            _configure_wandb(cfg, out, resumed)
     path = out / ".ddp" / "config.yaml"
     path.parent.mkdir(parents=True, exist_ok=True)
     OmegaConf.save(cfg, path, resolve=True)
     return cfg
 
 
-def _configure_wandb(cfg: DictConfig) -> None:
-    """Offline under the job dir unless an API key is available; group = sweep, tags = toggles."""
+def _configure_wandb(cfg: DictConfig, out: Path, resumed: bool) -> None:
+    """Offline under the job dir unless an API key is available; group = sweep, tags = toggles;
+    a resumed job continues its run (the id kept in ``<job>/wandb/run_id``), a fresh one gets
+    a new id."""
     wandb_offline_without_key()
     w = cfg.logger.wandb
     w.group, w.name, w.tags = wandb_identity(cfg)
+    id_file = out / "wandb" / "run_id"
+    if not (resumed and id_file.is_file()):
+        import wandb
+
+        id_file.parent.mkdir(parents=True, exist_ok=True)
+        id_file.write_text(wandb.util.generate_id())
+    w.id = id_file.read_text().strip()
+    w.resume = "allow"
 
 
 def wandb_identity(cfg) -> tuple[str, str, list[str]]:

@@ -88,8 +88,11 @@ def _is_run_dir(d: Path) -> bool:
     return (d / RECORD_FILE).is_file() or (d / "checkpoints").is_dir()
 
 
-def resolve_targets(spec: str | Path) -> list[tuple[Path, Path]]:
-    """(checkpoint, run dir) pairs for a .ckpt file, a run dir or a sweep dir of run dirs."""
+def resolve_targets(spec: str | Path, skipped: list[str] | None = None) -> list[tuple[Path, Path]]:
+    """(checkpoint, run dir) pairs for a .ckpt file, a run dir or a sweep dir of run dirs.
+
+    In a sweep dir, a job without a checkpoint (it failed, or is still running) raises, or,
+    when ``skipped`` is a list, is appended to it ("<dir>: <why>") and the others are kept."""
     p = Path(spec).expanduser()
     if p.is_file():
         return [(p, run_dir_of(p))]
@@ -103,4 +106,23 @@ def resolve_targets(spec: str | Path) -> list[tuple[Path, Path]]:
     if not runs:
         raise CheckpointError(f"ckpt={p} is a directory with neither checkpoints/ (a run dir) nor "
                               "run dirs inside (a sweep dir)")
-    return [(best_checkpoint(d), d) for d in runs]
+    targets = []
+    for d in runs:
+        try:
+            targets.append((best_checkpoint(d), d))
+        except CheckpointError as exc:
+            if skipped is None:
+                raise
+            skipped.append(f"{d}: {exc}{_recorded_error(d)}")
+    return targets
+
+
+def _recorded_error(run_dir: Path) -> str:
+    """`` (the job failed: <error>)`` from the run's record, or ""."""
+    import json
+
+    try:
+        rec = json.loads((run_dir / RECORD_FILE).read_text())
+    except (OSError, ValueError):
+        return ""
+    return f" (the job failed: {rec.get('error')})" if rec.get("status") == "failed" else ""

@@ -1,0 +1,141 @@
+"""Faults a user meets overnight, one test per class (issue 11): every failure leaves a record,
+a failure never replaces a completed run, a changed config is refused against its checkpoint,
+one bad sweep job does not stop the evaluation of the others, NaN leaves a finite crash.ckpt.
+
+Runs ``python -m inmp.train`` / ``inmp.evaluate`` as subprocesses on the tiny configs; faults
+mid-training come from ``tests/fault_inject.py``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.slow
+
+TESTS = Path(__file__).resolve().parent
+TINY = ["data=synthetic_tiny", "model=tiny", "logger=csv", "trainer.limit_val_batches=2",
+        "trainer.log_every_n_steps=1"]
+TEACHER = ["experiment=inmp_t", *TINY]
+# written by every job, also a refused one: the log and the failure records are meant to grow
+_GROWS = ("train.log", "failures/")
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory) -> dict:
+    root = tmp_path_factory.mktemp("faults")
+    e = {k: v for k, v in os.environ.items() if not k.startswith(("WANDB", "LOCAL_RANK", "MASTER_"))}
+    e.update(INMP_OUTPUT_ROOT=str(root / "outputs"), INMP_CACHE_DIR=str(root / "cache"),
+             OMP_NUM_THREADS="1", HYDRA_FULL_ERROR="1", PYTHONUNBUFFERED="1", HOME=str(root),
+             INMP_FINAL_EVAL_EPISODES="0", PYTHONPATH=str(TESTS), WANDB_MODE="offline")
+    return e
+
+
+def run(env: dict, module: str, *args: str, check: bool = True) -> subprocess.CompletedProcess:
+    proc = subprocess.run([sys.executable, "-m", module, *args], env=env, capture_output=True,
+                          text=True, timeout=600, cwd=env["INMP_OUTPUT_ROOT"].rsplit("/", 1)[0])
+    if check and proc.returncode != 0:
+        raise AssertionError(f"{module} {' '.join(args)} exited {proc.returncode}:\n{proc.stderr[-4000:]}")
+    return proc
+
+
+def hashes(run_dir: Path) -> dict[str, str]:
+    """sha1 of every file of a run dir, except the ones every job appends to."""
+    return {str(p.relative_to(run_dir)): hashlib.sha1(p.read_bytes()).hexdigest()
+            for p in sorted(run_dir.rglob("*")) if p.is_file()
+            and not str(p.relative_to(run_dir)).startswith(_GROWS)}
+
+
+def record(run_dir: Path) -> dict:
+    return json.loads((run_dir / "metrics.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def completed(env, tmp_path_factory) -> Path:
+    """A completed teacher run: 6 steps, validations at 3 and 6."""
+    r = tmp_path_factory.mktemp("completed") / "R"
+    run(env, "inmp.train", *TEACHER, "trainer.max_steps=6", "trainer.val_check_interval=3",
+        f"hydra.run.dir={r}")
+    assert record(r)["status"] == "completed"
+    return r
+
+
+def test_failure_before_the_trainer_leaves_a_record_naming_the_key(env, tmp_path):
+    r = tmp_path / "abc"
+    proc = run(env, "inmp.train", *TINY, "experiment=inmp_s_nd", "trainer.max_steps=abc",
+               f"hydra.run.dir={r}", check=False)
+    assert proc.returncode != 0
+    assert "trainer.max_steps='abc' must be an integer" in proc.stderr
+    rec = record(r)
+    assert rec["status"] == "failed" and "trainer.max_steps='abc'" in rec["error"]
+    assert "Traceback" in rec["traceback"] and "check_config" in rec["traceback"]
+    log = (r / "train.log").read_text()
+    assert "job failed: ConfigError: trainer.max_steps='abc'" in log
+    from inmp.results import collect
+
+    res = collect(r, warn=False)
+    assert "trainer.max_steps='abc'" in res.failures.iloc[0]["error"]
+    assert "killed, or is still running" not in res.failures.iloc[0]["error"]
+
+
+def test_changed_config_against_a_checkpoint_is_refused_and_the_run_kept(env, completed):
+    before = hashes(completed)
+    assert ".hydra/overrides.yaml" in before and "csv/metrics.csv" in before
+    proc = run(env, "inmp.train", *TEACHER, "trainer.max_steps=6", "trainer.val_check_interval=3",
+               "model.head_hidden=8", "ckpt_path=last", f"hydra.run.dir={completed}", check=False)
+    assert proc.returncode != 0
+    assert "Differing keys:\n  model.head_hidden: 16 in the checkpoint, 8 now" in proc.stderr
+    assert "size mismatch" not in proc.stderr
+    assert hashes(completed) == before  # metrics.json, csv/, .hydra/, checkpoints/
+    fails = sorted((completed / "failures").glob("*.json"))
+    assert fails and json.loads(fails[-1].read_text())["status"] == "failed"
+    assert "model.head_hidden" in json.loads(fails[-1].read_text())["error"]
+    assert record(completed)["status"] == "completed"
+
+
+def test_a_rerun_failing_mid_training_leaves_the_completed_run_as_it_was(env, completed):
+    before = hashes(completed)
+    # continues the run past its end, validates at 9 (new last.ckpt, new CSV rows), fails at 10
+    proc = run(env, "inmp.train", *TEACHER, "trainer.max_steps=12", "trainer.val_check_interval=3",
+               "ckpt_path=last", "+callbacks.fault._target_=fault_inject.RaiseAt",
+               "+callbacks.fault.step=10", f"hydra.run.dir={completed}", check=False)
+    assert proc.returncode != 0 and "injected fault at step 10" in proc.stderr
+    after = hashes(completed)
+    assert {k: after.get(k) for k in before} == before
+    new = set(after) - set(before)  # the failed job's own evidence is kept beside the run
+    assert "checkpoints/crash.ckpt" in new and all(k.startswith("media/") for k in new - {"checkpoints/crash.ckpt"})
+    assert not (completed / ".inmp_guard").exists()
+
+
+def test_sweep_with_a_failed_job_records_it_and_evaluate_does_the_others(env, tmp_path):
+    sweep = tmp_path / "sweep"
+    proc = run(env, "inmp.train", "-m", *TEACHER, "trainer.max_steps=4,abc",
+               "trainer.val_check_interval=2", f"hydra.sweep.dir={sweep}", check=False)
+    assert proc.returncode != 0  # Hydra reports the failed job after running all of them
+    assert record(sweep / "0")["status"] == "completed"
+    rec1 = record(sweep / "1")
+    assert rec1["status"] == "failed" and "trainer.max_steps='abc'" in rec1["error"]
+    assert (sweep / "1" / "train.log").read_text().strip()
+    ev = run(env, "inmp.evaluate", f"ckpt={sweep}", "eval=open_loop", "wandb=off",
+             f"hydra.run.dir={tmp_path / 'ev'}", check=False)
+    assert ev.returncode != 0  # the failure is listed, not hidden
+    assert json.loads((sweep / "0" / "eval.json").read_text())["status"] == "completed"
+    assert "1 of 2" in ev.stderr and "trainer.max_steps='abc'" in ev.stderr
+
+
+def test_failed_evaluation_keeps_a_good_eval_json(env, completed, tmp_path):
+    run(env, "inmp.evaluate", f"ckpt={completed}", "eval=open_loop", "wandb=off",
+        f"hydra.run.dir={tmp_path / 'ev1'}")
+    good = (completed / "eval.json").read_bytes()
+    bad = run(env, "inmp.evaluate", f"ckpt={completed}", "eval=open_loop", "open_loop.split=tset",
+              "wandb=off", f"hydra.run.dir={tmp_path / 'ev2'}", check=False)
+    assert bad.returncode != 0 and "open_loop.split='tset' must be one of" in bad.stderr
+    assert (completed / "eval.json").read_bytes() == good
+    failed = json.loads((completed / "eval.failed.json").read_text())
+    assert failed["status"] == "failed" and "tset" in failed["error"]
