@@ -139,3 +139,52 @@ def test_failed_evaluation_keeps_a_good_eval_json(env, completed, tmp_path):
     assert (completed / "eval.json").read_bytes() == good
     failed = json.loads((completed / "eval.failed.json").read_text())
     assert failed["status"] == "failed" and "tset" in failed["error"]
+
+
+def _non_finite(ckpt: dict) -> list[str]:
+    import torch
+
+    tensors = dict(ckpt["state_dict"])
+    for i, opt in enumerate(ckpt["optimizer_states"]):
+        for p, state in opt["state"].items():
+            tensors.update({f"opt{i}.{p}.{k}": v for k, v in state.items() if torch.is_tensor(v)})
+    return [k for k, v in tensors.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+
+
+def test_nan_leaves_the_last_finite_state_and_a_true_message_then_resumes(env, tmp_path):
+    import torch
+
+    n = tmp_path / "N"
+    args = ["experiment=inmp_s_nd", *TINY, "optim.warmup_steps=0", "trainer.max_steps=8",
+            f"hydra.run.dir={n}"]
+    proc = run(env, "inmp.train", *args, "optim.lr=1e6", check=False)
+    assert proc.returncode != 0 and "FloatingPointError: non-finite" in proc.stderr
+    crash = n / "checkpoints" / "crash.ckpt"
+    assert f"{crash} holds the state from the start of step" in proc.stderr
+    assert not (n / "checkpoints" / "last.ckpt").exists()
+    assert "the run dir keeps checkpoints/last.ckpt" not in proc.stderr  # it does not exist
+    assert "there is no checkpoints/last.ckpt yet" in proc.stderr
+    ckpt = torch.load(crash, map_location="cpu", weights_only=False)
+    assert _non_finite(ckpt) == []
+    assert record(n)["status"] == "failed" and "FloatingPointError" in record(n)["error"]
+    # a sane lr from the crash checkpoint: the config's lr is used, not the checkpoint's 1e6
+    proc = run(env, "inmp.train", *args, "optim.lr=1e-3", f"ckpt_path={crash}")
+    assert "optim.lr changed: 1000000.0 -> 0.001" in proc.stdout + proc.stderr
+    assert record(n)["status"] == "completed"
+    last = torch.load(n / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
+    assert last["global_step"] == 8 and _non_finite(last) == []
+    assert max(g["lr"] for g in last["optimizer_states"][0]["param_groups"]) <= 1e-3
+
+
+def test_last_ckpt_follows_every_validation_whatever_the_monitor(env, tmp_path):
+    import torch
+
+    r = tmp_path / "stuck"
+    # mAP@1.0 stays 0 on this budget: no top-k checkpoint after the first validation
+    proc = run(env, "inmp.train", *TEACHER, "trainer.max_steps=30", "trainer.val_check_interval=3",
+               "monitor=val/mAP@1.0", "monitor_mode=max", "+callbacks.fault._target_=fault_inject.RaiseAt",
+               "+callbacks.fault.step=7", "+callbacks.fault.kill=true", f"hydra.run.dir={r}", check=False)
+    assert proc.returncode == -9  # killed like kill -9: no Python cleanup ran
+    assert [p.name for p in (r / "checkpoints").glob("best-*.ckpt")] == ["best-3.ckpt"]
+    last = torch.load(r / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
+    assert last["global_step"] == 6

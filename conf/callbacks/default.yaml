@@ -22,3 +22,6 @@ last_checkpoint:
 finite_guard:
   _target_: inmp.lit.guards.FiniteGuard
   dirpath: ${paths.output_dir}/checkpoints
+# on resume, optim.lr of the config wins over the checkpoint's (e.g. after a NaN at a high lr)
+config_lr:
+  _target_: inmp.lit.guards.ConfigLearningRate

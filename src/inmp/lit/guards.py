@@ -6,7 +6,7 @@
   checkpoint to a temporary file and renames it (fsspec transaction): a ``kill -9`` during the
   write leaves the previous file, and ``inmp.jobguard`` may hard-link checkpoints.
 - ``FiniteGuard``: keeps the training state (weights, buffers, optimiser) of the last two step
-  starts. When a step goes non-finite (loss, gradients or the weights after the update) it
+  starts. When a step goes non-finite (loss, gradients, or weights / buffers after it) it
   puts back the state from before the update that preceded the failure — whose loss, gradients
   and update were all finite — writes it to ``checkpoints/crash.ckpt`` and rewrites the error
   to say exactly that. Batch-norm buffers are part of the state: the failing forward has
@@ -24,7 +24,7 @@ import lightning as L
 import torch
 from lightning.pytorch.callbacks import Checkpoint
 
-CRASH_FLAG = "inmp_crash_saved"  # set on an exception whose crash.ckpt is already written
+CRASH_FLAG = "inmp_crash_handled"  # set on an exception whose crash.ckpt FiniteGuard decided
 
 
 class LastCheckpoint(Checkpoint):
@@ -80,9 +80,10 @@ class FiniteGuard(L.Callback):
 
     def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule,
                            outputs: Any, batch: Any, batch_idx: int) -> None:
-        bad = non_finite_tensors(dict(pl_module.named_parameters()))
+        # buffers too: a batch-norm running variance can overflow while the loss stays finite
+        bad = non_finite_tensors(pl_module.state_dict())
         if bad:
-            raise FloatingPointError(f"non-finite weights after the update of step "
+            raise FloatingPointError(f"non-finite weights or buffers after step "
                                      f"{trainer.global_step - 1} in {len(bad)} tensors (first: "
                                      f"{', '.join(bad[:5])})")
 
@@ -94,6 +95,7 @@ class FiniteGuard(L.Callback):
         pl_module.load_state_dict(module_state)
         for opt, state in zip(trainer.optimizers, optim_states):
             opt.load_state_dict(state)
+        setattr(exception, CRASH_FLAG, True)
         still_bad = non_finite_tensors(pl_module.state_dict())
         if still_bad:  # e.g. NaN in the initial weights or a NaN input: nothing finite to keep
             exception.args = (f"{exception.args[0] if exception.args else exception}; the state "
@@ -102,7 +104,6 @@ class FiniteGuard(L.Callback):
             return
         crash = self.dirpath / "crash.ckpt"
         trainer.save_checkpoint(crash)
-        setattr(exception, CRASH_FLAG, True)
         last = self.dirpath / "last.ckpt"
         kept = (f"checkpoints/last.ckpt is from step {_step_of(last)}" if last.is_file()
                 else "there is no checkpoints/last.ckpt yet (no validation ran)")
@@ -122,3 +123,28 @@ def _step_of(path: Path) -> int | str:
     except Exception:  # noqa: BLE001 -- only a message detail
         return "?"
 
+
+
+class ConfigLearningRate(L.Callback):
+    """On resume, ``optim.lr`` of this run's config wins over the one saved in the checkpoint
+    (Lightning restores the optimiser's and the scheduler's learning rates with their state:
+    resuming a run that diverged at lr 1e6 with ``optim.lr=1e-3`` would go on at 1e6)."""
+
+    def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        lr = float(pl_module.cfg["optim"]["lr"])
+        scheds = [c.scheduler for c in trainer.lr_scheduler_configs]
+        for opt in trainer.optimizers:
+            for group in opt.param_groups:
+                group["initial_lr"] = lr
+        for sched in scheds:
+            if not hasattr(sched, "lr_lambdas"):  # only LambdaLR is built here (make_optimizer)
+                continue
+            sched.base_lrs = [lr] * len(sched.base_lrs)
+            new = [lr * f(sched.last_epoch) for f in sched.lr_lambdas]
+            for group, value in zip(sched.optimizer.param_groups, new):
+                group["lr"] = value
+            sched._last_lr = new
+        if not scheds:
+            for opt in trainer.optimizers:
+                for group in opt.param_groups:
+                    group["lr"] = lr
