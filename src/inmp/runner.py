@@ -268,10 +268,10 @@ def _configure_wandb(cfg: DictConfig, out: Path, resumed: bool) -> None:
     w.group, w.name, w.tags = wandb_identity(cfg)
     id_file = out / "wandb" / "run_id"
     if not (resumed and id_file.is_file()):
-        import wandb
+        import secrets
 
         id_file.parent.mkdir(parents=True, exist_ok=True)
-        id_file.write_text(wandb.util.generate_id())
+        id_file.write_text(secrets.token_hex(6))  # wandb ids: [a-z0-9]
     w.id = id_file.read_text().strip()
     w.resume = "allow"
 
