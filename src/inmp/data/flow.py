@@ -21,7 +21,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from inmp.data.store import EpisodeStore, StoreError, read_sidecar, run_parallel, write_entry
+from inmp.data.store import (EpisodeStore, StoreError, read_sidecar, run_parallel, warn_regenerating,
+                             write_entry)
 
 FLOW_VERSION = 1
 # Stored flow is rounded to 1/16 px (error <= 1/32 px, far below DIS's accuracy): the float16
@@ -96,6 +97,7 @@ class FlowStore:
     def ensure(self, seeds: Iterable[int], workers: int = 1) -> list[int]:
         """Compute the flow of every episode lacking an intact flow file; returns those seeds."""
         todo = [int(s) for s in seeds if read_sidecar(self.path(s), full=True) is None]
+        warn_regenerating(self.path(s) for s in todo)
         jobs = [(self.path(s), self.store, s, self.preset) for s in todo]
         run_parallel(_write_flow, jobs, workers, desc=f"flow {self.preset}")
         return todo

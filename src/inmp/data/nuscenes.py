@@ -62,10 +62,10 @@ def check_dataroot(dataroot: str | Path, version: str) -> Path:
     root = Path(dataroot)
     layout = f"{version}/ (the 13 JSON tables), samples/CAM_*/ (images) and maps/ (map masks, expansion/)"
     if not root.is_dir():
-        raise FileNotFoundError(f"data.dataroot {str(root)!r} does not exist; it must hold {layout} "
-                                "(set NUSCENES_ROOT or data.dataroot)")
+        raise FileNotFoundError(f"data.nuscenes.dataroot {str(root)!r} does not exist; it must hold "
+                                f"{layout} (set NUSCENES_ROOT or data.nuscenes.dataroot=...)")
     if not (root / version).is_dir():
-        raise FileNotFoundError(f"data.version: {root / version} does not exist; {root} must hold {layout}")
+        raise FileNotFoundError(f"data.nuscenes.version: {root / version} does not exist; {root} must hold {layout}")
     for t in TABLES:
         if not (root / version / f"{t}.json").is_file():
             raise FileNotFoundError(f"nuScenes table {root / version / (t + '.json')} is missing "

@@ -11,10 +11,13 @@ Generation runs in parallel spawn processes (safe with torch / OpenCV threads) w
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
+import logging
 import multiprocessing as mp
 import os
+import shutil
 import zipfile
 from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -27,6 +30,8 @@ from filelock import FileLock
 from tqdm.auto import tqdm
 
 from inmp.world.types import Episode, Lane, RoadGeometry
+
+log = logging.getLogger(__name__)
 
 FORMAT_VERSION = 4  # 2: merge route follows the ramp, stateless DIS flow; 3: late cut-in reactions;
 #                    4: cooperative cars yield only to a committing merger
@@ -66,18 +71,42 @@ def write_entry(path: Path, arrays: dict[str, np.ndarray], meta: dict, level: in
     default): measured 2.3x slower than 1 but 25 % fewer bytes."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        with zipfile.ZipFile(f, "w", zipfile.ZIP_DEFLATED, compresslevel=level) as z:
-            for name, a in arrays.items():
-                with z.open(f"{name}.npy", "w", force_zip64=True) as member:
-                    np.lib.format.write_array(member, np.asanyarray(a), allow_pickle=False)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    side = {"size": path.stat().st_size, "sha1": _sha1_file(path), "format": FORMAT_VERSION, **meta}
     tmp_side = path.with_name(f".{path.name}.json.{os.getpid()}.tmp")
-    tmp_side.write_text(json.dumps(side, default=_json_default))
-    os.replace(tmp_side, sidecar(path))
+    try:
+        with open(tmp, "wb") as f:
+            with zipfile.ZipFile(f, "w", zipfile.ZIP_DEFLATED, compresslevel=level) as z:
+                for name, a in arrays.items():
+                    with z.open(f"{name}.npy", "w", force_zip64=True) as member:
+                        np.lib.format.write_array(member, np.asanyarray(a), allow_pickle=False)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+        side = {"size": path.stat().st_size, "sha1": _sha1_file(path), "format": FORMAT_VERSION, **meta}
+        tmp_side.write_text(json.dumps(side, default=_json_default))
+        os.replace(tmp_side, sidecar(path))
+    except OSError as exc:
+        # no half entry: neither a *.tmp nor an npz without its sidecar stays behind
+        for p in (tmp, tmp_side) + (() if sidecar(path).exists() else (path,)):
+            p.unlink(missing_ok=True)
+        if exc.errno == errno.ENOSPC:
+            raise StoreError(_disk_full_message(path, arrays)) from exc
+        raise
+
+
+def _disk_full_message(path: Path, arrays: dict[str, np.ndarray]) -> str:
+    need = sum(np.asanyarray(a).nbytes for a in arrays.values())  # upper bound: before deflate
+    free = shutil.disk_usage(path.parent).free
+    return (f"no space left on the device of {path.parent} while writing {path.name}: it needs up "
+            f"to {need / 1e6:.1f} MB (uncompressed), {free / 1e6:.1f} MB are free. Free some space "
+            "or put the cache on another disk (INMP_CACHE_DIR or data.cache_dir)")
+
+
+def warn_regenerating(paths: Iterable[Path]) -> None:
+    """Log every entry that exists on disk but failed its check and is about to be rewritten."""
+    for p in paths:
+        if p.exists() or sidecar(p).exists():
+            log.warning("cache entry %s is incomplete or corrupt (missing sidecar, or size / sha1 "
+                        "differ from it): regenerating it", p)
 
 
 def sidecar(path: Path) -> Path:
@@ -286,11 +315,14 @@ class EpisodeStore:
     def ensure(self, seeds: Iterable[int], workers: int = 1) -> list[int]:
         """Generate every missing / corrupt episode of ``seeds``; returns the seeds generated."""
         seeds = [int(s) for s in seeds]
+        if self.dir.is_dir() and not self.missing(seeds):
+            return []  # complete: no lock, no write (the cache may be on a read-only filesystem)
         self.dir.mkdir(parents=True, exist_ok=True)
         if not (self.dir / "config.json").exists():
             (self.dir / "config.json").write_text(json.dumps(self.gen_cfg, indent=1, sort_keys=True))
         with FileLock(str(self.dir / ".lock")):
             todo = self.missing(seeds)
+            warn_regenerating(self.path(s) for s in todo)
             jobs = [(self.path(s), self.gen_cfg, s, self.generator) for s in todo]
             run_parallel(_write_episode, jobs, workers, desc=f"episodes {self.key[:8]}")
         return todo
