@@ -206,8 +206,8 @@ def test_flow_path_concatenates_and_is_required():
     teacher = BevEncoder(bev_preset("tiny", num_past=2, use_flow=True)).eval()
     x = _inputs(teacher.cfg, flow=True)
     with torch.no_grad():
-        fs = student.frame_maps(x["images"], x["intrinsics"], x["cam_to_ego"])
-        ft = teacher.frame_maps(x["images"], x["intrinsics"], x["cam_to_ego"], x["flow"])
+        fs, _ = student.frame_maps(x["images"], x["intrinsics"], x["cam_to_ego"])
+        ft, _ = teacher.frame_maps(x["images"], x["intrinsics"], x["cam_to_ego"], x["flow"])
         assert fs.shape[2] == 8 and ft.shape[2] == 16  # C, and C + C' for the teacher
         out = teacher(**x)
         out2 = teacher(**{**x, "flow": x["flow"] * 3.0})
@@ -264,7 +264,11 @@ def test_paper_preset_shapes():
     enc = BevEncoder(cfg).eval()
     x = _inputs(cfg)
     with torch.no_grad():
-        maps = enc.frame_maps(x["images"], x["intrinsics"], x["cam_to_ego"])
-        out = enc(**x)
+        maps, depth = enc.frame_maps(x["images"], x["intrinsics"], x["cam_to_ego"])
+        out, depth_t0 = enc(**x, return_depth=True)
+        # the depth logits are the newest frame's: frame 1 alone gives the same ones
+        _, depth_1 = enc.frame_maps(x["images"][:, 1:], x["intrinsics"], x["cam_to_ego"])
     assert maps.shape == (1, 2, 64, 200, 200)
+    assert depth.shape == (1, 6, 41, 8, 22) and torch.allclose(depth, depth_t0)
+    assert torch.allclose(depth, depth_1, atol=1e-5)
     assert out.shape == (1, 64, 200, 200) and torch.isfinite(out).all()

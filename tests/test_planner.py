@@ -226,3 +226,15 @@ def test_distance_targets_are_a_softmax_of_the_distance_to_the_gt():
     assert torch.allclose(qp.sum((-1, -2)), torch.ones(1, 2, 2))
     with pytest.raises(ValueError, match="p_temperature"):
         distance_targets(cand, gt_b, torch.tensor([[True, True]]), temperature=0.0)
+
+
+def test_modes_share_the_trained_marginals_and_the_cost_carries_no_conditional_graph():
+    # need_choice=False trains with f_NI: only valid if L_P's inputs are mode-independent
+    E_a, E_s, E_g = random_energies(2, 4, 5, seed=3)
+    valid = torch.ones(2, 4, dtype=torch.bool)
+    E_a = E_a.clone().requires_grad_(True)
+    p_i = plan(E_a, E_s, E_g, valid, mode="interactive")
+    p_n = plan(E_a, E_s, E_g, valid, mode="non_interactive")
+    assert torch.equal(p_i.marginals, p_n.marginals) and torch.equal(p_i.pair_marginals, p_n.pair_marginals)
+    assert p_i.conditionals is not None and not p_i.conditionals.requires_grad
+    assert p_i.marginals.requires_grad

@@ -13,6 +13,9 @@ lambda_df: 1.0
 # softmax(-D(tau, tau_hat) / p_temperature) over all candidates, teaches ranking the sampled ones)
 p_target: soft
 p_temperature: 0.5       # [m] (1.0: the SDV target spreads over ~18 of 64 candidates)
+# L_DEPTH (beyond the paper, BEVDepth): cross-entropy of the t0 lift's depth distribution
+# against the depth where each camera ray first hits the ground or a GT box (0 switches it off)
+lambda_depth: 0.0
 # detection details
 neg_pos_ratio: 3.0       # hard-negative mining ratio for L_OC
 distill_temperature: 1.0 # L_DOC soft labels

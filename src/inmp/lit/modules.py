@@ -17,6 +17,7 @@ import torch
 
 from inmp.data.sample import Batch
 from inmp.lit.evaluation import OpenLoopMetrics
+from inmp.losses.depth import camera_rays, depth_bin_targets, l_depth, ray_depth
 from inmp.losses.detection import l_oc, l_or
 from inmp.losses.distill import l_doc, l_df, l_dor
 from inmp.losses.planning import (distance_targets, distill_planning_loss, planning_loss,
@@ -52,7 +53,19 @@ class InmpModule(L.LightningModule):
             "L_OR": l_or(out.reg, tg.reg_targets, tg.labels),
             "L_P": self.l_p(out),
         }
+        if self.loss_cfg.get("lambda_depth", 0.0) and out.depth_logits is not None:
+            terms["L_DEPTH"] = l_depth(out.depth_logits, self.depth_targets(batch))
         return terms, tg
+
+    def depth_targets(self, batch: Batch) -> torch.Tensor:
+        """The t0 frame's depth bin per camera feature cell [B, C, h, w] (-1: no hit in D),
+        from the GT agents and the ground plane (``inmp.losses.depth``)."""
+        frustum = self.net.encoder.lift_splat.frustum  # [D, h, w, 3] (u, v, d)
+        origin, direction = camera_rays(frustum[0, ..., :2], batch.intrinsics.double(),
+                                        batch.cam_to_ego.double())
+        depth = ray_depth(origin, direction, batch.agent_boxes.double(), batch.agent_cls,
+                          batch.agent_valid)
+        return depth_bin_targets(depth, frustum[:, 0, 0, 2]).to(batch.images.device)
 
     def l_p(self, out: InmpOutput) -> torch.Tensor:
         """L_P (eq. 14) with the GT candidate as the target (``loss.p_target: hard``, the
@@ -73,7 +86,10 @@ class InmpModule(L.LightningModule):
 
     def total(self, terms: dict[str, torch.Tensor]) -> torch.Tensor:
         lc = self.loss_cfg
-        return lc["lambda_o"] * (terms["L_OC"] + terms["L_OR"]) + lc["lambda_p"] * terms["L_P"]
+        loss = lc["lambda_o"] * (terms["L_OC"] + terms["L_OR"]) + lc["lambda_p"] * terms["L_P"]
+        if "L_DEPTH" in terms:
+            loss = loss + lc["lambda_depth"] * terms["L_DEPTH"]
+        return loss
 
     def forward_train(self, batch: Batch, batch_idx: int) -> tuple[InmpOutput, dict]:
         nodes = self.net.gt_nodes(batch)
@@ -81,8 +97,14 @@ class InmpModule(L.LightningModule):
         # that inference sees (the GT is never sampled).
         hard = self.loss_cfg.get("p_target", "hard") == "hard"
         cand, U = self.net.candidates(nodes, self._generator(batch_idx), with_gt=hard)
-        out = self.net(batch, nodes=nodes, cand=cand, U_mask=U, run_detection=False)
+        out = self.net(batch, nodes=nodes, cand=cand, U_mask=U, run_detection=False,
+                       need_choice=self.needs_choice)
         return out, {}
+
+    @property
+    def needs_choice(self) -> bool:
+        """Whether the training loss uses tau* (only L_DP does)."""
+        return False
 
     def loss_terms(self, batch: Batch, batch_idx: int) -> dict[str, torch.Tensor]:
         """Every loss term of one teacher-forced forward (supervised + distillation)."""
@@ -180,6 +202,10 @@ class StudentModule(InmpModule):
             self._teacher.append(load_teacher_net(cfg["teacher"]["ckpt"]))
 
     @property
+    def needs_choice(self) -> bool:
+        return self.distill_on["dp"] and bool(self._teacher)
+
+    @property
     def teacher(self) -> InmpNet | None:
         if not self._teacher:
             return None
@@ -193,7 +219,8 @@ class StudentModule(InmpModule):
         if self.teacher is not None:  # the same actors and candidates as the student
             with torch.no_grad():
                 extra["teacher"] = self.teacher(batch, nodes=out.nodes, cand=out.cand,
-                                                U_mask=out.U_mask, run_detection=False)
+                                                U_mask=out.U_mask, run_detection=False,
+                                                need_choice=self.needs_choice)
         return out, extra
 
     def distillation(self, out: InmpOutput, tg, batch: Batch, extra: dict) -> dict:

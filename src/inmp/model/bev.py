@@ -345,8 +345,9 @@ class BevEncoder(nn.Module):
         return x.contiguous(memory_format=torch.channels_last) if self.cfg.channels_last else x
 
     def frame_maps(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_ego: torch.Tensor,
-                   flow: torch.Tensor | None = None) -> torch.Tensor:
-        """The per-frame BEV maps F_t [B, T, Cl, X, Y], each in its own frame's ego frame.
+                   flow: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The per-frame BEV maps F_t [B, T, Cl, X, Y], each in its own frame's ego frame, and
+        the newest frame's depth logits [B, C, D, h, w] (for depth supervision).
 
         With ``grad_frames`` = k, only the k newest frames are lifted with autograd; older ones
         go through the same (shared) backbone without it, as BEVDet4D / SOLOFusion do for
@@ -356,14 +357,14 @@ class BevEncoder(nn.Module):
         if k is None or k >= T or not torch.is_grad_enabled():
             return self._frame_maps(images, intrinsics, cam_to_ego, flow)
         with torch.no_grad():
-            old = self._frame_maps(images[:, : T - k], intrinsics, cam_to_ego,
-                                   None if flow is None else flow[:, : T - k])
-        new = self._frame_maps(images[:, T - k:], intrinsics, cam_to_ego,
-                               None if flow is None else flow[:, T - k:])
-        return torch.cat([old, new], 1)
+            old, _ = self._frame_maps(images[:, : T - k], intrinsics, cam_to_ego,
+                                      None if flow is None else flow[:, : T - k])
+        new, depth = self._frame_maps(images[:, T - k:], intrinsics, cam_to_ego,
+                                      None if flow is None else flow[:, T - k:])
+        return torch.cat([old, new], 1), depth
 
     def _frame_maps(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_ego: torch.Tensor,
-                    flow: torch.Tensor | None) -> torch.Tensor:
+                    flow: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
         B, T, C, _, H, W = images.shape
         x = (images.reshape(B * T * C, 3, H, W).float() / 255.0 - self.mean) / self.std
         f, logits = self.image_encoder(self._layout(x))
@@ -373,14 +374,17 @@ class BevEncoder(nn.Module):
         h, w = f.shape[-2:]
         if (h, w) != self.cfg.feat_size:
             raise ValueError(f"backbone gives {h}x{w} features, expected {self.cfg.feat_size}")
-        return self.lift_splat(
-            f.reshape(B, T, C, -1, h, w), logits.reshape(B, T, C, -1, h, w), intrinsics, cam_to_ego
-        )
+        logits = logits.reshape(B, T, C, -1, h, w)
+        maps = self.lift_splat(f.reshape(B, T, C, -1, h, w), logits, intrinsics, cam_to_ego)
+        return maps, logits[:, -1]
 
     def forward(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_ego: torch.Tensor,
                 ego_past_poses: torch.Tensor, hd_map: torch.Tensor,
-                flow: torch.Tensor | None = None) -> torch.Tensor:
+                flow: torch.Tensor | None = None,
+                return_depth: bool = False) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+        """F_b, or (F_b, t0 depth logits [B, C, D, h, w]) with ``return_depth``."""
         self._check(images, intrinsics, cam_to_ego, ego_past_poses, hd_map, flow)
-        maps = self.frame_maps(images, intrinsics, cam_to_ego, flow if self.cfg.use_flow else None)
+        maps, depth = self.frame_maps(images, intrinsics, cam_to_ego, flow if self.cfg.use_flow else None)
         map_feat = self.map_encoder(self._layout(hd_map.float()))
-        return self.temporal(maps, ego_past_poses, map_feat)
+        F_b = self.temporal(maps, ego_past_poses, map_feat)
+        return (F_b, depth) if return_depth else F_b

@@ -44,7 +44,8 @@ class InmpOutput:
     """F_b [B, C, X, Y]; cls_logits [B, X, Y, A, 3]; reg [B, X, Y, A, 8]; nodes; cand
     [B, V, K, F, 3]; U_mask [B, V, K] (None at inference); E_a [B, V, K]; E_s [B, V, V, K, K];
     E_g [B, K]; plan (PlanOutput: marginals, conditionals, tau_0*, predictions);
-    detections (inference only)."""
+    detections (inference only); depth_logits [B, C, D, h, w] of the t0 frame (when the
+    encoder ran in this forward, for ``inmp.losses.depth``)."""
 
     F_b: torch.Tensor
     cls_logits: torch.Tensor
@@ -57,6 +58,7 @@ class InmpOutput:
     E_g: torch.Tensor
     plan: PlanOutput
     detections: Detections | None
+    depth_logits: torch.Tensor | None = None
 
     @property
     def ego_plan(self) -> torch.Tensor:
@@ -109,10 +111,12 @@ class InmpNet(nn.Module):
     def use_flow(self) -> bool:
         return self.bev_cfg.use_flow
 
-    def encode(self, batch: Batch) -> torch.Tensor:
-        """F_b [B, C, X, Y] from the batch's cameras (+ flow for the teacher) and HD map."""
+    def encode(self, batch: Batch, return_depth: bool = False):
+        """F_b [B, C, X, Y] from the batch's cameras (+ flow for the teacher) and HD map; with
+        ``return_depth`` also the t0 frame's depth logits [B, C, D, h, w]."""
         return self.encoder(batch.images, batch.intrinsics, batch.cam_to_ego, batch.ego_past_poses,
-                            batch.hd_map, batch.flow if self.use_flow else None)
+                            batch.hd_map, batch.flow if self.use_flow else None,
+                            return_depth=return_depth)
 
     def gt_nodes(self, batch: Batch) -> Nodes:
         """Ego + the ``max_actors`` nearest valid GT agents, with their futures (teacher forcing)."""
@@ -160,11 +164,15 @@ class InmpNet(nn.Module):
 
     def forward(self, batch: Batch, nodes: Nodes | None = None, cand: torch.Tensor | None = None,
                 U_mask: torch.Tensor | None = None, generator: torch.Generator | None = None,
-                run_detection: bool | None = None, F_b: torch.Tensor | None = None) -> InmpOutput:
+                run_detection: bool | None = None, F_b: torch.Tensor | None = None,
+                need_choice: bool = True) -> InmpOutput:
         """Training (nodes given, usually ``gt_nodes``) or inference (nodes from detections).
-        ``F_b`` of an earlier forward on the same batch skips the encoder."""
+        ``F_b`` of an earlier forward on the same batch skips the encoder. ``need_choice=False``
+        (a training forward whose loss does not use tau_0*, i.e. without L_DP) plans with f_NI:
+        the marginals that L_P trains are the same, and f_I's K clamped LBP runs are skipped."""
+        depth_logits = None
         if F_b is None:
-            F_b = self.encode(batch)
+            F_b, depth_logits = self.encode(batch, return_depth=True)
         cls_logits, reg = self.head(F_b)
         if run_detection is None:
             run_detection = nodes is None
@@ -180,8 +188,9 @@ class InmpNet(nn.Module):
         # ego_speed None: the safety violation scales with each SDV candidate's own speed
         E_s = self.E_s(cand, nodes.size, nodes.valid, nodes.cls, None)
         E_g = self.E_g(cand[:, 0], batch.route)
-        p = plan(E_a, E_s, E_g, nodes.valid, **self.planner_cfg)
-        return InmpOutput(F_b, cls_logits, reg, nodes, cand, U_mask, E_a, E_s, E_g, p, dets)
+        cfg = self.planner_cfg if need_choice else {**self.planner_cfg, "mode": "non_interactive"}
+        p = plan(E_a, E_s, E_g, nodes.valid, **cfg)
+        return InmpOutput(F_b, cls_logits, reg, nodes, cand, U_mask, E_a, E_s, E_g, p, dets, depth_logits)
 
 
 def _nodes(batch: Batch, boxes: torch.Tensor, cls: torch.Tensor, valid: torch.Tensor,

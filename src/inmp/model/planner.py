@@ -69,7 +69,10 @@ def plan(
     marg, pair = lbp(unary, E_s, valid, iters, damping, pairs)
     actor_cost = E_a[:, None, 1:] + E_s[:, 0, 1:].transpose(1, 2)  # [B, K0, N, K]
     if mode == "interactive":
-        cond = conditional_marginals(unary, E_s, valid, iters, damping, chunk, conditional)
+        # No loss differentiates the cost (tau_0* is an argmin): the K clamped LBP runs need
+        # no autograd graph, which in training is most of their time and memory.
+        with torch.no_grad():
+            cond = conditional_marginals(unary, E_s, valid, iters, damping, chunk, conditional)
         expect = (cond * actor_cost).sum((-1, -2))
     else:
         cond = None

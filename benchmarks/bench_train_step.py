@@ -1,0 +1,106 @@
+"""Where a training step of the main job goes, and what skipping f_I's conditionals saves.
+
+Builds the cpu preset's modules on real batches of the embedded world (the main job's data
+config) and times, side by side in one process (median of --reps steps after a warm-up):
+
+- forward + backward of a teacher-forced training step, with ``need_choice`` on (f_I's K
+  clamped LBP runs, what L_DP needs) and off (f_NI: the losses are identical, checked here);
+- the conditionals alone with and without autograd (they never feed a gradient);
+- one validation step (loss forward, inference forward, GT-actor planner).
+
+    python benchmarks/bench_train_step.py [--reps 5] [--threads 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from inmp.lit.modules import InmpModule
+from inmp.model.lbp import conditional_marginals
+from inmp.runner import CONF_DIR
+from inmp.viz import validation_batch
+
+
+def timed(fn, reps: int) -> float:
+    fn()
+    ts = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return statistics.median(ts) * 1e3
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--batch", type=int, default=4)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    with initialize_config_dir(str(CONF_DIR), version_base=None):
+        cfg = compose("train", overrides=["experiment=inmp_s_nd", "hydra.run.dir=/tmp/bench"],
+                      return_hydra_config=True)
+    data = OmegaConf.to_container(cfg.data, resolve=False)
+    data.update(cache_dir=str(CONF_DIR.parent / ".cache" / "inmp"), image_size=list(cfg.model.image_size),
+                grid=OmegaConf.to_container(cfg.model.grid))
+    _, batch = validation_batch(data, size=args.batch)
+    mcfg = {k: OmegaConf.to_container(cfg[k], resolve=True)
+            for k in ("model", "planner", "loss", "optim", "trainer")}
+    mcfg["seed"] = int(cfg.seed)
+    module = InmpModule(mcfg)
+    module.train()
+
+    def step(choice: bool):
+        def run():
+            module.zero_grad()
+            nodes = module.net.gt_nodes(batch)
+            cand, U = module.net.candidates(nodes, module._generator(0), with_gt=False)
+            out = module.net(batch, nodes=nodes, cand=cand, U_mask=U, run_detection=False,
+                             need_choice=choice)
+            terms, _ = module.supervised(out, batch)
+            module.total(terms).backward()
+            return terms
+        return run
+
+    t_on, t_off = timed(step(True), args.reps), timed(step(False), args.reps)
+    same = all(torch.equal(a, b) for a, b in zip(step(True)().values(), step(False)().values()))
+
+    with torch.no_grad():
+        nodes = module.net.gt_nodes(batch)
+        cand, _ = module.net.candidates(nodes, module._generator(0), with_gt=False)
+        out = module.net(batch, nodes=nodes, cand=cand, run_detection=False, need_choice=False)
+    unary = out.E_a.detach().clone().requires_grad_(True)
+    E_s, valid = out.E_s.detach(), nodes.valid
+
+    def cond(grad: bool):
+        def run():
+            with torch.set_grad_enabled(grad):
+                c = conditional_marginals(unary, E_s, valid, 5, 0.5, None, "clamped")
+                if grad:
+                    c.sum().backward()
+        return run
+
+    t_cg, t_cn = timed(cond(True), args.reps), timed(cond(False), args.reps)
+    module.eval()
+    with torch.no_grad():
+        t_val = timed(lambda: module.validation_step(batch, 0), max(args.reps // 2, 1))
+    module.val_metrics.reset()
+    K = module.net.sampler.K
+    print(f"cpu preset, batch {args.batch}, K = {K}, {torch.get_num_threads()} threads")
+    print(f"train step, need_choice on (f_I conditionals)  {t_on:8.1f} ms")
+    print(f"train step, need_choice off (f_NI)             {t_off:8.1f} ms  ratio {t_off / t_on:.2f}"
+          f"  (losses identical: {same})")
+    print(f"conditionals + backward                         {t_cg:8.1f} ms")
+    print(f"conditionals, no autograd                       {t_cn:8.1f} ms  ratio {t_cn / t_cg:.2f}")
+    print(f"validation step (3 forwards)                    {t_val:8.1f} ms  = {t_val / t_on:.2f} train steps")
+
+
+if __name__ == "__main__":
+    main()
