@@ -25,3 +25,6 @@ finite_guard:
 # on resume, optim.lr of the config wins over the checkpoint's (e.g. after a NaN at a high lr)
 config_lr:
   _target_: inmp.lit.guards.ConfigLearningRate
+# a resumed run keeps its CSV history (trimmed to the checkpoint's step); flushed at validation
+csv_history:
+  _target_: inmp.lit.csv_history.CsvHistory

@@ -1,5 +1,5 @@
 csv:
-  _target_: lightning.pytorch.loggers.CSVLogger
+  _target_: inmp.lit.csv_history.ResumableCSVLogger  # keeps metrics.csv across a resume
   save_dir: ${paths.output_dir}
   name: csv
   version: ""

@@ -1,6 +1,6 @@
 # wandb runs offline under the job dir when no API key is set (`wandb sync` later).
 csv:
-  _target_: lightning.pytorch.loggers.CSVLogger
+  _target_: inmp.lit.csv_history.ResumableCSVLogger  # keeps metrics.csv across a resume
   save_dir: ${paths.output_dir}
   name: csv
   version: ""

@@ -6,9 +6,10 @@ devkit is only needed there). ``batch_size`` is the GLOBAL batch size; each rank
 ``batch_size / world_size``. ``flow=true`` (teacher) adds the backward optical flow and computes
 its cache in ``prepare_data``; the student (``flow=false``) never pays for it.
 
-Shuffling is deterministic for ``seed``: a seeded torch.Generator on one device, a
-DistributedSampler(seed=seed) under DDP (Lightning keeps a sampler that is already distributed
-and calls its ``set_epoch``).
+Shuffling is deterministic for ``seed``: the training loader is an
+``inmp.data.resume.ResumableDataLoader`` over a ``ResumableSampler`` (a DistributedSampler with
+seed=seed, also on one device; Lightning keeps a sampler that is already distributed and calls
+its ``set_epoch``), so a run resumed mid-epoch sees exactly the batches it has not trained on.
 """
 
 from __future__ import annotations
@@ -16,9 +17,9 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import lightning as L
-import torch
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
+from inmp.data.resume import ResumableDataLoader, ResumableSampler
 from inmp.data.sample import collate
 from inmp.grid import BevGrid
 
@@ -140,16 +141,25 @@ class InmpDataModule(L.LightningDataModule):
             self.setup({"train": "fit", "val": "validate"}.get(split, "test"))
         ds = self.datasets[split]
         ws = self.world_size()
-        kw: dict = {}
+        rank = self.trainer.global_rank if ws > 1 else 0
+        kw: dict = dict(batch_size=self.per_device_batch_size, collate_fn=collate,
+                        num_workers=self.num_workers, pin_memory=self.pin_memory,
+                        persistent_workers=self.persistent_workers, drop_last=train)
+        if train:  # resumable mid-epoch (inmp.data.resume), on one device and under DDP
+            sampler = ResumableSampler(ds, num_replicas=ws, rank=rank, shuffle=True,
+                                       seed=self.seed, drop_last=True)
+            return ResumableDataLoader(ds, sampler=sampler, progress=self._train_progress, **kw)
         if ws > 1:
-            kw["sampler"] = DistributedSampler(ds, num_replicas=ws, rank=self.trainer.global_rank,
-                                               shuffle=train, seed=self.seed, drop_last=train)
-        elif train:
-            kw["shuffle"] = True
-            kw["generator"] = torch.Generator().manual_seed(self.seed)
-        return DataLoader(ds, batch_size=self.per_device_batch_size, collate_fn=collate,
-                          num_workers=self.num_workers, pin_memory=self.pin_memory,
-                          persistent_workers=self.persistent_workers, drop_last=train, **kw)
+            kw["sampler"] = DistributedSampler(ds, num_replicas=ws, rank=rank, shuffle=False,
+                                               seed=self.seed, drop_last=False)
+        return DataLoader(ds, **kw)
+
+    def _train_progress(self) -> tuple[int, int]:
+        """(epoch, batches completed in it) of the trainer's fit loop (0, 0 without one)."""
+        loop = getattr(getattr(self, "trainer", None), "fit_loop", None)
+        if loop is None:
+            return 0, 0
+        return loop.epoch_progress.current.processed, loop.epoch_loop.batch_progress.current.completed
 
     def train_dataloader(self) -> DataLoader:
         return self._loader("train", train=True)
