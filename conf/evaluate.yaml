@@ -52,6 +52,10 @@ closed_loop:
   max_steps: null           # optional cap on simulation steps per episode (a timeout when hit)
   workers: 2                # spawn processes; each loads the checkpoint once
   replan_hz: 2.0            # planning rate; the tracker drives at the simulation rate (10 Hz)
+  # INMP networks lift only each planning step's new frame and reuse the episode's earlier
+  # lifted maps (inmp.model.streaming: the same F_b as the full recompute, ~5x less encoder
+  # work); false re-encodes all past frames every step. Baselines always run in full.
+  streaming: true
   weathers: null            # null: the checkpoint's data.synthetic.weathers, drawn per episode
   video_seed: null          # this episode is also written as episode_<seed>.mp4 beside eval.json
   tracker: {}               # inmp.closed_loop.control.TrackerConfig fields

@@ -145,8 +145,10 @@ class LiveObserver:
         for name in self._blanked:
             geom[name] = np.zeros_like(geom[name])
         hd_map = render_hdmap(world.road, self.frames[t0]["states"][0], self.grid)
+        # frame_steps: each past frame's identity (its simulation step; the padded start
+        # repeats step 0), the key under which inmp.model.streaming caches its lifted map.
         meta = {"source": "closed_loop", "episode": world.seed, "t0": t0, "weather": self.weather,
-                "scenario": world.cfg.scenario}
+                "scenario": world.cfg.scenario, "frame_steps": list(past)}
         s = assemble_sample(geom, images, hd_map, self.rig.intrinsics, self.rig.cam_to_ego, flows,
                             meta)
         self.timings["assemble"] = time.perf_counter() - t

@@ -19,6 +19,9 @@ steering)`` once per simulation step (10 Hz). It records, per planning step, ``p
   cameras is the simulated sensor and is timed apart (``render_times``). ``perception``
   (learned | gt, ``inmp.closed_loop.modes``) picks what it observes and plans against;
   ``planner_mode`` (None | interactive | non_interactive) overrides the checkpoint's f_I / f_NI.
+  ``streaming`` (default on, ``closed_loop.streaming``): an INMP network lifts only each step's
+  new frame and reuses the episode's earlier lifted maps (``inmp.model.streaming``; the same
+  F_b as the full recompute); the baselines have no lifted maps and always run in full.
 
 Every policy names its ``perception`` (``privileged`` for the drivers that read the world's
 true state) and ``planner_mode`` (None where it has none); episode records carry both.
@@ -27,6 +30,7 @@ true state) and ``planner_mode`` (None where it has none); episode records carry
 from __future__ import annotations
 
 import time
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -36,6 +40,8 @@ from inmp.closed_loop.control import PlanTracker, TrackerConfig, plan_to_world
 from inmp.closed_loop.modes import apply_planner_mode, check_perception, check_planner_mode
 from inmp.closed_loop.observation import LiveObserver
 from inmp.data.sample import collate
+from inmp.model.inmp import InmpNet
+from inmp.model.streaming import StreamingBev, streamed
 from inmp.world.expert import ExpertDriver, LaneKeepingPolicy
 from inmp.world.sim import World
 
@@ -120,13 +126,14 @@ class NetworkPolicy(Policy):
     with the episode seed, so an episode is reproducible. perception: learned | gt (passed to
     ``LiveObserver`` and ``module.plan``). planner_mode: None keeps the checkpoint's planner,
     interactive / non_interactive sets it (``module.net.set_planner_mode``; an error for a
-    module without planner modes, i.e. a baseline).
+    module without planner modes, i.e. a baseline). streaming: reuse the lifted maps of the
+    episode's earlier frames (INMP networks; ``stream`` is None otherwise, or when off).
     """
 
     def __init__(self, module, data_cfg: dict, replan_hz: float = 2.0,
                  weathers: list[str] | None = None, tracker: TrackerConfig | None = None,
                  device: str = "cpu", name: str = "network", perception: str = "learned",
-                 planner_mode: str | None = None):
+                 planner_mode: str | None = None, streaming: bool = True):
         self.perception = check_perception(perception)
         self.planner_mode = apply_planner_mode(module, planner_mode)  # the mode in effect
         self.module, self.data_cfg = module, data_cfg
@@ -137,6 +144,8 @@ class NetworkPolicy(Policy):
         self.use_flow = bool(getattr(getattr(module, "net", None), "use_flow", False))
         sampler = (module.cfg.get("model") or {}).get("sampler") or {}
         self.plan_dt = float(sampler.get("dt", 0.5))
+        net = getattr(module, "net", None)
+        self.stream = StreamingBev(net.encoder) if streaming and isinstance(net, InmpNet) else None
 
     def reset(self, world: World) -> None:
         super().reset(world)
@@ -149,6 +158,8 @@ class NetworkPolicy(Policy):
                                      self.perception)
         self.tracker = PlanTracker(self.tracker_cfg, world.dt)
         self.last: dict = {}
+        if self.stream is not None:
+            self.stream.reset()  # also keyed by episode; an explicit reset costs nothing
         torch.manual_seed(world.seed)
 
     def act(self, world: World) -> tuple[float, float]:
@@ -162,7 +173,8 @@ class NetworkPolicy(Policy):
         timings = self.observer.timings
         batch = collate([sample]).to(self.device)
         t = time.perf_counter()
-        out = self.module.plan(batch, perception=self.perception)
+        with streamed(self.module.net, self.stream) if self.stream is not None else nullcontext():
+            out = self.module.plan(batch, perception=self.perception)
         plan = out["ego_plan"][0].double().cpu().numpy()
         net = time.perf_counter() - t
         self.net_times.append(net)
@@ -198,7 +210,8 @@ class PolicySpec:
     checkpoint itself). kind: expert | expert_ni | lane_keep | network (needs ckpt).
     perception / planner_mode: a network's modes (``inmp.closed_loop.modes``); the references
     are privileged and take neither. Both are fields, so the per-process policy cache
-    (``inmp.closed_loop.runner``) never hands one mode's policy to another."""
+    (``inmp.closed_loop.runner``) never hands one mode's policy to another. streaming: a
+    network's streaming encoder (``NetworkPolicy``); the references ignore it."""
 
     kind: str
     ckpt: str | None = None
@@ -208,6 +221,7 @@ class PolicySpec:
     device: str = "cpu"
     perception: str = "learned"
     planner_mode: str | None = None
+    streaming: bool = True
 
     def __post_init__(self) -> None:
         if self.kind not in POLICY_KINDS:
@@ -235,4 +249,5 @@ class PolicySpec:
                              list(self.weathers) if self.weathers else None,
                              TrackerConfig(**dict(self.tracker)), self.device,
                              name=str(cfg.get("experiment_name", "network")),
-                             perception=self.perception, planner_mode=self.planner_mode)
+                             perception=self.perception, planner_mode=self.planner_mode,
+                             streaming=self.streaming)
