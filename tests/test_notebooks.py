@@ -250,3 +250,16 @@ def test_metric_bars_clip_rate_intervals_to_0_100():
     t2 = pd.DataFrame({"L2 (m)": [2.0], "L2 (m) ±95%": [3.0]}, index=["a"])
     (bars,) = [c for c in viz.metric_bars(t2, "L2 (m)").axes[0].collections if isinstance(c, LineCollection)]
     assert sorted(bars.get_segments()[0][:, 1]) == [-1.0, 5.0]
+
+
+def test_metric_bars_draw_the_pooled_interval_of_a_rate():
+    import pandas as pd
+    from matplotlib.collections import LineCollection
+
+    from inmp import viz
+
+    t = pd.DataFrame({"SR (%)": [90.0], "SR (%) 95% lo": [79.85], "SR (%) 95% hi": [95.34]}, index=["a"])
+    ax = viz.metric_bars(t, "SR (%)").axes[0]
+    (bars,) = [c for c in ax.collections if isinstance(c, LineCollection)]
+    assert sorted(np.asarray(bars.get_segments()[0])[:, 1]) == pytest.approx([79.85, 95.34])
+    assert "over episodes" in ax.get_legend().get_texts()[0].get_text()

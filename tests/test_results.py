@@ -61,9 +61,24 @@ def _record(exp: str, seed: int, overrides: list[str], sweep: str | None, job: i
             "git_commit": "0" * 40, "git_dirty": False, "versions": {"python": "3.11"}}
 
 
-def _eval(exp: str, metrics: dict, status: str = "completed", error: str | None = None) -> dict:
+EPISODES = 20  # closed-loop episodes per evaluated run
+
+
+def _episodes(sr: float, rl: float) -> list[dict]:
+    """EPISODES episode records with round(sr * EPISODES) successes and pooled RL = rl (10 s
+    drives, time on the route alternating 1 s below / above 10 rl)."""
+    k = round(sr * EPISODES)
+    return [{"success": i < k, "on_route_time": 10 * rl + (-1.0 if i % 2 else 1.0) * min(1.0, 10 - 10 * rl),
+             "drive_time": 10.0} for i in range(EPISODES)]
+
+
+def _eval(exp: str, metrics: dict, status: str = "completed", error: str | None = None,
+          per_episode: bool = True) -> dict:
+    """An eval.json; ``per_episode=False``: only the episode count (as older records)."""
+    eps = _episodes(metrics["SR"], metrics["RL"]) if per_episode and "SR" in metrics else EPISODES
     return {"status": status, "error": error, "kind": "all", "ckpt": "checkpoints/last.ckpt",
-            "experiment": exp, "metrics": metrics, "episodes": 20, "seeds": list(range(20)), "config": {}}
+            "experiment": exp, "metrics": metrics, "episodes": eps, "seeds": list(range(EPISODES)),
+            "config": {}}
 
 
 def _write(d: Path, name: str, obj: dict) -> None:
@@ -106,7 +121,7 @@ def make_results_dir(root: Path) -> Path:
             exp = "inmp_s_nd" if v == "a" else "inmp_s"
             d = abl / str(job)
             _write(d, "metrics.json", _record(exp, seed, [f"+ablation={v}", f"seed={seed}"], abl.name, job, data))
-            _write(d, "eval.json", _eval(exp, {"SR": sr, "RL": 0.8, "time_median": 0.06}))
+            _write(d, "eval.json", _eval(exp, {"SR": sr, "RL": 0.8, "time_median": 0.06}, per_episode=False))
             job += 1
     # a failed job, a truncated record, a job killed before writing its record
     _write(abl / str(job), "metrics.json", _record("inmp_s", 2, ["+ablation=b", "seed=2"], abl.name, job, data,
@@ -179,33 +194,53 @@ def test_variant_of_overrides():
     assert variant_of(["experiment=inmp_s"]) is None and variant_of(None) is None
 
 
-def test_table3_means_and_intervals(results):
+def _wilson_pct(srs) -> tuple[float, float, float]:
+    """(pooled SR, Wilson lo, hi) in % of runs with EPISODES episodes each, by hand:
+    centre (p + z^2/2N) / (1 + z^2/N), half z sqrt(p(1-p)/N + z^2/4N^2) / (1 + z^2/N)."""
+    k, n, z = sum(round(sr * EPISODES) for sr in srs), EPISODES * len(srs), 1.96
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return 100 * p, 100 * max(0.0, centre - half), 100 * min(1.0, centre + half)
+
+
+def test_table3_rates_pool_episodes_with_wilson_and_bootstrap(results):
     runs = results[0].runs
     t3 = table3_closed_loop(runs)
     assert list(t3.index) == ["CIL", "VTP", "NINMP-S", "INMP-S-ND", "INMP-S", "INMP-T"]
-    # INMP-S pools its 3 sweep runs and the 2 (e) ablation runs (same config)
+    # INMP-S pools its 3 sweep runs and the 2 (e) ablation runs (same config): 5 x 20 episodes
     s = list(SR["inmp_s"]) + list(SR_ABL["e"])
-    assert t3.loc["INMP-S", "n"] == 5
-    assert t3.loc["INMP-S", "SR (%)"] == pytest.approx(100 * np.mean(s))
-    assert t3.loc["INMP-S", "SR (%) ±95%"] == pytest.approx(
-        100 * t_quantile_975(4) * np.std(s, ddof=1) / math.sqrt(5))
-    assert t3.loc["INMP-T", "SR (%)"] == pytest.approx(100 * np.mean(SR["inmp_t"]))
-    assert t3.loc["INMP-T", "SR (%) ±95%"] == pytest.approx(100 * _hw(SR["inmp_t"]))
+    assert t3.loc["INMP-S", "n"] == 5 and t3.loc["INMP-S", "n (seeds x episodes)"] == "5 x 20"
+    sr, lo, hi = _wilson_pct(s)
+    assert [t3.loc["INMP-S", c] for c in ("SR (%)", "SR (%) 95% lo", "SR (%) 95% hi")] == pytest.approx([sr, lo, hi])
+    assert "SR (%) ±95%" not in t3  # no t-interval over seed means of a rate
+    assert [t3.loc["INMP-T", c] for c in ("SR (%)", "SR (%) 95% lo", "SR (%) 95% hi")] == \
+        pytest.approx(_wilson_pct(SR["inmp_t"]))
+    assert 0.0 <= t3.loc["INMP-T", "SR (%) 95% lo"] < t3.loc["INMP-T", "SR (%) 95% hi"] <= 100.0
     assert t3.loc["NINMP-S", "SR (%)"] == pytest.approx(70.0)
     assert t3.loc["NINMP-S", "Time (s)"] == pytest.approx(0.06)
-    assert t3.loc["CIL", "n"] == 1 and math.isnan(t3.loc["CIL", "SR (%) ±95%"])
+    # one seed still has an interval: over its 20 episodes
+    assert t3.loc["CIL", "n"] == 1 and t3.loc["CIL", "n (seeds x episodes)"] == "1 x 20"
+    assert t3.loc["CIL", "SR (%) 95% lo"] == pytest.approx(_wilson_pct([0.55])[1])
     assert t3.loc["VTP", "n"] == 0 and math.isnan(t3.loc["VTP", "SR (%)"])
     assert t3.loc["VTP", "SR (%) [paper, CARLA]"] == 76.11
     assert t3.loc["INMP-T", "Time (s) [paper, CARLA]"] == 0.21
+    # RL (%): route time / driving time pooled over episodes (0.9 each), bootstrap over episodes
+    rl, rl_lo, rl_hi = (t3.loc["INMP-T", c] for c in ("RL (%)", "RL (%) 95% lo", "RL (%) 95% hi"))
+    assert rl == pytest.approx(90.0) and 85.0 < rl_lo < rl < rl_hi < 95.0
+    # INMP-S: the (e) runs' eval.json lack per-episode records -> the mean, and no interval
+    assert t3.loc["INMP-S", "RL (%)"] == pytest.approx(100 * np.mean([0.9] * 3 + [0.8] * len(SR_ABL["e"])))
+    assert math.isnan(t3.loc["INMP-S", "RL (%) 95% lo"])
 
 
 def test_table3_only_sweep_runs_exact_numbers(results):
-    """The brief's worked example: seeds with SR 0.8, 0.9, 1.0 -> mean 90 %, half-width
-    t_{0.975,2} s / sqrt(3)."""
+    """Seeds with SR 0.8, 0.9, 1.0 over 20 episodes each: 54 of 60 -> 90 %, Wilson [79.9, 95.3]
+    (the t-interval over the 3 seed means it replaces was 90 +- 24.8)."""
     runs = results[0].runs
     t3 = table3_closed_loop(runs[runs.variant.isna()])
     assert t3.loc["INMP-S", "SR (%)"] == pytest.approx(90.0)
-    assert t3.loc["INMP-S", "SR (%) ±95%"] == pytest.approx(100 * 4.303 * 0.1 / math.sqrt(3), rel=1e-4)
+    assert t3.loc["INMP-S", "SR (%) 95% lo"] == pytest.approx(79.85, abs=0.01)
+    assert t3.loc["INMP-S", "SR (%) 95% hi"] == pytest.approx(95.34, abs=0.01)
 
 
 def test_table4_variants(results):
@@ -213,13 +248,13 @@ def test_table4_variants(results):
     assert list(t4.index) == [f"({v}) INMP-S" for v in "abcde"]
     assert list(t4.loc["(b) INMP-S", ["L_DO", "L_DP", "L_DF"]]) == [CHECK, CHECK, DASH]
     assert list(t4.loc["(a) INMP-S", ["L_DO", "L_DP", "L_DF"]]) == [DASH] * 3
-    # (b): its 2 runs only (the failed and truncated (b)/(c) jobs are left out)
-    assert t4.loc["(b) INMP-S", "n"] == 2
+    # (b): its 2 runs only (the failed and truncated (b)/(c) jobs are left out): 33 of 40
+    assert t4.loc["(b) INMP-S", "n"] == 2 and t4.loc["(b) INMP-S", "n (seeds x episodes)"] == "2 x 20"
     assert t4.loc["(b) INMP-S", "SR (%)"] == pytest.approx(82.5)
-    assert t4.loc["(b) INMP-S", "SR (%) ±95%"] == pytest.approx(100 * t_quantile_975(1) * np.std([0.8, 0.85], ddof=1) / math.sqrt(2))
+    assert t4.loc["(b) INMP-S", "SR (%) 95% hi"] == pytest.approx(_wilson_pct([0.8, 0.85])[2])
     # (a) pools the INMP-S-ND sweep runs (same config)
     a = list(SR_ABL["a"]) + list(SR["inmp_s_nd"])
-    assert t4.loc["(a) INMP-S", "SR (%)"] == pytest.approx(100 * np.mean(a))
+    assert t4.loc["(a) INMP-S", "SR (%)"] == pytest.approx(_wilson_pct(a)[0])
     assert t4.loc["(e) INMP-S", "SR (%) [paper, CARLA]"] == 91.28
 
 
@@ -290,18 +325,19 @@ def test_empty_dir_gives_paper_rows(tmp_path):
 def test_markdown_and_cli(results):
     _, _, root = results
     md = to_markdown(table4_ablation(collect(root, warn=False).runs))
-    assert md.splitlines()[0].startswith("| Approach | L_DO | L_DP | L_DF | n | SR (%)")
-    assert "| (b) INMP-S | ✓ | ✓ | – | 2 | 82.50 |" in md
+    assert md.splitlines()[0].startswith("| Approach | L_DO | L_DP | L_DF | n | n (seeds x episodes) | SR (%) "
+                                         "| SR (%) 95% lo | SR (%) 95% hi |")
+    assert "| (b) INMP-S | ✓ | ✓ | – | 2 | 2 x 20 | 82.50 |" in md
     save = root.parent / "saved"
     out = subprocess.run([sys.executable, "-m", "inmp.results", str(root), "--table", "3", "--markdown",
                           "--save", str(save)], capture_output=True, text=True, timeout=120, check=True).stdout
     assert "Table 3: closed-loop driving" in out and "Table 1" not in out
-    assert "| INMP-S | 5 | 93.00 |" in out
+    assert "| INMP-S | 5 | 5 x 20 | 93.00 |" in out
     assert "26 run dirs, 3 failures" in out
     assert sorted(p.name for p in save.iterdir()) == ["failures.csv", "runs.csv", "table3.csv", "table3.md"]
     t3 = pd.read_csv(save / "table3.csv", index_col="Approach")
     assert t3.loc["INMP-S", "n"] == 5 and t3.loc["INMP-S", "SR (%)"] == pytest.approx(93.0)
-    assert "| INMP-S | 5 | 93.00 |" in (save / "table3.md").read_text()
+    assert "| INMP-S | 5 | 5 x 20 | 93.00 |" in (save / "table3.md").read_text()
     assert len(pd.read_csv(save / "runs.csv")) == 26 and len(pd.read_csv(save / "failures.csv")) == 3
 
 

@@ -217,7 +217,7 @@ def load_run(run_dir: str | Path) -> tuple[dict, list[dict]]:
     elif ev is not None and ev.get("status") != "completed":
         fail(EVAL_FILE, f"evaluation ({ev.get('kind')}) failed: {ev.get('error')}")
     elif ev is not None:
-        evals = _numeric(ev.get("metrics"))
+        evals = {**_numeric(ev.get("metrics")), **_episode_columns(ev)}
         if row["status"] is None:
             row["status"] = "completed"
     used_train = bool(set(train) - set(evals))
@@ -225,6 +225,23 @@ def load_run(run_dir: str | Path) -> tuple[dict, list[dict]]:
     row.update(train)
     row.update(evals)
     return row, failures
+
+
+def _episode_columns(ev: dict) -> dict:
+    """What the tables pool over episodes: ``episodes`` (count) and ``RL_episodes``
+    [(time on the route, driving time)] per closed-loop episode of an eval.json."""
+    eps = ev.get("episodes")
+    out: dict = {}
+    count = (ev.get("metrics") or {}).get("episodes")
+    if isinstance(eps, list) and eps and all(isinstance(e, dict) for e in eps):
+        count = len(eps) if count is None else count
+        if all("on_route_time" in e and "drive_time" in e for e in eps):
+            out["RL_episodes"] = [(float(e["on_route_time"]), float(e["drive_time"])) for e in eps]
+    elif isinstance(eps, int) and count is None:
+        count = eps
+    if count is not None:
+        out["episodes"] = int(count)
+    return out
 
 
 def collect(*roots: str | Path, warn: bool = True) -> Results:

@@ -11,6 +11,12 @@ metric M the columns are:
 
 - ``M``: our mean over the completed runs of the row (one run per seed),
 - ``M ±95%``: half-width of the 95 % Student-t interval over those runs (NaN for n < 2),
+- closed-loop rates over episodes (Tables 3-4) instead: ``SR`` pooled over the episodes of all
+  seeds (successes / episodes) with its 95 % Wilson interval ``SR 95% lo`` / ``SR 95% hi``;
+  ``RL`` the pooled route time / driving time with a 95 % percentile bootstrap over episodes
+  (``RL_episodes`` of ``inmp.results``; NaN where a run's eval.json lacks its episodes);
+  ``n (seeds x episodes)`` says what was pooled. A t-interval over 2-3 seed means of a rate
+  was meaningless ("12.50 ± 158.83"),
 - ``M [paper, nuScenes]`` / ``M [paper, CARLA]``: the published number. The paper's numbers were
   measured on nuScenes (Tables 1-2) and CARLA (Tables 3-4); ours on whatever data the runs used
   (by default the embedded world), so they are a reference, not a like-for-like comparison.
@@ -80,14 +86,48 @@ def mean_ci(values) -> tuple[float, float, int]:
     return float(v.mean()), t_quantile_975(n - 1) * float(v.std(ddof=1)) / math.sqrt(n), n
 
 
+def pooled_rate(rates, episodes) -> tuple[float, float, float, int]:
+    """(K / N, Wilson 95 % lo, hi, N) of per-run rates over their episode counts, pooled."""
+    from inmp.metrics.paired import wilson_interval
+
+    r = np.asarray(pd.to_numeric(pd.Series(rates, dtype=object), errors="coerce"), float)
+    n = np.asarray(pd.to_numeric(pd.Series(episodes, dtype=object), errors="coerce"), float)
+    ok = np.isfinite(r) & np.isfinite(n) & (n > 0)
+    N = int(n[ok].sum())
+    if N == 0:
+        return math.nan, math.nan, math.nan, 0
+    K = int(np.round(r[ok] * n[ok]).sum())
+    lo, hi = wilson_interval(K, N)
+    return K / N, lo, hi, N
+
+
+def pooled_ratio_bootstrap(per_run, n_boot: int = 2000, seed: int = 0) -> tuple[float, float, float, int]:
+    """(sum a / sum b, 95 % percentile-bootstrap lo, hi, episodes) of per-episode (a, b) pairs
+    pooled over runs (RL: a = time on the route, b = driving time); NaN if any run lacks them."""
+    runs = list(per_run)
+    if not runs or any(not isinstance(x, (list, tuple)) or not len(x) for x in runs):
+        return math.nan, math.nan, math.nan, 0
+    ab = np.asarray([pair for x in runs for pair in x], float)  # [episodes, 2]
+    if ab[:, 1].sum() <= 0:
+        return math.nan, math.nan, math.nan, len(ab)
+    idx = np.random.default_rng(seed).integers(0, len(ab), (n_boot, len(ab)))
+    boot = ab[idx, 0].sum(1) / np.maximum(ab[idx, 1].sum(1), 1e-12)
+    lo, hi = np.quantile(boot, [0.025, 0.975])
+    return float(ab[:, 0].sum() / ab[:, 1].sum()), float(lo), float(hi), len(ab)
+
+
 @dataclass(frozen=True)
 class Metric:
-    """One table column: ``key`` in the runs DataFrame, printed as ``label``, times ``scale``."""
+    """One table column: ``key`` in the runs DataFrame, printed as ``label``, times ``scale``.
+
+    interval: ``t`` (mean over runs, Student-t), ``rate`` (pooled over the runs' ``episodes``,
+    Wilson) or ``ratio`` (pooled per-episode pairs of column ``<key>_episodes``, bootstrap)."""
 
     key: str
     label: str
     scale: float = 1.0
     in_paper: bool = True  # False: ours only (no paper column), e.g. a looser AP threshold
+    interval: str = "t"
 
 
 @dataclass(frozen=True)
@@ -140,14 +180,51 @@ def build_table(df: pd.DataFrame, rows: list[Row], metrics: list[Metric], paper_
             raise ValueError(f"{row.name}: {len(row.paper)} paper numbers for "
                              f"{[m.label for m in metrics if m.in_paper]}")
         paper = iter(row.paper or ())
+        if any(m.interval != "t" for m in metrics):
+            rec["n (seeds x episodes)"] = _seeds_x_episodes(runs, cols)
         for m in metrics:
-            mean, half, _ = mean_ci(cols[m.key])
-            rec[m.label] = mean * m.scale
-            rec[f"{m.label} ±95%"] = half * m.scale
+            if m.interval == "t":
+                mean, half, _ = mean_ci(cols[m.key])
+                rec[m.label] = mean * m.scale
+                rec[f"{m.label} ±95%"] = half * m.scale
+            else:
+                value, lo, hi = _pooled(runs, cols, m)
+                rec[m.label], rec[f"{m.label} 95% lo"], rec[f"{m.label} 95% hi"] = (
+                    value * m.scale, lo * m.scale, hi * m.scale)
             if m.in_paper:
                 rec[f"{m.label} [paper, {paper_label}]"] = next(paper, math.nan)
         out.append(rec)
     return pd.DataFrame(out).set_index("Approach")
+
+
+def _pooled(runs: pd.DataFrame, cols: pd.DataFrame, m: Metric) -> tuple[float, float, float]:
+    """(value, lo, hi) of a ``rate`` / ``ratio`` metric over the runs that measured it."""
+    measured = cols[m.key].notna()
+    if m.interval == "rate":
+        episodes = runs["episodes"] if "episodes" in runs else pd.Series(math.nan, index=runs.index)
+        return pooled_rate(cols[m.key][measured], episodes[measured])[:3]
+    if m.interval == "ratio":
+        per_run = runs.get(f"{m.key}_episodes", pd.Series(None, index=runs.index, dtype=object))
+        value, lo, hi, _ = pooled_ratio_bootstrap(per_run[measured])
+        if math.isnan(value):  # no per-episode data: the mean over runs, no interval
+            return mean_ci(cols[m.key])[0], math.nan, math.nan
+        return value, lo, hi
+    raise ValueError(f"Metric {m.key}: interval={m.interval!r} must be t, rate or ratio")
+
+
+def _seeds_x_episodes(runs: pd.DataFrame, cols: pd.DataFrame) -> str:
+    """``"3 x 20"`` (seeds x episodes each), ``"3 seeds, 55 episodes"`` if they differ, ``"0"``."""
+    measured = cols.notna().any(axis=1)
+    eps = pd.to_numeric(runs["episodes"], errors="coerce")[measured] if "episodes" in runs else \
+        pd.Series(dtype=float)
+    seeds = int(measured.sum())
+    if not seeds:
+        return "0"
+    if eps.isna().any() or not len(eps):
+        return f"{seeds} seeds, episodes unknown"
+    if eps.nunique() == 1:
+        return f"{seeds} x {int(eps.iloc[0])}"
+    return f"{seeds} seeds, {int(eps.sum())} episodes"
 
 
 def _ours(*exps: str, paper: tuple, **kw) -> list[Row]:
@@ -245,7 +322,8 @@ def table3_closed_loop(df: pd.DataFrame) -> pd.DataFrame:
              for exp, name in (("expert", "Expert (privileged)"),
                                ("expert_ni", "Expert, non-interactive (privileged)"),
                                ("lane_keep", "Lane keeping"))]
-    metrics = [Metric("SR", "SR (%)", 100.0), Metric("RL", "RL (%)", 100.0), Metric("time_median", "Time (s)")]
+    metrics = [Metric("SR", "SR (%)", 100.0, interval="rate"),
+               Metric("RL", "RL (%)", 100.0, interval="ratio"), Metric("time_median", "Time (s)")]
     return build_table(df, rows, metrics, "CARLA")
 
 
@@ -257,7 +335,7 @@ def table4_ablation(df: pd.DataFrame) -> pd.DataFrame:
         marks = tuple((name, CHECK if on else DASH) for name, on in zip(("L_DO", "L_DP", "L_DF"), toggles))
         exps = tuple(e for w, e in VARIANT_EXPERIMENT.items() if w == v)
         rows.append(Row(f"({v}) INMP-S", experiments=exps, variants=(v,), paper=(paper[v],), fields=marks))
-    return build_table(df, rows, [Metric("SR", "SR (%)", 100.0)], "CARLA")
+    return build_table(df, rows, [Metric("SR", "SR (%)", 100.0, interval="rate")], "CARLA")
 
 
 TABLES = {"1": table1_detection, "2": table2_prediction, "2b": table2b_prediction_floors,

@@ -276,19 +276,26 @@ def video_frames(path: str | Path, n: int = 5) -> np.ndarray:
 
 
 def metric_bars(table, label: str, title: str | None = None) -> Figure:
-    """Bars of our mean ``label`` per table row with the ±95 % interval as error bars, and the
-    paper's number as a black cross (columns as built by ``inmp.results_tables``)."""
+    """Bars of our value of ``label`` per table row with its 95 % interval as error bars (the
+    Wilson / bootstrap interval over episodes of a closed-loop rate, else the t-interval over
+    seeds), and the paper's number as a black cross (columns of ``inmp.results_tables``)."""
     paper = next((c for c in table.columns if c.startswith(f"{label} [paper")), None)
     x = np.arange(len(table))
     fig = Figure(figsize=(1.1 * len(table) + 2, 3.2), dpi=100, layout="constrained")
     ax = fig.add_subplot()
-    mean, half = table[label].to_numpy(float), table[f"{label} ±95%"].to_numpy(float)
-    lo, hi = mean - half, mean + half
-    if label.endswith("(%)"):  # a t-interval of few seeds can leave [0, 100]; a rate cannot
-        lo, hi = np.clip(lo, 0.0, 100.0), np.clip(hi, 0.0, 100.0)
+    mean = table[label].to_numpy(float)
+    if f"{label} 95% lo" in table:  # a rate pooled over episodes: its own (Wilson / bootstrap) interval
+        lo, hi = table[f"{label} 95% lo"].to_numpy(float), table[f"{label} 95% hi"].to_numpy(float)
+        what = "ours: pooled over episodes, 95 % CI over episodes"
+    else:
+        half = table[f"{label} ±95%"].to_numpy(float)
+        lo, hi = mean - half, mean + half
+        what = "ours: mean ± 95 % CI over seeds"
+        if label.endswith("(%)"):  # a t-interval of few seeds can leave [0, 100]; a rate cannot
+            lo, hi = np.clip(lo, 0.0, 100.0), np.clip(hi, 0.0, 100.0)
+            what = "ours: mean, 95 % CI over seeds (clipped to [0, 100])"
     ax.bar(x, mean, yerr=np.stack([mean - lo, hi - mean]), capsize=4, color="tab:blue", alpha=0.8,
-           label="ours: mean, 95 % CI over seeds (clipped to [0, 100])" if label.endswith("(%)")
-           else "ours: mean ± 95 % CI over seeds")
+           label=what)
     if paper is not None:
         ax.scatter(x, table[paper].to_numpy(float), marker="x", color="black", zorder=3,
                    label=paper.split("[", 1)[1].rstrip("]"))
