@@ -14,8 +14,10 @@ lambda_df: 1.0
 p_target: soft
 p_temperature: 0.5       # [m] (1.0: the SDV target spreads over ~18 of 64 candidates)
 # L_DEPTH (beyond the paper, BEVDepth): cross-entropy of the t0 lift's depth distribution
-# against the depth where each camera ray first hits the ground or a GT box (0 switches it off)
-lambda_depth: 0.0
+# against the depth where each camera ray first hits the ground or a GT box (0 switches it off).
+# INMP-S-ND, 300 steps, seed 0, 48 val windows: vehicle AP@2m 0.028 -> 0.101 (lambda 1), 0.079
+# (lambda 3); AP@4m 0.145 -> 0.207 / 0.191.
+lambda_depth: 1.0
 # detection details
 neg_pos_ratio: 3.0       # hard-negative mining ratio for L_OC
 distill_temperature: 1.0 # L_DOC soft labels
