@@ -12,11 +12,14 @@ import lightning as L
 class RaiseAt(L.Callback):
     """Raise ``RuntimeError("injected fault at step N")`` when training reaches step ``step``."""
 
-    def __init__(self, step: int, kill: bool = False) -> None:
-        self.step, self.kill = int(step), bool(kill)
+    def __init__(self, step: int, kill: bool = False, signal: str = "") -> None:
+        # kill: like kill -9 from outside (no Python cleanup at all); signal: send that one
+        # (SIGTERM: a scheduler's preemption, SIGINT: Ctrl-C)
+        self.step, self.signal = int(step), "SIGKILL" if kill else signal
 
     def on_train_batch_start(self, trainer: L.Trainer, *args) -> None:
         if trainer.global_step == self.step:
-            if self.kill:  # like kill -9 from outside: no Python cleanup at all
-                os.kill(os.getpid(), signal.SIGKILL)
+            if self.signal:
+                os.kill(os.getpid(), getattr(signal, self.signal))
+                return
             raise RuntimeError(f"injected fault at step {self.step}")

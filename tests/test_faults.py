@@ -188,3 +188,30 @@ def test_last_ckpt_follows_every_validation_whatever_the_monitor(env, tmp_path):
     assert [p.name for p in (r / "checkpoints").glob("best-*.ckpt")] == ["best-3.ckpt"]
     last = torch.load(r / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
     assert last["global_step"] == 6
+
+
+@pytest.mark.parametrize("sig, rc, how", [("SIGTERM", 143, "preempted"), ("SIGINT", 1, "Ctrl-C")])
+def test_a_signal_is_recorded_as_an_interruption_and_sigterm_does_not_exit_0(env, tmp_path, sig, rc, how):
+    r = tmp_path / sig
+    proc = run(env, "inmp.train", *TEACHER, "trainer.max_steps=8", "trainer.val_check_interval=3",
+               "+callbacks.fault._target_=fault_inject.RaiseAt", "+callbacks.fault.step=4",
+               f"+callbacks.fault.signal={sig}", f"hydra.run.dir={r}", check=False)
+    assert proc.returncode == rc  # Lightning's SIGTERMException alone exits 0: "success"
+    rec = record(r)
+    assert rec["status"] == "failed" and rec["error"].startswith(f"Interrupted: {sig} at step")
+    assert how in rec["error"] and "resume with ckpt_path=last" in rec["error"]
+
+
+def test_a_truncated_last_ckpt_is_named_and_the_run_kept(env, completed, tmp_path):
+    import shutil
+
+    r = tmp_path / "R"
+    shutil.copytree(completed, r, ignore=shutil.ignore_patterns("failures", "eval*.json"))
+    last = r / "checkpoints" / "last.ckpt"
+    last.write_bytes(last.read_bytes()[:5000])  # e.g. a copy cut short
+    before = hashes(r)
+    proc = run(env, "inmp.train", *TEACHER, "trainer.max_steps=6", "trainer.val_check_interval=3",
+               "ckpt_path=last", f"hydra.run.dir={r}", check=False)
+    assert proc.returncode != 0
+    assert f"ckpt_path={last} cannot be read" in proc.stderr and "the file is damaged" in proc.stderr
+    assert hashes(r) == before

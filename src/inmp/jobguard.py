@@ -123,6 +123,30 @@ def failure_info(exc: BaseException) -> dict[str, str]:
             "traceback": "".join(traceback.format_exception(type(exc), exc, exc.__traceback__))}
 
 
+def interrupt_signal(exc: BaseException) -> str | None:
+    """"SIGTERM" / "SIGINT" when ``exc`` is how Lightning ends a run on that signal: its
+    ``SIGTERMException`` (a ``SystemExit`` without a code: the process would exit 0, and a
+    scheduler would count the preempted job as a success) or the ``SystemExit(1)`` it raises
+    after a ``KeyboardInterrupt``; None for any other exception."""
+    if type(exc).__name__ == "SIGTERMException":
+        return "SIGTERM"
+    if isinstance(exc, SystemExit) and isinstance(exc.__context__, KeyboardInterrupt):
+        return "SIGINT"
+    if isinstance(exc, KeyboardInterrupt):
+        return "SIGINT"
+    return None
+
+
+def describe_interrupt(sig: str, step: int | None, run_dir: Path) -> str:
+    """The error line of a run stopped by a signal: what stopped it and how to go on."""
+    last = Path(run_dir) / "checkpoints" / "last.ckpt"
+    at = f" at step {step}" if step is not None else ""
+    how = "preempted or killed by the scheduler / kill" if sig == "SIGTERM" else "Ctrl-C"
+    keep = (f"resume with ckpt_path=last ({last} holds the last validation)" if last.is_file()
+            else "no checkpoint was written yet: rerun it")
+    return f"Interrupted: {sig}{at} ({how}); {keep}"
+
+
 def failure_path(run_dir: Path) -> Path:
     """Where a failure beside a protected completed run is recorded."""
     stamp = datetime.now(timezone.utc).strftime("%Y-%m-%dT%H-%M-%S.%fZ")

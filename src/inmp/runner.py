@@ -19,7 +19,8 @@ import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-from inmp.jobguard import RunDirGuard, check_config_values, check_resume, failure_info, failure_path
+from inmp.jobguard import (RunDirGuard, check_config_values, check_resume, describe_interrupt,
+                           failure_info, failure_path, interrupt_signal)
 from inmp.lit.ddp import JobScopedDDPStrategy, finish_job, is_ddp_child
 from inmp.lit.guards import CRASH_FLAG
 from inmp.record import RECORD_FILE, write_record
@@ -163,6 +164,8 @@ def run_job(cfg: DictConfig) -> dict:
         failed = False
     except BaseException as exc:
         _record_failure(job, out, guard, exc, writes)
+        if interrupt_signal(exc) == "SIGTERM":  # exit 143, not Lightning's 0: the job did not finish
+            raise SystemExit(143) from exc
         raise
     finally:
         if job.trainer is not None:
@@ -212,6 +215,8 @@ def _record_failure(job: _Job, out: Path, guard: RunDirGuard, exc: BaseException
         except Exception as save_exc:  # noqa: BLE001 -- the record below matters more
             log.error("could not write crash.ckpt: %s", save_exc)
     info = failure_info(exc)
+    if sig := interrupt_signal(exc):
+        info["error"] = describe_interrupt(sig, trainer.global_step if trainer else None, out)
     log.error("job failed: %s\n%s", info["error"], info["traceback"])
     if not writes or (trainer is not None and trainer.global_rank != 0):
         return
