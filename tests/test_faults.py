@@ -215,3 +215,32 @@ def test_a_truncated_last_ckpt_is_named_and_the_run_kept(env, completed, tmp_pat
     assert proc.returncode != 0
     assert f"ckpt_path={last} cannot be read" in proc.stderr and "the file is damaged" in proc.stderr
     assert hashes(r) == before
+
+
+def test_resume_check_names_what_changes_the_model_and_allows_the_rest(tmp_path):
+    import torch
+
+    from inmp.jobguard import check_resume
+
+    old = {"stage": "teacher", "seed": 0, "model": {"head_hidden": 16}, "optim": {"lr": 1e6},
+           "data": {"batch_size": 2, "synthetic": {"gen_workers": 1, "splits": {"train": [0, 3]}}}}
+    ckpt = tmp_path / "last.ckpt"
+    torch.save({"hyper_parameters": {"cfg": old}}, ckpt)
+    serving = {**old, "optim": {"lr": 1e-3},
+               "data": {"batch_size": 4, "synthetic": {"gen_workers": 2, "splits": {"train": [0, 3]}}}}
+    assert set(check_resume(ckpt, serving)) == {"optim.lr", "data.batch_size", "data.synthetic.gen_workers"}
+    changed = {**old, "seed": 1, "data": {**old["data"], "synthetic": {"gen_workers": 1, "splits": {"train": [0, 5]}}}}
+    with pytest.raises(ValueError) as err:
+        check_resume(ckpt, changed)
+    assert "  seed: 0 in the checkpoint, 1 now\n" in str(err.value)
+    assert "  data.synthetic.splits.train: [0, 3] in the checkpoint, [0, 5] now" in str(err.value)
+
+
+def test_a_backup_left_by_a_killed_rerun_is_not_read_as_a_run(tmp_path):
+    from inmp.jobguard import GUARD_DIR
+    from inmp.results import find_run_dirs
+
+    (tmp_path / "R" / GUARD_DIR).mkdir(parents=True)
+    for d in (tmp_path / "R", tmp_path / "R" / GUARD_DIR):
+        (d / "metrics.json").write_text(json.dumps({"status": "completed"}))
+    assert find_run_dirs(tmp_path) == [tmp_path / "R"]

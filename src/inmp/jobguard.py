@@ -187,9 +187,11 @@ _EXAMPLES = OmegaConf.create({"trainer": {"max_steps": 700, "val_check_interval"
 
 # what is being trained: changing one of these under an existing checkpoint is a different run
 _IDENTITY_KEYS = ("stage", "experiment_name", "seed", "model", "planner", "loss", "data")
-# data keys that change how batches are served, not what is learned (inmp.lit.teacher)
+# data keys that change how batches are served or where they are read, not what is learned
+# (as inmp.lit.teacher and inmp.results treat them)
 _SERVING_KEYS = ("data.batch_size", "data.num_workers", "data.cache_dir", "data.pin_memory",
-                 "data.persistent_workers")
+                 "data.persistent_workers", "data.synthetic.gen_workers",
+                 "data.synthetic.cache_size", "data.nuscenes.dataroot")
 
 
 def flatten(d: Any, prefix: str = "") -> dict[str, Any]:
