@@ -1,14 +1,17 @@
-"""Closed-loop SR of one checkpoint as a function of the goal-term weight w_g of E_g, side by side.
+"""Closed-loop SR of one checkpoint as a function of the goal-term weight w_g of E_g (and of the
+detection score threshold the planner's actors must pass), side by side.
 
 E_g's weight is learned (``GoalEnergy``, softplus, initialised by ``model.goal_weight``), but in
 a few hundred CPU steps it barely moves (1.0 -> 0.96 in the 700-step main job) while E_a is still
 noisy: the SDV then leaves the ramp in its bend instead of following the route. This script
 overrides w_g at inference (nothing is retrained) and drives the same held-out seeds with each
-weight and planner mode, printing SR (95 % Wilson interval), collision / off-road / timeout rates
+weight, threshold and planner mode, printing SR (95 % Wilson interval), collision / off-road / timeout rates
 and, per weight, the paired f_I vs f_NI discordant counts with McNemar's exact p.
 
     python benchmarks/bench_goal_weight.py --ckpt RUN/checkpoints/last.ckpt --weights 1,10 \
-        --episodes 40 --seed-start 31000
+        --episodes 40 --seed-start 31000 [--thresholds 0,0.1]
+
+A lower score threshold trades missed cars (collisions) for phantom ones (timeouts).
 """
 
 from __future__ import annotations
@@ -26,16 +29,20 @@ from inmp.world.sim import WorldConfig
 
 @dataclass(frozen=True)
 class GoalWeightSpec:
-    """A picklable network policy with w_g set to ``weight`` (<= 0: the checkpoint's own)."""
+    """A picklable network policy with w_g set to ``weight`` and the detection score threshold
+    to ``score_thresh`` (<= 0: the checkpoint's own)."""
 
     ckpt: str
     weight: float
     mode: str
+    score_thresh: float = 0.0
 
     def __call__(self):
         policy = PolicySpec("network", ckpt=self.ckpt, planner_mode=self.mode)()
         if self.weight > 0:
             policy.module.net.E_g.set_weight(self.weight)
+        if self.score_thresh > 0:
+            policy.module.net.detection_cfg["score_thresh"] = self.score_thresh
         return policy
 
 
@@ -43,6 +50,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ckpt", required=True)
     ap.add_argument("--weights", default="0,10", help="comma list; 0 = the checkpoint's own w_g")
+    ap.add_argument("--thresholds", default="0", help="comma list of detection score thresholds; "
+                    "0 = the checkpoint's own")
     ap.add_argument("--modes", default="interactive,non_interactive")
     ap.add_argument("--episodes", type=int, default=40)
     ap.add_argument("--seed-start", type=int, default=31000)
@@ -51,20 +60,20 @@ def main() -> None:
     seeds = range(args.seed_start, args.seed_start + args.episodes)
     print(f"{args.ckpt}: dense merge, seeds {seeds[0]}..{seeds[-1]} (n={len(seeds)})")
     for w in (float(x) for x in args.weights.split(",")):
-        success = {}
-        for mode in args.modes.split(","):
-            eps = run_closed_loop(GoalWeightSpec(args.ckpt, w, mode), [WorldConfig()], seeds,
-                                  workers=args.workers)
-            success[mode] = np.array([e["success"] for e in eps], bool)
-            lo, hi = wilson_interval(int(success[mode].sum()), len(eps))
-            rates = {k: np.mean([e[k] for e in eps]) for k in ("collision", "offroad", "timeout")}
-            print(f"w_g {'own' if w <= 0 else w:>4} {mode:>15}: SR {success[mode].mean():.3f} "
-                  f"[{lo:.3f}, {hi:.3f}]  " + "  ".join(f"{k} {v:.3f}" for k, v in rates.items()),
-                  flush=True)
-        if {"interactive", "non_interactive"} <= set(success):
-            m = mcnemar_exact(success["interactive"], success["non_interactive"])
-            print(f"w_g {'own' if w <= 0 else w:>4} f_I vs f_NI paired: {m}")
-
+        for th in (float(x) for x in args.thresholds.split(",")):
+            tag = f"w_g {'own' if w <= 0 else w:>4} thresh {'own' if th <= 0 else th:>4}"
+            success = {}
+            for mode in args.modes.split(","):
+                eps = run_closed_loop(GoalWeightSpec(args.ckpt, w, mode, th), [WorldConfig()], seeds,
+                                      workers=args.workers)
+                success[mode] = np.array([e["success"] for e in eps], bool)
+                lo, hi = wilson_interval(int(success[mode].sum()), len(eps))
+                rates = {k: np.mean([e[k] for e in eps]) for k in ("collision", "offroad", "timeout")}
+                print(f"{tag} {mode:>15}: SR {success[mode].mean():.3f} [{lo:.3f}, {hi:.3f}]  "
+                      + "  ".join(f"{k} {v:.3f}" for k, v in rates.items()), flush=True)
+            if {"interactive", "non_interactive"} <= set(success):
+                m = mcnemar_exact(success["interactive"], success["non_interactive"])
+                print(f"{tag} f_I vs f_NI paired: {m}")
 
 if __name__ == "__main__":
     main()

@@ -6,7 +6,9 @@ config) and times, side by side in one process (median of --reps steps after a w
 - forward + backward of a teacher-forced training step, with ``need_choice`` on (f_I's K
   clamped LBP runs, what L_DP needs) and off (f_NI: the losses are identical, checked here);
 - the conditionals alone with and without autograd (they never feed a gradient);
-- one validation step (loss forward, inference forward, GT-actor planner).
+- one validation step (loss forward, inference forward, GT-actor planner);
+- the same training step with the encoders in channels_last memory format (``model.bev.
+  channels_last``), on a copy of the same weights (and the largest difference of the losses).
 
     python benchmarks/bench_train_step.py [--reps 5] [--threads 2]
 """
@@ -56,8 +58,13 @@ def main() -> None:
     mcfg["seed"] = int(cfg.seed)
     module = InmpModule(mcfg)
     module.train()
+    mcfg_cl = {**mcfg, "model": {**mcfg["model"], "bev": {**(mcfg["model"].get("bev") or {}),
+                                                            "channels_last": True}}}
+    module_cl = InmpModule(mcfg_cl)
+    module_cl.load_state_dict(module.state_dict())
+    module_cl.train()
 
-    def step(choice: bool):
+    def step(choice: bool, module=module):
         def run():
             module.zero_grad()
             nodes = module.net.gt_nodes(batch)
@@ -71,6 +78,9 @@ def main() -> None:
 
     t_on, t_off = timed(step(True), args.reps), timed(step(False), args.reps)
     same = all(torch.equal(a, b) for a, b in zip(step(True)().values(), step(False)().values()))
+    t_cl = timed(step(False, module_cl), args.reps)
+    d_cl = max(abs(float(a) - float(b)) for a, b in zip(step(False)().values(),
+                                                          step(False, module_cl)().values()))
 
     with torch.no_grad():
         nodes = module.net.gt_nodes(batch)
@@ -97,6 +107,8 @@ def main() -> None:
     print(f"train step, need_choice on (f_I conditionals)  {t_on:8.1f} ms")
     print(f"train step, need_choice off (f_NI)             {t_off:8.1f} ms  ratio {t_off / t_on:.2f}"
           f"  (losses identical: {same})")
+    print(f"train step, need_choice off, channels_last     {t_cl:8.1f} ms  ratio {t_cl / t_off:.2f}"
+          f"  (max loss difference {d_cl:.1e})")
     print(f"conditionals + backward                         {t_cg:8.1f} ms")
     print(f"conditionals, no autograd                       {t_cn:8.1f} ms  ratio {t_cn / t_cg:.2f}")
     print(f"validation step (3 forwards)                    {t_val:8.1f} ms  = {t_val / t_on:.2f} train steps")
