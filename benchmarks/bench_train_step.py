@@ -68,7 +68,7 @@ def main() -> None:
         def run():
             module.zero_grad()
             nodes = module.net.gt_nodes(batch)
-            cand, U = module.net.candidates(nodes, module._generator(0), with_gt=False)
+            cand, U = module.net.candidates(nodes, module._generator(batch, train=True), with_gt=False)
             out = module.net(batch, nodes=nodes, cand=cand, U_mask=U, run_detection=False,
                              need_choice=choice)
             terms, _ = module.supervised(out, batch)
@@ -84,7 +84,7 @@ def main() -> None:
 
     with torch.no_grad():
         nodes = module.net.gt_nodes(batch)
-        cand, _ = module.net.candidates(nodes, module._generator(0), with_gt=False)
+        cand, _ = module.net.candidates(nodes, module._generator(batch, train=True), with_gt=False)
         out = module.net(batch, nodes=nodes, cand=cand, run_detection=False, need_choice=False)
     unary = out.E_a.detach().clone().requires_grad_(True)
     E_s, valid = out.E_s.detach(), nodes.valid

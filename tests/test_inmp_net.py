@@ -152,3 +152,33 @@ def test_planner_mode_switch_changes_only_the_cost():
     assert a.plan.conditionals is not None and b.plan.conditionals is None
     with pytest.raises(ValueError, match="planner.mode"):
         net.set_planner_mode("greedy")
+
+
+def test_a_scene_plans_the_same_alone_and_anywhere_in_a_batch():
+    # candidates are seeded per sample from its identity (issue: episode 10000 at t0=20 planned
+    # right in training's BEV picture and left in the notebook)
+    from inmp.data.sample import collate
+    from inmp.lit.modules import InmpModule, candidate_generators
+    from inmp.viz import sample_of
+
+    torch.manual_seed(0)
+    cfg = _model_cfg("tiny")
+    module = InmpModule({"model": cfg, "planner": PLANNER, "seed": 3,
+                         "loss": {"lambda_o": 1.0, "lambda_p": 1.0}, "optim": {"lr": 1e-3},
+                         "trainer": {"max_steps": 1}}).eval()
+    batch = _batch(cfg, B=3)
+    batch.meta = [{"source": "fake", "episode": 7, "t0": t} for t in (4, 5, 6)]
+    together = module.plan(batch)
+    swapped = module.plan(collate([sample_of(batch, b) for b in (2, 0, 1)]))
+    for b in range(3):
+        alone = module.plan(collate([sample_of(batch, b)]))
+        assert torch.allclose(alone["ego_plan"][0], together["ego_plan"][b], atol=1e-5)
+        assert torch.allclose(swapped["ego_plan"][(b + 1) % 3], together["ego_plan"][b], atol=1e-5)
+    # the identity, not the content, seeds them: another t0 draws other candidates
+    net = module.net
+    nodes = net.gt_actor_nodes(batch)
+    c1, _ = net.candidates(nodes, candidate_generators(batch.meta, 3, -1, 3), with_gt=False)
+    c2, _ = net.candidates(nodes, candidate_generators(batch.meta[::-1], 3, -1, 3), with_gt=False)
+    assert not torch.allclose(c1[0], c2[0])
+    with pytest.raises(ValueError, match="one per sample"):
+        net.candidates(nodes, candidate_generators(batch.meta, 3, -1, 3)[:2], with_gt=False)

@@ -11,6 +11,7 @@ from its own detections) and logs the open-loop metrics of ``inmp.metrics``.
 from __future__ import annotations
 
 import math
+import zlib
 
 import lightning as L
 import torch
@@ -38,11 +39,13 @@ class InmpModule(L.LightningModule):
         self.val_metrics = OpenLoopMetrics(future=self.net.sampler.F, dt=self.net.sampler.dt)
 
     # --- training -----------------------------------------------------------------------
-    def _generator(self, batch_idx: int) -> torch.Generator:
-        """Candidate sampling RNG: same seed -> same candidates; teacher and student share it."""
-        g = torch.Generator(device="cpu")
-        g.manual_seed(int(self.cfg["seed"]) * 1_000_003 + self.global_step * 7919 + batch_idx)
-        return g
+    def _generator(self, batch: Batch, train: bool = False) -> list[torch.Generator]:
+        """Candidate sampling RNGs, one per sample, seeded by the run's seed and the sample's
+        identity (and the step when training, so each visit draws new candidates): a scene's
+        candidates, hence its plan, do not depend on its position in the batch. Teacher and
+        student share them (the same candidates, as L_DP needs)."""
+        step = self.global_step if train else -1
+        return candidate_generators(batch.meta, int(self.cfg["seed"]), step, batch.batch_size)
 
     def supervised(self, out: InmpOutput, batch: Batch) -> tuple[dict[str, torch.Tensor], object]:
         """L_OC, L_OR (§3.2) and L_P (eq. 14) of one forward pass; also the anchor targets."""
@@ -96,7 +99,7 @@ class InmpModule(L.LightningModule):
         # Soft targets need no GT among the candidates: training then sees the candidate set
         # that inference sees (the GT is never sampled).
         hard = self.loss_cfg.get("p_target", "hard") == "hard"
-        cand, U = self.net.candidates(nodes, self._generator(batch_idx), with_gt=hard)
+        cand, U = self.net.candidates(nodes, self._generator(batch, train=self.training), with_gt=hard)
         out = self.net(batch, nodes=nodes, cand=cand, U_mask=U, run_detection=False,
                        need_choice=self.needs_choice)
         return out, {}
@@ -131,11 +134,11 @@ class InmpModule(L.LightningModule):
         B = batch.batch_size
         self.log_dict({f"val/{k}": v for k, v in terms.items()}, batch_size=B, sync_dist=True)
         self.log("val/loss", self.total(terms), batch_size=B, sync_dist=True)
-        out = self.net(batch, generator=self._generator(batch_idx))
+        out = self.net(batch, generator=self._generator(batch))
         # The same candidates' planner with privileged perception (GT actors, no GT inserted)
         # separates prediction / planning errors from detection errors.
         out_gt = self.net(batch, nodes=self.net.gt_actor_nodes(batch), run_detection=False,
-                          F_b=out.F_b, generator=self._generator(batch_idx))
+                          F_b=out.F_b, generator=self._generator(batch))
         self.val_metrics.update(out, batch, out_gt=out_gt)
 
     def on_validation_epoch_end(self) -> None:
@@ -154,7 +157,7 @@ class InmpModule(L.LightningModule):
         perception: ``learned`` plans against the network's own detections; ``gt`` against
         the batch's GT agents (exact present state; their futures must not be in the batch)
         and skips detection: the boxes returned are then the GT agents'."""
-        gen = torch.Generator().manual_seed(int(self.cfg["seed"]))
+        gen = self._generator(batch)
         if perception == "learned":
             out = self.net(batch, generator=gen)
             d = out.detections
@@ -247,6 +250,21 @@ class StudentModule(InmpModule):
         d = (lc["lambda_do"] * (terms.get("L_DOC", zero) + terms.get("L_DOR", zero))
              + lc["lambda_dp"] * terms.get("L_DP", zero) + lc["lambda_df"] * terms.get("L_DF", zero))
         return loss + lc["lambda_d"] * d
+
+
+def candidate_generators(meta: list[dict] | dict, seed: int, step: int, batch_size: int) -> list[torch.Generator]:
+    """One CPU generator per sample, seeded from (seed, step, the sample's source / episode / t0)
+    with a stable hash (crc32; Python's ``hash`` of a str changes between processes)."""
+    metas = [meta] if isinstance(meta, dict) else list(meta)
+    if len(metas) != batch_size:  # a batch built by hand, without identities: one per position
+        metas = [{"position": b} for b in range(batch_size)]
+    gens = []
+    for m in metas:
+        key = f"{m.get('source', '')}/{m.get('episode', '')}/{m.get('t0', '')}/{m.get('position', '')}"
+        g = torch.Generator(device="cpu")
+        g.manual_seed((zlib.crc32(key.encode()) * 1_000_003 + seed * 7919 + step) % (2**63 - 1))
+        gens.append(g)
+    return gens
 
 
 def make_optimizer(cfg: dict, params) -> dict | torch.optim.Optimizer:

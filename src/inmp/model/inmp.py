@@ -9,6 +9,7 @@ same candidates when ``cand`` is passed in (L_DP compares their distributions pe
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -152,18 +153,30 @@ class InmpNet(nn.Module):
         return _nodes(batch, gather_rows(dets.boxes, take), gather_rows(dets.cls, take), order >= 0, order,
                       dets.boxes.new_zeros(B, N, F, 3), none, ego_gt=False)
 
-    def candidates(self, nodes: Nodes, generator: torch.Generator | None = None,
+    def candidates(self, nodes: Nodes, generator: torch.Generator | Sequence[torch.Generator] | None = None,
                    with_gt: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """cand [B, V, K, F, 3] and U(tau_hat) [B, V, K] (GT at index 0) or None."""
-        gen_device = generator.device if generator is not None else nodes.state.device
-        cand = self.sampler.sample(nodes.state.to(gen_device), generator, nodes.cls.to(gen_device))
+        """cand [B, V, K, F, 3] and U(tau_hat) [B, V, K] (GT at index 0) or None.
+
+        ``generator``: one for the whole batch, or one per sample (B of them), so that a
+        sample's candidates do not depend on its position in the batch."""
+        if isinstance(generator, Sequence):
+            if len(generator) != nodes.state.shape[0]:
+                raise ValueError(f"candidates: {len(generator)} generators for a batch of "
+                                 f"{nodes.state.shape[0]}; pass one per sample or a single one")
+            state, cls = nodes.state.to(generator[0].device), nodes.cls.to(generator[0].device)
+            cand = torch.cat([self.sampler.sample(state[b:b + 1], g, cls[b:b + 1])
+                              for b, g in enumerate(generator)])
+        else:
+            gen_device = generator.device if generator is not None else nodes.state.device
+            cand = self.sampler.sample(nodes.state.to(gen_device), generator, nodes.cls.to(gen_device))
         cand = cand.to(nodes.state.device, nodes.state.dtype)
         if not with_gt:
             return cand, None
         return insert_ground_truth(cand, nodes.gt, nodes.gt_valid, self.gt_threshold)
 
     def forward(self, batch: Batch, nodes: Nodes | None = None, cand: torch.Tensor | None = None,
-                U_mask: torch.Tensor | None = None, generator: torch.Generator | None = None,
+                U_mask: torch.Tensor | None = None,
+                generator: torch.Generator | Sequence[torch.Generator] | None = None,
                 run_detection: bool | None = None, F_b: torch.Tensor | None = None,
                 need_choice: bool = True) -> InmpOutput:
         """Training (nodes given, usually ``gt_nodes``) or inference (nodes from detections).
