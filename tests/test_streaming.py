@@ -22,7 +22,8 @@ from inmp.world.sim import World, WorldConfig
 CONF = Path(__file__).resolve().parents[1] / "conf"
 WORLD = {"scenario": "merge", "duration_s": 8.0, "vehicles": 6, "pedestrians": 2}
 DATA = {  # conf/data/synthetic_tiny.yaml's image size, grid and window
-    "image_size": [32, 88], "grid": {"x_min": -24.0, "x_max": 24.0, "y_min": -24.0, "y_max": 24.0, "res": 1.5},
+    "image_size": [32, 88],
+    "grid": {"x_min": -24.0, "x_max": 24.0, "y_min": -24.0, "y_max": 24.0, "res": 1.5},
     "window": {"past": 5, "future": 8, "stride": 1, "max_agents": 8, "route_points": 20,
                "route_spacing": 3.0, "agent_margin": 2.0},
     "synthetic": {"weathers": ["rain_day"], "codec": "jpg", "jpeg_quality": 90},
@@ -195,23 +196,25 @@ def test_streamed_block_swaps_encode_for_one_call_and_needs_frame_keys(windows):
         StreamingBev(tiny_net(False).encoder.train())(*[None] * 7)
 
 
-class _Module:
-    """The part of a StudentModule that NetworkPolicy uses, without Lightning."""
+def tiny_student():
+    """An untrained StudentModule of the tiny preset (no teacher), its F_b scaled as tiny_net's."""
+    from inmp.lit.modules import StudentModule
 
-    def __init__(self, net):
-        self.net, self.cfg = net, {"model": {"sampler": {"dt": 0.5}}, "seed": 0}
-
-    def plan(self, batch, perception="learned"):
-        from inmp.lit.modules import InmpModule
-
-        return InmpModule.plan(self, batch, perception)
+    loss = yaml.safe_load((CONF / "loss" / "default.yaml").read_text())
+    cfg = {"model": {**yaml.safe_load((CONF / "model" / "tiny.yaml").read_text()), "use_flow": False},
+           "planner": PLANNER, "seed": 0, "loss": {**loss, "do": False, "dp": False, "df": False},
+           "optim": {"lr": 1e-4, "weight_decay": 0.0, "scheduler": "none"}, "trainer": {"max_steps": 1}}
+    torch.manual_seed(0)
+    module = StudentModule(cfg).eval()
+    module.net.encoder.temporal.net[-1].weight.data.mul_(50.0)
+    return module
 
 
 def test_the_closed_loop_streams_by_default_and_drives_as_the_full_recompute():
     assert PolicySpec("network", "x.ckpt").streaming
     rec, policies = {}, {}
     for streaming in (True, False):
-        policy = NetworkPolicy(_Module(tiny_net(False)), DATA, streaming=streaming)
+        policy = NetworkPolicy(tiny_student(), DATA, streaming=streaming)
         rec[streaming] = drive(World(WorldConfig.from_dict(WORLD), 11), policy, max_steps=30)
         policies[streaming] = policy
     assert policies[True].stream.lifted == 6 and policies[False].stream is None  # steps 0..25

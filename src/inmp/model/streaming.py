@@ -120,6 +120,7 @@ class StreamingBev:
     def __init__(self, encoder: BevEncoder, max_jump_m: float = 25.0, tol: float = 1e-2) -> None:
         self.encoder, self.max_jump_m, self.tol = encoder, float(max_jump_m), float(tol)
         self.slots: list[_Slot] = []
+        self._maps: torch.Tensor | None = None  # the window buffer [B, T, Cl, X, Y], reused
         self.lifted, self.reused = 0, 0
         self.resets: Counter[str] = Counter()
 
@@ -161,14 +162,25 @@ class StreamingBev:
                 todo += self._missing(b, rows[b], ep, intrinsics[b], cam_to_ego[b], poses64[b],
                                       images[b], None if flow is None else flow[b])
             self._lift(todo, rows, images, intrinsics, cam_to_ego, flow)
-            maps = torch.stack([torch.stack([self.slots[b].frames[k].bev for k in rows[b]])
-                                for b in range(B)])
+            maps = self._window_maps(rows)
             depth = torch.stack([self.slots[b].frames[rows[b][-1]].depth for b in range(B)])
             # The tail of BevEncoder.forward, on the same modules.
             F_b = enc.temporal(maps, ego_past_poses, enc.map_encoder(enc._layout(hd_map.float())))
         for b in range(B):
             self._keep_window(self.slots[b], rows[b], poses64[b])
         return F_b, depth
+
+    def _window_maps(self, rows: list[list[int]]) -> torch.Tensor:
+        """The cached F_t of every slot's window, [B, T, Cl, X, Y], in one copy into a buffer
+        kept between calls: at the paper preset a window is 50 MB per slot, and a fresh
+        allocation per step (page faults) cost as much as the copy itself."""
+        bevs = [self.slots[b].frames[k].bev for b, r in enumerate(rows) for k in r]
+        shape = (len(rows), len(rows[0]), *bevs[0].shape)
+        buf = self._maps
+        if buf is None or buf.shape != shape or buf.dtype != bevs[0].dtype or buf.device != bevs[0].device:
+            buf = self._maps = bevs[0].new_empty(shape)
+        torch.stack(bevs, out=buf.view(-1, *shape[2:]))
+        return buf
 
     def _missing(self, b: int, keys: list[int], episode: Hashable, intrinsics: torch.Tensor,
                  cam_to_ego: torch.Tensor, poses: torch.Tensor, images: torch.Tensor,
