@@ -298,8 +298,5 @@ def load_teacher_net(path: str) -> InmpNet:
 def check_finite(loss: torch.Tensor, terms: dict[str, torch.Tensor], step: int) -> None:
     if not torch.isfinite(loss):
         bad = {k: float(v) for k, v in terms.items()}
-        raise FloatingPointError(
-            f"non-finite training loss at step {step}: {bad}. The weights were not updated; "
-            "the run dir keeps checkpoints/last.ckpt and crash.ckpt — lower optim.lr or "
-            "check the data (Sample.validate) and resume with ckpt_path=last"
-        )
+        # what is on disk is said by inmp.lit.guards.FiniteGuard, which writes crash.ckpt
+        raise FloatingPointError(f"non-finite training loss at step {step}: {bad}")
