@@ -39,6 +39,18 @@ def timed(fn, reps: int) -> float:
     return statistics.median(ts) * 1e3
 
 
+def timed_pair(a, b, reps: int) -> tuple[float, float]:
+    """Median ms of a and b, run alternately (a shared machine's load then hits both alike)."""
+    a(), b()
+    ta, tb = [], []
+    for _ in range(reps):
+        for fn, ts in ((a, ta), (b, tb)):
+            t = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t)
+    return statistics.median(ta) * 1e3, statistics.median(tb) * 1e3
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--reps", type=int, default=5)
@@ -76,9 +88,9 @@ def main() -> None:
             return terms
         return run
 
-    t_on, t_off = timed(step(True), args.reps), timed(step(False), args.reps)
+    t_on, t_off = timed_pair(step(True), step(False), args.reps)
     same = all(torch.equal(a, b) for a, b in zip(step(True)().values(), step(False)().values()))
-    t_cl = timed(step(False, module_cl), args.reps)
+    t_off2, t_cl = timed_pair(step(False), step(False, module_cl), args.reps)
     d_cl = max(abs(float(a) - float(b)) for a, b in zip(step(False)().values(),
                                                           step(False, module_cl)().values()))
 
@@ -97,7 +109,7 @@ def main() -> None:
                     c.sum().backward()
         return run
 
-    t_cg, t_cn = timed(cond(True), args.reps), timed(cond(False), args.reps)
+    t_cg, t_cn = timed_pair(cond(True), cond(False), args.reps)
     module.eval()
     with torch.no_grad():
         t_val = timed(lambda: module.validation_step(batch, 0), max(args.reps // 2, 1))
@@ -107,7 +119,7 @@ def main() -> None:
     print(f"train step, need_choice on (f_I conditionals)  {t_on:8.1f} ms")
     print(f"train step, need_choice off (f_NI)             {t_off:8.1f} ms  ratio {t_off / t_on:.2f}"
           f"  (losses identical: {same})")
-    print(f"train step, need_choice off, channels_last     {t_cl:8.1f} ms  ratio {t_cl / t_off:.2f}"
+    print(f"train step, need_choice off, channels_last     {t_cl:8.1f} ms  ratio {t_cl / t_off2:.2f}"
           f"  (max loss difference {d_cl:.1e})")
     print(f"conditionals + backward                         {t_cg:8.1f} ms")
     print(f"conditionals, no autograd                       {t_cn:8.1f} ms  ratio {t_cn / t_cg:.2f}")
