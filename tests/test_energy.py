@@ -192,3 +192,20 @@ def test_goal_energy_geometry():
     torch.testing.assert_close(scaled, 3.0 * e, rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match="route"):
         goal_energy(cand, route[0])
+
+
+def test_goal_weight_is_learned_in_training_and_fixed_in_eval():
+    from inmp.model.energy import GoalEnergy, goal_energy
+
+    cand = torch.tensor([[[[0.0, 1.0, 0.0]] * 3, [[0.0, 3.0, 0.0]] * 3]])  # [B=1, K=2, F=3, 3]
+    route = torch.stack([torch.linspace(-5, 20, 26), torch.zeros(26)], -1)[None]
+    base = goal_energy(cand, route)
+    E_g = GoalEnergy(w_goal=1.0, eval_weight=10.0)
+    torch.testing.assert_close(E_g.train()(cand, route), base, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(E_g.eval()(cand, route), 10.0 * base)
+    E_g.set_weight(None)  # e.g. the frozen teacher in distillation
+    torch.testing.assert_close(E_g.eval()(cand, route), base, rtol=1e-5, atol=1e-6)
+    E_g.set_weight(3.0)
+    torch.testing.assert_close(E_g.eval()(cand, route), 3.0 * base)
+    assert torch.allclose(torch.nn.functional.softplus(E_g.raw_w_g), torch.tensor(1.0))
+    assert base[0, 1] > base[0, 0] > 0  # 3 m off the route costs more than 1 m

@@ -27,11 +27,14 @@ sampler:
     accel_range: [-5.0, 3.0]
     keep_speed_prob: 0.1
     max_lat_accel: 1.0
-# Init of E_g's learned weight (softplus). At 1.0 it stays ~1 for hundreds of CPU steps while
-# E_a is noisy, and the SDV leaves the ramp's bend (95 % off road in closed loop); the same
-# 700-step checkpoint with w_g = 10 at inference: SR 52.5 % on 40 held-out seeds, no off road
-# (benchmarks/bench_goal_weight.py). Adopted from that evidence; not yet trained with.
-goal_weight: 10.0
+# E_g's weight: goal_weight initialises the learned one (softplus), used in training;
+# eval_goal_weight is the fixed w_g whenever the net plans in eval mode (validation, open and
+# closed loop; null: the learned one). Trained at 1, w_g stays ~1 and the SDV leaves the ramp's
+# bend (1.7 % SR, 97 % off road); run at 10 the same weights finish 52.5 % (n = 40,
+# bench_goal_weight.py). Trained from 10, E_a learns to crawl against it: 0 % SR, 62.5 %
+# timeouts, mean speed 9 m/s (n = 40, seeds 30000-30039).
+goal_weight: 1.0
+eval_goal_weight: 10.0
 # velocities regressed as v / 10 (raw m/s were 91 % of the initial L_OR)
 anchors:
   vel_scale: 10.0

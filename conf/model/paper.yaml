@@ -20,3 +20,6 @@ safety: {}
 detection:
   score_thresh: 0.3
   max_det: 100
+# E_g: init of the learned w_g (training); fixed w_g in eval mode (null: the learned one; see cpu.yaml)
+goal_weight: 1.0
+eval_goal_weight: null

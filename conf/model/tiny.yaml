@@ -19,3 +19,6 @@ safety: {}              # inmp.model.energy.SafetyEnergy fields
 detection:
   score_thresh: 0.2
   max_det: 32
+# E_g: init of the learned w_g (training); fixed w_g in eval mode (null: the learned one; see cpu.yaml)
+goal_weight: 1.0
+eval_goal_weight: null

@@ -290,6 +290,9 @@ def load_teacher_net(path: str) -> InmpNet:
     """The frozen teacher network from a TeacherModule checkpoint (eval mode, no grad)."""
     module = TeacherModule.load_from_checkpoint(path, map_location="cpu")
     net = module.net.eval()
+    # distillation needs the marginals the teacher was trained to produce (learned w_g), not
+    # the inference-time route prior
+    net.E_g.set_weight(None)
     for p in net.parameters():
         p.requires_grad_(False)
     return net

@@ -307,16 +307,29 @@ def _has_valid_neighbour(valid: torch.Tensor) -> torch.Tensor:
 
 
 class GoalEnergy(nn.Module):
-    """E_g with a learnable (softplus) scale: w_g * goal_energy(ego_cand, route, route_valid)."""
+    """E_g with a learnable (softplus) scale: w_g * goal_energy(ego_cand, route, route_valid).
 
-    def __init__(self, w_goal: float = 1.0) -> None:
+    ``eval_weight``: the fixed w_g used whenever the module is in eval mode (validation, open and
+    closed loop); None uses the learned one there too. Training always uses the learned w_g, so
+    E_a learns the expert's preferences next to a weak route prior, and inference adds a strong
+    one: trained from w_g = 10 the SDV learned to crawl (closed-loop SR 0 %, 62.5 % timeouts),
+    trained at 1 and run at 10 it finished 52.5 % (bench_goal_weight.py, n = 40)."""
+
+    def __init__(self, w_goal: float = 1.0, eval_weight: float | None = None) -> None:
         super().__init__()
         self.raw_w_g = nn.Parameter(torch.tensor(_inv_softplus(w_goal)))
+        self.eval_weight = None if eval_weight is None else float(eval_weight)
 
-    def set_weight(self, w_goal: float) -> None:
-        """Overwrite w_g (e.g. to probe a trained planner at another goal weight)."""
-        with torch.no_grad():
-            self.raw_w_g.fill_(_inv_softplus(w_goal))
+    def set_weight(self, w_goal: float | None) -> None:
+        """Set the inference w_g (e.g. to probe a trained planner at another goal weight); None
+        falls back to the learned one. The learned parameter is left as trained."""
+        self.eval_weight = None if w_goal is None else float(w_goal)
+
+    def weight(self) -> torch.Tensor:
+        """The w_g in effect: the learned one in training mode, ``eval_weight`` (if set) in eval."""
+        if self.eval_weight is not None and not self.training:
+            return torch.tensor(self.eval_weight, device=self.raw_w_g.device)
+        return Fn.softplus(self.raw_w_g)
 
     def forward(self, ego_cand: torch.Tensor, route: torch.Tensor, route_valid: torch.Tensor | None = None) -> torch.Tensor:
-        return Fn.softplus(self.raw_w_g) * goal_energy(ego_cand, route, route_valid)
+        return self.weight() * goal_energy(ego_cand, route, route_valid)

@@ -93,6 +93,7 @@ class InmpNet(nn.Module):
         gt_threshold: float = 1.0,
         unary: dict | None = None,
         goal_weight: float = 1.0,
+        eval_goal_weight: float | None = None,
     ) -> None:
         super().__init__()
         self.bev_cfg, self.anchor_cfg, self.sampler = bev, anchors, sampler
@@ -101,7 +102,7 @@ class InmpNet(nn.Module):
         self.E_a = UnaryEnergy(bev.bev_channels, bev.grid, sampler.F, energy_hidden,
                                dt=sampler.dt, **(unary or {}))
         self.E_s = SafetyEnergy(dt=sampler.dt, **(safety or {}))
-        self.E_g = GoalEnergy(goal_weight)
+        self.E_g = GoalEnergy(goal_weight, eval_goal_weight)
         self.max_actors, self.gt_threshold = max_actors, gt_threshold
         self.planner_cfg = {"mode": "interactive", "iters": 5, "damping": 0.5, "chunk": None,
                             **(planner or {})}
@@ -274,6 +275,7 @@ def build_inmp(model: dict, planner: dict) -> InmpNet:
         gt_threshold=float(m.get("gt_threshold", 1.0)),
         unary=dict(m.get("unary") or {}),
         goal_weight=float(m.get("goal_weight", 1.0)),
+        eval_goal_weight=None if m.get("eval_goal_weight") is None else float(m["eval_goal_weight"]),
     )
 
 
