@@ -60,7 +60,10 @@ def test_results_cli_pools_the_seeds_of_each_row(sweep):
     n = header.index("n")
     # two seeds each, so a 95% interval exists; rows never trained stay at n = 0
     assert rows["CIL"][n] == "2" and rows["INMP-S-ND"][n] == "2" and rows["INMP-S"][n] == "0"
-    assert rows["CIL"][header.index("SR (%) ±95%")] != ""
+    # SR pooled over the 2 seeds' episodes with its Wilson interval (a rate in [0, 100] %)
+    lo, sr, hi = (float(rows["CIL"][header.index(k)]) for k in ("SR (%) 95% lo", "SR (%)", "SR (%) 95% hi"))
+    assert 0.0 <= lo <= sr <= hi <= 100.0 and hi - lo > 10.0  # n = 2 episodes: a wide interval
+    assert rows["CIL"][header.index("n (seeds x episodes)")] == "2 x 1"
 
 
 def test_notebooks_run_on_the_sweep(sweep, env, monkeypatch):  # noqa: F811
