@@ -3,8 +3,9 @@ detection score threshold the planner's actors must pass), side by side.
 
 E_g's weight is learned (``GoalEnergy``, softplus, initialised by ``model.goal_weight``), but in
 a few hundred CPU steps it barely moves (1.0 -> 0.96 in the 700-step main job) while E_a is still
-noisy: the SDV then leaves the ramp in its bend instead of following the route. This script
-overrides w_g at inference (nothing is retrained) and drives the same held-out seeds with each
+noisy: the SDV then leaves the ramp in its bend instead of following the route. Hence
+``model.eval_goal_weight`` (10 in the cpu preset): the fixed w_g of eval mode. This script
+overrides the inference w_g (nothing is retrained) and drives the same held-out seeds with each
 weight, threshold and planner mode, printing SR (95 % Wilson interval), collision / off-road / timeout rates
 and, per weight, the paired f_I vs f_NI discordant counts with McNemar's exact p.
 
@@ -49,7 +50,7 @@ class GoalWeightSpec:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ckpt", required=True)
-    ap.add_argument("--weights", default="0,10", help="comma list; 0 = the checkpoint's own w_g")
+    ap.add_argument("--weights", default="0,10", help="comma list; 0 = the checkpoint's own (its model.eval_goal_weight, else the learned w_g)")
     ap.add_argument("--thresholds", default="0", help="comma list of detection score thresholds; "
                     "0 = the checkpoint's own")
     ap.add_argument("--modes", default="interactive,non_interactive")
