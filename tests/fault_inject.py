@@ -20,6 +20,10 @@ class RaiseAt(L.Callback):
     def on_train_batch_start(self, trainer: L.Trainer, *args) -> None:
         if trainer.global_step == self.step:
             if self.signal:
+                if self.signal == "SIGINT" and signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+                    # a job started in the background by a non-interactive shell (as CI may
+                    # start it) inherits SIGINT ignored; a Ctrl-C in a terminal is not
+                    signal.signal(signal.SIGINT, signal.default_int_handler)
                 os.kill(os.getpid(), getattr(signal, self.signal))
                 return
             raise RuntimeError(f"injected fault at step {self.step}")
