@@ -311,9 +311,9 @@ class GoalEnergy(nn.Module):
 
     ``eval_weight``: the fixed w_g used whenever the module is in eval mode (validation, open and
     closed loop); None uses the learned one there too. Training always uses the learned w_g, so
-    E_a learns the expert's preferences next to a weak route prior, and inference adds a strong
-    one: trained from w_g = 10 the SDV learned to crawl (closed-loop SR 0 %, 62.5 % timeouts),
-    trained at 1 and run at 10 it finished 52.5 % (bench_goal_weight.py, n = 40)."""
+    E_a learns the expert's preferences next to a weak route prior and inference adds a strong
+    one (trained against a strong prior, E_a learns to crawl; the numbers are in
+    conf/model/cpu.yaml)."""
 
     def __init__(self, w_goal: float = 1.0, eval_weight: float | None = None) -> None:
         super().__init__()
@@ -328,7 +328,7 @@ class GoalEnergy(nn.Module):
     def weight(self) -> torch.Tensor:
         """The w_g in effect: the learned one in training mode, ``eval_weight`` (if set) in eval."""
         if self.eval_weight is not None and not self.training:
-            return torch.tensor(self.eval_weight, device=self.raw_w_g.device)
+            return self.raw_w_g.new_tensor(self.eval_weight)
         return Fn.softplus(self.raw_w_g)
 
     def forward(self, ego_cand: torch.Tensor, route: torch.Tensor, route_valid: torch.Tensor | None = None) -> torch.Tensor:
