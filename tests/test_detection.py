@@ -8,7 +8,7 @@ import torch.nn.functional as F
 
 from inmp import BACKGROUND, PEDESTRIAN, VEHICLE
 from inmp.grid import BevGrid
-from inmp.losses.detection import l_oc, l_or
+from inmp.losses.detection import l_oc, l_oc_focal, l_or
 from inmp.losses.distill import l_df, l_doc, l_dor
 from inmp.model.boxes import decode_boxes, encode_boxes, rotated_iou_pairs
 from inmp.model.detection import AnchorConfig, DetectionHead, assign_targets, detect, make_anchors
@@ -183,6 +183,29 @@ def test_l_oc_matches_cross_entropy():
     hardest = neg[ce[neg].argsort(descending=True)[:2]]
     ref_ohem = (ce[lab > 0].sum() + ce[hardest].sum()) / 2
     assert l_oc(logits, labels, neg_ratio=1.0).item() == pytest.approx(ref_ohem.item(), rel=1e-6)
+
+
+def test_l_oc_focal_matches_a_hand_computed_case():
+    """Two anchors by hand, then a loop reference: -a_t (1 - p_t)^g log p_t over non-ignored
+    anchors / positives; gamma 0 with alpha 0.5 is half the plain cross-entropy."""
+    logits = torch.log(torch.tensor([[0.7, 0.2, 0.1], [0.5, 0.4, 0.1], [0.2, 0.2, 0.6]]))
+    labels = torch.tensor([0, 1, -1]).view(1, 1, 3, 1)
+    x = logits.view(1, 1, 3, 1, 3)
+    hand = (0.75 * 0.3**2 * -math.log(0.7) + 0.25 * 0.6**2 * -math.log(0.4)) / 1
+    assert l_oc_focal(x, labels, gamma=2.0, alpha=0.25).item() == pytest.approx(hand, rel=1e-6)
+    gen = torch.Generator().manual_seed(2)
+    logits = torch.randn(2, 3, 2, 2, 3, generator=gen)
+    labels = torch.randint(-1, 3, (2, 3, 2, 2), generator=gen)
+    ref, npos = 0.0, max(int((labels > 0).sum()), 1)
+    for lg, lb in zip(logits.view(-1, 3), labels.view(-1)):
+        if lb >= 0:
+            p = lg.softmax(-1)[lb]
+            ref += -(0.3 if lb > 0 else 0.7) * (1 - p) ** 1.5 * torch.log(p)
+    assert l_oc_focal(logits, labels, 1.5, 0.3).item() == pytest.approx(float(ref) / npos, rel=1e-5)
+    ce = l_oc(logits, labels, neg_ratio=None)
+    assert l_oc_focal(logits, labels, 0.0, 0.5).item() == pytest.approx(0.5 * ce.item(), rel=1e-5)
+    with pytest.raises(ValueError, match="focal_alpha"):
+        l_oc_focal(logits, labels, 2.0, 1.0)
 
 
 def test_l_or_and_l_dor_values():

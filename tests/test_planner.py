@@ -76,6 +76,23 @@ def test_interactive_merges_non_interactive_stays():
     assert fi.cost[0, 0] < fi.cost[0, 1:].min() and fni.cost[0, 0] > fni.cost[0, 1:].min()
 
 
+def test_yield_prob_hedges_f_i_with_f_ni_and_changes_the_merge_decision():
+    """pi = P(an actor reacts to the plan): cost(pi) = pi f_I + (1 - pi) f_NI exactly (the
+    expectation is linear in the actor distribution); below pi ~0.92 the merge no longer pays."""
+    _, _, E_a, E_s, E_g = merge_scene()
+    valid = torch.ones(1, 2, dtype=torch.bool)
+    fi = plan(E_a, E_s, E_g, valid, mode="interactive")
+    fni = plan(E_a, E_s, E_g, valid, mode="non_interactive")
+    for pi in (0.0, 0.2, 0.5, 1.0):
+        out = plan(E_a, E_s, E_g, valid, mode="interactive", yield_prob=pi)
+        torch.testing.assert_close(out.cost, pi * fi.cost + (1 - pi) * fni.cost)
+        torch.testing.assert_close(out.conditionals.sum(-1), torch.ones_like(out.conditionals[..., 0]))
+    assert plan(E_a, E_s, E_g, valid, mode="interactive", yield_prob=0.2).ego_index.item() in (1, 2)
+    assert plan(E_a, E_s, E_g, valid, mode="interactive", yield_prob=0.95).ego_index.item() == 0  # crossover at pi ~0.92
+    with pytest.raises(ValueError, match="yield_prob"):
+        plan(E_a, E_s, E_g, valid, yield_prob=1.5)
+
+
 def random_energies(B, V, K, seed):
     g = torch.Generator().manual_seed(seed)
     E_a = torch.randn(B, V, K, dtype=torch.float64, generator=g)

@@ -19,5 +19,11 @@ p_temperature: 0.5       # [m] (1.0: the SDV target spreads over ~18 of 64 candi
 # (lambda 3); AP@4m 0.145 -> 0.207 / 0.191.
 lambda_depth: 1.0
 # detection details
+# L_OC: focal (RetinaNet, every anchor) | hard_negative (SSD mining, neg_pos_ratio negatives per
+# positive). With mining the easy background is never in the loss and drifts: after the 700-step
+# main job every anchor scored 0.24-0.28 (54 phantoms per closed-loop replan at score_thresh 0.2)
+cls_loss: hard_negative
+focal_gamma: 2.0
+focal_alpha: 0.25
 neg_pos_ratio: 3.0       # hard-negative mining ratio for L_OC
 distill_temperature: 1.0 # L_DOC soft labels

@@ -2,3 +2,6 @@
 mode: interactive
 lbp_iters: 5
 lbp_damping: 0.5
+# beyond the paper: the probability pi that an actor reacts to the plan; the cost's expectation
+# runs over pi p(tau_i | tau_0) + (1 - pi) p(tau_i) (1: the paper's f_I; 0: f_NI's cost)
+yield_prob: 1.0

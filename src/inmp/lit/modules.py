@@ -19,7 +19,7 @@ import torch
 from inmp.data.sample import Batch
 from inmp.lit.evaluation import OpenLoopMetrics
 from inmp.losses.depth import camera_rays, depth_bin_targets, l_depth, ray_depth
-from inmp.losses.detection import l_oc, l_or
+from inmp.losses.detection import l_oc, l_oc_focal, l_or
 from inmp.losses.distill import l_doc, l_df, l_dor
 from inmp.losses.planning import (distance_targets, distill_planning_loss, planning_loss,
                                   soft_planning_loss)
@@ -52,13 +52,23 @@ class InmpModule(L.LightningModule):
         tg = assign_targets(self.net.anchors, batch.agent_boxes, batch.agent_cls, batch.agent_valid,
                             self.net.anchor_cfg)
         terms = {
-            "L_OC": l_oc(out.cls_logits, tg.labels, self.loss_cfg.get("neg_pos_ratio", 3.0)),
+            "L_OC": self._l_oc(out.cls_logits, tg.labels),
             "L_OR": l_or(out.reg, tg.reg_targets, tg.labels),
             "L_P": self.l_p(out),
         }
         if self.loss_cfg.get("lambda_depth", 0.0) and out.depth_logits is not None:
             terms["L_DEPTH"] = l_depth(out.depth_logits, self.depth_targets(batch))
         return terms, tg
+
+    def _l_oc(self, cls_logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+        """L_OC as ``loss.cls_loss`` says: focal (every anchor) | hard_negative (SSD mining)."""
+        kind = self.loss_cfg.get("cls_loss", "hard_negative")
+        if kind == "focal":
+            return l_oc_focal(cls_logits, labels, float(self.loss_cfg.get("focal_gamma", 2.0)),
+                              float(self.loss_cfg.get("focal_alpha", 0.25)))
+        if kind == "hard_negative":
+            return l_oc(cls_logits, labels, self.loss_cfg.get("neg_pos_ratio", 3.0))
+        raise ValueError(f"loss.cls_loss={kind!r} must be focal or hard_negative")
 
     def depth_targets(self, batch: Batch) -> torch.Tensor:
         """The t0 frame's depth bin per camera feature cell [B, C, h, w] (-1: no hit in D),

@@ -68,6 +68,29 @@ def l_oc(cls_logits: torch.Tensor, labels: torch.Tensor, neg_ratio: float | None
     return (ce * use).sum() / num_positives(labels)
 
 
+def l_oc_focal(cls_logits: torch.Tensor, labels: torch.Tensor, gamma: float = 2.0,
+               alpha: float = 0.25) -> torch.Tensor:
+    """L_OC as the softmax focal loss (RetinaNet, arXiv 1708.02002) over every non-ignored anchor:
+    sum of -a_t (1 - p_t)^gamma log p_t / number of positives (>= 1), a_t = ``alpha`` for
+    foreground anchors and 1 - ``alpha`` for background.
+
+    Why not hard-negative mining here: the easy background anchors never enter that loss, so
+    nothing holds their scores down while the shared features move. Measured on the 700-step
+    main job: every anchor ended at a vehicle probability of 0.24-0.28 (the top 64 boxes of a
+    frame all passed score_thresh 0.2: 54 phantoms per closed-loop replan; at 0.3 recall 1.5 %).
+    cls_logits [B, X, Y, A, K], labels [B, X, Y, A] int64 (-1 ignored) -> scalar.
+    """
+    check_head_outputs(cls_logits, None, labels)
+    if gamma < 0 or not 0.0 < alpha < 1.0:
+        raise ValueError(f"loss.focal_gamma must be >= 0 and loss.focal_alpha in (0, 1); got {gamma}, {alpha}")
+    logp = F.log_softmax(cls_logits.float(), -1)
+    lab = labels.clamp(min=0)
+    logp_t = logp.gather(-1, lab[..., None]).squeeze(-1)
+    a_t = torch.where(lab > 0, torch.full_like(logp_t, alpha), torch.full_like(logp_t, 1.0 - alpha))
+    fl = -a_t * (1.0 - logp_t.exp()).pow(gamma) * logp_t
+    return torch.where(labels >= 0, fl, torch.zeros_like(fl)).sum() / num_positives(labels)
+
+
 def smooth_l1_positive(
     pred: torch.Tensor, target: torch.Tensor, labels: torch.Tensor, beta: float = SL1_BETA, weight: torch.Tensor | None = None
 ) -> torch.Tensor:

@@ -4,7 +4,11 @@
     f_NI(tau_0) = the same with the unconditioned marginals p(tau_i)
 
 f_I (interactive, INMP) lets the SDV expect the actors to react to its plan; f_NI
-(non-interactive, NINMP) does not. Actor-actor safety terms are left out of the cost (as in the
+(non-interactive, NINMP) does not. Beyond the paper, ``yield_prob`` pi hedges f_I: the expectation
+runs over pi p(tau_i | tau_0) + (1 - pi) p(tau_i), i.e. an actor reacts to the plan with
+probability pi and keeps its unconditioned behaviour otherwise (pi = 1 is f_I, pi = 0 is f_NI's
+cost). Learned conditionals are optimistic: an actor whose E_a barely prefers one candidate gives
+way to any plan for free, so f_I alone expects every car to yield. Actor-actor safety terms are left out of the cost (as in the
 paper, after Liu et al. 2021) but do shape the marginals through LBP. The marginals come from
 ``inmp.model.lbp`` on the joint with unary E_a (+ E_g on node 0) and pairwise E_s.
 """
@@ -25,7 +29,8 @@ class PlanOutput:
     """ego_index [B] int64: tau_0*; cost [B, K]: f_I or f_NI per SDV candidate;
     marginals [B, V, K] and pair_marginals [B, V, V, K, K] (None if not asked for):
     unconditioned LBP (what L_P trains);
-    conditionals [B, K, N, K]: p(tau_i | tau_0) (interactive mode only, else None);
+    conditionals [B, K, N, K]: p(tau_i | tau_0), mixed with p(tau_i) when yield_prob < 1
+    (interactive mode only, else None);
     prediction_probs [B, N, K]: the actor distributions the plan used (p(tau_i | tau_0*) or
     p(tau_i)); predictions [B, N] int64: their argmax (-1 for invalid actors);
     chosen [B, V] int64: ego_index followed by predictions (tau* of eq. 18)."""
@@ -51,12 +56,15 @@ def plan(
     chunk: int | None = None,
     conditional: str = "clamped",
     pairs: bool = True,
+    yield_prob: float = 1.0,
 ) -> PlanOutput:
     """E_a [B, V, K], E_s [B, V, V, K, K], E_g [B, K], valid [B, V] bool (node 0, the SDV, must
     be valid) -> PlanOutput. ``mode``: "interactive" (f_I) or "non_interactive" (f_NI).
     ``conditional``: "clamped" (full clamped LBP) or "frozen" (approximation, see
     ``conditional_marginals``); ``pairs=False`` skips the pair marginals (inference only;
-    L_P needs them)."""
+    L_P needs them); ``yield_prob`` (interactive only): pi of the module docstring."""
+    if not 0.0 <= yield_prob <= 1.0:
+        raise ValueError(f"plan: planner.yield_prob must lie in [0, 1], got {yield_prob}")
     if mode not in MODES:
         raise ValueError(f"plan: mode must be one of {MODES}, got {mode!r}")
     B, V, K = E_a.shape
@@ -73,6 +81,8 @@ def plan(
         # no autograd graph, which in training is most of their time and memory.
         with torch.no_grad():
             cond = conditional_marginals(unary, E_s, valid, iters, damping, chunk, conditional)
+            if yield_prob < 1.0:
+                cond = yield_prob * cond + (1.0 - yield_prob) * marg[:, None, 1:].detach()
         expect = (cond * actor_cost).sum((-1, -2))
     else:
         cond = None
@@ -103,10 +113,12 @@ class Planner:
         damping: float = 0.5,
         chunk: int | None = None,
         conditional: str = "clamped",
+        yield_prob: float = 1.0,
     ) -> None:
         if mode not in MODES:
             raise ValueError(f"Planner: mode must be one of {MODES}, got {mode!r}")
-        self.kw = dict(mode=mode, iters=iters, damping=damping, chunk=chunk, conditional=conditional)
+        self.kw = dict(mode=mode, iters=iters, damping=damping, chunk=chunk, conditional=conditional,
+                       yield_prob=yield_prob)
 
     def __call__(self, E_a: torch.Tensor, E_s: torch.Tensor, E_g: torch.Tensor, valid: torch.Tensor, pairs: bool = True) -> PlanOutput:
         return plan(E_a, E_s, E_g, valid, pairs=pairs, **self.kw)
