@@ -21,8 +21,10 @@ lambda_depth: 1.0
 # detection details
 # L_OC: focal (RetinaNet, every anchor) | hard_negative (SSD mining, neg_pos_ratio negatives per
 # positive). With mining the easy background is never in the loss and drifts: after the 700-step
-# main job every anchor scored 0.24-0.28 (54 phantoms per closed-loop replan at score_thresh 0.2)
-cls_loss: hard_negative
+# main job every anchor scored 0.24-0.28 (54 phantoms per closed-loop replan at score_thresh 0.2).
+# INMP-S-ND, 300 steps, seed 0, 48 val windows: vehicle AP@2m 0.085 -> 0.184 (focal), AP@1m
+# 0.004 -> 0.027, plan L2@4s 19.9 -> 15.0 m
+cls_loss: focal
 focal_gamma: 2.0
 focal_alpha: 0.25
 neg_pos_ratio: 3.0       # hard-negative mining ratio for L_OC

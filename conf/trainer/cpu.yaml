@@ -3,9 +3,9 @@ accelerator: cpu
 devices: 1
 num_nodes: 1
 strategy: auto
-max_steps: 700
+max_steps: 500
 max_epochs: -1
-val_check_interval: 200
+val_check_interval: 250
 check_val_every_n_epoch: null
 log_every_n_steps: 10
 num_sanity_val_steps: 0
