@@ -27,10 +27,13 @@ def main() -> None:
         t = time.perf_counter()
         eps = run_closed_loop(PolicySpec(kind), [WorldConfig()], seeds, args.workers)
         m = closed_loop_metrics(eps)
-        print(f"{kind:10s} SR {100 * m['SR']:6.2f} %  RL {100 * m['RL']:6.2f} %  collision "
-              f"{100 * m['collision_rate']:5.1f} %  offroad {100 * m['offroad_rate']:5.1f} %  "
-              f"timeout {100 * m['timeout_rate']:5.1f} %  episodes {m['episodes']}  "
-              f"({time.perf_counter() - t:.0f} s wall)", flush=True)
+        print(
+            f"{kind:10s} SR {100 * m['SR']:6.2f} %  RL {100 * m['RL']:6.2f} %  collision "
+            f"{100 * m['collision_rate']:5.1f} %  offroad {100 * m['offroad_rate']:5.1f} %  "
+            f"timeout {100 * m['timeout_rate']:5.1f} %  episodes {m['episodes']}  "
+            f"({time.perf_counter() - t:.0f} s wall)",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

@@ -26,7 +26,11 @@ from inmp.model.detection import AnchorConfig, DetectionHead, assign_targets, de
 def random_gt(b: int, n: int, extent: float, gen: torch.Generator) -> tuple[torch.Tensor, ...]:
     cls = torch.where(torch.rand(b, n, generator=gen) < 0.7, VEHICLE, PEDESTRIAN)
     veh = cls == VEHICLE
-    w = torch.where(veh, 1.7 + 0.4 * torch.rand(b, n, generator=gen), 0.5 + 0.3 * torch.rand(b, n, generator=gen))
+    w = torch.where(
+        veh,
+        1.7 + 0.4 * torch.rand(b, n, generator=gen),
+        0.5 + 0.3 * torch.rand(b, n, generator=gen),
+    )
     l = torch.where(veh, 4.0 + 1.0 * torch.rand(b, n, generator=gen), w)
     xy = (torch.rand(b, n, 2, generator=gen) * 2 - 1) * extent
     yaw = (torch.rand(b, n, generator=gen) * 2 - 1) * math.pi
@@ -63,10 +67,15 @@ def main() -> None:
 
     t_assign = timed(lambda: assign_targets(anchors, *gt, cfg))
     t_step = timed(step)
-    print(f"grid {x}x{y}x{cfg.num_anchors}, 30 GT/sample, B=2, torch threads={torch.get_num_threads()}, "
-          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
-    print(f"assign_targets: {t_assign * 1e3:.1f} ms; assign + L_OC + L_OR fwd+bwd: {t_step * 1e3:.1f} ms "
-          f"(goal < 500 ms: {t_step / 0.5:.2f} of budget)")
+    print(
+        f"grid {x}x{y}x{cfg.num_anchors}, 30 GT/sample, B=2, "
+        f"torch threads={torch.get_num_threads()}, "
+        f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores"
+    )
+    print(
+        f"assign_targets: {t_assign * 1e3:.1f} ms; assign + L_OC + L_OR fwd+bwd: "
+        f"{t_step * 1e3:.1f} ms (goal < 500 ms: {t_step / 0.5:.2f} of budget)"
+    )
 
     head = DetectionHead(64, cfg.num_anchors)
     with torch.no_grad():
@@ -88,8 +97,10 @@ def main() -> None:
 
     t_win = timed(lambda: assign_targets(a_small, *gt_s, cfg), reps=3)
     t_dense = timed(dense, reps=1)
-    print(f"{small.nx}x{small.ny}x{cfg.num_anchors} grid: windowed assignment {t_win * 1e3:.1f} ms vs "
-          f"all-pairs IoU {t_dense * 1e3:.1f} ms (ratio {t_dense / t_win:.1f}x)")
+    print(
+        f"{small.nx}x{small.ny}x{cfg.num_anchors} grid: windowed assignment {t_win * 1e3:.1f} ms "
+        f"vs all-pairs IoU {t_dense * 1e3:.1f} ms (ratio {t_dense / t_win:.1f}x)"
+    )
 
 
 if __name__ == "__main__":

@@ -6,8 +6,8 @@ a few hundred CPU steps it barely moves (1.0 -> 0.96 in the 700-step main job) w
 noisy: the SDV then leaves the ramp in its bend instead of following the route. Hence
 ``model.eval_goal_weight`` (10 in the cpu preset): the fixed w_g of eval mode. This script
 overrides the inference w_g (nothing is retrained) and drives the same held-out seeds with each
-weight, threshold and planner mode, printing SR (95 % Wilson interval), collision / off-road / timeout rates
-and, per weight, the paired f_I vs f_NI discordant counts with McNemar's exact p.
+weight, threshold and planner mode, printing SR (95 % Wilson interval), collision / off-road /
+timeout rates and, per weight, the paired f_I vs f_NI discordant counts with McNemar's exact p.
 
     python benchmarks/bench_goal_weight.py --ckpt RUN/checkpoints/last.ckpt --weights 1,10 \
         --episodes 40 --seed-start 31000 [--thresholds 0,0.1] [--yield-probs 1,0.5]
@@ -42,8 +42,9 @@ class GoalWeightSpec:
     perception: str = "learned"
 
     def __call__(self):
-        policy = PolicySpec("network", ckpt=self.ckpt, planner_mode=self.mode,
-                            perception=self.perception)()
+        policy = PolicySpec(
+            "network", ckpt=self.ckpt, planner_mode=self.mode, perception=self.perception
+        )()
         policy.module.net.planner_cfg["yield_prob"] = self.yield_prob
         if self.weight > 0:
             policy.module.net.E_g.set_weight(self.weight)
@@ -55,12 +56,26 @@ class GoalWeightSpec:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ckpt", required=True)
-    ap.add_argument("--weights", default="0,10", help="comma list; 0 = the checkpoint's own (its model.eval_goal_weight, else the learned w_g)")
-    ap.add_argument("--thresholds", default="0", help="comma list of detection score thresholds; "
-                    "0 = the checkpoint's own")
+    ap.add_argument(
+        "--weights",
+        default="0,10",
+        help=(
+            "comma list; 0 = the checkpoint's own "
+            "(its model.eval_goal_weight, else the learned w_g)"
+        ),
+    )
+    ap.add_argument(
+        "--thresholds",
+        default="0",
+        help="comma list of detection score thresholds; 0 = the checkpoint's own",
+    )
     ap.add_argument("--modes", default="interactive,non_interactive")
-    ap.add_argument("--yield-probs", default="1", help="comma list of planner.yield_prob (f_I "
-                    "hedged with f_NI's marginals; 1 = the paper's f_I); interactive mode only")
+    ap.add_argument(
+        "--yield-probs",
+        default="1",
+        help="comma list of planner.yield_prob (f_I "
+        "hedged with f_NI's marginals; 1 = the paper's f_I); interactive mode only",
+    )
     ap.add_argument("--perception", default="learned", choices=("learned", "gt"))
     ap.add_argument("--episodes", type=int, default=40)
     ap.add_argument("--seed-start", type=int, default=31000)
@@ -72,21 +87,34 @@ def main() -> None:
         for th in (float(x) for x in args.thresholds.split(",")):
             tag = f"w_g {'own' if w <= 0 else w:>4} thresh {'own' if th <= 0 else th:>4}"
             success = {}
-            arms = [(m, float(y)) for m in args.modes.split(",")
-                    for y in (args.yield_probs.split(",") if m == "interactive" else ["1"])]
+            arms = [
+                (m, float(y))
+                for m in args.modes.split(",")
+                for y in (args.yield_probs.split(",") if m == "interactive" else ["1"])
+            ]
             for mode, y in arms:
-                eps = run_closed_loop(GoalWeightSpec(args.ckpt, w, mode, th, y, args.perception),
-                                      [WorldConfig()], seeds, workers=args.workers)
+                eps = run_closed_loop(
+                    GoalWeightSpec(args.ckpt, w, mode, th, y, args.perception),
+                    [WorldConfig()],
+                    seeds,
+                    workers=args.workers,
+                )
                 mode = mode if mode != "interactive" or y == 1 else f"pi={y}"
                 success[mode] = np.array([e["success"] for e in eps], bool)
                 lo, hi = wilson_interval(int(success[mode].sum()), len(eps))
-                rates = {k: np.mean([e[k] for e in eps]) for k in ("collision", "offroad", "timeout")}
-                print(f"{tag} {mode:>15}: SR {success[mode].mean():.3f} [{lo:.3f}, {hi:.3f}]  "
-                      + "  ".join(f"{k} {v:.3f}" for k, v in rates.items()), flush=True)
+                rates = {
+                    k: np.mean([e[k] for e in eps]) for k in ("collision", "offroad", "timeout")
+                }
+                print(
+                    f"{tag} {mode:>15}: SR {success[mode].mean():.3f} [{lo:.3f}, {hi:.3f}]  "
+                    + "  ".join(f"{k} {v:.3f}" for k, v in rates.items()),
+                    flush=True,
+                )
             ref = "non_interactive"
             for arm in (a for a in success if a != ref and ref in success):
                 m = mcnemar_exact(success[arm], success[ref])
                 print(f"{tag} {arm} vs f_NI paired: {m}")
+
 
 if __name__ == "__main__":
     main()

@@ -88,13 +88,15 @@ def model_cfg(preset: str, use_flow: bool) -> dict:
 def make_batch(cfg: dict, B: int, flow: bool, seed: int = 0):
     """A contract-valid random batch with more GT agents than ``max_actors`` (all N slots used)."""
     grid = BevGrid(**cfg["grid"])
-    return random_batch(B, cfg["image_size"], grid.shape, N=cfg["max_actors"] + 4, flow=flow,
-                        seed=seed).validate()
+    return random_batch(
+        B, cfg["image_size"], grid.shape, N=cfg["max_actors"] + 4, flow=flow, seed=seed
+    ).validate()
 
 
 def teacher_flow(images: torch.Tensor, before: np.ndarray) -> torch.Tensor:
     """O_t of every past frame and camera, as the flow caches hold it. images [1, T, C, 3, H, W]
-    uint8, before [C, H, W, 3] uint8 (the frame preceding the window) -> [1, T, C, 2, H, W] float32."""
+    uint8, before [C, H, W, 3] uint8 (the frame preceding the window) -> [1, T, C, 2, H, W]
+    float32."""
     frames = images[0].permute(0, 1, 3, 4, 2).cpu().numpy()  # [T, C, H, W, 3]
     prev = [before, *frames[:-1]]
     out = np.stack([frame_flow(frames[k], prev[k]) for k in range(len(frames))])
@@ -114,12 +116,14 @@ class FrameStream:
         self.T, self.C, _, self.H, self.W = template.images.shape[1:]
         self.gen = torch.Generator().manual_seed(seed)
         self.frames: list[np.ndarray] = []  # [C, H, W, 3] uint8
-        self.flows: list[np.ndarray] = []   # [C, 2, H, W] float32
+        self.flows: list[np.ndarray] = []  # [C, 2, H, W] float32
         self.flow_s = 0.0
 
     def _frame(self, k: int) -> np.ndarray:
         while len(self.frames) <= k:
-            img = torch.randint(0, 255, (self.C, self.H, self.W, 3), generator=self.gen, dtype=torch.uint8)
+            img = torch.randint(
+                0, 255, (self.C, self.H, self.W, 3), generator=self.gen, dtype=torch.uint8
+            )
             self.frames.append(img.numpy())
         return self.frames[k]
 
@@ -133,11 +137,17 @@ class FrameStream:
         if self.flow:
             t = time.perf_counter()
             for k in range(len(self.flows), keys[-1] + 1):
-                self.flows.append(frame_flow(self._frame(k), self._frame(max(k - 1, 0))).astype(np.float32))
+                self.flows.append(
+                    frame_flow(self._frame(k), self._frame(max(k - 1, 0))).astype(np.float32)
+                )
             self.flow_s = time.perf_counter() - t
             flow = torch.from_numpy(np.stack([self.flows[k] for k in keys]))[None].to(device)
-        return dataclasses.replace(self.template, images=images, flow=flow,
-                                   meta=[{"source": "bench", "episode": 0, "frame_steps": keys}])
+        return dataclasses.replace(
+            self.template,
+            images=images,
+            flow=flow,
+            meta=[{"source": "bench", "episode": 0, "frame_steps": keys}],
+        )
 
 
 def split_forward(net, batch) -> dict[str, float]:
@@ -147,8 +157,13 @@ def split_forward(net, batch) -> dict[str, float]:
     cls_logits, reg = net.head(F_b)
     sync()
     t1 = time.perf_counter()
-    dets = detect(cls_logits.float(), reg.float(), net.anchors, vel_scale=net.anchor_cfg.vel_scale,
-                  **net.detection_cfg)
+    dets = detect(
+        cls_logits.float(),
+        reg.float(),
+        net.anchors,
+        vel_scale=net.anchor_cfg.vel_scale,
+        **net.detection_cfg,
+    )
     nodes = net.detection_nodes(batch, dets)
     sync()
     t2 = time.perf_counter()
@@ -212,11 +227,16 @@ def bench_preset(preset: str, repeats: int, device: str = "cpu") -> dict[str, li
                     runs.setdefault(k, []).append(v)
     T = batch.images.shape[1]
     # each window after the first brings exactly one new frame; anything else is a bench bug
-    assert s_state.lifted == T + 2 * repeats + 1 and t_state.lifted == T + repeats, \
-        (s_state.lifted, t_state.lifted, s_state.resets, t_state.resets)
+    assert s_state.lifted == T + 2 * repeats + 1 and t_state.lifted == T + repeats, (
+        s_state.lifted,
+        t_state.lifted,
+        s_state.resets,
+        t_state.resets,
+    )
     for prefix in ("", "s_"):
-        runs[f"{prefix}teacher"] = [n + f for n, f in zip(runs[f"{prefix}teacher_net"],
-                                                          runs[f"{prefix}teacher_flow"])]
+        runs[f"{prefix}teacher"] = [
+            n + f for n, f in zip(runs[f"{prefix}teacher_net"], runs[f"{prefix}teacher_flow"])
+        ]
     return runs
 
 
@@ -232,15 +252,21 @@ def untrained_module(preset: str, use_flow: bool, device: str):
     from inmp.lit.modules import StudentModule, TeacherModule
 
     loss = yaml.safe_load((CONF_DIR / "loss" / "default.yaml").read_text())
-    cfg = {"model": model_cfg(preset, use_flow), "planner": PLANNER, "seed": 0,
-           "loss": {**loss, "do": False, "dp": False, "df": False},
-           "optim": {"lr": 1e-4, "weight_decay": 0.0, "scheduler": "none"}, "trainer": {"max_steps": 1}}
+    cfg = {
+        "model": model_cfg(preset, use_flow),
+        "planner": PLANNER,
+        "seed": 0,
+        "loss": {**loss, "do": False, "dp": False, "df": False},
+        "optim": {"lr": 1e-4, "weight_decay": 0.0, "scheduler": "none"},
+        "trainer": {"max_steps": 1},
+    }
     torch.manual_seed(0)
     return (TeacherModule if use_flow else StudentModule)(cfg).to(device).eval()
 
 
-def bench_closed_loop(preset: str, use_flow: bool, episodes: int, max_steps: int,
-                      device: str) -> dict[bool, list[dict]]:
+def bench_closed_loop(
+    preset: str, use_flow: bool, episodes: int, max_steps: int, device: str
+) -> dict[bool, list[dict]]:
     """Episode records (``drive``) per streaming flag, the flags alternating per episode."""
     from inmp.closed_loop.policies import NetworkPolicy
     from inmp.closed_loop.runner import drive
@@ -268,8 +294,14 @@ def memory_child(preset: str) -> dict:
     from inmp.lit.modules import InmpModule
 
     loss = yaml.safe_load((CONF_DIR / "loss" / "default.yaml").read_text())
-    cfg = {"model": model_cfg(preset, False), "planner": PLANNER, "loss": loss, "seed": 0,
-           "optim": {"lr": 1e-4, "weight_decay": 0.0, "scheduler": "none"}, "trainer": {"max_steps": 1}}
+    cfg = {
+        "model": model_cfg(preset, False),
+        "planner": PLANNER,
+        "loss": loss,
+        "seed": 0,
+        "optim": {"lr": 1e-4, "weight_decay": 0.0, "scheduler": "none"},
+        "trainer": {"max_steps": 1},
+    }
     torch.manual_seed(0)
     module = InmpModule(cfg).train()
     opt = torch.optim.Adam(module.trainable_parameters(), lr=1e-4)
@@ -282,8 +314,13 @@ def memory_child(preset: str) -> dict:
     opt.step()
     step_s = time.perf_counter() - t
     peak = status_mb("VmHWM")
-    return {"preset": preset, "rss_after_build_mb": base, "peak_mb": peak, "step_mb": peak - base,
-            "step_s": step_s}
+    return {
+        "preset": preset,
+        "rss_after_build_mb": base,
+        "peak_mb": peak,
+        "step_mb": peak - base,
+        "step_s": step_s,
+    }
 
 
 def memory(preset: str, threads: int) -> dict:
@@ -297,10 +334,14 @@ def print_latency(preset: str, runs: dict[str, list[float]]) -> None:
     for stat, fn in (("best", min), ("median", statistics.median)):
         m = {k: fn(v) for k, v in runs.items()}
         ms = {k: 1e3 * v for k, v in m.items()}
-        print(f"{preset:7} {stat:6} {ms['student']:9.1f} {ms['teacher']:9.1f} {ms['teacher_net']:9.1f} "
-              f"{ms['teacher_flow']:8.1f} {m['student'] / m['teacher']:6.3f} {ms['encode_head']:9.1f} "
-              f"{ms['detect']:7.1f} {ms['planning']:9.1f} {100 * m['planning'] / m['split_total']:6.1f}%",
-              flush=True)
+        print(
+            f"{preset:7} {stat:6} {ms['student']:9.1f} {ms['teacher']:9.1f} "
+            f"{ms['teacher_net']:9.1f} {ms['teacher_flow']:8.1f} "
+            f"{m['student'] / m['teacher']:6.3f} {ms['encode_head']:9.1f} "
+            f"{ms['detect']:7.1f} {ms['planning']:9.1f} "
+            f"{100 * m['planning'] / m['split_total']:6.1f}%",
+            flush=True,
+        )
 
 
 def print_streaming(preset: str, runs: dict[str, list[float]]) -> None:
@@ -308,18 +349,21 @@ def print_streaming(preset: str, runs: dict[str, list[float]]) -> None:
     for stat, fn in (("best", min), ("median", statistics.median)):
         m = {k: fn(v) for k, v in runs.items()}
         ms = {k: 1e3 * v for k, v in m.items()}
-        print(f"{preset:7} {stat:6} {ms['student']:8.1f} {ms['s_student']:8.1f} "
-              f"{m['s_student'] / m['student']:7.3f} {ms['teacher']:8.1f} {ms['s_teacher']:8.1f} "
-              f"{m['s_teacher'] / m['teacher']:7.3f} {m['s_teacher_net'] / m['teacher_net']:7.3f} "
-              f"{100 * m['planning'] / m['split_total']:7.1f}% "
-              f"{100 * m['s_planning'] / m['s_split_total']:7.1f}%",
-              flush=True)
+        print(
+            f"{preset:7} {stat:6} {ms['student']:8.1f} {ms['s_student']:8.1f} "
+            f"{m['s_student'] / m['student']:7.3f} {ms['teacher']:8.1f} {ms['s_teacher']:8.1f} "
+            f"{m['s_teacher'] / m['teacher']:7.3f} {m['s_teacher_net'] / m['teacher_net']:7.3f} "
+            f"{100 * m['planning'] / m['split_total']:7.1f}% "
+            f"{100 * m['s_planning'] / m['s_split_total']:7.1f}%",
+            flush=True,
+        )
 
 
 def print_closed_loop(preset: str, model: str, recs: dict[bool, list[dict]]) -> None:
     """Wall time per episode, full vs streaming, and where it goes (s per episode): the
     network, the DIS flow, the cameras (the simulated sensor), the Sample assembly, and the
     rest (world, tracker); then the network time per planning step."""
+
     def per_episode(s: bool, key: str) -> float:
         return statistics.mean(sum(r[key]) if key.endswith("times") else r[key] for r in recs[s])
 
@@ -331,10 +375,13 @@ def print_closed_loop(preset: str, model: str, recs: dict[bool, list[dict]]) -> 
         assemble = per_episode(s, "plan_times") - net - flow
         rest = wall[s] - net - flow - render - assemble
         ratio = f"{wall[True] / wall[False]:7.3f}" if s else f"{'':7}"
-        print(f"{preset:7} {model:8} {'stream' if s else 'full':6} {len(steps):4d} "
-              f"{statistics.mean(steps):6.1f} {wall[s]:8.2f} {ratio} {net:7.2f} {flow:6.2f} "
-              f"{render:7.2f} {assemble:7.2f} {rest:6.2f} {1e3 * net / statistics.mean(steps):9.1f}"
-              f"{'' if same or not s else '  (step counts differ!)'}", flush=True)
+        print(
+            f"{preset:7} {model:8} {'stream' if s else 'full':6} {len(steps):4d} "
+            f"{statistics.mean(steps):6.1f} {wall[s]:8.2f} {ratio} {net:7.2f} {flow:6.2f} "
+            f"{render:7.2f} {assemble:7.2f} {rest:6.2f} {1e3 * net / statistics.mean(steps):9.1f}"
+            f"{'' if same or not s else '  (step counts differ!)'}",
+            flush=True,
+        )
 
 
 def main() -> None:
@@ -355,31 +402,47 @@ def main() -> None:
     if args.memory_child:
         print(json.dumps(memory_child(args.memory_child)))
         return
-    where = torch.cuda.get_device_name() if args.device == "cuda" else f"cpu, {os.cpu_count()} cores"
-    print(f"device {args.device} ({where}), torch threads {args.threads}, {args.repeats} repeats, "
-          f"load average {tuple(round(x, 2) for x in os.getloadavg())} (shared machine)")
+    where = (
+        torch.cuda.get_device_name() if args.device == "cuda" else f"cpu, {os.cpu_count()} cores"
+    )
+    print(
+        f"device {args.device} ({where}), torch threads {args.threads}, {args.repeats} repeats, "
+        f"load average {tuple(round(x, 2) for x in os.getloadavg())} (shared machine)"
+    )
     presets = [p for p in args.presets.split(",") if p]
     runs = {p: bench_preset(p, args.repeats, args.device) for p in presets}
-    print(f"{'preset':7} {'':6} {'student':>9} {'teacher':>9} {'T net':>9} {'T flow':>8} {'S/T':>6} "
-          f"{'enc+head':>9} {'detect':>7} {'planning':>9} {'plan %':>7}   (ms, full recompute)")
+    print(
+        f"{'preset':7} {'':6} {'student':>9} {'teacher':>9} {'T net':>9} {'T flow':>8} {'S/T':>6} "
+        f"{'enc+head':>9} {'detect':>7} {'planning':>9} {'plan %':>7}   (ms, full recompute)"
+    )
     for p in presets:
         print_latency(p, runs[p])
-    print("goals: S/T <= 0.25; plan % <= 20 at the paper preset "
-          "(plan % = planning / (enc+head + detect + planning) of the same split runs)")
-    print("streaming (1 new frame per step) vs full recompute (5 frames), same repeats (ms); "
-          "T = net + DIS flow (full: 5 pairs, streaming: 1)")
-    print(f"{'preset':7} {'':6} {'S full':>8} {'S strm':>8} {'S ratio':>7} {'T full':>8} {'T strm':>8} "
-          f"{'T ratio':>7} {'Tnet r':>7} {'plan% F':>8} {'plan% S':>8}")
+    print(
+        "goals: S/T <= 0.25; plan % <= 20 at the paper preset "
+        "(plan % = planning / (enc+head + detect + planning) of the same split runs)"
+    )
+    print(
+        "streaming (1 new frame per step) vs full recompute (5 frames), same repeats (ms); "
+        "T = net + DIS flow (full: 5 pairs, streaming: 1)"
+    )
+    print(
+        f"{'preset':7} {'':6} {'S full':>8} {'S strm':>8} {'S ratio':>7} {'T full':>8} "
+        f"{'T strm':>8} {'T ratio':>7} {'Tnet r':>7} {'plan% F':>8} {'plan% S':>8}"
+    )
     for p in presets:
         print_streaming(p, runs[p])
     print("goal: S ratio <= 0.35")
     cl = [p for p in args.cl_presets.split(",") if p]
     if cl:
-        print(f"closed loop, untrained nets, default merge, <= {args.cl_max_steps} sim steps per "
-              "episode, full and streaming alternating (s per episode, split into network, flow, "
-              "rendered cameras, Sample assembly and the rest):")
-        print(f"{'preset':7} {'model':8} {'':6} {'eps':>4} {'plans':>6} {'wall s':>8} {'ratio':>7} "
-              f"{'net':>7} {'flow':>6} {'render':>7} {'assem.':>7} {'rest':>6} {'net ms/plan':>11}")
+        print(
+            f"closed loop, untrained nets, default merge, <= {args.cl_max_steps} sim steps per "
+            "episode, full and streaming alternating (s per episode, split into network, flow, "
+            "rendered cameras, Sample assembly and the rest):"
+        )
+        print(
+            f"{'preset':7} {'model':8} {'':6} {'eps':>4} {'plans':>6} {'wall s':>8} {'ratio':>7} "
+            f"{'net':>7} {'flow':>6} {'render':>7} {'assem.':>7} {'rest':>6} {'net ms/plan':>11}"
+        )
         for p in cl:
             for model, flow in (("student", False), ("teacher", True))[: 1 + args.cl_teacher]:
                 recs = bench_closed_loop(p, flow, args.cl_episodes, args.cl_max_steps, args.device)
@@ -391,8 +454,11 @@ def main() -> None:
         print(f"{'preset':7} {'RSS built':>10} {'peak':>9} {'step +MiB':>10} {'step s':>8}")
         for preset in mem:
             r = memory(preset, args.threads)
-            print(f"{preset:7} {r['rss_after_build_mb']:10.0f} {r['peak_mb']:9.0f} {r['step_mb']:10.0f} "
-                  f"{r['step_s']:8.2f}", flush=True)
+            print(
+                f"{preset:7} {r['rss_after_build_mb']:10.0f} {r['peak_mb']:9.0f} "
+                f"{r['step_mb']:10.0f} {r['step_s']:8.2f}",
+                flush=True,
+            )
     print(f"load average at the end {tuple(round(x, 2) for x in os.getloadavg())}")
 
 

@@ -46,7 +46,9 @@ def main() -> None:
     ap.add_argument("--N", type=int, default=16)
     ap.add_argument("--K", type=int, default=100)
     ap.add_argument("--reps", type=int, default=5)
-    ap.add_argument("--spread", type=float, default=30.0, help="actors uniform in +-spread m (smaller = denser)")
+    ap.add_argument(
+        "--spread", type=float, default=30.0, help="actors uniform in +-spread m (smaller = denser)"
+    )
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--bev-ch", type=int, default=32)
     args = ap.parse_args()
@@ -73,7 +75,16 @@ def main() -> None:
         stage("E_a (MLP over F_b)", lambda: unary_net(F_b, cand))
         stage("E_s (safety)", lambda: safety(cand, size, valid))
         stage("E_g (goal)", lambda: goal_energy(cand[:, 0], route))
-        stage("LBP + conditionals + f_I", lambda: plan(out["E_a (MLP over F_b)"], out["E_s (safety)"], out["E_g (goal)"], valid, pairs=False))
+        stage(
+            "LBP + conditionals + f_I",
+            lambda: plan(
+                out["E_a (MLP over F_b)"],
+                out["E_s (safety)"],
+                out["E_g (goal)"],
+                valid,
+                pairs=False,
+            ),
+        )
         return out
 
     with torch.no_grad():
@@ -105,8 +116,11 @@ def main() -> None:
             lbp(unary, E_s, valid, pairs=True)
             pm_t.append((time.perf_counter() - t0) * 1e3)
     interacting = int((E_s.abs().amax((-1, -2)) > 0).sum().item()) // 2
-    print(f"B=1 N={args.N} K={args.K} F=8 F_b={args.bev_ch}x{grid.nx}x{grid.ny} threads={torch.get_num_threads()} "
-          f"spread=+-{args.spread} m, interacting node pairs {interacting}/{(args.N + 1) * args.N // 2}")
+    print(
+        f"B=1 N={args.N} K={args.K} F=8 F_b={args.bev_ch}x{grid.nx}x{grid.ny} "
+        f"threads={torch.get_num_threads()} spread=+-{args.spread} m, "
+        f"interacting node pairs {interacting}/{(args.N + 1) * args.N // 2}"
+    )
     total = 0.0
     for name, ts in times.items():
         med = statistics.median(ts)
@@ -118,8 +132,14 @@ def main() -> None:
     print(f"{'total':40s} {total:8.1f} ms")
     print(f"peak RSS increase {peak:.0f} MB")
     print(f"LBP with pair marginals (training) {statistics.median(pm_t):.1f} ms")
-    print(f"conditionals fp32 vs fp64 max abs diff {(c32.double() - c64).abs().max().item():.2e} (full clamped LBP, no approximation)")
-    print(f"[option] frozen conditionals vs full clamped LBP: max abs diff {(frozen - c32).abs().max().item():.2e}")
+    print(
+        f"conditionals fp32 vs fp64 max abs diff {(c32.double() - c64).abs().max().item():.2e} "
+        "(full clamped LBP, no approximation)"
+    )
+    print(
+        "[option] frozen conditionals vs full clamped LBP: max abs diff "
+        f"{(frozen - c32).abs().max().item():.2e}"
+    )
 
 
 if __name__ == "__main__":

@@ -76,8 +76,14 @@ def paper_rig(B: int) -> tuple[torch.Tensor, torch.Tensor]:
     r_front = torch.tensor([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
     K = torch.tensor([[220.0, 0.0, 176.0], [0.0, 220.0, 64.0], [0.0, 0.0, 1.0]]).repeat(B, 6, 1, 1)
     rigs = []
-    for yaw, x, y in ((0, 1.7, 0), (0.96, 1.5, 0.5), (-0.96, 1.5, -0.5), (math.pi, -1.0, 0),
-                      (1.9, 0.0, 0.5), (-1.9, 0.0, -0.5)):
+    for yaw, x, y in (
+        (0, 1.7, 0),
+        (0.96, 1.5, 0.5),
+        (-0.96, 1.5, -0.5),
+        (math.pi, -1.0, 0),
+        (1.9, 0.0, 0.5),
+        (-1.9, 0.0, -0.5),
+    ):
         m = torch.eye(4)
         c, s = math.cos(yaw), math.sin(yaw)
         m[:3, :3] = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ r_front
@@ -107,7 +113,9 @@ def bench_pooling(frames: int, reps: int, channels: int = 64) -> None:
     X, Y = cfg.grid.shape
     K, c2e = paper_rig(1)
     frustum = make_frustum(cfg.image_size, cfg.feat_size, depth_bins(*cfg.depth))
-    rig_cells = points_to_cells(frustum_to_ego(frustum, K[0], c2e[0]), cfg.grid, cfg.z_bounds).reshape(-1)
+    rig_cells = points_to_cells(
+        frustum_to_ego(frustum, K[0], c2e[0]), cfg.grid, cfg.z_bounds
+    ).reshape(-1)
     rig_valid = rig_cells < X * Y
     # inmp: LiftSplat.forward's layout, one dump cell per frame. LSS: dropped points are filtered.
     cells = torch.cat([rig_cells + f * (X * Y + 1) for f in range(frames)])
@@ -142,23 +150,33 @@ def bench_pooling(frames: int, reps: int, channels: int = 64) -> None:
     out_a, grad_a = run_index_add()
     out_b, grad_b = run_lss()
     with torch.no_grad():  # float64 ground truth of the sums
-        exact = torch.zeros(n_cells, channels, dtype=torch.float64).index_add_(0, cells, feats.double())
+        exact = torch.zeros(n_cells, channels, dtype=torch.float64).index_add_(
+            0, cells, feats.double()
+        )
         exact = exact.view(frames, X * Y + 1, channels)[:, : X * Y].float()
-    t = _time_interleaved(
-        {"a": run_index_add, "b": run_lss, "c": lambda: run_lss(presorted)}, reps
-    )
+    t = _time_interleaved({"a": run_index_add, "b": run_lss, "c": lambda: run_lss(presorted)}, reps)
     (ta, ma), (tb, mb), (tc, mc) = t["a"], t["b"], t["c"]
-    print(f"points {P} ({frames} frame(s) x 6 cams x 41 x 8 x 22), {channels} ch, grid {X}x{Y}, "
-          f"kept {int(valid.sum())}, threads {torch.get_num_threads()}; min (median) of {reps}")
+    print(
+        f"points {P} ({frames} frame(s) x 6 cams x 41 x 8 x 22), {channels} ch, grid {X}x{Y}, "
+        f"kept {int(valid.sum())}, threads {torch.get_num_threads()}; min (median) of {reps}"
+    )
     print(f"  index_add_ (cached indices)   fwd+bwd {ta * 1e3:7.2f} ms ({ma * 1e3:7.2f})")
-    print(f"  LSS cumsum (sort every call)  fwd+bwd {tb * 1e3:7.2f} ms ({mb * 1e3:7.2f})   "
-          f"ratio {tb / ta:5.2f}x (goal >= 5x)")
-    print(f"  LSS cumsum (presorted)        fwd+bwd {tc * 1e3:7.2f} ms ({mc * 1e3:7.2f})   "
-          f"ratio {tc / ta:5.2f}x")
-    print(f"  max |index_add - LSS|  out {(out_a - out_b).abs().max():.2e}  grad "
-          f"{(grad_a[valid] - grad_b[valid]).abs().max():.2e} (goal <= 1e-4)")
-    print(f"  max |x - float64 sum|  index_add {(out_a - exact).abs().max():.2e}  "
-          f"LSS {(out_b - exact).abs().max():.2e}")
+    print(
+        f"  LSS cumsum (sort every call)  fwd+bwd {tb * 1e3:7.2f} ms ({mb * 1e3:7.2f})   "
+        f"ratio {tb / ta:5.2f}x (goal >= 5x)"
+    )
+    print(
+        f"  LSS cumsum (presorted)        fwd+bwd {tc * 1e3:7.2f} ms ({mc * 1e3:7.2f})   "
+        f"ratio {tc / ta:5.2f}x"
+    )
+    print(
+        f"  max |index_add - LSS|  out {(out_a - out_b).abs().max():.2e}  grad "
+        f"{(grad_a[valid] - grad_b[valid]).abs().max():.2e} (goal <= 1e-4)"
+    )
+    print(
+        f"  max |x - float64 sum|  index_add {(out_a - exact).abs().max():.2e}  "
+        f"LSS {(out_b - exact).abs().max():.2e}"
+    )
 
 
 def _status_mib(field: str) -> float:
@@ -191,7 +209,9 @@ def memory_one(preset: str, batch: int) -> None:
     K = K * torch.tensor([W / 352, H / 128, 1.0]).view(1, 1, 3, 1)
     x = dict(
         images=torch.randint(0, 256, (batch, T, 6, 3, H, W), dtype=torch.uint8),
-        intrinsics=K, cam_to_ego=c2e, ego_past_poses=torch.eye(4).repeat(batch, T, 1, 1),
+        intrinsics=K,
+        cam_to_ego=c2e,
+        ego_past_poses=torch.eye(4).repeat(batch, T, 1, 1),
         hd_map=torch.rand(batch, cfg.map_channels, *cfg.grid.shape),
     )
     base = _reset_peak_rss()
@@ -200,8 +220,11 @@ def memory_one(preset: str, batch: int) -> None:
     dt = time.perf_counter() - t
     peak = _peak_rss()
     n = sum(p.numel() for p in enc.parameters())
-    print(f"  {preset:6s} B={batch} T={T} {H}x{W} grid {cfg.grid.nx}x{cfg.grid.ny} params {n / 1e6:5.2f}M  "
-          f"peak RSS {peak:7.0f} MiB (+{peak - base:6.0f} MiB for fwd+bwd)  {dt:6.2f} s")
+    print(
+        f"  {preset:6s} B={batch} T={T} {H}x{W} grid {cfg.grid.nx}x{cfg.grid.ny} "
+        f"params {n / 1e6:5.2f}M  peak RSS {peak:7.0f} MiB (+{peak - base:6.0f} MiB for fwd+bwd)  "
+        f"{dt:6.2f} s"
+    )
 
 
 def main() -> None:
@@ -220,8 +243,18 @@ def main() -> None:
     if not a.no_memory:
         print("BevEncoder fwd+bwd memory (fresh process each):")
         for preset in ("tiny", "cpu", "paper"):
-            subprocess.run([sys.executable, __file__, "--threads", str(a.threads),
-                            "--memory-child", preset, "1"], check=True)
+            subprocess.run(
+                [
+                    sys.executable,
+                    __file__,
+                    "--threads",
+                    str(a.threads),
+                    "--memory-child",
+                    preset,
+                    "1",
+                ],
+                check=True,
+            )
 
 
 if __name__ == "__main__":

@@ -44,9 +44,15 @@ def main() -> None:
     print(f"scene: {args.scenario}, {len(agents['ids'])} agents, {len(road.lanes)} lanes")
     for weather in ("clear_day", "rain_sunset"):
         cpu, wall = timed(lambda: render_cameras(road, agents, ego, rig, weather), args.frames)
-        print(f"render_cameras 6x128x352 {weather:12s}: {cpu:6.1f} ms cpu  {wall:6.1f} ms wall  (prototype ~48 ms)")
+        print(
+            f"render_cameras 6x128x352 {weather:12s}: {cpu:6.1f} ms cpu  {wall:6.1f} ms wall  "
+            "(prototype ~48 ms)"
+        )
     cpu, wall = timed(lambda: render_hdmap(road, ego, grid), args.frames * 3)
-    print(f"render_hdmap   {grid.nx}x{grid.ny}              : {cpu:6.1f} ms cpu  {wall:6.1f} ms wall  (prototype ~6 ms)")
+    print(
+        f"render_hdmap   {grid.nx}x{grid.ny}              : {cpu:6.1f} ms cpu  "
+        f"{wall:6.1f} ms wall  (prototype ~6 ms)"
+    )
 
 
 if __name__ == "__main__":

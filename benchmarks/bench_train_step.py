@@ -59,19 +59,32 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     with initialize_config_dir(str(CONF_DIR), version_base=None):
-        cfg = compose("train", overrides=["experiment=inmp_s_nd", "hydra.run.dir=/tmp/bench"],
-                      return_hydra_config=True)
+        cfg = compose(
+            "train",
+            overrides=["experiment=inmp_s_nd", "hydra.run.dir=/tmp/bench"],
+            return_hydra_config=True,
+        )
     data = OmegaConf.to_container(cfg.data, resolve=False)
-    data.update(cache_dir=str(CONF_DIR.parent / ".cache" / "inmp"), image_size=list(cfg.model.image_size),
-                grid=OmegaConf.to_container(cfg.model.grid))
+    data.update(
+        cache_dir=str(CONF_DIR.parent / ".cache" / "inmp"),
+        image_size=list(cfg.model.image_size),
+        grid=OmegaConf.to_container(cfg.model.grid),
+    )
     _, batch = validation_batch(data, size=args.batch)
-    mcfg = {k: OmegaConf.to_container(cfg[k], resolve=True)
-            for k in ("model", "planner", "loss", "optim", "trainer")}
+    mcfg = {
+        k: OmegaConf.to_container(cfg[k], resolve=True)
+        for k in ("model", "planner", "loss", "optim", "trainer")
+    }
     mcfg["seed"] = int(cfg.seed)
     module = InmpModule(mcfg)
     module.train()
-    mcfg_cl = {**mcfg, "model": {**mcfg["model"], "bev": {**(mcfg["model"].get("bev") or {}),
-                                                            "channels_last": True}}}
+    mcfg_cl = {
+        **mcfg,
+        "model": {
+            **mcfg["model"],
+            "bev": {**(mcfg["model"].get("bev") or {}), "channels_last": True},
+        },
+    }
     module_cl = InmpModule(mcfg_cl)
     module_cl.load_state_dict(module.state_dict())
     module_cl.train()
@@ -80,19 +93,25 @@ def main() -> None:
         def run():
             module.zero_grad()
             nodes = module.net.gt_nodes(batch)
-            cand, U = module.net.candidates(nodes, module._generator(batch, train=True), with_gt=False)
-            out = module.net(batch, nodes=nodes, cand=cand, U_mask=U, run_detection=False,
-                             need_choice=choice)
+            cand, U = module.net.candidates(
+                nodes, module._generator(batch, train=True), with_gt=False
+            )
+            out = module.net(
+                batch, nodes=nodes, cand=cand, U_mask=U, run_detection=False, need_choice=choice
+            )
             terms, _ = module.supervised(out, batch)
             module.total(terms).backward()
             return terms
+
         return run
 
     t_on, t_off = timed_pair(step(True), step(False), args.reps)
     same = all(torch.equal(a, b) for a, b in zip(step(True)().values(), step(False)().values()))
     t_off2, t_cl = timed_pair(step(False), step(False, module_cl), args.reps)
-    d_cl = max(abs(float(a) - float(b)) for a, b in zip(step(False)().values(),
-                                                          step(False, module_cl)().values()))
+    d_cl = max(
+        abs(float(a) - float(b))
+        for a, b in zip(step(False)().values(), step(False, module_cl)().values())
+    )
 
     with torch.no_grad():
         nodes = module.net.gt_nodes(batch)
@@ -107,6 +126,7 @@ def main() -> None:
                 c = conditional_marginals(unary, E_s, valid, 5, 0.5, None, "clamped")
                 if grad:
                     c.sum().backward()
+
         return run
 
     t_cg, t_cn = timed_pair(cond(True), cond(False), args.reps)
@@ -117,13 +137,22 @@ def main() -> None:
     K = module.net.sampler.K
     print(f"cpu preset, batch {args.batch}, K = {K}, {torch.get_num_threads()} threads")
     print(f"train step, need_choice on (f_I conditionals)  {t_on:8.1f} ms")
-    print(f"train step, need_choice off (f_NI)             {t_off:8.1f} ms  ratio {t_off / t_on:.2f}"
-          f"  (losses identical: {same})")
-    print(f"train step, need_choice off, channels_last     {t_cl:8.1f} ms  ratio {t_cl / t_off2:.2f}"
-          f"  (max loss difference {d_cl:.1e})")
+    print(
+        f"train step, need_choice off (f_NI)             {t_off:8.1f} ms  ratio {t_off / t_on:.2f}"
+        f"  (losses identical: {same})"
+    )
+    print(
+        f"train step, need_choice off, channels_last     {t_cl:8.1f} ms  ratio {t_cl / t_off2:.2f}"
+        f"  (max loss difference {d_cl:.1e})"
+    )
     print(f"conditionals + backward                         {t_cg:8.1f} ms")
-    print(f"conditionals, no autograd                       {t_cn:8.1f} ms  ratio {t_cn / t_cg:.2f}")
-    print(f"validation step (3 forwards)                    {t_val:8.1f} ms  = {t_val / t_on:.2f} train steps")
+    print(
+        f"conditionals, no autograd                       {t_cn:8.1f} ms  ratio {t_cn / t_cg:.2f}"
+    )
+    print(
+        f"validation step (3 forwards)                    {t_val:8.1f} ms  "
+        f"= {t_val / t_on:.2f} train steps"
+    )
 
 
 if __name__ == "__main__":

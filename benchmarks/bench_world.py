@@ -8,8 +8,8 @@ Prints, measured side by side in this process:
   off) and of LaneKeepingPolicy over --episodes seeds from --seed-start, side by side, with
   Wilson 95 % intervals and the paired discordant counts of the two experts. On the default
   merge cooperative cars yield only to a merger that commits, so the expert that counts on
-  them must beat the non-interactive one clearly, and the careless merger collides. "unsafe": a follower was forced to
-  brake harder than 4.5 m/s^2 (not a failure).
+  them must beat the non-interactive one clearly, and the careless merger collides. "unsafe": a
+  follower was forced to brake harder than 4.5 m/s^2 (not a failure).
 
     python benchmarks/bench_world.py --episodes 40 [--seed-start 30000] [--scenario merge]
 """
@@ -30,8 +30,14 @@ class NaiveMerger(ExpertDriver):
     """The careless merger: the expert minus gap acceptance; changes lane as soon as allowed."""
 
     def __init__(self, world: World):
-        super().__init__(world, min_gap=-1e3, front_headway=0.0, rear_headway=0.0,
-                         coop_rear_headway=0.0, ttc_min=0.0)
+        super().__init__(
+            world,
+            min_gap=-1e3,
+            front_headway=0.0,
+            rear_headway=0.0,
+            coop_rear_headway=0.0,
+            ttc_min=0.0,
+        )
 
 
 def steps_per_s(cfg: WorldConfig, steps: int, expert: bool) -> float:
@@ -59,10 +65,13 @@ def highway_env_steps_per_s(steps: int) -> float:
 
 def success_rate(cfg: WorldConfig, seeds: range, policy) -> dict:
     infos = [run_episode(cfg, s, policy=policy).info for s in seeds]
-    return {k: float(np.mean([i[k] for i in infos])) for k in
-            ("success", "collision", "offroad", "timeout", "unsafe")} | {
+    return {
+        k: float(np.mean([i[k] for i in infos]))
+        for k in ("success", "collision", "offroad", "timeout", "unsafe")
+    } | {
         "steps": float(np.mean([i["steps"] for i in infos])),
-        "per_episode": [bool(i["success"]) for i in infos]}
+        "per_episode": [bool(i["success"]) for i in infos],
+    }
 
 
 def main() -> None:
@@ -82,16 +91,25 @@ def main() -> None:
     seeds = range(args.seed_start, args.seed_start + args.episodes)
     print(f"{args.scenario}: {args.episodes} episodes each, seeds {seeds[0]}..{seeds[-1]}")
     runs = {}
-    for name, pol in (("expert", None), ("expert_ni", NonInteractiveExpert),
-                      ("careless merger", NaiveMerger), ("lane keeping", LaneKeepingPolicy)):
+    for name, pol in (
+        ("expert", None),
+        ("expert_ni", NonInteractiveExpert),
+        ("careless merger", NaiveMerger),
+        ("lane keeping", LaneKeepingPolicy),
+    ):
         r = runs[name] = success_rate(cfg, seeds, pol)
         lo, hi = wilson_interval(sum(r["per_episode"]), len(seeds))
-        print(f"{name:>15}: SR {r['success']:.3f} [{lo:.3f}, {hi:.3f}]  collision "
-              f"{r['collision']:.3f}  offroad {r['offroad']:.3f}  timeout {r['timeout']:.3f}  "
-              f"unsafe {r['unsafe']:.3f}  mean steps {r['steps']:.0f}", flush=True)
+        print(
+            f"{name:>15}: SR {r['success']:.3f} [{lo:.3f}, {hi:.3f}]  collision "
+            f"{r['collision']:.3f}  offroad {r['offroad']:.3f}  timeout {r['timeout']:.3f}  "
+            f"unsafe {r['unsafe']:.3f}  mean steps {r['steps']:.0f}",
+            flush=True,
+        )
     a, b = (np.array(runs[k]["per_episode"]) for k in ("expert", "expert_ni"))
-    print(f"expert vs expert_ni, same seeds: only expert {int((a & ~b).sum())}, only "
-          f"expert_ni {int((~a & b).sum())} (discordant pairs)")
+    print(
+        f"expert vs expert_ni, same seeds: only expert {int((a & ~b).sum())}, only "
+        f"expert_ni {int((~a & b).sum())} (discordant pairs)"
+    )
 
 
 if __name__ == "__main__":

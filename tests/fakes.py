@@ -7,13 +7,19 @@ import math
 import torch
 
 from inmp import PEDESTRIAN, VEHICLE
-from inmp.data.sample import Batch, NUM_CAMERAS
+from inmp.data.sample import NUM_CAMERAS, Batch
 
 
 def random_rig(B: int, H: int, W: int) -> tuple[torch.Tensor, torch.Tensor]:
     """nuScenes-like yaws, OpenCV camera axes, 1.5 m high; intrinsics for H x W."""
     yaws = [0.0, 55.0, -55.0, 180.0, 110.0, -110.0]
-    K = torch.tensor([[W / 2 / math.tan(math.radians(35)), 0, W / 2], [0, W / 2 / math.tan(math.radians(35)), H / 2], [0, 0, 1.0]])
+    K = torch.tensor(
+        [
+            [W / 2 / math.tan(math.radians(35)), 0, W / 2],
+            [0, W / 2 / math.tan(math.radians(35)), H / 2],
+            [0, 0, 1.0],
+        ]
+    )
     c2e = []
     for yd in yaws:
         y = math.radians(yd)
@@ -27,8 +33,17 @@ def random_rig(B: int, H: int, W: int) -> tuple[torch.Tensor, torch.Tensor]:
     return K.expand(B, NUM_CAMERAS, 3, 3).clone(), torch.stack(c2e).expand(B, -1, -1, -1).clone()
 
 
-def random_batch(B: int, image_size, map_size, T: int = 5, N: int = 6, F: int = 8, M: int = 4,
-                 flow: bool = False, seed: int = 0) -> Batch:
+def random_batch(
+    B: int,
+    image_size,
+    map_size,
+    T: int = 5,
+    N: int = 6,
+    F: int = 8,
+    M: int = 4,
+    flow: bool = False,
+    seed: int = 0,
+) -> Batch:
     g = torch.Generator().manual_seed(seed)
     H, W = image_size
     intr, c2e = random_rig(B, H, W)
@@ -57,13 +72,22 @@ def random_batch(B: int, image_size, map_size, T: int = 5, N: int = 6, F: int = 
     route[..., 0] = torch.arange(20) * 3.0
     return Batch(
         images=torch.randint(0, 255, (B, T, NUM_CAMERAS, 3, H, W), generator=g, dtype=torch.uint8),
-        intrinsics=intr, cam_to_ego=c2e, ego_past_poses=poses,
+        intrinsics=intr,
+        cam_to_ego=c2e,
+        ego_past_poses=poses,
         hd_map=(torch.rand(B, M, *map_size, generator=g) > 0.5).float(),
-        agent_boxes=boxes * valid[..., None], agent_cls=cls * valid, agent_valid=valid,
-        agent_past=past, agent_past_valid=valid[..., None].expand(-1, -1, T).clone(),
-        agent_future=fut, agent_future_valid=valid[..., None].expand(-1, -1, F).clone(),
-        ego_past=torch.zeros(B, T, 3), ego_future=ego_fut, ego_speed=torch.full((B,), 4.0),
-        ego_size=torch.tensor([1.9, 4.5]).expand(B, 2).clone(), route=route,
+        agent_boxes=boxes * valid[..., None],
+        agent_cls=cls * valid,
+        agent_valid=valid,
+        agent_past=past,
+        agent_past_valid=valid[..., None].expand(-1, -1, T).clone(),
+        agent_future=fut,
+        agent_future_valid=valid[..., None].expand(-1, -1, F).clone(),
+        ego_past=torch.zeros(B, T, 3),
+        ego_future=ego_fut,
+        ego_speed=torch.full((B,), 4.0),
+        ego_size=torch.tensor([1.9, 4.5]).expand(B, 2).clone(),
+        route=route,
         command=torch.zeros(B, dtype=torch.int64),
         flow=torch.randn(B, T, NUM_CAMERAS, 2, H, W, generator=g) if flow else None,
         meta=[{"source": "fake"}] * B,

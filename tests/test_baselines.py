@@ -20,16 +20,38 @@ IMG, MAP, F, T = (32, 88), (32, 32), 8, 5
 
 
 def small(name: str) -> BaselineConfig:
-    return BaselineConfig(name=name, backbone="mobilenetv3_small_050", feat_dim=16, speed_dim=8,
-                          hidden=32, branch_hidden=16, future=F, num_past=T, image_size=IMG)
+    return BaselineConfig(
+        name=name,
+        backbone="mobilenetv3_small_050",
+        feat_dim=16,
+        speed_dim=8,
+        hidden=32,
+        branch_hidden=16,
+        future=F,
+        num_past=T,
+        image_size=IMG,
+    )
 
 
 def job_cfg(name: str, **baseline) -> dict:
-    return {"baseline": {"name": name, "backbone": "mobilenetv3_small_050", "feat_dim": 16,
-                         "speed_dim": 8, "hidden": 32, "branch_hidden": 16, "loss": "l1", **baseline}
-            if name != "ego_mlp" else {"name": name, "hidden": 32, "loss": "l1", **baseline},
-            "model": {"image_size": list(IMG), "num_past": T, "sampler": {"future": F, "dt": 0.5}},
-            "optim": {"lr": 1e-3, "scheduler": "none"}, "trainer": {"max_steps": 10}, "seed": 0}
+    return {
+        "baseline": {
+            "name": name,
+            "backbone": "mobilenetv3_small_050",
+            "feat_dim": 16,
+            "speed_dim": 8,
+            "hidden": 32,
+            "branch_hidden": 16,
+            "loss": "l1",
+            **baseline,
+        }
+        if name != "ego_mlp"
+        else {"name": name, "hidden": 32, "loss": "l1", **baseline},
+        "model": {"image_size": list(IMG), "num_past": T, "sampler": {"future": F, "dt": 0.5}},
+        "optim": {"lr": 1e-3, "scheduler": "none"},
+        "trainer": {"max_steps": 10},
+        "seed": 0,
+    }
 
 
 def net_inputs(b):
@@ -55,7 +77,9 @@ def test_branch_selected_by_command_equals_that_branch_run_by_hand(name):
     with torch.no_grad():
         out = net(*net_inputs(b))
         h = net.embed(b.images, b.ego_past, b.ego_speed)
-        by_hand = torch.stack([net.branches.branch(h[i:i + 1], int(k))[0] for i, k in enumerate(b.command)])
+        by_hand = torch.stack(
+            [net.branches.branch(h[i : i + 1], int(k))[0] for i, k in enumerate(b.command)]
+        )
         other = net(b.images, b.ego_past, b.ego_speed, (b.command + 1) % 3)
     assert out.shape == (3, F, 2)
     torch.testing.assert_close(out, by_hand)
@@ -147,15 +171,37 @@ def test_bad_configs_name_the_key():
 def test_cli_trains_each_baseline_with_an_l2_min_checkpoint(name, tmp_path_factory):
     root = tmp_path_factory.getbasetemp() / "baselines_cli"  # one data cache for the three runs
     root.mkdir(exist_ok=True)
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("WANDB", "LOCAL_RANK", "MASTER_"))}
-    env.update(INMP_OUTPUT_ROOT=str(root / "outputs"), INMP_CACHE_DIR=str(root / "cache"),
-               OMP_NUM_THREADS="1", HYDRA_FULL_ERROR="1", HOME=str(root))
+    env = {
+        k: v for k, v in os.environ.items() if not k.startswith(("WANDB", "LOCAL_RANK", "MASTER_"))
+    }
+    env.update(
+        INMP_OUTPUT_ROOT=str(root / "outputs"),
+        INMP_CACHE_DIR=str(root / "cache"),
+        OMP_NUM_THREADS="1",
+        HYDRA_FULL_ERROR="1",
+        HOME=str(root),
+    )
     run = root / name
-    args = [f"experiment={name}", "data=synthetic_tiny", "model=tiny", "logger=csv",
-            "trainer.max_steps=3", "trainer.val_check_interval=3", "data.batch_size=2",
-            "data.num_workers=0", "trainer.limit_val_batches=2", f"hydra.run.dir={run}"]
-    proc = subprocess.run([sys.executable, "-m", "inmp.train", *args], env=env, cwd=root,
-                          capture_output=True, text=True, timeout=600)
+    args = [
+        f"experiment={name}",
+        "data=synthetic_tiny",
+        "model=tiny",
+        "logger=csv",
+        "trainer.max_steps=3",
+        "trainer.val_check_interval=3",
+        "data.batch_size=2",
+        "data.num_workers=0",
+        "trainer.limit_val_batches=2",
+        f"hydra.run.dir={run}",
+    ]
+    proc = subprocess.run(
+        [sys.executable, "-m", "inmp.train", *args],
+        env=env,
+        cwd=root,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr[-4000:]
     rec = json.loads((run / "metrics.json").read_text())
     assert rec["status"] == "completed" and rec["stage"] == "baseline"

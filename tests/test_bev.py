@@ -77,8 +77,10 @@ def test_lift_splat_equals_naive_loop():
     K = torch.tensor([[20.0, 0.0, 12.0], [0.0, 20.0, 8.0], [0.0, 0.0, 1.0]]).repeat(B, C, 1, 1)
     K[1, :, 0, 0] = 14.0
     c2e = torch.stack(
-        [torch.stack([_rig(0.3, (1.0, 0.2, 1.5)), _rig(2.5, (-0.5, 0.4, 1.4))]),
-         torch.stack([_rig(-1.2, (0.3, -0.6, 1.6)), _rig(math.pi, (-1.0, 0.0, 1.5))])]
+        [
+            torch.stack([_rig(0.3, (1.0, 0.2, 1.5)), _rig(2.5, (-0.5, 0.4, 1.4))]),
+            torch.stack([_rig(-1.2, (0.3, -0.6, 1.6)), _rig(math.pi, (-1.0, 0.0, 1.5))]),
+        ]
     )
     ctx = torch.randn(B, T, C, Cf, h, w, generator=g)
     logits = torch.randn(B, T, C, len(bins), h, w, generator=g)
@@ -164,8 +166,12 @@ def test_index_cache_reused_per_calibration_and_bounded():
     out_b = ls(ctx, logits, K, rig_b)
     assert ls.cache_misses == 2 and not torch.allclose(out_a, out_b)
     # A batch mixing both rigs hits the cache and keeps each element's own geometry.
-    both = ls(ctx.repeat(2, 1, 1, 1, 1, 1), logits.repeat(2, 1, 1, 1, 1, 1), K.repeat(2, 1, 1, 1),
-              torch.cat([rig_b, rig_a]))
+    both = ls(
+        ctx.repeat(2, 1, 1, 1, 1, 1),
+        logits.repeat(2, 1, 1, 1, 1, 1),
+        K.repeat(2, 1, 1, 1),
+        torch.cat([rig_b, rig_a]),
+    )
     assert (ls.cache_misses, ls.cache_hits) == (2, 3)
     torch.testing.assert_close(both, torch.cat([out_b, out_a]))
     ls(ctx, logits, K, _rig(0.0, (0.0, 2.0, 1.5)).view(1, 1, 4, 4))
@@ -175,13 +181,17 @@ def test_index_cache_reused_per_calibration_and_bounded():
 def _inputs(cfg, B=1, flow=False, seed=0):
     g = torch.Generator().manual_seed(seed)
     T, C, (H, W) = cfg.num_past, cfg.num_cameras, cfg.image_size
-    K = torch.tensor([[0.8 * W, 0.0, W / 2], [0.0, 0.8 * W, H / 2], [0.0, 0.0, 1.0]]).repeat(B, C, 1, 1)
+    K = torch.tensor([[0.8 * W, 0.0, W / 2], [0.0, 0.8 * W, H / 2], [0.0, 0.0, 1.0]]).repeat(
+        B, C, 1, 1
+    )
     yaws = [0.0, 0.9, -0.9, math.pi, 2.2, -2.2][:C]
     c2e = torch.stack([_rig(y, (0.0, 0.0, 1.5)) for y in yaws]).repeat(B, 1, 1, 1)
     poses = torch.stack([_pose(x=-1.0 * (T - 1 - t)) for t in range(T)]).repeat(B, 1, 1, 1)
     return dict(
         images=torch.randint(0, 256, (B, T, C, 3, H, W), dtype=torch.uint8, generator=g),
-        intrinsics=K, cam_to_ego=c2e, ego_past_poses=poses,
+        intrinsics=K,
+        cam_to_ego=c2e,
+        ego_past_poses=poses,
         hd_map=torch.rand(B, cfg.map_channels, *cfg.grid.shape, generator=g),
         flow=torch.randn(B, T, C, 2, H, W, generator=g) if flow else None,
     )

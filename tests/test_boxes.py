@@ -49,14 +49,23 @@ def test_corners_are_ccw_and_placed():
     # yaw 90 deg: the heading is +y, so the front-right corner is at (x + w/2, y + l/2).
     expected = torch.tensor([[2.0, 4.0], [0.0, 4.0], [0.0, 0.0], [2.0, 0.0]], dtype=torch.float64)
     assert torch.allclose(c, expected, atol=1e-12)
-    shoelace = 0.5 * sum(c[i, 0] * c[(i + 1) % 4, 1] - c[i, 1] * c[(i + 1) % 4, 0] for i in range(4))
+    shoelace = 0.5 * sum(
+        c[i, 0] * c[(i + 1) % 4, 1] - c[i, 1] * c[(i + 1) % 4, 0] for i in range(4)
+    )
     assert shoelace.item() == pytest.approx(8.0)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_iou_analytic_cases(dtype):
     a = torch.tensor(
-        [[0, 0, 2, 4, 0.3], [0, 0, 2, 4, 0], [0, 0, 2, 4, 0], [3, -1, 2, 2, 0.7], [0, 0, 2, 2, 0], [5, 5, 1, 3, 1.0]],
+        [
+            [0, 0, 2, 4, 0.3],
+            [0, 0, 2, 4, 0],
+            [0, 0, 2, 4, 0],
+            [3, -1, 2, 2, 0.7],
+            [0, 0, 2, 2, 0],
+            [5, 5, 1, 3, 1.0],
+        ],
         dtype=dtype,
     )
     b = torch.tensor(
@@ -109,7 +118,9 @@ def test_bad_box_shape_raises():
 
 
 def test_nms_keeps_best_of_overlapping_and_separate_boxes():
-    boxes = torch.tensor([[0, 0, 2, 4, 0], [0.2, 0, 2, 4, 0.05], [10, 0, 2, 4, 0], [0, 0, 2, 4, 1.0]])
+    boxes = torch.tensor(
+        [[0, 0, 2, 4, 0], [0.2, 0, 2, 4, 0.05], [10, 0, 2, 4, 0], [0, 0, 2, 4, 1.0]]
+    )
     scores = torch.tensor([0.6, 0.9, 0.5, 0.1])
     keep = rotated_nms(boxes, scores, iou_thresh=0.3)
     # box 1 beats box 0 (overlapping); box 2 is far away; box 3 overlaps box 1 at 0.3 < IoU.
@@ -126,13 +137,17 @@ def test_nms_matches_python_greedy_reference():
     boxes = _random_boxes(60, gen, extent=6.0)
     scores = torch.rand(60, generator=gen, dtype=torch.float64)
     labels = torch.randint(1, 3, (60,), generator=gen)
-    iou = rotated_iou_pairs(boxes.repeat_interleave(60, 0), boxes.repeat(60, 1)).view(60, 60).tolist()
+    iou = (
+        rotated_iou_pairs(boxes.repeat_interleave(60, 0), boxes.repeat(60, 1)).view(60, 60).tolist()
+    )
     for thr in (0.1, 0.4):
         for lab in (None, labels):
             order = sorted(range(60), key=lambda i: -scores[i].item())
             keep_ref = []
             for i in order:
-                if all((lab is not None and lab[i] != lab[j]) or iou[i][j] <= thr for j in keep_ref):
+                if all(
+                    (lab is not None and lab[i] != lab[j]) or iou[i][j] <= thr for j in keep_ref
+                ):
                     keep_ref.append(i)
             got = rotated_nms(boxes, scores, thr, labels=lab).tolist()
             assert got == keep_ref
@@ -141,7 +156,10 @@ def test_nms_matches_python_greedy_reference():
 
 def test_encode_decode_round_trip():
     gen = torch.Generator().manual_seed(6)
-    boxes = torch.cat((_random_boxes(50, gen, 40.0), torch.randn(50, 2, generator=gen, dtype=torch.float64) * 8), 1)
+    boxes = torch.cat(
+        (_random_boxes(50, gen, 40.0), torch.randn(50, 2, generator=gen, dtype=torch.float64) * 8),
+        1,
+    )
     anchors = _random_boxes(50, gen, 40.0)
     for vel_scale in (1.0, 10.0):
         reg = encode_boxes(boxes, anchors, vel_scale)
@@ -149,7 +167,9 @@ def test_encode_decode_round_trip():
         assert torch.allclose(reg[:, 4] ** 2 + reg[:, 5] ** 2, torch.ones(50, dtype=torch.float64))
         back = decode_boxes(reg, anchors, vel_scale)
         assert torch.allclose(back[:, [0, 1, 2, 3, 5, 6]], boxes[:, [0, 1, 2, 3, 5, 6]], atol=1e-9)
-        assert torch.allclose(wrap_angle(back[:, 4] - boxes[:, 4]), torch.zeros(50, dtype=torch.float64), atol=1e-9)
+        assert torch.allclose(
+            wrap_angle(back[:, 4] - boxes[:, 4]), torch.zeros(50, dtype=torch.float64), atol=1e-9
+        )
     # Hand case: the anchor itself encodes to zeros (cos 1) and dx is normalised by the diagonal.
     a = torch.tensor([[1.0, 2.0, 3.0, 4.0, 0.5]])
     reg = encode_boxes(torch.tensor([[6.0, 2.0, 3.0, 4.0, 0.5, 0.0, 0.0]]), a)

@@ -23,15 +23,26 @@ TESTS = Path(__file__).resolve().parent
 
 
 def tree_hashes(root: Path) -> dict[str, str]:
-    return {str(p.relative_to(root)): hashlib.sha1(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(root)): hashlib.sha1(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
 
 
 def _can_mount_read_only(tmp_path: Path) -> bool:
     if not shutil.which("unshare"):
         return False
-    probe = subprocess.run(["unshare", "-m", "sh", "-c", f"mount --bind {tmp_path} {tmp_path} && "
-                            f"mount -o remount,ro,bind {tmp_path} {tmp_path}"], capture_output=True)
+    probe = subprocess.run(
+        [
+            "unshare",
+            "-m",
+            "sh",
+            "-c",
+            f"mount --bind {tmp_path} {tmp_path} && mount -o remount,ro,bind {tmp_path} {tmp_path}",
+        ],
+        capture_output=True,
+    )
     return probe.returncode == 0
 
 
@@ -50,11 +61,22 @@ def test_complete_cache_on_a_read_only_filesystem_is_usable(tmp_path):
         "print('batch', tuple(b.images.shape))\n"
     )
     proc = subprocess.run(
-        ["unshare", "-m", "sh", "-c", f'mount --bind {cache} {cache} && mount -o remount,ro,bind '
-         f'{cache} {cache} && touch {cache}/probe 2>/dev/null && exit 9; exec "$0" "$@"',
-         sys.executable, "-c", script],
-        capture_output=True, text=True, timeout=300,
-        env={**os.environ, "PYTHONPATH": str(TESTS), "OMP_NUM_THREADS": "1"})
+        [
+            "unshare",
+            "-m",
+            "sh",
+            "-c",
+            f"mount --bind {cache} {cache} && mount -o remount,ro,bind "
+            f'{cache} {cache} && touch {cache}/probe 2>/dev/null && exit 9; exec "$0" "$@"',
+            sys.executable,
+            "-c",
+            script,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "PYTHONPATH": str(TESTS), "OMP_NUM_THREADS": "1"},
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]  # 9: the mount was not read-only
     assert "batch (4, 5, 6, 3, 16, 40)" in proc.stdout
     assert tree_hashes(cache) == before
@@ -92,8 +114,10 @@ def test_regenerated_corrupt_entry_is_logged_by_name(tmp_path, caplog):
     with caplog.at_level(logging.WARNING, logger="inmp.data.store"):
         assert store.ensure([0, 1]) == [1]
     warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
-    assert warned == [f"cache entry {store.path(1)} is incomplete or corrupt (missing sidecar, "
-                      "or size / sha1 differ from it): regenerating it"]
+    assert warned == [
+        f"cache entry {store.path(1)} is incomplete or corrupt (missing sidecar, "
+        "or size / sha1 differ from it): regenerating it"
+    ]
     assert store.path(0).read_bytes() == good
     caplog.clear()
     with caplog.at_level(logging.WARNING, logger="inmp.data.store"):

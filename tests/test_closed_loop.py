@@ -1,4 +1,5 @@
-"""inmp.closed_loop: the plan tracker, live Samples vs the dataset's, references, episodes, video."""
+"""inmp.closed_loop: the plan tracker, live Samples vs the dataset's, references, episodes,
+video."""
 
 from __future__ import annotations
 
@@ -20,15 +21,33 @@ from inmp.metrics.closed_loop import ClosedLoopStats
 from inmp.world.expert import ExpertDriver
 from inmp.world.sim import World, WorldConfig
 
-EMPTY_ROAD = dict(scenario="highway", lanes=3, vehicles=0, pedestrians=0, inflow=False,
-                  ego_speed=15.0, duration_s=30.0)
+EMPTY_ROAD = dict(
+    scenario="highway",
+    lanes=3,
+    vehicles=0,
+    pedestrians=0,
+    inflow=False,
+    ego_speed=15.0,
+    duration_s=30.0,
+)
 TINY_DATA = {  # conf/data/synthetic_tiny.yaml, merge only
-    "image_size": [32, 88], "grid": {"x_min": -24.0, "x_max": 24.0, "y_min": -24.0, "y_max": 24.0, "res": 1.5},
+    "image_size": [32, 88],
+    "grid": {"x_min": -24.0, "x_max": 24.0, "y_min": -24.0, "y_max": 24.0, "res": 1.5},
     "worlds": [{"scenario": "merge", "duration_s": 8.0, "vehicles": 6, "pedestrians": 2}],
-    "world_weights": None, "weathers": ["rain_day"], "codec": "jpg", "jpeg_quality": 90,
+    "world_weights": None,
+    "weathers": ["rain_day"],
+    "codec": "jpg",
+    "jpeg_quality": 90,
 }
-WINDOW = {"past": 5, "future": 8, "stride": 1, "max_agents": 8, "route_points": 20,
-          "route_spacing": 3.0, "agent_margin": 2.0}
+WINDOW = {
+    "past": 5,
+    "future": 8,
+    "stride": 1,
+    "max_agents": 8,
+    "route_points": 20,
+    "route_spacing": 3.0,
+    "agent_margin": 2.0,
+}
 
 
 def _track(reference, steps: int = 60, speed: float = 12.0):
@@ -54,8 +73,11 @@ def test_plan_to_world_inverts_the_ego_frame():
     world = np.array([[20.0, 1.0, 0.9], [25.0, 4.0, 1.2]])
     np.testing.assert_allclose(plan_to_world(to_frame_xyyaw(pose, world), pose), world, atol=1e-12)
     # a point 1 m ahead of a car heading +90 deg is 1 m up in y
-    np.testing.assert_allclose(plan_to_world(np.array([[1.0, 0.0, 0.0]]), np.array([0, 0, np.pi / 2])),
-                               [[0.0, 1.0, np.pi / 2]], atol=1e-12)
+    np.testing.assert_allclose(
+        plan_to_world(np.array([[1.0, 0.0, 0.0]]), np.array([0, 0, np.pi / 2])),
+        [[0.0, 1.0, np.pi / 2]],
+        atol=1e-12,
+    )
 
 
 def test_tracker_converges_onto_a_straight_plan_2m_to_the_left():
@@ -64,10 +86,10 @@ def test_tracker_converges_onto_a_straight_plan_2m_to_the_left():
 
     st, _, y0 = _track(line)
     err = st[:, 1] - (y0 + 2.0)
-    assert abs(err[0]) > 1.5                      # starts 2 m off ...
-    assert np.abs(err[40:]).max() < 0.05          # ... on the line after 4 s
+    assert abs(err[0]) > 1.5  # starts 2 m off ...
+    assert np.abs(err[40:]).max() < 0.05  # ... on the line after 4 s
     assert np.abs(np.hypot(st[40:, 3], st[40:, 4]) - 12.0).max() < 0.1  # at the planned speed
-    assert np.abs(st[40:, 2]).max() < 0.02        # heading along the line
+    assert np.abs(st[40:, 2]).max() < 0.02  # heading along the line
 
 
 def test_tracker_follows_a_left_circle():
@@ -81,8 +103,8 @@ def test_tracker_follows_a_left_circle():
     st, x0, y0 = _track(circle)
     radial = np.hypot(st[:, 0] - x0, st[:, 1] - (y0 + R)) - R
     turned = np.arctan2(st[-1, 0] - x0, y0 + R - st[-1, 1])
-    assert turned > 0.45                          # it really drove ~30 deg around the circle
-    assert np.abs(radial[20:]).max() < 0.35       # within 35 cm of the arc (pure pursuit cuts in)
+    assert turned > 0.45  # it really drove ~30 deg around the circle
+    assert np.abs(radial[20:]).max() < 0.35  # within 35 cm of the arc (pure pursuit cuts in)
     assert np.abs(np.hypot(st[30:, 3], st[30:, 4]) - 12.0).max() < 0.1
 
 
@@ -107,22 +129,42 @@ def test_live_samples_equal_the_dataset_samples_of_the_same_episode(stored, flow
     world_kw, weather = draw_world(TINY_DATA, seed)
     world = World(WorldConfig.from_dict(world_kw), seed)
     driver = ExpertDriver(world)
-    obs = LiveObserver({"image_size": TINY_DATA["image_size"], "grid": TINY_DATA["grid"],
-                        "window": WINDOW, "synthetic": TINY_DATA}, weather)
+    obs = LiveObserver(
+        {
+            "image_size": TINY_DATA["image_size"],
+            "grid": TINY_DATA["grid"],
+            "window": WINDOW,
+            "synthetic": TINY_DATA,
+        },
+        weather,
+    )
     checked = 0
     for step in range(31):
         obs.record(world)
         if step in (20, 30):
             live, ref = obs.sample(world, flow=flow), ds[by_step[step]]
-            for name in ("images", "hd_map", "ego_past_poses", "ego_past", "ego_speed", "ego_size",
-                         "route", "command", "intrinsics", "cam_to_ego"):
-                torch.testing.assert_close(getattr(live, name), getattr(ref, name), atol=1e-5, rtol=0,
-                                           msg=name)
+            for name in (
+                "images",
+                "hd_map",
+                "ego_past_poses",
+                "ego_past",
+                "ego_speed",
+                "ego_size",
+                "route",
+                "command",
+                "intrinsics",
+                "cam_to_ego",
+            ):
+                torch.testing.assert_close(
+                    getattr(live, name), getattr(ref, name), atol=1e-5, rtol=0, msg=name
+                )
             if flow:
                 torch.testing.assert_close(live.flow, ref.flow, atol=1e-6, rtol=0)
                 assert float(live.flow.abs().mean()) > 0.01
             assert bool(ref.agent_valid.any()) and not bool(live.agent_valid.any())
-            assert not bool(live.agent_future_valid.any()) and float(live.ego_future.abs().sum()) == 0
+            assert (
+                not bool(live.agent_future_valid.any()) and float(live.ego_future.abs().sum()) == 0
+            )
             checked += 1
         world.step(*driver.act())
     assert checked == 2
@@ -131,7 +173,9 @@ def test_live_samples_equal_the_dataset_samples_of_the_same_episode(stored, flow
 def test_episode_start_is_padded_with_the_first_frame(stored):
     world_kw, weather = draw_world(TINY_DATA, 31)
     world = World(WorldConfig.from_dict(world_kw), 31)
-    obs = LiveObserver({"image_size": [32, 88], "grid": TINY_DATA["grid"], "window": WINDOW}, weather)
+    obs = LiveObserver(
+        {"image_size": [32, 88], "grid": TINY_DATA["grid"], "window": WINDOW}, weather
+    )
     obs.record(world)
     s = obs.sample(world, flow=True)
     assert s.images.shape == (5, 6, 3, 32, 88)
@@ -159,8 +203,12 @@ def test_expert_succeeds_and_lane_keeper_fails_in_the_loop():
     stats = ClosedLoopStats()
     stats.update(expert + keeper)
     out = stats.compute()
-    assert float(out["SR"]) == pytest.approx(2 / 3) and float(out["offroad_rate"]) == pytest.approx(1 / 3)
-    rl = sum(e["on_route_time"] for e in expert + keeper) / sum(e["drive_time"] for e in expert + keeper)
+    assert float(out["SR"]) == pytest.approx(2 / 3) and float(out["offroad_rate"]) == pytest.approx(
+        1 / 3
+    )
+    rl = sum(e["on_route_time"] for e in expert + keeper) / sum(
+        e["drive_time"] for e in expert + keeper
+    )
     assert float(out["RL"]) == pytest.approx(rl)
 
 
@@ -177,7 +225,7 @@ def test_max_steps_ends_an_episode_as_a_timeout_and_video_is_written(tmp_path):
             break
         frames.append(f)
     assert len(frames) == 13 and frames[0].shape == (656, 480, 3)
-    assert frames[0][:88].mean() > 100           # sky of the front camera, not black
+    assert frames[0][:88].mean() > 100  # sky of the front camera, not black
     assert not np.array_equal(frames[0], frames[-1])
 
 
@@ -210,7 +258,9 @@ def test_gt_perception_keeps_the_present_ground_truth_and_blanks_every_future(st
             world.step(*driver.act())
     live = obs.sample(world)
     for name in ("agent_boxes", "agent_cls", "agent_valid", "agent_past", "agent_past_valid"):
-        torch.testing.assert_close(getattr(live, name), getattr(ref, name), atol=1e-5, rtol=0, msg=name)
+        torch.testing.assert_close(
+            getattr(live, name), getattr(ref, name), atol=1e-5, rtol=0, msg=name
+        )
     assert not bool(live.agent_future_valid.any()) and float(live.agent_future.abs().sum()) == 0
     assert float(live.ego_future.abs().sum()) == 0
     # by hand from world.agents(): every non-ego agent inside the grid (+ margin), each valid box
@@ -218,8 +268,12 @@ def test_gt_perception_keeps_the_present_ground_truth_and_blanks_every_future(st
     ag, pose = world.agents(), world.ego_state()[:3]
     rel = to_frame_xyyaw(pose, ag["states"][:, :3].astype(np.float64))
     g, m = TINY_DATA["grid"], WINDOW["agent_margin"]
-    inside = ((rel[:, 0] >= g["x_min"] - m) & (rel[:, 0] < g["x_max"] + m)
-              & (rel[:, 1] >= g["y_min"] - m) & (rel[:, 1] < g["y_max"] + m))
+    inside = (
+        (rel[:, 0] >= g["x_min"] - m)
+        & (rel[:, 0] < g["x_max"] + m)
+        & (rel[:, 1] >= g["y_min"] - m)
+        & (rel[:, 1] < g["y_max"] + m)
+    )
     inside[0] = False
     boxes, valid = live.agent_boxes.double().numpy(), live.agent_valid.numpy()
     assert 0 < int(valid.sum()) == min(int(inside.sum()), WINDOW["max_agents"])
@@ -276,13 +330,17 @@ def test_modes_reach_the_policy_and_are_rejected_where_they_do_not_apply():
     assert apply_planner_mode(module, None) == "interactive"
     assert apply_planner_mode(module, "non_interactive") == "non_interactive"
     assert module.net.planner_cfg["mode"] == "non_interactive"
-    cfg = {"baseline": {"name": "ego_mlp", "hidden": 16, "loss": "l1"},
-           "model": {"image_size": [32, 88], "num_past": 5, "sampler": {"future": 8, "dt": 0.5}},
-           "optim": {"lr": 1e-3, "scheduler": "none"}, "seed": 0}
+    cfg = {
+        "baseline": {"name": "ego_mlp", "hidden": 16, "loss": "l1"},
+        "model": {"image_size": [32, 88], "num_past": 5, "sampler": {"future": 8, "dt": 0.5}},
+        "optim": {"lr": 1e-3, "scheduler": "none"},
+        "seed": 0,
+    }
     baseline = BaselineModule(cfg).eval()
     assert apply_planner_mode(baseline, None) is None
     with pytest.raises(ValueError, match="planner_mode=interactive needs an INMP checkpoint"):
         apply_planner_mode(baseline, "interactive")
     batch = random_batch(2, (32, 88), (32, 32))
-    torch.testing.assert_close(baseline.plan(batch, perception="gt")["ego_plan"],
-                               baseline.plan(batch)["ego_plan"])  # accepted, and ignored
+    torch.testing.assert_close(
+        baseline.plan(batch, perception="gt")["ego_plan"], baseline.plan(batch)["ego_plan"]
+    )  # accepted, and ignored

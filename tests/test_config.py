@@ -53,8 +53,13 @@ def test_unknown_key_is_rejected(tmp_path):
 
 
 def test_ablation_variants_set_the_toggles(tmp_path):
-    want = {"a": (False, False, False), "b": (True, True, False), "c": (True, False, True),
-            "d": (False, True, True), "e": (True, True, True)}
+    want = {
+        "a": (False, False, False),
+        "b": (True, True, False),
+        "c": (True, False, True),
+        "d": (False, True, True),
+        "e": (True, True, True),
+    }
     for v, (do, dp, df) in want.items():
         cfg = _compose(["experiment=inmp_s", f"+ablation={v}"], tmp_path)
         assert (cfg.loss.do, cfg.loss.dp, cfg.loss.df) == (do, dp, df)

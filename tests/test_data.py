@@ -16,7 +16,14 @@ import torch
 import inmp
 from inmp.data.flow import FlowStore
 from inmp.data.sample import Batch
-from inmp.data.store import EpisodeStore, StoredEpisode, StoreError, config_key, encode_frames, pack_maps
+from inmp.data.store import (
+    EpisodeStore,
+    StoredEpisode,
+    StoreError,
+    config_key,
+    encode_frames,
+    pack_maps,
+)
 from inmp.data.synthetic import SyntheticDataset
 from inmp.data.windows import WindowConfig, resample_route, window_geometry, window_t0_frames
 from inmp.grid import BevGrid
@@ -46,8 +53,15 @@ def fake_generator(gen_cfg: dict, seed: int) -> StoredEpisode:
     a = 5
     states = np.zeros((STEPS, a, 5), np.float32)
     s_ego = SPEED * t + seed  # the seed shifts the start, so episodes differ
-    for i, (s, lat, v) in enumerate([(s_ego, 0.0, SPEED), (s_ego + 15, 0.0, SPEED), (np.full(STEPS, 30.0), 6.0, 0.0),
-                                     (s_ego + 500, 0.0, SPEED), (s_ego - 8, 3.5, SPEED)]):
+    for i, (s, lat, v) in enumerate(
+        [
+            (s_ego, 0.0, SPEED),
+            (s_ego + 15, 0.0, SPEED),
+            (np.full(STEPS, 30.0), 6.0, 0.0),
+            (s_ego + 500, 0.0, SPEED),
+            (s_ego - 8, 3.5, SPEED),
+        ]
+    ):
         states[:, i, :2] = _along(s, lat)
         states[:, i, 2] = ROAD_YAW if v else ROAD_YAW + np.pi / 2
         states[:, i, 3:5] = v * np.array([np.cos(ROAD_YAW), np.sin(ROAD_YAW)])
@@ -57,20 +71,41 @@ def fake_generator(gen_cfg: dict, seed: int) -> StoredEpisode:
     size = np.tile(np.array([4.5, 1.9, 1.5], np.float32), (a, 1))
     size[2] = (0.6, 0.6, 1.8)
     lane = Lane(_along(np.arange(-20.0, 400.0, 10.0)), 3.5, 1, 2, "main", "main/0")
-    road = RoadGeometry([lane], [], [np.stack([_along(0, 5), _along(300, 5), _along(300, 7), _along(0, 7)])])
-    ep = Episode(0.1, states, valid, cls, size, np.full((a, 3), 128, np.uint8), lane.centreline.astype(np.float32),
-                 np.zeros(STEPS, np.int64), road, {"scenario": "fake", "seed": seed})
+    road = RoadGeometry(
+        [lane], [], [np.stack([_along(0, 5), _along(300, 5), _along(300, 7), _along(0, 7)])]
+    )
+    ep = Episode(
+        0.1,
+        states,
+        valid,
+        cls,
+        size,
+        np.full((a, 3), 128, np.uint8),
+        lane.centreline.astype(np.float32),
+        np.zeros(STEPS, np.int64),
+        road,
+        {"scenario": "fake", "seed": seed},
+    )
     h, w = gen_cfg["image_size"]
     tex = np.random.default_rng(seed).integers(0, 255, (6, h, w + 64, 3), dtype=np.uint8)
-    tex = np.stack([np.repeat(np.repeat(c[::4, ::4], 4, 0), 4, 1)[:h, : w + 64] for c in tex])  # blocky = trackable
+    tex = np.stack(
+        [np.repeat(np.repeat(c[::4, ::4], 4, 0), 4, 1)[:h, : w + 64] for c in tex]
+    )  # blocky = trackable
     steps = np.arange(0, STEPS, 5)
-    frames = [np.ascontiguousarray(np.roll(tex, 2 * k, axis=2)[:, :, 32 : 32 + w]) for k in range(len(steps))]
+    frames = [
+        np.ascontiguousarray(np.roll(tex, 2 * k, axis=2)[:, :, 32 : 32 + w])
+        for k in range(len(steps))
+    ]
     grid = BevGrid(**gen_cfg["grid"])
     maps = [np.indices((4,) + grid.shape).sum(0) % (k + 2) == 0 for k in range(len(steps))]
-    jpeg, off = encode_frames(frames, gen_cfg.get("codec") or "png", gen_cfg.get("jpeg_quality") or 90)
+    jpeg, off = encode_frames(
+        frames, gen_cfg.get("codec") or "png", gen_cfg.get("jpeg_quality") or 90
+    )
     bits, shape = pack_maps(maps)
     rig_k = np.tile(np.array([[w / 2, 0, w / 2], [0, w / 2, h / 2], [0, 0, 1.0]]), (6, 1, 1))
-    return StoredEpisode(ep, steps, jpeg, off, bits, shape, rig_k, np.tile(np.eye(4), (6, 1, 1)), "clear_day", seed)
+    return StoredEpisode(
+        ep, steps, jpeg, off, bits, shape, rig_k, np.tile(np.eye(4), (6, 1, 1)), "clear_day", seed
+    )
 
 
 def gen_cfg(**over) -> dict:
@@ -80,11 +115,21 @@ def gen_cfg(**over) -> dict:
 def make_dm(tmp_path: Path, **over):
     from inmp.data import InmpDataModule  # lazily: spawn workers import this module, keep it light
 
-    kw = dict(cache_dir=str(tmp_path), image_size=[16, 40], grid=GRID, batch_size=4, seed=0,
-              window={"max_agents": 6, "route_points": 10, "route_spacing": 2.0},
-              synthetic={"worlds": [{"scenario": "fake"}], "weathers": ["clear_day"], "codec": "png",
-                         "splits": {"train": [0, 2], "val": [10_000, 1], "test": [20_000, 1]}},
-              episode_generator=fake_generator)
+    kw = dict(
+        cache_dir=str(tmp_path),
+        image_size=[16, 40],
+        grid=GRID,
+        batch_size=4,
+        seed=0,
+        window={"max_agents": 6, "route_points": 10, "route_spacing": 2.0},
+        synthetic={
+            "worlds": [{"scenario": "fake"}],
+            "weathers": ["clear_day"],
+            "codec": "png",
+            "splits": {"train": [0, 2], "val": [10_000, 1], "test": [20_000, 1]},
+        },
+        episode_generator=fake_generator,
+    )
     kw.update(over)
     return InmpDataModule(**kw)
 
@@ -134,7 +179,10 @@ def test_config_key(tmp_path):
     assert config_key(a) == config_key(dict(reversed(list(a.items()))))  # order-free
     assert config_key(a) != config_key(gen_cfg(image_size=[16, 48]))
     assert config_key(a) != config_key(gen_cfg(grid={**GRID, "res": 1.0}))
-    s1, s2 = EpisodeStore(tmp_path, a, fake_generator), EpisodeStore(tmp_path, gen_cfg(image_size=[16, 48]), fake_generator)
+    s1, s2 = (
+        EpisodeStore(tmp_path, a, fake_generator),
+        EpisodeStore(tmp_path, gen_cfg(image_size=[16, 48]), fake_generator),
+    )
     assert s1.dir != s2.dir
     s1.ensure([0])
     assert s2.missing([0]) == [0]
@@ -149,8 +197,16 @@ def test_parallel_generation_spawn(tmp_path):
 
 
 def test_jpeg_codec_is_close():
-    png, jpg = fake_generator(gen_cfg(), 0), fake_generator(gen_cfg(codec="jpg", jpeg_quality=95), 0)
-    assert jpg.jpeg[:2].tolist() == [0xFF, 0xD8] and png.jpeg[:4].tolist() == [0x89, 0x50, 0x4E, 0x47]
+    png, jpg = (
+        fake_generator(gen_cfg(), 0),
+        fake_generator(gen_cfg(codec="jpg", jpeg_quality=95), 0),
+    )
+    assert jpg.jpeg[:2].tolist() == [0xFF, 0xD8] and png.jpeg[:4].tolist() == [
+        0x89,
+        0x50,
+        0x4E,
+        0x47,
+    ]
     smooth = np.abs(jpg.frames(2).astype(float) - png.frames(2)).mean()
     assert 0 < smooth < 25  # lossy on a worst-case random texture, but the same image
 
@@ -175,8 +231,11 @@ def test_window_geometry_values():
     np.testing.assert_allclose(d["ego_past"][:, 0], [-20, -15, -10, -5, 0], atol=1e-4)
     np.testing.assert_allclose(d["ego_future"][:, 0], 5.0 * np.arange(1, 9), atol=1e-4)
     np.testing.assert_allclose(d["ego_future"][:, 1:], 0.0, atol=1e-4)
-    assert d["ego_speed"] == pytest.approx(SPEED) and tuple(d["ego_size"]) == pytest.approx((1.9, 4.5))
-    # agents nearest first: left-lane car (8.7 m), pedestrian (11.7 m), car ahead (15 m); far car dropped
+    assert d["ego_speed"] == pytest.approx(SPEED) and tuple(d["ego_size"]) == pytest.approx(
+        (1.9, 4.5)
+    )
+    # agents nearest first: left-lane car (8.7 m), pedestrian (11.7 m), car ahead (15 m); far car
+    # dropped
     assert d["agent_valid"].tolist() == [True, True, True, False, False, False]
     assert d["agent_cls"].tolist() == [inmp.VEHICLE, inmp.PEDESTRIAN, inmp.VEHICLE, 0, 0, 0]
     left, ped, ahead = d["agent_boxes"][:3]
@@ -240,7 +299,11 @@ def test_shuffle_is_seeded(tmp_path):
     assert torch.equal(x.images, y.images) and torch.equal(x.agent_boxes, y.agent_boxes)
     workers = make_dm(tmp_path, batch_size=3, num_workers=2)  # per-worker caches, same data
     z = next(iter(workers.train_dataloader()))
-    assert _order(workers) == first and torch.equal(z.images, x.images) and torch.equal(z.route, x.route)
+    assert (
+        _order(workers) == first
+        and torch.equal(z.images, x.images)
+        and torch.equal(z.route, x.route)
+    )
 
 
 def test_ddp_batch_size_and_sampler(tmp_path):
@@ -286,7 +349,9 @@ def test_flow_frame_zero_and_previous_frame(tmp_path):
     assert (f[0] == 0).all() and np.median(f[1, :, 0]) == pytest.approx(-2.0, abs=0.5)
     ds = SyntheticDataset(store, [0], {"max_agents": 6}, flow=True)
     # the window's first past frame (k=0 only at the first window) uses frame k-1 when it exists
-    assert (ds[0].flow[0] == 0).all() and np.median(ds[1].flow[0, :, 0].numpy()) == pytest.approx(-2.0, abs=0.5)
+    assert (ds[0].flow[0] == 0).all() and np.median(ds[1].flow[0, :, 0].numpy()) == pytest.approx(
+        -2.0, abs=0.5
+    )
     p = fs.path(0)
     p.write_bytes(p.read_bytes()[:100])
     with pytest.raises(StoreError, match="flow for episode 0 is missing"):
@@ -310,8 +375,15 @@ def test_real_world_tiny_config(tmp_path):
 
     conf = Path(__file__).resolve().parents[1] / "conf"
     with initialize_config_dir(str(conf), version_base=None):
-        cfg = compose(None, overrides=["+data=synthetic_tiny", "+model=tiny", f"+paths.cache_dir={tmp_path}",
-                                       "data.synthetic.splits={train:[0,1],val:[10000,1],test:[20000,1]}"])
+        cfg = compose(
+            None,
+            overrides=[
+                "+data=synthetic_tiny",
+                "+model=tiny",
+                f"+paths.cache_dir={tmp_path}",
+                "data.synthetic.splits={train:[0,1],val:[10000,1],test:[20000,1]}",
+            ],
+        )
     dm = instantiate(cfg.data)
     dm.prepare_data()
     dm.setup("fit")

@@ -9,8 +9,7 @@ import pytest
 import torch
 
 from inmp import PEDESTRIAN, VEHICLE
-from inmp.losses.depth import (VEHICLE_HEIGHT, camera_rays, depth_bin_targets, l_depth,
-                               ray_depth)
+from inmp.losses.depth import VEHICLE_HEIGHT, camera_rays, depth_bin_targets, l_depth, ray_depth
 
 # A forward camera 1.2 m above the ego origin: OpenCV axes (x right, y down, z forward) ->
 # ego (x forward, y left, z up).
@@ -28,12 +27,19 @@ def _rig(yaw: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
     return K[None, None], T[None, None]
 
 
-def _depth(uv: list[tuple[float, float]], boxes: list[list[float]], cls: list[int], yaw: float = 0.0):
+def _depth(
+    uv: list[tuple[float, float]], boxes: list[list[float]], cls: list[int], yaw: float = 0.0
+):
     K, T = _rig(yaw)
     origin, direction = camera_rays(torch.tensor(uv, dtype=torch.float64)[None], K, T)
     b = torch.tensor(boxes, dtype=torch.float64).reshape(1, -1, 7)
-    return ray_depth(origin, direction, b, torch.tensor([cls]).reshape(1, -1),
-                     torch.ones(1, b.shape[1], dtype=torch.bool))[0, 0, 0]
+    return ray_depth(
+        origin,
+        direction,
+        b,
+        torch.tensor([cls]).reshape(1, -1),
+        torch.ones(1, b.shape[1], dtype=torch.bool),
+    )[0, 0, 0]
 
 
 def test_ground_depth_is_height_over_slope() -> None:
@@ -61,8 +67,11 @@ def test_box_yaw_and_camera_yaw_and_pedestrian_height() -> None:
     assert _depth([(50.0, 25.0)], [car], [VEHICLE])[0].item() == pytest.approx(10.0 - 0.9)
     # the same camera turned left 90 degrees sees a box placed on the ego's left
     left = [0.0, 8.0, 1.8, 4.0, 0.0, 0.0, 0.0]
-    assert _depth([(50.0, 25.0)], [left], [VEHICLE], yaw=math.pi / 2)[0].item() == pytest.approx(8.0 - 0.9)
-    # a ray passing 1.6 m above the ground at 6 m misses a car (1.5 m) but hits a pedestrian (1.75 m)
+    assert _depth([(50.0, 25.0)], [left], [VEHICLE], yaw=math.pi / 2)[0].item() == pytest.approx(
+        8.0 - 0.9
+    )
+    # a ray passing 1.6 m above the ground at 6 m misses a car (1.5 m) but hits a pedestrian
+    # (1.75 m)
     v = 25.0 - 100.0 * (1.6 - CAM_H) / 6.0  # image v grows downwards
     ped = [6.25, 0.0, 0.5, 0.5, 0.0, 0.0, 0.0]
     assert _depth([(50.0, v)], [ped], [PEDESTRIAN])[0].item() == pytest.approx(6.0, abs=1e-6)
@@ -88,8 +97,12 @@ def test_bins_and_loss() -> None:
     torch.manual_seed(0)
     logits = torch.randn(1, 2, 5, 1, 3)
     target = torch.tensor([[[[0, 4, -1]], [[-1, -1, 2]]]])
-    ref = np.mean([-torch.log_softmax(logits[0, c, :, 0, j], 0)[t].item()
-                   for c, j, t in ((0, 0, 0), (0, 1, 4), (1, 2, 2))])
+    ref = np.mean(
+        [
+            -torch.log_softmax(logits[0, c, :, 0, j], 0)[t].item()
+            for c, j, t in ((0, 0, 0), (0, 1, 4), (1, 2, 2))
+        ]
+    )
     assert l_depth(logits, target).item() == pytest.approx(ref, rel=1e-6)
     assert l_depth(logits, torch.full_like(target, -1)).item() == 0.0
     with pytest.raises(ValueError, match="depth_logits"):

@@ -10,7 +10,7 @@ from inmp import BACKGROUND, PEDESTRIAN, VEHICLE
 from inmp.grid import BevGrid
 from inmp.losses.detection import l_oc, l_oc_focal, l_or
 from inmp.losses.distill import l_df, l_doc, l_dor
-from inmp.model.boxes import decode_boxes, encode_boxes, rotated_iou_pairs
+from inmp.model.boxes import decode_boxes, rotated_iou_pairs
 from inmp.model.detection import AnchorConfig, DetectionHead, assign_targets, detect, make_anchors
 
 GRID = BevGrid(-5.0, 5.0, -4.0, 4.0, 0.5)  # 20 x 16 cells
@@ -25,13 +25,19 @@ def _gt(gen: torch.Generator):
     for b, n in ((0, 4), (1, 3)):
         c = torch.tensor([VEHICLE, PEDESTRIAN, VEHICLE, PEDESTRIAN][:n])
         veh = (c == VEHICLE).float()
-        w = veh * (1.7 + 0.4 * torch.rand(n, generator=gen)) + (1 - veh) * (0.5 + 0.3 * torch.rand(n, generator=gen))
+        w = veh * (1.7 + 0.4 * torch.rand(n, generator=gen)) + (1 - veh) * (
+            0.5 + 0.3 * torch.rand(n, generator=gen)
+        )
         l = veh * (4.0 + torch.rand(n, generator=gen)) + (1 - veh) * w
         xy = (torch.rand(n, 2, generator=gen) * 2 - 1) * torch.tensor([4.0, 3.0])
         yaw = (torch.rand(n, generator=gen) * 2 - 1) * math.pi
-        boxes[b, :n] = torch.cat((xy, w[:, None], l[:, None], yaw[:, None], torch.randn(n, 2, generator=gen) * 3), 1)
+        boxes[b, :n] = torch.cat(
+            (xy, w[:, None], l[:, None], yaw[:, None], torch.randn(n, 2, generator=gen) * 3), 1
+        )
         cls[b, :n], valid[b, :n] = c, True
-    boxes[0, 5] = torch.tensor([0.0, 0.0, 2.0, 4.0, 0.0, 0.0, 0.0])  # padding that overlaps: must be ignored
+    boxes[0, 5] = torch.tensor(
+        [0.0, 0.0, 2.0, 4.0, 0.0, 0.0, 0.0]
+    )  # padding that overlaps: must be ignored
     return boxes, cls, valid
 
 
@@ -42,7 +48,9 @@ def _reference_assignment(anchors, boxes, cls, valid, cfg):
     for b in range(boxes.shape[0]):
         idx = [n for n in range(boxes.shape[1]) if valid[b, n] and cls[b, n] > 0]
         g = boxes[b, idx]
-        iou = rotated_iou_pairs(flat.repeat_interleave(len(idx), 0), g.repeat(len(flat), 1)).view(len(flat), len(idx))
+        iou = rotated_iou_pairs(flat.repeat_interleave(len(idx), 0), g.repeat(len(flat), 1)).view(
+            len(flat), len(idx)
+        )
         best, arg = iou.max(1)
         lab = torch.zeros(len(flat), dtype=torch.long)
         mat = torch.full((len(flat),), -1, dtype=torch.long)
@@ -51,7 +59,11 @@ def _reference_assignment(anchors, boxes, cls, valid, cfg):
                 n = idx[arg[a]]
                 c = int(cls[b, n])
                 mat[a] = n
-                lab[a] = c if best[a] >= cfg.pos_iou[c - 1] else (0 if best[a] < cfg.neg_iou[c - 1] else -1)
+                lab[a] = (
+                    c
+                    if best[a] >= cfg.pos_iou[c - 1]
+                    else (0 if best[a] < cfg.neg_iou[c - 1] else -1)
+                )
         for col, n in enumerate(idx):
             a = int(iou[:, col].argmax())
             lab[a], mat[a] = cls[b, n], n
@@ -100,14 +112,21 @@ def test_assignment_hand_case_thresholds_and_far_background():
     anchors = make_anchors(GRID, CFG)
     xs, ys = GRID.cell_centres()
     # A vehicle exactly on anchor (i=4, j=8, a=0) and a pedestrian 0.25 m off anchor (14, 3, a=2):
-    # IoU(ped) = 0.45 * 0.7 / (0.98 - 0.315) = 0.47, positive only thanks to pedestrian's 0.3 threshold.
+    # IoU(ped) = 0.45 * 0.7 / (0.98 - 0.315) = 0.47, positive only thanks to pedestrian's 0.3
+    # threshold.
     veh = [xs[4], ys[8], 1.9, 4.5, 0.0, 5.0, -1.0]
     ped = [xs[14] + 0.25, ys[3], 0.7, 0.7, 0.0, 0.0, 1.0]
     boxes = torch.tensor([[veh, ped]], dtype=torch.float32)
-    t = assign_targets(anchors, boxes, torch.tensor([[VEHICLE, PEDESTRIAN]]), torch.ones(1, 2, dtype=torch.bool))
+    t = assign_targets(
+        anchors, boxes, torch.tensor([[VEHICLE, PEDESTRIAN]]), torch.ones(1, 2, dtype=torch.bool)
+    )
     assert t.labels[0, 4, 8, 0] == VEHICLE and t.matched[0, 4, 8, 0] == 0
-    assert torch.allclose(t.reg_targets[0, 4, 8, 0], torch.tensor([0, 0, 0, 0, 0, 1, 5, -1.0]), atol=1e-6)
-    assert t.labels[0, 4, 8, 1] == BACKGROUND  # the 90-deg anchor: IoU 1.9^2 / (2 * 8.55 - 3.61) = 0.27
+    assert torch.allclose(
+        t.reg_targets[0, 4, 8, 0], torch.tensor([0, 0, 0, 0, 0, 1, 5, -1.0]), atol=1e-6
+    )
+    assert (
+        t.labels[0, 4, 8, 1] == BACKGROUND
+    )  # the 90-deg anchor: IoU 1.9^2 / (2 * 8.55 - 3.61) = 0.27
     assert t.labels[0, 14, 3, 2] == PEDESTRIAN and t.labels[0, 15, 3, 2] == PEDESTRIAN
     # Anchors that barely touch an agent are background; those beyond reach match nothing.
     assert (t.labels[0, 9:12] == BACKGROUND).all() and (t.matched[0, 9:12] >= 0).any()
@@ -117,8 +136,17 @@ def test_assignment_hand_case_thresholds_and_far_background():
 def test_no_agents_gives_background_and_finite_losses():
     anchors = make_anchors(GRID, CFG)
     for n in (0, 2):  # no rows at all, or only padding rows
-        t = assign_targets(anchors, torch.zeros(1, n, 7), torch.zeros(1, n, dtype=torch.long), torch.zeros(1, n, dtype=torch.bool))
-        assert (t.labels == BACKGROUND).all() and (t.matched == -1).all() and (t.reg_targets == 0).all()
+        t = assign_targets(
+            anchors,
+            torch.zeros(1, n, 7),
+            torch.zeros(1, n, dtype=torch.long),
+            torch.zeros(1, n, dtype=torch.bool),
+        )
+        assert (
+            (t.labels == BACKGROUND).all()
+            and (t.matched == -1).all()
+            and (t.reg_targets == 0).all()
+        )
     logits = torch.zeros(1, 20, 16, 3, 3)
     # No positives: OHEM keeps neg_ratio x 1 negatives, normalised by 1.
     assert l_oc(logits, t.labels, neg_ratio=3.0).item() == pytest.approx(3 * math.log(3), rel=1e-5)
@@ -128,7 +156,12 @@ def test_no_agents_gives_background_and_finite_losses():
 def test_assignment_rejects_bad_shapes():
     anchors = make_anchors(GRID, CFG)
     with pytest.raises(ValueError, match="gt_boxes"):
-        assign_targets(anchors, torch.zeros(1, 3, 5), torch.zeros(1, 3, dtype=torch.long), torch.zeros(1, 3, dtype=torch.bool))
+        assign_targets(
+            anchors,
+            torch.zeros(1, 3, 5),
+            torch.zeros(1, 3, dtype=torch.long),
+            torch.zeros(1, 3, dtype=torch.bool),
+        )
     with pytest.raises(ValueError, match="pos_iou"):
         AnchorConfig(pos_iou=(0.5,))
 
@@ -222,7 +255,10 @@ def test_l_or_and_l_dor_values():
     teacher = torch.zeros(1, 2, 2, 1, 8)
     student[0, 0, 0, 0, 0], teacher[0, 0, 0, 0, 0] = 0.1, 1.0  # student closer: 0
     student[0, 0, 0, 0, 1], teacher[0, 0, 0, 0, 1] = 2.0, 0.5  # student further: SL1(1.5)
-    student[0, 1, 0, 0, 2], teacher[0, 1, 0, 0, 2] = -0.05, 0.0  # further, inside beta: 0.5 d^2 / beta
+    student[0, 1, 0, 0, 2], teacher[0, 1, 0, 0, 2] = (
+        -0.05,
+        0.0,
+    )  # further, inside beta: 0.5 d^2 / beta
     student[0, 0, 1, 0, 4], teacher[0, 0, 1, 0, 4] = 3.0, 0.0  # background anchor: not counted
     expected = ((1.5 - 1 / 18) + 0.5 * 0.05**2 * 9) / 2
     assert l_dor(student, teacher, gt, labels).item() == pytest.approx(expected, rel=1e-5)

@@ -1,4 +1,5 @@
-"""``inmp.metrics.DetectionAP`` against nuscenes-devkit's ``DetectionEval`` on the generated fixture.
+"""``inmp.metrics.DetectionAP`` against nuscenes-devkit's ``DetectionEval`` on the generated
+fixture.
 
 Made-up detections (GT jittered by 0-2 m, random scores, some dropped, some duplicated, false
 positives in and beyond the class ranges) go through the devkit as a results JSON; our metric
@@ -9,7 +10,6 @@ the ``DetectionEval`` object). Per-class AP must agree at every devkit threshold
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -36,15 +36,23 @@ EVAL_SET = "mini_train"  # fixture scenes 0 and 2
 
 @pytest.fixture(scope="module")
 def nusc(tmp_path_factory):
-    root = fx.make_nuscenes_fixture(tmp_path_factory.mktemp("nusc_ap"), n_scenes=3, n_samples=16,
-                                    image_size=(18, 32))
+    root = fx.make_nuscenes_fixture(
+        tmp_path_factory.mktemp("nusc_ap"), n_scenes=3, n_samples=16, image_size=(18, 32)
+    )
     return load_nuscenes(str(root), "v1.0-mini")
 
 
 def _box(token: str, xy, name: str, score: float, size, rotation) -> dict:
-    return {"sample_token": token, "translation": [float(xy[0]), float(xy[1]), 1.0], "size": list(size),
-            "rotation": list(rotation), "velocity": [0.0, 0.0], "detection_name": name,
-            "detection_score": float(score), "attribute_name": ATTRIBUTE[name]}
+    return {
+        "sample_token": token,
+        "translation": [float(xy[0]), float(xy[1]), 1.0],
+        "size": list(size),
+        "rotation": list(rotation),
+        "velocity": [0.0, 0.0],
+        "detection_name": name,
+        "detection_score": float(score),
+        "attribute_name": ATTRIBUTE[name],
+    }
 
 
 def make_results(nusc, gt: EvalBoxes, rng: np.random.Generator, tied_scores: bool) -> dict:
@@ -52,6 +60,7 @@ def make_results(nusc, gt: EvalBoxes, rng: np.random.Generator, tied_scores: boo
     trucks), 20% dropped, 15% duplicated, ~2 false positives per sample within 60 m of the ego.
     Scores are uniform, higher on average near a GT box (else AP barely rises above 0); with
     ``tied_scores`` they are rounded to 0.2 steps, so the devkit's tie order matters."""
+
     def score(lo: float, hi: float) -> float:
         s = rng.uniform(lo, hi)
         return round(s * 5) / 5 if tied_scores else s
@@ -68,17 +77,32 @@ def make_results(nusc, gt: EvalBoxes, rng: np.random.Generator, tied_scores: boo
             if name not in CLASSES or rng.random() < 0.2:
                 continue
             for _ in range(2 if rng.random() < 0.15 else 1):
-                boxes.append(_box(tok, jitter(g.translation), name, score(0.2, 1.0), g.size, g.rotation))
+                boxes.append(
+                    _box(tok, jitter(g.translation), name, score(0.2, 1.0), g.size, g.rotation)
+                )
         lidar = nusc.get("sample_data", nusc.get("sample", tok)["data"]["LIDAR_TOP"])
         ego = np.asarray(nusc.get("ego_pose", lidar["ego_pose_token"])["translation"][:2])
         for _ in range(rng.poisson(2.0)):
             r, a = 60.0 * np.sqrt(rng.random()), rng.uniform(0.0, 2 * np.pi)
             name = str(rng.choice(list(CLASSES)))
-            boxes.append(_box(tok, ego + r * np.array([np.cos(a), np.sin(a)]), name, score(0.0, 0.7),
-                              (1.9, 4.6, 1.7), (1.0, 0.0, 0.0, 0.0)))
+            boxes.append(
+                _box(
+                    tok,
+                    ego + r * np.array([np.cos(a), np.sin(a)]),
+                    name,
+                    score(0.0, 0.7),
+                    (1.9, 4.6, 1.7),
+                    (1.0, 0.0, 0.0, 0.0),
+                )
+            )
         results[tok] = boxes
-    meta = {"use_camera": True, "use_lidar": False, "use_radar": False, "use_map": False,
-            "use_external": False}
+    meta = {
+        "use_camera": True,
+        "use_lidar": False,
+        "use_radar": False,
+        "use_map": False,
+        "use_external": False,
+    }
     return {"meta": meta, "results": results}
 
 
@@ -117,8 +141,14 @@ def test_per_class_ap_equals_devkit(nusc, tmp_path, tied_scores):
     results = make_results(nusc, gt_all, rng, tied_scores)
     path = tmp_path / "results.json"
     path.write_text(json.dumps(results))
-    ev = DetectionEval(nusc, config_factory("detection_cvpr_2019"), str(path), eval_set=EVAL_SET,
-                       output_dir=str(tmp_path / "eval"), verbose=False)
+    ev = DetectionEval(
+        nusc,
+        config_factory("detection_cvpr_2019"),
+        str(path),
+        eval_set=EVAL_SET,
+        output_dir=str(tmp_path / "eval"),
+        verbose=False,
+    )
     metrics, _ = ev.evaluate()
     mine = ours(ev)
 

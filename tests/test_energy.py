@@ -24,13 +24,18 @@ VEH = [1.8, 4.5]
 def straight(x0, y0, v, F=8, dt=0.5, yaw=0.0):
     """[F, 3] constant-velocity line."""
     t = torch.arange(1, F + 1, dtype=torch.float64) * dt
-    return torch.stack([x0 + v * t * math.cos(yaw), y0 + v * t * math.sin(yaw), torch.full_like(t, yaw)], -1)
+    return torch.stack(
+        [x0 + v * t * math.cos(yaw), y0 + v * t * math.sin(yaw), torch.full_like(t, yaw)], -1
+    )
 
 
 def test_sample_bev_reads_the_cell_under_each_point():
     xs, ys = GRID.cell_centres()
     F_b = torch.stack(
-        [torch.tensor(xs)[:, None].expand(GRID.nx, GRID.ny), torch.tensor(ys)[None].expand(GRID.nx, GRID.ny)]
+        [
+            torch.tensor(xs)[:, None].expand(GRID.nx, GRID.ny),
+            torch.tensor(ys)[None].expand(GRID.nx, GRID.ny),
+        ]
     )[None].float()
     pts = torch.tensor([[[3.3, -2.1], [-15.0, 7.7], [0.0, 0.0]]])
     out = sample_bev(F_b, GRID, pts)
@@ -42,7 +47,9 @@ def test_sample_bev_reads_the_cell_under_each_point():
 def test_unary_energy_shape_and_locality():
     torch.manual_seed(0)
     net = UnaryEnergy(4, GRID, F=8, hidden=16)
-    cand = torch.stack([straight(0, 0, 1.0), straight(-15, -5, 0.5)])[None, :, None].float()  # [1, 2, 1, 8, 3]
+    cand = torch.stack([straight(0, 0, 1.0), straight(-15, -5, 0.5)])[
+        None, :, None
+    ].float()  # [1, 2, 1, 8, 3]
     cand = cand.expand(2, 2, 3, 8, 3).contiguous()
     F_b = torch.randn(2, 4, GRID.nx, GRID.ny)
     state = torch.tensor([[0.0, 0.0, 0.0, 2.0], [-15.0, -5.0, 0.0, 1.0]]).expand(2, 2, 4)
@@ -78,8 +85,15 @@ def test_unary_kinematic_features_in_the_node_frame():
 
 def test_footprint_circles_cover_the_box():
     traj = straight(0, 0, 0.0, F=1)[None, None, None]  # [1, 1, 1, 1, 3] at the origin, yaw 0
-    cen, r = footprint_circles(traj.expand(1, 2, 1, 1, 3), torch.tensor([[VEH, [0.6, 0.6]]]), torch.tensor([[VEHICLE, PEDESTRIAN]]), 3)
-    torch.testing.assert_close(cen[0, 0, 0, 0, :, 0], torch.tensor([-1.5, 0.0, 1.5], dtype=torch.float64))
+    cen, r = footprint_circles(
+        traj.expand(1, 2, 1, 1, 3),
+        torch.tensor([[VEH, [0.6, 0.6]]]),
+        torch.tensor([[VEHICLE, PEDESTRIAN]]),
+        3,
+    )
+    torch.testing.assert_close(
+        cen[0, 0, 0, 0, :, 0], torch.tensor([-1.5, 0.0, 1.5], dtype=torch.float64)
+    )
     assert torch.all(cen[0, 1] == 0)
     assert abs(r[0, 1].item() - math.hypot(0.3, 0.3)) < 1e-6
     # Every corner of the vehicle box lies inside some circle.
@@ -103,7 +117,9 @@ def reference_terms(cand, size, valid, cls, d_safe, n, dt):
                     for c in range(K):
                         for f in range(F):
                             d = min(
-                                math.dist(cen[b, i, a, f, p].tolist(), cen[b, j, c, f, q].tolist()) for p in range(n) for q in range(n)
+                                math.dist(cen[b, i, a, f, p].tolist(), cen[b, j, c, f, q].tolist())
+                                for p in range(n)
+                                for q in range(n)
                             )
                             clr = d - rad[b, i].item() - rad[b, j].item()
                             coll[b, i, j, a, c] = max(coll[b, i, j, a, c].item(), float(clr < 0))
@@ -119,7 +135,10 @@ def reference_terms(cand, size, valid, cls, d_safe, n, dt):
 
 def test_safety_terms_match_reference():
     g = torch.Generator().manual_seed(0)
-    state = torch.tensor([[[0.0, 0.0, 0.0, 8.0], [6.0, 2.5, 0.3, 6.0], [3.0, -3.0, 2.0, 1.0], [0, 0, 0, 0]]], dtype=torch.float64)
+    state = torch.tensor(
+        [[[0.0, 0.0, 0.0, 8.0], [6.0, 2.5, 0.3, 6.0], [3.0, -3.0, 2.0, 1.0], [0, 0, 0, 0]]],
+        dtype=torch.float64,
+    )
     cand = TrajectorySampler(K=3, F=4).sample(state, g)
     size = torch.tensor([[VEH, VEH, [0.6, 0.6], VEH]], dtype=torch.float64)
     cls = torch.tensor([[VEHICLE, VEHICLE, PEDESTRIAN, VEHICLE]])
@@ -140,7 +159,9 @@ def test_safety_terms_match_reference():
 
 def pair_energy(gap, ego_speed=10.0, d_safe=2.0, other_x=0.0):
     """Ego and one car side by side (lateral centre distance ``gap``), same speed."""
-    cand = torch.stack([straight(0, 0, ego_speed), straight(other_x, gap, ego_speed)])[None, :, None]
+    cand = torch.stack([straight(0, 0, ego_speed), straight(other_x, gap, ego_speed)])[
+        None, :, None
+    ]
     E = SafetyEnergy(d_safe=d_safe, w_collision=1.0, w_distance=1.0)
     size = torch.tensor([[VEH, VEH]], dtype=torch.float64)
     return E.terms(cand, size, torch.ones(1, 2, dtype=torch.bool))
@@ -163,10 +184,16 @@ def test_collision_indicator_and_safety_distance():
 
 
 def test_safety_weights_are_learnable():
-    cand = torch.stack([straight(0, 0, 10.0), straight(0, 1.0, 10.0), straight(0, 3.0, 10.0)])[None, :, None]
+    cand = torch.stack([straight(0, 0, 10.0), straight(0, 1.0, 10.0), straight(0, 3.0, 10.0)])[
+        None, :, None
+    ]
     E = SafetyEnergy(w_collision=2.0, w_distance=0.5)
     assert abs(E.w_c.item() - 2.0) < 1e-6 and abs(E.w_d.item() - 0.5) < 1e-6
-    out = E(cand, torch.tensor([[VEH, VEH, VEH]], dtype=torch.float64), torch.ones(1, 3, dtype=torch.bool))
+    out = E(
+        cand,
+        torch.tensor([[VEH, VEH, VEH]], dtype=torch.float64),
+        torch.ones(1, 3, dtype=torch.bool),
+    )
     out.sum().backward()
     assert E.raw_w_c.grad > 0 and E.raw_w_d.grad > 0
 
@@ -181,12 +208,16 @@ def test_goal_energy_geometry():
     pts = torch.tensor([[[[10.0, 5.0, 0.0], [10.0, 13.0, 0.0]]]], dtype=torch.float64)
     torch.testing.assert_close(goal_energy(pts, bent), torch.tensor([[1.5]], dtype=torch.float64))
     # Padding: invalid trailing points are ignored; a single valid point is a point.
-    padded = torch.tensor([[[0.0, 0.0], [20.0, 0.0], [0.0, 50.0], [0.0, 50.0]]], dtype=torch.float64)
+    padded = torch.tensor(
+        [[[0.0, 0.0], [20.0, 0.0], [0.0, 50.0], [0.0, 50.0]]], dtype=torch.float64
+    )
     ok = torch.tensor([[True, True, False, False]])
     torch.testing.assert_close(goal_energy(cand, padded, ok), e)
     one = torch.tensor([[True, False, False, False]])
     pt = torch.tensor([[[[3.0, 4.0, 0.0]]]], dtype=torch.float64)
-    torch.testing.assert_close(goal_energy(pt, padded, one), torch.tensor([[5.0]], dtype=torch.float64))
+    torch.testing.assert_close(
+        goal_energy(pt, padded, one), torch.tensor([[5.0]], dtype=torch.float64)
+    )
     assert goal_energy(pt, padded, torch.zeros_like(one)).item() == 0
     scaled = GoalEnergy(w_goal=3.0)(cand, route)
     torch.testing.assert_close(scaled, 3.0 * e, rtol=1e-5, atol=1e-6)

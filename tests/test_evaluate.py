@@ -17,34 +17,72 @@ from inmp.closed_loop.checkpoint import CheckpointError, resolve_targets
 from inmp.evaluate import EvaluationError, evaluate
 from inmp.runner import CONF_DIR
 
-OPEN_LOOP_KEYS = ("AP_vehicle@1.0", "mAP@1.0", "L2", "cv_L2", "minMSD", "plan_L2@4.0s",
-                  "plan_collision_rate")
-CLOSED_LOOP_KEYS = ("SR", "RL", "collision_rate", "time_median", "time_p90", "net_time_median",
-                    "flow_time_median", "episodes")
+OPEN_LOOP_KEYS = (
+    "AP_vehicle@1.0",
+    "mAP@1.0",
+    "L2",
+    "cv_L2",
+    "minMSD",
+    "plan_L2@4.0s",
+    "plan_collision_rate",
+)
+CLOSED_LOOP_KEYS = (
+    "SR",
+    "RL",
+    "collision_rate",
+    "time_median",
+    "time_p90",
+    "net_time_median",
+    "flow_time_median",
+    "episodes",
+)
 
 
 @pytest.fixture(scope="module")
 def env(tmp_path_factory) -> dict:
     root = tmp_path_factory.mktemp("evaluate")
-    e = {k: v for k, v in os.environ.items() if not k.startswith(("WANDB", "LOCAL_RANK", "MASTER_"))}
-    e.update(INMP_OUTPUT_ROOT=str(root / "outputs"), INMP_CACHE_DIR=str(root / "cache"),
-             OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1", HOME=str(root))
+    e = {
+        k: v for k, v in os.environ.items() if not k.startswith(("WANDB", "LOCAL_RANK", "MASTER_"))
+    }
+    e.update(
+        INMP_OUTPUT_ROOT=str(root / "outputs"),
+        INMP_CACHE_DIR=str(root / "cache"),
+        OMP_NUM_THREADS="1",
+        PYTHONUNBUFFERED="1",
+        HOME=str(root),
+    )
     return e
 
 
 def run(env: dict, module: str, *args: str, timeout: int = 600) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", module, *args], env=env, capture_output=True,
-                          text=True, timeout=timeout, cwd=str(Path(env["INMP_OUTPUT_ROOT"]).parent))
+    return subprocess.run(
+        [sys.executable, "-m", module, *args],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=str(Path(env["INMP_OUTPUT_ROOT"]).parent),
+    )
 
 
 @pytest.fixture(scope="module")
 def trained(env) -> Path:
     """A tiny INMP-S-ND after 3 steps: bad at driving, but every code path runs."""
     run_dir = Path(env["INMP_OUTPUT_ROOT"]) / "tiny_run"
-    proc = run(env, "inmp.train", "experiment=inmp_s_nd", "data=synthetic_tiny", "model=tiny",
-               "logger=csv", "trainer.max_steps=3", "trainer.val_check_interval=3",
-               "data.batch_size=2", "data.num_workers=0", "trainer.limit_val_batches=2",
-               f"hydra.run.dir={run_dir}")
+    proc = run(
+        env,
+        "inmp.train",
+        "experiment=inmp_s_nd",
+        "data=synthetic_tiny",
+        "model=tiny",
+        "logger=csv",
+        "trainer.max_steps=3",
+        "trainer.val_check_interval=3",
+        "data.batch_size=2",
+        "data.num_workers=0",
+        "trainer.limit_val_batches=2",
+        f"hydra.run.dir={run_dir}",
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     return run_dir
 
@@ -56,15 +94,24 @@ def compose_eval(*overrides: str):
 
 @pytest.mark.slow
 def test_evaluate_all_on_a_run_dir_writes_eval_json(env, trained):
-    proc = run(env, "inmp.evaluate", f"ckpt={trained}", "eval=all", "closed_loop.episodes=2",
-               "closed_loop.duration_s=6", "closed_loop.workers=1")
+    proc = run(
+        env,
+        "inmp.evaluate",
+        f"ckpt={trained}",
+        "eval=all",
+        "closed_loop.episodes=2",
+        "closed_loop.duration_s=6",
+        "closed_loop.workers=1",
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     rec = json.loads((trained / "eval.json").read_text())
     assert rec["status"] == "completed" and rec["error"] is None
     assert rec["kind"] == "student" and rec["experiment"] == "inmp_s_nd"
     assert Path(rec["ckpt"]).parent == trained / "checkpoints" and rec["ckpt"].endswith(".ckpt")
     m = rec["metrics"]
-    assert set(OPEN_LOOP_KEYS + CLOSED_LOOP_KEYS) <= set(m) and not any(k.startswith("val/") for k in m)
+    assert set(OPEN_LOOP_KEYS + CLOSED_LOOP_KEYS) <= set(m) and not any(
+        k.startswith("val/") for k in m
+    )
     assert m["episodes"] == 2 and rec["seeds"] == [30000, 30001]
     assert 0.0 <= m["SR"] <= 1.0 and 0.0 <= m["RL"] <= 1.0 and m["plan_L2@4.0s"] > 0
     assert m["flow_time_median"] is None and m["net_time_median"] > 0  # a student has no flow
@@ -79,12 +126,22 @@ def test_evaluate_all_on_a_run_dir_writes_eval_json(env, trained):
 
 @pytest.mark.slow
 def test_references_as_a_multirun_get_their_own_eval_json(env):
-    proc = run(env, "inmp.evaluate", "-m", "ckpt=expert,lane_keep", "eval=closed_loop",
-               "closed_loop.episodes=1", "closed_loop.workers=1", "closed_loop.seed_start=30003")
+    proc = run(
+        env,
+        "inmp.evaluate",
+        "-m",
+        "ckpt=expert,lane_keep",
+        "eval=closed_loop",
+        "closed_loop.episodes=1",
+        "closed_loop.workers=1",
+        "closed_loop.seed_start=30003",
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     sweeps = list((Path(env["INMP_OUTPUT_ROOT"]) / "evaluate" / "multiruns").iterdir())
     assert len(sweeps) == 1
-    recs = {r["kind"]: r for r in (json.loads((sweeps[0] / j / "eval.json").read_text()) for j in "01")}
+    recs = {
+        r["kind"]: r for r in (json.loads((sweeps[0] / j / "eval.json").read_text()) for j in "01")
+    }
     assert recs["expert"]["metrics"]["SR"] == 1.0 and recs["lane_keep"]["metrics"]["SR"] == 0.0
     assert recs["lane_keep"]["metrics"]["offroad_rate"] == 1.0
     assert recs["expert"]["metrics"]["net_time_median"] is None
@@ -95,18 +152,28 @@ def test_references_as_a_multirun_get_their_own_eval_json(env):
 def test_planner_modes_of_one_checkpoint_paired_on_identical_seeds(trained, tmp_path):
     """eval=paired perception=gt on the tiny INMP-S-ND: f_I and f_NI drive identical seeds with
     GT actors; a single-mode run of f_NI reproduces its arm episode for episode, in its own file."""
-    short = ("closed_loop.episodes=2", "closed_loop.max_steps=6", "closed_loop.workers=1",
-             "closed_loop.paired.n_boot=200", "wandb=off")
-    (rec,) = evaluate(compose_eval(f"ckpt={trained}", "eval=paired", "perception=gt", *short),
-                      tmp_path / "hydra")
+    short = (
+        "closed_loop.episodes=2",
+        "closed_loop.max_steps=6",
+        "closed_loop.workers=1",
+        "closed_loop.paired.n_boot=200",
+        "wandb=off",
+    )
+    (rec,) = evaluate(
+        compose_eval(f"ckpt={trained}", "eval=paired", "perception=gt", *short), tmp_path / "hydra"
+    )
     saved = json.loads((trained / "eval_gt_paired.json").read_text())
     assert saved["status"] == "completed" and saved["perception"] == "gt"
     assert saved["config"]["perception"] == "gt" and saved["planner_mode"] is None
     arms = saved["arms"]
     assert list(arms) == ["interactive", "non_interactive"]
     eps = {a: [e for e in saved["episodes"] if e["arm"] == a] for a in arms}
-    assert [e["seed"] for e in eps["interactive"]] == [e["seed"] for e in eps["non_interactive"]] \
-        == saved["paired"]["seeds"] == [30000, 30001]
+    assert (
+        [e["seed"] for e in eps["interactive"]]
+        == [e["seed"] for e in eps["non_interactive"]]
+        == saved["paired"]["seeds"]
+        == [30000, 30001]
+    )
     for a in arms:
         assert arms[a]["planner_mode"] == a and arms[a]["perception"] == "gt"
         assert {(e["planner_mode"], e["perception"]) for e in eps[a]} == {(a, "gt")}
@@ -117,13 +184,25 @@ def test_planner_modes_of_one_checkpoint_paired_on_identical_seeds(trained, tmp_
     assert p["b"] == sum(x and not y for x, y in zip(p["success_A"], p["success_B"]))
     assert 0.0 <= p["p_value"] <= 1.0 and p["SR_diff_lo"] <= p["SR_diff"] <= p["SR_diff_hi"]
 
-    (single,) = evaluate(compose_eval(f"ckpt={trained}", "eval=closed_loop", "perception=gt",
-                                      "planner_mode=non_interactive", *short), tmp_path / "hydra")
+    (single,) = evaluate(
+        compose_eval(
+            f"ckpt={trained}",
+            "eval=closed_loop",
+            "perception=gt",
+            "planner_mode=non_interactive",
+            *short,
+        ),
+        tmp_path / "hydra",
+    )
     saved1 = json.loads((trained / "eval_gt_non_interactive.json").read_text())
     assert saved1["planner_mode"] == "non_interactive" and saved1["perception"] == "gt"
     for e1, e2 in zip(saved1["episodes"], eps["non_interactive"]):
-        assert (e1["seed"], e1["steps"], e1["final_x"], e1["success"]) == \
-            (e2["seed"], e2["steps"], e2["final_x"], e2["success"])
+        assert (e1["seed"], e1["steps"], e1["final_x"], e1["success"]) == (
+            e2["seed"],
+            e2["steps"],
+            e2["final_x"],
+            e2["success"],
+        )
     assert "arms" not in single and single["metrics"]["episodes"] == 2
 
 
@@ -132,19 +211,33 @@ def test_open_loop_on_a_sweep_dir_evaluates_every_job(env, trained, tmp_path):
     sweep = tmp_path / "sweep"
     sweep.mkdir()
     (sweep / "0").symlink_to(trained, target_is_directory=True)
-    cfg = compose_eval(f"ckpt={sweep}", "eval=open_loop", "output_name=eval_open.json",
-                       "open_loop.limit_batches=1", "open_loop.split=test")
+    cfg = compose_eval(
+        f"ckpt={sweep}",
+        "eval=open_loop",
+        "output_name=eval_open.json",
+        "open_loop.limit_batches=1",
+        "open_loop.split=test",
+    )
     (rec,) = evaluate(cfg, tmp_path / "hydra_out")
     assert rec["status"] == "completed" and rec["episodes"] == []
     assert set(OPEN_LOOP_KEYS) <= set(rec["metrics"]) and "SR" not in rec["metrics"]
-    assert json.loads((trained / "eval_open.json").read_text())["config"]["open_loop"]["split"] == "test"
+    assert (
+        json.loads((trained / "eval_open.json").read_text())["config"]["open_loop"]["split"]
+        == "test"
+    )
 
 
 def test_expert_ni_and_the_paired_experts_on_the_same_seeds(tmp_path):
     """ckpt=expert_ni runs; eval=paired on ckpt=expert drives expert and expert_ni on identical
     seeds and writes eval_paired.json with per-arm metrics and the paired statistics."""
-    short = ("eval=closed_loop", "closed_loop.episodes=1", "closed_loop.max_steps=20",
-             "closed_loop.workers=1", "closed_loop.seed_start=30004", "wandb=off")
+    short = (
+        "eval=closed_loop",
+        "closed_loop.episodes=1",
+        "closed_loop.max_steps=20",
+        "closed_loop.workers=1",
+        "closed_loop.seed_start=30004",
+        "wandb=off",
+    )
     (ni,) = evaluate(compose_eval("ckpt=expert_ni", *short), tmp_path / "ni")
     saved = json.loads((tmp_path / "ni" / "eval.json").read_text())
     assert saved["kind"] == saved["experiment"] == "expert_ni" and saved["status"] == "completed"
@@ -154,20 +247,37 @@ def test_expert_ni_and_the_paired_experts_on_the_same_seeds(tmp_path):
     m = saved["metrics"]
     assert m["SR"] == 0.0 and m["SR_lo"] == 0.0 and m["SR_hi"] == pytest.approx(3.8416 / 4.8416)
 
-    (rec,) = evaluate(compose_eval("ckpt=expert", "eval=paired", "closed_loop.episodes=2",
-                                   "closed_loop.max_steps=20", "closed_loop.workers=1",
-                                   "closed_loop.paired.n_boot=300", "wandb=off"), tmp_path / "pair")
+    (rec,) = evaluate(
+        compose_eval(
+            "ckpt=expert",
+            "eval=paired",
+            "closed_loop.episodes=2",
+            "closed_loop.max_steps=20",
+            "closed_loop.workers=1",
+            "closed_loop.paired.n_boot=300",
+            "wandb=off",
+        ),
+        tmp_path / "pair",
+    )
     saved = json.loads((tmp_path / "pair" / "eval_paired.json").read_text())
     assert not (tmp_path / "pair" / "eval.json").exists()
     assert saved["config"]["closed_loop"]["compare_modes"] is True
     p = saved["paired"]
-    assert (p["A"], p["B"], p["seeds"], saved["seeds"]) == ("expert", "expert_ni", [30000, 30001],
-                                                           [30000, 30001])
+    assert (p["A"], p["B"], p["seeds"], saved["seeds"]) == (
+        "expert",
+        "expert_ni",
+        [30000, 30001],
+        [30000, 30001],
+    )
     by_arm = {a: [e for e in saved["episodes"] if e["arm"] == a] for a in ("expert", "expert_ni")}
     for arm, mode in (("expert", "interactive"), ("expert_ni", "non_interactive")):
         assert [e["seed"] for e in by_arm[arm]] == [30000, 30001]
-        assert {e["policy"] for e in by_arm[arm]} == {arm} and saved["arms"][arm]["planner_mode"] == mode
-        assert p[f"success_{'A' if arm == 'expert' else 'B'}"] == [int(e["success"]) for e in by_arm[arm]]
+        assert {e["policy"] for e in by_arm[arm]} == {arm} and saved["arms"][arm][
+            "planner_mode"
+        ] == mode
+        assert p[f"success_{'A' if arm == 'expert' else 'B'}"] == [
+            int(e["success"]) for e in by_arm[arm]
+        ]
         assert saved["metrics"][f"{arm}/SR"] == saved["arms"][arm]["metrics"]["SR"]
     assert p["b"] + p["c"] + p["both"] + p["neither"] == 2 and p["n_boot"] == 300
     assert saved["metrics"]["paired/p_value"] == p["p_value"]
@@ -175,15 +285,24 @@ def test_expert_ni_and_the_paired_experts_on_the_same_seeds(tmp_path):
 
 
 def test_resolve_targets_picks_best_then_last_and_walks_sweeps(tmp_path):
-    for job, names in (("0", ["last.ckpt", "best-7.ckpt"]), ("1", ["last.ckpt"]), ("10", ["last.ckpt"])):
+    for job, names in (
+        ("0", ["last.ckpt", "best-7.ckpt"]),
+        ("1", ["last.ckpt"]),
+        ("10", ["last.ckpt"]),
+    ):
         (tmp_path / job / "checkpoints").mkdir(parents=True)
         for n in names:
             (tmp_path / job / "checkpoints" / n).write_bytes(b"")
     (tmp_path / "notes").mkdir()
     got = resolve_targets(tmp_path)
-    assert [(c.name, d.name) for c, d in got] == [("best-7.ckpt", "0"), ("last.ckpt", "1"),
-                                                   ("last.ckpt", "10")]
-    assert resolve_targets(tmp_path / "1") == [(tmp_path / "1/checkpoints/last.ckpt", tmp_path / "1")]
+    assert [(c.name, d.name) for c, d in got] == [
+        ("best-7.ckpt", "0"),
+        ("last.ckpt", "1"),
+        ("last.ckpt", "10"),
+    ]
+    assert resolve_targets(tmp_path / "1") == [
+        (tmp_path / "1/checkpoints/last.ckpt", tmp_path / "1")
+    ]
     f = tmp_path / "0/checkpoints/best-7.ckpt"
     assert resolve_targets(f) == [(f, tmp_path / "0")]
     with pytest.raises(CheckpointError, match="neither checkpoints/"):
@@ -194,24 +313,41 @@ def test_bad_inputs_raise_one_clear_error(tmp_path):
     junk = tmp_path / "random.ckpt"
     torch.save({"weights": torch.zeros(3)}, junk)
     baseline = tmp_path / "cil.ckpt"  # rejected before its (absent) weights are ever loaded
-    torch.save({"hyper_parameters": {"cfg": {"stage": "baseline", "experiment_name": "cil"}},
-                "state_dict": {}}, baseline)
+    torch.save(
+        {
+            "hyper_parameters": {"cfg": {"stage": "baseline", "experiment_name": "cil"}},
+            "state_dict": {},
+        },
+        baseline,
+    )
     cases = [
         (f"ckpt={junk}", "lacks hyper_parameters.cfg.stage"),
         (f"ckpt={tmp_path / 'missing.ckpt'}", "does not exist"),
-        ("ckpt=expert closed_loop.scenarios=[{scenario:foo}]", r"closed_loop.scenarios\[0\].*'foo' is unknown"),
-        ("ckpt=expert closed_loop.scenarios=[{scenario:merge,lanez:2}]", r"unknown field\(s\) \['lanez'\]"),
+        (
+            "ckpt=expert closed_loop.scenarios=[{scenario:foo}]",
+            r"closed_loop.scenarios\[0\].*'foo' is unknown",
+        ),
+        (
+            "ckpt=expert closed_loop.scenarios=[{scenario:merge,lanez:2}]",
+            r"unknown field\(s\) \['lanez'\]",
+        ),
         ("ckpt=expert eval=open_loop", "use eval=closed_loop"),
         ("ckpt=expert closed_loop.replan_hz=3", "replan_hz=3 must divide"),
         ("ckpt=expert closed_loop.episodes=0", "episodes=0 must be >= 1"),
         ("ckpt=expert perception=lidar", r"perception='lidar' must be one of \('learned', 'gt'\)"),
-        ("ckpt=expert planner_mode=greedy", r"planner_mode='greedy' must be null .* \('interactive', "
-                                            r"'non_interactive'\)"),
+        (
+            "ckpt=expert planner_mode=greedy",
+            r"planner_mode='greedy' must be null .* \('interactive', "
+            r"'non_interactive'\)",
+        ),
         ("ckpt=expert_ni perception=gt", "privileged reference driver"),
         ("ckpt=expert planner_mode=non_interactive", "privileged reference driver"),
         ("ckpt=lane_keep eval=paired", "lane_keep has no non-interactive counterpart"),
         ("ckpt=expert closed_loop.compare_modes=true", "use eval=closed_loop"),  # eval=all
-        ("ckpt=expert eval=paired planner_mode=interactive", "conflicts with closed_loop.compare_modes"),
+        (
+            "ckpt=expert eval=paired planner_mode=interactive",
+            "conflicts with closed_loop.compare_modes",
+        ),
         ("ckpt=expert eval=closed_loop closed_loop.compare_modes=yes", "must be true or false"),
         ("ckpt=expert eval=paired closed_loop.paired.level=95", "0 < level < 1"),
         (f"ckpt={baseline} planner_mode=interactive", "is a baseline .* use planner_mode=null"),
@@ -235,9 +371,18 @@ def test_bad_input_exits_nonzero_with_the_message(env, trained):
 def test_wandb_gets_the_metrics_the_episodes_and_the_video(env, trained, tmp_path):
     """wandb=on (offline without a key): a run ``<train name>-eval`` in the training run's group
     with eval/* in its summary, the episode table and the video_seed episode's mp4."""
-    proc = run(env, "inmp.evaluate", f"ckpt={trained}", "eval=closed_loop", "closed_loop.episodes=1",
-               "closed_loop.duration_s=3", "closed_loop.workers=1", "closed_loop.video_seed=30000",
-               "output_name=eval_wandb.json", "wandb=on")
+    proc = run(
+        env,
+        "inmp.evaluate",
+        f"ckpt={trained}",
+        "eval=closed_loop",
+        "closed_loop.episodes=1",
+        "closed_loop.duration_s=3",
+        "closed_loop.workers=1",
+        "closed_loop.video_seed=30000",
+        "output_name=eval_wandb.json",
+        "wandb=on",
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     (run_dir,) = (trained / "wandb").glob("offline-run-*")
     rec = json.loads((trained / "eval_wandb.json").read_text())
@@ -245,7 +390,13 @@ def test_wandb_gets_the_metrics_the_episodes_and_the_video(env, trained, tmp_pat
     # `wandb sync`): the keys and strings are stored verbatim
     (log,) = run_dir.glob("run-*.wandb")
     raw = log.read_bytes()
-    for key in ("eval/SR", "eval/RL", "eval/time_median", "eval/episodes", "eval/closed_loop_video"):
+    for key in (
+        "eval/SR",
+        "eval/RL",
+        "eval/time_median",
+        "eval/episodes",
+        "eval/closed_loop_video",
+    ):
         assert key.encode() in raw, key
     assert b"inmp_s_nd-0-eval" in raw and b"video-file" in raw  # <experiment>-<job num>-eval
     files = run_dir / "files"
@@ -262,8 +413,14 @@ def test_wandb_gets_the_metrics_the_episodes_and_the_video(env, trained, tmp_pat
 def test_wandb_auto_follows_the_training_logger(env, trained):
     """The tiny run trained with logger=csv: auto logs nothing; a bad value is one clear error."""
     before = set((trained / "wandb").glob("*")) if (trained / "wandb").exists() else set()
-    proc = run(env, "inmp.evaluate", f"ckpt={trained}", "eval=open_loop", "open_loop.limit_batches=1",
-               "output_name=eval_auto.json")
+    proc = run(
+        env,
+        "inmp.evaluate",
+        f"ckpt={trained}",
+        "eval=open_loop",
+        "open_loop.limit_batches=1",
+        "output_name=eval_auto.json",
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     after = set((trained / "wandb").glob("*")) if (trained / "wandb").exists() else set()
     assert after == before and "wandb run" not in proc.stdout

@@ -20,8 +20,13 @@ import pytest
 pytestmark = pytest.mark.slow
 
 TESTS = Path(__file__).resolve().parent
-TINY = ["data=synthetic_tiny", "model=tiny", "logger=csv", "trainer.limit_val_batches=2",
-        "trainer.log_every_n_steps=1"]
+TINY = [
+    "data=synthetic_tiny",
+    "model=tiny",
+    "logger=csv",
+    "trainer.limit_val_batches=2",
+    "trainer.log_every_n_steps=1",
+]
 TEACHER = ["experiment=inmp_t", *TINY]
 # written by every job, also a refused one: the log and the failure records are meant to grow
 _GROWS = ("train.log", "failures/")
@@ -30,26 +35,46 @@ _GROWS = ("train.log", "failures/")
 @pytest.fixture(scope="module")
 def env(tmp_path_factory) -> dict:
     root = tmp_path_factory.mktemp("faults")
-    e = {k: v for k, v in os.environ.items() if not k.startswith(("WANDB", "LOCAL_RANK", "MASTER_"))}
-    e.update(INMP_OUTPUT_ROOT=str(root / "outputs"), INMP_CACHE_DIR=str(root / "cache"),
-             OMP_NUM_THREADS="1", HYDRA_FULL_ERROR="1", PYTHONUNBUFFERED="1", HOME=str(root),
-             INMP_FINAL_EVAL_EPISODES="0", PYTHONPATH=str(TESTS), WANDB_MODE="offline")
+    e = {
+        k: v for k, v in os.environ.items() if not k.startswith(("WANDB", "LOCAL_RANK", "MASTER_"))
+    }
+    e.update(
+        INMP_OUTPUT_ROOT=str(root / "outputs"),
+        INMP_CACHE_DIR=str(root / "cache"),
+        OMP_NUM_THREADS="1",
+        HYDRA_FULL_ERROR="1",
+        PYTHONUNBUFFERED="1",
+        HOME=str(root),
+        INMP_FINAL_EVAL_EPISODES="0",
+        PYTHONPATH=str(TESTS),
+        WANDB_MODE="offline",
+    )
     return e
 
 
 def run(env: dict, module: str, *args: str, check: bool = True) -> subprocess.CompletedProcess:
-    proc = subprocess.run([sys.executable, "-m", module, *args], env=env, capture_output=True,
-                          text=True, timeout=600, cwd=env["INMP_OUTPUT_ROOT"].rsplit("/", 1)[0])
+    proc = subprocess.run(
+        [sys.executable, "-m", module, *args],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=env["INMP_OUTPUT_ROOT"].rsplit("/", 1)[0],
+    )
     if check and proc.returncode != 0:
-        raise AssertionError(f"{module} {' '.join(args)} exited {proc.returncode}:\n{proc.stderr[-4000:]}")
+        raise AssertionError(
+            f"{module} {' '.join(args)} exited {proc.returncode}:\n{proc.stderr[-4000:]}"
+        )
     return proc
 
 
 def hashes(run_dir: Path) -> dict[str, str]:
     """sha1 of every file of a run dir, except the ones every job appends to."""
-    return {str(p.relative_to(run_dir)): hashlib.sha1(p.read_bytes()).hexdigest()
-            for p in sorted(run_dir.rglob("*")) if p.is_file()
-            and not str(p.relative_to(run_dir)).startswith(_GROWS)}
+    return {
+        str(p.relative_to(run_dir)): hashlib.sha1(p.read_bytes()).hexdigest()
+        for p in sorted(run_dir.rglob("*"))
+        if p.is_file() and not str(p.relative_to(run_dir)).startswith(_GROWS)
+    }
 
 
 def record(run_dir: Path) -> dict:
@@ -60,16 +85,29 @@ def record(run_dir: Path) -> dict:
 def completed(env, tmp_path_factory) -> Path:
     """A completed teacher run: 6 steps, validations at 3 and 6."""
     r = tmp_path_factory.mktemp("completed") / "R"
-    run(env, "inmp.train", *TEACHER, "trainer.max_steps=6", "trainer.val_check_interval=3",
-        f"hydra.run.dir={r}")
+    run(
+        env,
+        "inmp.train",
+        *TEACHER,
+        "trainer.max_steps=6",
+        "trainer.val_check_interval=3",
+        f"hydra.run.dir={r}",
+    )
     assert record(r)["status"] == "completed"
     return r
 
 
 def test_failure_before_the_trainer_leaves_a_record_naming_the_key(env, tmp_path):
     r = tmp_path / "abc"
-    proc = run(env, "inmp.train", *TINY, "experiment=inmp_s_nd", "trainer.max_steps=abc",
-               f"hydra.run.dir={r}", check=False)
+    proc = run(
+        env,
+        "inmp.train",
+        *TINY,
+        "experiment=inmp_s_nd",
+        "trainer.max_steps=abc",
+        f"hydra.run.dir={r}",
+        check=False,
+    )
     assert proc.returncode != 0
     assert "trainer.max_steps='abc' must be an integer" in proc.stderr
     rec = record(r)
@@ -87,8 +125,17 @@ def test_failure_before_the_trainer_leaves_a_record_naming_the_key(env, tmp_path
 def test_changed_config_against_a_checkpoint_is_refused_and_the_run_kept(env, completed):
     before = hashes(completed)
     assert ".hydra/overrides.yaml" in before and "csv/metrics.csv" in before
-    proc = run(env, "inmp.train", *TEACHER, "trainer.max_steps=6", "trainer.val_check_interval=3",
-               "model.head_hidden=8", "ckpt_path=last", f"hydra.run.dir={completed}", check=False)
+    proc = run(
+        env,
+        "inmp.train",
+        *TEACHER,
+        "trainer.max_steps=6",
+        "trainer.val_check_interval=3",
+        "model.head_hidden=8",
+        "ckpt_path=last",
+        f"hydra.run.dir={completed}",
+        check=False,
+    )
     assert proc.returncode != 0
     assert "Differing keys:\n  model.head_hidden: 16 in the checkpoint, 8 now" in proc.stderr
     assert "size mismatch" not in proc.stderr
@@ -102,39 +149,79 @@ def test_changed_config_against_a_checkpoint_is_refused_and_the_run_kept(env, co
 def test_a_rerun_failing_mid_training_leaves_the_completed_run_as_it_was(env, completed):
     before = hashes(completed)
     # continues the run past its end, validates at 9 (new last.ckpt, new CSV rows), fails at 10
-    proc = run(env, "inmp.train", *TEACHER, "trainer.max_steps=12", "trainer.val_check_interval=3",
-               "ckpt_path=last", "+callbacks.fault._target_=fault_inject.RaiseAt",
-               "+callbacks.fault.step=10", f"hydra.run.dir={completed}", check=False)
+    proc = run(
+        env,
+        "inmp.train",
+        *TEACHER,
+        "trainer.max_steps=12",
+        "trainer.val_check_interval=3",
+        "ckpt_path=last",
+        "+callbacks.fault._target_=fault_inject.RaiseAt",
+        "+callbacks.fault.step=10",
+        f"hydra.run.dir={completed}",
+        check=False,
+    )
     assert proc.returncode != 0 and "injected fault at step 10" in proc.stderr
     after = hashes(completed)
     assert {k: after.get(k) for k in before} == before
     new = set(after) - set(before)  # the failed job's own evidence is kept beside the run
-    assert "checkpoints/crash.ckpt" in new and all(k.startswith("media/") for k in new - {"checkpoints/crash.ckpt"})
+    assert "checkpoints/crash.ckpt" in new and all(
+        k.startswith("media/") for k in new - {"checkpoints/crash.ckpt"}
+    )
     assert not (completed / ".inmp_guard").exists()
 
 
 def test_sweep_with_a_failed_job_records_it_and_evaluate_does_the_others(env, tmp_path):
     sweep = tmp_path / "sweep"
-    proc = run(env, "inmp.train", "-m", *TEACHER, "trainer.max_steps=4,abc",
-               "trainer.val_check_interval=2", f"hydra.sweep.dir={sweep}", check=False)
+    proc = run(
+        env,
+        "inmp.train",
+        "-m",
+        *TEACHER,
+        "trainer.max_steps=4,abc",
+        "trainer.val_check_interval=2",
+        f"hydra.sweep.dir={sweep}",
+        check=False,
+    )
     assert proc.returncode != 0  # Hydra reports the failed job after running all of them
     assert record(sweep / "0")["status"] == "completed"
     rec1 = record(sweep / "1")
     assert rec1["status"] == "failed" and "trainer.max_steps='abc'" in rec1["error"]
     assert (sweep / "1" / "train.log").read_text().strip()
-    ev = run(env, "inmp.evaluate", f"ckpt={sweep}", "eval=open_loop", "wandb=off",
-             f"hydra.run.dir={tmp_path / 'ev'}", check=False)
+    ev = run(
+        env,
+        "inmp.evaluate",
+        f"ckpt={sweep}",
+        "eval=open_loop",
+        "wandb=off",
+        f"hydra.run.dir={tmp_path / 'ev'}",
+        check=False,
+    )
     assert ev.returncode != 0  # the failure is listed, not hidden
     assert json.loads((sweep / "0" / "eval.json").read_text())["status"] == "completed"
     assert "1 of 2" in ev.stderr and "trainer.max_steps='abc'" in ev.stderr
 
 
 def test_failed_evaluation_keeps_a_good_eval_json(env, completed, tmp_path):
-    run(env, "inmp.evaluate", f"ckpt={completed}", "eval=open_loop", "wandb=off",
-        f"hydra.run.dir={tmp_path / 'ev1'}")
+    run(
+        env,
+        "inmp.evaluate",
+        f"ckpt={completed}",
+        "eval=open_loop",
+        "wandb=off",
+        f"hydra.run.dir={tmp_path / 'ev1'}",
+    )
     good = (completed / "eval.json").read_bytes()
-    bad = run(env, "inmp.evaluate", f"ckpt={completed}", "eval=open_loop", "open_loop.split=tset",
-              "wandb=off", f"hydra.run.dir={tmp_path / 'ev2'}", check=False)
+    bad = run(
+        env,
+        "inmp.evaluate",
+        f"ckpt={completed}",
+        "eval=open_loop",
+        "open_loop.split=tset",
+        "wandb=off",
+        f"hydra.run.dir={tmp_path / 'ev2'}",
+        check=False,
+    )
     assert bad.returncode != 0 and "open_loop.split='tset' must be one of" in bad.stderr
     assert (completed / "eval.json").read_bytes() == good
     failed = json.loads((completed / "eval.failed.json").read_text())
@@ -148,15 +235,22 @@ def _non_finite(ckpt: dict) -> list[str]:
     for i, opt in enumerate(ckpt["optimizer_states"]):
         for p, state in opt["state"].items():
             tensors.update({f"opt{i}.{p}.{k}": v for k, v in state.items() if torch.is_tensor(v)})
-    return [k for k, v in tensors.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    return [
+        k for k, v in tensors.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())
+    ]
 
 
 def test_nan_leaves_the_last_finite_state_and_a_true_message_then_resumes(env, tmp_path):
     import torch
 
     n = tmp_path / "N"
-    args = ["experiment=inmp_s_nd", *TINY, "optim.warmup_steps=0", "trainer.max_steps=8",
-            f"hydra.run.dir={n}"]
+    args = [
+        "experiment=inmp_s_nd",
+        *TINY,
+        "optim.warmup_steps=0",
+        "trainer.max_steps=8",
+        f"hydra.run.dir={n}",
+    ]
     proc = run(env, "inmp.train", *args, "optim.lr=1e6", check=False)
     assert proc.returncode != 0 and "FloatingPointError: non-finite" in proc.stderr
     crash = n / "checkpoints" / "crash.ckpt"
@@ -181,9 +275,20 @@ def test_last_ckpt_follows_every_validation_whatever_the_monitor(env, tmp_path):
 
     r = tmp_path / "stuck"
     # mAP@1.0 stays 0 on this budget: no top-k checkpoint after the first validation
-    proc = run(env, "inmp.train", *TEACHER, "trainer.max_steps=30", "trainer.val_check_interval=3",
-               "monitor=val/mAP@1.0", "monitor_mode=max", "+callbacks.fault._target_=fault_inject.RaiseAt",
-               "+callbacks.fault.step=7", "+callbacks.fault.kill=true", f"hydra.run.dir={r}", check=False)
+    proc = run(
+        env,
+        "inmp.train",
+        *TEACHER,
+        "trainer.max_steps=30",
+        "trainer.val_check_interval=3",
+        "monitor=val/mAP@1.0",
+        "monitor_mode=max",
+        "+callbacks.fault._target_=fault_inject.RaiseAt",
+        "+callbacks.fault.step=7",
+        "+callbacks.fault.kill=true",
+        f"hydra.run.dir={r}",
+        check=False,
+    )
     assert proc.returncode == -9  # killed like kill -9: no Python cleanup ran
     assert [p.name for p in (r / "checkpoints").glob("best-*.ckpt")] == ["best-3.ckpt"]
     last = torch.load(r / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
@@ -191,11 +296,22 @@ def test_last_ckpt_follows_every_validation_whatever_the_monitor(env, tmp_path):
 
 
 @pytest.mark.parametrize("sig, rc, how", [("SIGTERM", 143, "preempted"), ("SIGINT", 1, "Ctrl-C")])
-def test_a_signal_is_recorded_as_an_interruption_and_sigterm_does_not_exit_0(env, tmp_path, sig, rc, how):
+def test_a_signal_is_recorded_as_an_interruption_and_sigterm_does_not_exit_0(
+    env, tmp_path, sig, rc, how
+):
     r = tmp_path / sig
-    proc = run(env, "inmp.train", *TEACHER, "trainer.max_steps=8", "trainer.val_check_interval=3",
-               "+callbacks.fault._target_=fault_inject.RaiseAt", "+callbacks.fault.step=4",
-               f"+callbacks.fault.signal={sig}", f"hydra.run.dir={r}", check=False)
+    proc = run(
+        env,
+        "inmp.train",
+        *TEACHER,
+        "trainer.max_steps=8",
+        "trainer.val_check_interval=3",
+        "+callbacks.fault._target_=fault_inject.RaiseAt",
+        "+callbacks.fault.step=4",
+        f"+callbacks.fault.signal={sig}",
+        f"hydra.run.dir={r}",
+        check=False,
+    )
     assert proc.returncode == rc  # Lightning's SIGTERMException alone exits 0: "success"
     rec = record(r)
     assert rec["status"] == "failed" and rec["error"].startswith(f"Interrupted: {sig} at step")
@@ -210,10 +326,20 @@ def test_a_truncated_last_ckpt_is_named_and_the_run_kept(env, completed, tmp_pat
     last = r / "checkpoints" / "last.ckpt"
     last.write_bytes(last.read_bytes()[:5000])  # e.g. a copy cut short
     before = hashes(r)
-    proc = run(env, "inmp.train", *TEACHER, "trainer.max_steps=6", "trainer.val_check_interval=3",
-               "ckpt_path=last", f"hydra.run.dir={r}", check=False)
+    proc = run(
+        env,
+        "inmp.train",
+        *TEACHER,
+        "trainer.max_steps=6",
+        "trainer.val_check_interval=3",
+        "ckpt_path=last",
+        f"hydra.run.dir={r}",
+        check=False,
+    )
     assert proc.returncode != 0
-    assert f"ckpt_path={last} cannot be read" in proc.stderr and "the file is damaged" in proc.stderr
+    assert (
+        f"ckpt_path={last} cannot be read" in proc.stderr and "the file is damaged" in proc.stderr
+    )
     assert hashes(r) == before
 
 
@@ -222,14 +348,30 @@ def test_resume_check_names_what_changes_the_model_and_allows_the_rest(tmp_path)
 
     from inmp.jobguard import check_resume
 
-    old = {"stage": "teacher", "seed": 0, "model": {"head_hidden": 16}, "optim": {"lr": 1e6},
-           "data": {"batch_size": 2, "synthetic": {"gen_workers": 1, "splits": {"train": [0, 3]}}}}
+    old = {
+        "stage": "teacher",
+        "seed": 0,
+        "model": {"head_hidden": 16},
+        "optim": {"lr": 1e6},
+        "data": {"batch_size": 2, "synthetic": {"gen_workers": 1, "splits": {"train": [0, 3]}}},
+    }
     ckpt = tmp_path / "last.ckpt"
     torch.save({"hyper_parameters": {"cfg": old}}, ckpt)
-    serving = {**old, "optim": {"lr": 1e-3},
-               "data": {"batch_size": 4, "synthetic": {"gen_workers": 2, "splits": {"train": [0, 3]}}}}
-    assert set(check_resume(ckpt, serving)) == {"optim.lr", "data.batch_size", "data.synthetic.gen_workers"}
-    changed = {**old, "seed": 1, "data": {**old["data"], "synthetic": {"gen_workers": 1, "splits": {"train": [0, 5]}}}}
+    serving = {
+        **old,
+        "optim": {"lr": 1e-3},
+        "data": {"batch_size": 4, "synthetic": {"gen_workers": 2, "splits": {"train": [0, 3]}}},
+    }
+    assert set(check_resume(ckpt, serving)) == {
+        "optim.lr",
+        "data.batch_size",
+        "data.synthetic.gen_workers",
+    }
+    changed = {
+        **old,
+        "seed": 1,
+        "data": {**old["data"], "synthetic": {"gen_workers": 1, "splits": {"train": [0, 5]}}},
+    }
     with pytest.raises(ValueError) as err:
         check_resume(ckpt, changed)
     assert "  seed: 0 in the checkpoint, 1 now\n" in str(err.value)

@@ -56,7 +56,11 @@ def test_constant_velocity_floor_hand_computed():
 def test_ego_constant_velocity_hand_computed():
     # 3 m/s straight along x: (12, 0) at 4 s; the expert at (12, 4) -> 4
     plan = ego_constant_velocity(torch.tensor([3.0]), F, DT)
-    assert plan.shape == (1, F, 2) and plan[0, -1].tolist() == [12.0, 0.0] and plan[0, 0].tolist() == [1.5, 0.0]
+    assert (
+        plan.shape == (1, F, 2)
+        and plan[0, -1].tolist() == [12.0, 0.0]
+        and plan[0, 0].tolist() == [1.5, 0.0]
+    )
     m = PlanningL2(num_steps=F, dt=DT)
     m.update(plan, _line(12.0, 4.0)[None])
     assert float(m.compute()["plan_L2@4.0s"]) == pytest.approx(4.0)
@@ -101,28 +105,57 @@ def test_invert_index():
 # --- OpenLoopMetrics on a hand-built output ---------------------------------------------------
 def _batch() -> SimpleNamespace:
     """GT agents: a0 at (0, 0) moving (2, 0), ends at (8, 3); a1 at (20, 0) moving (0, 1), ends
-    at (23, 8); a2 at (40, 0) with an unknown first step. Ego at 3 m/s, the expert ends at (12, 4)."""
-    boxes = torch.tensor([[[0.0, 0, 2, 4, 0, 2, 0], [20.0, 0, 2, 4, 0, 0, 1], [40.0, 0, 2, 4, 0, 0, 0]]])
+    at (23, 8); a2 at (40, 0) with an unknown first step. Ego at 3 m/s, the expert ends at
+    (12, 4)."""
+    boxes = torch.tensor(
+        [[[0.0, 0, 2, 4, 0, 2, 0], [20.0, 0, 2, 4, 0, 0, 1], [40.0, 0, 2, 4, 0, 0, 0]]]
+    )
     fut = torch.stack([_line(8.0, 3.0), _line(23.0, 8.0, 20.0), _line(40.0, 0.0, 40.0)])[None]
     fut_ok = torch.ones(1, 3, F, dtype=torch.bool)
     fut_ok[0, 2, 0] = False  # only the whole-future rule drops a2 (its last step is known)
     return SimpleNamespace(
-        agent_boxes=boxes, agent_cls=torch.full((1, 3), VEHICLE), agent_valid=torch.ones(1, 3, dtype=torch.bool),
-        agent_future=fut, agent_future_valid=fut_ok, ego_future=_line(12.0, 4.0)[None],
-        ego_speed=torch.tensor([3.0]), ego_size=torch.tensor([[2.0, 4.0]]))
+        agent_boxes=boxes,
+        agent_cls=torch.full((1, 3), VEHICLE),
+        agent_valid=torch.ones(1, 3, dtype=torch.bool),
+        agent_future=fut,
+        agent_future_valid=fut_ok,
+        ego_future=_line(12.0, 4.0)[None],
+        ego_speed=torch.tensor([3.0]),
+        ego_size=torch.tensor([[2.0, 4.0]]),
+    )
 
 
-def _output(cand: torch.Tensor, source: torch.Tensor, ego_index: int, predictions: list[int],
-            detections: Detections | None = None) -> InmpOutput:
+def _output(
+    cand: torch.Tensor,
+    source: torch.Tensor,
+    ego_index: int,
+    predictions: list[int],
+    detections: Detections | None = None,
+) -> InmpOutput:
     """An InmpOutput with only what OpenLoopMetrics reads (cand [1, V, K, F, 3])."""
     B, V, K = cand.shape[:3]
     N = V - 1
     valid = torch.cat([torch.ones(B, 1, dtype=torch.bool), source >= 0], 1)
-    nodes = Nodes(torch.zeros(B, V, 4), torch.ones(B, V, 2), torch.full((B, V), VEHICLE), valid,
-                  torch.zeros(B, V, F, 3), torch.zeros(B, V, dtype=torch.bool), source)
+    nodes = Nodes(
+        torch.zeros(B, V, 4),
+        torch.ones(B, V, 2),
+        torch.full((B, V), VEHICLE),
+        valid,
+        torch.zeros(B, V, F, 3),
+        torch.zeros(B, V, dtype=torch.bool),
+        source,
+    )
     pred = torch.tensor([predictions])
-    plan = PlanOutput(torch.tensor([ego_index]), torch.zeros(B, K), torch.full((B, V, K), 1 / K), None, None,
-                      torch.full((B, N, K), 1 / K), pred, torch.cat([torch.tensor([[ego_index]]), pred], 1))
+    plan = PlanOutput(
+        torch.tensor([ego_index]),
+        torch.zeros(B, K),
+        torch.full((B, V, K), 1 / K),
+        None,
+        None,
+        torch.full((B, N, K), 1 / K),
+        pred,
+        torch.cat([torch.tensor([[ego_index]]), pred], 1),
+    )
     return InmpOutput(None, None, None, nodes, cand, None, None, None, None, plan, detections)
 
 
@@ -131,10 +164,19 @@ def _learned() -> InmpOutput:
     (a false positive). a0's node candidates end at (8, 1), (8, 3.5), (0, 0): L2 2, 0.5, sqrt 73;
     it predicts candidate 0. Ego candidates end at (10, 4), (12, 5), (0, 0): L2 2, 1, sqrt 160;
     the plan is candidate 0."""
-    dets = Detections(torch.tensor([[[0.0, 0, 2, 4, 0, 2, 1], [60.0, 0, 2, 4, 0, 0, 0]]]),
-                      torch.tensor([[0.9, 0.8]]), torch.full((1, 2), VEHICLE), torch.ones(1, 2, dtype=torch.bool))
-    cand = torch.stack([_cands((10, 4), (12, 5), (0, 0)), _cands((8, 1), (8, 3.5), (0, 0)),
-                        _cands((60, 0), (61, 0), (62, 0))])[None]
+    dets = Detections(
+        torch.tensor([[[0.0, 0, 2, 4, 0, 2, 1], [60.0, 0, 2, 4, 0, 0, 0]]]),
+        torch.tensor([[0.9, 0.8]]),
+        torch.full((1, 2), VEHICLE),
+        torch.ones(1, 2, dtype=torch.bool),
+    )
+    cand = torch.stack(
+        [
+            _cands((10, 4), (12, 5), (0, 0)),
+            _cands((8, 1), (8, 3.5), (0, 0)),
+            _cands((60, 0), (61, 0), (62, 0)),
+        ]
+    )[None]
     return _output(cand, torch.tensor([[0, 1]]), ego_index=0, predictions=[0, 1], detections=dets)
 
 
@@ -142,22 +184,33 @@ def _privileged() -> InmpOutput:
     """Actors a0, a1, a2. a0's candidates end at (8, 3), (8, 5), (8, 7): L2 0, 2, 4; a1's at
     (23, 9), (23, 11), (20, 4): L2 1, 3, 5; a2's are far off but a2 has no full future. They
     predict 1, 2, 0. The plan is ego candidate 0, ending at (12, 7): L2 3."""
-    cand = torch.stack([_cands((12, 7), (12, 4), (0, 0)), _cands((8, 3), (8, 5), (8, 7)),
-                        _cands((23, 9), (23, 11), (20, 4)), _cands((99, 99), (99, 99), (99, 99))])[None]
+    cand = torch.stack(
+        [
+            _cands((12, 7), (12, 4), (0, 0)),
+            _cands((8, 3), (8, 5), (8, 7)),
+            _cands((23, 9), (23, 11), (20, 4)),
+            _cands((99, 99), (99, 99), (99, 99)),
+        ]
+    )[None]
     return _output(cand, torch.tensor([[0, 1, 2]]), ego_index=0, predictions=[1, 2, 0])
 
 
 EXPECTED = {
     # matched detections: only a0 (through d0)
-    "L2@4.0s": 2.0, "cv_L2@4.0s": 1.0,  # chosen (8, 1); CV of d0 (8, 4)
+    "L2@4.0s": 2.0,
+    "cv_L2@4.0s": 1.0,  # chosen (8, 1); CV of d0 (8, 4)
     "cv_gt_L2@4.0s": 3.0,  # CV of a0's GT state: (8, 0)
     "best_cand_L2@4.0s": 0.5,
     # GT actors a0, a1 (a2 lacks its first step)
-    "gt_actor_L2@4.0s": (2.0 + 5.0) / 2, "gt_actor_L2_agents": 2.0,
+    "gt_actor_L2@4.0s": (2.0 + 5.0) / 2,
+    "gt_actor_L2_agents": 2.0,
     "gt_actor_cv_gt_L2@4.0s": (3.0 + 5.0) / 2,  # (8, 0) vs (8, 3); (20, 4) vs (23, 8)
     "gt_actor_best_cand_L2@4.0s": (0.0 + 1.0) / 2,
     # ego: CV (12, 0) vs (12, 4); plan candidate 0; the GT-actor plan
-    "plan_L2@4.0s": 2.0, "ego_cv_L2@4.0s": 4.0, "ego_best_cand_L2@4.0s": 1.0, "gt_actor_plan_L2@4.0s": 3.0,
+    "plan_L2@4.0s": 2.0,
+    "ego_cv_L2@4.0s": 4.0,
+    "ego_best_cand_L2@4.0s": 1.0,
+    "gt_actor_plan_L2@4.0s": 3.0,
 }
 RANDOM = {  # each a mean over the agents of one member of each agent's candidate L2s
     "random_cand_L2@4.0s": {2.0, 0.5, math.sqrt(73)},
@@ -191,6 +244,10 @@ def test_open_loop_metrics_floors_hand_computed():
 def test_open_loop_metrics_without_out_gt_gives_nan_gt_actor_keys():
     res = _run(OpenLoopMetrics(future=F, dt=DT), with_gt=False)
     gt_keys = [k for k in res if k.startswith("gt_actor_")]
-    assert len(gt_keys) == 6 and all(math.isnan(res[k]) for k in gt_keys if k != "gt_actor_L2_agents")
+    assert len(gt_keys) == 6 and all(
+        math.isnan(res[k]) for k in gt_keys if k != "gt_actor_L2_agents"
+    )
     assert res["gt_actor_L2_agents"] == 0.0
-    assert res["ego_best_cand_L2@4.0s"] == pytest.approx(1.0) and res["cv_gt_L2@4.0s"] == pytest.approx(3.0)
+    assert res["ego_best_cand_L2@4.0s"] == pytest.approx(1.0) and res[
+        "cv_gt_L2@4.0s"
+    ] == pytest.approx(3.0)

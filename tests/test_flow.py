@@ -11,7 +11,9 @@ from inmp.data.flow import backward_flow, episode_flow, make_dis
 
 def _texture(h: int = 96, w: int = 160, seed: int = 0) -> np.ndarray:
     noise = np.random.default_rng(seed).uniform(0, 255, (h // 4, w // 4, 3)).astype(np.float32)
-    return cv2.GaussianBlur(cv2.resize(noise, (w, h), interpolation=cv2.INTER_CUBIC), (0, 0), 1.0).astype(np.uint8)
+    return cv2.GaussianBlur(
+        cv2.resize(noise, (w, h), interpolation=cv2.INTER_CUBIC), (0, 0), 1.0
+    ).astype(np.uint8)
 
 
 def _shift(img: np.ndarray, du: int, dv: int) -> np.ndarray:

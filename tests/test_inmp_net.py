@@ -6,11 +6,10 @@ import pytest
 import torch
 import yaml
 
+from fakes import random_batch
+from inmp.grid import BevGrid
 from inmp.model.inmp import build_inmp
 from inmp.runner import CONF_DIR
-from inmp.grid import BevGrid
-
-from fakes import random_batch
 
 
 def _model_cfg(name: str, **kw) -> dict:
@@ -47,11 +46,19 @@ def test_tiny_forward_backward_reaches_every_stage():
     assert out.F_b.shape[2:] == (X, Y)
     assert out.plan.marginals.shape == (2, V, K)
     assert torch.allclose(out.plan.marginals.sum(-1), torch.ones(2, V), atol=1e-4)
-    loss = out.E_a.mean() + out.cls_logits.mean() + out.reg.mean() + out.plan.marginals[..., 0].mean()
+    loss = (
+        out.E_a.mean() + out.cls_logits.mean() + out.reg.mean() + out.plan.marginals[..., 0].mean()
+    )
     loss.backward()
     grads = {n: p.grad for n, p in net.named_parameters()}
-    assert any(g is not None and g.abs().sum() > 0 for n, g in grads.items() if n.startswith("encoder.image"))
-    assert any(g is not None and g.abs().sum() > 0 for n, g in grads.items() if n.startswith("E_a."))
+    assert any(
+        g is not None and g.abs().sum() > 0
+        for n, g in grads.items()
+        if n.startswith("encoder.image")
+    )
+    assert any(
+        g is not None and g.abs().sum() > 0 for n, g in grads.items() if n.startswith("E_a.")
+    )
 
 
 def test_inference_plans_against_its_own_detections():
@@ -163,9 +170,16 @@ def test_a_scene_plans_the_same_alone_and_anywhere_in_a_batch():
 
     torch.manual_seed(0)
     cfg = _model_cfg("tiny")
-    module = InmpModule({"model": cfg, "planner": PLANNER, "seed": 3,
-                         "loss": {"lambda_o": 1.0, "lambda_p": 1.0}, "optim": {"lr": 1e-3},
-                         "trainer": {"max_steps": 1}}).eval()
+    module = InmpModule(
+        {
+            "model": cfg,
+            "planner": PLANNER,
+            "seed": 3,
+            "loss": {"lambda_o": 1.0, "lambda_p": 1.0},
+            "optim": {"lr": 1e-3},
+            "trainer": {"max_steps": 1},
+        }
+    ).eval()
     batch = _batch(cfg, B=3)
     batch.meta = [{"source": "fake", "episode": 7, "t0": t} for t in (4, 5, 6)]
     together = module.plan(batch)

@@ -105,7 +105,11 @@ def test_frozen_conditionals_exact_without_actor_coupling_and_close_when_weak():
     _, _, bc = exact_marginals(u, P, val)
     assert (conditional_marginals(u, P, val, method="frozen") - bc).abs().max() <= 1e-10
     u, P, val = random_graph(16, 4, 4, 0.5, 0)
-    err = (conditional_marginals(u, P, val, method="frozen") - conditional_marginals(u, P, val)).abs().max()
+    err = (
+        (conditional_marginals(u, P, val, method="frozen") - conditional_marginals(u, P, val))
+        .abs()
+        .max()
+    )
     assert 1e-4 < err < 2e-2  # an approximation, and a close one under weak coupling
     with pytest.raises(ValueError, match="method"):
         conditional_marginals(u, P, val, method="mean_field")
@@ -142,7 +146,9 @@ def test_invalid_nodes_do_not_change_the_others():
     torch.testing.assert_close(pm[:, keep][:, :, keep], pm3)
     assert torch.all(m[:, 2] == 0) and torch.all(pm[:, 2] == 0) and torch.all(pm[:, :, 2] == 0)
     c = conditional_marginals(u, P, val)
-    c3 = conditional_marginals(u[:, keep], P[:, keep][:, :, keep], torch.ones(2, 3, dtype=torch.bool))
+    c3 = conditional_marginals(
+        u[:, keep], P[:, keep][:, :, keep], torch.ones(2, 3, dtype=torch.bool)
+    )
     torch.testing.assert_close(c[:, :, [0, 2]], c3)
     assert torch.all(c[:, :, 1] == 0)
 

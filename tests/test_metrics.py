@@ -31,7 +31,10 @@ def _random_scene(g: torch.Generator, B: int, D: int, N: int, noise: float, tie_
     gt_cls = torch.randint(1, 3, (B, N), generator=g)
     gt_valid = torch.rand(B, N, generator=g) < 0.7
     src = torch.randint(0, N, (B, D), generator=g)
-    pred_boxes = gt_boxes.gather(1, src[..., None].expand(-1, -1, 7)) + torch.randn(B, D, 7, generator=g) * noise
+    pred_boxes = (
+        gt_boxes.gather(1, src[..., None].expand(-1, -1, 7))
+        + torch.randn(B, D, 7, generator=g) * noise
+    )
     # Mostly the source GT's class, sometimes the other one.
     flip = torch.rand(B, D, generator=g) < 0.2
     pred_cls = torch.where(flip, 3 - gt_cls.gather(1, src), gt_cls.gather(1, src))
@@ -54,21 +57,39 @@ def _devkit_aps(pred_boxes, pred_scores, pred_cls, pred_valid, gt_boxes, gt_cls,
     unit = dict(size=(1.0, 1.0, 1.0), rotation=(1.0, 0.0, 0.0, 0.0))
     for b in range(gt_boxes.shape[0]):
         tok = f"sample{b}"
-        gtb.add_boxes(tok, [
-            DetectionBox(tok, (float(gt_boxes[b, n, 0]), float(gt_boxes[b, n, 1]), 0.0),
-                         detection_name=DEVKIT_NAME[int(gt_cls[b, n])], **unit)
-            for n in range(gt_boxes.shape[1]) if gt_valid[b, n]
-        ])
-        pdb.add_boxes(tok, [
-            DetectionBox(tok, (float(pred_boxes[b, d, 0]), float(pred_boxes[b, d, 1]), 0.0),
-                         detection_name=DEVKIT_NAME[int(pred_cls[b, d])],
-                         detection_score=float(pred_scores[b, d]), **unit)
-            for d in range(pred_boxes.shape[1]) if pred_valid[b, d]
-        ])
+        gtb.add_boxes(
+            tok,
+            [
+                DetectionBox(
+                    tok,
+                    (float(gt_boxes[b, n, 0]), float(gt_boxes[b, n, 1]), 0.0),
+                    detection_name=DEVKIT_NAME[int(gt_cls[b, n])],
+                    **unit,
+                )
+                for n in range(gt_boxes.shape[1])
+                if gt_valid[b, n]
+            ],
+        )
+        pdb.add_boxes(
+            tok,
+            [
+                DetectionBox(
+                    tok,
+                    (float(pred_boxes[b, d, 0]), float(pred_boxes[b, d, 1]), 0.0),
+                    detection_name=DEVKIT_NAME[int(pred_cls[b, d])],
+                    detection_score=float(pred_scores[b, d]),
+                    **unit,
+                )
+                for d in range(pred_boxes.shape[1])
+                if pred_valid[b, d]
+            ],
+        )
     out = {}
     for th in THRESHOLDS:
         for c, name in ((VEHICLE, "vehicle"), (PEDESTRIAN, "pedestrian")):
-            out[f"AP_{name}@{th:.1f}"] = calc_ap(accumulate(gtb, pdb, DEVKIT_NAME[c], center_distance, th), 0.1, 0.1)
+            out[f"AP_{name}@{th:.1f}"] = calc_ap(
+                accumulate(gtb, pdb, DEVKIT_NAME[c], center_distance, th), 0.1, 0.1
+            )
     return out
 
 
@@ -106,7 +127,15 @@ def _hand_case():
     scores = torch.tensor([[0.9, 0.8, 0.7]])
     cls = torch.full((1, 3), VEHICLE)
     gt_cls = torch.full((1, 2), VEHICLE)
-    return pred_boxes, scores, cls, torch.ones(1, 3, dtype=torch.bool), gt_boxes, gt_cls, torch.ones(1, 2, dtype=torch.bool)
+    return (
+        pred_boxes,
+        scores,
+        cls,
+        torch.ones(1, 3, dtype=torch.bool),
+        gt_boxes,
+        gt_cls,
+        torch.ones(1, 2, dtype=torch.bool),
+    )
 
 
 def test_detection_ap_hand_computed():
@@ -156,8 +185,15 @@ def test_match_detections_greedy_by_score_one_to_one():
     det[0, :, 0] = torch.tensor([0.1, 0.5, 0.9, 0.0])
     scores = torch.tensor([[0.5, 0.9, 0.3, 0.99]])
     det_cls = torch.tensor([[VEHICLE, VEHICLE, VEHICLE, PEDESTRIAN]])
-    m = match_detections(det, scores, det_cls, torch.ones(1, 4, dtype=torch.bool),
-                         gt, torch.full((1, 3), VEHICLE), torch.ones(1, 3, dtype=torch.bool))
+    m = match_detections(
+        det,
+        scores,
+        det_cls,
+        torch.ones(1, 4, dtype=torch.bool),
+        gt,
+        torch.full((1, 3), VEHICLE),
+        torch.ones(1, 3, dtype=torch.bool),
+    )
     assert m.tolist() == [[0, 1, -1]]
 
 
@@ -174,9 +210,15 @@ def test_prediction_l2_345_on_matched_agents_only():
     pred_traj[0, 0, -1] += torch.tensor([3.0, 4.0])
     pred_traj[0, 0, 2] += torch.tensor([0.0, 1.0])
     metric = PredictionL2(num_steps=F)
-    fields = dict(pred_boxes=det, pred_scores=torch.ones(1, 2), pred_cls=det_cls,
-                  pred_valid=torch.ones(1, 2, dtype=torch.bool), gt_boxes=gt_boxes, gt_cls=gt_cls,
-                  gt_valid=torch.ones(1, 3, dtype=torch.bool))
+    fields = dict(
+        pred_boxes=det,
+        pred_scores=torch.ones(1, 2),
+        pred_cls=det_cls,
+        pred_valid=torch.ones(1, 2, dtype=torch.bool),
+        gt_boxes=gt_boxes,
+        gt_cls=gt_cls,
+        gt_valid=torch.ones(1, 3, dtype=torch.bool),
+    )
     metric.update(pred_traj, gt_future, torch.ones(1, 3, F, dtype=torch.bool), **fields)
     out = metric.compute()
     assert float(out["L2"]) == pytest.approx(5.0) and float(out["L2@4.0s"]) == pytest.approx(5.0)
@@ -203,10 +245,18 @@ def test_constant_velocity_analytic_and_exact_on_constant_velocity_agents():
     gt = torch.randn(2, 5, 7)
     fut = constant_velocity(gt, 8)
     metric = PredictionL2()
-    metric.update(constant_velocity(gt, 8), fut, torch.ones(2, 5, 8, dtype=torch.bool),
-                  pred_boxes=gt, pred_scores=torch.rand(2, 5), pred_cls=torch.ones(2, 5, dtype=torch.long),
-                  pred_valid=torch.ones(2, 5, dtype=torch.bool), gt_boxes=gt,
-                  gt_cls=torch.ones(2, 5, dtype=torch.long), gt_valid=torch.ones(2, 5, dtype=torch.bool))
+    metric.update(
+        constant_velocity(gt, 8),
+        fut,
+        torch.ones(2, 5, 8, dtype=torch.bool),
+        pred_boxes=gt,
+        pred_scores=torch.rand(2, 5),
+        pred_cls=torch.ones(2, 5, dtype=torch.long),
+        pred_valid=torch.ones(2, 5, dtype=torch.bool),
+        gt_boxes=gt,
+        gt_cls=torch.ones(2, 5, dtype=torch.long),
+        gt_valid=torch.ones(2, 5, dtype=torch.bool),
+    )
     assert float(metric.compute()["L2"]) == pytest.approx(0.0, abs=1e-6)
     with pytest.raises(MetricInputError, match="boxes"):
         constant_velocity(torch.zeros(3, 5), 8)
@@ -232,19 +282,26 @@ def test_min_msd_hand_computed_and_brute_force():
     g = torch.Generator().manual_seed(0)
     s, gt = torch.randn(3, 12, 5, 8, 2, generator=g), torch.randn(3, 5, 8, 2, generator=g)
     s, gt = s.double(), gt.double()
-    ref = sum(min(float(((s[b, k] - gt[b]) ** 2).sum()) / 40 for k in range(12)) for b in range(3)) / 3
+    ref = (
+        sum(min(float(((s[b, k] - gt[b]) ** 2).sum()) / 40 for k in range(12)) for b in range(3))
+        / 3
+    )
     m = MinMSD()
     m.update(s, gt, torch.ones(3, 5, dtype=torch.bool))
     assert float(m.compute()["minMSD"]) == pytest.approx(ref, rel=1e-9)
     with pytest.raises(MetricInputError, match="max_agents"):
-        m.update(torch.zeros(1, 12, 6, 8, 2), torch.zeros(1, 6, 8, 2), torch.ones(1, 6, dtype=torch.bool))
+        m.update(
+            torch.zeros(1, 12, 6, 8, 2), torch.zeros(1, 6, 8, 2), torch.ones(1, 6, dtype=torch.bool)
+        )
 
 
 def _corners(box: list[float]) -> list[tuple[float, float]]:
     x, y, w, l, yaw = box
     c, s = math.cos(yaw), math.sin(yaw)
-    return [(x + c * dl - s * dw, y + s * dl + c * dw) for dl, dw in
-            ((l / 2, w / 2), (-l / 2, w / 2), (-l / 2, -w / 2), (l / 2, -w / 2))]
+    return [
+        (x + c * dl - s * dw, y + s * dl + c * dw)
+        for dl, dw in ((l / 2, w / 2), (-l / 2, w / 2), (-l / 2, -w / 2), (l / 2, -w / 2))
+    ]
 
 
 def _brute_overlap(a: list[float], b: list[float]) -> bool:
@@ -252,17 +309,27 @@ def _brute_overlap(a: list[float], b: list[float]) -> bool:
     pa, pb = _corners(a), _corners(b)
 
     def inside(p, poly):
-        signs = [(q2[0] - q1[0]) * (p[1] - q1[1]) - (q2[1] - q1[1]) * (p[0] - q1[0])
-                 for q1, q2 in zip(poly, poly[1:] + poly[:1])]
+        signs = [
+            (q2[0] - q1[0]) * (p[1] - q1[1]) - (q2[1] - q1[1]) * (p[0] - q1[0])
+            for q1, q2 in zip(poly, poly[1:] + poly[:1])
+        ]
         return all(v >= 0 for v in signs) or all(v <= 0 for v in signs)
 
     def cross(p1, p2, q1, q2):
         def o(a_, b_, c_):
             return (b_[0] - a_[0]) * (c_[1] - a_[1]) - (b_[1] - a_[1]) * (c_[0] - a_[0])
+
         return o(p1, p2, q1) * o(p1, p2, q2) < 0 and o(q1, q2, p1) * o(q1, q2, p2) < 0
 
-    return (any(inside(p, pb) for p in pa) or any(inside(p, pa) for p in pb)
-            or any(cross(p1, p2, q1, q2) for p1, p2 in zip(pa, pa[1:] + pa[:1]) for q1, q2 in zip(pb, pb[1:] + pb[:1])))
+    return (
+        any(inside(p, pb) for p in pa)
+        or any(inside(p, pa) for p in pb)
+        or any(
+            cross(p1, p2, q1, q2)
+            for p1, p2 in zip(pa, pa[1:] + pa[:1])
+            for q1, q2 in zip(pb, pb[1:] + pb[:1])
+        )
+    )
 
 
 def test_boxes_overlap_sat_against_brute_force():
@@ -271,8 +338,14 @@ def test_boxes_overlap_sat_against_brute_force():
     assert not bool(boxes_overlap(a, torch.tensor([2.3, 2.3, 2.0, 2.0, math.pi / 4])))
     assert bool(boxes_overlap(a, torch.tensor([2.2, 0.0, 2.0, 2.0, math.pi / 4])))
     g = torch.Generator().manual_seed(0)
-    boxes_a = torch.cat([torch.rand(400, 2, generator=g) * 8 - 4, torch.rand(400, 2, generator=g) * 4 + 0.5,
-                         torch.rand(400, 1, generator=g) * 2 * math.pi], 1).double()
+    boxes_a = torch.cat(
+        [
+            torch.rand(400, 2, generator=g) * 8 - 4,
+            torch.rand(400, 2, generator=g) * 4 + 0.5,
+            torch.rand(400, 1, generator=g) * 2 * math.pi,
+        ],
+        1,
+    ).double()
     boxes_b = boxes_a[torch.randperm(400, generator=g)]
     got = boxes_overlap(boxes_a, boxes_b)
     want = [_brute_overlap(a_.tolist(), b_.tolist()) for a_, b_ in zip(boxes_a, boxes_b)]
@@ -281,7 +354,9 @@ def test_boxes_overlap_sat_against_brute_force():
 
 def test_headings_from_xy_keeps_heading_when_still():
     xy = torch.tensor([[[1.0, 0.0], [1.0, 1.0], [1.0, 1.0], [0.0, 1.0]]])
-    assert torch.allclose(headings_from_xy(xy), torch.tensor([[0.0, math.pi / 2, math.pi / 2, math.pi]]))
+    assert torch.allclose(
+        headings_from_xy(xy), torch.tensor([[0.0, math.pi / 2, math.pi / 2, math.pi]])
+    )
 
 
 def test_plan_collision_rate_overlapping_vs_separated():
@@ -315,20 +390,52 @@ def test_planning_l2_single_step_and_running_mean():
     metric = PlanningL2(num_steps=F)
     metric.update(plan, expert)
     out = metric.compute()
-    assert [float(out[f"plan_L2@{t}s"]) for t in ("0.5", "1.0", "1.5", "2.0")] == pytest.approx([1, 2, 0, 5])
-    assert [float(out[f"plan_L2_avg@{t}s"]) for t in ("0.5", "1.0", "1.5", "2.0")] == pytest.approx([1, 1.5, 1, 2])
+    assert [float(out[f"plan_L2@{t}s"]) for t in ("0.5", "1.0", "1.5", "2.0")] == pytest.approx(
+        [1, 2, 0, 5]
+    )
+    assert [float(out[f"plan_L2_avg@{t}s"]) for t in ("0.5", "1.0", "1.5", "2.0")] == pytest.approx(
+        [1, 1.5, 1, 2]
+    )
 
 
 def test_closed_loop_stats():
     eps = [
-        dict(success=True, collision=False, offroad=False, timeout=False, on_route_time=9.0, drive_time=10.0,
-             plan_times=[0.01, 0.02, 0.03, 0.04]),
-        dict(success=False, collision=True, offroad=False, timeout=False, on_route_time=5.0, drive_time=10.0,
-             plan_times=[0.05, 0.06, 0.07]),
-        dict(success=True, collision=False, offroad=False, timeout=False, on_route_time=20.0, drive_time=20.0,
-             plan_times=[0.08, 0.09, 0.10]),
-        dict(success=False, collision=False, offroad=False, timeout=True, on_route_time=0.0, drive_time=0.0,
-             plan_times=[]),
+        dict(
+            success=True,
+            collision=False,
+            offroad=False,
+            timeout=False,
+            on_route_time=9.0,
+            drive_time=10.0,
+            plan_times=[0.01, 0.02, 0.03, 0.04],
+        ),
+        dict(
+            success=False,
+            collision=True,
+            offroad=False,
+            timeout=False,
+            on_route_time=5.0,
+            drive_time=10.0,
+            plan_times=[0.05, 0.06, 0.07],
+        ),
+        dict(
+            success=True,
+            collision=False,
+            offroad=False,
+            timeout=False,
+            on_route_time=20.0,
+            drive_time=20.0,
+            plan_times=[0.08, 0.09, 0.10],
+        ),
+        dict(
+            success=False,
+            collision=False,
+            offroad=False,
+            timeout=True,
+            on_route_time=0.0,
+            drive_time=0.0,
+            plan_times=[],
+        ),
     ]
     m = ClosedLoopStats()
     m.update(eps[0])
@@ -346,14 +453,29 @@ def test_closed_loop_stats():
 
 
 def test_no_detections_at_all():
-    gt_boxes, gt_cls, gt_valid = torch.zeros(2, 3, 7), torch.full((2, 3), VEHICLE), torch.ones(2, 3, dtype=torch.bool)
-    empty = dict(pred_boxes=torch.zeros(2, 0, 7), pred_scores=torch.zeros(2, 0),
-                 pred_cls=torch.zeros(2, 0, dtype=torch.long), pred_valid=torch.zeros(2, 0, dtype=torch.bool))
+    gt_boxes, gt_cls, gt_valid = (
+        torch.zeros(2, 3, 7),
+        torch.full((2, 3), VEHICLE),
+        torch.ones(2, 3, dtype=torch.bool),
+    )
+    empty = dict(
+        pred_boxes=torch.zeros(2, 0, 7),
+        pred_scores=torch.zeros(2, 0),
+        pred_cls=torch.zeros(2, 0, dtype=torch.long),
+        pred_valid=torch.zeros(2, 0, dtype=torch.bool),
+    )
     ap = DetectionAP()
     ap.update(**empty, gt_boxes=gt_boxes, gt_cls=gt_cls, gt_valid=gt_valid)
     out = ap.compute()
     assert float(out["AP_vehicle@1.0"]) == 0.0 and math.isnan(float(out["AP_pedestrian@1.0"]))
     l2 = PredictionL2()
-    l2.update(torch.zeros(2, 0, 8, 2), torch.zeros(2, 3, 8, 2), torch.ones(2, 3, 8, dtype=torch.bool),
-              **empty, gt_boxes=gt_boxes, gt_cls=gt_cls, gt_valid=gt_valid)
+    l2.update(
+        torch.zeros(2, 0, 8, 2),
+        torch.zeros(2, 3, 8, 2),
+        torch.ones(2, 3, 8, dtype=torch.bool),
+        **empty,
+        gt_boxes=gt_boxes,
+        gt_cls=gt_cls,
+        gt_valid=gt_valid,
+    )
     assert float(l2.compute()["L2_agents"]) == 0.0

@@ -26,7 +26,8 @@ def _batches() -> list[dict]:
         gt_cls = torch.randint(1, 3, (B, N), generator=g)
         src = torch.randint(0, N, (B, D), generator=g)
         det = dict(
-            pred_boxes=gt_boxes.gather(1, src[..., None].expand(-1, -1, 7)) + 0.5 * torch.randn(B, D, 7, generator=g),
+            pred_boxes=gt_boxes.gather(1, src[..., None].expand(-1, -1, 7))
+            + 0.5 * torch.randn(B, D, 7, generator=g),
             pred_scores=torch.rand(B, D, generator=g),
             pred_cls=gt_cls.gather(1, src),
             pred_valid=torch.rand(B, D, generator=g) < 0.8,
@@ -34,25 +35,39 @@ def _batches() -> list[dict]:
             gt_cls=gt_cls,
             gt_valid=torch.rand(B, N, generator=g) < 0.8,
         )
-        out.append(dict(
-            det=det,
-            pred_traj=torch.randn(B, D, F, 2, generator=g),
-            gt_future=torch.randn(B, N, F, 2, generator=g),
-            gt_future_valid=torch.rand(B, N, F, generator=g) < 0.9,
-            samples=torch.randn(B, 12, 5, F, 2, generator=g),
-            msd_gt=torch.randn(B, 5, F, 2, generator=g),
-            msd_valid=torch.rand(B, 5, generator=g) < 0.7,
-            plan=torch.randn(B, F, 2, generator=g),
-            expert=torch.randn(B, F, 2, generator=g),
-            episode=dict(success=i % 2 == 0, collision=i % 2 == 1, offroad=False, timeout=False,
-                         on_route_time=float(i), drive_time=float(i + 1),
-                         plan_times=torch.rand(i + 1, generator=g).tolist()),
-        ))
+        out.append(
+            dict(
+                det=det,
+                pred_traj=torch.randn(B, D, F, 2, generator=g),
+                gt_future=torch.randn(B, N, F, 2, generator=g),
+                gt_future_valid=torch.rand(B, N, F, generator=g) < 0.9,
+                samples=torch.randn(B, 12, 5, F, 2, generator=g),
+                msd_gt=torch.randn(B, 5, F, 2, generator=g),
+                msd_valid=torch.rand(B, 5, generator=g) < 0.7,
+                plan=torch.randn(B, F, 2, generator=g),
+                expert=torch.randn(B, F, 2, generator=g),
+                episode=dict(
+                    success=i % 2 == 0,
+                    collision=i % 2 == 1,
+                    offroad=False,
+                    timeout=False,
+                    on_route_time=float(i),
+                    drive_time=float(i + 1),
+                    plan_times=torch.rand(i + 1, generator=g).tolist(),
+                ),
+            )
+        )
     return out
 
 
 def _run(batches: list[dict]) -> dict[str, float]:
-    metrics = [DetectionAP(thresholds=(0.5, 1.0, 2.0)), PredictionL2(), MinMSD(), PlanningL2(), ClosedLoopStats()]
+    metrics = [
+        DetectionAP(thresholds=(0.5, 1.0, 2.0)),
+        PredictionL2(),
+        MinMSD(),
+        PlanningL2(),
+        ClosedLoopStats(),
+    ]
     for b in batches:
         metrics[0].update(**b["det"])
         metrics[1].update(b["pred_traj"], b["gt_future"], b["gt_future_valid"], **b["det"])
@@ -67,11 +82,19 @@ def _run(batches: list[dict]) -> dict[str, float]:
 
 def _worker(rank: int, port: int, want: dict[str, float]) -> None:
     torch.set_num_threads(1)
-    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=WORLD)
+    dist.init_process_group(
+        "gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=WORLD
+    )
     try:
         got = _run(_batches()[rank::WORLD])
-        bad = {k: (got[k], v) for k, v in want.items()
-               if not (math.isclose(got[k], v, rel_tol=1e-9, abs_tol=1e-12) or (math.isnan(v) and math.isnan(got[k])))}
+        bad = {
+            k: (got[k], v)
+            for k, v in want.items()
+            if not (
+                math.isclose(got[k], v, rel_tol=1e-9, abs_tol=1e-12)
+                or (math.isnan(v) and math.isnan(got[k]))
+            )
+        }
         assert not bad, f"rank {rank}: DDP != single process: {bad}"
     finally:
         dist.destroy_process_group()
@@ -85,5 +108,7 @@ def _free_port() -> int:
 
 def test_metrics_reduce_across_two_gloo_ranks():
     want = _run(_batches())
-    assert 0 < want["AP_vehicle@2.0"] < 1 and want["L2_agents"] > 0 and want["episodes"] == NUM_BATCHES
+    assert (
+        0 < want["AP_vehicle@2.0"] < 1 and want["L2_agents"] > 0 and want["episodes"] == NUM_BATCHES
+    )
     mp.spawn(_worker, args=(_free_port(), want), nprocs=WORLD, join=True)

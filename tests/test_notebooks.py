@@ -27,15 +27,24 @@ def results_dir(tmp_path_factory) -> Path:
     return make_results_dir(tmp_path_factory.mktemp("results"))
 
 
-def _execute(name: str, results_dir: Path, monkeypatch, cache_dir: Path | None = None) -> nbformat.NotebookNode:
+def _execute(
+    name: str, results_dir: Path, monkeypatch, cache_dir: Path | None = None
+) -> nbformat.NotebookNode:
     nb = nbformat.read(NOTEBOOKS / name, as_version=4)
     # the kernel inherits this environment: the results dir, and this interpreter's python first
     monkeypatch.setenv("INMP_RESULTS_DIR", str(results_dir))
     monkeypatch.setenv("INMP_CACHE_DIR", str(cache_dir or results_dir / "cache"))
     monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
-    monkeypatch.setenv("PATH", f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}")
-    NotebookClient(nb, timeout=120, kernel_name="python3", allow_errors=False,
-                   resources={"metadata": {"path": str(NOTEBOOKS)}}).execute()
+    monkeypatch.setenv(
+        "PATH", f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"
+    )
+    NotebookClient(
+        nb,
+        timeout=120,
+        kernel_name="python3",
+        allow_errors=False,
+        resources={"metadata": {"path": str(NOTEBOOKS)}},
+    ).execute()
     return nb
 
 
@@ -51,7 +60,9 @@ def test_committed_notebooks_have_no_outputs(name):
     assert code[0].metadata.get("tags") == ["parameters"]
     assert 'RESULTS_DIR = os.environ.get("INMP_RESULTS_DIR", "../outputs")' in code[0].source
     for c in code:
-        assert c.outputs == [] and c.execution_count is None, f"{name}: strip the outputs before committing"
+        assert c.outputs == [] and c.execution_count is None, (
+            f"{name}: strip the outputs before committing"
+        )
 
 
 def test_tables_notebook_runs(results_dir, monkeypatch):
@@ -61,7 +72,17 @@ def test_tables_notebook_runs(results_dir, monkeypatch):
     pngs = [o for o in outs if "image/png" in o.get("data", {})]
     assert len(pngs) == 2  # SR per Table 4 variant, SR per Table 3 approach
     html = "".join(o.get("data", {}).get("text/html", "") for o in outs)
-    for row in ("NINMP-S", "INMP-S-ND", "INMP-T", "CIL", "VTP", "(a) INMP-S", "(e) INMP-S", "FCOS3D", "DSDNet"):
+    for row in (
+        "NINMP-S",
+        "INMP-S-ND",
+        "INMP-T",
+        "CIL",
+        "VTP",
+        "(a) INMP-S",
+        "(e) INMP-S",
+        "FCOS3D",
+        "DSDNet",
+    ):
         assert row in html
     assert "non-finite loss" in html and "truncated" in html  # the failures table
     text = "".join(o.get("text", "") for o in outs)
@@ -74,8 +95,12 @@ def test_qualitative_notebook_runs_on_ground_truth(results_dir, monkeypatch):
     assert not [o for o in outs if o.output_type == "error"]
     text = "".join(o.get("text", "") for o in outs)
     assert "checkpoint: None" in text
-    assert "no closed-loop episode with a video from each of ['ninmp_s', 'inmp_s']" in text  # Fig. 5
-    assert len([o for o in outs if "image/png" in o.get("data", {})]) == 2 + 1 + 1  # 2 BEV, cameras, strip
+    assert (
+        "no closed-loop episode with a video from each of ['ninmp_s', 'inmp_s']" in text
+    )  # Fig. 5
+    assert (
+        len([o for o in outs if "image/png" in o.get("data", {})]) == 2 + 1 + 1
+    )  # 2 BEV, cameras, strip
 
 
 def test_bev_image_draws_boxes_and_plan_where_they_are():
@@ -87,7 +112,9 @@ def test_bev_image_draws_boxes_and_plan_where_they_are():
     batch.hd_map.zero_()
     batch.agent_valid[:] = False
     batch.agent_valid[0, 0] = True
-    batch.agent_boxes[0, 0] = torch.tensor([12.0, 8.0, 2.0, 5.0, 0.0, 0.0, 0.0])  # ahead, on the left
+    batch.agent_boxes[0, 0] = torch.tensor(
+        [12.0, 8.0, 2.0, 5.0, 0.0, 0.0, 0.0]
+    )  # ahead, on the left
     batch.ego_future.zero_()  # keep the ego's green to its box
     img = viz.bev_image(batch, grid, 0, legend=False, size=4.0)
     assert img.dtype == np.uint8 and img.shape == (400, 400, 3)
@@ -100,10 +127,16 @@ def test_bev_image_draws_boxes_and_plan_where_they_are():
 
     car, ego = where(img, CLASS_COLOURS[1]), where(img, EGO_COLOUR)
     assert car[0] < ego[0] - 20 and car[1] < ego[1] - 10  # forward is up, left is left
-    plan = {"boxes": batch.agent_boxes, "cls": batch.agent_cls, "valid": batch.agent_valid,
-            "scores": torch.ones(1, 6), "actor_boxes": batch.agent_boxes[:, :1],
-            "actor_valid": torch.ones(1, 1, dtype=torch.bool), "predictions": batch.agent_future[:, :1],
-            "ego_plan": torch.tensor([[[2.0 * k, -1.5 * k, 0.0] for k in range(1, 9)]])}
+    plan = {
+        "boxes": batch.agent_boxes,
+        "cls": batch.agent_cls,
+        "valid": batch.agent_valid,
+        "scores": torch.ones(1, 6),
+        "actor_boxes": batch.agent_boxes[:, :1],
+        "actor_valid": torch.ones(1, 1, dtype=torch.bool),
+        "predictions": batch.agent_future[:, :1],
+        "ego_plan": torch.tensor([[[2.0 * k, -1.5 * k, 0.0] for k in range(1, 9)]]),
+    }
     red = where(viz.bev_image(batch, grid, 0, plan, legend=False, size=4.0), viz.PLAN_COLOUR)
     assert red[0] < ego[0] - 10 and red[1] > ego[1] + 10  # the plan goes forward and to the right
 
@@ -120,9 +153,14 @@ def test_media_callback_writes_png_and_logs_images(tmp_path):
 
     wandb_like, csv_like = ImageLogger(), SimpleNamespace(save_dir=str(tmp_path))
     grid = {"x_min": -24.0, "x_max": 24.0, "y_min": -24.0, "y_max": 24.0, "res": 1.5}
-    trainer = SimpleNamespace(sanity_checking=False, is_global_zero=True, global_step=7,
-                              loggers=[wandb_like, csv_like], default_root_dir=str(tmp_path),
-                              datamodule=SimpleNamespace(grid=grid))
+    trainer = SimpleNamespace(
+        sanity_checking=False,
+        is_global_zero=True,
+        global_step=7,
+        loggers=[wandb_like, csv_like],
+        default_root_dir=str(tmp_path),
+        datamodule=SimpleNamespace(grid=grid),
+    )
     cb = BevMediaCallback(every_n_val_steps=2, size=2.0)
     batch = random_batch(2, (32, 88), (32, 32))
     for i in range(3):
@@ -130,7 +168,9 @@ def test_media_callback_writes_png_and_logs_images(tmp_path):
     assert [c[0] for c in wandb_like.calls] == ["val/bev", "val/bev"]  # batches 1 and 3
     assert wandb_like.calls[0][1][2] == 3 and wandb_like.calls[0][2] == 7
     assert sorted(p.name for p in (tmp_path / "media").iterdir()) == [
-        "val_bev_step0000007_v00001.png", "val_bev_step0000007_v00003.png"]
+        "val_bev_step0000007_v00001.png",
+        "val_bev_step0000007_v00003.png",
+    ]
     frames = np.zeros((4, 32, 48, 3), np.uint8)
     frames[:, :, :24] = 255
     path = log_video(csv_like, frames, "eval/closed_loop")
@@ -152,9 +192,16 @@ def test_load_module_plans_without_the_teacher(tmp_path):
     from inmp.runner import CONF_DIR
 
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        cfg = compose(config_name="train", overrides=["experiment=inmp_s_nd", "data=synthetic_tiny", "model=tiny"])
+        cfg = compose(
+            config_name="train",
+            overrides=["experiment=inmp_s_nd", "data=synthetic_tiny", "model=tiny"],
+        )
     with open_dict(cfg):
-        cfg.paths = {"root_dir": str(tmp_path), "output_dir": str(tmp_path), "cache_dir": str(tmp_path / "cache")}
+        cfg.paths = {
+            "root_dir": str(tmp_path),
+            "output_dir": str(tmp_path),
+            "cache_dir": str(tmp_path / "cache"),
+        }
     cfg = OmegaConf.to_container(cfg, resolve=True)
     module = StudentModule(cfg)
     distilled = copy.deepcopy(cfg)
@@ -162,8 +209,14 @@ def test_load_module_plans_without_the_teacher(tmp_path):
     distilled["teacher"]["ckpt"] = str(tmp_path / "no_such_teacher.ckpt")
     ckpt = tmp_path / "run" / "checkpoints" / "last.ckpt"
     ckpt.parent.mkdir(parents=True)
-    torch.save({"state_dict": module.state_dict(), "hyper_parameters": {"cfg": distilled},
-                "pytorch-lightning_version": lightning.__version__}, ckpt)
+    torch.save(
+        {
+            "state_dict": module.state_dict(),
+            "hyper_parameters": {"cfg": distilled},
+            "pytorch-lightning_version": lightning.__version__,
+        },
+        ckpt,
+    )
     assert viz.find_checkpoint(tmp_path) == ckpt
     loaded = viz.load_module(ckpt)
     assert isinstance(loaded, StudentModule) and loaded.teacher is None and not loaded.training
@@ -173,19 +226,32 @@ def test_load_module_plans_without_the_teacher(tmp_path):
     plan = loaded.plan(batch)
     torch.manual_seed(0)
     torch.testing.assert_close(plan["ego_plan"], module.eval().plan(batch)["ego_plan"])
-    red = np.abs(viz.bev_image(batch, grid, 0, plan, legend=False).astype(int) - np.array(viz.PLAN_COLOUR)).sum(-1) < 30
+    red = (
+        np.abs(
+            viz.bev_image(batch, grid, 0, plan, legend=False).astype(int)
+            - np.array(viz.PLAN_COLOUR)
+        ).sum(-1)
+        < 30
+    )
     assert red.sum() > 20  # tau_0* is drawn
 
 
 def test_episode_videos_by_seed_and_experiment(tmp_path):
     """Fig. 5's input: videos keyed by seed and experiment; a Table 4 (b)-(d) job records
-    experiment inmp_s but is not INMP-S; (e) is; an eval-only dir names its experiment in eval.json."""
+    experiment inmp_s but is not INMP-S; (e) is; an eval-only dir names its experiment in
+    eval.json."""
     import json
     import time
 
     from inmp import viz
 
-    def job(name: str, exp: str, overrides: list[str], seeds: tuple[int, ...], record: str = "metrics.json"):
+    def job(
+        name: str,
+        exp: str,
+        overrides: list[str],
+        seeds: tuple[int, ...],
+        record: str = "metrics.json",
+    ):
         d = tmp_path / name
         d.mkdir()
         (d / record).write_text(json.dumps({"experiment": exp, "overrides": overrides}))
@@ -202,7 +268,11 @@ def test_episode_videos_by_seed_and_experiment(tmp_path):
     (tmp_path / "stray" / "episode_30000.mp4").write_bytes(b"\0")  # no record: whose?
     (tmp_path / "ni" / "episode_x.mp4").write_bytes(b"\0")  # not a seed
     videos = viz.episode_videos(tmp_path)
-    assert {s: sorted(v) for s, v in videos.items()} == {30000: ["inmp_s", "ninmp_s"], 30001: ["ninmp_s"], 30002: ["cil"]}
+    assert {s: sorted(v) for s, v in videos.items()} == {
+        30000: ["inmp_s", "ninmp_s"],
+        30001: ["ninmp_s"],
+        30002: ["cil"],
+    }
     assert videos[30000]["inmp_s"] == e / "episode_30000.mp4"
 
 
@@ -215,7 +285,9 @@ def test_find_checkpoint_prefers_the_experiment_then_best_then_newest(tmp_path):
     def run(name: str, stage: str, exp: str, overrides: list[str], ckpts: tuple[str, ...]) -> Path:
         d = tmp_path / name
         (d / "checkpoints").mkdir(parents=True)
-        (d / "metrics.json").write_text(json.dumps({"stage": stage, "experiment": exp, "overrides": overrides}))
+        (d / "metrics.json").write_text(
+            json.dumps({"stage": stage, "experiment": exp, "overrides": overrides})
+        )
         for c in ckpts:
             (d / "checkpoints" / c).write_bytes(b"\0")
             time.sleep(0.01)
@@ -225,11 +297,16 @@ def test_find_checkpoint_prefers_the_experiment_then_best_then_newest(tmp_path):
     t = run("t", "teacher", "inmp_t", [], ("last.ckpt",))
     d = run("d", "student", "inmp_s", ["+ablation=d"], ("best-150.ckpt", "crash.ckpt"))
     run("cil", "baseline", "cil", [], ("best-200.ckpt",))  # newest, but not drawable
-    assert viz.find_checkpoint(tmp_path) == d / "best-150.ckpt"  # best-* before a newer last, crash never
+    assert (
+        viz.find_checkpoint(tmp_path) == d / "best-150.ckpt"
+    )  # best-* before a newer last, crash never
     assert viz.find_checkpoint(tmp_path, prefer="inmp_s") == s / "best-100.ckpt"  # not the (d) job
     assert viz.find_checkpoint(tmp_path, prefer="inmp_t") == t / "last.ckpt"
     assert viz.find_checkpoint(tmp_path, prefer="ego_mlp") == d / "best-150.ckpt"  # none: any INMP
-    assert viz.find_checkpoint(tmp_path, stages=("baseline",)) == tmp_path / "cil" / "checkpoints" / "best-200.ckpt"
+    assert (
+        viz.find_checkpoint(tmp_path, stages=("baseline",))
+        == tmp_path / "cil" / "checkpoints" / "best-200.ckpt"
+    )
 
 
 def test_metric_bars_clip_rate_intervals_to_0_100():
@@ -238,8 +315,14 @@ def test_metric_bars_clip_rate_intervals_to_0_100():
 
     from inmp import viz
 
-    t = pd.DataFrame({"SR (%)": [10.0, 95.0, 0.0], "SR (%) ±95%": [150.0, 20.0, float("nan")],
-                      "SR (%) [paper, CARLA]": [80.0, 90.0, float("nan")]}, index=["a", "b", "c"])
+    t = pd.DataFrame(
+        {
+            "SR (%)": [10.0, 95.0, 0.0],
+            "SR (%) ±95%": [150.0, 20.0, float("nan")],
+            "SR (%) [paper, CARLA]": [80.0, 90.0, float("nan")],
+        },
+        index=["a", "b", "c"],
+    )
     ax = viz.metric_bars(t, "SR (%)").axes[0]
     (bars,) = [c for c in ax.collections if isinstance(c, LineCollection)]
     ys = np.concatenate([np.asarray(seg).reshape(-1, 2)[:, 1] for seg in bars.get_segments()])
@@ -248,7 +331,11 @@ def test_metric_bars_clip_rate_intervals_to_0_100():
     assert sorted({round(y, 6) for y in ys}) == [0.0, 75.0, 100.0]
     # other metrics keep their symmetric interval
     t2 = pd.DataFrame({"L2 (m)": [2.0], "L2 (m) ±95%": [3.0]}, index=["a"])
-    (bars,) = [c for c in viz.metric_bars(t2, "L2 (m)").axes[0].collections if isinstance(c, LineCollection)]
+    (bars,) = [
+        c
+        for c in viz.metric_bars(t2, "L2 (m)").axes[0].collections
+        if isinstance(c, LineCollection)
+    ]
     assert sorted(bars.get_segments()[0][:, 1]) == [-1.0, 5.0]
 
 
@@ -258,7 +345,9 @@ def test_metric_bars_draw_the_pooled_interval_of_a_rate():
 
     from inmp import viz
 
-    t = pd.DataFrame({"SR (%)": [90.0], "SR (%) 95% lo": [79.85], "SR (%) 95% hi": [95.34]}, index=["a"])
+    t = pd.DataFrame(
+        {"SR (%)": [90.0], "SR (%) 95% lo": [79.85], "SR (%) 95% hi": [95.34]}, index=["a"]
+    )
     ax = viz.metric_bars(t, "SR (%)").axes[0]
     (bars,) = [c for c in ax.collections if isinstance(c, LineCollection)]
     assert sorted(np.asarray(bars.get_segments()[0])[:, 1]) == pytest.approx([79.85, 95.34])

@@ -62,7 +62,9 @@ def test_windows_skip_scene_edges(train):
         s = train[i]
         assert s.meta["episode"] == "scene-0061"
         assert s.meta["t0"] == fx.token("sample", 0, 4 + i)
-    assert nusc.get("sample", train.windows[0][0])["prev"] == ""  # the first window starts at keyframe 0
+    assert (
+        nusc.get("sample", train.windows[0][0])["prev"] == ""
+    )  # the first window starts at keyframe 0
 
 
 def test_sample_shapes_and_collate(train):
@@ -80,12 +82,18 @@ def test_lead_car_ten_metres_ahead(train):
     for i in (0, 3):
         s = train[i]
         k = _row(s, VEHICLE, x=fx.LEAD_GAP - OFFSET, y=0.0)
-        assert torch.allclose(s.agent_boxes[k, :2], torch.tensor([fx.LEAD_GAP - OFFSET, 0.0]), atol=1e-3)
-        np.testing.assert_allclose(s.agent_boxes[k, 2:5].numpy(), [1.9, 4.6, fx.LEAD_YAW], atol=1e-5)
+        assert torch.allclose(
+            s.agent_boxes[k, :2], torch.tensor([fx.LEAD_GAP - OFFSET, 0.0]), atol=1e-3
+        )
+        np.testing.assert_allclose(
+            s.agent_boxes[k, 2:5].numpy(), [1.9, 4.6, fx.LEAD_YAW], atol=1e-5
+        )
         # moving with the ego at 5 m/s along x (devkit's centred difference of its global track)
         np.testing.assert_allclose(s.agent_boxes[k, 5:].numpy(), [5.0, 0.0], atol=1e-4)
         assert s.agent_past_valid[k].all() and s.agent_future_valid[k].all()
-        lead_x = fx.LEAD_GAP - OFFSET + 2.5 * np.arange(1, 9)  # keeps its gap to the ego (5 m/s, 0.5 s steps)
+        lead_x = (
+            fx.LEAD_GAP - OFFSET + 2.5 * np.arange(1, 9)
+        )  # keeps its gap to the ego (5 m/s, 0.5 s steps)
         np.testing.assert_allclose(s.agent_future[k, :, 0].numpy(), lead_x, atol=1e-4)
 
 
@@ -96,8 +104,11 @@ def test_no_centre_offset_puts_the_lead_car_at_ten(root):
     np.testing.assert_allclose(s.agent_boxes[k, :2].numpy(), [fx.LEAD_GAP, 0.0], atol=1e-3)
     # cam_to_ego is then the calibrated_sensor record itself (CAM_FRONT of the fixture's rig)
     np.testing.assert_allclose(s.cam_to_ego[0, :3, 3].numpy(), [1.6, 0.0, 1.5], atol=1e-5)
-    assert torch.allclose(ds[0].cam_to_ego[:, :3, 3] - torch.tensor([OFFSET, 0, 0]),
-                          NuScenesDataset(root, split="train", **KW)[0].cam_to_ego[:, :3, 3], atol=1e-5)
+    assert torch.allclose(
+        ds[0].cam_to_ego[:, :3, 3] - torch.tensor([OFFSET, 0, 0]),
+        NuScenesDataset(root, split="train", **KW)[0].cam_to_ego[:, :3, 3],
+        atol=1e-5,
+    )
 
 
 def test_classes_pedestrian_parked_and_dropped(train):
@@ -108,7 +119,9 @@ def test_classes_pedestrian_parked_and_dropped(train):
     assert category_to_class("movable_object.barrier") == 0
     k = _row(s, PEDESTRIAN, x=25.0 - 10.0 - OFFSET, y=-8.0 + 1.2 * 2.0)
     assert s.agent_cls[k] == 2
-    np.testing.assert_allclose(s.agent_boxes[k, [4, 5, 6]].numpy(), [np.pi / 2, 0.0, 1.2], atol=1e-4)
+    np.testing.assert_allclose(
+        s.agent_boxes[k, [4, 5, 6]].numpy(), [np.pi / 2, 0.0, 1.2], atol=1e-4
+    )
     # lead, truck, pedestrian, parked car; not the stroller, the barrier or the car 120 m ahead
     assert int(s.agent_valid.sum()) == 4
     assert sorted(s.agent_cls[s.agent_valid].tolist()) == [1, 1, 1, 2]
@@ -123,7 +136,9 @@ def test_agent_valid_masks_where_the_track_ends(train):
     assert s.agent_future_valid[k].tolist() == [True] * 5 + [False] * 3
     assert (s.agent_past[k, :3] == 0).all() and (s.agent_future[k, 5:] == 0).all()
     # parked: at the same place of the t0 frame at every annotated step, facing against the road
-    np.testing.assert_allclose(s.agent_future[k, :5, :2].numpy(), [[30.0 - 10.0 - OFFSET, 4.5]] * 5, atol=1e-4)
+    np.testing.assert_allclose(
+        s.agent_future[k, :5, :2].numpy(), [[30.0 - 10.0 - OFFSET, 4.5]] * 5, atol=1e-4
+    )
     assert np.allclose(np.cos(s.agent_future[k, :5, 2].numpy()), -1.0, atol=1e-6)
 
 
@@ -139,15 +154,19 @@ def test_ego_trajectory_speed_route_command(train, tmp_path):
     turning = fx.make_nuscenes_fixture(tmp_path / "turn", n_samples=13, ego_yaw_rate=0.15)
     t = NuScenesDataset(turning, split="train", **KW)[0]
     # an arc of radius r = 5 / 0.15 m turning 0.6 rad in 4 s; the centre is OFFSET ahead of the axle
-    assert abs(float(t.ego_future[-1, 1]) - (5 / 0.15 * (1 - np.cos(0.6)) + OFFSET * np.sin(0.6))) < 1e-3
+    assert (
+        abs(float(t.ego_future[-1, 1]) - (5 / 0.15 * (1 - np.cos(0.6)) + OFFSET * np.sin(0.6)))
+        < 1e-3
+    )
     assert COMMANDS[int(t.command)] == "left"
 
 
 def test_intrinsics_rescaled(train):
     s = train[0]
     f = 80 / 2 / np.tan(np.deg2rad(70) / 2)  # the fixture's 70 deg FOV front camera, at W = 80
-    np.testing.assert_allclose(s.intrinsics[0].numpy(), [[f, 0, 40], [0, f * 48 / 90 * 160 / 80, 24], [0, 0, 1]],
-                               rtol=1e-5)
+    np.testing.assert_allclose(
+        s.intrinsics[0].numpy(), [[f, 0, 40], [0, f * 48 / 90 * 160 / 80, 24], [0, 0, 1]], rtol=1e-5
+    )
 
 
 def test_map_raster_matches_the_fixture_road(train):
@@ -167,11 +186,18 @@ def test_map_raster_matches_the_fixture_road(train):
     x_cross = 50.0 - 10.0 - OFFSET
     assert drivable[cell(x_cross, 20.0)] == 1 and junction[cell(x_cross, 20.0)] == 1
     assert junction[cell(0.0, 0.0)] == 0
-    assert junction[cell(40.0 - 10.0 - OFFSET + 0.6, 0.0)] == 1 and junction[cell(40.0 - 10.0 - OFFSET - 0.6, 0.0)] == 0
+    assert (
+        junction[cell(40.0 - 10.0 - OFFSET + 0.6, 0.0)] == 1
+        and junction[cell(40.0 - 10.0 - OFFSET - 0.6, 0.0)] == 0
+    )
     assert walkway[cell(0.0, 8.5)] == 1 and walkway[cell(0.0, 5.0)] == 0
     # the divider at y = 2 lies on a cell border: one of the two cells beside it is drawn
     assert max(lines[cell(0.0, 1.75)], lines[cell(0.0, 2.25)]) == 1
-    assert lines[cell(0.0, 1.0)] == 0 and lines[cell(0.0, 3.0)] == 0 and lines[:, 80:120].sum() <= 2 * 200
+    assert (
+        lines[cell(0.0, 1.0)] == 0
+        and lines[cell(0.0, 3.0)] == 0
+        and lines[:, 80:120].sum() <= 2 * 200
+    )
     # by area, in the 20 m band |y| < 10: the 8 m road over 80 m of x, plus the 20 m cross street;
     # cv2 fills the cells a border touches too, so at most one extra cell line per border
     exact = 8 / 20 * (1 - 20 / 100) + 20 / 100
@@ -213,7 +239,9 @@ def test_flow_is_the_sliding_texture(root):
     # the fixture's crops slide 4 px (at W = 160) per keyframe: I_t(u) = I_{t-1}(u + 4 * 80/160)
     u = s.flow[:, :, 0, 8:-8, 8:-30]
     assert abs(float(u.median()) - 2.0) < 0.3
-    assert float(val[0].flow[0].abs().max()) == 0.0  # keyframe 0 starts the scene: no previous frame
+    assert (
+        float(val[0].flow[0].abs().max()) == 0.0
+    )  # keyframe 0 starts the scene: no previous frame
 
 
 def test_detection_eval_runs_on_the_fixture(root, tmp_path):
@@ -229,15 +257,35 @@ def test_detection_eval_runs_on_the_fixture(root, tmp_path):
         if s["scene_token"] == scene:
             recs = [nusc.get("sample_annotation", a) for a in s["anns"]]
             results[s["token"]] = [
-                {"sample_token": s["token"], "translation": r["translation"], "size": r["size"],
-                 "rotation": r["rotation"], "velocity": [0.0, 0.0], "detection_name": name,
-                 "detection_score": 0.5, "attribute_name": ""}
-                for r in recs if (name := category_to_detection_name(r["category_name"]))
+                {
+                    "sample_token": s["token"],
+                    "translation": r["translation"],
+                    "size": r["size"],
+                    "rotation": r["rotation"],
+                    "velocity": [0.0, 0.0],
+                    "detection_name": name,
+                    "detection_score": 0.5,
+                    "attribute_name": "",
+                }
+                for r in recs
+                if (name := category_to_detection_name(r["category_name"]))
             ]
-    meta = {"use_camera": True, "use_lidar": False, "use_radar": False, "use_map": False, "use_external": False}
+    meta = {
+        "use_camera": True,
+        "use_lidar": False,
+        "use_radar": False,
+        "use_map": False,
+        "use_external": False,
+    }
     (tmp_path / "results.json").write_text(json.dumps({"meta": meta, "results": results}))
-    ev = DetectionEval(nusc, config_factory("detection_cvpr_2019"), str(tmp_path / "results.json"), "mini_train",
-                       str(tmp_path / "eval"), verbose=False)
+    ev = DetectionEval(
+        nusc,
+        config_factory("detection_cvpr_2019"),
+        str(tmp_path / "results.json"),
+        "mini_train",
+        str(tmp_path / "eval"),
+        verbose=False,
+    )
     aps = ev.evaluate()[0].serialize()["mean_dist_aps"]
     assert aps["car"] > 0.999 and aps["pedestrian"] > 0.999 and aps["bus"] == 0.0
 
@@ -249,9 +297,17 @@ def test_hydra_config_builds_the_datamodule(root, monkeypatch):
     monkeypatch.setenv("NUSCENES_ROOT", str(root))
     conf = Path(__file__).resolve().parents[1] / "conf" / "data"
     with initialize_config_dir(str(conf), version_base="1.3"):
-        cfg = compose("nuscenes", overrides=["nuscenes.version=v1.0-mini", "image_size=[48,80]", "window.max_agents=8",
-                                             "grid={x_min:-24.0,x_max:24.0,y_min:-24.0,y_max:24.0,res:1.5}",
-                                             "batch_size=2", "num_workers=0"])
+        cfg = compose(
+            "nuscenes",
+            overrides=[
+                "nuscenes.version=v1.0-mini",
+                "image_size=[48,80]",
+                "window.max_agents=8",
+                "grid={x_min:-24.0,x_max:24.0,y_min:-24.0,y_max:24.0,res:1.5}",
+                "batch_size=2",
+                "num_workers=0",
+            ],
+        )
     dm = hydra.utils.instantiate(cfg)
     dm.setup("fit")
     batch = next(iter(dm.val_dataloader())).validate()

@@ -23,11 +23,15 @@ def test_mcnemar_exact_p_values_by_hand():
     assert (r["b"], r["c"]) == (2, 10)
     assert r["p_value"] == pytest.approx(158 / 4096, abs=1e-15)
     # symmetric in the direction of the difference, and capped at 1 (b = c)
-    assert mcnemar_exact([0, 0] + [1] * 10, [1, 1] + [0] * 10)["p_value"] == pytest.approx(158 / 4096)
+    assert mcnemar_exact([0, 0] + [1] * 10, [1, 1] + [0] * 10)["p_value"] == pytest.approx(
+        158 / 4096
+    )
     assert mcnemar_exact([1, 0], [0, 1])["p_value"] == 1.0
     assert mcnemar_exact([1, 1, 0], [1, 1, 0])["p_value"] == 1.0  # no discordant episode
     # huge n: 0.5 ** 2000 underflows a float, the exact integer tail does not
-    assert mcnemar_exact([1] * 1000 + [0] * 1000, [0] * 1000 + [1] * 1000)["p_value"] == pytest.approx(1.0)
+    assert mcnemar_exact([1] * 1000 + [0] * 1000, [0] * 1000 + [1] * 1000)[
+        "p_value"
+    ] == pytest.approx(1.0)
     assert mcnemar_exact([1] * 1100, [0] * 1100)["p_value"] == 0.0
 
 
@@ -84,16 +88,28 @@ def test_bad_inputs_are_one_clear_error():
 
 
 def _episode(seed: int, success: bool, collision: bool = False) -> dict:
-    return {"seed": seed, "success": success, "collision": collision, "offroad": False,
-            "timeout": not (success or collision), "on_route_time": 1.0, "drive_time": 2.0,
-            "plan_times": [0.01], "net_times": [0.005], "flow_times": [], "world": {"scenario": "merge"}}
+    return {
+        "seed": seed,
+        "success": success,
+        "collision": collision,
+        "offroad": False,
+        "timeout": not (success or collision),
+        "on_route_time": 1.0,
+        "drive_time": 2.0,
+        "plan_times": [0.01],
+        "net_times": [0.005],
+        "flow_times": [],
+        "world": {"scenario": "merge"},
+    }
 
 
 def test_paired_result_counts_and_checks_the_seeds():
     seeds = [5, 6, 7, 8]
     a = [_episode(s, ok) for s, ok in zip(seeds, [True, True, True, False])]
-    b = [_episode(s, ok, col) for s, ok, col in zip(seeds, [True, False, False, False],
-                                                    [False, True, False, False])]
+    b = [
+        _episode(s, ok, col)
+        for s, ok, col in zip(seeds, [True, False, False, False], [False, True, False, False])
+    ]
     r = paired_result({"interactive": a, "non_interactive": b}, seeds, n_boot=200, seed=1)
     assert (r["A"], r["B"], r["seeds"]) == ("interactive", "non_interactive", seeds)
     assert r["success_A"] == [1, 1, 1, 0] and r["success_B"] == [1, 0, 0, 0]
@@ -115,8 +131,13 @@ def test_closed_loop_metrics_carry_the_wilson_interval_of_sr():
 
 
 def test_output_suffix_keeps_every_mode_apart():
-    names = {(p, m, c): f"eval{output_suffix(p, m, c)}.json" for p in ("learned", "gt")
-             for m in (None, "interactive", "non_interactive") for c in (False, True) if not (m and c)}
+    names = {
+        (p, m, c): f"eval{output_suffix(p, m, c)}.json"
+        for p in ("learned", "gt")
+        for m in (None, "interactive", "non_interactive")
+        for c in (False, True)
+        if not (m and c)
+    }
     assert names[("learned", None, False)] == "eval.json"
     assert names[("gt", None, False)] == "eval_gt.json"
     assert names[("learned", "non_interactive", False)] == "eval_non_interactive.json"

@@ -22,15 +22,37 @@ SEEDS = (0, 1)
 @pytest.fixture(scope="module")
 def sweep(env) -> Path:  # noqa: F811
     """A 2 x 2 sweep (INMP-S-ND, CIL over seeds 0, 1), 2 steps each, then evaluated in full."""
-    train(env, "-m", f"experiment={','.join(EXPERIMENTS)}", f"seed={','.join(map(str, SEEDS))}",
-          *TINY, "logger=csv", "trainer.max_steps=2", "trainer.val_check_interval=2",
-          "task_name=tiny_sweep")
+    train(
+        env,
+        "-m",
+        f"experiment={','.join(EXPERIMENTS)}",
+        f"seed={','.join(map(str, SEEDS))}",
+        *TINY,
+        "logger=csv",
+        "trainer.max_steps=2",
+        "trainer.val_check_interval=2",
+        "task_name=tiny_sweep",
+    )
     (sweep_dir,) = (Path(env["INMP_OUTPUT_ROOT"]) / "tiny_sweep" / "multiruns").iterdir()
     proc = subprocess.run(
-        [sys.executable, "-m", "inmp.evaluate", f"ckpt={sweep_dir}", "eval=all", "open_loop.limit_batches=1",
-         "closed_loop.episodes=1", "closed_loop.duration_s=3", "closed_loop.workers=1",
-         "closed_loop.video_seed=30000"],
-        env=env, capture_output=True, text=True, timeout=600, cwd=str(sweep_dir.parents[2]))
+        [
+            sys.executable,
+            "-m",
+            "inmp.evaluate",
+            f"ckpt={sweep_dir}",
+            "eval=all",
+            "open_loop.limit_batches=1",
+            "closed_loop.episodes=1",
+            "closed_loop.duration_s=3",
+            "closed_loop.workers=1",
+            "closed_loop.video_seed=30000",
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=str(sweep_dir.parents[2]),
+    )
     assert proc.returncode == 0, proc.stderr[-4000:]
     return sweep_dir
 
@@ -51,17 +73,26 @@ def test_every_job_of_the_sweep_has_its_record_and_evaluation(sweep):
 
 
 def test_results_cli_pools_the_seeds_of_each_row(sweep):
-    proc = subprocess.run([sys.executable, "-m", "inmp.results", str(sweep), "--table", "3", "--markdown"],
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "inmp.results", str(sweep), "--table", "3", "--markdown"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
-    rows = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[1:-1]]
-            for line in proc.stdout.splitlines() if line.startswith("| ")}
+    rows = {
+        line.split("|")[1].strip(): [c.strip() for c in line.split("|")[1:-1]]
+        for line in proc.stdout.splitlines()
+        if line.startswith("| ")
+    }
     header = rows.pop("Approach")
     n = header.index("n")
     # two seeds each, so a 95% interval exists; rows never trained stay at n = 0
     assert rows["CIL"][n] == "2" and rows["INMP-S-ND"][n] == "2" and rows["INMP-S"][n] == "0"
     # SR pooled over the 2 seeds' episodes with its Wilson interval (a rate in [0, 100] %)
-    lo, sr, hi = (float(rows["CIL"][header.index(k)]) for k in ("SR (%) 95% lo", "SR (%)", "SR (%) 95% hi"))
+    lo, sr, hi = (
+        float(rows["CIL"][header.index(k)]) for k in ("SR (%) 95% lo", "SR (%)", "SR (%) 95% hi")
+    )
     assert 0.0 <= lo <= sr <= hi <= 100.0 and hi - lo > 10.0  # n = 2 episodes: a wide interval
     assert rows["CIL"][header.index("n (seeds x episodes)")] == "2 x 1"
 
@@ -81,5 +112,7 @@ def test_notebooks_run_on_the_sweep(sweep, env, monkeypatch):  # noqa: F811
     # the INMP-S-ND checkpoint, not a baseline's: its detections and plan are drawn
     assert "checkpoint: " + str(sweep) in text and "cannot load" not in text
     # 2 BEV, the cameras, the newest episode's strip, then one strip per COMPARE experiment
-    assert len([o for o in outs if "image/png" in o.get("data", {})]) == 2 + 1 + 1 + len(EXPERIMENTS)
+    assert len([o for o in outs if "image/png" in o.get("data", {})]) == 2 + 1 + 1 + len(
+        EXPERIMENTS
+    )
     assert "no closed-loop episode" not in text

@@ -11,7 +11,12 @@ import math
 import pytest
 import torch
 
-from inmp.losses.planning import chosen_distance, distill_planning_loss, planning_loss, soft_planning_loss
+from inmp.losses.planning import (
+    chosen_distance,
+    distill_planning_loss,
+    planning_loss,
+    soft_planning_loss,
+)
 from inmp.model.energy import SafetyEnergy
 from inmp.model.lbp import exact_marginals, lbp
 from inmp.model.planner import Planner, plan
@@ -37,14 +42,26 @@ def merge_scene():
             traj(9 * T, 0 * T, (0, 0)),
         ]
     )
-    yield_x = -4 + 10 * torch.minimum(T, torch.tensor(10 / 3)) - 1.5 * torch.minimum(T, torch.tensor(10 / 3)) ** 2
-    other = torch.stack([traj(-4 + 10 * T, 3.5 + 0 * T, (-4, 3.5)), traj(yield_x, 3.5 + 0 * T, (-4, 3.5))])
+    yield_x = (
+        -4
+        + 10 * torch.minimum(T, torch.tensor(10 / 3))
+        - 1.5 * torch.minimum(T, torch.tensor(10 / 3)) ** 2
+    )
+    other = torch.stack(
+        [traj(-4 + 10 * T, 3.5 + 0 * T, (-4, 3.5)), traj(yield_x, 3.5 + 0 * T, (-4, 3.5))]
+    )
     other = torch.cat([other, other[-1:]])  # K = 3 for both nodes: a duplicate yield slot
     cand = torch.stack([ego, other])[None]  # [1, 2, 3, 8, 3]
     E_s = SafetyEnergy(d_safe=0.2, w_collision=10.0, w_distance=1e-3)
-    coll, _ = E_s.terms(cand, torch.tensor([[VEH, VEH]], dtype=torch.float64), torch.ones(1, 2, dtype=torch.bool))
-    pair = E_s(cand, torch.tensor([[VEH, VEH]], dtype=torch.float64), torch.ones(1, 2, dtype=torch.bool)).detach()
-    E_a = torch.tensor([[[0.0, 0.0, 0.0], [0.0, 2.0, 1e3]]], dtype=torch.float64)  # slot 2 of the car: impossible
+    coll, _ = E_s.terms(
+        cand, torch.tensor([[VEH, VEH]], dtype=torch.float64), torch.ones(1, 2, dtype=torch.bool)
+    )
+    pair = E_s(
+        cand, torch.tensor([[VEH, VEH]], dtype=torch.float64), torch.ones(1, 2, dtype=torch.bool)
+    ).detach()
+    E_a = torch.tensor(
+        [[[0.0, 0.0, 0.0], [0.0, 2.0, 1e3]]], dtype=torch.float64
+    )  # slot 2 of the car: impossible
     E_g = torch.tensor([[0.0, 2.1, 2.1]], dtype=torch.float64)
     return cand, coll, E_a, pair, E_g
 
@@ -86,9 +103,13 @@ def test_yield_prob_hedges_f_i_with_f_ni_and_changes_the_merge_decision():
     for pi in (0.0, 0.2, 0.5, 1.0):
         out = plan(E_a, E_s, E_g, valid, mode="interactive", yield_prob=pi)
         torch.testing.assert_close(out.cost, pi * fi.cost + (1 - pi) * fni.cost)
-        torch.testing.assert_close(out.conditionals.sum(-1), torch.ones_like(out.conditionals[..., 0]))
+        torch.testing.assert_close(
+            out.conditionals.sum(-1), torch.ones_like(out.conditionals[..., 0])
+        )
     assert plan(E_a, E_s, E_g, valid, mode="interactive", yield_prob=0.2).ego_index.item() in (1, 2)
-    assert plan(E_a, E_s, E_g, valid, mode="interactive", yield_prob=0.95).ego_index.item() == 0  # crossover at pi ~0.92
+    assert (
+        plan(E_a, E_s, E_g, valid, mode="interactive", yield_prob=0.95).ego_index.item() == 0
+    )  # crossover at pi ~0.92
     with pytest.raises(ValueError, match="yield_prob"):
         plan(E_a, E_s, E_g, valid, yield_prob=1.5)
 
@@ -97,7 +118,11 @@ def random_energies(B, V, K, seed):
     g = torch.Generator().manual_seed(seed)
     E_a = torch.randn(B, V, K, dtype=torch.float64, generator=g)
     P = torch.rand(B, V, V, K, K, dtype=torch.float64, generator=g) * 2
-    P = 0.5 * (P + P.transpose(1, 2).transpose(-1, -2)) * (1 - torch.eye(V, dtype=torch.float64))[None, :, :, None, None]
+    P = (
+        0.5
+        * (P + P.transpose(1, 2).transpose(-1, -2))
+        * (1 - torch.eye(V, dtype=torch.float64))[None, :, :, None, None]
+    )
     return E_a, P, torch.rand(B, K, dtype=torch.float64, generator=g)
 
 
@@ -183,7 +208,9 @@ def test_planning_loss_ignores_candidates_in_U():
     shuffled = mm.detach().clone()
     shuffled[0, 1, 3], shuffled[0, 1, 5] = mm[0, 1, 5].item(), mm[0, 1, 3].item()
     node_only = planning_loss(shuffled, zero_pairs + 1.0, valid, tgt, U)
-    assert node_only.item() == pytest.approx(planning_loss(mm.detach(), zero_pairs + 1.0, valid, tgt, U).item())
+    assert node_only.item() == pytest.approx(
+        planning_loss(mm.detach(), zero_pairs + 1.0, valid, tgt, U).item()
+    )
 
 
 def test_soft_planning_loss_is_minimal_at_the_teacher():
@@ -211,17 +238,28 @@ def test_distill_planning_loss_gate_and_no_teacher_gradient():
     sm, spm = lbp(student_u, P, valid)
     tm, tpm = lbp(teacher_u, P, valid)
     teacher_choice = torch.tensor([[0, 0], [0, 2]])
-    student_choice = torch.tensor([[1, 0], [0, 1]])  # sample 0: further than teacher; sample 1: closer
-    torch.testing.assert_close(chosen_distance(cand, student_choice, gt, gt_valid), torch.tensor([1.0, 1.0], dtype=torch.float64))
-    loss = distill_planning_loss(sm, spm, tm, tpm, student_choice, teacher_choice, cand, gt, gt_valid, valid)
+    student_choice = torch.tensor(
+        [[1, 0], [0, 1]]
+    )  # sample 0: further than teacher; sample 1: closer
+    torch.testing.assert_close(
+        chosen_distance(cand, student_choice, gt, gt_valid),
+        torch.tensor([1.0, 1.0], dtype=torch.float64),
+    )
+    loss = distill_planning_loss(
+        sm, spm, tm, tpm, student_choice, teacher_choice, cand, gt, gt_valid, valid
+    )
     per = soft_planning_loss(sm, spm, tm, tpm, valid, reduction="none")
     torch.testing.assert_close(loss, per[0] / 2)
     loss.backward()
     assert teacher_u.grad is None and student_u.grad[0].abs().sum() > 0
     assert student_u.grad[1].abs().max() == 0  # the gated-off sample gets nothing
-    closer = distill_planning_loss(sm, spm, tm, tpm, teacher_choice, student_choice, cand, gt, gt_valid, valid)
+    closer = distill_planning_loss(
+        sm, spm, tm, tpm, teacher_choice, student_choice, cand, gt, gt_valid, valid
+    )
     assert closer.item() == pytest.approx(per[1].item() / 2)
-    none = distill_planning_loss(sm, spm, tm, tpm, teacher_choice, teacher_choice, cand, gt, gt_valid, valid)
+    none = distill_planning_loss(
+        sm, spm, tm, tpm, teacher_choice, teacher_choice, cand, gt, gt_valid, valid
+    )
     assert none.item() == 0.0
 
 
@@ -230,7 +268,7 @@ def test_distance_targets_are_a_softmax_of_the_distance_to_the_gt():
 
     F = 4
     t = torch.arange(1, F + 1, dtype=torch.float32)
-    gt = torch.stack([t, torch.zeros(F), torch.zeros(F)], -1)           # along x
+    gt = torch.stack([t, torch.zeros(F), torch.zeros(F)], -1)  # along x
     # three candidates at constant lateral offsets 0, 1 and 3 m: D = 0, 1, 3
     cand = torch.stack([gt + torch.tensor([0.0, off, 0.0]) for off in (0.0, 1.0, 3.0)])
     cand = cand[None, None].expand(1, 2, 3, F, 3)
@@ -238,7 +276,7 @@ def test_distance_targets_are_a_softmax_of_the_distance_to_the_gt():
     q, qp = distance_targets(cand, gt_b, torch.tensor([[True, False]]), temperature=2.0)
     w = torch.exp(-torch.tensor([0.0, 1.0, 3.0]) / 2.0)
     assert torch.allclose(q[0, 0], w / w.sum())
-    assert torch.allclose(q[0, 1], torch.full((3,), 1 / 3))            # no GT: uniform
+    assert torch.allclose(q[0, 1], torch.full((3,), 1 / 3))  # no GT: uniform
     assert torch.allclose(qp[0, 0, 1], torch.outer(q[0, 0], q[0, 1]))
     assert torch.allclose(qp.sum((-1, -2)), torch.ones(1, 2, 2))
     with pytest.raises(ValueError, match="p_temperature"):
@@ -252,6 +290,8 @@ def test_modes_share_the_trained_marginals_and_the_cost_carries_no_conditional_g
     E_a = E_a.clone().requires_grad_(True)
     p_i = plan(E_a, E_s, E_g, valid, mode="interactive")
     p_n = plan(E_a, E_s, E_g, valid, mode="non_interactive")
-    assert torch.equal(p_i.marginals, p_n.marginals) and torch.equal(p_i.pair_marginals, p_n.pair_marginals)
+    assert torch.equal(p_i.marginals, p_n.marginals) and torch.equal(
+        p_i.pair_marginals, p_n.pair_marginals
+    )
     assert p_i.conditionals is not None and not p_i.conditionals.requires_grad
     assert p_i.marginals.requires_grad

@@ -24,9 +24,17 @@ def make_road() -> RoadGeometry:
     main0 = Lane(np.stack([x, [3.5, 3.5]], 1), 3.5, LINE_SOLID, LINE_DASHED, "main", "main/0")
     main1 = Lane(np.stack([x, [0.0, 0.0]], 1), 3.5, LINE_DASHED, LINE_SOLID, "main", "main/1")
     rx = np.linspace(-150.0, 50.0, 21)
-    ramp = Lane(np.stack([rx, -3.5 - 16.5 * (1 - np.cos(np.pi * (50 - rx) / 200)) / 2], 1), 3.5,
-                LINE_SOLID, LINE_SOLID, "ramp", "ramp/0")
-    merge = Lane(np.array([[50.0, -3.5], [160.0, -3.5]]), 3.5, LINE_DASHED, LINE_SOLID, "merge", "ramp/1")
+    ramp = Lane(
+        np.stack([rx, -3.5 - 16.5 * (1 - np.cos(np.pi * (50 - rx) / 200)) / 2], 1),
+        3.5,
+        LINE_SOLID,
+        LINE_SOLID,
+        "ramp",
+        "ramp/0",
+    )
+    merge = Lane(
+        np.array([[50.0, -3.5], [160.0, -3.5]]), 3.5, LINE_DASHED, LINE_SOLID, "merge", "ramp/1"
+    )
     merge_area = np.array([[50.0, -5.25], [160.0, -5.25], [160.0, -1.75], [50.0, -1.75]])
     walk = np.array([[-150.0, 6.5], [400.0, 6.5], [400.0, 9.0], [-150.0, 9.0]])
     return RoadGeometry([main0, main1, ramp, merge], [merge_area], [walk])
@@ -36,7 +44,10 @@ def make_agents(rows: list[tuple]) -> dict:
     """Agents dict as World.agents() from rows (cls, x, y, yaw, (r, g, b)[, (l, w, h)]); ego
     prepended. Default sizes: cars 4.5 x 1.9 x 1.6 m, pedestrians 0.5 x 0.5 x 1.75 m."""
     rows = [(inmp.VEHICLE, *EGO[:3], (255, 255, 255))] + rows
-    size = [r[5] if len(r) > 5 else (4.5, 1.9, 1.6) if r[0] == inmp.VEHICLE else (0.5, 0.5, 1.75) for r in rows]
+    size = [
+        r[5] if len(r) > 5 else (4.5, 1.9, 1.6) if r[0] == inmp.VEHICLE else (0.5, 0.5, 1.75)
+        for r in rows
+    ]
     return {
         "ids": np.arange(len(rows), dtype=np.int64),
         "cls": np.array([r[0] for r in rows], np.int64),
@@ -46,11 +57,17 @@ def make_agents(rows: list[tuple]) -> dict:
     }
 
 
-def render(rows: list[tuple], weather: str = "clear_day", rig: CameraRig | None = None) -> np.ndarray:
-    return render_cameras(make_road(), make_agents(rows), EGO, rig or CameraRig.nuscenes_like(), weather)
+def render(
+    rows: list[tuple], weather: str = "clear_day", rig: CameraRig | None = None
+) -> np.ndarray:
+    return render_cameras(
+        make_road(), make_agents(rows), EGO, rig or CameraRig.nuscenes_like(), weather
+    )
 
 
-def expected_pixel(point: np.ndarray, yaw_deg: float, cam_xy: tuple, f: float, c: tuple) -> tuple[float, float, float]:
+def expected_pixel(
+    point: np.ndarray, yaw_deg: float, cam_xy: tuple, f: float, c: tuple
+) -> tuple[float, float, float]:
     """Analytic (u, v, depth) of an ego-frame point in a level camera looking along yaw."""
     yaw = np.deg2rad(yaw_deg)
     d = np.asarray(point, float) - np.array([cam_xy[0], cam_xy[1], 1.5])
@@ -86,7 +103,9 @@ def test_projection_of_known_points_matches_the_mounts():
 def test_cam_to_ego_is_a_rigid_opencv_mount():
     rig = CameraRig.nuscenes_like()
     r = rig.cam_to_ego[:, :3, :3]
-    np.testing.assert_allclose(r @ np.transpose(r, (0, 2, 1)), np.tile(np.eye(3), (6, 1, 1)), atol=1e-12)
+    np.testing.assert_allclose(
+        r @ np.transpose(r, (0, 2, 1)), np.tile(np.eye(3), (6, 1, 1)), atol=1e-12
+    )
     np.testing.assert_allclose(np.linalg.det(r), 1.0)
     np.testing.assert_allclose(r[0][:, 2], [1, 0, 0], atol=1e-12)  # optical axis = ego +x
     np.testing.assert_allclose(r[0][:, 0], [0, -1, 0], atol=1e-12)  # image right = ego -y
@@ -94,7 +113,9 @@ def test_cam_to_ego_is_a_rigid_opencv_mount():
     np.testing.assert_allclose(rig.cam_to_ego[:, 2, 3], 1.5)
     yaws = np.rad2deg(np.arctan2(r[:, 1, 2], r[:, 0, 2]))
     np.testing.assert_allclose(yaws, [0, 55, -55, 180, 110, -110], atol=1e-9)
-    np.testing.assert_allclose(rig.ego_to_cam() @ rig.cam_to_ego, np.tile(np.eye(4), (6, 1, 1)), atol=1e-12)
+    np.testing.assert_allclose(
+        rig.ego_to_cam() @ rig.cam_to_ego, np.tile(np.eye(4), (6, 1, 1)), atol=1e-12
+    )
     back_fov = 2 * np.rad2deg(np.arctan(176 / rig.intrinsics[3, 0, 0]))
     assert back_fov == pytest.approx(110.0)
     half = rig.rescaled(64, 176)
@@ -123,7 +144,9 @@ def test_hdmap_lane_lands_on_hand_computed_cells():
     # -x is to the ego's left; the lane ends at world x = 100 = ego y 0, so only y > 0 is road.
     turned = render_hdmap(single_lane(), np.array([100.0, 0.0, np.pi / 2, 0, 0]), grid)
     assert (turned[0][104:110, 101:] == 1).all()
-    assert turned[0][:102].sum() == 0 and turned[0][112:].sum() == 0 and turned[0][:, :99].sum() == 0
+    assert (
+        turned[0][:102].sum() == 0 and turned[0][112:].sum() == 0 and turned[0][:, :99].sum() == 0
+    )
 
 
 def test_hdmap_dashes_merge_area_and_sidewalk():
@@ -180,7 +203,9 @@ def test_ground_polygons_behind_the_camera_are_clipped_not_lost():
         assert np.ptp(pix) < 15 and pix.mean() < 120, pix  # grey asphalt, not green grass
     # One 4-vertex quad from 50 m behind to 50 m ahead: only near-plane clipping keeps it.
     quad = np.array([[-50.0, -2.0], [50.0, -2.0], [50.0, 2.0], [-50.0, 2.0]])
-    walk = render_cameras(RoadGeometry([], sidewalks=[quad]), make_agents([]), EGO, CameraRig.nuscenes_like())
+    walk = render_cameras(
+        RoadGeometry([], sidewalks=[quad]), make_agents([]), EGO, CameraRig.nuscenes_like()
+    )
     for cam in (0, 3):
         pix = walk[cam, -3, 176].astype(int)
         assert np.ptp(pix) < 30 and pix.mean() > 120, pix  # light sidewalk grey
@@ -203,7 +228,10 @@ def test_clip_near_cuts_a_polygon_at_the_plane():
 
 
 def test_weather_variants_differ_and_unknown_raises():
-    rows = [(inmp.VEHICLE, 15.0, 3.5, 0.0, (200, 200, 30)), (inmp.PEDESTRIAN, 12.0, 7.5, 1.0, (40, 150, 60))]
+    rows = [
+        (inmp.VEHICLE, 15.0, 3.5, 0.0, (200, 200, 30)),
+        (inmp.PEDESTRIAN, 12.0, 7.5, 1.0, (40, 150, 60)),
+    ]
     imgs = {w: render(rows, w).astype(int) for w in WEATHERS}
     assert set(WEATHERS) == {"clear_day", "rain_day", "clear_sunset", "rain_sunset"}
     names = list(imgs)
@@ -212,7 +240,10 @@ def test_weather_variants_differ_and_unknown_raises():
             assert np.abs(imgs[names[a]] - imgs[names[b]]).mean() > 5, (names[a], names[b])
     # Sunset skies are warmer (red over blue at the horizon) than day skies.
     horizon = 64 - 3
-    assert imgs["clear_sunset"][0, horizon, :, 0].mean() > imgs["clear_sunset"][0, horizon, :, 2].mean()
+    assert (
+        imgs["clear_sunset"][0, horizon, :, 0].mean()
+        > imgs["clear_sunset"][0, horizon, :, 2].mean()
+    )
     assert imgs["clear_day"][0, horizon, :, 2].mean() > imgs["clear_day"][0, horizon, :, 0].mean()
     # Rain lowers contrast.
     assert imgs["rain_day"].std() < imgs["clear_day"].std()
@@ -258,7 +289,9 @@ def test_preview_map_is_forward_up_left_left(tmp_path):
     from inmp.world.preview import CLASS_COLOURS, EGO_COLOUR, camera_mosaic, map_image
 
     rig, grid = CameraRig.nuscenes_like(), BevGrid()
-    agents = make_agents([(inmp.VEHICLE, 20.0, 0.0, 0.0, (9, 9, 9)), (inmp.VEHICLE, 0.0, 20.0, 0.0, (9, 9, 9))])
+    agents = make_agents(
+        [(inmp.VEHICLE, 20.0, 0.0, 0.0, (9, 9, 9)), (inmp.VEHICLE, 0.0, 20.0, 0.0, (9, 9, 9))]
+    )
     bev = map_image(render_hdmap(make_road(), EGO, grid), grid, agents, EGO, None, rig)
     assert bev.shape == (200, 200, 3)
     # Display row = X - 1 - i, column = Y - 1 - j. Rear halves (x - 1 m), away from the black
@@ -280,6 +313,8 @@ def test_preview_cli_writes_png_from_the_simulator(tmp_path):
 
     from inmp.world.preview import main
 
-    out = main(["--out", str(tmp_path / "p.png"), "--seed", "0", "--steps", "2", "--weather", "rain_day"])
+    out = main(
+        ["--out", str(tmp_path / "p.png"), "--seed", "0", "--steps", "2", "--weather", "rain_day"]
+    )
     img = cv2.imread(str(out))
     assert img is not None and img.shape == (2 * (128 + 16), 3 * 352 + 2 * (128 + 16) - 16, 3)

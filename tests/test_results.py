@@ -21,12 +21,27 @@ import pytest
 
 from inmp.results import ResultsWarning, collect, find_run_dirs, variant_of
 from inmp.results_tables import (
-    CHECK, DASH, VARIANT_TOGGLES, mean_ci, t_quantile_975, table1_detection, table2_prediction,
-    table2b_prediction_floors, table3_closed_loop, table4_ablation, table_planning, to_markdown,
+    CHECK,
+    DASH,
+    VARIANT_TOGGLES,
+    mean_ci,
+    t_quantile_975,
+    table1_detection,
+    table2_prediction,
+    table2b_prediction_floors,
+    table3_closed_loop,
+    table4_ablation,
+    table_planning,
+    to_markdown,
 )
 
 # SR per seed 0, 1, 2 of each experiment of the closed-loop sweep.
-SR = {"ninmp_s": (0.6, 0.7, 0.8), "inmp_s_nd": (0.7, 0.7, 0.7), "inmp_s": (0.8, 0.9, 1.0), "inmp_t": (0.9, 1.0, 1.0)}
+SR = {
+    "ninmp_s": (0.6, 0.7, 0.8),
+    "inmp_s_nd": (0.7, 0.7, 0.7),
+    "inmp_s": (0.8, 0.9, 1.0),
+    "inmp_t": (0.9, 1.0, 1.0),
+}
 # SR per seed 0, 1 of the ablation variants (b)-(d); (a) and (e) pool with inmp_s_nd / inmp_s.
 SR_ABL = {"a": (0.5, 0.6), "b": (0.8, 0.85), "c": (0.6, 0.65), "d": (0.7, 0.75), "e": (0.95, 1.0)}
 T2 = 4.302653  # t_{0.975, 2}
@@ -35,30 +50,77 @@ T2 = 4.302653  # t_{0.975, 2}
 def _data_config(cache_dir: Path) -> dict:
     """The resolved synthetic_tiny data config (one short val episode) the records carry."""
     return {
-        "_target_": "inmp.data.InmpDataModule", "source": "synthetic", "cache_dir": str(cache_dir),
-        "image_size": [32, 88], "grid": {"x_min": -24.0, "x_max": 24.0, "y_min": -24.0, "y_max": 24.0, "res": 1.5},
-        "window": {"past": 5, "future": 8, "stride": 1, "max_agents": 8, "route_points": 20,
-                   "route_spacing": 3.0, "agent_margin": 2.0},
-        "flow": False, "batch_size": 2, "num_workers": 0, "persistent_workers": False, "seed": 0,
-        "synthetic": {"worlds": [{"scenario": "merge", "duration_s": 8.0, "vehicles": 6, "pedestrians": 2}],
-                      "weathers": ["clear_day"], "codec": "jpg", "jpeg_quality": 90,
-                      "splits": {"train": [0, 3], "val": [10000, 2]}, "gen_workers": 1, "cache_size": 2},
+        "_target_": "inmp.data.InmpDataModule",
+        "source": "synthetic",
+        "cache_dir": str(cache_dir),
+        "image_size": [32, 88],
+        "grid": {"x_min": -24.0, "x_max": 24.0, "y_min": -24.0, "y_max": 24.0, "res": 1.5},
+        "window": {
+            "past": 5,
+            "future": 8,
+            "stride": 1,
+            "max_agents": 8,
+            "route_points": 20,
+            "route_spacing": 3.0,
+            "agent_margin": 2.0,
+        },
+        "flow": False,
+        "batch_size": 2,
+        "num_workers": 0,
+        "persistent_workers": False,
+        "seed": 0,
+        "synthetic": {
+            "worlds": [{"scenario": "merge", "duration_s": 8.0, "vehicles": 6, "pedestrians": 2}],
+            "weathers": ["clear_day"],
+            "codec": "jpg",
+            "jpeg_quality": 90,
+            "splits": {"train": [0, 3], "val": [10000, 2]},
+            "gen_workers": 1,
+            "cache_size": 2,
+        },
     }
 
 
 def _config(exp: str, seed: int, data: dict, variant: str | None) -> dict:
     """What tells the runs apart in a real record: experiment, seed, loss toggles, planner."""
     on = VARIANT_TOGGLES[variant] if variant else (exp in ("inmp_s", "ninmp_s"),) * 3
-    return {"seed": seed, "experiment_name": exp, "data": data, "paths": {"output_dir": f"/out/{exp}/{seed}"},
-            "loss": dict(zip(("do", "dp", "df"), on)), "planner": {"mode": "non_interactive" if exp == "ninmp_s" else "interactive"}}
+    return {
+        "seed": seed,
+        "experiment_name": exp,
+        "data": data,
+        "paths": {"output_dir": f"/out/{exp}/{seed}"},
+        "loss": dict(zip(("do", "dp", "df"), on)),
+        "planner": {"mode": "non_interactive" if exp == "ninmp_s" else "interactive"},
+    }
 
 
-def _record(exp: str, seed: int, overrides: list[str], sweep: str | None, job: int, data: dict,
-            status: str = "completed", error: str | None = None, metrics: dict | None = None) -> dict:
-    return {"status": status, "error": error, "metrics": metrics or {}, "world_size": 1, "seed": seed,
-            "experiment": exp, "stage": "student" if exp != "inmp_t" else "teacher", "overrides": overrides,
-            "sweep": sweep, "job_num": job, "config": _config(exp, seed, data, variant_of(overrides)),
-            "git_commit": "0" * 40, "git_dirty": False, "versions": {"python": "3.11"}}
+def _record(
+    exp: str,
+    seed: int,
+    overrides: list[str],
+    sweep: str | None,
+    job: int,
+    data: dict,
+    status: str = "completed",
+    error: str | None = None,
+    metrics: dict | None = None,
+) -> dict:
+    return {
+        "status": status,
+        "error": error,
+        "metrics": metrics or {},
+        "world_size": 1,
+        "seed": seed,
+        "experiment": exp,
+        "stage": "student" if exp != "inmp_t" else "teacher",
+        "overrides": overrides,
+        "sweep": sweep,
+        "job_num": job,
+        "config": _config(exp, seed, data, variant_of(overrides)),
+        "git_commit": "0" * 40,
+        "git_dirty": False,
+        "versions": {"python": "3.11"},
+    }
 
 
 EPISODES = 20  # closed-loop episodes per evaluated run
@@ -68,17 +130,36 @@ def _episodes(sr: float, rl: float) -> list[dict]:
     """EPISODES episode records with round(sr * EPISODES) successes and pooled RL = rl (10 s
     drives, time on the route alternating 1 s below / above 10 rl)."""
     k = round(sr * EPISODES)
-    return [{"success": i < k, "on_route_time": 10 * rl + (-1.0 if i % 2 else 1.0) * min(1.0, 10 - 10 * rl),
-             "drive_time": 10.0} for i in range(EPISODES)]
+    return [
+        {
+            "success": i < k,
+            "on_route_time": 10 * rl + (-1.0 if i % 2 else 1.0) * min(1.0, 10 - 10 * rl),
+            "drive_time": 10.0,
+        }
+        for i in range(EPISODES)
+    ]
 
 
-def _eval(exp: str, metrics: dict, status: str = "completed", error: str | None = None,
-          per_episode: bool = True) -> dict:
+def _eval(
+    exp: str,
+    metrics: dict,
+    status: str = "completed",
+    error: str | None = None,
+    per_episode: bool = True,
+) -> dict:
     """An eval.json; ``per_episode=False``: only the episode count (as older records)."""
     eps = _episodes(metrics["SR"], metrics["RL"]) if per_episode and "SR" in metrics else EPISODES
-    return {"status": status, "error": error, "kind": "all", "ckpt": "checkpoints/last.ckpt",
-            "experiment": exp, "metrics": metrics, "episodes": eps, "seeds": list(range(EPISODES)),
-            "config": {}}
+    return {
+        "status": status,
+        "error": error,
+        "kind": "all",
+        "ckpt": "checkpoints/last.ckpt",
+        "experiment": exp,
+        "metrics": metrics,
+        "episodes": eps,
+        "seeds": list(range(EPISODES)),
+        "config": {},
+    }
 
 
 def _write(d: Path, name: str, obj: dict) -> None:
@@ -86,18 +167,40 @@ def _write(d: Path, name: str, obj: dict) -> None:
     (d / name).write_text(json.dumps(obj))
 
 
-# The open-loop floors of inmp.lit.evaluation (value at seed 0; seed s adds 0.01 * s, agents excepted).
-FLOORS = {"cv_gt_L2@4.0s": 3.5, "best_cand_L2@4.0s": 1.0, "random_cand_L2@4.0s": 6.0, "L2_agents": 10.0,
-          "gt_actor_L2@4.0s": 1.8, "gt_actor_cv_gt_L2@4.0s": 3.2, "gt_actor_best_cand_L2@4.0s": 0.9,
-          "gt_actor_random_cand_L2@4.0s": 5.5, "gt_actor_L2_agents": 12.0, "plan_L2@4.0s": 1.6,
-          "gt_actor_plan_L2@4.0s": 1.4, "ego_cv_L2@4.0s": 2.2, "ego_best_cand_L2@4.0s": 0.7,
-          "ego_random_cand_L2@4.0s": 7.0}
+# The open-loop floors of inmp.lit.evaluation (value at seed 0; seed s adds 0.01 * s, agents
+# excepted).
+FLOORS = {
+    "cv_gt_L2@4.0s": 3.5,
+    "best_cand_L2@4.0s": 1.0,
+    "random_cand_L2@4.0s": 6.0,
+    "L2_agents": 10.0,
+    "gt_actor_L2@4.0s": 1.8,
+    "gt_actor_cv_gt_L2@4.0s": 3.2,
+    "gt_actor_best_cand_L2@4.0s": 0.9,
+    "gt_actor_random_cand_L2@4.0s": 5.5,
+    "gt_actor_L2_agents": 12.0,
+    "plan_L2@4.0s": 1.6,
+    "gt_actor_plan_L2@4.0s": 1.4,
+    "ego_cv_L2@4.0s": 2.2,
+    "ego_best_cand_L2@4.0s": 0.7,
+    "ego_random_cand_L2@4.0s": 7.0,
+}
 
 
 def _train_metrics(k: float) -> dict:
-    floors = {f"val/{key}": v + (0.0 if key.endswith("_agents") else k) for key, v in FLOORS.items()}
-    return {"val/mAP@1.0": 0.30 + k, "val/AP_vehicle@1.0": 0.40 + k, "val/AP_pedestrian@1.0": 0.20 + k,
-            "val/L2": 2.0 + k, "val/cv_L2": 3.0 + k, "val/minMSD": 2.5 + k, "val/loss": 1.0, **floors}
+    floors = {
+        f"val/{key}": v + (0.0 if key.endswith("_agents") else k) for key, v in FLOORS.items()
+    }
+    return {
+        "val/mAP@1.0": 0.30 + k,
+        "val/AP_vehicle@1.0": 0.40 + k,
+        "val/AP_pedestrian@1.0": 0.20 + k,
+        "val/L2": 2.0 + k,
+        "val/cv_L2": 3.0 + k,
+        "val/minMSD": 2.5 + k,
+        "val/loss": 1.0,
+        **floors,
+    }
 
 
 def make_results_dir(root: Path) -> Path:
@@ -108,11 +211,33 @@ def make_results_dir(root: Path) -> Path:
     for exp, srs in SR.items():
         for seed, sr in enumerate(srs):
             d = main / str(job)
-            _write(d, "metrics.json", _record(exp, seed, [f"experiment={exp}", f"seed={seed}"],
-                                              main.name, job, data, metrics=_train_metrics(0.01 * seed)))
+            _write(
+                d,
+                "metrics.json",
+                _record(
+                    exp,
+                    seed,
+                    [f"experiment={exp}", f"seed={seed}"],
+                    main.name,
+                    job,
+                    data,
+                    metrics=_train_metrics(0.01 * seed),
+                ),
+            )
             # eval.json's open-loop numbers win over metrics.json's val/ ones (mAP 0.5 + 0.1 seed)
-            _write(d, "eval.json", _eval(exp, {"SR": sr, "RL": 0.9, "time_median": 0.05 + 0.01 * seed,
-                                               "mAP@1.0": 0.5 + 0.1 * seed}))
+            _write(
+                d,
+                "eval.json",
+                _eval(
+                    exp,
+                    {
+                        "SR": sr,
+                        "RL": 0.9,
+                        "time_median": 0.05 + 0.01 * seed,
+                        "mAP@1.0": 0.5 + 0.1 * seed,
+                    },
+                ),
+            )
             job += 1
     abl = root / "ablation_distill" / "multiruns" / "2024-01-02_00-00-00"
     job = 0
@@ -120,20 +245,46 @@ def make_results_dir(root: Path) -> Path:
         for seed, sr in enumerate(srs, start=3):  # seeds the main sweep has not: no duplicates
             exp = "inmp_s_nd" if v == "a" else "inmp_s"
             d = abl / str(job)
-            _write(d, "metrics.json", _record(exp, seed, [f"+ablation={v}", f"seed={seed}"], abl.name, job, data))
-            _write(d, "eval.json", _eval(exp, {"SR": sr, "RL": 0.8, "time_median": 0.06}, per_episode=False))
+            _write(
+                d,
+                "metrics.json",
+                _record(exp, seed, [f"+ablation={v}", f"seed={seed}"], abl.name, job, data),
+            )
+            _write(
+                d,
+                "eval.json",
+                _eval(exp, {"SR": sr, "RL": 0.8, "time_median": 0.06}, per_episode=False),
+            )
             job += 1
     # a failed job, a truncated record, a job killed before writing its record
-    _write(abl / str(job), "metrics.json", _record("inmp_s", 2, ["+ablation=b", "seed=2"], abl.name, job, data,
-                                                   status="failed", error="FloatingPointError: non-finite loss"))
+    _write(
+        abl / str(job),
+        "metrics.json",
+        _record(
+            "inmp_s",
+            2,
+            ["+ablation=b", "seed=2"],
+            abl.name,
+            job,
+            data,
+            status="failed",
+            error="FloatingPointError: non-finite loss",
+        ),
+    )
     trunc = abl / str(job + 1)
     trunc.mkdir()
-    (trunc / "metrics.json").write_text(json.dumps(_record("inmp_s", 2, ["+ablation=c"], abl.name, job + 1, data))[:120])
+    (trunc / "metrics.json").write_text(
+        json.dumps(_record("inmp_s", 2, ["+ablation=c"], abl.name, job + 1, data))[:120]
+    )
     killed = abl / str(job + 2) / ".hydra"
     killed.mkdir(parents=True)
     (killed / "hydra.yaml").write_text("hydra:\n  job:\n    name: train\n    num: 12\n")
     # a baseline evaluated from a checkpoint outside a training run (eval.json only)
-    _write(root / "evaluate" / "cil_ckpt", "eval.json", _eval("cil", {"SR": 0.55, "RL": 0.7, "time_median": 0.01}))
+    _write(
+        root / "evaluate" / "cil_ckpt",
+        "eval.json",
+        _eval("cil", {"SR": 0.55, "RL": 0.7, "time_median": 0.01}),
+    )
     return root
 
 
@@ -175,7 +326,9 @@ def test_collect_rows_failures_and_warnings(results):
     assert "non-finite loss" in by_file["10"][1]
     assert "truncated" in by_file["11"][1]
     assert "missing" in by_file["12"][1]
-    assert {str(w.message).split(":")[0] for w in caught if issubclass(w.category, ResultsWarning)} == set(fails.run_dir)
+    assert {
+        str(w.message).split(":")[0] for w in caught if issubclass(w.category, ResultsWarning)
+    } == set(fails.run_dir)
     assert set(runs.loc[runs.run_dir.isin(fails.run_dir), "status"]) == {"failed"}
     ok = runs[runs.status == "completed"]
     assert len(ok) == 23
@@ -212,10 +365,13 @@ def test_table3_rates_pool_episodes_with_wilson_and_bootstrap(results):
     s = list(SR["inmp_s"]) + list(SR_ABL["e"])
     assert t3.loc["INMP-S", "n"] == 5 and t3.loc["INMP-S", "n (seeds x episodes)"] == "5 x 20"
     sr, lo, hi = _wilson_pct(s)
-    assert [t3.loc["INMP-S", c] for c in ("SR (%)", "SR (%) 95% lo", "SR (%) 95% hi")] == pytest.approx([sr, lo, hi])
+    assert [
+        t3.loc["INMP-S", c] for c in ("SR (%)", "SR (%) 95% lo", "SR (%) 95% hi")
+    ] == pytest.approx([sr, lo, hi])
     assert "SR (%) ±95%" not in t3  # no t-interval over seed means of a rate
-    assert [t3.loc["INMP-T", c] for c in ("SR (%)", "SR (%) 95% lo", "SR (%) 95% hi")] == \
-        pytest.approx(_wilson_pct(SR["inmp_t"]))
+    assert [
+        t3.loc["INMP-T", c] for c in ("SR (%)", "SR (%) 95% lo", "SR (%) 95% hi")
+    ] == pytest.approx(_wilson_pct(SR["inmp_t"]))
     assert 0.0 <= t3.loc["INMP-T", "SR (%) 95% lo"] < t3.loc["INMP-T", "SR (%) 95% hi"] <= 100.0
     assert t3.loc["NINMP-S", "SR (%)"] == pytest.approx(70.0)
     assert t3.loc["NINMP-S", "Time (s)"] == pytest.approx(0.06)
@@ -229,7 +385,9 @@ def test_table3_rates_pool_episodes_with_wilson_and_bootstrap(results):
     rl, rl_lo, rl_hi = (t3.loc["INMP-T", c] for c in ("RL (%)", "RL (%) 95% lo", "RL (%) 95% hi"))
     assert rl == pytest.approx(90.0) and 85.0 < rl_lo < rl < rl_hi < 95.0
     # INMP-S: the (e) runs' eval.json lack per-episode records -> the mean, and no interval
-    assert t3.loc["INMP-S", "RL (%)"] == pytest.approx(100 * np.mean([0.9] * 3 + [0.8] * len(SR_ABL["e"])))
+    assert t3.loc["INMP-S", "RL (%)"] == pytest.approx(
+        100 * np.mean([0.9] * 3 + [0.8] * len(SR_ABL["e"]))
+    )
     assert math.isnan(t3.loc["INMP-S", "RL (%) 95% lo"])
 
 
@@ -249,7 +407,9 @@ def test_table4_variants(results):
     assert list(t4.loc["(b) INMP-S", ["L_DO", "L_DP", "L_DF"]]) == [CHECK, CHECK, DASH]
     assert list(t4.loc["(a) INMP-S", ["L_DO", "L_DP", "L_DF"]]) == [DASH] * 3
     # (b): its 2 runs only (the failed and truncated (b)/(c) jobs are left out): 33 of 40
-    assert t4.loc["(b) INMP-S", "n"] == 2 and t4.loc["(b) INMP-S", "n (seeds x episodes)"] == "2 x 20"
+    assert (
+        t4.loc["(b) INMP-S", "n"] == 2 and t4.loc["(b) INMP-S", "n (seeds x episodes)"] == "2 x 20"
+    )
     assert t4.loc["(b) INMP-S", "SR (%)"] == pytest.approx(82.5)
     assert t4.loc["(b) INMP-S", "SR (%) 95% hi"] == pytest.approx(_wilson_pct([0.8, 0.85])[2])
     # (a) pools the INMP-S-ND sweep runs (same config)
@@ -267,45 +427,90 @@ def test_tables_1_2_rows_and_values(results):
     assert t1.loc["INMP-T", "AP_vehicle (%)"] == pytest.approx(41.0)  # train's 0.40, 0.41, 0.42
     assert t1.loc["FCOS3D", "mAP (%) [paper, nuScenes]"] == 45.28 and t1.loc["FCOS3D", "n"] == 0
     # looser thresholds are ours only: no paper column, and they do not shift the paper's values
-    assert "AP_vehicle@4m (%)" in t1 and not [c for c in t1 if c.startswith("AP_vehicle@4m") and "paper" in c]
+    assert "AP_vehicle@4m (%)" in t1 and not [
+        c for c in t1 if c.startswith("AP_vehicle@4m") and "paper" in c
+    ]
     assert t1.loc["FCOS3D", "AP_pedestrian (%) [paper, nuScenes]"] == 39.21
     t2 = table2_prediction(runs)
-    assert list(t2.index) == ["NMP", "ESP", "DSDNet", "INMP-S-ND", "INMP-S", "INMP-T", "Constant velocity (floor)",
-                              "Constant velocity from GT (floor)"]
+    assert list(t2.index) == [
+        "NMP",
+        "ESP",
+        "DSDNet",
+        "INMP-S-ND",
+        "INMP-S",
+        "INMP-T",
+        "Constant velocity (floor)",
+        "Constant velocity from GT (floor)",
+    ]
     assert t2.loc["INMP-S", "L2 (m)"] == pytest.approx(2.01)
-    assert t2.loc["Constant velocity (floor)", "L2 (m)"] == pytest.approx(3.01)  # 9 runs, 3.00..3.02
+    assert t2.loc["Constant velocity (floor)", "L2 (m)"] == pytest.approx(
+        3.01
+    )  # 9 runs, 3.00..3.02
     assert t2.loc["Constant velocity (floor)", "n"] == 9
     assert math.isnan(t2.loc["Constant velocity (floor)", "minMSD (m)"])
     assert t2.loc["Constant velocity from GT (floor)", "L2 (m)"] == pytest.approx(3.51)
     assert t2.loc["Constant velocity from GT (floor)", "n"] == 9
     assert "detections" in t2.loc["Constant velocity (floor)", "Type"]
     assert "GT state" in t2.loc["Constant velocity from GT (floor)", "Type"]
-    assert t2.loc["DSDNet", "Type"] == "LiDAR-based" and t2.loc["DSDNet", "L2 (m) [paper, nuScenes]"] == 2.04
+    assert (
+        t2.loc["DSDNet", "Type"] == "LiDAR-based"
+        and t2.loc["DSDNet", "L2 (m) [paper, nuScenes]"] == 2.04
+    )
 
 
 def test_table2b_floors_per_model_and_set(results):
     t = table2b_prediction_floors(results[0].runs)
-    assert list(t.index) == [f"{m} ({s})" for m in ("INMP-S-ND", "INMP-S", "INMP-T")
-                             for s in ("matched detections", "GT actors")]
+    assert list(t.index) == [
+        f"{m} ({s})"
+        for m in ("INMP-S-ND", "INMP-S", "INMP-T")
+        for s in ("matched detections", "GT actors")
+    ]
     det, gt = t.loc["INMP-S (matched detections)"], t.loc["INMP-S (GT actors)"]
     assert det["n"] == 3 and det["Actors"] == "matched detections" and gt["Actors"] == "GT actors"
     # seeds 0-2 add 0, 0.01, 0.02: every mean is the seed-0 value + 0.01, agents excepted
-    assert [det[c] for c in ("Model L2 (m)", "CV from detections (m)", "CV from GT (m)", "Best candidate (m)",
-                             "Random candidate (m)")] == pytest.approx([2.01, 3.01, 3.51, 1.01, 6.01])
-    assert [gt[c] for c in ("Model L2 (m)", "CV from GT (m)", "Best candidate (m)",
-                            "Random candidate (m)")] == pytest.approx([1.81, 3.21, 0.91, 5.51])
+    assert [
+        det[c]
+        for c in (
+            "Model L2 (m)",
+            "CV from detections (m)",
+            "CV from GT (m)",
+            "Best candidate (m)",
+            "Random candidate (m)",
+        )
+    ] == pytest.approx([2.01, 3.01, 3.51, 1.01, 6.01])
+    assert [
+        gt[c]
+        for c in ("Model L2 (m)", "CV from GT (m)", "Best candidate (m)", "Random candidate (m)")
+    ] == pytest.approx([1.81, 3.21, 0.91, 5.51])
     assert math.isnan(gt["CV from detections (m)"])  # no detections with GT actors
-    assert det["Agents"] == 10 and gt["Agents"] == 12 and det["Best candidate (m) ±95%"] == pytest.approx(
-        _hw([1.0, 1.01, 1.02]))
+    assert (
+        det["Agents"] == 10
+        and gt["Agents"] == 12
+        and det["Best candidate (m) ±95%"] == pytest.approx(_hw([1.0, 1.01, 1.02]))
+    )
     assert not [c for c in t if "paper" in c]
 
 
 def test_planning_table_plan_beside_its_floors(results):
     t = table_planning(results[0].runs)
-    assert list(t.index) == ["NINMP-S", "INMP-S-ND", "INMP-S", "INMP-T", "CIL"]  # CIL: eval-only run
+    assert list(t.index) == [
+        "NINMP-S",
+        "INMP-S-ND",
+        "INMP-S",
+        "INMP-T",
+        "CIL",
+    ]  # CIL: eval-only run
     row = t.loc["INMP-T"]
-    assert [row[c] for c in ("Plan L2 (m)", "Plan L2, GT actors (m)", "Ego CV (m)", "Best ego candidate (m)",
-                             "Random ego candidate (m)")] == pytest.approx([1.61, 1.41, 2.21, 0.71, 7.01])
+    assert [
+        row[c]
+        for c in (
+            "Plan L2 (m)",
+            "Plan L2, GT actors (m)",
+            "Ego CV (m)",
+            "Best ego candidate (m)",
+            "Random ego candidate (m)",
+        )
+    ] == pytest.approx([1.61, 1.41, 2.21, 0.71, 7.01])
     assert row["n"] == 3 and t.loc["CIL", "n"] == 0 and math.isnan(t.loc["CIL", "Plan L2 (m)"])
     assert not [c for c in t if "paper" in c]
 
@@ -317,7 +522,9 @@ def test_empty_dir_gives_paper_rows(tmp_path):
     assert list(t3.index) == ["CIL", "VTP", "NINMP-S", "INMP-S-ND", "INMP-S", "INMP-T"]
     assert t3["n"].eq(0).all() and t3["SR (%)"].isna().all()
     assert len(table4_ablation(res.runs)) == 5 and len(table1_detection(res.runs)) == 6
-    assert len(table2b_prediction_floors(res.runs)) == 6 and table_planning(res.runs)["n"].eq(0).all()
+    assert (
+        len(table2b_prediction_floors(res.runs)) == 6 and table_planning(res.runs)["n"].eq(0).all()
+    )
     with pytest.raises(FileNotFoundError, match="does not exist"):
         find_run_dirs(tmp_path / "nope")
 
@@ -325,33 +532,80 @@ def test_empty_dir_gives_paper_rows(tmp_path):
 def test_markdown_and_cli(results):
     _, _, root = results
     md = to_markdown(table4_ablation(collect(root, warn=False).runs))
-    assert md.splitlines()[0].startswith("| Approach | L_DO | L_DP | L_DF | n | n (seeds x episodes) | SR (%) "
-                                         "| SR (%) 95% lo | SR (%) 95% hi |")
+    assert md.splitlines()[0].startswith(
+        "| Approach | L_DO | L_DP | L_DF | n | n (seeds x episodes) | SR (%) "
+        "| SR (%) 95% lo | SR (%) 95% hi |"
+    )
     assert "| (b) INMP-S | ✓ | ✓ | – | 2 | 2 x 20 | 82.50 |" in md
     save = root.parent / "saved"
-    out = subprocess.run([sys.executable, "-m", "inmp.results", str(root), "--table", "3", "--markdown",
-                          "--save", str(save)], capture_output=True, text=True, timeout=120, check=True).stdout
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "inmp.results",
+            str(root),
+            "--table",
+            "3",
+            "--markdown",
+            "--save",
+            str(save),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+    ).stdout
     assert "Table 3: closed-loop driving" in out and "Table 1" not in out
     assert "| INMP-S | 5 | 5 x 20 | 93.00 |" in out
     assert "26 run dirs, 3 failures" in out
-    assert sorted(p.name for p in save.iterdir()) == ["failures.csv", "runs.csv", "table3.csv", "table3.md"]
+    assert sorted(p.name for p in save.iterdir()) == [
+        "failures.csv",
+        "runs.csv",
+        "table3.csv",
+        "table3.md",
+    ]
     t3 = pd.read_csv(save / "table3.csv", index_col="Approach")
     assert t3.loc["INMP-S", "n"] == 5 and t3.loc["INMP-S", "SR (%)"] == pytest.approx(93.0)
     assert "| INMP-S | 5 | 5 x 20 | 93.00 |" in (save / "table3.md").read_text()
-    assert len(pd.read_csv(save / "runs.csv")) == 26 and len(pd.read_csv(save / "failures.csv")) == 3
+    assert (
+        len(pd.read_csv(save / "runs.csv")) == 26 and len(pd.read_csv(save / "failures.csv")) == 3
+    )
 
 
 def test_failed_eval_keeps_training_metrics_and_ego_mlp_row_appears(tmp_path):
     data = _data_config(tmp_path / "cache")
     run = tmp_path / "runs" / "inmp_t"
-    _write(run, "metrics.json", _record("inmp_t", 0, ["(teacher for)", "+ablation=b"], "teachers", 0, data,
-                                        metrics=_train_metrics(0.0)))
-    _write(run, "eval.json", _eval("inmp_t", {}, status="failed", error="RuntimeError: simulator crashed"))
-    _write(tmp_path / "runs" / "ego", "eval.json", _eval("ego_mlp", {"SR": 0.4, "RL": 0.5, "time_median": 0.002}))
+    _write(
+        run,
+        "metrics.json",
+        _record(
+            "inmp_t",
+            0,
+            ["(teacher for)", "+ablation=b"],
+            "teachers",
+            0,
+            data,
+            metrics=_train_metrics(0.0),
+        ),
+    )
+    _write(
+        run,
+        "eval.json",
+        _eval("inmp_t", {}, status="failed", error="RuntimeError: simulator crashed"),
+    )
+    _write(
+        tmp_path / "runs" / "ego",
+        "eval.json",
+        _eval("ego_mlp", {"SR": 0.4, "RL": 0.5, "time_median": 0.002}),
+    )
     with pytest.warns(ResultsWarning, match="simulator crashed"):
         res = collect(tmp_path)
     row = res.runs[res.runs.experiment == "inmp_t"].iloc[0]
-    assert row["status"] == "completed" and row["source"] == "train" and row["mAP@1.0"] == pytest.approx(0.3)
+    assert (
+        row["status"] == "completed"
+        and row["source"] == "train"
+        and row["mAP@1.0"] == pytest.approx(0.3)
+    )
     assert row["variant"] is None  # an auto-trained teacher carries its student's overrides
     assert table1_detection(res.runs).loc["INMP-T", "n"] == 1
     assert list(res.failures.file) == ["eval.json"]
@@ -367,31 +621,59 @@ def test_the_same_config_and_seed_counts_once(results):
     (the evaluated run kept), and a bookkeeping-only difference does not make a new config."""
     _, _, root = results
     data = _data_config(root / "cache")
-    teacher = _record("inmp_t", 0, ["(teacher for)", "experiment=inmp_s"], "teachers", 0, data,
-                      metrics=_train_metrics(0.5))
+    teacher = _record(
+        "inmp_t",
+        0,
+        ["(teacher for)", "experiment=inmp_s"],
+        "teachers",
+        0,
+        data,
+        metrics=_train_metrics(0.5),
+    )
     teacher["config"]["paths"] = {"output_dir": "/elsewhere"}
     _write(root / "teachers" / "abc123", "metrics.json", teacher)
     abl = root / "ablation_distill" / "multiruns" / "2024-01-03_00-00-00" / "0"
-    _write(abl, "metrics.json", _record("inmp_s_nd", 1, ["+ablation=a", "seed=1"], abl.parent.name, 0, data))
+    _write(
+        abl,
+        "metrics.json",
+        _record("inmp_s_nd", 1, ["+ablation=a", "seed=1"], abl.parent.name, 0, data),
+    )
     res = collect(root, warn=False)
     runs = res.runs.set_index("run_dir")
     main = root / "closed_loop_main" / "multiruns" / "2024-01-01_00-00-00"
-    assert runs.loc[str(root / "teachers" / "abc123"), "duplicate_of"] == str(main / "9")  # inmp_t seed 0
+    assert runs.loc[str(root / "teachers" / "abc123"), "duplicate_of"] == str(
+        main / "9"
+    )  # inmp_t seed 0
     assert runs.loc[str(abl), "duplicate_of"] == str(main / "4")  # inmp_s_nd seed 1, evaluated
     assert runs["duplicate_of"].notna().sum() == 2
     t1 = table1_detection(res.runs)
     assert t1.loc["INMP-T", "n"] == 3 and t1.loc["INMP-T", "AP_vehicle (%)"] == pytest.approx(41.0)
-    assert table4_ablation(res.runs).loc["(a) INMP-S", "n"] == 3 + 2  # 3 sweep seeds + (a) at seeds 3, 4
+    assert (
+        table4_ablation(res.runs).loc["(a) INMP-S", "n"] == 3 + 2
+    )  # 3 sweep seeds + (a) at seeds 3, 4
     # another seed is another run
-    other = _record("inmp_t", 7, ["(teacher for)"], "teachers", 0, data, metrics=_train_metrics(0.5))
+    other = _record(
+        "inmp_t", 7, ["(teacher for)"], "teachers", 0, data, metrics=_train_metrics(0.5)
+    )
     _write(root / "teachers" / "def456", "metrics.json", other)
     assert table1_detection(collect(root, warn=False).runs).loc["INMP-T", "n"] == 4
     # the teacher of NINMP-S students plans with f_NI: not the paper's INMP-T
-    ni = _record("inmp_t", 8, ["(teacher for)", "experiment=ninmp_s"], "teachers", 0, data, metrics=_train_metrics(0.5))
+    ni = _record(
+        "inmp_t",
+        8,
+        ["(teacher for)", "experiment=ninmp_s"],
+        "teachers",
+        0,
+        data,
+        metrics=_train_metrics(0.5),
+    )
     ni["config"]["planner"]["mode"] = "non_interactive"
     _write(root / "teachers" / "ghi789", "metrics.json", ni)
     res = collect(root, warn=False)
-    assert res.runs.set_index("run_dir").loc[str(root / "teachers" / "ghi789"), "experiment"] == "ninmp_t"
+    assert (
+        res.runs.set_index("run_dir").loc[str(root / "teachers" / "ghi789"), "experiment"]
+        == "ninmp_t"
+    )
     assert table1_detection(res.runs).loc["INMP-T", "n"] == 4
 
 
@@ -413,9 +695,13 @@ def test_fingerprints_of_real_configs(tmp_path):
 
     fp = lambda *o, **kw: run_fingerprint(record_config(*o, **kw))  # noqa: E731
     job = fp("experiment=inmp_t", "seed=0")
-    assert fp("experiment=inmp_s", "seed=4", teacher_for=True) == job  # the student's seed is not the teacher's
+    assert (
+        fp("experiment=inmp_s", "seed=4", teacher_for=True) == job
+    )  # the student's seed is not the teacher's
     assert fp("experiment=ninmp_s", teacher_for=True) != job
-    assert fp("experiment=inmp_s", "teacher.seed=1", teacher_for=True) == fp("experiment=inmp_t", "seed=1")
+    assert fp("experiment=inmp_s", "teacher.seed=1", teacher_for=True) == fp(
+        "experiment=inmp_t", "seed=1"
+    )
     assert fp("experiment=inmp_t", "seed=1") != job
     assert fp("experiment=inmp_s", "+ablation=a") == fp("experiment=inmp_s_nd")
     assert fp("experiment=inmp_s", "+ablation=e") == fp("experiment=inmp_s")

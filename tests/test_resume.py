@@ -19,14 +19,27 @@ pytestmark = pytest.mark.slow
 TESTS = Path(__file__).resolve().parent
 # 7 training batches per epoch: the kill at step 10 falls in epoch 1, after the
 # validation (and last.ckpt) at step 9
-ARGS = ["experiment=inmp_s_nd", "data=synthetic_tiny", "model=tiny", "logger=csv",
-        "trainer.limit_val_batches=2", "trainer.log_every_n_steps=1", "trainer.max_steps=12",
-        "trainer.val_check_interval=3"]
+ARGS = [
+    "experiment=inmp_s_nd",
+    "data=synthetic_tiny",
+    "model=tiny",
+    "logger=csv",
+    "trainer.limit_val_batches=2",
+    "trainer.log_every_n_steps=1",
+    "trainer.max_steps=12",
+    "trainer.val_check_interval=3",
+]
 
 
 def train(env: dict, cwd: Path, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "inmp.train", *ARGS, *args], env=env, cwd=cwd,
-                          capture_output=True, text=True, timeout=600)
+    return subprocess.run(
+        [sys.executable, "-m", "inmp.train", *ARGS, *args],
+        env=env,
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
 
 
 def same(a: float, b: float) -> bool:
@@ -36,14 +49,27 @@ def same(a: float, b: float) -> bool:
 def test_kill_9_then_resume_equals_an_uninterrupted_run_exactly(tmp_path):
     import torch
 
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("WANDB", "LOCAL_RANK", "MASTER_"))}
-    env.update(INMP_OUTPUT_ROOT=str(tmp_path / "outputs"), INMP_CACHE_DIR=str(tmp_path / "cache"),
-               OMP_NUM_THREADS="1", HOME=str(tmp_path), INMP_FINAL_EVAL_EPISODES="0",
-               PYTHONPATH=str(TESTS))
+    env = {
+        k: v for k, v in os.environ.items() if not k.startswith(("WANDB", "LOCAL_RANK", "MASTER_"))
+    }
+    env.update(
+        INMP_OUTPUT_ROOT=str(tmp_path / "outputs"),
+        INMP_CACHE_DIR=str(tmp_path / "cache"),
+        OMP_NUM_THREADS="1",
+        HOME=str(tmp_path),
+        INMP_FINAL_EVAL_EPISODES="0",
+        PYTHONPATH=str(TESTS),
+    )
     ref, run = tmp_path / "uninterrupted", tmp_path / "killed"
     assert train(env, tmp_path, f"hydra.run.dir={ref}").returncode == 0
-    killed = train(env, tmp_path, "+callbacks.fault._target_=fault_inject.RaiseAt",
-                   "+callbacks.fault.step=10", "+callbacks.fault.kill=true", f"hydra.run.dir={run}")
+    killed = train(
+        env,
+        tmp_path,
+        "+callbacks.fault._target_=fault_inject.RaiseAt",
+        "+callbacks.fault.step=10",
+        "+callbacks.fault.kill=true",
+        f"hydra.run.dir={run}",
+    )
     assert killed.returncode == -9
     last = torch.load(run / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
     assert last["global_step"] == 9 and last["epoch"] == 1  # mid-epoch

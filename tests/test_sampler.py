@@ -6,14 +6,25 @@ import pytest
 import torch
 
 from inmp import PEDESTRIAN, VEHICLE
-from inmp.model.sampler import ARC, SPIRAL, STRAIGHT, CandidateParams, TrajectorySampler, insert_ground_truth
+from inmp.model.sampler import (
+    ARC,
+    SPIRAL,
+    STRAIGHT,
+    CandidateParams,
+    TrajectorySampler,
+    insert_ground_truth,
+)
 
-STATE = torch.tensor([[[0.0, 0.0, 0.0, 10.0], [5.0, -3.0, 0.7, 4.0], [-2.0, 1.0, -2.0, 0.0]]], dtype=torch.float64)
+STATE = torch.tensor(
+    [[[0.0, 0.0, 0.0, 10.0], [5.0, -3.0, 0.7, 4.0], [-2.0, 1.0, -2.0, 0.0]]], dtype=torch.float64
+)
 
 
 def params(kind, accel, k0, dk):
     t = lambda v: torch.tensor(v, dtype=torch.float64).view(1, 1, -1)  # noqa: E731
-    return CandidateParams(kind=torch.tensor(kind).view(1, 1, -1), accel=t(accel), kappa0=t(k0), dkappa=t(dk))
+    return CandidateParams(
+        kind=torch.tensor(kind).view(1, 1, -1), accel=t(accel), kappa0=t(k0), dkappa=t(dk)
+    )
 
 
 def test_shapes_and_determinism():
@@ -35,7 +46,9 @@ def test_sampled_parameter_statistics():
     assert moving.min() >= -5 and moving.max() <= 5 and moving.std() > 2
     for k in (STRAIGHT, ARC, SPIRAL):
         assert (p.kind == k).any()
-    assert torch.all(p.kappa0[p.kind == STRAIGHT] == 0) and torch.all(p.dkappa[p.kind != SPIRAL] == 0)
+    assert torch.all(p.kappa0[p.kind == STRAIGHT] == 0) and torch.all(
+        p.dkappa[p.kind != SPIRAL] == 0
+    )
     # Curvature bounded by the lateral-acceleration limit at 10 m/s: 4 / 100.
     assert p.kappa0[:, 0].abs().max() <= 0.04 + 1e-12
     assert p.kappa0[:, 2].abs().max() <= 0.3 + 1e-12  # static agent: the plain bound
@@ -79,7 +92,9 @@ def test_spirals_have_curvature_linear_in_arc_length():
     yaw0 = STATE[0, 1, 2].item()
     assert torch.allclose(c[:, 2] - yaw0, k0 * sl + 0.5 * dk * sl**2, atol=1e-9)
     # Positions: the Fresnel-type integral, against a 50x finer integration.
-    fine = TrajectorySampler(K=1, F=8, substeps=500).rollout(STATE[:, 1:2], params([2], [0.0], [k0], [dk]))[0, 0, 0]
+    fine = TrajectorySampler(K=1, F=8, substeps=500).rollout(
+        STATE[:, 1:2], params([2], [0.0], [k0], [dk])
+    )[0, 0, 0]
     assert (c[:, :2] - fine[:, :2]).abs().max() < 1e-3
 
 
@@ -133,15 +148,20 @@ def test_stratified_draws_one_value_per_stratum():
     s = TrajectorySampler(K=K, accel_range=(-4.0, 4.0), keep_speed_prob=0.0, stratified=True)
     state = torch.tensor([[[0.0, 0.0, 0.0, 10.0]] * 3])
     p = s.sample_params(state, torch.Generator().manual_seed(0))
-    acc = p.accel[0, :, :-1]                        # the last slot is constant velocity
+    acc = p.accel[0, :, :-1]  # the last slot is constant velocity
     strata = torch.floor((acc + 4.0) / 8.0 * K).long()
-    for row in strata:                              # K-1 distinct strata of the K
+    for row in strata:  # K-1 distinct strata of the K
         assert len(set(row.tolist())) == K - 1
 
 
 def test_ego_gets_its_own_prior():
-    s = TrajectorySampler(K=200, accel_range=(-1.0, 1.0), keep_speed_prob=0.0, kind_probs=(1, 0, 0),
-                          ego={"accel_range": (2.0, 3.0)})
+    s = TrajectorySampler(
+        K=200,
+        accel_range=(-1.0, 1.0),
+        keep_speed_prob=0.0,
+        kind_probs=(1, 0, 0),
+        ego={"accel_range": (2.0, 3.0)},
+    )
     state = torch.tensor([[[0.0, 0.0, 0.0, 10.0], [5.0, 0.0, 0.0, 10.0]]])
     cand = s.sample(state, torch.Generator().manual_seed(0))
     x_end = cand[0, :, :-1, -1, 0]

@@ -24,8 +24,15 @@ from inmp.lit import teacher as T
 from inmp.runner import CONF_DIR
 
 _RANK_VARS = ("SLURM_NTASKS", "SLURM_JOB_NAME", "LOCAL_RANK", "WORLD_SIZE", "TORCHELASTIC_RUN_ID")
-STUDENT = ["experiment=inmp_s", "data=synthetic_tiny", "model=tiny", "trainer.max_steps=3",
-           "seed=5", "loss.dp=false", "data.batch_size=2"]
+STUDENT = [
+    "experiment=inmp_s",
+    "data=synthetic_tiny",
+    "model=tiny",
+    "trainer.max_steps=3",
+    "seed=5",
+    "loss.dp=false",
+    "data.batch_size=2",
+]
 
 
 @pytest.fixture
@@ -52,22 +59,30 @@ def slurm_tasks(clean_env):
 
 def minimal_cfg(tmp_path: Path) -> DictConfig:
     """What resolve_teacher / teacher_config read of a student config."""
-    return OmegaConf.create({
-        "stage": "student", "seed": 5, "monitor": "val/mAP@1.0",
-        "teacher": {"ckpt": "auto", "seed": 0},
-        "data": {"name": "tiny-world", "flow": True, "batch_size": 2},
-        "model": {"preset": "tiny", "use_flow": False},
-        "planner": {"mode": "interactive", "lbp_iters": 5},
-        "loss": {"lambda_o": 1.0, "lambda_p": 1.0, "dp": False},
-        "optim": {"lr": 1e-4},
-        "trainer": {"max_steps": 3},
-        "paths": {"teachers_dir": str(tmp_path / "teachers"), "output_dir": str(tmp_path / "job")},
-        "run_info": {"overrides": list(STUDENT), "sweep": None, "job_num": 0},
-    })
+    return OmegaConf.create(
+        {
+            "stage": "student",
+            "seed": 5,
+            "monitor": "val/mAP@1.0",
+            "teacher": {"ckpt": "auto", "seed": 0},
+            "data": {"name": "tiny-world", "flow": True, "batch_size": 2},
+            "model": {"preset": "tiny", "use_flow": False},
+            "planner": {"mode": "interactive", "lbp_iters": 5},
+            "loss": {"lambda_o": 1.0, "lambda_p": 1.0, "dp": False},
+            "optim": {"lr": 1e-4},
+            "trainer": {"max_steps": 3},
+            "paths": {
+                "teachers_dir": str(tmp_path / "teachers"),
+                "output_dir": str(tmp_path / "job"),
+            },
+            "run_info": {"overrides": list(STUDENT), "sweep": None, "job_num": 0},
+        }
+    )
 
 
 def composed(overrides: list[str]) -> DictConfig:
-    """The job config ``python -m inmp.train <overrides>`` runs (paths pinned as the runner does)."""
+    """The job config ``python -m inmp.train <overrides>`` runs (paths pinned as the runner
+    does)."""
     with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
         cfg = compose("train", overrides=overrides)
     with open_dict(cfg):
@@ -125,8 +140,12 @@ def _fake_teacher_run(command: str) -> tuple[Path, Path]:
     ckpt = tdir / "checkpoints" / "best-step=3.ckpt"
     ckpt.parent.mkdir(parents=True, exist_ok=True)
     ckpt.write_bytes(b"weights")
-    rec = {"status": "completed", "stage": cfg.stage, "seed": int(cfg.seed),
-           "config": OmegaConf.to_container(cfg, resolve=True)}
+    rec = {
+        "status": "completed",
+        "stage": cfg.stage,
+        "seed": int(cfg.seed),
+        "config": OmegaConf.to_container(cfg, resolve=True),
+    }
     (tdir / "metrics.json").write_text(json.dumps(rec))
     return tdir, ckpt
 
@@ -145,7 +164,12 @@ def test_a_teacher_run_of_another_config_is_not_adopted(slurm_tasks):
     student = composed(STUDENT)
     with pytest.raises(T.TeacherError) as err:
         T.resolve_teacher(student)
-    command = str(err.value).splitlines()[-1].strip().replace("trainer.max_steps=3", "trainer.max_steps=4")
+    command = (
+        str(err.value)
+        .splitlines()[-1]
+        .strip()
+        .replace("trainer.max_steps=3", "trainer.max_steps=4")
+    )
     _fake_teacher_run(command)
     with pytest.raises(T.TeacherError, match="another config"):
         T.resolve_teacher(student)
@@ -168,19 +192,28 @@ def test_slurm_launcher_gives_each_job_one_node_two_gpus_two_tasks(clean_env, tm
         else:
             clean_env.delenv("SLURM_PARTITION", raising=False)
         with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
-            cfg = compose("train", overrides=["hydra/launcher=slurm", f"hydra.sweep.dir={tmp_path}/sw"],
-                          return_hydra_config=True)
+            cfg = compose(
+                "train",
+                overrides=["hydra/launcher=slurm", f"hydra.sweep.dir={tmp_path}/sw"],
+                return_hydra_config=True,
+            )
         p = OmegaConf.to_container(cfg.hydra.launcher, resolve=True)
         assert p.pop("_target_").endswith("SlurmLauncher")
         ex = submitit.AutoExecutor(folder=p.pop("submitit_folder"), cluster="slurm")
         base = set(OmegaConf.structured(BaseQueueConf).keys())
-        ex.update_parameters(**{k if k in base else f"slurm_{k}": v for k, v in p.items()
-                                if k != "max_num_timeout"})
+        ex.update_parameters(
+            **{k if k in base else f"slurm_{k}": v for k, v in p.items() if k != "max_num_timeout"}
+        )
         return ex._executor._make_submission_file_text("python -m inmp.train", "uid")
 
     text = sbatch("gpu-long")
-    for line in ("--nodes=1", "--gpus-per-node=2", "--ntasks-per-node=2", "--partition=gpu-long",
-                 f"--output={tmp_path}/sw/.submitit/%j/"):
+    for line in (
+        "--nodes=1",
+        "--gpus-per-node=2",
+        "--ntasks-per-node=2",
+        "--partition=gpu-long",
+        f"--output={tmp_path}/sw/.submitit/%j/",
+    ):
         assert f"#SBATCH {line}" in text
     assert "srun" in text.split("# command")[1]  # srun starts one process per task
     assert "--partition" not in sbatch(None)
@@ -188,14 +221,35 @@ def test_slurm_launcher_gives_each_job_one_node_two_gpus_two_tasks(clean_env, tm
 
 @pytest.mark.slow
 def test_local_launcher_runs_a_seed_sweep(tmp_path):
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("WANDB", *_RANK_VARS, "MASTER_"))}
-    env.update(INMP_OUTPUT_ROOT=str(tmp_path / "outputs"), INMP_CACHE_DIR=str(tmp_path / "cache"),
-               OMP_NUM_THREADS="1", HYDRA_FULL_ERROR="1", HOME=str(tmp_path))
+    env = {
+        k: v for k, v in os.environ.items() if not k.startswith(("WANDB", *_RANK_VARS, "MASTER_"))
+    }
+    env.update(
+        INMP_OUTPUT_ROOT=str(tmp_path / "outputs"),
+        INMP_CACHE_DIR=str(tmp_path / "cache"),
+        OMP_NUM_THREADS="1",
+        HYDRA_FULL_ERROR="1",
+        HOME=str(tmp_path),
+    )
     sweep = tmp_path / "sweep"
-    cmd = [sys.executable, "-m", "inmp.train", "-m", "hydra/launcher=local", "experiment=inmp_s_nd",
-           "data=synthetic_tiny", "model=tiny", "logger=csv", "trainer.max_steps=2",
-           "trainer.val_check_interval=2", "data.batch_size=2", "data.num_workers=0",
-           "trainer.limit_val_batches=2", "seed=0,1", f"hydra.sweep.dir={sweep}"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "inmp.train",
+        "-m",
+        "hydra/launcher=local",
+        "experiment=inmp_s_nd",
+        "data=synthetic_tiny",
+        "model=tiny",
+        "logger=csv",
+        "trainer.max_steps=2",
+        "trainer.val_check_interval=2",
+        "data.batch_size=2",
+        "data.num_workers=0",
+        "trainer.limit_val_batches=2",
+        "seed=0,1",
+        f"hydra.sweep.dir={sweep}",
+    ]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-4000:]
     for job, seed in (("0", 0), ("1", 1)):

@@ -24,8 +24,15 @@ WORLD = {"scenario": "merge", "duration_s": 8.0, "vehicles": 6, "pedestrians": 2
 DATA = {  # conf/data/synthetic_tiny.yaml's image size, grid and window
     "image_size": [32, 88],
     "grid": {"x_min": -24.0, "x_max": 24.0, "y_min": -24.0, "y_max": 24.0, "res": 1.5},
-    "window": {"past": 5, "future": 8, "stride": 1, "max_agents": 8, "route_points": 20,
-               "route_spacing": 3.0, "agent_margin": 2.0},
+    "window": {
+        "past": 5,
+        "future": 8,
+        "stride": 1,
+        "max_agents": 8,
+        "route_points": 20,
+        "route_spacing": 3.0,
+        "agent_margin": 2.0,
+    },
     "synthetic": {"weathers": ["rain_day"], "codec": "jpg", "jpeg_quality": 90},
 }
 PLANNER = {"mode": "interactive", "lbp_iters": 5, "lbp_damping": 0.5}
@@ -69,8 +76,16 @@ def full(net, batch):
 
 def streamed_fb(state: StreamingBev, batch, episode="ep"):
     keys, _ = batch_frame_keys(batch)
-    return state(batch.images, batch.intrinsics, batch.cam_to_ego, batch.ego_past_poses,
-                 batch.hd_map, batch.flow, keys, [episode] * batch.batch_size)
+    return state(
+        batch.images,
+        batch.intrinsics,
+        batch.cam_to_ego,
+        batch.ego_past_poses,
+        batch.hd_map,
+        batch.flow,
+        keys,
+        [episode] * batch.batch_size,
+    )
 
 
 def assert_equal_to_full(net, state, batch, episode="ep") -> None:
@@ -85,7 +100,7 @@ def assert_equal_to_full(net, state, batch, episode="ep") -> None:
 def test_streamed_F_b_equals_the_full_recompute_at_every_step_of_a_live_episode(windows, use_flow):
     net = tiny_net(use_flow)
     state = StreamingBev(net.encoder)
-    assert windows[0].meta[0]["frame_steps"] == [0] * 5       # the padded start: one frame
+    assert windows[0].meta[0]["frame_steps"] == [0] * 5  # the padded start: one frame
     assert windows[-1].meta[0]["frame_steps"] == [15, 20, 25, 30, 35]
     for batch in windows:
         assert_equal_to_full(net, state, batch)
@@ -115,28 +130,29 @@ def _poses_shifted(batch, dx: float, frames: slice):
 def test_the_state_resets_and_still_equals_the_full_recompute(windows, case):
     net = tiny_net(True)
     state = StreamingBev(net.encoder)
-    for batch in windows[:5]:                   # steps 0 .. 20: frames 0, 5, 10, 15, 20
+    for batch in windows[:5]:  # steps 0 .. 20: frames 0, 5, 10, 15, 20
         assert_equal_to_full(net, state, batch)
-    nxt, episode = windows[5], "ep"             # step 25: frames 5 .. 25
+    nxt, episode = windows[5], "ep"  # step 25: frames 5 .. 25
     if case == "episode":
         episode = "another episode"
     elif case == "calibration":
         K = nxt.intrinsics.clone()
         K[:, :, 0, 0] *= 1.05
         nxt = _with(nxt, intrinsics=K)
-    elif case == "pose_jump":                    # one shared frame moved 1 m against the others
+    elif case == "pose_jump":  # one shared frame moved 1 m against the others
         nxt = _poses_shifted(nxt, 1.0, slice(1, 2))
-    elif case == "teleport":                     # a consistent history, 100 m from the last one
+    elif case == "teleport":  # a consistent history, 100 m from the last one
         nxt = _poses_shifted(nxt, -100.0, slice(0, 4))
-    elif case == "content":                      # frame 10 re-rendered under the same key
+    elif case == "content":  # frame 10 re-rendered under the same key
         images = nxt.images.clone()
         images[:, 1] = 255 - images[:, 1]
         nxt = _with(nxt, images=images)
     lifted = state.lifted
     assert_equal_to_full(net, state, nxt, episode)
-    assert dict(state.resets) == {"episode" if case == "episode" else
-                                  "pose_jump" if case == "teleport" else case: 1}
-    assert state.lifted - lifted == 5            # the whole window again
+    assert dict(state.resets) == {
+        "episode" if case == "episode" else "pose_jump" if case == "teleport" else case: 1
+    }
+    assert state.lifted - lifted == 5  # the whole window again
 
 
 def test_without_a_change_nothing_resets(windows):
@@ -151,15 +167,24 @@ def test_frames_out_of_order_raise_a_clear_error(windows):
     net = tiny_net(False)
     state = StreamingBev(net.encoder)
     streamed_fb(state, windows[4])
-    with pytest.raises(OutOfOrderFrames, match="newest frame 15 is older than the previous window's 20"):
+    with pytest.raises(
+        OutOfOrderFrames, match="newest frame 15 is older than the previous window's 20"
+    ):
         streamed_fb(state, windows[3])
     b = windows[4]
     with pytest.raises(OutOfOrderFrames, match="decrease"):
-        state(b.images, b.intrinsics, b.cam_to_ego, b.ego_past_poses, b.hd_map, None,
-              [[0, 5, 15, 10, 20]])
+        state(
+            b.images,
+            b.intrinsics,
+            b.cam_to_ego,
+            b.ego_past_poses,
+            b.hd_map,
+            None,
+            [[0, 5, 15, 10, 20]],
+        )
     streamed_fb(state, windows[3], episode="a new episode")  # a new episode may start anywhere
     state.reset()
-    streamed_fb(state, windows[2])                            # and so may a reset slot
+    streamed_fb(state, windows[2])  # and so may a reset slot
 
 
 @pytest.mark.parametrize("use_flow", [False, True], ids=["student", "teacher"])
@@ -168,10 +193,19 @@ def test_batch_of_parallel_episodes_equals_the_full_recompute(samples, use_flow)
     net = tiny_net(use_flow)
     state = StreamingBev(net.encoder)
     for i in range(4):
-        other = dataclasses.replace(samples[i + 2], meta={**samples[i + 2].meta, "episode": "other"})
+        other = dataclasses.replace(
+            samples[i + 2], meta={**samples[i + 2].meta, "episode": "other"}
+        )
         batch = collate([samples[i], other])
-        F_s, d_s = state(batch.images, batch.intrinsics, batch.cam_to_ego, batch.ego_past_poses,
-                         batch.hd_map, batch.flow, *batch_frame_keys(batch))
+        F_s, d_s = state(
+            batch.images,
+            batch.intrinsics,
+            batch.cam_to_ego,
+            batch.ego_past_poses,
+            batch.hd_map,
+            batch.flow,
+            *batch_frame_keys(batch),
+        )
         F_f, d_f = full(net, batch)
         torch.testing.assert_close(F_s, F_f, atol=1e-5, rtol=0)
         torch.testing.assert_close(d_s, d_f, atol=1e-5, rtol=0)
@@ -201,9 +235,14 @@ def tiny_student():
     from inmp.lit.modules import StudentModule
 
     loss = yaml.safe_load((CONF / "loss" / "default.yaml").read_text())
-    cfg = {"model": {**yaml.safe_load((CONF / "model" / "tiny.yaml").read_text()), "use_flow": False},
-           "planner": PLANNER, "seed": 0, "loss": {**loss, "do": False, "dp": False, "df": False},
-           "optim": {"lr": 1e-4, "weight_decay": 0.0, "scheduler": "none"}, "trainer": {"max_steps": 1}}
+    cfg = {
+        "model": {**yaml.safe_load((CONF / "model" / "tiny.yaml").read_text()), "use_flow": False},
+        "planner": PLANNER,
+        "seed": 0,
+        "loss": {**loss, "do": False, "dp": False, "df": False},
+        "optim": {"lr": 1e-4, "weight_decay": 0.0, "scheduler": "none"},
+        "trainer": {"max_steps": 1},
+    }
     torch.manual_seed(0)
     module = StudentModule(cfg).eval()
     module.net.encoder.temporal.net[-1].weight.data.mul_(50.0)
@@ -220,5 +259,6 @@ def test_the_closed_loop_streams_by_default_and_drives_as_the_full_recompute():
     assert policies[True].stream.lifted == 6 and policies[False].stream is None  # steps 0..25
     for key in ("final_x", "mean_speed", "steps", "success", "collision"):
         assert rec[True][key] == pytest.approx(rec[False][key], abs=1e-9), key
-    torch.testing.assert_close(policies[True].last["out"]["ego_plan"],
-                               policies[False].last["out"]["ego_plan"])
+    torch.testing.assert_close(
+        policies[True].last["out"]["ego_plan"], policies[False].last["out"]["ego_plan"]
+    )

@@ -14,7 +14,7 @@ def test_fixed_and_relative_bounds():
     assert check(rel, {"L2@4.0s": 1.9, "cv_L2@4.0s": 2.0})[2] == "MISSED"
     hi = Target("sr", "SR", higher=True, relative_to="ego_mlp/SR")
     value, threshold, verdict = check(hi, {"SR": 0.7})
-    assert verdict == "n/a" and math.isnan(threshold)          # the baseline was not run
+    assert verdict == "n/a" and math.isnan(threshold)  # the baseline was not run
 
 
 def test_report_merges_validation_and_closed_loop():

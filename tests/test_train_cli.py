@@ -19,24 +19,45 @@ import pytest
 
 pytestmark = pytest.mark.slow
 
-TINY = ["data=synthetic_tiny", "model=tiny", "data.batch_size=2", "data.num_workers=0",
-        "trainer.limit_val_batches=2", "trainer.log_every_n_steps=1"]
+TINY = [
+    "data=synthetic_tiny",
+    "model=tiny",
+    "data.batch_size=2",
+    "data.num_workers=0",
+    "trainer.limit_val_batches=2",
+    "trainer.log_every_n_steps=1",
+]
 
 
 @pytest.fixture(scope="module")
 def env(tmp_path_factory) -> dict:
     root = tmp_path_factory.mktemp("train_cli")
-    e = {k: v for k, v in os.environ.items() if not k.startswith(("WANDB", "LOCAL_RANK", "MASTER_"))}
-    e.update(INMP_OUTPUT_ROOT=str(root / "outputs"), INMP_CACHE_DIR=str(root / "cache"),
-             OMP_NUM_THREADS="1", HYDRA_FULL_ERROR="1", PYTHONUNBUFFERED="1", HOME=str(root))
+    e = {
+        k: v for k, v in os.environ.items() if not k.startswith(("WANDB", "LOCAL_RANK", "MASTER_"))
+    }
+    e.update(
+        INMP_OUTPUT_ROOT=str(root / "outputs"),
+        INMP_CACHE_DIR=str(root / "cache"),
+        OMP_NUM_THREADS="1",
+        HYDRA_FULL_ERROR="1",
+        PYTHONUNBUFFERED="1",
+        HOME=str(root),
+    )
     return e
 
 
-def train(env: dict, *args: str, timeout: int = 600, prefix: list[str] | None = None,
-          check: bool = True) -> subprocess.CompletedProcess:
+def train(
+    env: dict, *args: str, timeout: int = 600, prefix: list[str] | None = None, check: bool = True
+) -> subprocess.CompletedProcess:
     cmd = (prefix or []) + [sys.executable, "-m", "inmp.train", *args]
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout,
-                          cwd=env["INMP_OUTPUT_ROOT"].rsplit("/", 1)[0])
+    proc = subprocess.run(
+        cmd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=env["INMP_OUTPUT_ROOT"].rsplit("/", 1)[0],
+    )
     if check and proc.returncode != 0:
         raise AssertionError(f"{' '.join(args)} exited {proc.returncode}:\n{proc.stderr[-4000:]}")
     return proc
@@ -48,8 +69,15 @@ def record(job_dir: Path) -> dict:
 
 def test_teacher_run_writes_a_complete_record(env, tmp_path):
     run = tmp_path / "teacher"
-    train(env, "experiment=inmp_t", *TINY, "logger=csv", "trainer.max_steps=20",
-          "trainer.val_check_interval=10", f"hydra.run.dir={run}")
+    train(
+        env,
+        "experiment=inmp_t",
+        *TINY,
+        "logger=csv",
+        "trainer.max_steps=20",
+        "trainer.val_check_interval=10",
+        f"hydra.run.dir={run}",
+    )
     rec = record(run)
     for key in ("metrics", "world_size", "seed", "overrides", "config", "git_commit", "versions"):
         assert key in rec
@@ -65,8 +93,14 @@ def test_teacher_run_writes_a_complete_record(env, tmp_path):
 
 
 def test_student_auto_teacher_is_trained_once_then_reused(env, tmp_path):
-    args = ["experiment=inmp_s", *TINY, "logger=csv", "trainer.max_steps=3",
-            "trainer.val_check_interval=3", "teacher.ckpt=auto"]
+    args = [
+        "experiment=inmp_s",
+        *TINY,
+        "logger=csv",
+        "trainer.max_steps=3",
+        "trainer.val_check_interval=3",
+        "teacher.ckpt=auto",
+    ]
     first = train(env, *args, f"hydra.run.dir={tmp_path / 's1'}")
     teachers = Path(env["INMP_OUTPUT_ROOT"]) / "teachers"
     done = list(teachers.glob("*/TEACHER_DONE.json"))
@@ -84,9 +118,20 @@ def test_student_auto_teacher_is_trained_once_then_reused(env, tmp_path):
 
 def test_ddp_inside_multirun_runs_each_job_on_its_own_ranks(env, tmp_path):
     sweep = tmp_path / "sweep"
-    train(env, "-m", "experiment=inmp_s", *TINY, "trainer=ddp2", "trainer.accelerator=cpu",
-          "trainer.max_steps=4", "trainer.val_check_interval=4", "logger=csv",
-          "loss.dp=true,false", f"hydra.sweep.dir={sweep}", timeout=900)
+    train(
+        env,
+        "-m",
+        "experiment=inmp_s",
+        *TINY,
+        "trainer=ddp2",
+        "trainer.accelerator=cpu",
+        "trainer.max_steps=4",
+        "trainer.val_check_interval=4",
+        "logger=csv",
+        "loss.dp=true,false",
+        f"hydra.sweep.dir={sweep}",
+        timeout=900,
+    )
     assert sorted(p.name for p in sweep.iterdir() if p.is_dir()) == ["0", "1"]
     assert [p.name for p in sweep.iterdir() if not p.is_dir()] == ["multirun.yaml"]
     for job, dp in (("0", True), ("1", False)):
@@ -105,9 +150,20 @@ def test_ddp_inside_multirun_runs_each_job_on_its_own_ranks(env, tmp_path):
 
 def test_devices_sweep_really_changes_the_process_count(env, tmp_path):
     sweep = tmp_path / "devsweep"
-    train(env, "-m", "experiment=inmp_s_nd", *TINY, "trainer=ddp2", "trainer.accelerator=cpu",
-          "trainer.max_steps=2", "trainer.val_check_interval=2", "logger=csv",
-          "trainer.devices=1,2", f"hydra.sweep.dir={sweep}", timeout=900)
+    train(
+        env,
+        "-m",
+        "experiment=inmp_s_nd",
+        *TINY,
+        "trainer=ddp2",
+        "trainer.accelerator=cpu",
+        "trainer.max_steps=2",
+        "trainer.val_check_interval=2",
+        "logger=csv",
+        "trainer.devices=1,2",
+        f"hydra.sweep.dir={sweep}",
+        timeout=900,
+    )
     sizes = [record(sweep / j)["world_size"] for j in ("0", "1")]
     assert sizes == [1, 2]
     assert not (sweep / "0" / ".ddp" / "rank1.json").exists()
@@ -120,8 +176,16 @@ def test_wandb_without_key_goes_offline_and_offline_means_no_network(env, tmp_pa
     if shutil.which("unshare") and subprocess.run(["unshare", "-n", "true"]).returncode == 0:
         # a fresh network namespace has no route anywhere: any connection attempt fails
         prefix = ["unshare", "-n", "sh", "-c", 'ip link set lo up 2>/dev/null; exec "$0" "$@"']
-    train(env, "experiment=inmp_s_nd", *TINY, "logger=wandb", "trainer.max_steps=2",
-          "trainer.val_check_interval=2", f"hydra.run.dir={run}", prefix=prefix)
+    train(
+        env,
+        "experiment=inmp_s_nd",
+        *TINY,
+        "logger=wandb",
+        "trainer.max_steps=2",
+        "trainer.val_check_interval=2",
+        f"hydra.run.dir={run}",
+        prefix=prefix,
+    )
     offline = list((run / "wandb").glob("offline-run-*"))
     assert len(offline) == 1
     assert record(run)["status"] == "completed"
@@ -129,10 +193,20 @@ def test_wandb_without_key_goes_offline_and_offline_means_no_network(env, tmp_pa
 
 def test_killed_run_resumes_from_last_checkpoint(env, tmp_path):
     run = tmp_path / "resume"
-    args = [sys.executable, "-m", "inmp.train", "experiment=inmp_s_nd", *TINY, "logger=csv",
-            "trainer.max_steps=12", "trainer.val_check_interval=2", f"hydra.run.dir={run}"]
-    proc = subprocess.Popen(args, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True)
+    args = [
+        sys.executable,
+        "-m",
+        "inmp.train",
+        "experiment=inmp_s_nd",
+        *TINY,
+        "logger=csv",
+        "trainer.max_steps=12",
+        "trainer.val_check_interval=2",
+        f"hydra.run.dir={run}",
+    ]
+    proc = subprocess.Popen(
+        args, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+    )
     last = run / "checkpoints" / "last.ckpt"
     deadline = time.time() + 400
     while not last.exists() and time.time() < deadline and proc.poll() is None:
@@ -151,14 +225,34 @@ def test_killed_run_resumes_from_last_checkpoint(env, tmp_path):
 
 
 def test_bad_inputs_fail_with_one_clear_error(env, tmp_path):
-    bad = train(env, "experiment=inmp_t", *TINY, "loss.dp=true", f"hydra.run.dir={tmp_path / 'b1'}",
-                check=False)
+    bad = train(
+        env,
+        "experiment=inmp_t",
+        *TINY,
+        "loss.dp=true",
+        f"hydra.run.dir={tmp_path / 'b1'}",
+        check=False,
+    )
     assert bad.returncode != 0 and "loss.dp=true is a distillation term" in bad.stderr
-    bad = train(env, "experiment=inmp_s", *TINY, f"teacher.ckpt={tmp_path / 'missing.ckpt'}",
-                f"hydra.run.dir={tmp_path / 'b2'}", check=False)
+    bad = train(
+        env,
+        "experiment=inmp_s",
+        *TINY,
+        f"teacher.ckpt={tmp_path / 'missing.ckpt'}",
+        f"hydra.run.dir={tmp_path / 'b2'}",
+        check=False,
+    )
     assert bad.returncode != 0 and "does not exist" in bad.stderr
-    bad = train(env, "experiment=inmp_s_nd", *TINY, "trainer=ddp2", "trainer.accelerator=cpu",
-                "data.batch_size=3", f"hydra.run.dir={tmp_path / 'b3'}", check=False)
+    bad = train(
+        env,
+        "experiment=inmp_s_nd",
+        *TINY,
+        "trainer=ddp2",
+        "trainer.accelerator=cpu",
+        "data.batch_size=3",
+        f"hydra.run.dir={tmp_path / 'b3'}",
+        check=False,
+    )
     assert bad.returncode != 0 and "batch_size" in bad.stderr
     bad = train(env, "experiment=inmp_s_nd", *TINY, "loss.not_a_key=1", check=False)
     assert bad.returncode != 0 and "not_a_key" in bad.stderr

@@ -15,8 +15,15 @@ import pytest
 
 pytestmark = pytest.mark.slow
 
-ARGS = ["experiment=inmp_s", "data=synthetic_tiny", "model=tiny", "logger=wandb",
-        "trainer.limit_val_batches=1", "trainer.max_steps=2", "trainer.val_check_interval=2"]
+ARGS = [
+    "experiment=inmp_s",
+    "data=synthetic_tiny",
+    "model=tiny",
+    "logger=wandb",
+    "trainer.limit_val_batches=1",
+    "trainer.max_steps=2",
+    "trainer.val_check_interval=2",
+]
 
 
 def wandb_records(path: Path):
@@ -29,11 +36,11 @@ def wandb_records(path: Path):
     pos, block, buf = 7, 32768, b""
     while pos + 7 <= len(data):
         left = block - pos % block
-        _crc, n, kind = struct.unpack("<IHB", data[pos:pos + 7]) if left >= 7 else (0, 0, 0)
+        _crc, n, kind = struct.unpack("<IHB", data[pos : pos + 7]) if left >= 7 else (0, 0, 0)
         if left < 7 or (kind == 0 and n == 0):  # block trailer / zero padding
             pos += left
             continue
-        chunk, pos = data[pos + 7:pos + 7 + n], pos + 7 + n
+        chunk, pos = data[pos + 7 : pos + 7 + n], pos + 7 + n
         buf = chunk if kind in (1, 2) else buf + chunk  # FULL/FIRST start, MIDDLE/LAST extend
         if kind in (1, 4):
             rec = pb.Record()
@@ -61,13 +68,26 @@ def run_info(run_dir: Path) -> dict:
 
 def test_teacher_and_each_sweep_job_get_their_own_run(tmp_path):
     root = tmp_path / "outputs"
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("WANDB", "LOCAL_RANK", "MASTER_"))}
-    env.update(INMP_OUTPUT_ROOT=str(root), INMP_CACHE_DIR=str(tmp_path / "cache"), WANDB_MODE="offline",
-               OMP_NUM_THREADS="1", HOME=str(tmp_path), INMP_FINAL_EVAL_EPISODES="0")
+    env = {
+        k: v for k, v in os.environ.items() if not k.startswith(("WANDB", "LOCAL_RANK", "MASTER_"))
+    }
+    env.update(
+        INMP_OUTPUT_ROOT=str(root),
+        INMP_CACHE_DIR=str(tmp_path / "cache"),
+        WANDB_MODE="offline",
+        OMP_NUM_THREADS="1",
+        HOME=str(tmp_path),
+        INMP_FINAL_EVAL_EPISODES="0",
+    )
     sweep = tmp_path / "sweep"
-    proc = subprocess.run([sys.executable, "-m", "inmp.train", "-m", *ARGS, "seed=0,1",
-                           f"hydra.sweep.dir={sweep}"], env=env, cwd=tmp_path, capture_output=True,
-                          text=True, timeout=600)
+    proc = subprocess.run(
+        [sys.executable, "-m", "inmp.train", "-m", *ARGS, "seed=0,1", f"hydra.sweep.dir={sweep}"],
+        env=env,
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     (teacher_dir,) = (root / "teachers").glob("*/wandb")
     dirs = {"teacher": teacher_dir, "job0": sweep / "0" / "wandb", "job1": sweep / "1" / "wandb"}
@@ -84,9 +104,23 @@ def test_teacher_and_each_sweep_job_get_their_own_run(tmp_path):
         assert r["group"] == "sweep" and r["name"] == f"inmp_s-{j}"
         assert r["history"] > 0  # the job's metrics went into its own run
     # a resumed job continues its run: the same id
-    proc = subprocess.run([sys.executable, "-m", "inmp.train", *ARGS, "seed=0", "trainer.max_steps=4",
-                           "ckpt_path=last", f"hydra.run.dir={sweep / '0'}"], env=env, cwd=tmp_path,
-                          capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "inmp.train",
+            *ARGS,
+            "seed=0",
+            "trainer.max_steps=4",
+            "ckpt_path=last",
+            f"hydra.run.dir={sweep / '0'}",
+        ],
+        env=env,
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     ids = {run_info(d)["id"] for d in (sweep / "0" / "wandb").glob("offline-run-*")}
     assert ids == {runs["job0"]["id"]}

@@ -27,15 +27,17 @@ def _x_of(world: World, agent_id: int) -> float:
 def test_follower_reacts_to_ego_braking():
     speeds = {}
     for brake in (0.0, -6.0):
-        w = World(WorldConfig(scenario="highway", lanes=1, ego_speed=25.0, ego_start_x=100.0,
-                              **EMPTY), seed=0)
+        w = World(
+            WorldConfig(scenario="highway", lanes=1, ego_speed=25.0, ego_start_x=100.0, **EMPTY),
+            seed=0,
+        )
         car = w.add_vehicle(0, x=40.0, speed=25.0)
         for _ in range(30):
             w.step(brake, 0.0)
         speeds[brake] = _speed_of(w, car)
         assert not w.status()["collision"]
-    assert speeds[0.0] > 21.0                      # IDM settles to its time gap, no more
-    assert speeds[-6.0] < speeds[0.0] - 4.0        # follower brakes behind the braking ego
+    assert speeds[0.0] > 21.0  # IDM settles to its time gap, no more
+    assert speeds[-6.0] < speeds[0.0] - 4.0  # follower brakes behind the braking ego
 
 
 def _nudge(offset: float, cooperative: bool) -> tuple[float, float]:
@@ -55,10 +57,10 @@ def test_cooperative_car_yields_to_an_ego_that_commits_not_to_one_that_waits():
     wait_speed, wait_gap = _nudge(0.0, cooperative=True)
     commit_speed, commit_gap = _nudge(0.9, cooperative=True)
     plain_speed, _ = _nudge(0.9, cooperative=False)
-    assert wait_speed > 21.5                       # waiting on the ramp earns nothing
-    assert plain_speed > 21.5                      # a non-cooperative car ignores the nudge
-    assert commit_speed < wait_speed - 3.0         # cooperative + committed: it slows ...
-    assert commit_gap > wait_gap + 3.0             # ... and opens a gap in front of itself
+    assert wait_speed > 21.5  # waiting on the ramp earns nothing
+    assert plain_speed > 21.5  # a non-cooperative car ignores the nudge
+    assert commit_speed < wait_speed - 3.0  # cooperative + committed: it slows ...
+    assert commit_gap > wait_gap + 3.0  # ... and opens a gap in front of itself
 
 
 def test_commitment_needs_the_offset_and_the_reaction_time():
@@ -66,22 +68,22 @@ def test_commitment_needs_the_offset_and_the_reaction_time():
     w = World(cfg, seed=1)
     w.add_vehicle(cfg.lanes - 1, x=122.0, speed=22.0, cooperative=True)
     car = w.hw.vehicles[1]
-    ramp_y = -w.layout.paths["ramp"].points[-1, 1]          # highway-env y of the merge lane
+    ramp_y = -w.layout.paths["ramp"].points[-1, 1]  # highway-env y of the merge lane
     off = CooperativeVehicle.COMMIT_OFFSET
-    w.ego.position[1] = ramp_y - (off - 0.05)               # just short of committing
+    w.ego.position[1] = ramp_y - (off - 0.05)  # just short of committing
     car._update_commitments(1.0)
     assert not car.committed(w.ego)
     w.ego.position[1] = ramp_y - (off + 0.05)
     car._update_commitments(CooperativeVehicle.COOP_REACTION_TIME / 2)
-    assert not car.committed(w.ego)                         # seen, not yet reacted to
+    assert not car.committed(w.ego)  # seen, not yet reacted to
     car._update_commitments(CooperativeVehicle.COOP_REACTION_TIME / 2 + 1e-6)
     assert car.committed(w.ego)
     w.ego.position[1] = ramp_y - (CooperativeVehicle.COMMIT_RELEASE + 0.05)
     car._update_commitments(0.1)
-    assert car.committed(w.ego)                             # hysteresis: still committed
+    assert car.committed(w.ego)  # hysteresis: still committed
     w.ego.position[1] = ramp_y - (CooperativeVehicle.COMMIT_RELEASE - 0.05)
     car._update_commitments(0.1)
-    assert not car.committed(w.ego)                         # backed off: released
+    assert not car.committed(w.ego)  # backed off: released
 
 
 def test_interactive_and_non_interactive_experts_differ():
@@ -112,13 +114,13 @@ def _cut_in(behind: float, cooperative: bool) -> dict:
 
 def test_careless_cut_in_collides_unless_the_car_behind_cooperates(monkeypatch):
     for behind in (17.0, 20.0):
-        assert _cut_in(behind, cooperative=False)["collision"]      # late, capped braking
-        coop = _cut_in(behind, cooperative=True)                    # it yields in advance
+        assert _cut_in(behind, cooperative=False)["collision"]  # late, capped braking
+        coop = _cut_in(behind, cooperative=True)  # it yields in advance
         assert not coop["collision"] and not coop["unsafe"]
     near = _cut_in(24.0, cooperative=False)
-    assert near["unsafe"] and not near["collision"] and not near["done"]   # a forced hard brake
+    assert near["unsafe"] and not near["collision"] and not near["done"]  # a forced hard brake
     far = _cut_in(40.0, cooperative=False)
-    assert not far["collision"] and not far["unsafe"]               # a real gap is fine
+    assert not far["collision"] and not far["unsafe"]  # a real gap is fine
     # The cause is the reaction model: highway-env's instant 6 m/s^2 IDM braking would cope.
     monkeypatch.setattr(CooperativeVehicle, "REACTION_TIME", 0.0)
     monkeypatch.setattr(CooperativeVehicle, "CUTIN_DECEL_MAX", 6.0)
@@ -135,7 +137,7 @@ def test_same_seed_same_episode_different_seed_differs():
     assert a.states.shape != c.states.shape or not np.array_equal(a.states, c.states)
     assert a.cls[0] == inmp.VEHICLE and a.valid[:, 0].all()
     assert set(np.unique(a.cls)) == {inmp.VEHICLE, inmp.PEDESTRIAN}
-    assert a.command.shape == (a.num_steps,) and a.command[0] == 1    # on the ramp: go left
+    assert a.command.shape == (a.num_steps,) and a.command[0] == 1  # on the ramp: go left
 
 
 def test_frames_left_is_positive_y():
@@ -150,12 +152,13 @@ def test_frames_left_is_positive_y():
     mains = [ln for ln in m.road.lanes if ln.kind == "main"]
     ramps = [ln for ln in m.road.lanes if ln.kind in ("ramp", "merge")]
     assert max(ln.centreline[:, 1].max() for ln in ramps) < min(
-        ln.centreline[:, 1].min() for ln in mains)                   # ramp on the right
+        ln.centreline[:, 1].min() for ln in mains
+    )  # ramp on the right
     y0 = m.ego_state()[1]
     for _ in range(10):
-        m.step(0.0, 0.2)                                              # steer left
+        m.step(0.0, 0.2)  # steer left
     e = m.ego_state()
-    assert e[2] > 0.1 and e[4] > 0.5 and e[1] > y0                    # yaw, vy, y all grow
+    assert e[2] > 0.1 and e[4] > 0.5 and e[1] > y0  # yaw, vy, y all grow
 
 
 def test_unknown_scenario_names_field_and_choices():
@@ -171,7 +174,10 @@ def test_road_geometry_merge():
     assert by_name["main/1/pre"].right_line == LINE_SOLID
     assert by_name["main/1/merge"].right_line == LINE_DASHED
     assert by_name["ramp/merge"].kind == "merge" and by_name["ramp/merge"].left_line == LINE_DASHED
-    assert by_name["ramp/approach"].left_line == LINE_SOLID and by_name["main/0"].left_line == LINE_SOLID
+    assert (
+        by_name["ramp/approach"].left_line == LINE_SOLID
+        and by_name["main/0"].left_line == LINE_SOLID
+    )
     step = np.linalg.norm(np.diff(by_name["main/0"].centreline, axis=0), axis=1)
     assert np.allclose(step, 2.0, atol=0.05)
     # the route starts at the ego on the ramp, follows it to the merge start (x = 120), then
@@ -185,8 +191,9 @@ def test_road_geometry_merge():
 
 def test_pedestrians_walk_on_sidewalks_unless_crossing():
     def run(prob):
-        cfg = WorldConfig(scenario="highway", vehicles=0, pedestrians=8, crossing_prob=prob,
-                          duration_s=10.0)
+        cfg = WorldConfig(
+            scenario="highway", vehicles=0, pedestrians=8, crossing_prob=prob, duration_s=10.0
+        )
         w = World(cfg, seed=2)
         on_road = 0
         for _ in range(60):
@@ -194,16 +201,20 @@ def test_pedestrians_walk_on_sidewalks_unless_crossing():
             a = w.agents()
             ped = a["states"][a["cls"] == inmp.PEDESTRIAN]
             for xy in ped[:, :2]:
-                side = [s for s in w.layout.sidewalks
-                        if 0.0 <= (xy[1] - np.interp(xy[0], s.xs, s.y_edge)) * s.side - 0.5 <= 3.0]
+                side = [
+                    s
+                    for s in w.layout.sidewalks
+                    if 0.0 <= (xy[1] - np.interp(xy[0], s.xs, s.y_edge)) * s.side - 0.5 <= 3.0
+                ]
                 on_road += w.lane_name(xy) is not None
-                assert side or prob > 0                                # walkers stay on a walk
+                assert side or prob > 0  # walkers stay on a walk
         return a, on_road
+
     a, on_road = run(0.0)
     assert (a["cls"] == inmp.PEDESTRIAN).sum() == 8 and on_road == 0
     assert np.allclose(a["size"][a["cls"] == inmp.PEDESTRIAN][:, 2], 1.75, atol=0.16)
     _, on_road = run(1.0)
-    assert on_road > 0                                                 # crossers enter the road
+    assert on_road > 0  # crossers enter the road
 
 
 def test_expert_merges_lane_keeping_does_not():
@@ -217,16 +228,25 @@ def test_expert_merges_lane_keeping_does_not():
 
 def test_box_overlap_matches_point_sampling():
     rng = np.random.default_rng(0)
-    boxes = np.concatenate([rng.uniform(-3, 3, (60, 2)), rng.uniform(-np.pi, np.pi, (60, 1)),
-                            rng.uniform(1, 5, (60, 1)), rng.uniform(0.5, 2, (60, 1))], 1)
+    boxes = np.concatenate(
+        [
+            rng.uniform(-3, 3, (60, 2)),
+            rng.uniform(-np.pi, np.pi, (60, 1)),
+            rng.uniform(1, 5, (60, 1)),
+            rng.uniform(0.5, 2, (60, 1)),
+        ],
+        1,
+    )
     ref = np.array([0.0, 0.0, 0.3, 4.0, 1.8])
     got = boxes_overlap(ref, boxes)
     # Brute force: dense samples of each box tested for containment in the reference box.
-    u = np.stack(np.meshgrid(np.linspace(-.5, .5, 41), np.linspace(-.5, .5, 41)), -1).reshape(-1, 2)
+    u = np.stack(np.meshgrid(np.linspace(-0.5, 0.5, 41), np.linspace(-0.5, 0.5, 41)), -1).reshape(
+        -1, 2
+    )
     for b, g in zip(boxes, got):
         c, s = np.cos(b[2]), np.sin(b[2])
         pts = (u * b[3:5]) @ np.array([[c, s], [-s, c]]) + b[:2]
-        rel = (pts - ref[:2]) @ np.array([[np.cos(.3), -np.sin(.3)], [np.sin(.3), np.cos(.3)]])
+        rel = (pts - ref[:2]) @ np.array([[np.cos(0.3), -np.sin(0.3)], [np.sin(0.3), np.cos(0.3)]])
         inside = (np.abs(rel[:, 0]) <= 2.0) & (np.abs(rel[:, 1]) <= 0.9)
         if inside.any():
             assert g
@@ -246,7 +266,7 @@ def test_windowed_projection_matches_brute_force():
     xs = np.linspace(0.0, 100.0, 51)
     fast = Polyline(np.stack([xs, 3.0 * np.sin(xs / 15.0)], 1))
     slow = Polyline(fast.points)
-    slow._x_monotone = False                                           # all segments searched
+    slow._x_monotone = False  # all segments searched
     q = np.random.default_rng(0).uniform([-10.0, -8.0], [110.0, 8.0], (300, 2))
     for got, ref in zip(fast.project(q), slow.project(q)):
         np.testing.assert_allclose(got, ref, atol=1e-9)

@@ -43,8 +43,13 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from inmp.closed_loop.checkpoint import module_from_checkpoint, read_checkpoint, resolve_targets
-from inmp.closed_loop.modes import (PLANNER_MODES, apply_planner_mode, check_perception,
-                                    check_planner_mode, output_suffix)
+from inmp.closed_loop.modes import (
+    PLANNER_MODES,
+    apply_planner_mode,
+    check_perception,
+    check_planner_mode,
+    output_suffix,
+)
 from inmp.lit.eval_logging import MODES as WANDB_MODES
 from inmp.lit.eval_logging import log_evaluation, wants_wandb
 from inmp.record import is_completed
@@ -54,8 +59,17 @@ MODES = ("open_loop", "closed_loop")
 REFERENCES = ("expert", "expert_ni", "lane_keep")  # closed-loop reference drivers, no checkpoint
 REFERENCE_PLANNER = {"expert": "interactive", "expert_ni": "non_interactive", "lane_keep": None}
 SPLITS = ("val", "test")
-TABLE_KEYS = ("SR", "RL", "collision_rate", "time_median", "net_time_median", "mAP@1.0", "L2",
-              "minMSD", "plan_L2@4.0s")
+TABLE_KEYS = (
+    "SR",
+    "RL",
+    "collision_rate",
+    "time_median",
+    "net_time_median",
+    "mAP@1.0",
+    "L2",
+    "minMSD",
+    "plan_L2@4.0s",
+)
 
 
 class EvaluationError(ValueError):
@@ -68,8 +82,10 @@ def wandb_mode(cfg: DictConfig) -> str:
     mode = cfg.get("wandb", "auto")
     mode = {True: "on", False: "off"}.get(mode, mode) if isinstance(mode, bool) else str(mode)
     if mode not in WANDB_MODES:
-        raise EvaluationError(f"wandb={mode} must be one of {WANDB_MODES} (auto: log to wandb when "
-                              "the checkpoint's training run did)")
+        raise EvaluationError(
+            f"wandb={mode} must be one of {WANDB_MODES} (auto: log to wandb when "
+            "the checkpoint's training run did)"
+        )
     return mode
 
 
@@ -77,8 +93,10 @@ def eval_modes(cfg: DictConfig) -> list[str]:
     modes = list(cfg.eval.modes)
     bad = [m for m in modes if m not in MODES]
     if bad or not modes:
-        raise EvaluationError(f"eval.modes={modes} must be a non-empty subset of {MODES}; use "
-                              "eval=open_loop, eval=closed_loop or eval=all")
+        raise EvaluationError(
+            f"eval.modes={modes} must be a non-empty subset of {MODES}; use "
+            "eval=open_loop, eval=closed_loop or eval=all"
+        )
     return modes
 
 
@@ -86,11 +104,11 @@ def eval_modes(cfg: DictConfig) -> list[str]:
 class EvalSettings:
     """The checked evaluation modes of a config (see the module docstring)."""
 
-    perception: str            # learned | gt
-    planner_mode: str | None   # None: the checkpoint's own
-    compare: bool              # closed_loop.compare_modes: both planner modes, paired
-    output_name: str           # the result file's name in each out dir
-    video_suffix: str          # "" in the default mode, else e.g. "_gt" (episode_<seed>_gt.mp4)
+    perception: str  # learned | gt
+    planner_mode: str | None  # None: the checkpoint's own
+    compare: bool  # closed_loop.compare_modes: both planner modes, paired
+    output_name: str  # the result file's name in each out dir
+    video_suffix: str  # "" in the default mode, else e.g. "_gt" (episode_<seed>_gt.mp4)
 
 
 def eval_settings(cfg: DictConfig, modes: list[str]) -> EvalSettings:
@@ -107,16 +125,21 @@ def eval_settings(cfg: DictConfig, modes: list[str]) -> EvalSettings:
         raise EvaluationError(f"closed_loop.compare_modes={compare!r} must be true or false")
     if compare:
         if planner_mode is not None:
-            raise EvaluationError(f"planner_mode={planner_mode} conflicts with closed_loop."
-                                  "compare_modes=true, which drives both planner modes "
-                                  f"{PLANNER_MODES}; use planner_mode=null")
+            raise EvaluationError(
+                f"planner_mode={planner_mode} conflicts with closed_loop."
+                "compare_modes=true, which drives both planner modes "
+                f"{PLANNER_MODES}; use planner_mode=null"
+            )
         if modes != ["closed_loop"]:
-            raise EvaluationError("closed_loop.compare_modes=true pairs closed-loop episodes; "
-                                  "use eval=closed_loop")
+            raise EvaluationError(
+                "closed_loop.compare_modes=true pairs closed-loop episodes; use eval=closed_loop"
+            )
         pb = cl.get("paired") or {}
         if int(pb.get("n_boot", 10000)) < 1 or not 0.0 < float(pb.get("level", 0.95)) < 1.0:
-            raise EvaluationError(f"closed_loop.paired={dict(pb)} needs n_boot >= 1 and "
-                                  "0 < level < 1, e.g. {n_boot: 10000, seed: 0, level: 0.95}")
+            raise EvaluationError(
+                f"closed_loop.paired={dict(pb)} needs n_boot >= 1 and "
+                "0 < level < 1, e.g. {n_boot: 10000, seed: 0, level: 0.95}"
+            )
     suffix = output_suffix(perception, planner_mode)
     name = cfg.get("output_name") or f"eval{output_suffix(perception, planner_mode, compare)}.json"
     return EvalSettings(perception, planner_mode, compare, str(name), suffix)
@@ -126,20 +149,30 @@ def check_target(ckpt: str, stage: str | None, st: EvalSettings) -> None:
     """The modes ``st`` make sense for ``ckpt`` (a reference) or a checkpoint of ``stage``."""
     if ckpt in REFERENCES:
         if st.perception != "learned" or st.planner_mode is not None:
-            raise EvaluationError(f"ckpt={ckpt} is a privileged reference driver (it reads the "
-                                  "world's true state): perception / planner_mode apply to "
-                                  "checkpoints only; leave perception=learned planner_mode=null "
-                                  "(ckpt=expert_ni is the non-interactive expert)")
+            raise EvaluationError(
+                f"ckpt={ckpt} is a privileged reference driver (it reads the "
+                "world's true state): perception / planner_mode apply to "
+                "checkpoints only; leave perception=learned planner_mode=null "
+                "(ckpt=expert_ni is the non-interactive expert)"
+            )
         if st.compare and ckpt == "lane_keep":
-            raise EvaluationError("closed_loop.compare_modes=true: lane_keep has no "
-                                  "non-interactive counterpart; use ckpt=expert (expert vs "
-                                  "expert_ni) or a network checkpoint (f_I vs f_NI)")
+            raise EvaluationError(
+                "closed_loop.compare_modes=true: lane_keep has no "
+                "non-interactive counterpart; use ckpt=expert (expert vs "
+                "expert_ni) or a network checkpoint (f_I vs f_NI)"
+            )
     elif stage == "baseline" and (st.planner_mode is not None or st.compare):
-        key = f"planner_mode={st.planner_mode}" if st.planner_mode else "closed_loop.compare_modes=true"
-        raise EvaluationError(f"{key} needs an INMP checkpoint (teacher / student); ckpt={ckpt} is "
-                              "a baseline (CIL / VTP / ego-MLP), which plans without actors and "
-                              "has no interactive / non-interactive planner: use planner_mode=null "
-                              "closed_loop.compare_modes=false")
+        key = (
+            f"planner_mode={st.planner_mode}"
+            if st.planner_mode
+            else "closed_loop.compare_modes=true"
+        )
+        raise EvaluationError(
+            f"{key} needs an INMP checkpoint (teacher / student); ckpt={ckpt} is "
+            "a baseline (CIL / VTP / ego-MLP), which plans without actors and "
+            "has no interactive / non-interactive planner: use planner_mode=null "
+            "closed_loop.compare_modes=false"
+        )
 
 
 def planner_mode_in_effect(ckpt: str, train_cfg: dict | None, st: EvalSettings) -> str | None:
@@ -159,13 +192,17 @@ def world_configs(cl: DictConfig) -> list:
 
     scenarios = OmegaConf.to_container(cl.scenarios, resolve=True) if cl.scenarios else []
     if not scenarios:
-        raise EvaluationError("closed_loop.scenarios is empty; give a list of WorldConfig kwargs, "
-                              "e.g. closed_loop.scenarios=[{scenario:merge}]")
+        raise EvaluationError(
+            "closed_loop.scenarios is empty; give a list of WorldConfig kwargs, "
+            "e.g. closed_loop.scenarios=[{scenario:merge}]"
+        )
     out = []
     for i, d in enumerate(scenarios):
         if not isinstance(d, dict):
-            raise EvaluationError(f"closed_loop.scenarios[{i}]={d!r} must be a mapping of "
-                                  "WorldConfig fields, e.g. {scenario: merge}")
+            raise EvaluationError(
+                f"closed_loop.scenarios[{i}]={d!r} must be a mapping of "
+                "WorldConfig fields, e.g. {scenario: merge}"
+            )
         if cl.duration_s is not None:
             d = {**d, "duration_s": float(cl.duration_s)}
         try:
@@ -174,8 +211,10 @@ def world_configs(cl: DictConfig) -> list:
             raise EvaluationError(f"closed_loop.scenarios[{i}]: {exc}") from None
         every = w.sim_hz / float(cl.replan_hz)
         if cl.replan_hz <= 0 or abs(every - round(every)) > 1e-6:
-            raise EvaluationError(f"closed_loop.replan_hz={cl.replan_hz} must divide the "
-                                  f"simulation rate sim_hz={w.sim_hz} (e.g. 2, 5 or 10)")
+            raise EvaluationError(
+                f"closed_loop.replan_hz={cl.replan_hz} must divide the "
+                f"simulation rate sim_hz={w.sim_hz} (e.g. 2, 5 or 10)"
+            )
         out.append(w)
     return out
 
@@ -195,7 +234,8 @@ def episode_seeds(cl: DictConfig, train_cfg: dict | None) -> list[int]:
                 raise EvaluationError(
                     f"closed_loop seeds {seeds[0]}..{seeds[-1]} overlap the checkpoint's "
                     f"data.synthetic.splits.{name}={list(splits[name])}; use held-out seeds, "
-                    "e.g. closed_loop.seed_start=30000")
+                    "e.g. closed_loop.seed_start=30000"
+                )
     return seeds
 
 
@@ -207,17 +247,27 @@ def open_loop_metrics(module, train_cfg: dict, ol: DictConfig, device: str, root
 
     if ol.split not in SPLITS:
         raise EvaluationError(f"open_loop.split={ol.split!r} must be one of {SPLITS}")
-    data = {**train_cfg["data"], "batch_size": int(ol.batch_size),
-            "num_workers": int(ol.num_workers), "persistent_workers": False}
+    data = {
+        **train_cfg["data"],
+        "batch_size": int(ol.batch_size),
+        "num_workers": int(ol.num_workers),
+        "persistent_workers": False,
+    }
     if ol.cache_dir:
         data["cache_dir"] = str(ol.cache_dir)
     dm = instantiate(data, _convert_="all")
     dm.prepare_data()
     dm.setup("validate" if ol.split == "val" else "test")
     loader = dm.val_dataloader() if ol.split == "val" else dm.test_dataloader()
-    trainer = L.Trainer(accelerator="cpu" if device == "cpu" else "gpu", devices=1, logger=False,
-                        enable_checkpointing=False, enable_model_summary=False,
-                        limit_val_batches=ol.limit_batches or 1.0, default_root_dir=str(root))
+    trainer = L.Trainer(
+        accelerator="cpu" if device == "cpu" else "gpu",
+        devices=1,
+        logger=False,
+        enable_checkpointing=False,
+        enable_model_summary=False,
+        limit_val_batches=ol.limit_batches or 1.0,
+        default_root_dir=str(root),
+    )
     res = trainer.validate(module, dataloaders=loader, verbose=False)
     return {k.removeprefix("val/"): float(v) for k, v in (res[0] if res else {}).items()}
 
@@ -240,8 +290,9 @@ def _clean(x):
     return x
 
 
-def evaluate_target(cfg: DictConfig, ckpt: str, out_dir: Path, modes: list[str],
-                    st: EvalSettings | None = None) -> dict:
+def evaluate_target(
+    cfg: DictConfig, ckpt: str, out_dir: Path, modes: list[str], st: EvalSettings | None = None
+) -> dict:
     """Evaluate one checkpoint (or reference driver) and write ``out_dir/<st.output_name>``."""
     st = st or eval_settings(cfg, modes)
     cl = cfg.closed_loop
@@ -249,26 +300,41 @@ def evaluate_target(cfg: DictConfig, ckpt: str, out_dir: Path, modes: list[str],
     loaded = None if reference else read_checkpoint(ckpt)
     train_cfg = None if reference else loaded["hyper_parameters"]["cfg"]
     if reference and modes == ["open_loop"]:
-        raise EvaluationError(f"ckpt={ckpt} is a closed-loop reference driver without open-loop "
-                              "metrics; use eval=closed_loop")
+        raise EvaluationError(
+            f"ckpt={ckpt} is a closed-loop reference driver without open-loop "
+            "metrics; use eval=closed_loop"
+        )
     check_target(ckpt, None if reference else train_cfg["stage"], st)
     worlds = world_configs(cl) if "closed_loop" in modes else []
     seeds = episode_seeds(cl, train_cfg) if "closed_loop" in modes else []
-    rec = {"status": "failed", "error": None, "kind": ckpt if reference else train_cfg["stage"],
-           "ckpt": ckpt if reference else str(Path(ckpt).resolve()),
-           "experiment": ckpt if reference else train_cfg.get("experiment_name"),
-           "perception": "privileged" if reference else st.perception,
-           "planner_mode": planner_mode_in_effect(ckpt, train_cfg, st),
-           "metrics": {}, "episodes": [], "seeds": seeds,
-           "config": {"modes": modes, "device": cfg.device, "perception": st.perception,
-                      "planner_mode": st.planner_mode, "output_name": st.output_name,
-                      **{k: OmegaConf.to_container(cfg[k], resolve=True) for k in MODES}}}
+    rec = {
+        "status": "failed",
+        "error": None,
+        "kind": ckpt if reference else train_cfg["stage"],
+        "ckpt": ckpt if reference else str(Path(ckpt).resolve()),
+        "experiment": ckpt if reference else train_cfg.get("experiment_name"),
+        "perception": "privileged" if reference else st.perception,
+        "planner_mode": planner_mode_in_effect(ckpt, train_cfg, st),
+        "metrics": {},
+        "episodes": [],
+        "seeds": seeds,
+        "config": {
+            "modes": modes,
+            "device": cfg.device,
+            "perception": st.perception,
+            "planner_mode": st.planner_mode,
+            "output_name": st.output_name,
+            **{k: OmegaConf.to_container(cfg[k], resolve=True) for k in MODES},
+        },
+    }
     path = out_dir / st.output_name
     try:
         if "open_loop" in modes and not reference:
             module = module_from_checkpoint(loaded, cfg.device)
             apply_planner_mode(module, st.planner_mode)
-            rec["metrics"].update(open_loop_metrics(module, train_cfg, cfg.open_loop, cfg.device, out_dir))
+            rec["metrics"].update(
+                open_loop_metrics(module, train_cfg, cfg.open_loop, cfg.device, out_dir)
+            )
             del module
         del loaded  # closed-loop workers load the checkpoint themselves
         if "closed_loop" in modes:
@@ -284,22 +350,31 @@ def evaluate_target(cfg: DictConfig, ckpt: str, out_dir: Path, modes: list[str],
         if rec["status"] != "completed" and is_completed(path):
             # a failed rerun must not replace a good result: it goes beside it
             path = path.with_name(f"{path.stem}.failed.json")
-            print(f"[inmp.evaluate] {out_dir / st.output_name} is kept; this failure is recorded "
-                  f"in {path}", flush=True)
+            print(
+                f"[inmp.evaluate] {out_dir / st.output_name} is kept; this failure is recorded "
+                f"in {path}",
+                flush=True,
+            )
         tmp = path.with_suffix(".tmp")
         tmp.write_text(json.dumps(_clean(rec), indent=1, default=str))
         tmp.replace(path)
     if wants_wandb(wandb_mode(cfg), train_cfg):
         try:  # the evaluation is done and written: a dashboard problem must not undo it
-            print(f"[inmp.evaluate] wandb run: {log_evaluation(_clean(rec), train_cfg, out_dir)}", flush=True)
+            print(
+                f"[inmp.evaluate] wandb run: {log_evaluation(_clean(rec), train_cfg, out_dir)}",
+                flush=True,
+            )
         except Exception as exc:  # noqa: BLE001
-            warnings.warn(f"{path} is written, but logging it to wandb failed: {type(exc).__name__}: {exc}",
-                          stacklevel=2)
+            warnings.warn(
+                f"{path} is written, but logging it to wandb failed: {type(exc).__name__}: {exc}",
+                stacklevel=2,
+            )
     return rec
 
 
-def _closed_loop(cfg: DictConfig, ckpt: str, st: EvalSettings, worlds: list, seeds: list[int],
-                 out_dir: Path) -> dict:
+def _closed_loop(
+    cfg: DictConfig, ckpt: str, st: EvalSettings, worlds: list, seeds: list[int], out_dir: Path
+) -> dict:
     """The closed-loop part of a record: {"metrics", "episodes"} (+ "arms", "paired")."""
     from inmp.closed_loop.compare import compare_arms, run_paired
     from inmp.closed_loop.policies import PolicySpec
@@ -307,55 +382,91 @@ def _closed_loop(cfg: DictConfig, ckpt: str, st: EvalSettings, worlds: list, see
 
     cl = cfg.closed_loop
     reference = ckpt in REFERENCES
-    tracker = tuple(sorted(OmegaConf.to_container(cl.tracker, resolve=True).items())) \
-        if cl.tracker else ()
-    spec = PolicySpec(ckpt if reference else "network", None if reference else str(ckpt),
-                      float(cl.replan_hz), tuple(cl.weathers) if cl.weathers else None,
-                      tracker, str(cfg.device),
-                      perception="learned" if reference else st.perception,
-                      planner_mode=None if reference else st.planner_mode)
+    tracker = (
+        tuple(sorted(OmegaConf.to_container(cl.tracker, resolve=True).items()))
+        if cl.tracker
+        else ()
+    )
+    spec = PolicySpec(
+        ckpt if reference else "network",
+        None if reference else str(ckpt),
+        float(cl.replan_hz),
+        tuple(cl.weathers) if cl.weathers else None,
+        tracker,
+        str(cfg.device),
+        perception="learned" if reference else st.perception,
+        planner_mode=None if reference else st.planner_mode,
+    )
     max_steps = int(cl.max_steps) if cl.max_steps else None
     if not st.compare:
-        episodes = run_closed_loop(spec, worlds, seeds, int(cl.workers), max_steps, cl.video_seed,
-                                   out_dir, st.video_suffix)
+        episodes = run_closed_loop(
+            spec, worlds, seeds, int(cl.workers), max_steps, cl.video_seed, out_dir, st.video_suffix
+        )
         return {"metrics": closed_loop_metrics(episodes), "episodes": episodes}
     pb = cl.get("paired") or {}
-    res = run_paired(compare_arms(spec), worlds, seeds, int(cl.workers), max_steps, cl.video_seed,
-                     out_dir, st.video_suffix, int(pb.get("n_boot", 10000)),
-                     int(pb.get("seed", 0)), float(pb.get("level", 0.95)))
-    return {"metrics": res["metrics"], "episodes": res["episodes"], "arms": res["arms"],
-            "paired": res["paired"]}
+    res = run_paired(
+        compare_arms(spec),
+        worlds,
+        seeds,
+        int(cl.workers),
+        max_steps,
+        cl.video_seed,
+        out_dir,
+        st.video_suffix,
+        int(pb.get("n_boot", 10000)),
+        int(pb.get("seed", 0)),
+        float(pb.get("level", 0.95)),
+    )
+    return {
+        "metrics": res["metrics"],
+        "episodes": res["episodes"],
+        "arms": res["arms"],
+        "paired": res["paired"],
+    }
 
 
 def _table_rows(rec: dict) -> list[tuple[str, dict]]:
     """(experiment label, metrics) rows of a record: one per arm of a paired record."""
     if rec.get("arms"):
-        return [(f"{rec['experiment']}[{label}]", arm["metrics"]) for label, arm in rec["arms"].items()]
+        return [
+            (f"{rec['experiment']}[{label}]", arm["metrics"]) for label, arm in rec["arms"].items()
+        ]
     cfg = rec.get("config") or {}  # only the modes asked for: the default mode stays unlabelled
     modes = [m for m in (cfg.get("perception"), cfg.get("planner_mode")) if m and m != "learned"]
-    return [(f"{rec['experiment']}[{','.join(modes)}]" if modes else str(rec["experiment"]),
-             rec["metrics"])]
+    return [
+        (
+            f"{rec['experiment']}[{','.join(modes)}]" if modes else str(rec["experiment"]),
+            rec["metrics"],
+        )
+    ]
 
 
 def print_table(records: list[dict]) -> None:
     """One row per evaluated checkpoint (per arm, paired), the headline metrics as columns
     ("-": undefined); then one line per paired comparison."""
     records = [_clean(r) for r in records]
-    rows_m = [(label, str(r["kind"]), r["status"], m) for r in records for label, m in _table_rows(r)]
+    rows_m = [
+        (label, str(r["kind"]), r["status"], m) for r in records for label, m in _table_rows(r)
+    ]
     keys = [k for k in TABLE_KEYS if any(m.get(k) is not None for *_, m in rows_m)]
     head = ["experiment", "kind", "status"] + keys
-    rows = [[label, kind, status] + [("-" if m.get(k) is None else f"{m[k]:.4g}") for k in keys]
-            for label, kind, status, m in rows_m]
+    rows = [
+        [label, kind, status] + [("-" if m.get(k) is None else f"{m[k]:.4g}") for k in keys]
+        for label, kind, status, m in rows_m
+    ]
     widths = [max(len(h), *(len(row[i]) for row in rows)) for i, h in enumerate(head)]
     for line in [head] + rows:
         print("[inmp.evaluate] " + "  ".join(c.ljust(w) for c, w in zip(line, widths)), flush=True)
     for r in records:
         if p := r.get("paired"):
-            print(f"[inmp.evaluate] {r['experiment']} paired on {p['n']} seeds: SR {p['A']} "
-                  f"{p['SR_A']:.3f} vs {p['B']} {p['SR_B']:.3f}, diff {p['SR_diff']:+.3f} "
-                  f"[{p['SR_diff_lo']:+.3f}, {p['SR_diff_hi']:+.3f}] ({100 * p['level']:.0f} % "
-                  f"paired bootstrap), only {p['A']} b={p['b']}, only {p['B']} c={p['c']}, "
-                  f"McNemar exact p={p['p_value']:.4g}", flush=True)
+            print(
+                f"[inmp.evaluate] {r['experiment']} paired on {p['n']} seeds: SR {p['A']} "
+                f"{p['SR_A']:.3f} vs {p['B']} {p['SR_B']:.3f}, diff {p['SR_diff']:+.3f} "
+                f"[{p['SR_diff_lo']:+.3f}, {p['SR_diff_hi']:+.3f}] ({100 * p['level']:.0f} % "
+                f"paired bootstrap), only {p['A']} b={p['b']}, only {p['B']} c={p['c']}, "
+                f"McNemar exact p={p['p_value']:.4g}",
+                flush=True,
+            )
 
 
 def evaluate(cfg: DictConfig, output_dir: Path) -> list[dict]:
@@ -364,12 +475,16 @@ def evaluate(cfg: DictConfig, output_dir: Path) -> list[dict]:
     wandb_mode(cfg)
     st = eval_settings(cfg, modes)
     if cfg.ckpt is None or str(cfg.ckpt) == "":
-        raise EvaluationError("ckpt is required: ckpt=<.ckpt | run dir | sweep dir | "
-                              + " | ".join(REFERENCES) + ">")
+        raise EvaluationError(
+            "ckpt is required: ckpt=<.ckpt | run dir | sweep dir | " + " | ".join(REFERENCES) + ">"
+        )
     spec = str(cfg.ckpt)
     errors: list[str] = []  # a sweep: one bad job must not hide the others
-    targets = [(spec, output_dir)] if spec in REFERENCES else \
-        [(str(c), d) for c, d in resolve_targets(spec, skipped=errors)]
+    targets = (
+        [(spec, output_dir)]
+        if spec in REFERENCES
+        else [(str(c), d) for c, d in resolve_targets(spec, skipped=errors)]
+    )
     total = len(targets) + len(errors)
     records = []
     for ckpt, out_dir in targets:

@@ -45,6 +45,7 @@ def _copy(src: Path, dst: Path, link: bool) -> None:
     """Copy a file or tree. ``link``: hard-link the files where possible — only for files
     that every writer replaces atomically (checkpoints, see ``inmp.lit.guards``); a file
     rewritten in place (Hydra's ``.hydra/*.yaml``, the CSV log) would change its backup too."""
+
     def link_or_copy(s: str, d: str) -> None:
         try:
             if not link:
@@ -84,8 +85,11 @@ class RunDirGuard:
             for name in _PROTECTED:
                 backup_entry(self.run_dir, name)
             self.active = True
-            log.info("%s holds a completed run: backed up to %s until this job succeeds",
-                     self.run_dir, self.backup)
+            log.info(
+                "%s holds a completed run: backed up to %s until this job succeeds",
+                self.run_dir,
+                self.backup,
+            )
         return self.active
 
     def restore(self) -> None:
@@ -119,12 +123,14 @@ class RunDirGuard:
 
 def failure_info(exc: BaseException) -> dict[str, str]:
     """``{"error": "<Type>: <message>", "traceback": "..."}`` of an exception."""
-    return {"error": f"{type(exc).__name__}: {exc}",
-            "traceback": "".join(traceback.format_exception(type(exc), exc, exc.__traceback__))}
+    return {
+        "error": f"{type(exc).__name__}: {exc}",
+        "traceback": "".join(traceback.format_exception(type(exc), exc, exc.__traceback__)),
+    }
 
 
 def interrupt_signal(exc: BaseException) -> str | None:
-    """"SIGTERM" / "SIGINT" when ``exc`` is how Lightning ends a run on that signal: its
+    """ "SIGTERM" / "SIGINT" when ``exc`` is how Lightning ends a run on that signal: its
     ``SIGTERMException`` (a ``SystemExit`` without a code: the process would exit 0, and a
     scheduler would count the preempted job as a success) or the ``SystemExit(1)`` it raises
     after a ``KeyboardInterrupt``; None for any other exception."""
@@ -142,8 +148,11 @@ def describe_interrupt(sig: str, step: int | None, run_dir: Path) -> str:
     last = Path(run_dir) / "checkpoints" / "last.ckpt"
     at = f" at step {step}" if step is not None else ""
     how = "preempted or killed by the scheduler / kill" if sig == "SIGTERM" else "Ctrl-C"
-    keep = (f"resume with ckpt_path=last ({last} holds the last validation)" if last.is_file()
-            else "no checkpoint was written yet: rerun it")
+    keep = (
+        f"resume with ckpt_path=last ({last} holds the last validation)"
+        if last.is_file()
+        else "no checkpoint was written yet: rerun it"
+    )
     return f"Interrupted: {sig}{at} ({how}); {keep}"
 
 
@@ -157,13 +166,27 @@ def failure_path(run_dir: Path) -> Path:
 
 # keys Lightning / the data module read as numbers; given as text they fail deep inside with a
 # TypeError that names no key
-_INT_KEYS = ("seed", "trainer.max_steps", "trainer.max_epochs", "trainer.min_steps",
-             "trainer.log_every_n_steps", "trainer.accumulate_grad_batches", "trainer.num_nodes",
-             "trainer.check_val_every_n_epoch", "data.batch_size", "data.num_workers",
-             "optim.warmup_steps")
-_NUMBER_KEYS = ("trainer.val_check_interval", "trainer.limit_train_batches",
-                "trainer.limit_val_batches", "trainer.gradient_clip_val", "optim.lr",
-                "optim.weight_decay")
+_INT_KEYS = (
+    "seed",
+    "trainer.max_steps",
+    "trainer.max_epochs",
+    "trainer.min_steps",
+    "trainer.log_every_n_steps",
+    "trainer.accumulate_grad_batches",
+    "trainer.num_nodes",
+    "trainer.check_val_every_n_epoch",
+    "data.batch_size",
+    "data.num_workers",
+    "optim.warmup_steps",
+)
+_NUMBER_KEYS = (
+    "trainer.val_check_interval",
+    "trainer.limit_train_batches",
+    "trainer.limit_val_batches",
+    "trainer.gradient_clip_val",
+    "optim.lr",
+    "optim.weight_decay",
+)
 
 
 def check_config_values(cfg: DictConfig, error: type[Exception] = ValueError) -> None:
@@ -175,12 +198,19 @@ def check_config_values(cfg: DictConfig, error: type[Exception] = ValueError) ->
         ok = isinstance(value, int) if key in _INT_KEYS else isinstance(value, (int, float))
         if not ok or isinstance(value, bool):
             kind = "an integer" if key in _INT_KEYS else "a number"
-            raise error(f"{key}={value!r} must be {kind} (e.g. {key}="
-                        f"{OmegaConf.select(_EXAMPLES, key, default=1)})")
+            raise error(
+                f"{key}={value!r} must be {kind} (e.g. {key}="
+                f"{OmegaConf.select(_EXAMPLES, key, default=1)})"
+            )
 
 
-_EXAMPLES = OmegaConf.create({"trainer": {"max_steps": 700, "val_check_interval": 50},
-                              "optim": {"lr": 1.0e-3}, "data": {"batch_size": 4}})
+_EXAMPLES = OmegaConf.create(
+    {
+        "trainer": {"max_steps": 700, "val_check_interval": 50},
+        "optim": {"lr": 1.0e-3},
+        "data": {"batch_size": 4},
+    }
+)
 
 
 # --- resuming a checkpoint with a changed config ------------------------------------------
@@ -189,9 +219,16 @@ _EXAMPLES = OmegaConf.create({"trainer": {"max_steps": 700, "val_check_interval"
 _IDENTITY_KEYS = ("stage", "experiment_name", "seed", "model", "planner", "loss", "data")
 # data keys that change how batches are served or where they are read, not what is learned
 # (as inmp.lit.teacher and inmp.results treat them)
-_SERVING_KEYS = ("data.batch_size", "data.num_workers", "data.cache_dir", "data.pin_memory",
-                 "data.persistent_workers", "data.synthetic.gen_workers",
-                 "data.synthetic.cache_size", "data.nuscenes.dataroot")
+_SERVING_KEYS = (
+    "data.batch_size",
+    "data.num_workers",
+    "data.cache_dir",
+    "data.pin_memory",
+    "data.persistent_workers",
+    "data.synthetic.gen_workers",
+    "data.synthetic.cache_size",
+    "data.nuscenes.dataroot",
+)
 
 
 def flatten(d: Any, prefix: str = "") -> dict[str, Any]:
@@ -207,8 +244,11 @@ def flatten(d: Any, prefix: str = "") -> dict[str, Any]:
 def config_diff(old: dict, new: dict) -> dict[str, tuple[Any, Any]]:
     """Every dotted key whose value differs: ``{key: (old, new)}``; missing -> ``"<unset>"``."""
     fo, fn = flatten(old), flatten(new)
-    return {k: (fo.get(k, "<unset>"), fn.get(k, "<unset>")) for k in sorted(set(fo) | set(fn))
-            if fo.get(k, "<unset>") != fn.get(k, "<unset>")}
+    return {
+        k: (fo.get(k, "<unset>"), fn.get(k, "<unset>"))
+        for k in sorted(set(fo) | set(fn))
+        if fo.get(k, "<unset>") != fn.get(k, "<unset>")
+    }
 
 
 def _is_identity(key: str) -> bool:
@@ -225,10 +265,14 @@ def check_resume(ckpt_path: str | Path, cfg: dict, error: type[Exception] = Valu
 
     try:
         ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-    except Exception as exc:  # truncated / damaged: Lightning would fail with a bare unpickling error
-        raise error(f"ckpt_path={ckpt_path} cannot be read ({type(exc).__name__}: {exc}); the file "
-                    "is damaged: resume from another checkpoints/*.ckpt of the run (best-*, "
-                    "crash.ckpt) or start a new run dir") from exc
+    except (
+        Exception
+    ) as exc:  # truncated / damaged: Lightning would fail with a bare unpickling error
+        raise error(
+            f"ckpt_path={ckpt_path} cannot be read ({type(exc).__name__}: {exc}); the file "
+            "is damaged: resume from another checkpoints/*.ckpt of the run (best-*, "
+            "crash.ckpt) or start a new run dir"
+        ) from exc
     old = (ckpt.get("hyper_parameters") or {}).get("cfg") or {}
     diff = config_diff(old, cfg)
     bad = {k: v for k, v in diff.items() if _is_identity(k)}
@@ -236,15 +280,19 @@ def check_resume(ckpt_path: str | Path, cfg: dict, error: type[Exception] = Valu
         lines = [f"  {k}: {o!r} in the checkpoint, {n!r} now" for k, (o, n) in bad.items()]
         raise error(
             f"ckpt_path={ckpt_path} was trained with another config; resuming it would train a "
-            f"different model into the same run. Differing keys:\n" + "\n".join(lines) +
-            "\nDrop those overrides to continue this run, or start a new run dir "
-            "(hydra.run.dir=...) without ckpt_path.")
-    allowed = {k: v for k, v in diff.items()
-               if not k.startswith(("paths.", "run_info.", "ckpt_path", "logger.", "teacher.ckpt"))}
+            f"different model into the same run. Differing keys:\n"
+            + "\n".join(lines)
+            + "\nDrop those overrides to continue this run, or start a new run dir "
+            "(hydra.run.dir=...) without ckpt_path."
+        )
+    allowed = {
+        k: v
+        for k, v in diff.items()
+        if not k.startswith(("paths.", "run_info.", "ckpt_path", "logger.", "teacher.ckpt"))
+    }
     for k, (o, n) in allowed.items():
         log.warning("resuming %s with %s changed: %r -> %r", ckpt_path, k, o, n)
     return allowed
-
 
 
 class HydraBackup(Callback):
@@ -258,6 +306,7 @@ class HydraBackup(Callback):
         def job_dirs() -> list[Path]:
             sweep = Path(str(config.hydra.sweep.dir))
             return [d for d in sweep.iterdir() if d.is_dir()] if sweep.is_dir() else []
+
         self._backup(job_dirs)
 
     @staticmethod

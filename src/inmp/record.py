@@ -17,18 +17,43 @@ from omegaconf import DictConfig, OmegaConf
 
 RECORD_FILE = "metrics.json"
 _PACKAGES = (
-    "inmp", "torch", "torchvision", "lightning", "hydra-core", "torchmetrics", "timm", "numpy",
-    "highway-env", "gymnasium", "opencv-python-headless", "wandb", "nuscenes-devkit",
+    "inmp",
+    "torch",
+    "torchvision",
+    "lightning",
+    "hydra-core",
+    "torchmetrics",
+    "timm",
+    "numpy",
+    "highway-env",
+    "gymnasium",
+    "opencv-python-headless",
+    "wandb",
+    "nuscenes-devkit",
 )
 
 
 def git_state(root: str | Path) -> tuple[str | None, bool | None]:
     """(commit sha, dirty?) of the repository at ``root``; (None, None) outside git."""
     try:
-        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True,
-                             text=True, check=True, timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
-                               capture_output=True, text=True, timeout=10).stdout.strip() != ""
+        sha = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            check=True,
+            timeout=10,
+        ).stdout.strip()
+        dirty = (
+            subprocess.run(
+                ["git", "status", "--porcelain", "--untracked-files=no"],
+                cwd=root,
+                capture_output=True,
+                text=True,
+                timeout=10,
+            ).stdout.strip()
+            != ""
+        )
         return sha, dirty
     except (OSError, subprocess.SubprocessError):
         return None, None
@@ -52,9 +77,16 @@ def is_completed(path: str | Path) -> bool:
         return False
 
 
-def write_record(out: Path, cfg: DictConfig, metrics: dict, world_size: int, status: str,
-                 error: str | None = None, extra: dict | None = None,
-                 name: str | Path = RECORD_FILE) -> Path:
+def write_record(
+    out: Path,
+    cfg: DictConfig,
+    metrics: dict,
+    world_size: int,
+    status: str,
+    error: str | None = None,
+    extra: dict | None = None,
+    name: str | Path = RECORD_FILE,
+) -> Path:
     """Write ``out/<name>`` (``metrics.json``) atomically: a half-written record is never read
     back. ``extra`` adds keys (a failure's ``traceback``)."""
     info = cfg.get("run_info") or {}

@@ -18,8 +18,8 @@ found recursively under the given roots, so single runs, sweep dirs and whole ou
   status failed, an unreadable or truncated json, or a training job dir without its record.
   Each is also reported with a warning; the rest still builds.
 
-The tables (``table1_detection`` .. ``table4_ablation``, plus ours only: ``table2b_prediction_floors``
-and ``table_planning``) live in ``inmp.results_tables``.
+The tables (``table1_detection`` .. ``table4_ablation``, plus ours only:
+``table2b_prediction_floors`` and ``table_planning``) live in ``inmp.results_tables``.
 
     python -m inmp.results DIR [DIR ...] [--table 1|2|2b|plan|3|4|all] [--markdown] [--save OUT_DIR]
 """
@@ -40,13 +40,33 @@ from omegaconf import OmegaConf
 from inmp.jobguard import GUARD_DIR
 from inmp.record import RECORD_FILE
 from inmp.results_tables import (  # noqa: F401  (re-exported: the public API of inmp.results)
-    PAPER_NAMES, TABLES, TITLES, mean_ci, table1_detection, table2_prediction, table2b_prediction_floors,
-    table3_closed_loop, table4_ablation, table_planning, to_markdown,
+    PAPER_NAMES,
+    TABLES,
+    TITLES,
+    mean_ci,
+    table1_detection,
+    table2_prediction,
+    table2b_prediction_floors,
+    table3_closed_loop,
+    table4_ablation,
+    table_planning,
+    to_markdown,
 )
 
 EVAL_FILE = "eval.json"
-ID_COLUMNS = ("run_dir", "sweep", "job_num", "experiment", "variant", "seed", "stage", "status",
-              "error", "source", "duplicate_of")
+ID_COLUMNS = (
+    "run_dir",
+    "sweep",
+    "job_num",
+    "experiment",
+    "variant",
+    "seed",
+    "stage",
+    "status",
+    "error",
+    "source",
+    "duplicate_of",
+)
 FAILURE_COLUMNS = ("run_dir", "experiment", "seed", "file", "error")
 _ABLATION = re.compile(r"^\+{0,2}ablation=(\w+)$")
 
@@ -64,11 +84,14 @@ class Results:
 
 
 def find_run_dirs(*roots: str | Path) -> list[Path]:
-    """Directories under ``roots`` (included) with metrics.json, eval.json or a training job's .hydra/."""
+    """Directories under ``roots`` (included) with metrics.json, eval.json or a training job's
+    .hydra/."""
     found: set[Path] = set()
     for root in map(Path, roots):
         if not root.is_dir():
-            raise FileNotFoundError(f"results dir {root} does not exist; pass a run, sweep or outputs dir")
+            raise FileNotFoundError(
+                f"results dir {root} does not exist; pass a run, sweep or outputs dir"
+            )
         for name in (RECORD_FILE, EVAL_FILE):
             found.update(p.parent for p in root.rglob(name) if p.is_file())
         found.update(p.parent for p in root.rglob(".hydra") if _is_training_job(p))
@@ -100,8 +123,10 @@ def _read_json(path: Path) -> tuple[dict | None, str | None]:
 # config keys that say where and how a run was stored or logged, not what it trained (unlike
 # the teacher key, batch_size and flow stay: they change what a student trains on)
 _BOOKKEEPING = ("task_name", "tags", "logger", "callbacks", "paths", "run_info")
-_BOOKKEEPING_IN = {"data": ("cache_dir", "num_workers", "pin_memory", "persistent_workers"),
-                   "trainer": ("enable_progress_bar", "log_every_n_steps")}
+_BOOKKEEPING_IN = {
+    "data": ("cache_dir", "num_workers", "pin_memory", "persistent_workers"),
+    "trainer": ("enable_progress_bar", "log_every_n_steps"),
+}
 _BOOKKEEPING_SYNTHETIC = ("gen_workers", "cache_size")
 
 
@@ -120,8 +145,9 @@ def run_fingerprint(config: dict | None) -> str | None:
         if isinstance(blob.get(group), dict):
             blob[group] = {k: v for k, v in blob[group].items() if k not in keys}
     if isinstance((blob.get("data") or {}).get("synthetic"), dict):
-        blob["data"]["synthetic"] = {k: v for k, v in blob["data"]["synthetic"].items()
-                                     if k not in _BOOKKEEPING_SYNTHETIC}
+        blob["data"]["synthetic"] = {
+            k: v for k, v in blob["data"]["synthetic"].items() if k not in _BOOKKEEPING_SYNTHETIC
+        }
     if blob.get("ckpt_path") in (None, "last"):
         blob.pop("ckpt_path", None)
     if blob.get("stage") == "teacher":
@@ -130,7 +156,7 @@ def run_fingerprint(config: dict | None) -> str | None:
         tdir = str((config.get("paths") or {}).get("teachers_dir") or "")
         ckpt = str(blob["teacher"]["ckpt"])
         if tdir and ckpt.startswith(tdir.rstrip("/") + "/"):
-            blob["teacher"] = {**blob["teacher"], "ckpt": ckpt[len(tdir.rstrip("/")) + 1:]}
+            blob["teacher"] = {**blob["teacher"], "ckpt": ckpt[len(tdir.rstrip("/")) + 1 :]}
     return hashlib.sha1(json.dumps(blob, sort_keys=True, default=str).encode()).hexdigest()
 
 
@@ -144,8 +170,11 @@ def mark_duplicates(rows: list[dict], fingerprints: list[str | None]) -> None:
 
     def rank(i: int) -> tuple:
         r, record = rows[i], Path(rows[i]["run_dir"]) / RECORD_FILE
-        return (r.get("status") == "completed", str(r.get("source") or "").startswith("eval"),
-                record.stat().st_mtime if record.exists() else 0.0)
+        return (
+            r.get("status") == "completed",
+            str(r.get("source") or "").startswith("eval"),
+            record.stat().st_mtime if record.exists() else 0.0,
+        )
 
     for members in groups.values():
         if len(members) > 1:
@@ -191,19 +220,31 @@ def load_run(run_dir: str | Path) -> tuple[dict, list[dict]]:
     rec = rec or {}
     cfg = (ev or {}).get("config") or {}
     row = {
-        "run_dir": str(run_dir), "sweep": rec.get("sweep"), "job_num": rec.get("job_num"),
+        "run_dir": str(run_dir),
+        "sweep": rec.get("sweep"),
+        "job_num": rec.get("job_num"),
         "experiment": _experiment(rec, ev),
         # a teacher trained for a student (teacher.ckpt=auto) records that student's overrides
         "variant": None if rec.get("stage") == "teacher" else variant_of(rec.get("overrides")),
         "seed": rec.get("seed", cfg.get("seed")),
-        "stage": rec.get("stage"), "status": rec.get("status"), "error": rec.get("error"),
-        "duplicate_of": None, "_config": rec.get("config"),
+        "stage": rec.get("stage"),
+        "status": rec.get("status"),
+        "error": rec.get("error"),
+        "duplicate_of": None,
+        "_config": rec.get("config"),
     }
     failures = []
 
     def fail(file: str, error: str) -> None:
-        failures.append({"run_dir": str(run_dir), "experiment": row["experiment"], "seed": row["seed"],
-                         "file": file, "error": error})
+        failures.append(
+            {
+                "run_dir": str(run_dir),
+                "experiment": row["experiment"],
+                "seed": row["seed"],
+                "file": file,
+                "error": error,
+            }
+        )
 
     if rec_err:
         row.update(status="failed", error=rec_err)
@@ -221,7 +262,9 @@ def load_run(run_dir: str | Path) -> tuple[dict, list[dict]]:
         if row["status"] is None:
             row["status"] = "completed"
     used_train = bool(set(train) - set(evals))
-    row["source"] = ("eval+train" if used_train else "eval") if evals else ("train" if train else None)
+    row["source"] = (
+        ("eval+train" if used_train else "eval") if evals else ("train" if train else None)
+    )
     row.update(train)
     row.update(evals)
     return row, failures
@@ -254,17 +297,22 @@ def collect(*roots: str | Path, warn: bool = True) -> Results:
     mark_duplicates(rows, [run_fingerprint(r.pop("_config")) for r in rows])
     if warn:
         for f in failures:
-            warnings.warn(f"{f['run_dir']}: {f['file']}: {f['error']}", ResultsWarning, stacklevel=2)
+            warnings.warn(
+                f"{f['run_dir']}: {f['file']}: {f['error']}", ResultsWarning, stacklevel=2
+            )
     runs = pd.DataFrame(rows, columns=None if rows else list(ID_COLUMNS))
     for c in ID_COLUMNS:
         if c not in runs:
             runs[c] = None
     metric_cols = sorted(c for c in runs.columns if c not in ID_COLUMNS)
-    return Results(runs[list(ID_COLUMNS) + metric_cols], pd.DataFrame(failures, columns=list(FAILURE_COLUMNS)))
+    return Results(
+        runs[list(ID_COLUMNS) + metric_cols], pd.DataFrame(failures, columns=list(FAILURE_COLUMNS))
+    )
 
 
 def all_tables(runs: pd.DataFrame) -> dict[str, pd.DataFrame]:
-    """{"1": Table 1, "2": Table 2, "2b": its floors, "plan": planning, "3", "4"} of a runs DataFrame."""
+    """{"1": Table 1, "2": Table 2, "2b": its floors, "plan": planning, "3", "4"} of a runs
+    DataFrame."""
     return {k: f(runs) for k, f in TABLES.items()}
 
 
@@ -273,8 +321,12 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("dirs", nargs="+", type=Path, help="run, sweep or outputs directories")
     ap.add_argument("--table", default="all", choices=(*TABLES, "all"))
     ap.add_argument("--markdown", action="store_true", help="GitHub markdown instead of plain text")
-    ap.add_argument("--save", type=Path, metavar="DIR",
-                    help="also write table<N>.csv / table<N>.md, runs.csv and failures.csv there")
+    ap.add_argument(
+        "--save",
+        type=Path,
+        metavar="DIR",
+        help="also write table<N>.csv / table<N>.md, runs.csv and failures.csv there",
+    )
     args = ap.parse_args(argv)
     try:
         res = collect(*args.dirs, warn=False)
@@ -294,8 +346,11 @@ def main(argv: list[str] | None = None) -> None:
                 (args.save / f"table{k}.md").write_text(f"## {TITLES[k]}\n\n{to_markdown(t)}\n")
         print(f"{len(res.runs)} run dirs, {len(res.failures)} failures")
         if len(res.failures):
-            print(to_markdown(res.failures.set_index("run_dir")) if args.markdown
-                  else res.failures.to_string(index=False))
+            print(
+                to_markdown(res.failures.set_index("run_dir"))
+                if args.markdown
+                else res.failures.to_string(index=False)
+            )
 
 
 if __name__ == "__main__":

@@ -1,4 +1,5 @@
-"""The paper's Tables 1-4 (§4) from a runs DataFrame (``inmp.results.collect``), ours beside the paper's.
+"""The paper's Tables 1-4 (§4) from a runs DataFrame (``inmp.results.collect``), ours beside the
+paper's.
 
 Every table keeps the paper's rows in the paper's order, whether or not we have runs for them
 (ours are then NaN with ``n`` = 0), plus rows of ours the paper lacks (the constant-velocity
@@ -39,25 +40,61 @@ import numpy as np
 import pandas as pd
 
 PAPER_NAMES = {
-    "inmp_t": "INMP-T", "inmp_s": "INMP-S", "inmp_s_nd": "INMP-S-ND", "ninmp_s": "NINMP-S",
-    "cil": "CIL", "vtp": "VTP", "ego_mlp": "Ego-MLP",
+    "inmp_t": "INMP-T",
+    "inmp_s": "INMP-S",
+    "inmp_s_nd": "INMP-S-ND",
+    "ninmp_s": "NINMP-S",
+    "cil": "CIL",
+    "vtp": "VTP",
+    "ego_mlp": "Ego-MLP",
 }
 # Table 4 variant -> the Tables 1-3 experiment with the same config.
 VARIANT_EXPERIMENT = {"a": "inmp_s_nd", "e": "inmp_s"}
 # Table 4 loss toggles (L_DO, L_DP, L_DF) of each variant, as in conf/ablation/*.yaml.
 VARIANT_TOGGLES = {
-    "a": (False, False, False), "b": (True, True, False), "c": (True, False, True),
-    "d": (False, True, True), "e": (True, True, True),
+    "a": (False, False, False),
+    "b": (True, True, False),
+    "c": (True, False, True),
+    "d": (False, True, True),
+    "e": (True, True, True),
 }
 CHECK, DASH = "\u2713", "\u2013"
 # The INMP rows (Tables 1-2): the models with detections and predicted actors.
 INMP = ("inmp_s_nd", "inmp_s", "inmp_t")
 
 # t_{0.975, df} for df = 1..30; above, the Cornish-Fisher expansion (error < 1e-5 at df = 30).
-_T975 = (12.706205, 4.302653, 3.182446, 2.776445, 2.570582, 2.446912, 2.364624, 2.306004,
-         2.262157, 2.228139, 2.200985, 2.178813, 2.160369, 2.144787, 2.131450, 2.119905,
-         2.109816, 2.100922, 2.093024, 2.085963, 2.079614, 2.073873, 2.068658, 2.063899,
-         2.059539, 2.055529, 2.051831, 2.048407, 2.045230, 2.042272)
+_T975 = (
+    12.706205,
+    4.302653,
+    3.182446,
+    2.776445,
+    2.570582,
+    2.446912,
+    2.364624,
+    2.306004,
+    2.262157,
+    2.228139,
+    2.200985,
+    2.178813,
+    2.160369,
+    2.144787,
+    2.131450,
+    2.119905,
+    2.109816,
+    2.100922,
+    2.093024,
+    2.085963,
+    2.079614,
+    2.073873,
+    2.068658,
+    2.063899,
+    2.059539,
+    2.055529,
+    2.051831,
+    2.048407,
+    2.045230,
+    2.042272,
+)
 _Z975 = 1.959963984540054
 
 
@@ -101,7 +138,9 @@ def pooled_rate(rates, episodes) -> tuple[float, float, float, int]:
     return K / N, lo, hi, N
 
 
-def pooled_ratio_bootstrap(per_run, n_boot: int = 2000, seed: int = 0) -> tuple[float, float, float, int]:
+def pooled_ratio_bootstrap(
+    per_run, n_boot: int = 2000, seed: int = 0
+) -> tuple[float, float, float, int]:
     """(sum a / sum b, 95 % percentile-bootstrap lo, hi, episodes) of per-episode (a, b) pairs
     pooled over runs (RL: a = time on the route, b = driving time); NaN if any run lacks them."""
     runs = list(per_run)
@@ -160,12 +199,16 @@ def select_runs(df: pd.DataFrame, row: Row) -> pd.DataFrame:
     if not len(df):
         return df
     variant = df["variant"]
-    same_cfg = variant.isna() | variant.map(lambda v: VARIANT_EXPERIMENT.get(v)).eq(df["experiment"])
+    same_cfg = variant.isna() | variant.map(lambda v: VARIANT_EXPERIMENT.get(v)).eq(
+        df["experiment"]
+    )
     by_exp = df["experiment"].isin(row.experiments) & same_cfg
     return df[by_exp | variant.isin(row.variants)]
 
 
-def build_table(df: pd.DataFrame, rows: list[Row], metrics: list[Metric], paper_label: str) -> pd.DataFrame:
+def build_table(
+    df: pd.DataFrame, rows: list[Row], metrics: list[Metric], paper_label: str
+) -> pd.DataFrame:
     """One paper table: per row ``n`` (runs with any of the metrics) and, per metric, mean,
     ±95 % and the paper's value."""
     out = []
@@ -175,10 +218,16 @@ def build_table(df: pd.DataFrame, rows: list[Row], metrics: list[Metric], paper_
             continue
         cols = runs.reindex(columns=[m.key for m in metrics]).apply(pd.to_numeric, errors="coerce")
         # n: the runs that measured something here (a run without closed-loop eval is not one)
-        rec: dict = {"Approach": row.name, **dict(row.fields), "n": int(cols.notna().any(axis=1).sum())}
+        rec: dict = {
+            "Approach": row.name,
+            **dict(row.fields),
+            "n": int(cols.notna().any(axis=1).sum()),
+        }
         if row.paper is not None and len(row.paper) != sum(m.in_paper for m in metrics):
-            raise ValueError(f"{row.name}: {len(row.paper)} paper numbers for "
-                             f"{[m.label for m in metrics if m.in_paper]}")
+            raise ValueError(
+                f"{row.name}: {len(row.paper)} paper numbers for "
+                f"{[m.label for m in metrics if m.in_paper]}"
+            )
         paper = iter(row.paper or ())
         if any(m.interval != "t" for m in metrics):
             rec["n (seeds x episodes)"] = _seeds_x_episodes(runs, cols)
@@ -190,7 +239,10 @@ def build_table(df: pd.DataFrame, rows: list[Row], metrics: list[Metric], paper_
             else:
                 value, lo, hi = _pooled(runs, cols, m)
                 rec[m.label], rec[f"{m.label} 95% lo"], rec[f"{m.label} 95% hi"] = (
-                    value * m.scale, lo * m.scale, hi * m.scale)
+                    value * m.scale,
+                    lo * m.scale,
+                    hi * m.scale,
+                )
             if m.in_paper:
                 rec[f"{m.label} [paper, {paper_label}]"] = next(paper, math.nan)
         out.append(rec)
@@ -215,8 +267,11 @@ def _pooled(runs: pd.DataFrame, cols: pd.DataFrame, m: Metric) -> tuple[float, f
 def _seeds_x_episodes(runs: pd.DataFrame, cols: pd.DataFrame) -> str:
     """``"3 x 20"`` (seeds x episodes each), ``"3 seeds, 55 episodes"`` if they differ, ``"0"``."""
     measured = cols.notna().any(axis=1)
-    eps = pd.to_numeric(runs["episodes"], errors="coerce")[measured] if "episodes" in runs else \
-        pd.Series(dtype=float)
+    eps = (
+        pd.to_numeric(runs["episodes"], errors="coerce")[measured]
+        if "episodes" in runs
+        else pd.Series(dtype=float)
+    )
     seeds = int(measured.sum())
     if not seeds:
         return "0"
@@ -228,21 +283,39 @@ def _seeds_x_episodes(runs: pd.DataFrame, cols: pd.DataFrame) -> str:
 
 
 def _ours(*exps: str, paper: tuple, **kw) -> list[Row]:
-    return [Row(PAPER_NAMES[e], experiments=(e,), variants=tuple(v for v, x in VARIANT_EXPERIMENT.items() if x == e),
-                paper=p, **kw) for e, p in zip(exps, paper)]
+    return [
+        Row(
+            PAPER_NAMES[e],
+            experiments=(e,),
+            variants=tuple(v for v, x in VARIANT_EXPERIMENT.items() if x == e),
+            paper=p,
+            **kw,
+        )
+        for e, p in zip(exps, paper)
+    ]
 
 
 def table1_detection(df: pd.DataFrame) -> pd.DataFrame:
     """Table 1: AP_vehicle, AP_pedestrian, mAP at 1 m (%), paper's numbers on nuScenes; plus our
     vehicle AP at 2 m and 4 m (the paper reports 1 m only), which short runs reach first."""
-    rows = [Row("MonoDIS", paper=(45.67, 36.70, 41.19)), Row("CenterNet", paper=(52.06, 37.85, 44.96)),
-            Row("FCOS3D", paper=(51.34, 39.21, 45.28))]
-    rows += _ours("inmp_s_nd", "inmp_s", "inmp_t",
-                  paper=((49.79, 38.95, 44.37), (52.58, 40.63, 46.61), (53.81, 40.34, 47.08)))
-    metrics = [Metric("AP_vehicle@1.0", "AP_vehicle (%)", 100.0),
-               Metric("AP_pedestrian@1.0", "AP_pedestrian (%)", 100.0), Metric("mAP@1.0", "mAP (%)", 100.0),
-               Metric("AP_vehicle@2.0", "AP_vehicle@2m (%)", 100.0, in_paper=False),
-               Metric("AP_vehicle@4.0", "AP_vehicle@4m (%)", 100.0, in_paper=False)]
+    rows = [
+        Row("MonoDIS", paper=(45.67, 36.70, 41.19)),
+        Row("CenterNet", paper=(52.06, 37.85, 44.96)),
+        Row("FCOS3D", paper=(51.34, 39.21, 45.28)),
+    ]
+    rows += _ours(
+        "inmp_s_nd",
+        "inmp_s",
+        "inmp_t",
+        paper=((49.79, 38.95, 44.37), (52.58, 40.63, 46.61), (53.81, 40.34, 47.08)),
+    )
+    metrics = [
+        Metric("AP_vehicle@1.0", "AP_vehicle (%)", 100.0),
+        Metric("AP_pedestrian@1.0", "AP_pedestrian (%)", 100.0),
+        Metric("mAP@1.0", "mAP (%)", 100.0),
+        Metric("AP_vehicle@2.0", "AP_vehicle@2m (%)", 100.0, in_paper=False),
+        Metric("AP_vehicle@4.0", "AP_vehicle@4m (%)", 100.0, in_paper=False),
+    ]
     return build_table(df, rows, metrics, "nuScenes")
 
 
@@ -253,30 +326,68 @@ def table2_prediction(df: pd.DataFrame) -> pd.DataFrame:
     the matched GT agents' own state (``cv_gt_L2@4.0s``). Per model, with the candidate floors
     and the GT-actor set: Table 2b."""
     lidar, vision = (("Type", "LiDAR-based"),), (("Type", "Vision-based"),)
-    rows = [Row("NMP", paper=(2.36, 3.22), fields=lidar), Row("ESP", paper=(2.15, 2.93), fields=lidar),
-            Row("DSDNet", paper=(2.04, 2.65), fields=lidar)]
-    rows += _ours("inmp_s_nd", "inmp_s", "inmp_t", paper=((2.29, 3.10), (2.07, 2.68), (1.95, 2.59)),
-                  fields=vision)
+    rows = [
+        Row("NMP", paper=(2.36, 3.22), fields=lidar),
+        Row("ESP", paper=(2.15, 2.93), fields=lidar),
+        Row("DSDNet", paper=(2.04, 2.65), fields=lidar),
+    ]
+    rows += _ours(
+        "inmp_s_nd",
+        "inmp_s",
+        "inmp_t",
+        paper=((2.29, 3.10), (2.07, 2.68), (1.95, 2.59)),
+        fields=vision,
+    )
     metrics = [Metric("L2", "L2 (m)"), Metric("minMSD", "minMSD (m)")]
     table = build_table(df, rows, metrics, "nuScenes")
     floors = []
-    for name, key, kind in (("Constant velocity (floor)", "cv_L2", "their detections"),
-                            ("Constant velocity from GT (floor)", "cv_gt_L2@4.0s", "their GT state")):
-        floor = Row(name, experiments=INMP, variants=tuple(VARIANT_EXPERIMENT),
-                    fields=(("Type", f"ours, same agents: CV of {kind}"),))
-        floors.append(build_table(df.drop(columns=["L2", "minMSD"], errors="ignore").rename(columns={key: "L2"}),
-                                  [floor], metrics, "nuScenes"))
+    for name, key, kind in (
+        ("Constant velocity (floor)", "cv_L2", "their detections"),
+        ("Constant velocity from GT (floor)", "cv_gt_L2@4.0s", "their GT state"),
+    ):
+        floor = Row(
+            name,
+            experiments=INMP,
+            variants=tuple(VARIANT_EXPERIMENT),
+            fields=(("Type", f"ours, same agents: CV of {kind}"),),
+        )
+        floors.append(
+            build_table(
+                df.drop(columns=["L2", "minMSD"], errors="ignore").rename(columns={key: "L2"}),
+                [floor],
+                metrics,
+                "nuScenes",
+            )
+        )
     return pd.concat([table, *floors])
 
 
 # Table 2b: per prediction set, the key of each column (None: not measured on that set).
-FLOOR_COLUMNS = ("Model L2 (m)", "CV from detections (m)", "CV from GT (m)", "Best candidate (m)",
-                 "Random candidate (m)", "Agents")
+FLOOR_COLUMNS = (
+    "Model L2 (m)",
+    "CV from detections (m)",
+    "CV from GT (m)",
+    "Best candidate (m)",
+    "Random candidate (m)",
+    "Agents",
+)
 FLOOR_KEYS = {
-    "matched detections": ("L2", "cv_L2", "cv_gt_L2@4.0s", "best_cand_L2@4.0s", "random_cand_L2@4.0s",
-                           "L2_agents"),
-    "GT actors": ("gt_actor_L2@4.0s", None, "gt_actor_cv_gt_L2@4.0s", "gt_actor_best_cand_L2@4.0s",
-                  "gt_actor_random_cand_L2@4.0s", "gt_actor_L2_agents"),
+    "matched detections": (
+        "L2",
+        "cv_L2",
+        "cv_gt_L2@4.0s",
+        "best_cand_L2@4.0s",
+        "random_cand_L2@4.0s",
+        "L2_agents",
+    ),
+    "GT actors": (
+        "gt_actor_L2@4.0s",
+        None,
+        "gt_actor_cv_gt_L2@4.0s",
+        "gt_actor_best_cand_L2@4.0s",
+        "gt_actor_random_cand_L2@4.0s",
+        "gt_actor_L2_agents",
+    ),
 }
 _NOT_MEASURED = "_not_measured"
 
@@ -287,9 +398,14 @@ def table2b_prediction_floors(df: pd.DataFrame) -> pd.DataFrame:
     against the GT agents' exact present state). ``Agents``: agents scored per run."""
     parts = []
     for actors, keys in FLOOR_KEYS.items():
-        rows = [replace(r, name=f"{r.name} ({actors})", paper=None, fields=(("Actors", actors),))
-                for r in _ours(*INMP, paper=(None,) * len(INMP))]
-        metrics = [Metric(k or _NOT_MEASURED, label, in_paper=False) for k, label in zip(keys, FLOOR_COLUMNS)]
+        rows = [
+            replace(r, name=f"{r.name} ({actors})", paper=None, fields=(("Actors", actors),))
+            for r in _ours(*INMP, paper=(None,) * len(INMP))
+        ]
+        metrics = [
+            Metric(k or _NOT_MEASURED, label, in_paper=False)
+            for k, label in zip(keys, FLOOR_COLUMNS)
+        ]
         parts.append(build_table(df, rows, metrics, "nuScenes"))
     # each model's two sets side by side
     return pd.concat([pd.concat([p.iloc[[i]] for p in parts]) for i in range(len(INMP))])
@@ -301,29 +417,54 @@ def table_planning(df: pd.DataFrame) -> pd.DataFrame:
     the ego's candidates (the sampler's ceiling and a no-skill scorer). Baselines have no
     candidates (their floors are NaN) and appear when present."""
     rows = [replace(r, paper=None) for r in _ours("ninmp_s", *INMP, paper=(None,) * 4)]
-    rows += [Row(PAPER_NAMES[e], experiments=(e,), only_if_present=True) for e in ("cil", "vtp", "ego_mlp")]
-    metrics = [Metric("plan_L2@4.0s", "Plan L2 (m)", in_paper=False),
-               Metric("gt_actor_plan_L2@4.0s", "Plan L2, GT actors (m)", in_paper=False),
-               Metric("ego_cv_L2@4.0s", "Ego CV (m)", in_paper=False),
-               Metric("ego_best_cand_L2@4.0s", "Best ego candidate (m)", in_paper=False),
-               Metric("ego_random_cand_L2@4.0s", "Random ego candidate (m)", in_paper=False)]
+    rows += [
+        Row(PAPER_NAMES[e], experiments=(e,), only_if_present=True)
+        for e in ("cil", "vtp", "ego_mlp")
+    ]
+    metrics = [
+        Metric("plan_L2@4.0s", "Plan L2 (m)", in_paper=False),
+        Metric("gt_actor_plan_L2@4.0s", "Plan L2, GT actors (m)", in_paper=False),
+        Metric("ego_cv_L2@4.0s", "Ego CV (m)", in_paper=False),
+        Metric("ego_best_cand_L2@4.0s", "Best ego candidate (m)", in_paper=False),
+        Metric("ego_random_cand_L2@4.0s", "Random ego candidate (m)", in_paper=False),
+    ]
     return build_table(df, rows, metrics, "")
 
 
 def table3_closed_loop(df: pd.DataFrame) -> pd.DataFrame:
     """Table 3: SR, RL (%) and Time (s, median per planning step), paper's numbers in CARLA
     (their Time on an RTX 2080 Ti)."""
-    rows = _ours("cil", "vtp", "ninmp_s", "inmp_s_nd", "inmp_s", "inmp_t",
-                 paper=((60.72, 82.97, 0.07), (76.11, 80.89, 0.08), (80.94, 82.31, 0.05),
-                        (81.39, 85.63, 0.06), (91.28, 93.96, 0.06), (92.33, 95.20, 0.21)))
+    rows = _ours(
+        "cil",
+        "vtp",
+        "ninmp_s",
+        "inmp_s_nd",
+        "inmp_s",
+        "inmp_t",
+        paper=(
+            (60.72, 82.97, 0.07),
+            (76.11, 80.89, 0.08),
+            (80.94, 82.31, 0.05),
+            (81.39, 85.63, 0.06),
+            (91.28, 93.96, 0.06),
+            (92.33, 95.20, 0.21),
+        ),
+    )
     rows.append(Row(PAPER_NAMES["ego_mlp"], experiments=("ego_mlp",), only_if_present=True))
     # inmp.evaluate's closed-loop references (ckpt=expert | expert_ni | lane_keep), ours only
-    rows += [Row(name, experiments=(exp,), only_if_present=True)
-             for exp, name in (("expert", "Expert (privileged)"),
-                               ("expert_ni", "Expert, non-interactive (privileged)"),
-                               ("lane_keep", "Lane keeping"))]
-    metrics = [Metric("SR", "SR (%)", 100.0, interval="rate"),
-               Metric("RL", "RL (%)", 100.0, interval="ratio"), Metric("time_median", "Time (s)")]
+    rows += [
+        Row(name, experiments=(exp,), only_if_present=True)
+        for exp, name in (
+            ("expert", "Expert (privileged)"),
+            ("expert_ni", "Expert, non-interactive (privileged)"),
+            ("lane_keep", "Lane keeping"),
+        )
+    ]
+    metrics = [
+        Metric("SR", "SR (%)", 100.0, interval="rate"),
+        Metric("RL", "RL (%)", 100.0, interval="ratio"),
+        Metric("time_median", "Time (s)"),
+    ]
     return build_table(df, rows, metrics, "CARLA")
 
 
@@ -332,19 +473,31 @@ def table4_ablation(df: pd.DataFrame) -> pd.DataFrame:
     paper = {"a": 81.39, "b": 89.61, "c": 83.39, "d": 87.83, "e": 91.28}
     rows = []
     for v, toggles in VARIANT_TOGGLES.items():
-        marks = tuple((name, CHECK if on else DASH) for name, on in zip(("L_DO", "L_DP", "L_DF"), toggles))
+        marks = tuple(
+            (name, CHECK if on else DASH) for name, on in zip(("L_DO", "L_DP", "L_DF"), toggles)
+        )
         exps = tuple(e for w, e in VARIANT_EXPERIMENT.items() if w == v)
-        rows.append(Row(f"({v}) INMP-S", experiments=exps, variants=(v,), paper=(paper[v],), fields=marks))
+        rows.append(
+            Row(f"({v}) INMP-S", experiments=exps, variants=(v,), paper=(paper[v],), fields=marks)
+        )
     return build_table(df, rows, [Metric("SR", "SR (%)", 100.0, interval="rate")], "CARLA")
 
 
-TABLES = {"1": table1_detection, "2": table2_prediction, "2b": table2b_prediction_floors,
-          "plan": table_planning, "3": table3_closed_loop, "4": table4_ablation}
+TABLES = {
+    "1": table1_detection,
+    "2": table2_prediction,
+    "2b": table2b_prediction_floors,
+    "plan": table_planning,
+    "3": table3_closed_loop,
+    "4": table4_ablation,
+}
 TITLES = {
-    "1": "Table 1: object detection (AP at 1 m)", "2": "Table 2: trajectory prediction",
+    "1": "Table 1: object detection (AP at 1 m)",
+    "2": "Table 2: trajectory prediction",
     "2b": "Table 2b: prediction L2 at 4 s and its floors (ours)",
     "plan": "Open-loop planning: plan L2 at 4 s and its floors (ours)",
-    "3": "Table 3: closed-loop driving", "4": "Table 4: distillation ablation (closed loop)",
+    "3": "Table 3: closed-loop driving",
+    "4": "Table 4: distillation ablation (closed loop)",
 }
 
 

@@ -19,8 +19,15 @@ import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-from inmp.jobguard import (RunDirGuard, check_config_values, check_resume, describe_interrupt,
-                           failure_info, failure_path, interrupt_signal)
+from inmp.jobguard import (
+    RunDirGuard,
+    check_config_values,
+    check_resume,
+    describe_interrupt,
+    failure_info,
+    failure_path,
+    interrupt_signal,
+)
 from inmp.lit.ddp import JobScopedDDPStrategy, finish_job, is_ddp_child
 from inmp.lit.guards import CRASH_FLAG
 from inmp.record import RECORD_FILE, write_record
@@ -76,20 +83,35 @@ def final_report(cfg: DictConfig, out: Path, metrics: dict) -> None:
     closed = None
     if episodes > 0 and cfg.stage in ("student", "teacher", "baseline"):
         # the final weights (last.ckpt), not the best-by-monitor checkpoint of the run dir
-        cmd = [sys.executable, "-m", "inmp.evaluate", f"ckpt={out / 'checkpoints' / 'last.ckpt'}",
-               "eval=closed_loop",
-               f"closed_loop.episodes={episodes}", f"closed_loop.seed_start={int(fe.seed_start)}",
-               "wandb=off", f"hydra.run.dir={out / 'final_eval'}"]
+        cmd = [
+            sys.executable,
+            "-m",
+            "inmp.evaluate",
+            f"ckpt={out / 'checkpoints' / 'last.ckpt'}",
+            "eval=closed_loop",
+            f"closed_loop.episodes={episodes}",
+            f"closed_loop.seed_start={int(fe.seed_start)}",
+            "wandb=off",
+            f"hydra.run.dir={out / 'final_eval'}",
+        ]
         print(f"[inmp] final closed-loop evaluation: {' '.join(cmd[1:])}", flush=True)
         if subprocess.run(cmd).returncode == 0:
             rec = json.loads((out / "eval.json").read_text())
             closed = rec.get("metrics") or {}
         else:
-            print("[inmp] the final closed-loop evaluation failed; the run itself is complete "
-                  "(rerun the command above)", flush=True)
-    lines = [f"[inmp] targets ({cfg.experiment_name}; open loop: val split"
-             + (f", closed loop: {episodes} held-out episodes from seed {int(fe.seed_start)})"
-                if closed is not None else ")")]
+            print(
+                "[inmp] the final closed-loop evaluation failed; the run itself is complete "
+                "(rerun the command above)",
+                flush=True,
+            )
+    lines = [
+        f"[inmp] targets ({cfg.experiment_name}; open loop: val split"
+        + (
+            f", closed loop: {episodes} held-out episodes from seed {int(fe.seed_start)})"
+            if closed is not None
+            else ")"
+        )
+    ]
     lines += ["[inmp]   " + line for line in report(merge_metrics(metrics, closed))]
     print("\n".join(lines), flush=True)
 
@@ -103,7 +125,9 @@ def check_config(cfg: DictConfig) -> None:
     """Reject configs that cannot mean anything, before any work starts."""
     check_config_values(cfg, ConfigError)
     if cfg.stage not in STAGES:
-        raise ConfigError(f"stage={cfg.stage!r} is unknown; use one of {STAGES} (set by experiment=...)")
+        raise ConfigError(
+            f"stage={cfg.stage!r} is unknown; use one of {STAGES} (set by experiment=...)"
+        )
     if cfg.stage == "teacher":
         on = [t for t in DISTILL_TOGGLES if cfg.loss.get(t)]
         if on:
@@ -113,7 +137,9 @@ def check_config(cfg: DictConfig) -> None:
                 f"override, or use experiment=inmp_s to train a distilled student."
             )
         if not cfg.model.get("use_flow", False) or not cfg.data.get("flow", False):
-            raise ConfigError("the teacher needs optical flow: set model.use_flow=true and data.flow=true")
+            raise ConfigError(
+                "the teacher needs optical flow: set model.use_flow=true and data.flow=true"
+            )
     if cfg.stage == "student" and distills(cfg) and cfg.teacher.ckpt is None:
         raise ConfigError(
             "this student has distillation terms on (loss.do/dp/df) but teacher.ckpt=null; set "
@@ -125,7 +151,8 @@ def check_config(cfg: DictConfig) -> None:
     if int(cfg.data.batch_size) % world:
         raise ConfigError(
             f"data.batch_size={cfg.data.batch_size} is the global batch size and must divide by "
-            f"the world size {world} (trainer.devices x trainer.num_nodes); use a multiple of {world}"
+            f"the world size {world} (trainer.devices x trainer.num_nodes); "
+            f"use a multiple of {world}"
         )
     if distills(cfg) and not cfg.data.get("flow", False):
         raise ConfigError("distillation runs the teacher, which needs flow: set data.flow=true")
@@ -164,7 +191,9 @@ def run_job(cfg: DictConfig) -> dict:
         failed = False
     except BaseException as exc:
         _record_failure(job, out, guard, exc, writes)
-        if interrupt_signal(exc) == "SIGTERM":  # exit 143, not Lightning's 0: the job did not finish
+        if (
+            interrupt_signal(exc) == "SIGTERM"
+        ):  # exit 143, not Lightning's 0: the job did not finish
             raise SystemExit(143) from exc
         raise
     finally:
@@ -204,12 +233,18 @@ def _train(job: _Job, out: Path, child: bool) -> None:
     _write_rank_marker(out, trainer, cfg)
 
 
-def _record_failure(job: _Job, out: Path, guard: RunDirGuard, exc: BaseException,
-                    writes: bool) -> None:
+def _record_failure(
+    job: _Job, out: Path, guard: RunDirGuard, exc: BaseException, writes: bool
+) -> None:
     """Keep what can be kept (crash.ckpt, the completed run) and write the failure record."""
     trainer = job.trainer
-    if (trainer is not None and trainer.global_rank == 0 and trainer.lightning_module is not None
-            and trainer.global_step and not getattr(exc, CRASH_FLAG, False)):
+    if (
+        trainer is not None
+        and trainer.global_rank == 0
+        and trainer.lightning_module is not None
+        and trainer.global_step
+        and not getattr(exc, CRASH_FLAG, False)
+    ):
         try:
             trainer.save_checkpoint(out / "checkpoints" / "crash.ckpt")
         except Exception as save_exc:  # noqa: BLE001 -- the record below matters more
@@ -222,12 +257,24 @@ def _record_failure(job: _Job, out: Path, guard: RunDirGuard, exc: BaseException
         return
     name = failure_path(out).relative_to(out) if guard.active else RECORD_FILE
     world_size = trainer.world_size if trainer is not None else 1
-    path = write_record(out, job.cfg, metrics={}, world_size=world_size, status="failed",
-                        error=info["error"], extra={"traceback": info["traceback"]}, name=name)
+    path = write_record(
+        out,
+        job.cfg,
+        metrics={},
+        world_size=world_size,
+        status="failed",
+        error=info["error"],
+        extra={"traceback": info["traceback"]},
+        name=name,
+    )
     if guard.active:
         guard.restore()
-        log.error("%s keeps its completed run (metrics.json, csv/, .hydra/, checkpoints/); "
-                  "this failure is recorded in %s", out, path)
+        log.error(
+            "%s keeps its completed run (metrics.json, csv/, .hydra/, checkpoints/); "
+            "this failure is recorded in %s",
+            out,
+            path,
+        )
 
 
 def _launch_rank() -> int:
@@ -290,8 +337,11 @@ def wandb_identity(cfg) -> tuple[str, str, list[str]]:
     group = w.get("group") or info.get("sweep") or cfg["experiment_name"]
     loss = cfg["loss"]
     toggles = [f"{'' if loss.get(t) else 'no-'}L_{t.upper()}" for t in DISTILL_TOGGLES]
-    tags = [t for t in (w.get("tags") or []) if t not in toggles] + \
-        [cfg["stage"], str(cfg["planner"]["mode"])] + (toggles if cfg["stage"] == "student" else [])
+    tags = (
+        [t for t in (w.get("tags") or []) if t not in toggles]
+        + [cfg["stage"], str(cfg["planner"]["mode"])]
+        + (toggles if cfg["stage"] == "student" else [])
+    )
     return group, f"{cfg['experiment_name']}-{info.get('job_num', 0)}", list(dict.fromkeys(tags))
 
 
@@ -350,9 +400,14 @@ def _resume_path(cfg: DictConfig, out: Path) -> str | None:
 
 def _write_rank_marker(out: Path, trainer: L.Trainer, cfg: DictConfig) -> None:
     """``.ddp/rank<r>.json``: which process ran which job config (the DDP proof in the tests)."""
-    marker = {"rank": trainer.global_rank, "world_size": trainer.world_size, "pid": os.getpid(),
-              "seed": int(cfg.seed), "loss": OmegaConf.to_container(cfg.loss, resolve=True),
-              "global_step": trainer.global_step}
+    marker = {
+        "rank": trainer.global_rank,
+        "world_size": trainer.world_size,
+        "pid": os.getpid(),
+        "seed": int(cfg.seed),
+        "loss": OmegaConf.to_container(cfg.loss, resolve=True),
+        "global_step": trainer.global_step,
+    }
     path = out / ".ddp" / f"rank{trainer.global_rank}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(marker))

@@ -32,17 +32,44 @@ TARGETS = (
     Target("closed loop SR (dense merge)", "SR", True, bound=0.60, floors=("SR_lo", "SR_hi")),
     Target("closed loop collision rate", "collision_rate", False, bound=0.10),
     Target("SR above the ego-status MLP", "SR", True, relative_to="ego_mlp/SR"),
-    Target("plan L2@4s (m)", "plan_L2@4.0s", False, bound=3.0,
-           floors=("ego_cv_L2@4.0s", "ego_random_cand_L2@4.0s", "ego_best_cand_L2@4.0s",
-                   "gt_actor_plan_L2@4.0s")),
-    Target("SDV candidates: best L2@4s (m)", "ego_best_cand_L2@4.0s", False, bound=1.5,
-           floors=("ego_random_cand_L2@4.0s",)),
-    Target("prediction L2@4s, matched (m)", "L2@4.0s", False, relative_to="cv_L2@4.0s", factor=0.9,
-           floors=("cv_L2@4.0s", "cv_gt_L2@4.0s", "best_cand_L2@4.0s", "random_cand_L2@4.0s")),
-    Target("prediction L2@4s, GT actors (m)", "gt_actor_L2@4.0s", False,
-           relative_to="gt_actor_cv_gt_L2@4.0s",
-           floors=("gt_actor_cv_gt_L2@4.0s", "gt_actor_best_cand_L2@4.0s",
-                   "gt_actor_random_cand_L2@4.0s")),
+    Target(
+        "plan L2@4s (m)",
+        "plan_L2@4.0s",
+        False,
+        bound=3.0,
+        floors=(
+            "ego_cv_L2@4.0s",
+            "ego_random_cand_L2@4.0s",
+            "ego_best_cand_L2@4.0s",
+            "gt_actor_plan_L2@4.0s",
+        ),
+    ),
+    Target(
+        "SDV candidates: best L2@4s (m)",
+        "ego_best_cand_L2@4.0s",
+        False,
+        bound=1.5,
+        floors=("ego_random_cand_L2@4.0s",),
+    ),
+    Target(
+        "prediction L2@4s, matched (m)",
+        "L2@4.0s",
+        False,
+        relative_to="cv_L2@4.0s",
+        factor=0.9,
+        floors=("cv_L2@4.0s", "cv_gt_L2@4.0s", "best_cand_L2@4.0s", "random_cand_L2@4.0s"),
+    ),
+    Target(
+        "prediction L2@4s, GT actors (m)",
+        "gt_actor_L2@4.0s",
+        False,
+        relative_to="gt_actor_cv_gt_L2@4.0s",
+        floors=(
+            "gt_actor_cv_gt_L2@4.0s",
+            "gt_actor_best_cand_L2@4.0s",
+            "gt_actor_random_cand_L2@4.0s",
+        ),
+    ),
     Target("vehicle AP@2m", "AP_vehicle@2.0", True, bound=0.50),
     Target("vehicle AP@1m", "AP_vehicle@1.0", True, bound=0.25),
 )
@@ -75,8 +102,10 @@ def report(metrics: dict, targets: tuple[Target, ...] = TARGETS) -> list[str]:
         value, threshold, verdict = check(t, metrics)
         rel = ">=" if t.higher else "<="
         floors = ", ".join(f"{k} {_num(metrics.get(k)):.3f}" for k in t.floors)
-        lines.append(f"{t.name:<34} {value:8.3f}  needs {rel} {threshold:7.3f}  {verdict:<6}"
-                     + (f"  [{floors}]" if floors else ""))
+        lines.append(
+            f"{t.name:<34} {value:8.3f}  needs {rel} {threshold:7.3f}  {verdict:<6}"
+            + (f"  [{floors}]" if floors else "")
+        )
     return lines
 
 

@@ -12,8 +12,8 @@ import os
 import hydra
 from omegaconf import DictConfig
 
-from inmp.runner import CONF_DIR, run_child, run_from_hydra
 from inmp.lit.ddp import CHILD_ENV
+from inmp.runner import CONF_DIR, run_child, run_from_hydra
 
 
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="train")

@@ -30,7 +30,14 @@ import inmp
 from inmp.data.sample import CAMERA_NAMES, Batch, Sample, collate
 from inmp.grid import BevGrid
 from inmp.world.hdmap import MAP_CHANNELS, render_hdmap
-from inmp.world.preview import CLASS_COLOURS, EGO_COLOUR, MAP_COLOURS, ROUTE_COLOUR, camera_mosaic, map_image
+from inmp.world.preview import (
+    CLASS_COLOURS,
+    EGO_COLOUR,
+    MAP_COLOURS,
+    ROUTE_COLOUR,
+    camera_mosaic,
+    map_image,
+)
 from inmp.world.render_geom import box_corners_2d
 from inmp.world.rig import CameraRig
 from inmp.world.types import Episode
@@ -51,7 +58,8 @@ def figure_to_rgb(fig: Figure) -> np.ndarray:
 
 
 def map_rgb(hd_map: np.ndarray) -> np.ndarray:
-    """HD-map raster [M, X, Y] (channels ``MAP_CHANNELS``) -> RGB [X, Y, 3] uint8, as the preview."""
+    """HD-map raster [M, X, Y] (channels ``MAP_CHANNELS``) -> RGB [X, Y, 3] uint8, as the
+    preview."""
     img = np.full(hd_map.shape[1:] + (3,), BACKGROUND, np.uint8)
     for name in ("drivable", "merge_area", "sidewalk", "lane_lines"):
         k = MAP_CHANNELS.index(name)
@@ -69,8 +77,16 @@ def _box_polygons(boxes: np.ndarray) -> np.ndarray:
 def _draw_boxes(ax, boxes: np.ndarray, cls: np.ndarray, fill: bool, **kw) -> None:
     for poly, c in zip(_box_polygons(boxes), cls):
         colour = _c(CLASS_COLOURS.get(int(c), (255, 255, 255)))
-        ax.add_patch(Polygon(poly, closed=True, fill=fill, facecolor=colour if fill else "none",
-                             edgecolor="white" if fill else colour, **kw))
+        ax.add_patch(
+            Polygon(
+                poly,
+                closed=True,
+                fill=fill,
+                facecolor=colour if fill else "none",
+                edgecolor="white" if fill else colour,
+                **kw,
+            )
+        )
 
 
 def _path(ax, xy: np.ndarray, **kw) -> None:
@@ -87,11 +103,21 @@ def draw_bev(ax, batch: Batch, b: int, grid: BevGrid, plan: dict | None = None) 
     outputs of ``InmpModule.plan`` (detections, actor predictions, tau_0*) on a matplotlib Axes."""
     hd = _np(batch.hd_map[b])
     if hd.shape[1:] != grid.shape:
-        raise ValueError(f"draw_bev: hd_map is {hd.shape[1:]} but the grid is {grid.shape}; pass the "
-                         "BevGrid of the data config (data.grid)")
-    ax.imshow(map_rgb(hd), origin="lower", extent=(grid.y_min, grid.y_max, grid.x_min, grid.x_max),
-              interpolation="nearest")
-    valid, boxes, cls = _np(batch.agent_valid[b]), _np(batch.agent_boxes[b]), _np(batch.agent_cls[b])
+        raise ValueError(
+            f"draw_bev: hd_map is {hd.shape[1:]} but the grid is {grid.shape}; pass the "
+            "BevGrid of the data config (data.grid)"
+        )
+    ax.imshow(
+        map_rgb(hd),
+        origin="lower",
+        extent=(grid.y_min, grid.y_max, grid.x_min, grid.x_max),
+        interpolation="nearest",
+    )
+    valid, boxes, cls = (
+        _np(batch.agent_valid[b]),
+        _np(batch.agent_boxes[b]),
+        _np(batch.agent_cls[b]),
+    )
     _draw_boxes(ax, boxes[valid], cls[valid], fill=True, lw=0.5)
     fut, fut_valid = _np(batch.agent_future[b]), _np(batch.agent_future_valid[b])
     for n in np.flatnonzero(valid):
@@ -99,18 +125,41 @@ def draw_bev(ax, batch: Batch, b: int, grid: BevGrid, plan: dict | None = None) 
         _path(ax, pts, color="white", lw=0.8, alpha=0.7)
     w, l = _np(batch.ego_size[b])
     ego = np.array([[0.0, 0.0, w, l, 0.0, 0.0, 0.0]])
-    ax.add_patch(Polygon(_box_polygons(ego)[0], closed=True, facecolor=_c(EGO_COLOUR), edgecolor="white", lw=0.5))
+    ax.add_patch(
+        Polygon(
+            _box_polygons(ego)[0], closed=True, facecolor=_c(EGO_COLOUR), edgecolor="white", lw=0.5
+        )
+    )
     _path(ax, _np(batch.route[b]), color=_c(ROUTE_COLOUR), lw=1.0, alpha=0.8)
-    _path(ax, np.concatenate([np.zeros((1, 3)), _np(batch.ego_future[b])]), color=_c(EGO_COLOUR), lw=1.5, ls="--")
+    _path(
+        ax,
+        np.concatenate([np.zeros((1, 3)), _np(batch.ego_future[b])]),
+        color=_c(EGO_COLOUR),
+        lw=1.5,
+        ls="--",
+    )
     if plan is not None and "valid" in plan:  # baselines plan without detecting
         dv = _np(plan["valid"][b]).astype(bool)
-        _draw_boxes(ax, _np(plan["boxes"][b])[dv], _np(plan["cls"][b])[dv], fill=False, lw=1.2, ls="--")
+        _draw_boxes(
+            ax, _np(plan["boxes"][b])[dv], _np(plan["cls"][b])[dv], fill=False, lw=1.2, ls="--"
+        )
         av = _np(plan["actor_valid"][b]).astype(bool)
         start, pred = _np(plan["actor_boxes"][b]), _np(plan["predictions"][b])
         for n in np.flatnonzero(av):
-            _path(ax, np.concatenate([start[n, None, :2], pred[n, :, :2]]), color="yellow", lw=1.0, ls=":")
+            _path(
+                ax,
+                np.concatenate([start[n, None, :2], pred[n, :, :2]]),
+                color="yellow",
+                lw=1.0,
+                ls=":",
+            )
     if plan is not None:
-        _path(ax, np.concatenate([np.zeros((1, 3)), _np(plan["ego_plan"][b])]), color=_c(PLAN_COLOUR), lw=2.2)
+        _path(
+            ax,
+            np.concatenate([np.zeros((1, 3)), _np(plan["ego_plan"][b])]),
+            color=_c(PLAN_COLOUR),
+            lw=2.2,
+        )
     ax.set_xlim(grid.y_max, grid.y_min)  # +y (left) on the left
     ax.set_ylim(grid.x_min, grid.x_max)
     ax.set_aspect("equal")
@@ -119,19 +168,39 @@ def draw_bev(ax, batch: Batch, b: int, grid: BevGrid, plan: dict | None = None) 
 
 
 def _legend(ax, plan: bool) -> None:
-    items = [("GT vehicle", dict(color=_c(CLASS_COLOURS[inmp.VEHICLE]), lw=6)),
-             ("GT pedestrian", dict(color=_c(CLASS_COLOURS[inmp.PEDESTRIAN]), lw=6)),
-             ("GT future", dict(color="white", lw=1)), ("ego GT future", dict(color=_c(EGO_COLOUR), ls="--")),
-             ("route", dict(color=_c(ROUTE_COLOUR)))]
+    items = [
+        ("GT vehicle", dict(color=_c(CLASS_COLOURS[inmp.VEHICLE]), lw=6)),
+        ("GT pedestrian", dict(color=_c(CLASS_COLOURS[inmp.PEDESTRIAN]), lw=6)),
+        ("GT future", dict(color="white", lw=1)),
+        ("ego GT future", dict(color=_c(EGO_COLOUR), ls="--")),
+        ("route", dict(color=_c(ROUTE_COLOUR))),
+    ]
     if plan:
-        items += [("detection", dict(color=_c(CLASS_COLOURS[inmp.VEHICLE]), ls="--")),
-                  ("prediction", dict(color="yellow", ls=":")), ("plan tau_0*", dict(color=_c(PLAN_COLOUR), lw=2.2))]
-    ax.legend([Line2D([], [], **kw) for _, kw in items], [n for n, _ in items], loc="upper left",
-              fontsize=6, framealpha=0.6, facecolor="0.2", labelcolor="white")
+        items += [
+            ("detection", dict(color=_c(CLASS_COLOURS[inmp.VEHICLE]), ls="--")),
+            ("prediction", dict(color="yellow", ls=":")),
+            ("plan tau_0*", dict(color=_c(PLAN_COLOUR), lw=2.2)),
+        ]
+    ax.legend(
+        [Line2D([], [], **kw) for _, kw in items],
+        [n for n, _ in items],
+        loc="upper left",
+        fontsize=6,
+        framealpha=0.6,
+        facecolor="0.2",
+        labelcolor="white",
+    )
 
 
-def bev_figure(batch: Batch, grid: BevGrid, b: int = 0, plan: dict | None = None, title: str | None = None,
-               size: float = 5.0, legend: bool = True) -> Figure:
+def bev_figure(
+    batch: Batch,
+    grid: BevGrid,
+    b: int = 0,
+    plan: dict | None = None,
+    title: str | None = None,
+    size: float = 5.0,
+    legend: bool = True,
+) -> Figure:
     """One BEV picture of sample ``b`` (optionally with ``plan``) as a Figure."""
     fig = Figure(figsize=(size, size), dpi=100, layout="constrained")
     ax = fig.add_subplot()
@@ -139,12 +208,16 @@ def bev_figure(batch: Batch, grid: BevGrid, b: int = 0, plan: dict | None = None
     if legend:
         _legend(ax, plan is not None)
     meta = batch.meta[b] if isinstance(batch.meta, list) and len(batch.meta) > b else {}
-    ax.set_title(title or f"{meta.get('source', '')} ep {meta.get('episode', '')} t0={meta.get('t0', '')}",
-                 fontsize=8)
+    ax.set_title(
+        title or f"{meta.get('source', '')} ep {meta.get('episode', '')} t0={meta.get('t0', '')}",
+        fontsize=8,
+    )
     return fig
 
 
-def bev_image(batch: Batch, grid: BevGrid, b: int = 0, plan: dict | None = None, **kw) -> np.ndarray:
+def bev_image(
+    batch: Batch, grid: BevGrid, b: int = 0, plan: dict | None = None, **kw
+) -> np.ndarray:
     """``bev_figure`` as an RGB array [H, W, 3] uint8 (e.g. for ``WandbLogger.log_image``)."""
     return figure_to_rgb(bev_figure(batch, grid, b, plan, **kw))
 
@@ -165,7 +238,9 @@ def camera_image(sample: Sample, t: int = -1) -> np.ndarray:
 
 def camera_figure(sample: Sample, t: int = -1, width: float = 9.0) -> Figure:
     img = camera_image(sample, t)
-    fig = Figure(figsize=(width, width * img.shape[0] / img.shape[1]), dpi=100, layout="constrained")
+    fig = Figure(
+        figsize=(width, width * img.shape[0] / img.shape[1]), dpi=100, layout="constrained"
+    )
     ax = fig.add_subplot()
     ax.imshow(img, interpolation="nearest")
     ax.set_axis_off()
@@ -185,17 +260,26 @@ def episode_frames(episode: Episode, steps, grid: BevGrid = EPISODE_GRID) -> np.
     for s in steps:
         keep = np.flatnonzero(episode.valid[s])
         ego = episode.states[s, 0].astype(np.float64)
-        agents = {"states": episode.states[s, keep], "cls": episode.cls[keep], "size": episode.size[keep]}
+        agents = {
+            "states": episode.states[s, keep],
+            "cls": episode.cls[keep],
+            "size": episode.size[keep],
+        }
         hd = render_hdmap(episode.road, ego, grid)
         frames.append(map_image(hd, grid, agents, ego, episode.route, rig, frustum_m=4.0))
     return np.stack(frames)
 
 
-def strip_figure(frames: np.ndarray, titles: list[str] | None = None, height: float = 3.0) -> Figure:
+def strip_figure(
+    frames: np.ndarray, titles: list[str] | None = None, height: float = 3.0
+) -> Figure:
     """Frames [T, H, W, 3] side by side, one panel each."""
     T = len(frames)
-    fig = Figure(figsize=(height * T * frames.shape[2] / frames.shape[1], height + 0.3), dpi=100,
-                 layout="constrained")
+    fig = Figure(
+        figsize=(height * T * frames.shape[2] / frames.shape[1], height + 0.3),
+        dpi=100,
+        layout="constrained",
+    )
     for k, ax in enumerate(fig.subplots(1, T, squeeze=False)[0]):
         ax.imshow(frames[k], interpolation="nearest")
         ax.set_axis_off()
@@ -205,7 +289,8 @@ def strip_figure(frames: np.ndarray, titles: list[str] | None = None, height: fl
 
 
 def find_episode_video(root: str | Path) -> Path | None:
-    """The newest closed-loop episode video (``inmp.evaluate``'s ``episode_<seed>.mp4``) under root."""
+    """The newest closed-loop episode video (``inmp.evaluate``'s ``episode_<seed>.mp4``) under
+    root."""
     videos = list(Path(root).rglob("episode_*.mp4"))
     return max(videos, key=lambda p: p.stat().st_mtime) if videos else None
 
@@ -284,7 +369,9 @@ def metric_bars(table, label: str, title: str | None = None) -> Figure:
     fig = Figure(figsize=(1.1 * len(table) + 2, 3.2), dpi=100, layout="constrained")
     ax = fig.add_subplot()
     mean = table[label].to_numpy(float)
-    if f"{label} 95% lo" in table:  # a rate pooled over episodes: its own (Wilson / bootstrap) interval
+    if (
+        f"{label} 95% lo" in table
+    ):  # a rate pooled over episodes: its own (Wilson / bootstrap) interval
         lo, hi = table[f"{label} 95% lo"].to_numpy(float), table[f"{label} 95% hi"].to_numpy(float)
         what = "ours: pooled over episodes, 95 % CI over episodes"
     else:
@@ -294,11 +381,24 @@ def metric_bars(table, label: str, title: str | None = None) -> Figure:
         if label.endswith("(%)"):  # a t-interval of few seeds can leave [0, 100]; a rate cannot
             lo, hi = np.clip(lo, 0.0, 100.0), np.clip(hi, 0.0, 100.0)
             what = "ours: mean, 95 % CI over seeds (clipped to [0, 100])"
-    ax.bar(x, mean, yerr=np.stack([mean - lo, hi - mean]), capsize=4, color="tab:blue", alpha=0.8,
-           label=what)
+    ax.bar(
+        x,
+        mean,
+        yerr=np.stack([mean - lo, hi - mean]),
+        capsize=4,
+        color="tab:blue",
+        alpha=0.8,
+        label=what,
+    )
     if paper is not None:
-        ax.scatter(x, table[paper].to_numpy(float), marker="x", color="black", zorder=3,
-                   label=paper.split("[", 1)[1].rstrip("]"))
+        ax.scatter(
+            x,
+            table[paper].to_numpy(float),
+            marker="x",
+            color="black",
+            zorder=3,
+            label=paper.split("[", 1)[1].rstrip("]"),
+        )
     ax.set_xticks(x, [str(i) for i in table.index], rotation=20, fontsize=8)
     ax.set_ylabel(label)
     ax.set_title(title or label, fontsize=9)
@@ -307,8 +407,9 @@ def metric_bars(table, label: str, title: str | None = None) -> Figure:
 
 
 # --- inputs for the qualitative notebook -------------------------------------------------------
-def find_checkpoint(root: str | Path, stages: tuple[str, ...] = ("student", "teacher"),
-                    prefer: str | None = None) -> Path | None:
+def find_checkpoint(
+    root: str | Path, stages: tuple[str, ...] = ("student", "teacher"), prefer: str | None = None
+) -> Path | None:
     """A checkpoint under ``root`` of a run whose stage is in ``stages`` (a sweep that also
     trained baselines still shows an INMP); runs of experiment ``prefer`` first (not a Table 4
     (b)-(d) job, which records inmp_s too); then the newest best-*, else the newest other;
@@ -317,10 +418,14 @@ def find_checkpoint(root: str | Path, stages: tuple[str, ...] = ("student", "tea
 
     def preferred(ckpt: Path) -> bool:
         run = run_dir_of(ckpt)
-        return prefer is not None and _experiment_beside(run) == prefer and not _is_variant_only(run)
+        return (
+            prefer is not None and _experiment_beside(run) == prefer and not _is_variant_only(run)
+        )
 
     ckpts = [p for p in Path(root).rglob("*.ckpt") if p.name != "crash.ckpt"]
-    ckpts.sort(key=lambda p: (preferred(p), p.name.startswith("best"), p.stat().st_mtime), reverse=True)
+    ckpts.sort(
+        key=lambda p: (preferred(p), p.name.startswith("best"), p.stat().st_mtime), reverse=True
+    )
     return next((p for p in ckpts if checkpoint_stage(p) in stages), None)
 
 
@@ -347,8 +452,10 @@ def load_module(ckpt: str | Path):
     cfg = read_checkpoint(ckpt)["hyper_parameters"]["cfg"]
     stage = cfg.get("stage")
     if stage not in ("teacher", "student"):
-        raise ValueError(f"load_module: {ckpt} is a stage={stage!r} checkpoint; only teacher / "
-                         "student checkpoints have plan()")
+        raise ValueError(
+            f"load_module: {ckpt} is a stage={stage!r} checkpoint; only teacher / "
+            "student checkpoints have plan()"
+        )
     if stage == "teacher":
         return TeacherModule.load_from_checkpoint(ckpt, map_location="cpu").eval()
     cfg = copy.deepcopy(cfg)
@@ -394,7 +501,11 @@ def data_config_from_runs(root: str | Path) -> dict | None:
         except (OSError, ValueError):
             continue
         data = (rec.get("config") or {}).get("data")
-        if rec.get("status") == "completed" and data and (best is None or path.stat().st_mtime > best[0]):
+        if (
+            rec.get("status") == "completed"
+            and data
+            and (best is None or path.stat().st_mtime > best[0])
+        ):
             best = (path.stat().st_mtime, data)
     return None if best is None else best[1]
 
@@ -412,5 +523,7 @@ def default_data_config(name: str = "synthetic_tiny") -> dict:
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
         cfg = compose(config_name="train", overrides=[f"data={name}"])
     with open_dict(cfg):
-        cfg.paths.cache_dir = os.environ.get("INMP_CACHE_DIR", str(Path("~/.cache/inmp").expanduser()))
+        cfg.paths.cache_dir = os.environ.get(
+            "INMP_CACHE_DIR", str(Path("~/.cache/inmp").expanduser())
+        )
     return {**OmegaConf.to_container(cfg.data, resolve=True), "flow": False}

@@ -25,8 +25,10 @@ def read_checkpoint(path: str | Path) -> dict:
     """The checkpoint dict of ``path``, checked to come from ``python -m inmp.train``."""
     path = Path(path)
     if not path.is_file():
-        raise CheckpointError(f"ckpt={path} does not exist; give a .ckpt file, a run dir, a sweep "
-                              "dir, or a reference: expert / expert_ni / lane_keep")
+        raise CheckpointError(
+            f"ckpt={path} does not exist; give a .ckpt file, a run dir, a sweep "
+            "dir, or a reference: expert / expert_ni / lane_keep"
+        )
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as exc:  # corrupt, truncated or not a torch file at all
@@ -37,7 +39,8 @@ def read_checkpoint(path: str | Path) -> dict:
         raise CheckpointError(
             f"ckpt={path} is not an inmp training checkpoint: it lacks hyper_parameters.cfg.stage "
             f"(one of {STAGES}) or a state_dict; use a checkpoints/*.ckpt written by python -m "
-            "inmp.train")
+            "inmp.train"
+        )
     return ckpt
 
 
@@ -80,8 +83,10 @@ def best_checkpoint(run_dir: Path) -> Path:
     try:
         return best_or_last(run_dir / "checkpoints")
     except TeacherError:
-        raise CheckpointError(f"ckpt={run_dir} is a run dir without checkpoints/best-*.ckpt or "
-                              "checkpoints/last.ckpt; did its training finish?") from None
+        raise CheckpointError(
+            f"ckpt={run_dir} is a run dir without checkpoints/best-*.ckpt or "
+            "checkpoints/last.ckpt; did its training finish?"
+        ) from None
 
 
 def _is_run_dir(d: Path) -> bool:
@@ -97,15 +102,21 @@ def resolve_targets(spec: str | Path, skipped: list[str] | None = None) -> list[
     if p.is_file():
         return [(p, run_dir_of(p))]
     if not p.is_dir():
-        raise CheckpointError(f"ckpt={p} does not exist; give a .ckpt file, a run dir, a sweep "
-                              "dir, or a reference: expert / expert_ni / lane_keep")
+        raise CheckpointError(
+            f"ckpt={p} does not exist; give a .ckpt file, a run dir, a sweep "
+            "dir, or a reference: expert / expert_ni / lane_keep"
+        )
     if _is_run_dir(p):
         return [(best_checkpoint(p), p)]
-    runs = sorted((d for d in p.iterdir() if d.is_dir() and _is_run_dir(d)),
-                  key=lambda d: (not d.name.isdigit(), int(d.name) if d.name.isdigit() else 0, d.name))
+    runs = sorted(
+        (d for d in p.iterdir() if d.is_dir() and _is_run_dir(d)),
+        key=lambda d: (not d.name.isdigit(), int(d.name) if d.name.isdigit() else 0, d.name),
+    )
     if not runs:
-        raise CheckpointError(f"ckpt={p} is a directory with neither checkpoints/ (a run dir) nor "
-                              "run dirs inside (a sweep dir)")
+        raise CheckpointError(
+            f"ckpt={p} is a directory with neither checkpoints/ (a run dir) nor "
+            "run dirs inside (a sweep dir)"
+        )
     targets = []
     for d in runs:
         try:

@@ -29,8 +29,18 @@ from inmp.metrics.paired import mcnemar_exact, paired_bootstrap_diff, wilson_int
 from inmp.world.sim import WorldConfig
 
 EXPERT_ARMS = ("expert", "expert_ni")
-PAIRED_SCALARS = ("SR_A", "SR_B", "SR_diff", "SR_diff_lo", "SR_diff_hi", "b", "c", "p_value",
-                  "collision_rate_A", "collision_rate_B")
+PAIRED_SCALARS = (
+    "SR_A",
+    "SR_B",
+    "SR_diff",
+    "SR_diff_lo",
+    "SR_diff_hi",
+    "b",
+    "c",
+    "p_value",
+    "collision_rate_A",
+    "collision_rate_B",
+)
 
 
 def closed_loop_metrics(episodes: list[dict]) -> dict:
@@ -42,8 +52,9 @@ def closed_loop_metrics(episodes: list[dict]) -> dict:
     stats.update(episodes)
     out = {k: float(v) for k, v in stats.compute().items()}
     out["episodes"] = int(out["episodes"])
-    out["SR_lo"], out["SR_hi"] = wilson_interval(sum(bool(e["success"]) for e in episodes),
-                                                 len(episodes))
+    out["SR_lo"], out["SR_hi"] = wilson_interval(
+        sum(bool(e["success"]) for e in episodes), len(episodes)
+    )
     for key in ("net", "flow"):
         times = [t for e in episodes for t in e[f"{key}_times"]]
         out[f"{key}_time_median"] = float(np.median(times)) if times else None
@@ -55,15 +66,19 @@ def compare_arms(spec: PolicySpec) -> list[tuple[str, PolicySpec]]:
     planner modes (its perception kept), or expert vs expert_ni for ``expert`` / ``expert_ni``."""
     if spec.kind == "network":
         if spec.planner_mode is not None:
-            raise ValueError(f"planner_mode={spec.planner_mode} conflicts with closed_loop."
-                             "compare_modes=true, which drives both planner modes; use "
-                             "planner_mode=null")
+            raise ValueError(
+                f"planner_mode={spec.planner_mode} conflicts with closed_loop."
+                "compare_modes=true, which drives both planner modes; use "
+                "planner_mode=null"
+            )
         return [(m, replace(spec, planner_mode=m)) for m in PLANNER_MODES]
     if spec.kind in EXPERT_ARMS:
         return [(k, replace(spec, kind=k)) for k in EXPERT_ARMS]
-    raise ValueError(f"closed_loop.compare_modes=true: {spec.kind} has no interactive / "
-                     "non-interactive counterpart; compare a network checkpoint (f_I vs f_NI) "
-                     "or ckpt=expert (expert vs expert_ni)")
+    raise ValueError(
+        f"closed_loop.compare_modes=true: {spec.kind} has no interactive / "
+        "non-interactive counterpart; compare a network checkpoint (f_I vs f_NI) "
+        "or ckpt=expert (expert vs expert_ni)"
+    )
 
 
 def check_same_episodes(episodes: dict[str, list[dict]], seeds: Sequence[int]) -> None:
@@ -73,8 +88,9 @@ def check_same_episodes(episodes: dict[str, list[dict]], seeds: Sequence[int]) -
     for label, eps in episodes.items():
         got = [int(e["seed"]) for e in eps]
         if got != seeds:
-            raise AssertionError(f"paired comparison: arm {label} drove seeds {got}, expected "
-                                 f"{seeds}")
+            raise AssertionError(
+                f"paired comparison: arm {label} drove seeds {got}, expected {seeds}"
+            )
     worlds = {label: [e["world"] for e in eps] for label, eps in episodes.items()}
     first = next(iter(worlds.values()))
     for label, w in worlds.items():
@@ -82,8 +98,13 @@ def check_same_episodes(episodes: dict[str, list[dict]], seeds: Sequence[int]) -
             raise AssertionError(f"paired comparison: arm {label} drove other world configs")
 
 
-def paired_result(episodes: dict[str, list[dict]], seeds: Sequence[int], n_boot: int = 10000,
-                  seed: int = 0, level: float = 0.95) -> dict:
+def paired_result(
+    episodes: dict[str, list[dict]],
+    seeds: Sequence[int],
+    n_boot: int = 10000,
+    seed: int = 0,
+    level: float = 0.95,
+) -> dict:
     """The paired statistics of two arms {A label: episodes, B label: episodes} on ``seeds``.
 
     Returns {"A", "B" (labels), "seeds", "success_A", "success_B" (per-episode 0 / 1 in seed
@@ -98,20 +119,41 @@ def paired_result(episodes: dict[str, list[dict]], seeds: Sequence[int], n_boot:
     sa, sb = [int(e["success"]) for e in ea], [int(e["success"]) for e in eb]
     mc = mcnemar_exact(sa, sb)
     diff, lo, hi = paired_bootstrap_diff(sa, sb, int(n_boot), int(seed), float(level))
-    return {"A": la, "B": lb, "seeds": [int(s) for s in seeds], "success_A": sa, "success_B": sb,
-            **mc, "SR_A": float(np.mean(sa)), "SR_B": float(np.mean(sb)), "SR_diff": diff,
-            "SR_diff_lo": lo, "SR_diff_hi": hi,
-            "collision_rate_A": float(np.mean([bool(e["collision"]) for e in ea])),
-            "collision_rate_B": float(np.mean([bool(e["collision"]) for e in eb])),
-            "n_boot": int(n_boot), "boot_seed": int(seed), "level": float(level),
-            "test": "McNemar exact two-sided (binomial on b + c); interval: paired bootstrap "
-                    "percentile over episodes"}
+    return {
+        "A": la,
+        "B": lb,
+        "seeds": [int(s) for s in seeds],
+        "success_A": sa,
+        "success_B": sb,
+        **mc,
+        "SR_A": float(np.mean(sa)),
+        "SR_B": float(np.mean(sb)),
+        "SR_diff": diff,
+        "SR_diff_lo": lo,
+        "SR_diff_hi": hi,
+        "collision_rate_A": float(np.mean([bool(e["collision"]) for e in ea])),
+        "collision_rate_B": float(np.mean([bool(e["collision"]) for e in eb])),
+        "n_boot": int(n_boot),
+        "boot_seed": int(seed),
+        "level": float(level),
+        "test": "McNemar exact two-sided (binomial on b + c); interval: paired bootstrap "
+        "percentile over episodes",
+    }
 
 
-def run_paired(arms: list[tuple[str, PolicySpec]], world_cfgs: Sequence[WorldConfig],
-               seeds: Sequence[int], workers: int = 1, max_steps: int | None = None,
-               video_seed: int | None = None, video_dir: str | Path = ".", video_suffix: str = "",
-               n_boot: int = 10000, boot_seed: int = 0, level: float = 0.95) -> dict:
+def run_paired(
+    arms: list[tuple[str, PolicySpec]],
+    world_cfgs: Sequence[WorldConfig],
+    seeds: Sequence[int],
+    workers: int = 1,
+    max_steps: int | None = None,
+    video_seed: int | None = None,
+    video_dir: str | Path = ".",
+    video_suffix: str = "",
+    n_boot: int = 10000,
+    boot_seed: int = 0,
+    level: float = 0.95,
+) -> dict:
     """Drive each arm on the same ``seeds`` (one ``run_closed_loop`` each) and pair them.
 
     Returns {"arms": {label: {"perception", "planner_mode", "metrics"}}, "paired":
@@ -120,14 +162,25 @@ def run_paired(arms: list[tuple[str, PolicySpec]], world_cfgs: Sequence[WorldCon
     to ``episode_<seed><video_suffix>_<label>.mp4``."""
     by_arm: dict[str, list[dict]] = {}
     for label, spec in arms:
-        by_arm[label] = run_closed_loop(spec, world_cfgs, seeds, workers, max_steps, video_seed,
-                                        video_dir, f"{video_suffix}_{label}")
+        by_arm[label] = run_closed_loop(
+            spec,
+            world_cfgs,
+            seeds,
+            workers,
+            max_steps,
+            video_seed,
+            video_dir,
+            f"{video_suffix}_{label}",
+        )
     paired = paired_result(by_arm, seeds, n_boot, boot_seed, level)
     out: dict = {"arms": {}, "paired": paired, "episodes": [], "metrics": {}}
     for label, eps in by_arm.items():
         m = closed_loop_metrics(eps)
-        out["arms"][label] = {"perception": eps[0]["perception"],
-                              "planner_mode": eps[0]["planner_mode"], "metrics": m}
+        out["arms"][label] = {
+            "perception": eps[0]["perception"],
+            "planner_mode": eps[0]["planner_mode"],
+            "metrics": m,
+        }
         out["episodes"] += [{**e, "arm": label} for e in eps]
         out["metrics"].update({f"{label}/{k}": v for k, v in m.items()})
     out["metrics"].update({f"paired/{k}": paired[k] for k in PAIRED_SCALARS})

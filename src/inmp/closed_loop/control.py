@@ -40,12 +40,20 @@ class TrackerConfig:
     lookahead_min: float = 5.0
     lookahead_max: float = 30.0
     speed_horizon: float = 0.5
-    max_jerk: float = 20.0    # [m/s^3]
+    max_jerk: float = 20.0  # [m/s^3]
 
     def __post_init__(self) -> None:
-        for name in ("lookahead_time", "lookahead_min", "lookahead_max", "speed_horizon", "max_jerk"):
+        for name in (
+            "lookahead_time",
+            "lookahead_min",
+            "lookahead_max",
+            "speed_horizon",
+            "max_jerk",
+        ):
             if getattr(self, name) <= 0:
-                raise ValueError(f"closed_loop.tracker.{name} must be > 0, got {getattr(self, name)}")
+                raise ValueError(
+                    f"closed_loop.tracker.{name} must be > 0, got {getattr(self, name)}"
+                )
 
 
 def plan_to_world(plan: np.ndarray, pose: np.ndarray) -> np.ndarray:
@@ -91,10 +99,20 @@ class PlanTracker:
         v = float(np.hypot(ego[3], ego[4]))
         acc = (self.target_speed(t + c.speed_horizon) - v) / c.speed_horizon
         jerk = c.max_jerk * self.dt
-        acc = float(np.clip(acc, max(ACC_RANGE[0], self._last_acc - jerk),
-                            min(ACC_RANGE[1], self._last_acc + jerk)))
+        acc = float(
+            np.clip(
+                acc,
+                max(ACC_RANGE[0], self._last_acc - jerk),
+                min(ACC_RANGE[1], self._last_acc + jerk),
+            )
+        )
         self._last_acc = acc
         lookahead = float(np.clip(c.lookahead_time * v, c.lookahead_min, c.lookahead_max))
-        steer = float(np.clip(pure_pursuit(np.asarray(ego, np.float64), self.path, lookahead),
-                              -MAX_STEER, MAX_STEER))
+        steer = float(
+            np.clip(
+                pure_pursuit(np.asarray(ego, np.float64), self.path, lookahead),
+                -MAX_STEER,
+                MAX_STEER,
+            )
+        )
         return acc, steer

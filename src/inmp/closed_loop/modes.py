@@ -20,21 +20,25 @@ PLANNER_MODES = ("interactive", "non_interactive")
 def check_perception(value) -> str:
     """``value`` if it is one of PERCEPTIONS, else one ValueError naming the key."""
     if value not in PERCEPTIONS:
-        raise ValueError(f"perception={value!r} must be one of {PERCEPTIONS} (learned: the "
-                         "network's detections; gt: the GT agents' present state, no future)")
+        raise ValueError(
+            f"perception={value!r} must be one of {PERCEPTIONS} (learned: the "
+            "network's detections; gt: the GT agents' present state, no future)"
+        )
     return str(value)
 
 
 def check_planner_mode(value) -> str | None:
     """``value`` if it is None or one of PLANNER_MODES, else one ValueError naming the key."""
     if value is not None and value not in PLANNER_MODES:
-        raise ValueError(f"planner_mode={value!r} must be null (the checkpoint's own) or one of "
-                         f"{PLANNER_MODES}")
+        raise ValueError(
+            f"planner_mode={value!r} must be null (the checkpoint's own) or one of {PLANNER_MODES}"
+        )
     return None if value is None else str(value)
 
 
-def output_suffix(perception: str = "learned", planner_mode: str | None = None,
-                  paired: bool = False) -> str:
+def output_suffix(
+    perception: str = "learned", planner_mode: str | None = None, paired: bool = False
+) -> str:
     """File-name suffix of a mode: "" for learned perception with the checkpoint's own planner;
     then ``_gt``, ``_interactive`` / ``_non_interactive`` and ``_paired`` (both modes), in that
     order, e.g. ``eval_gt_non_interactive.json``, ``eval_paired.json``."""
@@ -57,9 +61,11 @@ def apply_planner_mode(module, mode: str | None) -> str | None:
     net = getattr(module, "net", None)
     if mode is not None:
         if not callable(getattr(net, "set_planner_mode", None)):
-            raise ValueError(f"planner_mode={mode} needs an INMP checkpoint (teacher / student); "
-                             f"{type(module).__name__} has no interactive / non-interactive "
-                             "planner (baselines plan without actors): use planner_mode=null")
+            raise ValueError(
+                f"planner_mode={mode} needs an INMP checkpoint (teacher / student); "
+                f"{type(module).__name__} has no interactive / non-interactive "
+                "planner (baselines plan without actors): use planner_mode=null"
+            )
         net.set_planner_mode(mode)
     cfg = getattr(net, "planner_cfg", None)
     return cfg.get("mode") if isinstance(cfg, dict) else None

@@ -20,9 +20,9 @@ truth (boxes, classes, past tracks) is blanked too, so a planner can only act on
 perceives. ``perception="gt"`` keeps the agents' present-time ground truth (agent_boxes,
 agent_cls, agent_valid, agent_past, agent_past_valid: exactly the dataset's), for planning
 against perfect perception (``InmpModule.plan(batch, perception="gt")``); the future stays
-blanked either way, so no planner ever sees where anyone will be. At the episode start fewer than T past
-frames exist: the window is padded by repeating the first frame (cameras, poses and agents
-alike), i.e. the scene is treated as static before t = 0; its flow is then zero, as the
+blanked either way, so no planner ever sees where anyone will be. At the episode start fewer
+than T past frames exist: the window is padded by repeating the first frame (cameras, poses and
+agents alike), i.e. the scene is treated as static before t = 0; its flow is then zero, as the
 dataset's first frame.
 """
 
@@ -102,9 +102,15 @@ class LiveObserver:
             rng = np.random.default_rng(key)
             cams = render_cameras(self._road, f, f["states"][0], self.rig, self.weather, rng)
             buf, off = encode_frames([cams], self.codec, self.quality)
-            self._images[step] = np.stack([
-                cv2.cvtColor(cv2.imdecode(buf[off[0, c]:off[0, c + 1]], cv2.IMREAD_COLOR),
-                             cv2.COLOR_BGR2RGB) for c in range(len(cams))])
+            self._images[step] = np.stack(
+                [
+                    cv2.cvtColor(
+                        cv2.imdecode(buf[off[0, c] : off[0, c + 1]], cv2.IMREAD_COLOR),
+                        cv2.COLOR_BGR2RGB,
+                    )
+                    for c in range(len(cams))
+                ]
+            )
         return self._images[step]
 
     def _flow_at(self, step: int, r: int, seed: int) -> np.ndarray:
@@ -114,7 +120,10 @@ class LiveObserver:
                 c, (h, w) = self.rig.num_cameras, (self.rig.height, self.rig.width)
                 self._flow[step] = np.zeros((c, 2, h, w), np.float32)
             else:
-                prev, curr = self.camera_images(step - r, seed, r), self.camera_images(step, seed, r)
+                prev, curr = (
+                    self.camera_images(step - r, seed, r),
+                    self.camera_images(step, seed, r),
+                )
                 self._flow[step] = frame_flow(curr, prev, self._flow_preset).astype(np.float32)
         return self._flow[step]
 
@@ -147,10 +156,17 @@ class LiveObserver:
         hd_map = render_hdmap(world.road, self.frames[t0]["states"][0], self.grid)
         # frame_steps: each past frame's identity (its simulation step; the padded start
         # repeats step 0), the key under which inmp.model.streaming caches its lifted map.
-        meta = {"source": "closed_loop", "episode": world.seed, "t0": t0, "weather": self.weather,
-                "scenario": world.cfg.scenario, "frame_steps": list(past)}
-        s = assemble_sample(geom, images, hd_map, self.rig.intrinsics, self.rig.cam_to_ego, flows,
-                            meta)
+        meta = {
+            "source": "closed_loop",
+            "episode": world.seed,
+            "t0": t0,
+            "weather": self.weather,
+            "scenario": world.cfg.scenario,
+            "frame_steps": list(past),
+        }
+        s = assemble_sample(
+            geom, images, hd_map, self.rig.intrinsics, self.rig.cam_to_ego, flows, meta
+        )
         self.timings["assemble"] = time.perf_counter() - t
         self._forget(t0 - span - r)
         return s

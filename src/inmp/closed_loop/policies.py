@@ -46,7 +46,9 @@ from inmp.world.expert import ExpertDriver, LaneKeepingPolicy
 from inmp.world.sim import World
 
 POLICY_KINDS = ("expert", "expert_ni", "lane_keep", "network")
-REFERENCE_KINDS = POLICY_KINDS[:-1]  # privileged drivers: no checkpoint, no perception / planner modes
+REFERENCE_KINDS = POLICY_KINDS[
+    :-1
+]  # privileged drivers: no checkpoint, no perception / planner modes
 
 
 class Policy:
@@ -130,16 +132,26 @@ class NetworkPolicy(Policy):
     episode's earlier frames (INMP networks; ``stream`` is None otherwise, or when off).
     """
 
-    def __init__(self, module, data_cfg: dict, replan_hz: float = 2.0,
-                 weathers: list[str] | None = None, tracker: TrackerConfig | None = None,
-                 device: str = "cpu", name: str = "network", perception: str = "learned",
-                 planner_mode: str | None = None, streaming: bool = True):
+    def __init__(
+        self,
+        module,
+        data_cfg: dict,
+        replan_hz: float = 2.0,
+        weathers: list[str] | None = None,
+        tracker: TrackerConfig | None = None,
+        device: str = "cpu",
+        name: str = "network",
+        perception: str = "learned",
+        planner_mode: str | None = None,
+        streaming: bool = True,
+    ):
         self.perception = check_perception(perception)
         self.planner_mode = apply_planner_mode(module, planner_mode)  # the mode in effect
         self.module, self.data_cfg = module, data_cfg
         self.replan_hz, self.device, self.name = float(replan_hz), device, name
-        self.weathers = list(weathers or (data_cfg.get("synthetic") or {}).get("weathers")
-                             or ["clear_day"])
+        self.weathers = list(
+            weathers or (data_cfg.get("synthetic") or {}).get("weathers") or ["clear_day"]
+        )
         self.tracker_cfg = tracker or TrackerConfig()
         self.use_flow = bool(getattr(getattr(module, "net", None), "use_flow", False))
         sampler = (module.cfg.get("model") or {}).get("sampler") or {}
@@ -151,11 +163,14 @@ class NetworkPolicy(Policy):
         super().reset(world)
         every = world.cfg.sim_hz / self.replan_hz
         if self.replan_hz <= 0 or abs(every - round(every)) > 1e-6:
-            raise ValueError(f"closed_loop.replan_hz={self.replan_hz} must divide the simulation "
-                             f"rate sim_hz={world.cfg.sim_hz} (e.g. 2, 5 or 10)")
+            raise ValueError(
+                f"closed_loop.replan_hz={self.replan_hz} must divide the simulation "
+                f"rate sim_hz={world.cfg.sim_hz} (e.g. 2, 5 or 10)"
+            )
         self.every = int(round(every))
-        self.observer = LiveObserver(self.data_cfg, episode_weather(self.weathers, world.seed),
-                                     self.perception)
+        self.observer = LiveObserver(
+            self.data_cfg, episode_weather(self.weathers, world.seed), self.perception
+        )
         self.tracker = PlanTracker(self.tracker_cfg, world.dt)
         self.last: dict = {}
         if self.stream is not None:
@@ -193,8 +208,11 @@ class NetworkPolicy(Policy):
         res = {"plan": plan_to_world(out["ego_plan"].double().numpy(), pose)}
         if "predictions" in out:
             pred = out["predictions"].double().numpy()
-            res["predictions"] = np.stack([plan_to_world(p, pose)[:, :2] for p in pred]) \
-                if len(pred) else np.zeros((0, pred.shape[1], 2))
+            res["predictions"] = (
+                np.stack([plan_to_world(p, pose)[:, :2] for p in pred])
+                if len(pred)
+                else np.zeros((0, pred.shape[1], 2))
+            )
             res["pred_valid"] = out["actor_valid"].numpy()
         if "boxes" in out:
             b = out["boxes"].double().numpy()
@@ -231,8 +249,10 @@ class PolicySpec:
         check_perception(self.perception)
         check_planner_mode(self.planner_mode)
         if self.kind in REFERENCE_KINDS and (self.perception != "learned" or self.planner_mode):
-            raise ValueError(f"{self.kind} is a privileged reference driver (it reads the world's "
-                             "true state): perception / planner_mode apply to networks only")
+            raise ValueError(
+                f"{self.kind} is a privileged reference driver (it reads the world's "
+                "true state): perception / planner_mode apply to networks only"
+            )
         TrackerConfig(**dict(self.tracker))
 
     def __call__(self) -> Policy:
@@ -245,9 +265,15 @@ class PolicySpec:
         from inmp.closed_loop.checkpoint import load_module
 
         module, cfg = load_module(self.ckpt, self.device)
-        return NetworkPolicy(module, cfg["data"], self.replan_hz,
-                             list(self.weathers) if self.weathers else None,
-                             TrackerConfig(**dict(self.tracker)), self.device,
-                             name=str(cfg.get("experiment_name", "network")),
-                             perception=self.perception, planner_mode=self.planner_mode,
-                             streaming=self.streaming)
+        return NetworkPolicy(
+            module,
+            cfg["data"],
+            self.replan_hz,
+            list(self.weathers) if self.weathers else None,
+            TrackerConfig(**dict(self.tracker)),
+            self.device,
+            name=str(cfg.get("experiment_name", "network")),
+            perception=self.perception,
+            planner_mode=self.planner_mode,
+            streaming=self.streaming,
+        )

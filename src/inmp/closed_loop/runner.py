@@ -39,8 +39,12 @@ def _policy(factory: Callable[[], Policy]) -> Policy:
     return _POLICIES[factory]
 
 
-def drive(world: World, policy: Policy, max_steps: int | None = None,
-          on_step: Callable[[World, Policy], None] | None = None) -> dict:
+def drive(
+    world: World,
+    policy: Policy,
+    max_steps: int | None = None,
+    on_step: Callable[[World, Policy], None] | None = None,
+) -> dict:
     """Run one episode of ``policy`` in ``world`` until done (or ``max_steps``); the record."""
     policy.reset(world)
     steps, on_route, t = 0, 0, time.perf_counter()
@@ -81,8 +85,13 @@ def drive(world: World, policy: Policy, max_steps: int | None = None,
     }
 
 
-def run_one(factory: Callable[[], Policy], cfg: WorldConfig, seed: int,
-            max_steps: int | None = None, video_path: str | None = None) -> dict:
+def run_one(
+    factory: Callable[[], Policy],
+    cfg: WorldConfig,
+    seed: int,
+    max_steps: int | None = None,
+    video_path: str | None = None,
+) -> dict:
     """One episode in this process (pool job); writes an mp4 to ``video_path`` if given."""
     policy = _policy(factory)
     world = World(cfg, seed)
@@ -103,10 +112,16 @@ def _init_worker() -> None:
     cv2.setNumThreads(1)
 
 
-def run_closed_loop(policy_factory: Callable[[], Policy], world_cfgs: Sequence[WorldConfig],
-                    seeds: Sequence[int], workers: int = 1, max_steps: int | None = None,
-                    video_seed: int | None = None, video_dir: str | Path = ".",
-                    video_suffix: str = "") -> list[dict]:
+def run_closed_loop(
+    policy_factory: Callable[[], Policy],
+    world_cfgs: Sequence[WorldConfig],
+    seeds: Sequence[int],
+    workers: int = 1,
+    max_steps: int | None = None,
+    video_seed: int | None = None,
+    video_dir: str | Path = ".",
+    video_suffix: str = "",
+) -> list[dict]:
     """Episode records (see ``drive``) for every seed, in seed order.
 
     policy_factory: picklable, hashable callable returning a fresh Policy (e.g. PolicySpec).
@@ -119,8 +134,11 @@ def run_closed_loop(policy_factory: Callable[[], Policy], world_cfgs: Sequence[W
     seeds = [int(s) for s in seeds]
     jobs = []
     for i, seed in enumerate(seeds):
-        video = str(Path(video_dir) / f"episode_{seed}{video_suffix}.mp4") \
-            if seed == video_seed else None
+        video = (
+            str(Path(video_dir) / f"episode_{seed}{video_suffix}.mp4")
+            if seed == video_seed
+            else None
+        )
         jobs.append((policy_factory, world_cfgs[i % len(world_cfgs)], seed, max_steps, video))
     out: list[dict | None] = [None] * len(jobs)
     bar = tqdm(total=len(jobs), desc="closed loop", unit="ep", dynamic_ncols=True)
@@ -132,16 +150,19 @@ def run_closed_loop(policy_factory: Callable[[], Policy], world_cfgs: Sequence[W
                 bar.update(1)
         else:
             ctx = mp.get_context("spawn")
-            with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=ctx,
-                                     initializer=_init_worker) as pool:
+            with ProcessPoolExecutor(
+                min(workers, len(jobs)), mp_context=ctx, initializer=_init_worker
+            ) as pool:
                 futs = {pool.submit(run_one, *job): i for i, job in enumerate(jobs)}
                 for fut in as_completed(futs):
                     i = futs[fut]
                     try:
                         out[i] = fut.result()
                     except Exception as exc:
-                        raise RuntimeError(f"closed-loop episode seed={seeds[i]} failed: "
-                                           f"{type(exc).__name__}: {exc}") from exc
+                        raise RuntimeError(
+                            f"closed-loop episode seed={seeds[i]} failed: "
+                            f"{type(exc).__name__}: {exc}"
+                        ) from exc
                     bar.update(1)
                     bar.set_postfix(SR=f"{np.mean([o['success'] for o in out if o]):.2f}")
     finally:
@@ -153,5 +174,6 @@ def _checked(fn: Callable, job: tuple) -> dict:
     try:
         return fn(*job)
     except Exception as exc:
-        raise RuntimeError(f"closed-loop episode seed={job[2]} failed: "
-                           f"{type(exc).__name__}: {exc}") from exc
+        raise RuntimeError(
+            f"closed-loop episode seed={job[2]} failed: {type(exc).__name__}: {exc}"
+        ) from exc

@@ -21,11 +21,20 @@ from inmp.world.rig import CameraRig
 from inmp.world.sim import World
 
 WIDTH, BEV_H, CAM_H = 480, 480, 176
-RES = 0.2           # [m / px]
-EGO_ROW = 0.65      # ego's row, as a fraction of the BEV height (more road ahead)
-COLORS = {"bg": (40, 70, 40), "road": (75, 75, 78), "merge": (95, 85, 60), "side": (130, 125, 118),
-          "line": (200, 200, 200), "route": (240, 210, 40), "det": (60, 230, 60),
-          "pred": (60, 210, 230), "plan": (235, 50, 50), "text": (255, 255, 255)}  # RGB
+RES = 0.2  # [m / px]
+EGO_ROW = 0.65  # ego's row, as a fraction of the BEV height (more road ahead)
+COLORS = {
+    "bg": (40, 70, 40),
+    "road": (75, 75, 78),
+    "merge": (95, 85, 60),
+    "side": (130, 125, 118),
+    "line": (200, 200, 200),
+    "route": (240, 210, 40),
+    "det": (60, 230, 60),
+    "pred": (60, 210, 230),
+    "plan": (235, 50, 50),
+    "text": (255, 255, 255),
+}  # RGB
 
 
 def _front_rig() -> CameraRig:
@@ -46,7 +55,11 @@ class BevCanvas:
         c, s = np.cos(self.pose[2]), np.sin(self.pose[2])
         d = np.asarray(xy, np.float64) - self.pose[:2]
         fx, fy = c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]
-        return np.stack([WIDTH / 2 - fy / RES, BEV_H * EGO_ROW - fx / RES], -1).round().astype(np.int32)
+        return (
+            np.stack([WIDTH / 2 - fy / RES, BEV_H * EGO_ROW - fx / RES], -1)
+            .round()
+            .astype(np.int32)
+        )
 
     def poly(self, xy: np.ndarray, color: tuple, filled: bool = True, thickness: int = 1) -> None:
         pts = self.px(xy)[None]
@@ -109,8 +122,9 @@ def draw_frame(world: World, policy: Policy, rig: CameraRig | None = None) -> np
     s = world.status()
     flags = " ".join(k for k in ("collision", "offroad", "goal") if s[k])
     text = f"{policy.name}  t={world.t:4.1f}s  v={np.hypot(ego[3], ego[4]):4.1f}m/s  {flags}"
-    cv2.putText(cv.img, text, (8, BEV_H - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.5, COLORS["text"], 1,
-                cv2.LINE_AA)
+    cv2.putText(
+        cv.img, text, (8, BEV_H - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.5, COLORS["text"], 1, cv2.LINE_AA
+    )
     weather = getattr(getattr(policy, "observer", None), "weather", "clear_day")
     cam = render_cameras(road, agents, ego, rig or _front_rig(), weather)[0]
     return np.concatenate([cam, cv.img], 0)
@@ -127,9 +141,12 @@ class EpisodeVideo:
     def add(self, world: World, policy: Policy) -> None:
         frame = draw_frame(world, policy, self.rig)
         if self.writer is None:
-            self.writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*"mp4v"),
-                                          float(world.cfg.sim_hz),
-                                          (frame.shape[1], frame.shape[0]))
+            self.writer = cv2.VideoWriter(
+                str(self.path),
+                cv2.VideoWriter_fourcc(*"mp4v"),
+                float(world.cfg.sim_hz),
+                (frame.shape[1], frame.shape[0]),
+            )
             if not self.writer.isOpened():
                 raise RuntimeError(f"cv2.VideoWriter cannot write {self.path} (mp4v codec)")
         self.writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))

@@ -49,8 +49,11 @@ def split_seeds(splits: dict, split: str) -> list[int]:
 def generation_config(image_size: list, grid: dict, synthetic: dict) -> dict:
     """The part of the data config that determines the stored episodes (the cache key)."""
     keys = ("worlds", "world_weights", "weathers", "codec", "jpeg_quality")
-    return {"image_size": [int(s) for s in image_size], "grid": dict(grid),
-            **{k: synthetic.get(k) for k in keys}}
+    return {
+        "image_size": [int(s) for s in image_size],
+        "grid": dict(grid),
+        **{k: synthetic.get(k) for k in keys},
+    }
 
 
 class InmpDataModule(L.LightningDataModule):
@@ -66,15 +69,29 @@ class InmpDataModule(L.LightningDataModule):
     flow_preset, **nuscenes)`` (dataroot, version, ...; keys here override the shared ones).
     """
 
-    def __init__(self, source: str = "synthetic", cache_dir: str = "~/.cache/inmp",
-                 image_size: list = (128, 352), grid: dict | None = None, window: dict | None = None,
-                 flow: bool = False, flow_preset: str = "ultrafast", batch_size: int = 8,
-                 num_workers: int = 0, pin_memory: bool = False, persistent_workers: bool = True,
-                 seed: int = 0, synthetic: dict | None = None, nuscenes: dict | None = None,
-                 episode_generator: Callable | None = None):
+    def __init__(
+        self,
+        source: str = "synthetic",
+        cache_dir: str = "~/.cache/inmp",
+        image_size: list = (128, 352),
+        grid: dict | None = None,
+        window: dict | None = None,
+        flow: bool = False,
+        flow_preset: str = "ultrafast",
+        batch_size: int = 8,
+        num_workers: int = 0,
+        pin_memory: bool = False,
+        persistent_workers: bool = True,
+        seed: int = 0,
+        synthetic: dict | None = None,
+        nuscenes: dict | None = None,
+        episode_generator: Callable | None = None,
+    ):
         super().__init__()
         if source not in DATASET_BUILDERS:
-            raise ValueError(f"data.source must be one of {sorted(DATASET_BUILDERS)}, got {source!r}")
+            raise ValueError(
+                f"data.source must be one of {sorted(DATASET_BUILDERS)}, got {source!r}"
+            )
         self.source = source
         self.cache_dir = cache_dir
         self.image_size = [int(s) for s in _plain(image_size)]
@@ -115,12 +132,17 @@ class InmpDataModule(L.LightningDataModule):
         return EpisodeStore(self.cache_dir, gen, generator=self.episode_generator)
 
     def prepare_data(self) -> None:
-        """Generate the episode store (and the flow cache iff flow); Lightning runs it on local rank 0."""
+        """Generate the episode store (and the flow cache iff flow); Lightning runs it on local
+        rank 0."""
         if self.source != "synthetic":
             return
         store = self.episode_store()
-        seeds = [s for sp in SPLITS if sp in self.synthetic.get("splits", {})
-                 for s in split_seeds(self.synthetic["splits"], sp)]
+        seeds = [
+            s
+            for sp in SPLITS
+            if sp in self.synthetic.get("splits", {})
+            for s in split_seeds(self.synthetic["splits"], sp)
+        ]
         workers = int(self.synthetic.get("gen_workers", 1))
         store.ensure(seeds, workers)
         if self.flow:
@@ -131,7 +153,12 @@ class InmpDataModule(L.LightningDataModule):
 
     def setup(self, stage: str | None = None) -> None:
         self.per_device_batch_size  # noqa: B018 - raise early on a bad global batch size
-        wanted = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",), "predict": ("test",)}
+        wanted = {
+            "fit": ("train", "val"),
+            "validate": ("val",),
+            "test": ("test",),
+            "predict": ("test",),
+        }
         for split in wanted.get(stage, SPLITS):
             if split not in self.datasets:
                 self.datasets[split] = DATASET_BUILDERS[self.source](self, split)
@@ -142,16 +169,23 @@ class InmpDataModule(L.LightningDataModule):
         ds = self.datasets[split]
         ws = self.world_size()
         rank = self.trainer.global_rank if ws > 1 else 0
-        kw: dict = dict(batch_size=self.per_device_batch_size, collate_fn=collate,
-                        num_workers=self.num_workers, pin_memory=self.pin_memory,
-                        persistent_workers=self.persistent_workers, drop_last=train)
+        kw: dict = dict(
+            batch_size=self.per_device_batch_size,
+            collate_fn=collate,
+            num_workers=self.num_workers,
+            pin_memory=self.pin_memory,
+            persistent_workers=self.persistent_workers,
+            drop_last=train,
+        )
         if train:  # resumable mid-epoch (inmp.data.resume), on one device and under DDP
-            sampler = ResumableSampler(ds, num_replicas=ws, rank=rank, shuffle=True,
-                                       seed=self.seed, drop_last=True)
+            sampler = ResumableSampler(
+                ds, num_replicas=ws, rank=rank, shuffle=True, seed=self.seed, drop_last=True
+            )
             return ResumableDataLoader(ds, sampler=sampler, progress=self._train_progress, **kw)
         if ws > 1:
-            kw["sampler"] = DistributedSampler(ds, num_replicas=ws, rank=rank, shuffle=False,
-                                               seed=self.seed, drop_last=False)
+            kw["sampler"] = DistributedSampler(
+                ds, num_replicas=ws, rank=rank, shuffle=False, seed=self.seed, drop_last=False
+            )
         return DataLoader(ds, **kw)
 
     def _train_progress(self) -> tuple[int, int]:
@@ -159,7 +193,10 @@ class InmpDataModule(L.LightningDataModule):
         loop = getattr(getattr(self, "trainer", None), "fit_loop", None)
         if loop is None:
             return 0, 0
-        return loop.epoch_progress.current.processed, loop.epoch_loop.batch_progress.current.completed
+        return (
+            loop.epoch_progress.current.processed,
+            loop.epoch_loop.batch_progress.current.completed,
+        )
 
     def train_dataloader(self) -> DataLoader:
         return self._loader("train", train=True)
@@ -174,16 +211,26 @@ class InmpDataModule(L.LightningDataModule):
 def _build_synthetic(dm: InmpDataModule, split: str) -> Dataset:
     from inmp.data.synthetic import SyntheticDataset
 
-    return SyntheticDataset(dm.episode_store(), split_seeds(dm.synthetic.get("splits", {}), split),
-                            dm.window, flow=dm.flow, flow_preset=dm.flow_preset,
-                            cache_size=int(dm.synthetic.get("cache_size", 8)))
+    return SyntheticDataset(
+        dm.episode_store(),
+        split_seeds(dm.synthetic.get("splits", {}), split),
+        dm.window,
+        flow=dm.flow,
+        flow_preset=dm.flow_preset,
+        cache_size=int(dm.synthetic.get("cache_size", 8)),
+    )
 
 
 def _build_nuscenes(dm: InmpDataModule, split: str) -> Dataset:
     from inmp.data.nuscenes import NuScenesDataset
 
-    common = {"image_size": dm.image_size, "grid": dm.grid, "window": dm.window, "flow": dm.flow,
-              "flow_preset": dm.flow_preset}
+    common = {
+        "image_size": dm.image_size,
+        "grid": dm.grid,
+        "window": dm.window,
+        "flow": dm.flow,
+        "flow_preset": dm.flow_preset,
+    }
     return NuScenesDataset(split=split, **{**common, **dm.nuscenes})
 
 

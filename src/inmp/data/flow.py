@@ -21,8 +21,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from inmp.data.store import (EpisodeStore, StoreError, read_sidecar, run_parallel, warn_regenerating,
-                             write_entry)
+from inmp.data.store import (
+    EpisodeStore,
+    StoreError,
+    read_sidecar,
+    run_parallel,
+    warn_regenerating,
+    write_entry,
+)
 
 FLOW_VERSION = 1
 # Stored flow is rounded to 1/16 px (error <= 1/32 px, far below DIS's accuracy): the float16
@@ -42,7 +48,8 @@ def make_dis(preset: str = "ultrafast") -> cv2.DISOpticalFlow:
 
 
 def backward_flow(curr: np.ndarray, prev: np.ndarray, preset: str = "ultrafast") -> np.ndarray:
-    """O_t of eq. 2 from RGB frames I_t = curr, I_{t-1} = prev ([H, W, 3] uint8) -> [2, H, W] float32.
+    """O_t of eq. 2 from RGB frames I_t = curr, I_{t-1} = prev ([H, W, 3] uint8) -> [2, H, W]
+    float32.
 
     A fresh DIS object per pair (~10 us): a reused one carries state between calls, which made
     the flow of a frame depend on what was computed before it (~0.1 px)."""
@@ -55,8 +62,12 @@ def frame_flow(curr: np.ndarray, prev: np.ndarray, preset: str = "ultrafast") ->
     """Backward flow of every camera, rounded to FLOW_QUANTUM (what the caches store).
 
     curr, prev: [C, H, W, 3] uint8 -> [C, 2, H, W] float16."""
-    o = np.stack([backward_flow(np.ascontiguousarray(c), np.ascontiguousarray(p), preset)
-                  for c, p in zip(curr, prev)])
+    o = np.stack(
+        [
+            backward_flow(np.ascontiguousarray(c), np.ascontiguousarray(p), preset)
+            for c, p in zip(curr, prev)
+        ]
+    )
     return (np.round(o / FLOW_QUANTUM) * FLOW_QUANTUM).astype(np.float16)
 
 
@@ -77,8 +88,12 @@ def _write_flow(path: Path, store: EpisodeStore, seed: int, preset: str) -> None
     cv2.setNumThreads(1)
     se = store.load(seed)
     flow = episode_flow([se.frames(k) for k in range(se.num_frames)], preset)
-    write_entry(path, {f"k{k}": f for k, f in enumerate(flow)}, {"seed": seed, "num_frames": len(flow)},
-                level=6)
+    write_entry(
+        path,
+        {f"k{k}": f for k, f in enumerate(flow)},
+        {"seed": seed, "num_frames": len(flow)},
+        level=6,
+    )
 
 
 class FlowStore:
@@ -87,7 +102,9 @@ class FlowStore:
     def __init__(self, store: EpisodeStore, preset: str = "ultrafast"):
         make_dis(preset)  # validates the preset name early
         self.store, self.preset = store, preset
-        text = json.dumps({"store": store.key, "preset": preset, "version": FLOW_VERSION}, sort_keys=True)
+        text = json.dumps(
+            {"store": store.key, "preset": preset, "version": FLOW_VERSION}, sort_keys=True
+        )
         self.key = hashlib.sha1(text.encode()).hexdigest()[:16]
         self.dir = store.dir / f"flow_{self.key}"
 

@@ -43,9 +43,26 @@ from inmp.data.windows import WindowConfig, resample_route, select_agents, wrap
 from inmp.grid import BevGrid
 from inmp.world.rig import CameraRig
 
-TABLES = ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map", "sample",
-          "sample_annotation", "sample_data", "scene", "sensor", "visibility")
-_NOT_PEDESTRIAN = ("human.pedestrian.stroller", "human.pedestrian.wheelchair", "human.pedestrian.personal_mobility")
+TABLES = (
+    "attribute",
+    "calibrated_sensor",
+    "category",
+    "ego_pose",
+    "instance",
+    "log",
+    "map",
+    "sample",
+    "sample_annotation",
+    "sample_data",
+    "scene",
+    "sensor",
+    "visibility",
+)
+_NOT_PEDESTRIAN = (
+    "human.pedestrian.stroller",
+    "human.pedestrian.wheelchair",
+    "human.pedestrian.personal_mobility",
+)
 
 
 def category_to_class(name: str) -> int:
@@ -60,22 +77,32 @@ def category_to_class(name: str) -> int:
 def check_dataroot(dataroot: str | Path, version: str) -> Path:
     """Raise FileNotFoundError naming what is missing from a nuScenes dataroot."""
     root = Path(dataroot)
-    layout = f"{version}/ (the 13 JSON tables), samples/CAM_*/ (images) and maps/ (map masks, expansion/)"
+    layout = (
+        f"{version}/ (the 13 JSON tables), samples/CAM_*/ (images) and maps/ "
+        "(map masks, expansion/)"
+    )
     if not root.is_dir():
-        raise FileNotFoundError(f"data.nuscenes.dataroot {str(root)!r} does not exist; it must hold "
-                                f"{layout} (set NUSCENES_ROOT or data.nuscenes.dataroot=...)")
+        raise FileNotFoundError(
+            f"data.nuscenes.dataroot {str(root)!r} does not exist; it must hold "
+            f"{layout} (set NUSCENES_ROOT or data.nuscenes.dataroot=...)"
+        )
     if not (root / version).is_dir():
-        raise FileNotFoundError(f"data.nuscenes.version: {root / version} does not exist; {root} must hold {layout}")
+        raise FileNotFoundError(
+            f"data.nuscenes.version: {root / version} does not exist; {root} must hold {layout}"
+        )
     for t in TABLES:
         if not (root / version / f"{t}.json").is_file():
-            raise FileNotFoundError(f"nuScenes table {root / version / (t + '.json')} is missing "
-                                    f"(a {version} download has all 13: {', '.join(TABLES)})")
+            raise FileNotFoundError(
+                f"nuScenes table {root / version / (t + '.json')} is missing "
+                f"(a {version} download has all 13: {', '.join(TABLES)})"
+            )
     return root
 
 
 @functools.lru_cache(maxsize=2)
 def load_nuscenes(dataroot: str, version: str):
-    """The devkit database, loaded once per (dataroot, version) per process (train + val share it)."""
+    """The devkit database, loaded once per (dataroot, version) per process (train + val share
+    it)."""
     from nuscenes.nuscenes import NuScenes
 
     check_dataroot(dataroot, version)
@@ -83,14 +110,17 @@ def load_nuscenes(dataroot: str, version: str):
 
 
 def split_scenes(version: str, split: str) -> list[str]:
-    """Scene names of a devkit split; "train"/"val" on a v1.0-mini version mean mini_train/mini_val."""
+    """Scene names of a devkit split; "train"/"val" on a v1.0-mini version mean
+    mini_train/mini_val."""
     from nuscenes.utils.splits import create_splits_scenes
 
     splits = create_splits_scenes()
     if version.endswith("mini") and split in ("train", "val"):
         split = f"mini_{split}"
     if split not in splits:
-        raise ValueError(f"data.split {split!r} is not a nuScenes split; choose from {sorted(splits)}")
+        raise ValueError(
+            f"data.split {split!r} is not a nuScenes split; choose from {sorted(splits)}"
+        )
     return splits[split]
 
 
@@ -120,19 +150,43 @@ class NuScenesDataset(torch.utils.data.Dataset):
     datamodule's split names to devkit ones (e.g. {"test": "val"}; unnamed ones pass through).
     """
 
-    def __init__(self, dataroot: str, version: str = "v1.0-trainval", split: str = "train",
-                 image_size: tuple[int, int] = (128, 352), grid: dict | None = None, max_agents: int = 32,
-                 past: int = 5, future: int = 8, flow: bool = False, flow_preset: str = "ultrafast",
-                 map_layers: tuple[str, ...] = DEFAULT_LAYERS, route_points: int = 20, route_spacing: float = 3.0,
-                 agent_margin: float = 2.0, command_threshold: float = 2.0, ego_centre_offset: float = 1.5,
-                 ego_size: tuple[float, float] = (1.85, 4.084), min_visibility: int = 1,
-                 window: dict | None = None, splits: dict | None = None):
+    def __init__(
+        self,
+        dataroot: str,
+        version: str = "v1.0-trainval",
+        split: str = "train",
+        image_size: tuple[int, int] = (128, 352),
+        grid: dict | None = None,
+        max_agents: int = 32,
+        past: int = 5,
+        future: int = 8,
+        flow: bool = False,
+        flow_preset: str = "ultrafast",
+        map_layers: tuple[str, ...] = DEFAULT_LAYERS,
+        route_points: int = 20,
+        route_spacing: float = 3.0,
+        agent_margin: float = 2.0,
+        command_threshold: float = 2.0,
+        ego_centre_offset: float = 1.5,
+        ego_size: tuple[float, float] = (1.85, 4.084),
+        min_visibility: int = 1,
+        window: dict | None = None,
+        splits: dict | None = None,
+    ):
         self.dataroot, self.version = str(dataroot), version
         self.image_size = (int(image_size[0]), int(image_size[1]))
         self.grid = BevGrid(**(grid or {}))
-        self.window = WindowConfig(**{"past": past, "future": future, "max_agents": max_agents,
-                                      "route_points": route_points, "route_spacing": route_spacing,
-                                      "agent_margin": agent_margin, **(window or {})})
+        self.window = WindowConfig(
+            **{
+                "past": past,
+                "future": future,
+                "max_agents": max_agents,
+                "route_points": route_points,
+                "route_spacing": route_spacing,
+                "agent_margin": agent_margin,
+                **(window or {}),
+            }
+        )
         past, future = self.window.past, self.window.future
         self.flow, self.flow_preset, self.map_layers = bool(flow), flow_preset, tuple(map_layers)
         self.command_threshold, self.min_visibility = command_threshold, int(min_visibility)
@@ -141,21 +195,28 @@ class NuScenesDataset(torch.utils.data.Dataset):
         self.centre[0, 3] = ego_centre_offset
         scenes = set(split_scenes(version, (splits or {}).get(split, split)))
         self.nusc = load_nuscenes(self.dataroot, version)
-        self.windows: list[list[str]] = []  # per window: the past + future sample tokens, t0 at past-1
+        self.windows: list[
+            list[str]
+        ] = []  # per window: the past + future sample tokens, t0 at past-1
         for scene in self.nusc.scene:
             if scene["name"] in scenes:
                 tokens = self._scene_samples(scene)
                 span = past + future
-                self.windows += [tokens[k: k + span] for k in range(len(tokens) - span + 1)]
+                self.windows += [tokens[k : k + span] for k in range(len(tokens) - span + 1)]
         if not self.windows:
-            raise ValueError(f"nuScenes {version} split {split!r} at {dataroot} has no scene with "
-                             f"{past + future} keyframes (the split's scenes are not in this version?)")
+            raise ValueError(
+                f"nuScenes {version} split {split!r} at {dataroot} has no scene with "
+                f"{past + future} keyframes (the split's scenes are not in this version?)"
+            )
         self._tracks: dict[str, dict[str, str]] = {}  # instance -> sample -> annotation
         for ann in self.nusc.sample_annotation:
             self._tracks.setdefault(ann["instance_token"], {})[ann["sample_token"]] = ann["token"]
-        # built here, not lazily, so DataLoader workers inherit them (a map JSON takes seconds to parse)
-        self._maps = {loc: MapRaster(load_nuscenes_map(self.dataroot, loc), self.map_layers, self.grid)
-                      for loc in sorted({self._location(w[0]) for w in self.windows})}
+        # built here, not lazily, so DataLoader workers inherit them (a map JSON takes seconds to
+        # parse)
+        self._maps = {
+            loc: MapRaster(load_nuscenes_map(self.dataroot, loc), self.map_layers, self.grid)
+            for loc in sorted({self._location(w[0]) for w in self.windows})
+        }
 
     def _scene_samples(self, scene: dict) -> list[str]:
         """The scene's keyframe tokens in time order; checks that each has the 6 cameras."""
@@ -165,8 +226,10 @@ class NuScenesDataset(torch.utils.data.Dataset):
             missing = [c for c in CAMERA_NAMES if c not in rec["data"]]
             if missing or "LIDAR_TOP" not in rec["data"]:
                 raise ContractError(
-                    f"nuScenes sample {tok} of {scene['name']} lacks {missing or ['LIDAR_TOP']}; the rig must "
-                    f"have exactly {len(CAMERA_NAMES)} cameras ({', '.join(CAMERA_NAMES)}) and LIDAR_TOP")
+                    f"nuScenes sample {tok} of {scene['name']} lacks {missing or ['LIDAR_TOP']}; "
+                    f"the rig must have exactly {len(CAMERA_NAMES)} cameras "
+                    f"({', '.join(CAMERA_NAMES)}) and LIDAR_TOP"
+                )
             out.append(tok)
             tok = rec["next"]
         return out
@@ -183,13 +246,24 @@ class NuScenesDataset(torch.utils.data.Dataset):
         rel = ego_from_world @ world_from_ego
         rel[t - 1] = np.eye(4)
         images, intrinsics, cam_to_ego = self._cameras(samples[:t])
-        d = {"images": images, "intrinsics": intrinsics, "cam_to_ego": cam_to_ego, "ego_past_poses": rel[:t],
-             "hd_map": self._maps[self._location(tokens[t - 1])].render(world_from_ego[t - 1]),
-             **self._agents(tokens, ego_from_world), **self._ego(samples, rel)}
+        d = {
+            "images": images,
+            "intrinsics": intrinsics,
+            "cam_to_ego": cam_to_ego,
+            "ego_past_poses": rel[:t],
+            "hd_map": self._maps[self._location(tokens[t - 1])].render(world_from_ego[t - 1]),
+            **self._agents(tokens, ego_from_world),
+            **self._ego(samples, rel),
+        }
         if self.flow:
             d["flow"] = self._flow(samples[0], images)
         scene = self.nusc.get("scene", samples[t - 1]["scene_token"])["name"]
-        meta = {"source": "nuscenes", "episode": scene, "t0": tokens[t - 1], "sample_token": tokens[t - 1]}
+        meta = {
+            "source": "nuscenes",
+            "episode": scene,
+            "t0": tokens[t - 1],
+            "sample_token": tokens[t - 1],
+        }
         sample = numpy_to_sample(d, meta)
         # numpy_to_sample's np.ascontiguousarray turns 0-d fields into shape [1]
         sample.ego_speed, sample.command = sample.ego_speed.reshape(()), sample.command.reshape(())
@@ -201,15 +275,21 @@ class NuScenesDataset(torch.utils.data.Dataset):
         return pose_matrix(self.nusc.get("ego_pose", sd["ego_pose_token"])) @ self.centre
 
     def _cameras(self, samples: list[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """images [T, C, 3, H, W] uint8 RGB resized; K [C, 3, 3] rescaled; cam_to_ego [C, 4, 4] (t0's rig)."""
+        """images [T, C, 3, H, W] uint8 RGB resized; K [C, 3, 3] rescaled; cam_to_ego [C, 4, 4]
+        (t0's rig)."""
         h, w = self.image_size
         images = np.stack([[self._image(s["data"][c]) for c in CAMERA_NAMES] for s in samples])
         ks, ts = [], []
         for c in CAMERA_NAMES:
             sd = self.nusc.get("sample_data", samples[-1]["data"][c])
             cs = self.nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
-            rig = CameraRig((c,), np.asarray(cs["camera_intrinsic"])[None], pose_matrix(cs)[None],
-                            sd["height"], sd["width"]).rescaled(h, w)
+            rig = CameraRig(
+                (c,),
+                np.asarray(cs["camera_intrinsic"])[None],
+                pose_matrix(cs)[None],
+                sd["height"],
+                sd["width"],
+            ).rescaled(h, w)
             ks.append(rig.intrinsics[0])
             ts.append(np.linalg.inv(self.centre) @ rig.cam_to_ego[0])
         return images, np.stack(ks), np.stack(ts)
@@ -218,7 +298,9 @@ class NuScenesDataset(torch.utils.data.Dataset):
         path = self.nusc.get_sample_data_path(sd_token)
         bgr = cv2.imread(path, cv2.IMREAD_COLOR)
         if bgr is None:
-            raise FileNotFoundError(f"nuScenes image {path} is missing or unreadable (samples/ incomplete?)")
+            raise FileNotFoundError(
+                f"nuScenes image {path} is missing or unreadable (samples/ incomplete?)"
+            )
         h, w = self.image_size
         if bgr.shape[:2] != (h, w):
             bgr = cv2.resize(bgr, (w, h), interpolation=cv2.INTER_AREA)
@@ -231,13 +313,27 @@ class NuScenesDataset(torch.utils.data.Dataset):
     def _agents(self, tokens: list[str], ego_from_world: np.ndarray) -> dict[str, np.ndarray]:
         """agent_boxes / cls / valid and past / future tracks of the agents annotated at t0."""
         cfg, t = self.window, self.window.past
-        anns = [self.nusc.get("sample_annotation", a) for a in self.nusc.get("sample", tokens[t - 1])["anns"]]
-        anns = [a for a in anns if category_to_class(a["category_name"])
-                and int(a["visibility_token"] or 0) >= self.min_visibility]
-        poses = np.stack([ego_from_world @ pose_matrix(a) for a in anns]) if anns else np.zeros((0, 4, 4))
+        anns = [
+            self.nusc.get("sample_annotation", a)
+            for a in self.nusc.get("sample", tokens[t - 1])["anns"]
+        ]
+        anns = [
+            a
+            for a in anns
+            if category_to_class(a["category_name"])
+            and int(a["visibility_token"] or 0) >= self.min_visibility
+        ]
+        poses = (
+            np.stack([ego_from_world @ pose_matrix(a) for a in anns])
+            if anns
+            else np.zeros((0, 4, 4))
+        )
         # select_agents skips row 0 (the synthetic source's ego): prepend a placeholder
         xy = np.concatenate([np.zeros((1, 2)), poses[:, :2, 3]])
-        sel = select_agents(xy, np.ones(len(xy), bool), self.grid, cfg.agent_margin, cfg.max_agents) - 1
+        sel = (
+            select_agents(xy, np.ones(len(xy), bool), self.grid, cfg.agent_margin, cfg.max_agents)
+            - 1
+        )
         n, k = cfg.max_agents, len(sel)
         boxes = np.zeros((n, 7))
         cls = np.zeros(n, np.int64)
@@ -252,11 +348,19 @@ class NuScenesDataset(torch.utils.data.Dataset):
             inst = self._tracks[a["instance_token"]]
             for j, s in enumerate(tokens):
                 if s in inst:
-                    track[r, j] = xyyaw(ego_from_world @ pose_matrix(self.nusc.get("sample_annotation", inst[s])))
+                    track[r, j] = xyyaw(
+                        ego_from_world @ pose_matrix(self.nusc.get("sample_annotation", inst[s]))
+                    )
                     valid[r, j] = True
-        return {"agent_boxes": boxes, "agent_cls": cls, "agent_valid": np.arange(n) < k,
-                "agent_past": track[:, :t], "agent_past_valid": valid[:, :t],
-                "agent_future": track[:, t:], "agent_future_valid": valid[:, t:]}
+        return {
+            "agent_boxes": boxes,
+            "agent_cls": cls,
+            "agent_valid": np.arange(n) < k,
+            "agent_past": track[:, :t],
+            "agent_past_valid": valid[:, :t],
+            "agent_future": track[:, t:],
+            "agent_future_valid": valid[:, t:],
+        }
 
     def _ego(self, samples: list[dict], rel: np.ndarray) -> dict[str, np.ndarray]:
         """ego_past / ego_future / speed / size / route / command from the keyframe poses."""
@@ -271,16 +375,31 @@ class NuScenesDataset(torch.utils.data.Dataset):
         last = future[-1]
         reach = cfg.route_points * cfg.route_spacing
         tip = last[:2] + reach * np.array([np.cos(last[2]), np.sin(last[2])])
-        route = resample_route(np.vstack([np.zeros(2), future[:, :2], tip]), cfg.route_points, cfg.route_spacing)
+        route = resample_route(
+            np.vstack([np.zeros(2), future[:, :2], tip]), cfg.route_points, cfg.route_spacing
+        )
         lateral = last[1]
-        command = (COMMANDS.index("left") if lateral > self.command_threshold
-                   else COMMANDS.index("right") if lateral < -self.command_threshold else COMMANDS.index("follow"))
-        return {"ego_past": traj[:t], "ego_future": future, "ego_speed": np.array(speed),
-                "ego_size": self.ego_size, "route": route, "command": np.array(command)}
+        command = (
+            COMMANDS.index("left")
+            if lateral > self.command_threshold
+            else COMMANDS.index("right")
+            if lateral < -self.command_threshold
+            else COMMANDS.index("follow")
+        )
+        return {
+            "ego_past": traj[:t],
+            "ego_future": future,
+            "ego_speed": np.array(speed),
+            "ego_size": self.ego_size,
+            "route": route,
+            "command": np.array(command),
+        }
 
     def _flow(self, first: dict, images: np.ndarray) -> np.ndarray:
-        """Backward DIS flow [T, C, 2, H, W]; frame 0 uses the keyframe before the window (zero at a scene start)."""
+        """Backward DIS flow [T, C, 2, H, W]; frame 0 uses the keyframe before the window (zero at
+        a scene start)."""
         from inmp.data.flow import backward_flow
+
         prev = None
         if first["prev"]:
             before = self.nusc.get("sample", first["prev"])
@@ -291,5 +410,7 @@ class NuScenesDataset(torch.utils.data.Dataset):
             for c in range(len(CAMERA_NAMES)):
                 if k > 0 or prev is not None:
                     p = hwc[k - 1, c] if k > 0 else prev[c].transpose(1, 2, 0)
-                    out[k, c] = backward_flow(np.ascontiguousarray(hwc[k, c]), np.ascontiguousarray(p), self.flow_preset)
+                    out[k, c] = backward_flow(
+                        np.ascontiguousarray(hwc[k, c]), np.ascontiguousarray(p), self.flow_preset
+                    )
         return out

@@ -151,7 +151,9 @@ def _validate(s: Sample, batched: bool, num_cameras: int) -> None:
         if v is None and name == "flow":
             continue
         if not isinstance(v, torch.Tensor):
-            raise ContractError(f"{where}.{name} must be a torch.Tensor, got {type(v).__name__}{origin}")
+            raise ContractError(
+                f"{where}.{name} must be a torch.Tensor, got {type(v).__name__}{origin}"
+            )
         want = (("B",) if batched else ()) + dims
         if v.dim() != len(want):
             raise ContractError(

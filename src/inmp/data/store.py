@@ -81,7 +81,12 @@ def write_entry(path: Path, arrays: dict[str, np.ndarray], meta: dict, level: in
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-        side = {"size": path.stat().st_size, "sha1": _sha1_file(path), "format": FORMAT_VERSION, **meta}
+        side = {
+            "size": path.stat().st_size,
+            "sha1": _sha1_file(path),
+            "format": FORMAT_VERSION,
+            **meta,
+        }
         tmp_side.write_text(json.dumps(side, default=_json_default))
         os.replace(tmp_side, sidecar(path))
     except OSError as exc:
@@ -96,17 +101,22 @@ def write_entry(path: Path, arrays: dict[str, np.ndarray], meta: dict, level: in
 def _disk_full_message(path: Path, arrays: dict[str, np.ndarray]) -> str:
     need = sum(np.asanyarray(a).nbytes for a in arrays.values())  # upper bound: before deflate
     free = shutil.disk_usage(path.parent).free
-    return (f"no space left on the device of {path.parent} while writing {path.name}: it needs up "
-            f"to {need / 1e6:.1f} MB (uncompressed), {free / 1e6:.1f} MB are free. Free some space "
-            "or put the cache on another disk (INMP_CACHE_DIR or data.cache_dir)")
+    return (
+        f"no space left on the device of {path.parent} while writing {path.name}: it needs up "
+        f"to {need / 1e6:.1f} MB (uncompressed), {free / 1e6:.1f} MB are free. Free some space "
+        "or put the cache on another disk (INMP_CACHE_DIR or data.cache_dir)"
+    )
 
 
 def warn_regenerating(paths: Iterable[Path]) -> None:
     """Log every entry that exists on disk but failed its check and is about to be rewritten."""
     for p in paths:
         if p.exists() or sidecar(p).exists():
-            log.warning("cache entry %s is incomplete or corrupt (missing sidecar, or size / sha1 "
-                        "differ from it): regenerating it", p)
+            log.warning(
+                "cache entry %s is incomplete or corrupt (missing sidecar, or size / sha1 "
+                "differ from it): regenerating it",
+                p,
+            )
 
 
 def sidecar(path: Path) -> Path:
@@ -194,11 +204,17 @@ class StoredEpisode:
         return np.unpackbits(self.map_bits[k], count=n).reshape(self.map_shape).astype(np.float32)
 
 
-def encode_frames(frames: Iterable[np.ndarray], codec: str = "jpg", quality: int = 90) -> tuple[np.ndarray, np.ndarray]:
+def encode_frames(
+    frames: Iterable[np.ndarray], codec: str = "jpg", quality: int = 90
+) -> tuple[np.ndarray, np.ndarray]:
     """Encode K frames of [C, H, W, 3] uint8 RGB -> (buffer [bytes] uint8, offsets [K, C+1])."""
     if codec not in ("jpg", "png"):
         raise ValueError(f"image codec must be 'jpg' or 'png', got {codec!r}")
-    params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)] if codec == "jpg" else [cv2.IMWRITE_PNG_COMPRESSION, 3]
+    params = (
+        [cv2.IMWRITE_JPEG_QUALITY, int(quality)]
+        if codec == "jpg"
+        else [cv2.IMWRITE_PNG_COMPRESSION, 3]
+    )
     chunks, offsets, pos = [], [], 0
     for cams in frames:
         row = [pos]
@@ -249,32 +265,60 @@ def _road_from(z) -> RoadGeometry:
             _split(z["lane_pts"], z["lane_len"]), z["lane_width"], z["lane_lines"], names
         )
     ]
-    return RoadGeometry(lanes, _split(z["merge_pts"], z["merge_len"]), _split(z["sidewalk_pts"], z["sidewalk_len"]))
+    return RoadGeometry(
+        lanes, _split(z["merge_pts"], z["merge_len"]), _split(z["sidewalk_pts"], z["sidewalk_len"])
+    )
 
 
 def to_arrays(se: StoredEpisode) -> dict[str, np.ndarray]:
     ep = se.episode
     return {
-        "dt": np.array(ep.dt), "states": ep.states, "valid": ep.valid, "cls": ep.cls,
-        "size": ep.size, "color": ep.color, "route": ep.route, "command": ep.command,
+        "dt": np.array(ep.dt),
+        "states": ep.states,
+        "valid": ep.valid,
+        "cls": ep.cls,
+        "size": ep.size,
+        "color": ep.color,
+        "route": ep.route,
+        "command": ep.command,
         "info": np.array(json.dumps(ep.info, default=_json_default)),
         **_road_arrays(ep.road),
-        "frame_steps": se.frame_steps, "jpeg": se.jpeg, "jpeg_offsets": se.jpeg_offsets,
-        "map_bits": se.map_bits, "map_shape": np.array(se.map_shape, np.int64),
-        "intrinsics": se.intrinsics, "cam_to_ego": se.cam_to_ego,
-        "weather": np.array(se.weather), "seed": np.array(se.seed),
+        "frame_steps": se.frame_steps,
+        "jpeg": se.jpeg,
+        "jpeg_offsets": se.jpeg_offsets,
+        "map_bits": se.map_bits,
+        "map_shape": np.array(se.map_shape, np.int64),
+        "intrinsics": se.intrinsics,
+        "cam_to_ego": se.cam_to_ego,
+        "weather": np.array(se.weather),
+        "seed": np.array(se.seed),
     }
 
 
 def from_arrays(z) -> StoredEpisode:
     ep = Episode(
-        float(z["dt"]), z["states"], z["valid"], z["cls"], z["size"], z["color"], z["route"],
-        z["command"], _road_from(z), json.loads(str(z["info"])),
+        float(z["dt"]),
+        z["states"],
+        z["valid"],
+        z["cls"],
+        z["size"],
+        z["color"],
+        z["route"],
+        z["command"],
+        _road_from(z),
+        json.loads(str(z["info"])),
     )
     return StoredEpisode(
-        ep, z["frame_steps"], z["jpeg"], z["jpeg_offsets"], z["map_bits"],
-        tuple(int(s) for s in z["map_shape"]), z["intrinsics"], z["cam_to_ego"],
-        str(z["weather"]), int(z["seed"]),
+        ep,
+        z["frame_steps"],
+        z["jpeg"],
+        z["jpeg_offsets"],
+        z["map_bits"],
+        tuple(int(s) for s in z["map_shape"]),
+        z["intrinsics"],
+        z["cam_to_ego"],
+        str(z["weather"]),
+        int(z["seed"]),
     )
 
 
@@ -283,8 +327,12 @@ def _write_episode(path: Path, gen_cfg: dict, seed: int, generator: Callable) ->
     cv2.setNumThreads(1)
     se = generator(gen_cfg, seed)
     meta = {
-        "seed": seed, "num_steps": se.episode.num_steps, "num_frames": se.num_frames,
-        "frame_steps": se.frame_steps.tolist(), "dt": se.episode.dt, "weather": se.weather,
+        "seed": seed,
+        "num_steps": se.episode.num_steps,
+        "num_frames": se.num_frames,
+        "frame_steps": se.frame_steps.tolist(),
+        "dt": se.episode.dt,
+        "weather": se.weather,
         "info": se.episode.info,
     }
     write_entry(path, to_arrays(se), meta)
@@ -319,7 +367,9 @@ class EpisodeStore:
             return []  # complete: no lock, no write (the cache may be on a read-only filesystem)
         self.dir.mkdir(parents=True, exist_ok=True)
         if not (self.dir / "config.json").exists():
-            (self.dir / "config.json").write_text(json.dumps(self.gen_cfg, indent=1, sort_keys=True))
+            (self.dir / "config.json").write_text(
+                json.dumps(self.gen_cfg, indent=1, sort_keys=True)
+            )
         with FileLock(str(self.dir / ".lock")):
             todo = self.missing(seeds)
             warn_regenerating(self.path(s) for s in todo)
@@ -333,7 +383,8 @@ class EpisodeStore:
         if side is None:
             raise StoreError(
                 f"episode {seed} is missing or incomplete in {self.dir}; call "
-                f"EpisodeStore.ensure([{seed}]) (InmpDataModule.prepare_data does) to (re)generate it"
+                f"EpisodeStore.ensure([{seed}]) (InmpDataModule.prepare_data does) "
+                "to (re)generate it"
             )
         return side
 
@@ -349,4 +400,3 @@ class EpisodeStore:
 
     def disk_bytes(self, seeds: Iterable[int]) -> int:
         return sum(self.path(s).stat().st_size for s in seeds)
-

@@ -29,12 +29,16 @@ def draw_world(gen_cfg: dict, seed: int) -> tuple[dict, str]:
     """(WorldConfig kwargs, weather) of episode ``seed``: a seeded draw, separate from the sim's."""
     worlds, weathers = gen_cfg["worlds"], gen_cfg["weathers"]
     if not worlds or not weathers:
-        raise ValueError("data.synthetic.worlds and data.synthetic.weathers must be non-empty lists")
+        raise ValueError(
+            "data.synthetic.worlds and data.synthetic.weathers must be non-empty lists"
+        )
     rng = np.random.default_rng([int(seed), 2021])
     p = gen_cfg.get("world_weights")
     if p is not None:
         if len(p) != len(worlds):
-            raise ValueError(f"data.synthetic.world_weights has {len(p)} entries for {len(worlds)} worlds")
+            raise ValueError(
+                f"data.synthetic.world_weights has {len(p)} entries for {len(worlds)} worlds"
+            )
         p = np.asarray(p, float) / np.sum(p)
     world = dict(worlds[int(rng.choice(len(worlds), p=p))])
     weather = str(weathers[int(rng.integers(len(weathers)))])
@@ -73,12 +77,28 @@ def generate_episode(gen_cfg: dict, seed: int) -> StoredEpisode:
     def cams():
         for k, s in enumerate(steps):
             rng = np.random.default_rng([int(seed), int(k), 7])
-            yield render_cameras(ep.road, agents_at(ep, s), ep.states[s, 0].astype(np.float64), rig, weather, rng)
+            yield render_cameras(
+                ep.road, agents_at(ep, s), ep.states[s, 0].astype(np.float64), rig, weather, rng
+            )
 
-    jpeg, offsets = encode_frames(cams(), gen_cfg.get("codec", "jpg"), gen_cfg.get("jpeg_quality", 90))
-    bits, shape = pack_maps(render_hdmap(ep.road, ep.states[s, 0].astype(np.float64), grid) for s in steps)
-    return StoredEpisode(ep, steps.astype(np.int64), jpeg, offsets, bits, shape, rig.intrinsics,
-                         rig.cam_to_ego, weather, int(seed))
+    jpeg, offsets = encode_frames(
+        cams(), gen_cfg.get("codec", "jpg"), gen_cfg.get("jpeg_quality", 90)
+    )
+    bits, shape = pack_maps(
+        render_hdmap(ep.road, ep.states[s, 0].astype(np.float64), grid) for s in steps
+    )
+    return StoredEpisode(
+        ep,
+        steps.astype(np.int64),
+        jpeg,
+        offsets,
+        bits,
+        shape,
+        rig.intrinsics,
+        rig.cam_to_ego,
+        weather,
+        int(seed),
+    )
 
 
 class SyntheticDataset(torch.utils.data.Dataset):
@@ -89,8 +109,15 @@ class SyntheticDataset(torch.utils.data.Dataset):
     teacher's backward flow from the FlowStore of ``flow_preset`` (which must be ensured).
     """
 
-    def __init__(self, store: EpisodeStore, seeds: list[int], window: WindowConfig | dict | None = None,
-                 flow: bool = False, flow_preset: str = "ultrafast", cache_size: int = 8):
+    def __init__(
+        self,
+        store: EpisodeStore,
+        seeds: list[int],
+        window: WindowConfig | dict | None = None,
+        flow: bool = False,
+        flow_preset: str = "ultrafast",
+        cache_size: int = 8,
+    ):
         self.store = store
         self.cfg = window if isinstance(window, WindowConfig) else WindowConfig(**(window or {}))
         self.grid = BevGrid(**store.gen_cfg["grid"])
@@ -130,14 +157,25 @@ class SyntheticDataset(torch.utils.data.Dataset):
         for t, j in enumerate(ks):
             se.frames(j, out=imgs[t])
         flow = self.flow.load(seed, ks) if self.flow is not None else None
-        meta = {"source": "synthetic", "episode": seed, "t0": step, "weather": se.weather,
-                "scenario": se.episode.info.get("scenario", "")}
+        meta = {
+            "source": "synthetic",
+            "episode": seed,
+            "t0": step,
+            "weather": se.weather,
+            "scenario": se.episode.info.get("scenario", ""),
+        }
         return assemble_sample(d, imgs, se.hd_map(k), se.intrinsics, se.cam_to_ego, flow, meta)
 
 
-def assemble_sample(geometry: dict[str, np.ndarray], images: np.ndarray, hd_map: np.ndarray,
-                    intrinsics: np.ndarray, cam_to_ego: np.ndarray, flow: np.ndarray | None,
-                    meta: dict) -> Sample:
+def assemble_sample(
+    geometry: dict[str, np.ndarray],
+    images: np.ndarray,
+    hd_map: np.ndarray,
+    intrinsics: np.ndarray,
+    cam_to_ego: np.ndarray,
+    flow: np.ndarray | None,
+    meta: dict,
+) -> Sample:
     """A validated Sample from ``window_geometry``'s fields plus the sensors of the window.
 
     images: [T, C, H, W, 3] uint8 RGB; hd_map: [M, X, Y]; intrinsics [C, 3, 3]; cam_to_ego

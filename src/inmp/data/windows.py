@@ -46,7 +46,9 @@ def step_ratio(dt: float, frame_dt: float) -> int:
     return int(round(r))
 
 
-def window_t0_frames(frame_steps: np.ndarray, num_steps: int, dt: float, cfg: WindowConfig) -> list[int]:
+def window_t0_frames(
+    frame_steps: np.ndarray, num_steps: int, dt: float, cfg: WindowConfig
+) -> list[int]:
     """2 Hz frame indices k usable as t0: ``past`` frames before and the full future recorded."""
     r = step_ratio(dt, cfg.frame_dt)
     ks = range(cfg.past - 1, len(frame_steps), cfg.stride)
@@ -101,21 +103,27 @@ def resample_route(route: np.ndarray, n: int, spacing: float) -> np.ndarray:
     return np.stack([np.interp(s, s_cum, pts[:, 0]), np.interp(s, s_cum, pts[:, 1])], -1)
 
 
-def select_agents(xy: np.ndarray, valid: np.ndarray, grid: BevGrid, margin: float, n: int) -> np.ndarray:
+def select_agents(
+    xy: np.ndarray, valid: np.ndarray, grid: BevGrid, margin: float, n: int
+) -> np.ndarray:
     """Indices (ego excluded) of agents valid at t0 inside the grid + margin, nearest first, <= n.
 
     xy: [A, 2] ego-frame positions at t0, valid: [A] bool (index 0 is the ego)."""
     inside = (
         valid
-        & (xy[:, 0] >= grid.x_min - margin) & (xy[:, 0] < grid.x_max + margin)
-        & (xy[:, 1] >= grid.y_min - margin) & (xy[:, 1] < grid.y_max + margin)
+        & (xy[:, 0] >= grid.x_min - margin)
+        & (xy[:, 0] < grid.x_max + margin)
+        & (xy[:, 1] >= grid.y_min - margin)
+        & (xy[:, 1] < grid.y_max + margin)
     )
     inside[0] = False
     idx = np.flatnonzero(inside)
     return idx[np.argsort(np.linalg.norm(xy[idx], axis=1), kind="stable")][:n]
 
 
-def window_geometry(ep: Episode, t0_step: int, cfg: WindowConfig, grid: BevGrid) -> dict[str, np.ndarray]:
+def window_geometry(
+    ep: Episode, t0_step: int, cfg: WindowConfig, grid: BevGrid
+) -> dict[str, np.ndarray]:
     """Every non-sensor field of a Sample for the window at 10 Hz step ``t0_step``.
 
     Returns numpy arrays named as in ``inmp.data.sample.Sample``: ego_past_poses [T, 4, 4],
@@ -127,7 +135,9 @@ def window_geometry(ep: Episode, t0_step: int, cfg: WindowConfig, grid: BevGrid)
     past_steps = t0_step + r * (np.arange(cfg.past) - (cfg.past - 1))
     fut_steps = t0_step + r * (np.arange(cfg.future) + 1)
     if past_steps[0] < 0 or fut_steps[-1] >= ep.num_steps:
-        raise ValueError(f"window at step {t0_step} does not fit an episode of {ep.num_steps} steps")
+        raise ValueError(
+            f"window at step {t0_step} does not fit an episode of {ep.num_steps} steps"
+        )
     if not (ep.valid[past_steps, 0].all() and ep.valid[fut_steps, 0].all()):
         raise ValueError(f"the ego (agent 0) is not valid over the window at step {t0_step}")
     pose = ep.states[t0_step, 0, :3].astype(np.float64)
@@ -150,7 +160,9 @@ def window_geometry(ep: Episode, t0_step: int, cfg: WindowConfig, grid: BevGrid)
         out = np.zeros((n, len(steps), 3))
         val = np.zeros((n, len(steps)), bool)
         val[:k] = ep.valid[steps][:, sel].T
-        out[:k] = np.where(val[:k, :, None], to_frame_xyyaw(pose, st[steps][:, sel, :3].transpose(1, 0, 2)), 0.0)
+        out[:k] = np.where(
+            val[:k, :, None], to_frame_xyyaw(pose, st[steps][:, sel, :3].transpose(1, 0, 2)), 0.0
+        )
         return out, val
 
     agent_past, agent_past_valid = track(past_steps)
@@ -163,7 +175,9 @@ def window_geometry(ep: Episode, t0_step: int, cfg: WindowConfig, grid: BevGrid)
     t0_inv = np.linalg.inv(se2(*pose))
     ego_past_poses = np.stack([t0_inv @ se2(*st[i, 0, :3]) for i in past_steps])
     ego_past_poses[-1] = np.eye(4)  # exact identity, not inv(T) @ T
-    route = resample_route(to_frame(pose, np.asarray(ep.route, np.float64)), cfg.route_points, cfg.route_spacing)
+    route = resample_route(
+        to_frame(pose, np.asarray(ep.route, np.float64)), cfg.route_points, cfg.route_spacing
+    )
     return {
         "ego_past_poses": ego_past_poses,
         "agent_boxes": boxes,

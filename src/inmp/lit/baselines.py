@@ -35,13 +35,19 @@ def baseline_config(cfg: dict) -> BaselineConfig:
     """BaselineConfig from the composed job config (``baseline`` block + model horizons)."""
     b = dict(cfg.get("baseline") or {})
     if "name" not in b:
-        raise ValueError("stage=baseline needs baseline.name (cil | vtp | ego_mlp); use "
-                         "experiment=cil, experiment=vtp or experiment=ego_mlp")
+        raise ValueError(
+            "stage=baseline needs baseline.name (cil | vtp | ego_mlp); use "
+            "experiment=cil, experiment=vtp or experiment=ego_mlp"
+        )
     b.pop("loss", None)
     m = cfg["model"]
     s = m.get("sampler") or {}
-    return BaselineConfig(**b, image_size=tuple(m["image_size"]), num_past=int(m.get("num_past", 5)),
-                          future=int(s.get("future", 8)))
+    return BaselineConfig(
+        **b,
+        image_size=tuple(m["image_size"]),
+        num_past=int(m.get("num_past", 5)),
+        future=int(s.get("future", 8)),
+    )
 
 
 class BaselineModule(L.LightningModule):
@@ -69,8 +75,10 @@ class BaselineModule(L.LightningModule):
     def plan_loss(self, xy: torch.Tensor, batch: Batch) -> torch.Tensor:
         expert = batch.ego_future[..., :2]
         if expert.shape != xy.shape:
-            raise ValueError(f"ego_future has {expert.shape[1]} steps, the baseline predicts "
-                             f"{xy.shape[1]}; set model.sampler.future to data.window.future")
+            raise ValueError(
+                f"ego_future has {expert.shape[1]} steps, the baseline predicts "
+                f"{xy.shape[1]}; set model.sampler.future to data.window.future"
+            )
         return self.loss_fn(xy, expert)
 
     def training_step(self, batch: Batch, batch_idx: int) -> torch.Tensor:
@@ -89,8 +97,13 @@ class BaselineModule(L.LightningModule):
         self.log("val/loss", loss, batch_size=B, sync_dist=True)
         plan = with_headings(xy)
         self.plan_l2.update(plan, batch.ego_future)
-        self.plan_col.update(plan, batch.ego_size, batch.agent_future, batch.agent_future_valid,
-                             batch.agent_boxes[..., 2:4])
+        self.plan_col.update(
+            plan,
+            batch.ego_size,
+            batch.agent_future,
+            batch.agent_future_valid,
+            batch.agent_boxes[..., 2:4],
+        )
 
     def on_validation_epoch_end(self) -> None:
         values = {**self.plan_l2.compute(), **self.plan_col.compute()}

@@ -16,8 +16,18 @@ from pathlib import Path
 from inmp.runner import wandb_identity, wandb_offline_without_key
 
 MODES = ("auto", "on", "off")
-EPISODE_COLUMNS = ("seed", "scenario", "success", "collision", "offroad", "timeout", "on_route_time",
-                   "steps", "mean_speed", "wall_time")
+EPISODE_COLUMNS = (
+    "seed",
+    "scenario",
+    "success",
+    "collision",
+    "offroad",
+    "timeout",
+    "on_route_time",
+    "steps",
+    "mean_speed",
+    "wall_time",
+)
 
 
 def wants_wandb(mode: str, train_cfg: dict | None) -> bool:
@@ -29,10 +39,15 @@ def wants_wandb(mode: str, train_cfg: dict | None) -> bool:
 
 
 def _outcome(ep: dict) -> str:
-    return next((k for k in ("collision", "offroad", "timeout") if ep.get(k)), "success" if ep.get("success") else "?")
+    return next(
+        (k for k in ("collision", "offroad", "timeout") if ep.get(k)),
+        "success" if ep.get("success") else "?",
+    )
 
 
-def log_evaluation(rec: dict, train_cfg: dict | None, out_dir: Path, project: str | None = None) -> Path:
+def log_evaluation(
+    rec: dict, train_cfg: dict | None, out_dir: Path, project: str | None = None
+) -> Path:
     """Log one ``eval.json`` record as a wandb run under ``out_dir/wandb``; returns that run's dir.
 
     ``train_cfg``: the checkpoint's training config (None for the expert / lane-keeping
@@ -45,23 +60,45 @@ def log_evaluation(rec: dict, train_cfg: dict | None, out_dir: Path, project: st
     else:
         group, name, tags = wandb_identity(train_cfg)
     w = ((train_cfg or {}).get("logger") or {}).get("wandb") or {}
-    logger = WandbLogger(project=project or w.get("project") or "inmp", save_dir=str(out_dir),
-                         group=group, name=f"{name}-eval", job_type="eval", tags=tags + ["eval"],
-                         log_model=False)
+    logger = WandbLogger(
+        project=project or w.get("project") or "inmp",
+        save_dir=str(out_dir),
+        group=group,
+        name=f"{name}-eval",
+        job_type="eval",
+        tags=tags + ["eval"],
+        log_model=False,
+    )
     try:
-        logger.log_hyperparams({"eval": rec.get("config") or {}, "ckpt": rec.get("ckpt"),
-                                "kind": rec.get("kind"), "experiment": rec.get("experiment")})
-        scalars = {f"eval/{k}": float(v) for k, v in rec.get("metrics", {}).items()
-                   if isinstance(v, (int, float)) and not isinstance(v, bool)}
+        logger.log_hyperparams(
+            {
+                "eval": rec.get("config") or {},
+                "ckpt": rec.get("ckpt"),
+                "kind": rec.get("kind"),
+                "experiment": rec.get("experiment"),
+            }
+        )
+        scalars = {
+            f"eval/{k}": float(v)
+            for k, v in rec.get("metrics", {}).items()
+            if isinstance(v, (int, float)) and not isinstance(v, bool)
+        }
         logger.experiment.summary.update(scalars)
         episodes = rec.get("episodes") or []
         if episodes:
-            logger.log_table("eval/episodes", columns=list(EPISODE_COLUMNS),
-                             data=[[ep.get(c) for c in EPISODE_COLUMNS] for ep in episodes])
+            logger.log_table(
+                "eval/episodes",
+                columns=list(EPISODE_COLUMNS),
+                data=[[ep.get(c) for c in EPISODE_COLUMNS] for ep in episodes],
+            )
         for ep in episodes:
             if ep.get("video") and Path(ep["video"]).is_file():
-                logger.log_video("eval/closed_loop_video", videos=[ep["video"]],
-                                 caption=[f"seed {ep['seed']}: {_outcome(ep)}"], format=["mp4"])
+                logger.log_video(
+                    "eval/closed_loop_video",
+                    videos=[ep["video"]],
+                    caption=[f"seed {ep['seed']}: {_outcome(ep)}"],
+                    format=["mp4"],
+                )
         return Path(logger.experiment.dir).parent
     finally:
         logger.experiment.finish()

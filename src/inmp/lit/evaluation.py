@@ -64,8 +64,15 @@ from inmp.model.inmp import InmpOutput, gather_rows
 MINMSD_SAMPLES, MINMSD_AGENTS = 12, 5
 RANDOM_CAND_SEED = 1
 # Floors scored at the last step only (key "{name}_L2@{T}"); the gt_actor_ ones need out_gt.
-PREDICTION_FLOORS = ("cv_gt", "best_cand", "random_cand",
-                     "gt_actor", "gt_actor_cv_gt", "gt_actor_best_cand", "gt_actor_random_cand")
+PREDICTION_FLOORS = (
+    "cv_gt",
+    "best_cand",
+    "random_cand",
+    "gt_actor",
+    "gt_actor_cv_gt",
+    "gt_actor_best_cand",
+    "gt_actor_random_cand",
+)
 PLANNING_FLOORS = ("gt_actor_plan", "ego_cv", "ego_best_cand", "ego_random_cand")
 
 
@@ -83,41 +90,70 @@ class OpenLoopMetrics(nn.Module):
         self.minmsd = MinMSD(num_samples=MINMSD_SAMPLES, max_agents=MINMSD_AGENTS)
         self.plan_l2 = PlanningL2(num_steps=future, dt=dt)
         self.plan_col = PlanCollisionRate(num_steps=future, dt=dt)
-        self.pred_floors = nn.ModuleDict({k: PredictionL2(num_steps=future, dt=dt) for k in PREDICTION_FLOORS})
-        self.plan_floors = nn.ModuleDict({k: PlanningL2(num_steps=future, dt=dt) for k in PLANNING_FLOORS})
+        self.pred_floors = nn.ModuleDict(
+            {k: PredictionL2(num_steps=future, dt=dt) for k in PREDICTION_FLOORS}
+        )
+        self.plan_floors = nn.ModuleDict(
+            {k: PlanningL2(num_steps=future, dt=dt) for k in PLANNING_FLOORS}
+        )
         self._gen = torch.Generator().manual_seed(0)
         self._cand_gen = torch.Generator().manual_seed(RANDOM_CAND_SEED)
 
     @torch.no_grad()
     def update(self, out: InmpOutput, batch: Batch, out_gt: InmpOutput | None = None) -> None:
         d = out.detections
-        self.ap.update(d.boxes, d.scores, d.cls, d.valid, batch.agent_boxes, batch.agent_cls,
-                       batch.agent_valid)
+        self.ap.update(
+            d.boxes, d.scores, d.cls, d.valid, batch.agent_boxes, batch.agent_cls, batch.agent_valid
+        )
         # the detections that became actors, in node order
         src = out.nodes.source
         nb = {k: gather_rows(getattr(d, k), src.clamp_min(0)) for k in ("boxes", "scores", "cls")}
         nvalid = src >= 0
-        match = match_detections(nb["boxes"], nb["scores"], nb["cls"], nvalid, batch.agent_boxes,
-                                 batch.agent_cls, batch.agent_valid)
+        match = match_detections(
+            nb["boxes"],
+            nb["scores"],
+            nb["cls"],
+            nvalid,
+            batch.agent_boxes,
+            batch.agent_cls,
+            batch.agent_valid,
+        )
         gt_fut, gt_ok = batch.agent_future[..., :2], batch.agent_future_valid
         self.l2.update(out.actor_predictions[..., :2], gt_fut, gt_ok, match=match)
         cv = constant_velocity(nb["boxes"], self.future, self.dt)
         self.l2_cv.update(cv, gt_fut, gt_ok, match=match)
         self._update_minmsd(out, match, gt_fut, gt_ok)
         self.plan_l2.update(out.ego_plan, batch.ego_future)
-        self.plan_col.update(out.ego_plan, batch.ego_size, batch.agent_future,
-                             batch.agent_future_valid, batch.agent_boxes[..., 2:4])
+        self.plan_col.update(
+            out.ego_plan,
+            batch.ego_size,
+            batch.agent_future,
+            batch.agent_future_valid,
+            batch.agent_boxes[..., 2:4],
+        )
         self._update_prediction_floors("", out, batch, invert_index(match, src.shape[1]), gt_ok)
         if out_gt is not None:
             # no matching: the actors are GT agents; only those with a whole known future count
             full = gt_ok & gt_ok.all(-1, keepdim=True)
-            self._update_prediction_floors("gt_actor_", out_gt, batch, out_gt.nodes.source, full,
-                                           {"gt_actor": out_gt.actor_predictions[..., :2]})
+            self._update_prediction_floors(
+                "gt_actor_",
+                out_gt,
+                batch,
+                out_gt.nodes.source,
+                full,
+                {"gt_actor": out_gt.actor_predictions[..., :2]},
+            )
         self._update_planning_floors(out, batch, out_gt)
 
-    def _update_prediction_floors(self, prefix: str, out: InmpOutput, batch: Batch,
-                                  node_agent: torch.Tensor, gt_ok: torch.Tensor,
-                                  named: dict[str, torch.Tensor] | None = None) -> None:
+    def _update_prediction_floors(
+        self,
+        prefix: str,
+        out: InmpOutput,
+        batch: Batch,
+        node_agent: torch.Tensor,
+        gt_ok: torch.Tensor,
+        named: dict[str, torch.Tensor] | None = None,
+    ) -> None:
         """CV from GT state, best and random candidate (keys ``prefix`` + name) of the actor
         nodes of ``out`` that have a GT agent: node_agent [B, N] (its index in batch.agent_*,
         -1 none), gt_ok [B, M, F] (the agent steps that count); ``named``: more node-order
@@ -135,7 +171,9 @@ class OpenLoopMetrics(nn.Module):
         for name, traj in trajs.items():
             self.pred_floors[name].update(traj, gt_fut, gt_ok, match=match)
 
-    def _update_planning_floors(self, out: InmpOutput, batch: Batch, out_gt: InmpOutput | None) -> None:
+    def _update_planning_floors(
+        self, out: InmpOutput, batch: Batch, out_gt: InmpOutput | None
+    ) -> None:
         """The ego's CV, best and random candidate of ``out``, and the plan of ``out_gt``."""
         ego_cand, expert = out.cand[:, 0], batch.ego_future  # [B, K, F, 3], [B, F, 3]
         plans = {
@@ -148,14 +186,19 @@ class OpenLoopMetrics(nn.Module):
         for name, plan in plans.items():
             self.plan_floors[name].update(plan, expert)
 
-    def _update_minmsd(self, out: InmpOutput, match: torch.Tensor, gt_fut: torch.Tensor,
-                       gt_ok: torch.Tensor) -> None:
+    def _update_minmsd(
+        self, out: InmpOutput, match: torch.Tensor, gt_fut: torch.Tensor, gt_ok: torch.Tensor
+    ) -> None:
         """12 joint samples from the actors' predicted distributions, first 5 matched agents."""
         B, N = match.shape
         probs = out.plan.prediction_probs  # [B, Na, K]
         Na, K = probs.shape[1:]
-        draws = torch.multinomial(probs.reshape(-1, K).float().clamp_min(1e-12).cpu(),
-                                  MINMSD_SAMPLES, replacement=True, generator=self._gen)
+        draws = torch.multinomial(
+            probs.reshape(-1, K).float().clamp_min(1e-12).cpu(),
+            MINMSD_SAMPLES,
+            replacement=True,
+            generator=self._gen,
+        )
         draws = draws.view(B, Na, MINMSD_SAMPLES).to(probs.device)
         cand = out.cand[:, 1:]  # [B, Na, K, F, 3]
         A = MINMSD_AGENTS
@@ -191,8 +234,16 @@ class OpenLoopMetrics(nn.Module):
         return res
 
     def reset(self) -> None:
-        for m in (self.ap, self.l2, self.l2_cv, self.minmsd, self.plan_l2, self.plan_col,
-                  *self.pred_floors.values(), *self.plan_floors.values()):
+        for m in (
+            self.ap,
+            self.l2,
+            self.l2_cv,
+            self.minmsd,
+            self.plan_l2,
+            self.plan_col,
+            *self.pred_floors.values(),
+            *self.plan_floors.values(),
+        ):
             m.reset()
         self._cand_gen.manual_seed(RANDOM_CAND_SEED)
 

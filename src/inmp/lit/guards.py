@@ -53,8 +53,11 @@ def _clone(obj: Any) -> Any:
 
 def non_finite_tensors(named: dict[str, torch.Tensor]) -> list[str]:
     """Names of the floating tensors in ``named`` holding NaN or inf."""
-    return [k for k, v in named.items()
-            if torch.is_floating_point(v) and not bool(torch.isfinite(v).all())]
+    return [
+        k
+        for k, v in named.items()
+        if torch.is_floating_point(v) and not bool(torch.isfinite(v).all())
+    ]
 
 
 class FiniteGuard(L.Callback):
@@ -65,30 +68,48 @@ class FiniteGuard(L.Callback):
         self._starts: deque[tuple[int, dict, list]] = deque(maxlen=2)  # (step, module, optims)
         self._failed_step: int | None = None
 
-    def on_train_batch_start(self, trainer: L.Trainer, pl_module: L.LightningModule,
-                             batch: Any, batch_idx: int) -> None:
-        self._starts.append((trainer.global_step, _clone(pl_module.state_dict()),
-                             [_clone(o.state_dict()) for o in trainer.optimizers]))
+    def on_train_batch_start(
+        self, trainer: L.Trainer, pl_module: L.LightningModule, batch: Any, batch_idx: int
+    ) -> None:
+        self._starts.append(
+            (
+                trainer.global_step,
+                _clone(pl_module.state_dict()),
+                [_clone(o.state_dict()) for o in trainer.optimizers],
+            )
+        )
 
-    def on_before_optimizer_step(self, trainer: L.Trainer, pl_module: L.LightningModule,
-                                 optimizer: torch.optim.Optimizer) -> None:
+    def on_before_optimizer_step(
+        self, trainer: L.Trainer, pl_module: L.LightningModule, optimizer: torch.optim.Optimizer
+    ) -> None:
         grads = {n: p.grad for n, p in pl_module.named_parameters() if p.grad is not None}
         bad = non_finite_tensors(grads)
         if bad:
-            raise FloatingPointError(f"non-finite gradients at step {trainer.global_step} in "
-                                     f"{len(bad)} tensors (first: {', '.join(bad[:5])})")
+            raise FloatingPointError(
+                f"non-finite gradients at step {trainer.global_step} in "
+                f"{len(bad)} tensors (first: {', '.join(bad[:5])})"
+            )
 
-    def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule,
-                           outputs: Any, batch: Any, batch_idx: int) -> None:
+    def on_train_batch_end(
+        self,
+        trainer: L.Trainer,
+        pl_module: L.LightningModule,
+        outputs: Any,
+        batch: Any,
+        batch_idx: int,
+    ) -> None:
         # buffers too: a batch-norm running variance can overflow while the loss stays finite
         bad = non_finite_tensors(pl_module.state_dict())
         if bad:
-            raise FloatingPointError(f"non-finite weights or buffers after step "
-                                     f"{trainer.global_step - 1} in {len(bad)} tensors (first: "
-                                     f"{', '.join(bad[:5])})")
+            raise FloatingPointError(
+                f"non-finite weights or buffers after step "
+                f"{trainer.global_step - 1} in {len(bad)} tensors (first: "
+                f"{', '.join(bad[:5])})"
+            )
 
-    def on_exception(self, trainer: L.Trainer, pl_module: L.LightningModule,
-                     exception: BaseException) -> None:
+    def on_exception(
+        self, trainer: L.Trainer, pl_module: L.LightningModule, exception: BaseException
+    ) -> None:
         if not isinstance(exception, FloatingPointError) or not self._starts:
             return
         step, module_state, optim_states = self._starts[0]  # before the last update
@@ -98,15 +119,20 @@ class FiniteGuard(L.Callback):
         setattr(exception, CRASH_FLAG, True)
         still_bad = non_finite_tensors(pl_module.state_dict())
         if still_bad:  # e.g. NaN in the initial weights or a NaN input: nothing finite to keep
-            exception.args = (f"{exception.args[0] if exception.args else exception}; the state "
-                              f"before it is non-finite too ({', '.join(still_bad[:5])}): no "
-                              "crash.ckpt written",)
+            exception.args = (
+                f"{exception.args[0] if exception.args else exception}; the state "
+                f"before it is non-finite too ({', '.join(still_bad[:5])}): no "
+                "crash.ckpt written",
+            )
             return
         crash = self.dirpath / "crash.ckpt"
         trainer.save_checkpoint(crash)
         last = self.dirpath / "last.ckpt"
-        kept = (f"checkpoints/last.ckpt is from step {_step_of(last)}" if last.is_file()
-                else "there is no checkpoints/last.ckpt yet (no validation ran)")
+        kept = (
+            f"checkpoints/last.ckpt is from step {_step_of(last)}"
+            if last.is_file()
+            else "there is no checkpoints/last.ckpt yet (no validation ran)"
+        )
         # The message of inmp.lit.modules.check_finite claims a last.ckpt that may not exist:
         # replace its claims with what is on disk now.
         head = str(exception).split(". The weights were not updated", 1)[0]
@@ -114,7 +140,8 @@ class FiniteGuard(L.Callback):
             f"{head}. {crash} holds the state from the start of step {step} (all weights, "
             f"buffers and optimiser moments finite; the counter in it says step "
             f"{trainer.global_step}); {kept}. Lower optim.lr (or check the data: "
-            f"Sample.validate) and resume with ckpt_path={crash}",)
+            f"Sample.validate) and resume with ckpt_path={crash}",
+        )
 
 
 def _step_of(path: Path) -> int | str:
@@ -122,7 +149,6 @@ def _step_of(path: Path) -> int | str:
         return int(torch.load(path, map_location="cpu", weights_only=False)["global_step"])
     except Exception:  # noqa: BLE001 -- only a message detail
         return "?"
-
 
 
 class ConfigLearningRate(L.Callback):

@@ -42,18 +42,26 @@ class BevMediaCallback(L.Callback):
     """Log a BEV picture of sample ``sample_index`` of every ``every_n_val_steps``-th validation
     batch (counted over the whole run, sanity check excluded), rank 0 only, under ``key``."""
 
-    def __init__(self, every_n_val_steps: int = 50, sample_index: int = 0, key: str = "val/bev",
-                 size: float = 5.0) -> None:
+    def __init__(
+        self,
+        every_n_val_steps: int = 50,
+        sample_index: int = 0,
+        key: str = "val/bev",
+        size: float = 5.0,
+    ) -> None:
         if every_n_val_steps < 1:
-            raise ValueError(f"BevMediaCallback: every_n_val_steps={every_n_val_steps} must be >= 1")
+            raise ValueError(
+                f"BevMediaCallback: every_n_val_steps={every_n_val_steps} must be >= 1"
+            )
         self.every = int(every_n_val_steps)
         self.sample_index = int(sample_index)
         self.key = key
         self.size = float(size)
         self.val_steps = 0
 
-    def on_validation_batch_end(self, trainer, pl_module, outputs, batch, batch_idx: int,
-                                dataloader_idx: int = 0) -> None:
+    def on_validation_batch_end(
+        self, trainer, pl_module, outputs, batch, batch_idx: int, dataloader_idx: int = 0
+    ) -> None:
         if trainer.sanity_checking:
             return
         self.val_steps += 1
@@ -64,7 +72,9 @@ class BevMediaCallback(L.Callback):
         step = int(trainer.global_step)
         meta = batch.meta[b] if isinstance(batch.meta, list) else {}
         caption = f"step {step} ep {meta.get('episode', '')} t0={meta.get('t0', '')}"
-        img = bev_image(batch, self.grid(trainer, pl_module), b, plan, title=caption, size=self.size)
+        img = bev_image(
+            batch, self.grid(trainer, pl_module), b, plan, title=caption, size=self.size
+        )
         self.log_picture(trainer, img, step, caption)
 
     @staticmethod
@@ -75,8 +85,10 @@ class BevMediaCallback(L.Callback):
         if g is None:
             g = (getattr(pl_module, "cfg", None) or {}).get("data", {}).get("grid")
         if g is None:
-            raise ValueError("BevMediaCallback needs the BEV grid: a datamodule with .grid or a "
-                             "module with cfg['data']['grid']")
+            raise ValueError(
+                "BevMediaCallback needs the BEV grid: a datamodule with .grid or a "
+                "module with cfg['data']['grid']"
+            )
         return BevGrid(**g)
 
     def log_picture(self, trainer, img: np.ndarray, step: int, caption: str) -> None:
@@ -89,15 +101,23 @@ class BevMediaCallback(L.Callback):
             _write_png(Path(trainer.default_root_dir) / MEDIA_DIR / name, img)
 
 
-def log_video(logger, frames: np.ndarray, key: str, fps: float = 5.0, step: int | None = None,
-              out_dir: str | Path | None = None) -> Path:
+def log_video(
+    logger,
+    frames: np.ndarray,
+    key: str,
+    fps: float = 5.0,
+    step: int | None = None,
+    out_dir: str | Path | None = None,
+) -> Path:
     """Write frames [T, H, W, 3] uint8 RGB as ``<out_dir>/media/<key>.mp4`` (out_dir: the
     logger's save_dir, else ".") and log the file to ``logger`` when it takes videos. Returns
     the MP4's path."""
     frames = np.asarray(frames)
     if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8 or len(frames) == 0:
-        raise ValueError(f"log_video: frames must be a non-empty [T, H, W, 3] uint8 RGB array, got "
-                         f"{frames.dtype} {frames.shape} (use inmp.viz.episode_frames)")
+        raise ValueError(
+            f"log_video: frames must be a non-empty [T, H, W, 3] uint8 RGB array, got "
+            f"{frames.dtype} {frames.shape} (use inmp.viz.episode_frames)"
+        )
     base = Path(out_dir if out_dir is not None else getattr(logger, "save_dir", None) or ".")
     path = base / MEDIA_DIR / f"{_slug(key)}.mp4"
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -20,9 +20,13 @@ from inmp.data.sample import Batch
 from inmp.lit.evaluation import OpenLoopMetrics
 from inmp.losses.depth import camera_rays, depth_bin_targets, l_depth, ray_depth
 from inmp.losses.detection import l_oc, l_oc_focal, l_or
-from inmp.losses.distill import l_doc, l_df, l_dor
-from inmp.losses.planning import (distance_targets, distill_planning_loss, planning_loss,
-                                  soft_planning_loss)
+from inmp.losses.distill import l_df, l_doc, l_dor
+from inmp.losses.planning import (
+    distance_targets,
+    distill_planning_loss,
+    planning_loss,
+    soft_planning_loss,
+)
 from inmp.model.detection import assign_targets
 from inmp.model.inmp import InmpNet, InmpOutput, build_inmp, gather_rows
 
@@ -49,8 +53,13 @@ class InmpModule(L.LightningModule):
 
     def supervised(self, out: InmpOutput, batch: Batch) -> tuple[dict[str, torch.Tensor], object]:
         """L_OC, L_OR (§3.2) and L_P (eq. 14) of one forward pass; also the anchor targets."""
-        tg = assign_targets(self.net.anchors, batch.agent_boxes, batch.agent_cls, batch.agent_valid,
-                            self.net.anchor_cfg)
+        tg = assign_targets(
+            self.net.anchors,
+            batch.agent_boxes,
+            batch.agent_cls,
+            batch.agent_valid,
+            self.net.anchor_cfg,
+        )
         terms = {
             "L_OC": self._l_oc(out.cls_logits, tg.labels),
             "L_OR": l_or(out.reg, tg.reg_targets, tg.labels),
@@ -64,8 +73,12 @@ class InmpModule(L.LightningModule):
         """L_OC as ``loss.cls_loss`` says: focal (every anchor) | hard_negative (SSD mining)."""
         kind = self.loss_cfg.get("cls_loss", "hard_negative")
         if kind == "focal":
-            return l_oc_focal(cls_logits, labels, float(self.loss_cfg.get("focal_gamma", 2.0)),
-                              float(self.loss_cfg.get("focal_alpha", 0.25)))
+            return l_oc_focal(
+                cls_logits,
+                labels,
+                float(self.loss_cfg.get("focal_gamma", 2.0)),
+                float(self.loss_cfg.get("focal_alpha", 0.25)),
+            )
         if kind == "hard_negative":
             return l_oc(cls_logits, labels, self.loss_cfg.get("neg_pos_ratio", 3.0))
         raise ValueError(f"loss.cls_loss={kind!r} must be focal or hard_negative")
@@ -74,10 +87,12 @@ class InmpModule(L.LightningModule):
         """The t0 frame's depth bin per camera feature cell [B, C, h, w] (-1: no hit in D),
         from the GT agents and the ground plane (``inmp.losses.depth``)."""
         frustum = self.net.encoder.lift_splat.frustum  # [D, h, w, 3] (u, v, d)
-        origin, direction = camera_rays(frustum[0, ..., :2], batch.intrinsics.double(),
-                                        batch.cam_to_ego.double())
-        depth = ray_depth(origin, direction, batch.agent_boxes.double(), batch.agent_cls,
-                          batch.agent_valid)
+        origin, direction = camera_rays(
+            frustum[0, ..., :2], batch.intrinsics.double(), batch.cam_to_ego.double()
+        )
+        depth = ray_depth(
+            origin, direction, batch.agent_boxes.double(), batch.agent_cls, batch.agent_valid
+        )
         return depth_bin_targets(depth, frustum[:, 0, 0, 2]).to(batch.images.device)
 
     def l_p(self, out: InmpOutput) -> torch.Tensor:
@@ -85,17 +100,22 @@ class InmpModule(L.LightningModule):
         paper's) or distance-aware soft targets over all candidates (``soft``)."""
         nodes, kind = out.nodes, self.loss_cfg.get("p_target", "hard")
         if kind == "soft":
-            q, q_pair = distance_targets(out.cand, nodes.gt, nodes.gt_valid,
-                                         float(self.loss_cfg.get("p_temperature", 1.0)))
-            return soft_planning_loss(out.plan.marginals, out.plan.pair_marginals, q, q_pair,
-                                      nodes.valid & nodes.gt_valid)
+            q, q_pair = distance_targets(
+                out.cand, nodes.gt, nodes.gt_valid, float(self.loss_cfg.get("p_temperature", 1.0))
+            )
+            return soft_planning_loss(
+                out.plan.marginals, out.plan.pair_marginals, q, q_pair, nodes.valid & nodes.gt_valid
+            )
         if out.U_mask is None:
             raise ValueError("loss.p_target=hard needs the GT inserted among the candidates")
         if kind != "hard":
             raise ValueError(f"loss.p_target={kind!r} must be hard or soft")
-        target = torch.where(nodes.gt_valid, torch.zeros_like(nodes.cls), torch.full_like(nodes.cls, -1))
-        return planning_loss(out.plan.marginals, out.plan.pair_marginals, nodes.valid,
-                             target.long(), out.U_mask)
+        target = torch.where(
+            nodes.gt_valid, torch.zeros_like(nodes.cls), torch.full_like(nodes.cls, -1)
+        )
+        return planning_loss(
+            out.plan.marginals, out.plan.pair_marginals, nodes.valid, target.long(), out.U_mask
+        )
 
     def total(self, terms: dict[str, torch.Tensor]) -> torch.Tensor:
         lc = self.loss_cfg
@@ -109,9 +129,17 @@ class InmpModule(L.LightningModule):
         # Soft targets need no GT among the candidates: training then sees the candidate set
         # that inference sees (the GT is never sampled).
         hard = self.loss_cfg.get("p_target", "hard") == "hard"
-        cand, U = self.net.candidates(nodes, self._generator(batch, train=self.training), with_gt=hard)
-        out = self.net(batch, nodes=nodes, cand=cand, U_mask=U, run_detection=False,
-                       need_choice=self.needs_choice)
+        cand, U = self.net.candidates(
+            nodes, self._generator(batch, train=self.training), with_gt=hard
+        )
+        out = self.net(
+            batch,
+            nodes=nodes,
+            cand=cand,
+            U_mask=U,
+            run_detection=False,
+            need_choice=self.needs_choice,
+        )
         return out, {}
 
     @property
@@ -131,7 +159,9 @@ class InmpModule(L.LightningModule):
         loss = self.total(terms)
         check_finite(loss, terms, self.global_step)
         B = batch.batch_size
-        self.log_dict({f"train/{k}": v.detach() for k, v in terms.items()}, batch_size=B, sync_dist=True)
+        self.log_dict(
+            {f"train/{k}": v.detach() for k, v in terms.items()}, batch_size=B, sync_dist=True
+        )
         self.log("train/loss", loss.detach(), prog_bar=True, batch_size=B, sync_dist=True)
         return loss
 
@@ -147,8 +177,13 @@ class InmpModule(L.LightningModule):
         out = self.net(batch, generator=self._generator(batch))
         # The same candidates' planner with privileged perception (GT actors, no GT inserted)
         # separates prediction / planning errors from detection errors.
-        out_gt = self.net(batch, nodes=self.net.gt_actor_nodes(batch), run_detection=False,
-                          F_b=out.F_b, generator=self._generator(batch))
+        out_gt = self.net(
+            batch,
+            nodes=self.net.gt_actor_nodes(batch),
+            run_detection=False,
+            F_b=out.F_b,
+            generator=self._generator(batch),
+        )
         self.val_metrics.update(out, batch, out_gt=out_gt)
 
     def on_validation_epoch_end(self) -> None:
@@ -173,16 +208,24 @@ class InmpModule(L.LightningModule):
             d = out.detections
             boxes, scores, cls, valid = d.boxes, d.scores, d.cls, d.valid
         elif perception == "gt":
-            out = self.net(batch, nodes=self.net.gt_actor_nodes(batch), run_detection=False,
-                           generator=gen)
+            out = self.net(
+                batch, nodes=self.net.gt_actor_nodes(batch), run_detection=False, generator=gen
+            )
             boxes, cls, valid = batch.agent_boxes, batch.agent_cls, batch.agent_valid
             scores = valid.to(boxes.dtype)
         else:
             raise ValueError(f"perception={perception!r} must be learned or gt")
         actor_boxes = gather_rows(boxes, out.nodes.source.clamp_min(0))
-        return {"ego_plan": out.ego_plan, "boxes": boxes, "scores": scores, "cls": cls,
-                "valid": valid, "predictions": out.actor_predictions,
-                "actor_boxes": actor_boxes, "actor_valid": out.nodes.valid[:, 1:]}
+        return {
+            "ego_plan": out.ego_plan,
+            "boxes": boxes,
+            "scores": scores,
+            "cls": cls,
+            "valid": valid,
+            "predictions": out.actor_predictions,
+            "actor_boxes": actor_boxes,
+            "actor_valid": out.nodes.valid[:, 1:],
+        }
 
     # --- optimisation -------------------------------------------------------------------
     def trainable_parameters(self):
@@ -231,9 +274,14 @@ class StudentModule(InmpModule):
         out, extra = super().forward_train(batch, batch_idx)
         if self.teacher is not None:  # the same actors and candidates as the student
             with torch.no_grad():
-                extra["teacher"] = self.teacher(batch, nodes=out.nodes, cand=out.cand,
-                                                U_mask=out.U_mask, run_detection=False,
-                                                need_choice=self.needs_choice)
+                extra["teacher"] = self.teacher(
+                    batch,
+                    nodes=out.nodes,
+                    cand=out.cand,
+                    U_mask=out.U_mask,
+                    run_detection=False,
+                    need_choice=self.needs_choice,
+                )
         return out, extra
 
     def distillation(self, out: InmpOutput, tg, batch: Batch, extra: dict) -> dict:
@@ -247,8 +295,17 @@ class StudentModule(InmpModule):
         if self.distill_on["dp"]:
             n = out.nodes
             terms["L_DP"] = distill_planning_loss(
-                out.plan.marginals, out.plan.pair_marginals, t.plan.marginals, t.plan.pair_marginals,
-                out.plan.chosen, t.plan.chosen, out.cand, n.gt, n.gt_valid, n.valid)
+                out.plan.marginals,
+                out.plan.pair_marginals,
+                t.plan.marginals,
+                t.plan.pair_marginals,
+                out.plan.chosen,
+                t.plan.chosen,
+                out.cand,
+                n.gt,
+                n.gt_valid,
+                n.valid,
+            )
         if self.distill_on["df"]:
             terms["L_DF"] = l_df(out.F_b, t.F_b)
         return terms
@@ -257,12 +314,17 @@ class StudentModule(InmpModule):
         lc = self.loss_cfg
         loss = super().total(terms)
         zero = loss.new_zeros(())
-        d = (lc["lambda_do"] * (terms.get("L_DOC", zero) + terms.get("L_DOR", zero))
-             + lc["lambda_dp"] * terms.get("L_DP", zero) + lc["lambda_df"] * terms.get("L_DF", zero))
+        d = (
+            lc["lambda_do"] * (terms.get("L_DOC", zero) + terms.get("L_DOR", zero))
+            + lc["lambda_dp"] * terms.get("L_DP", zero)
+            + lc["lambda_df"] * terms.get("L_DF", zero)
+        )
         return loss + lc["lambda_d"] * d
 
 
-def candidate_generators(meta: list[dict] | dict, seed: int, step: int, batch_size: int) -> list[torch.Generator]:
+def candidate_generators(
+    meta: list[dict] | dict, seed: int, step: int, batch_size: int
+) -> list[torch.Generator]:
     """One CPU generator per sample, seeded from (seed, step, the sample's source / episode / t0)
     with a stable hash (crc32; Python's ``hash`` of a str changes between processes)."""
     metas = [meta] if isinstance(meta, dict) else list(meta)
@@ -270,7 +332,10 @@ def candidate_generators(meta: list[dict] | dict, seed: int, step: int, batch_si
         metas = [{"position": b} for b in range(batch_size)]
     gens = []
     for m in metas:
-        key = f"{m.get('source', '')}/{m.get('episode', '')}/{m.get('t0', '')}/{m.get('position', '')}"
+        key = (
+            f"{m.get('source', '')}/{m.get('episode', '')}/"
+            f"{m.get('t0', '')}/{m.get('position', '')}"
+        )
         g = torch.Generator(device="cpu")
         g.manual_seed((zlib.crc32(key.encode()) * 1_000_003 + seed * 7919 + step) % (2**63 - 1))
         gens.append(g)

@@ -30,12 +30,31 @@ log = logging.getLogger(__name__)
 
 DONE_FILE = "TEACHER_DONE.json"
 # keys of the data config that change how batches are served, not what the teacher learns
-_DATA_SERVING_KEYS = ("batch_size", "num_workers", "cache_dir", "pin_memory", "persistent_workers",
-                      "flow")
+_DATA_SERVING_KEYS = (
+    "batch_size",
+    "num_workers",
+    "cache_dir",
+    "pin_memory",
+    "persistent_workers",
+    "flow",
+)
 # student overrides that the teacher run must not get (distillation, its own seed, the experiment)
-_STUDENT_ONLY = ("experiment", "seed", "ckpt_path", "teacher", "model.use_flow", "data.flow",
-                 "loss.do", "loss.dp", "loss.df", "loss.lambda_d", "loss.lambda_do", "loss.lambda_dp",
-                 "loss.lambda_df", "loss.distill_temperature")
+_STUDENT_ONLY = (
+    "experiment",
+    "seed",
+    "ckpt_path",
+    "teacher",
+    "model.use_flow",
+    "data.flow",
+    "loss.do",
+    "loss.dp",
+    "loss.df",
+    "loss.lambda_d",
+    "loss.lambda_do",
+    "loss.lambda_dp",
+    "loss.lambda_df",
+    "loss.distill_temperature",
+)
 
 
 class TeacherError(ValueError):
@@ -51,18 +70,25 @@ def teacher_config(cfg: DictConfig) -> DictConfig:
         tcfg.seed = int(cfg.teacher.seed)
         tcfg.ckpt_path = "last"
         tcfg.monitor = cfg.monitor
-        tcfg.run_info = {"overrides": ["(teacher for)"] + list(cfg.run_info.get("overrides", [])),
-                         "sweep": "teachers", "job_num": 0}
+        tcfg.run_info = {
+            "overrides": ["(teacher for)"] + list(cfg.run_info.get("overrides", [])),
+            "sweep": "teachers",
+            "job_num": 0,
+        }
         tcfg.paths.output_dir = str(Path(cfg.paths.teachers_dir) / teacher_key(cfg))
     return tcfg
 
 
 def teacher_key(cfg: DictConfig) -> str:
     """Hash of what determines the teacher (student-only knobs excluded)."""
-    data = {k: v for k, v in OmegaConf.to_container(cfg.data, resolve=True).items()
-            if k not in _DATA_SERVING_KEYS}
-    model = {k: v for k, v in OmegaConf.to_container(cfg.model, resolve=True).items()
-             if k != "use_flow"}
+    data = {
+        k: v
+        for k, v in OmegaConf.to_container(cfg.data, resolve=True).items()
+        if k not in _DATA_SERVING_KEYS
+    }
+    model = {
+        k: v for k, v in OmegaConf.to_container(cfg.model, resolve=True).items() if k != "use_flow"
+    }
     loss = {k: cfg.loss[k] for k in ("lambda_o", "lambda_p") if k in cfg.loss}
     blob = {
         "data": data,
@@ -124,10 +150,17 @@ def external_world_size() -> int:
 
 
 def train_first_command(cfg: DictConfig, tdir: Path) -> str:
-    """The SLURM command that trains this student's teacher into ``tdir``, where ``auto`` finds it."""
+    """The SLURM command that trains this student's teacher into ``tdir``, where ``auto`` finds
+    it."""
     keep = [o for o in cfg.run_info.get("overrides", []) if not _student_only(o)]
-    args = ["experiment=inmp_t", *keep, f"seed={int(cfg.teacher.seed)}", "hydra/launcher=slurm",
-            f"hydra.sweep.dir={tdir}", "hydra.sweep.subdir=."]
+    args = [
+        "experiment=inmp_t",
+        *keep,
+        f"seed={int(cfg.teacher.seed)}",
+        "hydra/launcher=slurm",
+        f"hydra.sweep.dir={tdir}",
+        "hydra.sweep.subdir=.",
+    ]
     return "python -m inmp.train -m " + " ".join(shlex.quote(a) for a in args)
 
 
@@ -187,14 +220,18 @@ def check_teacher_checkpoint(path: Path, cfg: DictConfig) -> None:
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as exc:  # corrupt or not a torch file
-        raise TeacherError(f"teacher.ckpt={path} cannot be read ({exc}); retrain with teacher.ckpt=auto")
+        raise TeacherError(
+            f"teacher.ckpt={path} cannot be read ({exc}); retrain with teacher.ckpt=auto"
+        )
     hp = ckpt.get("hyper_parameters", {}).get("cfg", {})
     if hp.get("stage") != "teacher":
         raise TeacherError(
             f"teacher.ckpt={path} is a {hp.get('stage', 'unknown')!r} checkpoint, not a teacher "
             "(experiment=inmp_t)"
         )
-    mine = {k: v for k, v in OmegaConf.to_container(cfg.model, resolve=True).items() if k != "use_flow"}
+    mine = {
+        k: v for k, v in OmegaConf.to_container(cfg.model, resolve=True).items() if k != "use_flow"
+    }
     theirs = {k: v for k, v in hp.get("model", {}).items() if k != "use_flow"}
     diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
     if diff:

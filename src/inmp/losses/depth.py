@@ -22,8 +22,9 @@ VEHICLE_HEIGHT, TRUCK_HEIGHT, PEDESTRIAN_HEIGHT = 1.5, 3.5, 1.75  # m
 TRUCK_LENGTH = 6.5  # m
 
 
-def camera_rays(frustum_uv: torch.Tensor, intrinsics: torch.Tensor,
-                cam_to_ego: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def camera_rays(
+    frustum_uv: torch.Tensor, intrinsics: torch.Tensor, cam_to_ego: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Ray of every feature cell in the ego frame, scaled so that the ray parameter is camera z.
 
     frustum_uv [h, w, 2] pixel centres; intrinsics [B, C, 3, 3]; cam_to_ego [B, C, 4, 4] ->
@@ -41,8 +42,13 @@ def agent_heights(boxes: torch.Tensor, cls: torch.Tensor) -> torch.Tensor:
     return torch.where(cls == PEDESTRIAN, torch.full_like(vehicle, PEDESTRIAN_HEIGHT), vehicle)
 
 
-def ray_depth(origin: torch.Tensor, direction: torch.Tensor, boxes: torch.Tensor,
-              cls: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+def ray_depth(
+    origin: torch.Tensor,
+    direction: torch.Tensor,
+    boxes: torch.Tensor,
+    cls: torch.Tensor,
+    valid: torch.Tensor,
+) -> torch.Tensor:
     """Camera-z depth of the first hit of each ray with the ground or an agent box.
 
     origin [B, C, 1, 1, 3], direction [B, C, h, w, 3], boxes [B, N, 7], cls / valid [B, N]
@@ -90,8 +96,10 @@ def l_depth(depth_logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     cell has a target).
     """
     if depth_logits.dim() != 5 or depth_logits.shape[:2] + depth_logits.shape[3:] != target.shape:
-        raise ValueError(f"depth_logits must be [B, C, D, h, w] matching target [B, C, h, w], got "
-                         f"{tuple(depth_logits.shape)} and {tuple(target.shape)}")
+        raise ValueError(
+            f"depth_logits must be [B, C, D, h, w] matching target [B, C, h, w], got "
+            f"{tuple(depth_logits.shape)} and {tuple(target.shape)}"
+        )
     B, C, D, h, w = depth_logits.shape
     logits = depth_logits.float().reshape(B * C, D, h, w)
     tgt = target.reshape(B * C, h, w)

@@ -16,14 +16,23 @@ import torch.nn.functional as F
 SL1_BETA = 1.0 / 9.0
 
 
-def check_head_outputs(cls_logits: torch.Tensor | None, reg: torch.Tensor | None, labels: torch.Tensor) -> None:
+def check_head_outputs(
+    cls_logits: torch.Tensor | None, reg: torch.Tensor | None, labels: torch.Tensor
+) -> None:
     """Raise ValueError unless cls_logits [*L, K] / reg [*L, 8] match labels [*L] = [B, X, Y, A]."""
     if labels.dim() != 4 or labels.dtype != torch.long:
-        raise ValueError(f"labels must be int64 [B, X, Y, A], got {labels.dtype} {tuple(labels.shape)}")
+        raise ValueError(
+            f"labels must be int64 [B, X, Y, A], got {labels.dtype} {tuple(labels.shape)}"
+        )
     if cls_logits is not None and cls_logits.shape[:-1] != labels.shape:
-        raise ValueError(f"cls_logits must be [B, X, Y, A, K] = {tuple(labels.shape)} + (K,), got {tuple(cls_logits.shape)}")
+        raise ValueError(
+            f"cls_logits must be [B, X, Y, A, K] = {tuple(labels.shape)} + (K,), "
+            f"got {tuple(cls_logits.shape)}"
+        )
     if reg is not None and (reg.shape[:-1] != labels.shape or reg.shape[-1] != 8):
-        raise ValueError(f"reg must be [B, X, Y, A, 8] with labels {tuple(labels.shape)}, got {tuple(reg.shape)}")
+        raise ValueError(
+            f"reg must be [B, X, Y, A, 8] with labels {tuple(labels.shape)}, got {tuple(reg.shape)}"
+        )
 
 
 def num_positives(labels: torch.Tensor) -> torch.Tensor:
@@ -31,7 +40,9 @@ def num_positives(labels: torch.Tensor) -> torch.Tensor:
     return (labels > 0).sum().clamp(min=1).to(torch.float32)
 
 
-def _hard_negatives(neg_loss: torch.Tensor, is_neg: torch.Tensor, num_pos: torch.Tensor, ratio: float) -> torch.Tensor:
+def _hard_negatives(
+    neg_loss: torch.Tensor, is_neg: torch.Tensor, num_pos: torch.Tensor, ratio: float
+) -> torch.Tensor:
     """Mask [B, M] of the ``ratio * max(pos_b, 1)`` highest-loss negatives of each sample (SSD)."""
     k = (ratio * num_pos.clamp(min=1)).long().clamp(max=neg_loss.shape[1])  # [B]
     kmax = int(k.max())
@@ -45,7 +56,9 @@ def _hard_negatives(neg_loss: torch.Tensor, is_neg: torch.Tensor, num_pos: torch
     return mask & is_neg
 
 
-def l_oc(cls_logits: torch.Tensor, labels: torch.Tensor, neg_ratio: float | None = 3.0) -> torch.Tensor:
+def l_oc(
+    cls_logits: torch.Tensor, labels: torch.Tensor, neg_ratio: float | None = 3.0
+) -> torch.Tensor:
     """L_OC (eq. 5): cross-entropy H(C_hat, C) of anchor class logits against assigned labels.
 
     cls_logits: [B, X, Y, A, K]; labels: [B, X, Y, A] int64 (-1 ignored).
@@ -57,7 +70,9 @@ def l_oc(cls_logits: torch.Tensor, labels: torch.Tensor, neg_ratio: float | None
     check_head_outputs(cls_logits, None, labels)
     nb = labels.shape[0]
     ce = F.cross_entropy(
-        cls_logits.reshape(-1, cls_logits.shape[-1]).float(), labels.reshape(-1).clamp(min=0), reduction="none"
+        cls_logits.reshape(-1, cls_logits.shape[-1]).float(),
+        labels.reshape(-1).clamp(min=0),
+        reduction="none",
     ).view(nb, -1)
     lab = labels.view(nb, -1)
     is_pos, is_neg = lab > 0, lab == 0
@@ -68,8 +83,9 @@ def l_oc(cls_logits: torch.Tensor, labels: torch.Tensor, neg_ratio: float | None
     return (ce * use).sum() / num_positives(labels)
 
 
-def l_oc_focal(cls_logits: torch.Tensor, labels: torch.Tensor, gamma: float = 2.0,
-               alpha: float = 0.25) -> torch.Tensor:
+def l_oc_focal(
+    cls_logits: torch.Tensor, labels: torch.Tensor, gamma: float = 2.0, alpha: float = 0.25
+) -> torch.Tensor:
     """L_OC as the softmax focal loss (RetinaNet, arXiv 1708.02002) over every non-ignored anchor:
     sum of -a_t (1 - p_t)^gamma log p_t / number of positives (>= 1), a_t = ``alpha`` for
     foreground anchors and 1 - ``alpha`` for background.
@@ -82,7 +98,9 @@ def l_oc_focal(cls_logits: torch.Tensor, labels: torch.Tensor, gamma: float = 2.
     """
     check_head_outputs(cls_logits, None, labels)
     if gamma < 0 or not 0.0 < alpha < 1.0:
-        raise ValueError(f"loss.focal_gamma must be >= 0 and loss.focal_alpha in (0, 1); got {gamma}, {alpha}")
+        raise ValueError(
+            f"loss.focal_gamma must be >= 0 and loss.focal_alpha in (0, 1); got {gamma}, {alpha}"
+        )
     logp = F.log_softmax(cls_logits.float(), -1)
     lab = labels.clamp(min=0)
     logp_t = logp.gather(-1, lab[..., None]).squeeze(-1)
@@ -92,9 +110,14 @@ def l_oc_focal(cls_logits: torch.Tensor, labels: torch.Tensor, gamma: float = 2.
 
 
 def smooth_l1_positive(
-    pred: torch.Tensor, target: torch.Tensor, labels: torch.Tensor, beta: float = SL1_BETA, weight: torch.Tensor | None = None
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    labels: torch.Tensor,
+    beta: float = SL1_BETA,
+    weight: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """Sum over the 8 components and the positive anchors of SL1(target, pred) [* weight], / positives.
+    """Sum over the 8 components and the positive anchors of SL1(target, pred) [* weight],
+    / positives.
 
     pred, target, weight: [B, X, Y, A, 8]; labels: [B, X, Y, A]. Returns a scalar.
     """
@@ -105,12 +128,16 @@ def smooth_l1_positive(
     return sl1.sum() / num_positives(labels)
 
 
-def l_or(reg: torch.Tensor, reg_targets: torch.Tensor, labels: torch.Tensor, beta: float = SL1_BETA) -> torch.Tensor:
+def l_or(
+    reg: torch.Tensor, reg_targets: torch.Tensor, labels: torch.Tensor, beta: float = SL1_BETA
+) -> torch.Tensor:
     """L_OR (eq. 6): sum_k SL1(S_hat_k, S_k) over the 8 regression components, positive anchors.
 
     reg, reg_targets: [B, X, Y, A, 8]; labels: [B, X, Y, A]. Returns a scalar / positives.
     """
     check_head_outputs(None, reg, labels)
     if reg_targets.shape != reg.shape:
-        raise ValueError(f"reg_targets must match reg {tuple(reg.shape)}, got {tuple(reg_targets.shape)}")
+        raise ValueError(
+            f"reg_targets must match reg {tuple(reg.shape)}, got {tuple(reg_targets.shape)}"
+        )
     return smooth_l1_positive(reg, reg_targets, labels, beta)

@@ -27,7 +27,10 @@ def l_doc(
     Returns a scalar: mean over the (masked) anchors of -sum_k p^T_k log p^S_k.
     """
     if cls_student.shape != cls_teacher.shape:
-        raise ValueError(f"l_doc: student {tuple(cls_student.shape)} and teacher {tuple(cls_teacher.shape)} logits differ")
+        raise ValueError(
+            f"l_doc: student {tuple(cls_student.shape)} and teacher {tuple(cls_teacher.shape)} "
+            "logits differ"
+        )
     if temperature <= 0:
         raise ValueError(f"l_doc: temperature must be > 0, got {temperature}")
     p_t = (cls_teacher.detach().float() / temperature).softmax(-1)
@@ -60,9 +63,14 @@ def l_dor(
     check_head_outputs(None, reg_student, labels)
     for name, t in (("reg_teacher", reg_teacher), ("reg_targets", reg_targets)):
         if t.shape != reg_student.shape:
-            raise ValueError(f"l_dor: {name} must match reg_student {tuple(reg_student.shape)}, got {tuple(t.shape)}")
+            raise ValueError(
+                f"l_dor: {name} must match reg_student {tuple(reg_student.shape)}, "
+                f"got {tuple(t.shape)}"
+            )
     teacher = reg_teacher.detach()
-    worse = ((reg_targets - reg_student).abs() > (reg_targets - teacher).abs()).to(reg_student.dtype)
+    worse = ((reg_targets - reg_student).abs() > (reg_targets - teacher).abs()).to(
+        reg_student.dtype
+    )
     return smooth_l1_positive(reg_student, teacher, labels, beta, weight=worse.detach())
 
 
@@ -73,5 +81,7 @@ def l_df(f_b_student: torch.Tensor, f_b_teacher: torch.Tensor) -> torch.Tensor:
     elements so the weight lambda_DF does not depend on the map size. Returns a scalar.
     """
     if f_b_student.shape != f_b_teacher.shape:
-        raise ValueError(f"l_df: F_b^S {tuple(f_b_student.shape)} and F_b^T {tuple(f_b_teacher.shape)} differ")
+        raise ValueError(
+            f"l_df: F_b^S {tuple(f_b_student.shape)} and F_b^T {tuple(f_b_teacher.shape)} differ"
+        )
     return F.l1_loss(f_b_student.float(), f_b_teacher.detach().float())

@@ -40,7 +40,13 @@ def _upper(V: int, device: torch.device) -> torch.Tensor:
     return torch.triu(torch.ones(V, V, dtype=torch.bool, device=device), 1)
 
 
-def _reduce(node: torch.Tensor, node_ok: torch.Tensor, pair: torch.Tensor, pair_ok: torch.Tensor, reduction: str) -> torch.Tensor:
+def _reduce(
+    node: torch.Tensor,
+    node_ok: torch.Tensor,
+    pair: torch.Tensor,
+    pair_ok: torch.Tensor,
+    reduction: str,
+) -> torch.Tensor:
     """node [B, V], pair [B, V, V] per-term losses with their masks -> scalar or [B]."""
     node = torch.where(node_ok, node, torch.zeros_like(node))
     pair = torch.where(pair_ok, pair, torch.zeros_like(pair))
@@ -69,7 +75,10 @@ def planning_loss(
     """
     B, V, K = marginals.shape
     if target_index.shape != (B, V) or target_index.dtype != torch.int64:
-        raise ValueError(f"planning_loss: target_index must be int64 [B, V] = {(B, V)}, got {target_index.dtype} {tuple(target_index.shape)}")
+        raise ValueError(
+            f"planning_loss: target_index must be int64 [B, V] = {(B, V)}, "
+            f"got {target_index.dtype} {tuple(target_index.shape)}"
+        )
     has = valid & (target_index >= 0)
     tgt = target_index.clamp_min(0)
     onehot = torch.nn.functional.one_hot(tgt, K).bool()
@@ -79,7 +88,9 @@ def planning_loss(
     # Pairs: the GT pair's mass, renormalised over assignments with neither side in U'.
     bi = torch.arange(B, device=tgt.device)[:, None, None]
     ii = torch.arange(V, device=tgt.device)
-    pj = pair_marginals[bi, ii[None, :, None], ii[None, None, :], tgt[:, :, None], tgt[:, None, :]]  # [B, V, V]
+    pj = pair_marginals[
+        bi, ii[None, :, None], ii[None, None, :], tgt[:, :, None], tgt[:, None, :]
+    ]  # [B, V, V]
     keep_pair = keep[:, :, None, :, None] & keep[:, None, :, None, :]
     pair = -_log(pj) + _log((pair_marginals * keep_pair).sum((-1, -2)))
     pair_ok = has[:, :, None] & has[:, None] & _upper(V, tgt.device)
@@ -96,8 +107,13 @@ def soft_planning_loss(
 ) -> torch.Tensor:
     """L_P with soft targets (teacher marginals, detached): H(q, p) = -sum q log p over valid
     nodes and valid unordered pairs. Shapes as ``planning_loss``; targets like the inputs."""
-    if target_marginals.shape != marginals.shape or target_pair_marginals.shape != pair_marginals.shape:
-        raise ValueError("soft_planning_loss: target marginals must have the shapes of the student's marginals")
+    if (
+        target_marginals.shape != marginals.shape
+        or target_pair_marginals.shape != pair_marginals.shape
+    ):
+        raise ValueError(
+            "soft_planning_loss: target marginals must have the shapes of the student's marginals"
+        )
     q, qp = target_marginals.detach(), target_pair_marginals.detach()
     V = marginals.shape[1]
     node = -(q * _log(marginals)).sum(-1)
@@ -106,8 +122,9 @@ def soft_planning_loss(
     return _reduce(node, valid, pair, pair_ok, reduction)
 
 
-def distance_targets(cand: torch.Tensor, gt: torch.Tensor, gt_valid: torch.Tensor,
-                     temperature: float) -> tuple[torch.Tensor, torch.Tensor]:
+def distance_targets(
+    cand: torch.Tensor, gt: torch.Tensor, gt_valid: torch.Tensor, temperature: float
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Distance-aware targets (module docstring): cand [B, V, K, F, 3], gt [B, V, F, 3], gt_valid
     [B, V] -> (q [B, V, K], q_pair [B, V, V, K, K]); nodes without a GT get uniform rows (they
     are masked out of the loss by ``valid``)."""
@@ -119,7 +136,9 @@ def distance_targets(cand: torch.Tensor, gt: torch.Tensor, gt_valid: torch.Tenso
     return q.detach(), (q[:, :, None, :, None] * q[:, None, :, None, :]).detach()
 
 
-def chosen_distance(cand: torch.Tensor, chosen: torch.Tensor, gt: torch.Tensor, gt_valid: torch.Tensor) -> torch.Tensor:
+def chosen_distance(
+    cand: torch.Tensor, chosen: torch.Tensor, gt: torch.Tensor, gt_valid: torch.Tensor
+) -> torch.Tensor:
     """sum_i D(tau_hat_i, tau_i*) per sample: cand [B, V, K, F, 3], chosen [B, V] int64
     (-1 = none), gt [B, V, F, 3], gt_valid [B, V] bool -> [B]."""
     B, V, K, F, C = cand.shape
@@ -147,8 +166,15 @@ def distill_planning_loss(
     ``cand`` [B, V, K, F, 3]; *_chosen [B, V] are ``PlanOutput.chosen``; gt [B, V, F, 3] with
     gt_valid [B, V]; valid [B, V] the nodes present for both."""
     with torch.no_grad():
-        gate = chosen_distance(cand, student_chosen, gt, gt_valid) > chosen_distance(cand, teacher_chosen, gt, gt_valid)
+        gate = chosen_distance(cand, student_chosen, gt, gt_valid) > chosen_distance(
+            cand, teacher_chosen, gt, gt_valid
+        )
     per = soft_planning_loss(
-        student_marginals, student_pair_marginals, teacher_marginals, teacher_pair_marginals, valid, reduction="none"
+        student_marginals,
+        student_pair_marginals,
+        teacher_marginals,
+        teacher_pair_marginals,
+        valid,
+        reduction="none",
     )
     return torch.where(gate, per, torch.zeros_like(per)).mean()

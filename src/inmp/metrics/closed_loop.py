@@ -54,8 +54,8 @@ class ClosedLoopStats(Metric):
             on_route, drive = float(ep["on_route_time"]), float(ep["drive_time"])
             if not 0.0 <= on_route <= drive * (1 + 1e-9):
                 raise MetricInputError(
-                    f"ClosedLoopStats: episode {i} has on_route_time={on_route}, drive_time={drive}; "
-                    "need 0 <= on_route_time <= drive_time"
+                    f"ClosedLoopStats: episode {i} has on_route_time={on_route}, "
+                    f"drive_time={drive}; need 0 <= on_route_time <= drive_time"
                 )
             if ep["success"] and any(ep[k] for k in ("collision", "offroad", "timeout")):
                 raise MetricInputError(
@@ -66,7 +66,9 @@ class ClosedLoopStats(Metric):
                 setattr(self, k, getattr(self, k) + bool(ep[k]))
             self.on_route_time += on_route
             self.drive_time += drive
-            self.plan_times.append(torch.as_tensor(list(ep["plan_times"]), dtype=self.dtype, device=self.device))
+            self.plan_times.append(
+                torch.as_tensor(list(ep["plan_times"]), dtype=self.dtype, device=self.device)
+            )
 
     def compute(self) -> dict[str, torch.Tensor]:
         times = self.plan_times
@@ -74,7 +76,11 @@ class ClosedLoopStats(Metric):
             times = torch.cat(times) if times else torch.zeros(0, device=self.device)
         times = times.double()
         nan = torch.tensor(float("nan"), dtype=torch.float64, device=times.device)
-        q = times.quantile(times.new_tensor([0.5, 0.9])) if times.numel() else torch.stack([nan, nan])
+        q = (
+            times.quantile(times.new_tensor([0.5, 0.9]))
+            if times.numel()
+            else torch.stack([nan, nan])
+        )
         return {
             "SR": self.success / self.episodes,
             "RL": self.on_route_time / self.drive_time,

@@ -73,7 +73,9 @@ def greedy_match(
     return match
 
 
-def interp_like_numpy(x: torch.Tensor, xp: torch.Tensor, fp: torch.Tensor, right: float) -> torch.Tensor:
+def interp_like_numpy(
+    x: torch.Tensor, xp: torch.Tensor, fp: torch.Tensor, right: float
+) -> torch.Tensor:
     """``np.interp(x, xp, fp, right=right)`` for non-decreasing ``xp`` with repeated values.
 
     Repeats matter: the recall curve is flat across false positives, and numpy takes the
@@ -113,7 +115,9 @@ def average_precision(
     return float((p - min_precision).clamp(min=0).mean()) / (1.0 - min_precision)
 
 
-def _pad_by_sample(sample: torch.Tensor, num_samples: int) -> tuple[torch.Tensor, torch.Tensor, int]:
+def _pad_by_sample(
+    sample: torch.Tensor, num_samples: int
+) -> tuple[torch.Tensor, torch.Tensor, int]:
     """Slot of each row in a [S, Kmax] table, rows kept in their current order within a sample.
 
     sample: [M] dense sample index -> (row index [M], column index [M], Kmax).
@@ -253,9 +257,14 @@ class DetectionAP(Metric):
             aps = []
             for c in self.classes:
                 ap = average_precision(
-                    tp[preds[:, 2] == c], int((gts[:, 2] == c).sum()), self.min_recall, self.min_precision
+                    tp[preds[:, 2] == c],
+                    int((gts[:, 2] == c).sum()),
+                    self.min_recall,
+                    self.min_precision,
                 )
-                out[f"AP_{CLASS_NAMES.get(c, str(c))}@{tag}"] = torch.tensor(ap, dtype=torch.float64)
+                out[f"AP_{CLASS_NAMES.get(c, str(c))}@{tag}"] = torch.tensor(
+                    ap, dtype=torch.float64
+                )
                 aps.append(ap)
             present = [a for a in aps if not math.isnan(a)]
             m = sum(present) / len(present) if present else math.nan
@@ -266,7 +275,9 @@ class DetectionAP(Metric):
 def _table(state: list | torch.Tensor, ncols: int, device: torch.device) -> torch.Tensor:
     """A cat state as one [rows, ncols] float64 tensor (a list before sync, a tensor after)."""
     if isinstance(state, list):
-        state = torch.cat(state) if state else torch.zeros(0, ncols, dtype=torch.float64, device=device)
+        state = (
+            torch.cat(state) if state else torch.zeros(0, ncols, dtype=torch.float64, device=device)
+        )
     if state.dim() != 2 or state.shape[1] != ncols:
         raise MetricInputError(
             f"DetectionAP state has shape {tuple(state.shape)}; expected [rows, {ncols}] — "

@@ -37,12 +37,19 @@ def boxes_overlap(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         c, s = torch.cos(box[..., 4]), torch.sin(box[..., 4])
         return torch.stack([c, s], -1), torch.stack([-s, c], -1)
 
-    def radius(box: torch.Tensor, u: torch.Tensor, n: torch.Tensor, axis: torch.Tensor) -> torch.Tensor:
-        return 0.5 * box[..., 3] * (u * axis).sum(-1).abs() + 0.5 * box[..., 2] * (n * axis).sum(-1).abs()
+    def radius(
+        box: torch.Tensor, u: torch.Tensor, n: torch.Tensor, axis: torch.Tensor
+    ) -> torch.Tensor:
+        return (
+            0.5 * box[..., 3] * (u * axis).sum(-1).abs()
+            + 0.5 * box[..., 2] * (n * axis).sum(-1).abs()
+        )
 
     ua, na = frame(a)
     ub, nb = frame(b)
-    separated = torch.zeros(torch.broadcast_shapes(a.shape[:-1], b.shape[:-1]), dtype=torch.bool, device=a.device)
+    separated = torch.zeros(
+        torch.broadcast_shapes(a.shape[:-1], b.shape[:-1]), dtype=torch.bool, device=a.device
+    )
     for axis in (ua, na, ub, nb):
         gap = (d * axis).sum(-1).abs() - radius(a, ua, na, axis) - radius(b, ub, nb, axis)
         separated |= gap > 0
@@ -89,10 +96,16 @@ class PlanningL2(Metric):
     def __init__(self, num_steps: int = 8, dt: float = 0.5, **kwargs) -> None:
         super().__init__(**kwargs)
         self.num_steps, self.dt = num_steps, dt
-        self.add_state("err_sum", default=torch.zeros(num_steps, dtype=torch.float64), dist_reduce_fx="sum")
-        self.add_state("count", default=torch.zeros(num_steps, dtype=torch.float64), dist_reduce_fx="sum")
+        self.add_state(
+            "err_sum", default=torch.zeros(num_steps, dtype=torch.float64), dist_reduce_fx="sum"
+        )
+        self.add_state(
+            "count", default=torch.zeros(num_steps, dtype=torch.float64), dist_reduce_fx="sum"
+        )
 
-    def update(self, plan: torch.Tensor, expert: torch.Tensor, valid: torch.Tensor | None = None) -> None:
+    def update(
+        self, plan: torch.Tensor, expert: torch.Tensor, valid: torch.Tensor | None = None
+    ) -> None:
         b: dict[str, int] = {"F": self.num_steps}
         check_shape("plan", plan, ("B", "F", "2+"), b)
         check_shape("expert", expert, ("B", "F", "2+"), b)
@@ -108,7 +121,9 @@ class PlanningL2(Metric):
         per_step = self.err_sum / self.count
         running = per_step.cumsum(0) / torch.arange(1, self.num_steps + 1, device=per_step.device)
         out = {f"plan_L2@{horizon_name(f, self.dt)}": per_step[f] for f in range(self.num_steps)}
-        out.update({f"plan_L2_avg@{horizon_name(f, self.dt)}": running[f] for f in range(self.num_steps)})
+        out.update(
+            {f"plan_L2_avg@{horizon_name(f, self.dt)}": running[f] for f in range(self.num_steps)}
+        )
         return out
 
 
@@ -128,7 +143,9 @@ class PlanCollisionRate(Metric):
     def __init__(self, num_steps: int = 8, dt: float = 0.5, **kwargs) -> None:
         super().__init__(**kwargs)
         self.num_steps, self.dt = num_steps, dt
-        self.add_state("hits", default=torch.zeros(num_steps, dtype=torch.float64), dist_reduce_fx="sum")
+        self.add_state(
+            "hits", default=torch.zeros(num_steps, dtype=torch.float64), dist_reduce_fx="sum"
+        )
         self.add_state("total", default=torch.zeros((), dtype=torch.float64), dist_reduce_fx="sum")
 
     def update(
@@ -146,11 +163,20 @@ class PlanCollisionRate(Metric):
         check_shape("agent_future_valid", agent_future_valid, ("B", "N", "F"), b)
         check_shape("agent_size", agent_size, ("B", "N", 2), b)
         yaw = plan[..., 2] if plan.shape[-1] >= 3 else headings_from_xy(plan[..., :2])
-        ego = torch.cat([plan[..., :2], ego_size[:, None].expand(-1, b["F"], -1), yaw[..., None]], -1)
-        agents = torch.cat(
-            [agent_future[..., :2], agent_size[:, :, None].expand(-1, -1, b["F"], -1), agent_future[..., 2:3]], -1
+        ego = torch.cat(
+            [plan[..., :2], ego_size[:, None].expand(-1, b["F"], -1), yaw[..., None]], -1
         )
-        hit = boxes_overlap(ego[:, None].double(), agents.double()) & agent_future_valid.to(torch.bool)
+        agents = torch.cat(
+            [
+                agent_future[..., :2],
+                agent_size[:, :, None].expand(-1, -1, b["F"], -1),
+                agent_future[..., 2:3],
+            ],
+            -1,
+        )
+        hit = boxes_overlap(ego[:, None].double(), agents.double()) & agent_future_valid.to(
+            torch.bool
+        )
         ever = hit.any(dim=1).cummax(dim=1).values  # [B, F]: collided at some step <= f
         self.hits += ever.sum(0)
         self.total += b["B"]
@@ -158,5 +184,10 @@ class PlanCollisionRate(Metric):
     def compute(self) -> dict[str, torch.Tensor]:
         rate = self.hits / self.total
         out = {"plan_collision_rate": rate[-1]}
-        out.update({f"plan_collision_rate@{horizon_name(f, self.dt)}": rate[f] for f in range(self.num_steps)})
+        out.update(
+            {
+                f"plan_collision_rate@{horizon_name(f, self.dt)}": rate[f]
+                for f in range(self.num_steps)
+            }
+        )
         return out

@@ -45,7 +45,11 @@ def match_detections(
     """
     b: dict[str, int] = {}
     check_shape("pred_boxes", pred_boxes, ("B", "D", "2+"), b)
-    for name, t in (("pred_scores", pred_scores), ("pred_cls", pred_cls), ("pred_valid", pred_valid)):
+    for name, t in (
+        ("pred_scores", pred_scores),
+        ("pred_cls", pred_cls),
+        ("pred_valid", pred_valid),
+    ):
         check_shape(name, t, ("B", "D"), b)
     check_shape("gt_boxes", gt_boxes, ("B", "N", "2+"), b)
     check_shape("gt_cls", gt_cls, ("B", "N"), b)
@@ -56,8 +60,13 @@ def match_detections(
     order = argsort_desc(valid.long(), pred_scores.double(), det_idx)
     xy = pred_boxes[..., :2].double().gather(1, order[..., None].expand(-1, -1, 2))
     m = greedy_match(
-        xy, pred_cls.gather(1, order), valid.gather(1, order),
-        gt_boxes[..., :2].double(), gt_cls, gt_valid.to(torch.bool), threshold,
+        xy,
+        pred_cls.gather(1, order),
+        valid.gather(1, order),
+        gt_boxes[..., :2].double(),
+        gt_cls,
+        gt_valid.to(torch.bool),
+        threshold,
     )
     out = torch.full((b["B"], b["N"]), -1, dtype=torch.long, device=pred_boxes.device)
     bi, k = (m >= 0).nonzero(as_tuple=True)
@@ -123,7 +132,9 @@ def random_candidate(cand: torch.Tensor, generator: torch.Generator) -> torch.Te
     the generator's device, so a seed gives the same choice on CPU and GPU.
     """
     if cand.dim() < 3:
-        raise MetricInputError(f"random_candidate: cand {tuple(cand.shape)} must be [..., K, F, 2+]")
+        raise MetricInputError(
+            f"random_candidate: cand {tuple(cand.shape)} must be [..., K, F, 2+]"
+        )
     k = torch.randint(cand.shape[-3], cand.shape[:-3], generator=generator, device=generator.device)
     return _take_candidate(cand, k.to(cand.device))
 
@@ -149,11 +160,17 @@ class PredictionL2(Metric):
     is_differentiable = False
     higher_is_better = False
 
-    def __init__(self, num_steps: int = 8, dt: float = 0.5, threshold: float = 1.0, **kwargs) -> None:
+    def __init__(
+        self, num_steps: int = 8, dt: float = 0.5, threshold: float = 1.0, **kwargs
+    ) -> None:
         super().__init__(**kwargs)
         self.num_steps, self.dt, self.threshold = num_steps, dt, threshold
-        self.add_state("err_sum", default=torch.zeros(num_steps, dtype=torch.float64), dist_reduce_fx="sum")
-        self.add_state("count", default=torch.zeros(num_steps, dtype=torch.float64), dist_reduce_fx="sum")
+        self.add_state(
+            "err_sum", default=torch.zeros(num_steps, dtype=torch.float64), dist_reduce_fx="sum"
+        )
+        self.add_state(
+            "count", default=torch.zeros(num_steps, dtype=torch.float64), dist_reduce_fx="sum"
+        )
 
     def update(
         self,
@@ -168,7 +185,15 @@ class PredictionL2(Metric):
         check_shape("gt_future", gt_future, ("B", "N", "F", "2+"), b)
         check_shape("gt_future_valid", gt_future_valid, ("B", "N", "F"), b)
         if match is None:
-            needed = ("pred_boxes", "pred_scores", "pred_cls", "pred_valid", "gt_boxes", "gt_cls", "gt_valid")
+            needed = (
+                "pred_boxes",
+                "pred_scores",
+                "pred_cls",
+                "pred_valid",
+                "gt_boxes",
+                "gt_cls",
+                "gt_valid",
+            )
             missing = [k for k in needed if k not in detections]
             if missing:
                 raise MetricInputError(
@@ -210,7 +235,9 @@ class MinMSD(Metric):
     def __init__(self, num_samples: int = 12, max_agents: int = 5, **kwargs) -> None:
         super().__init__(**kwargs)
         self.num_samples, self.max_agents = num_samples, max_agents
-        self.add_state("msd_sum", default=torch.zeros((), dtype=torch.float64), dist_reduce_fx="sum")
+        self.add_state(
+            "msd_sum", default=torch.zeros((), dtype=torch.float64), dist_reduce_fx="sum"
+        )
         self.add_state("scenes", default=torch.zeros((), dtype=torch.float64), dist_reduce_fx="sum")
 
     def update(self, samples: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor) -> None:

@@ -24,7 +24,9 @@ class WeightsError(ValueError):
 
 def _conv_bn_relu(cin: int, cout: int, k: int = 3) -> nn.Sequential:
     return nn.Sequential(
-        nn.Conv2d(cin, cout, k, padding=k // 2, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True)
+        nn.Conv2d(cin, cout, k, padding=k // 2, bias=False),
+        nn.BatchNorm2d(cout),
+        nn.ReLU(inplace=True),
     )
 
 
@@ -55,7 +57,12 @@ def load_backbone_weights(model: nn.Module, path: str | Path, in_chans: int) -> 
     picked = {}
     for k, v in own.items():
         w = state[k]
-        if w.shape != v.shape and w.dim() == 4 and w.shape[0] == v.shape[0] and v.shape[1] == in_chans:
+        if (
+            w.shape != v.shape
+            and w.dim() == 4
+            and w.shape[0] == v.shape[0]
+            and v.shape[1] == in_chans
+        ):
             w = adapt_input_conv(in_chans, w)
         if w.shape != v.shape:
             raise WeightsError(
@@ -92,7 +99,11 @@ def create_trunk(
     # feature_cls="getter" prunes the stages after `hi`; timm's default feature classes for
     # EfficientNet / MobileNetV3 run every block (wasted compute, BatchNorm on 1x1 maps).
     trunk = timm.create_model(
-        name, pretrained=pretrained, features_only=True, feature_cls="getter", in_chans=in_chans,
+        name,
+        pretrained=pretrained,
+        features_only=True,
+        feature_cls="getter",
+        in_chans=in_chans,
         out_indices=(lo, hi),
     )
     if weights_path is not None:
@@ -119,7 +130,9 @@ class FusedEncoder(nn.Module):
     ) -> None:
         super().__init__()
         self.trunk, (c_lo, c_hi) = create_trunk(name, in_chans, stride, pretrained, weights_path)
-        self.fuse = nn.Sequential(_conv_bn_relu(c_lo + c_hi, fuse_ch), _conv_bn_relu(fuse_ch, fuse_ch))
+        self.fuse = nn.Sequential(
+            _conv_bn_relu(c_lo + c_hi, fuse_ch), _conv_bn_relu(fuse_ch, fuse_ch)
+        )
         self.head = nn.Conv2d(fuse_ch, out_ch, 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -135,11 +148,21 @@ class ImageEncoder(nn.Module):
     images [N, 3, H, W] (normalised float) -> (f [N, C, H/s, W/s], logits [N, D, H/s, W/s]).
     """
 
-    def __init__(self, name: str, stride: int, context_ch: int, depth_bins: int, fuse_ch: int,
-                 pretrained: bool = False, weights_path: str | Path | None = None) -> None:
+    def __init__(
+        self,
+        name: str,
+        stride: int,
+        context_ch: int,
+        depth_bins: int,
+        fuse_ch: int,
+        pretrained: bool = False,
+        weights_path: str | Path | None = None,
+    ) -> None:
         super().__init__()
         self.depth_bins = depth_bins
-        self.net = FusedEncoder(name, 3, stride, depth_bins + context_ch, fuse_ch, pretrained, weights_path)
+        self.net = FusedEncoder(
+            name, 3, stride, depth_bins + context_ch, fuse_ch, pretrained, weights_path
+        )
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         out = self.net(x)
@@ -153,12 +176,22 @@ class MapEncoder(nn.Module):
     shape keeps cells aligned whatever its resolution.
     """
 
-    def __init__(self, name: str, map_channels: int, stride: int, out_ch: int, fuse_ch: int,
-                 grid_shape: tuple[int, int], pretrained: bool = False,
-                 weights_path: str | Path | None = None) -> None:
+    def __init__(
+        self,
+        name: str,
+        map_channels: int,
+        stride: int,
+        out_ch: int,
+        fuse_ch: int,
+        grid_shape: tuple[int, int],
+        pretrained: bool = False,
+        weights_path: str | Path | None = None,
+    ) -> None:
         super().__init__()
         self.grid_shape = tuple(grid_shape)
-        self.net = FusedEncoder(name, map_channels, stride, out_ch, fuse_ch, pretrained, weights_path)
+        self.net = FusedEncoder(
+            name, map_channels, stride, out_ch, fuse_ch, pretrained, weights_path
+        )
 
     def forward(self, hd_map: torch.Tensor) -> torch.Tensor:
         out = self.net(hd_map)

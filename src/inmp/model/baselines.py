@@ -64,12 +64,15 @@ class BaselineConfig:
     def __post_init__(self) -> None:
         self.image_size = tuple(int(v) for v in self.image_size)
         if self.name not in BASELINES:
-            raise ValueError(f"baseline.name={self.name!r} is unknown; use one of {sorted(BASELINES)}")
+            raise ValueError(
+                f"baseline.name={self.name!r} is unknown; use one of {sorted(BASELINES)}"
+            )
 
 
 def _mlp(cin: int, hidden: int, cout: int, dropout: float = 0.0) -> nn.Sequential:
-    return nn.Sequential(nn.Linear(cin, hidden), nn.ReLU(inplace=True), nn.Dropout(dropout),
-                         nn.Linear(hidden, cout))
+    return nn.Sequential(
+        nn.Linear(cin, hidden), nn.ReLU(inplace=True), nn.Dropout(dropout), nn.Linear(hidden, cout)
+    )
 
 
 def waypoints(raw: torch.Tensor, step_scale: float) -> torch.Tensor:
@@ -95,12 +98,20 @@ class FrontCnn(nn.Module):
         self.image_size = cfg.image_size
         self.trunk, (c_lo, c_hi) = create_trunk(cfg.backbone, 3, cfg.stride)
         self.proj = nn.Sequential(nn.Linear(c_lo + c_hi, cfg.feat_dim), nn.ReLU(inplace=True))
-        self.register_buffer("mean", torch.tensor(IMAGENET_DEFAULT_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(IMAGENET_DEFAULT_STD).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer(
+            "mean", torch.tensor(IMAGENET_DEFAULT_MEAN).view(1, 3, 1, 1), persistent=False
+        )
+        self.register_buffer(
+            "std", torch.tensor(IMAGENET_DEFAULT_STD).view(1, 3, 1, 1), persistent=False
+        )
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        check_input("front images", images, (None, 3, *self.image_size),
-                    "set model.image_size to the data's image_size")
+        check_input(
+            "front images",
+            images,
+            (None, 3, *self.image_size),
+            "set model.image_size to the data's image_size",
+        )
         x = (images.float() / 255.0 - self.mean) / self.std
         lo, hi = self.trunk(x)
         return self.proj(torch.cat([lo.mean((-2, -1)), hi.mean((-2, -1))], 1))
@@ -113,10 +124,14 @@ class CommandBranches(nn.Module):
     needs no unused-parameter search) and the gradient reaches only the commanded head.
     """
 
-    def __init__(self, cin: int, hidden: int, future: int, step_scale: float, dropout: float = 0.0) -> None:
+    def __init__(
+        self, cin: int, hidden: int, future: int, step_scale: float, dropout: float = 0.0
+    ) -> None:
         super().__init__()
         self.future, self.step_scale = future, step_scale
-        self.heads = nn.ModuleList(_mlp(cin, hidden, future * 2, dropout) for _ in range(NUM_COMMANDS))
+        self.heads = nn.ModuleList(
+            _mlp(cin, hidden, future * 2, dropout) for _ in range(NUM_COMMANDS)
+        )
 
     def branch(self, h: torch.Tensor, k: int) -> torch.Tensor:
         """Waypoints [B, F, 2] of head ``k`` (COMMANDS[k]) for every sample."""
@@ -132,8 +147,10 @@ class CommandBranches(nn.Module):
 def check_command(command: torch.Tensor, B: int) -> None:
     check_input("command", command, (B,), "one int per sample")
     if command.numel() and (int(command.min()) < 0 or int(command.max()) >= NUM_COMMANDS):
-        raise ValueError(f"command values must be in [0, {NUM_COMMANDS}) = {COMMANDS}, got "
-                         f"{command.unique().tolist()}")
+        raise ValueError(
+            f"command values must be in [0, {NUM_COMMANDS}) = {COMMANDS}, got "
+            f"{command.unique().tolist()}"
+        )
 
 
 class SpeedMlp(nn.Module):
@@ -155,17 +172,30 @@ class CilNet(nn.Module):
         super().__init__()
         self.cnn, self.speed = FrontCnn(cfg), SpeedMlp(cfg)
         vis = cfg.feat_dim if visual_dim is None else visual_dim
-        self.joint = nn.Sequential(nn.Linear(vis + cfg.speed_dim, cfg.hidden), nn.ReLU(inplace=True))
-        self.branches = CommandBranches(cfg.hidden, cfg.branch_hidden, cfg.future, cfg.step_scale, cfg.dropout)
+        self.joint = nn.Sequential(
+            nn.Linear(vis + cfg.speed_dim, cfg.hidden), nn.ReLU(inplace=True)
+        )
+        self.branches = CommandBranches(
+            cfg.hidden, cfg.branch_hidden, cfg.future, cfg.step_scale, cfg.dropout
+        )
 
-    def embed(self, images: torch.Tensor, ego_past: torch.Tensor, ego_speed: torch.Tensor) -> torch.Tensor:
+    def embed(
+        self, images: torch.Tensor, ego_past: torch.Tensor, ego_speed: torch.Tensor
+    ) -> torch.Tensor:
         """The joint feature [B, hidden] the branches read; images [B, T, C, 3, H, W]."""
-        check_input("images", images, (None, None, None, 3, None, None), "expected [B, T, C, 3, H, W]")
+        check_input(
+            "images", images, (None, None, None, 3, None, None), "expected [B, T, C, 3, H, W]"
+        )
         front = images[:, -1, 0]  # CAM_FRONT at t0
         return self.joint(torch.cat([self.cnn(front), self.speed(ego_speed)], 1))
 
-    def forward(self, images: torch.Tensor, ego_past: torch.Tensor, ego_speed: torch.Tensor,
-                command: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self,
+        images: torch.Tensor,
+        ego_past: torch.Tensor,
+        ego_speed: torch.Tensor,
+        command: torch.Tensor,
+    ) -> torch.Tensor:
         return self.branches(self.embed(images, ego_past, ego_speed), command)
 
 
@@ -176,8 +206,12 @@ class VtpNet(CilNet):
         super().__init__(cfg, visual_dim=cfg.hidden)
         self.lstm = nn.LSTM(cfg.feat_dim, cfg.hidden, batch_first=True)
 
-    def embed(self, images: torch.Tensor, ego_past: torch.Tensor, ego_speed: torch.Tensor) -> torch.Tensor:
-        check_input("images", images, (None, None, None, 3, None, None), "expected [B, T, C, 3, H, W]")
+    def embed(
+        self, images: torch.Tensor, ego_past: torch.Tensor, ego_speed: torch.Tensor
+    ) -> torch.Tensor:
+        check_input(
+            "images", images, (None, None, None, 3, None, None), "expected [B, T, C, 3, H, W]"
+        )
         B, T = images.shape[:2]
         front = images[:, :, 0].reshape(B * T, *images.shape[-3:])  # CAM_FRONT, oldest first
         seq, _ = self.lstm(self.cnn(front).view(B, T, -1))
@@ -192,22 +226,38 @@ class EgoMlpNet(nn.Module):
         self.cfg = cfg
         cin = cfg.num_past * 3 + 1 + NUM_COMMANDS
         self.net = nn.Sequential(
-            nn.Linear(cin, cfg.hidden), nn.ReLU(inplace=True),
+            nn.Linear(cin, cfg.hidden),
+            nn.ReLU(inplace=True),
             _mlp(cfg.hidden, cfg.hidden, cfg.future * 2, cfg.dropout),
         )
 
-    def forward(self, images: torch.Tensor | None, ego_past: torch.Tensor, ego_speed: torch.Tensor,
-                command: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self,
+        images: torch.Tensor | None,
+        ego_past: torch.Tensor,
+        ego_speed: torch.Tensor,
+        command: torch.Tensor,
+    ) -> torch.Tensor:
         """``images`` is accepted for a uniform signature and never read."""
         c = self.cfg
         B = ego_past.shape[0]
-        check_input("ego_past", ego_past, (B, c.num_past, 3),
-                    "baseline num_past comes from model.num_past: set it to data.window.past")
+        check_input(
+            "ego_past",
+            ego_past,
+            (B, c.num_past, 3),
+            "baseline num_past comes from model.num_past: set it to data.window.past",
+        )
         check_command(command, B)
         pos = ego_past[..., :2] / c.scale
         x = torch.cat([pos, ego_past[..., 2:3]], -1).flatten(1)
-        x = torch.cat([x, ego_speed.float().view(B, 1) / c.scale,
-                       F.one_hot(command.long(), NUM_COMMANDS).float()], 1)
+        x = torch.cat(
+            [
+                x,
+                ego_speed.float().view(B, 1) / c.scale,
+                F.one_hot(command.long(), NUM_COMMANDS).float(),
+            ],
+            1,
+        )
         return waypoints(self.net(x), c.step_scale)
 
 

@@ -30,11 +30,15 @@ from inmp.model.temporal import TemporalFusion
 def depth_bins(d_min: float, d_max: float, d_step: float) -> torch.Tensor:
     """The depth set D: ``arange(d_min, d_max, d_step)`` [D] float64 (LSS: 4-45 m at 1 m -> 41)."""
     if not (0 < d_min < d_max and d_step > 0):
-        raise ValueError(f"depth bounds need 0 < d_min < d_max and d_step > 0, got {d_min, d_max, d_step}")
+        raise ValueError(
+            f"depth bounds need 0 < d_min < d_max and d_step > 0, got {d_min, d_max, d_step}"
+        )
     return torch.arange(d_min, d_max - 1e-9, d_step, dtype=torch.float64)
 
 
-def make_frustum(image_size: tuple[int, int], feat_size: tuple[int, int], bins: torch.Tensor) -> torch.Tensor:
+def make_frustum(
+    image_size: tuple[int, int], feat_size: tuple[int, int], bins: torch.Tensor
+) -> torch.Tensor:
     """(u, v, d) of every (depth, feature cell): [D, h, w, 3] float64, pixel units.
 
     A feature cell covers ``H/h x W/w`` pixels; its point is the centre of that patch in the
@@ -47,7 +51,9 @@ def make_frustum(image_size: tuple[int, int], feat_size: tuple[int, int], bins: 
     return torch.stack([uu, vv, d], -1)
 
 
-def frustum_to_ego(frustum: torch.Tensor, intrinsics: torch.Tensor, cam_to_ego: torch.Tensor) -> torch.Tensor:
+def frustum_to_ego(
+    frustum: torch.Tensor, intrinsics: torch.Tensor, cam_to_ego: torch.Tensor
+) -> torch.Tensor:
     """Unproject the frustum of every camera into the ego frame.
 
     frustum [D, h, w, 3] (u, v, d); intrinsics [C, 3, 3]; cam_to_ego [C, 4, 4] ->
@@ -60,7 +66,9 @@ def frustum_to_ego(frustum: torch.Tensor, intrinsics: torch.Tensor, cam_to_ego: 
     return torch.einsum("cij,cdhwj->cdhwi", T[:, :3, :3], cam) + T[:, None, None, None, :3, 3]
 
 
-def points_to_cells(points: torch.Tensor, grid: BevGrid, z_bounds: tuple[float, float]) -> torch.Tensor:
+def points_to_cells(
+    points: torch.Tensor, grid: BevGrid, z_bounds: tuple[float, float]
+) -> torch.Tensor:
     """Linear pillar index ``i * Y + j`` of ego-frame points [..., 3] -> [...] int64.
 
     Points outside the grid or outside ``z_min <= z < z_max`` get the dump index ``X * Y``.
@@ -74,7 +82,8 @@ def points_to_cells(points: torch.Tensor, grid: BevGrid, z_bounds: tuple[float, 
 
 
 def splat(feats: torch.Tensor, cells: torch.Tensor, num_cells: int) -> torch.Tensor:
-    """Sum point features into cells: feats [P, C], cells [P] in [0, num_cells) -> [num_cells, C]."""
+    """Sum point features into cells: feats [P, C], cells [P] in [0, num_cells) ->
+    [num_cells, C]."""
     return feats.new_zeros(num_cells, feats.shape[1]).index_add_(0, cells, feats)
 
 
@@ -149,13 +158,16 @@ class LiftSplat(nn.Module):
         D = self.frustum.shape[0]
         if depth_logits.shape != (B, T, C, D, h, w):
             raise ValueError(
-                f"depth_logits has shape {tuple(depth_logits.shape)}, expected {(B, T, C, D, h, w)} "
+                f"depth_logits has shape {tuple(depth_logits.shape)}, "
+                f"expected {(B, T, C, D, h, w)} "
                 "(the depth bins and feature size must match the frustum)"
             )
         X, Y = self.grid.shape
         # fp32 even under autocast: a pillar sums hundreds of points.
         pi = depth_logits.float().softmax(dim=3)
-        f_d = pi.unsqueeze(-1) * context.float().permute(0, 1, 2, 4, 5, 3).unsqueeze(3)  # [B,T,C,D,h,w,Cf]
+        f_d = pi.unsqueeze(-1) * context.float().permute(0, 1, 2, 4, 5, 3).unsqueeze(
+            3
+        )  # [B,T,C,D,h,w,Cf]
         K, T_c2e = intrinsics.detach().cpu(), cam_to_ego.detach().cpu()  # one host copy per batch
         rig_cells = torch.stack(
             [self.cells_for_rig(K[b], T_c2e[b], context.device) for b in range(B)]
@@ -239,15 +251,31 @@ class BevConfig:
 # tiny 6*12*4*11 = 3168, cpu 6*32*8*22 = 33792, paper 6*41*8*22 = 43296.
 BEV_PRESETS: dict[str, dict] = {
     "tiny": dict(
-        grid=BevGrid(-24.0, 24.0, -24.0, 24.0, 1.5), image_size=(32, 88), depth=(2.0, 26.0, 2.0),
-        stride=8, context_channels=8, fuse_channels=16, bev_channels=16, map_feature_channels=8,
-        map_stride=2, image_backbone="mobilenetv3_small_050", flow_backbone="mobilenetv3_small_050",
+        grid=BevGrid(-24.0, 24.0, -24.0, 24.0, 1.5),
+        image_size=(32, 88),
+        depth=(2.0, 26.0, 2.0),
+        stride=8,
+        context_channels=8,
+        fuse_channels=16,
+        bev_channels=16,
+        map_feature_channels=8,
+        map_stride=2,
+        image_backbone="mobilenetv3_small_050",
+        flow_backbone="mobilenetv3_small_050",
         map_backbone="mobilenetv3_small_050",
     ),
     "cpu": dict(
-        grid=BevGrid(-32.0, 32.0, -32.0, 32.0, 1.0), image_size=(64, 176), depth=(2.0, 34.0, 1.0),
-        stride=8, context_channels=32, fuse_channels=64, bev_channels=48, map_feature_channels=16,
-        map_stride=2, image_backbone="mobilenetv3_small_100", flow_backbone="mobilenetv3_small_050",
+        grid=BevGrid(-32.0, 32.0, -32.0, 32.0, 1.0),
+        image_size=(64, 176),
+        depth=(2.0, 34.0, 1.0),
+        stride=8,
+        context_channels=32,
+        fuse_channels=64,
+        bev_channels=48,
+        map_feature_channels=16,
+        map_stride=2,
+        image_backbone="mobilenetv3_small_100",
+        flow_backbone="mobilenetv3_small_050",
         map_backbone="mobilenetv3_small_050",
     ),
     "paper": dict(),
@@ -278,17 +306,36 @@ class BevEncoder(nn.Module):
             return cfg.weights_path if name == cfg.image_backbone else None
 
         self.image_encoder = ImageEncoder(
-            cfg.image_backbone, cfg.stride, cfg.context_channels, len(bins), cfg.fuse_channels,
-            cfg.pretrained, cfg.weights_path,
+            cfg.image_backbone,
+            cfg.stride,
+            cfg.context_channels,
+            len(bins),
+            cfg.fuse_channels,
+            cfg.pretrained,
+            cfg.weights_path,
         )
         self.flow_encoder = (
-            FusedEncoder(cfg.flow_backbone, 2, cfg.stride, cfg.context_channels, cfg.fuse_channels,
-                         cfg.pretrained, same(cfg.flow_backbone))
-            if cfg.use_flow else None
+            FusedEncoder(
+                cfg.flow_backbone,
+                2,
+                cfg.stride,
+                cfg.context_channels,
+                cfg.fuse_channels,
+                cfg.pretrained,
+                same(cfg.flow_backbone),
+            )
+            if cfg.use_flow
+            else None
         )
         self.map_encoder = MapEncoder(
-            cfg.map_backbone, cfg.map_channels, cfg.map_stride, cfg.map_feature_channels,
-            2 * cfg.map_feature_channels, cfg.grid.shape, cfg.pretrained, same(cfg.map_backbone),
+            cfg.map_backbone,
+            cfg.map_channels,
+            cfg.map_stride,
+            cfg.map_feature_channels,
+            2 * cfg.map_feature_channels,
+            cfg.grid.shape,
+            cfg.pretrained,
+            same(cfg.map_backbone),
         )
         self.lift_splat = LiftSplat(
             cfg.grid, cfg.image_size, cfg.feat_size, bins, cfg.z_bounds, cfg.cache_size
@@ -296,13 +343,22 @@ class BevEncoder(nn.Module):
         self.temporal = TemporalFusion(
             cfg.grid, cfg.lifted_channels, cfg.num_past, cfg.map_feature_channels, cfg.bev_channels
         )
-        self.register_buffer("mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer(
+            "mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False
+        )
         self.register_buffer("std", torch.tensor(_IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
         if cfg.channels_last:
             self.to(memory_format=torch.channels_last)
 
-    def _check(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_ego: torch.Tensor,
-               ego_past_poses: torch.Tensor, hd_map: torch.Tensor, flow: torch.Tensor | None) -> None:
+    def _check(
+        self,
+        images: torch.Tensor,
+        intrinsics: torch.Tensor,
+        cam_to_ego: torch.Tensor,
+        ego_past_poses: torch.Tensor,
+        hd_map: torch.Tensor,
+        flow: torch.Tensor | None,
+    ) -> None:
         cfg = self.cfg
         if images.dim() != 6 or images.dtype != torch.uint8:
             raise ValueError(
@@ -316,21 +372,26 @@ class BevEncoder(nn.Module):
             )
         if (H, W) != cfg.image_size:
             raise ValueError(
-                f"images are {H}x{W}, the model was built for {cfg.image_size}; set BevConfig.image_size "
-                "to the data's image size"
+                f"images are {H}x{W}, the model was built for {cfg.image_size}; "
+                "set BevConfig.image_size to the data's image size"
             )
         if T != cfg.num_past:
-            raise ValueError(f"images have T={T} frames, the model was built for num_past={cfg.num_past}")
+            raise ValueError(
+                f"images have T={T} frames, the model was built for num_past={cfg.num_past}"
+            )
         for name, v, want in (
             ("intrinsics", intrinsics, (B, C, 3, 3)),
             ("cam_to_ego", cam_to_ego, (B, C, 4, 4)),
             ("ego_past_poses", ego_past_poses, (B, T, 4, 4)),
         ):
             if tuple(v.shape) != want:
-                raise ValueError(f"{name} has shape {tuple(v.shape)}, expected {want} to match images")
+                raise ValueError(
+                    f"{name} has shape {tuple(v.shape)}, expected {want} to match images"
+                )
         if hd_map.shape[1] != cfg.map_channels:
             raise ValueError(
-                f"hd_map has {hd_map.shape[1]} channels, the model expects map_channels={cfg.map_channels}"
+                f"hd_map has {hd_map.shape[1]} channels, "
+                f"the model expects map_channels={cfg.map_channels}"
             )
         if cfg.use_flow and flow is None:
             raise ValueError(
@@ -344,8 +405,13 @@ class BevEncoder(nn.Module):
     def _layout(self, x: torch.Tensor) -> torch.Tensor:
         return x.contiguous(memory_format=torch.channels_last) if self.cfg.channels_last else x
 
-    def frame_maps(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_ego: torch.Tensor,
-                   flow: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def frame_maps(
+        self,
+        images: torch.Tensor,
+        intrinsics: torch.Tensor,
+        cam_to_ego: torch.Tensor,
+        flow: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """The per-frame BEV maps F_t [B, T, Cl, X, Y], each in its own frame's ego frame, and
         the newest frame's depth logits [B, C, D, h, w] (for depth supervision).
 
@@ -357,19 +423,31 @@ class BevEncoder(nn.Module):
         if k is None or k >= T or not torch.is_grad_enabled():
             return self._frame_maps(images, intrinsics, cam_to_ego, flow)
         with torch.no_grad():
-            old, _ = self._frame_maps(images[:, : T - k], intrinsics, cam_to_ego,
-                                      None if flow is None else flow[:, : T - k])
-        new, depth = self._frame_maps(images[:, T - k:], intrinsics, cam_to_ego,
-                                      None if flow is None else flow[:, T - k:])
+            old, _ = self._frame_maps(
+                images[:, : T - k],
+                intrinsics,
+                cam_to_ego,
+                None if flow is None else flow[:, : T - k],
+            )
+        new, depth = self._frame_maps(
+            images[:, T - k :], intrinsics, cam_to_ego, None if flow is None else flow[:, T - k :]
+        )
         return torch.cat([old, new], 1), depth
 
-    def _frame_maps(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_ego: torch.Tensor,
-                    flow: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    def _frame_maps(
+        self,
+        images: torch.Tensor,
+        intrinsics: torch.Tensor,
+        cam_to_ego: torch.Tensor,
+        flow: torch.Tensor | None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         B, T, C, _, H, W = images.shape
         x = (images.reshape(B * T * C, 3, H, W).float() / 255.0 - self.mean) / self.std
         f, logits = self.image_encoder(self._layout(x))
         if self.flow_encoder is not None:
-            f_flow = self.flow_encoder(self._layout(flow.reshape(B * T * C, 2, H, W) / self.cfg.flow_scale))
+            f_flow = self.flow_encoder(
+                self._layout(flow.reshape(B * T * C, 2, H, W) / self.cfg.flow_scale)
+            )
             f = torch.cat([f, f_flow], 1)  # §3.1: f' concatenated with f before the lift
         h, w = f.shape[-2:]
         if (h, w) != self.cfg.feat_size:
@@ -378,13 +456,21 @@ class BevEncoder(nn.Module):
         maps = self.lift_splat(f.reshape(B, T, C, -1, h, w), logits, intrinsics, cam_to_ego)
         return maps, logits[:, -1]
 
-    def forward(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_ego: torch.Tensor,
-                ego_past_poses: torch.Tensor, hd_map: torch.Tensor,
-                flow: torch.Tensor | None = None,
-                return_depth: bool = False) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self,
+        images: torch.Tensor,
+        intrinsics: torch.Tensor,
+        cam_to_ego: torch.Tensor,
+        ego_past_poses: torch.Tensor,
+        hd_map: torch.Tensor,
+        flow: torch.Tensor | None = None,
+        return_depth: bool = False,
+    ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
         """F_b, or (F_b, t0 depth logits [B, C, D, h, w]) with ``return_depth``."""
         self._check(images, intrinsics, cam_to_ego, ego_past_poses, hd_map, flow)
-        maps, depth = self.frame_maps(images, intrinsics, cam_to_ego, flow if self.cfg.use_flow else None)
+        maps, depth = self.frame_maps(
+            images, intrinsics, cam_to_ego, flow if self.cfg.use_flow else None
+        )
         map_feat = self.map_encoder(self._layout(hd_map.float()))
         F_b = self.temporal(maps, ego_past_poses, map_feat)
         return (F_b, depth) if return_depth else F_b

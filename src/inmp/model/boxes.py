@@ -96,7 +96,9 @@ def _clip_halfplane(
     inter = prev + t[..., None] * (poly - prev)
     cand = torch.stack((inter, poly), 2).reshape(m, 2 * kmax, 2)
     emit = torch.stack((valid & (in_cur != in_prev), valid & in_cur), 2).reshape(m, 2 * kmax)
-    pos = torch.where(emit, emit.long().cumsum(1) - 1, torch.full_like(emit, kmax, dtype=torch.long))
+    pos = torch.where(
+        emit, emit.long().cumsum(1) - 1, torch.full_like(emit, kmax, dtype=torch.long)
+    )
     pos = pos.clamp(max=kmax)  # overflow (only under degenerate round-off) goes to the dump slot
     out = poly.new_zeros(m, kmax + 1, 2)
     out.scatter_(1, pos[..., None].expand(-1, -1, 2), cand)
@@ -195,7 +197,9 @@ def rotated_nms(
     return order[torch.as_tensor(keep, dtype=torch.long, device=boxes.device)]
 
 
-def encode_boxes(boxes: torch.Tensor, anchors: torch.Tensor, vel_scale: float = 1.0) -> torch.Tensor:
+def encode_boxes(
+    boxes: torch.Tensor, anchors: torch.Tensor, vel_scale: float = 1.0
+) -> torch.Tensor:
     """Regression targets of ``boxes`` relative to ``anchors`` (encoding in the module docstring).
 
     boxes: [..., 7]; anchors: [..., >=5] broadcastable. Returns [..., 8].
@@ -229,7 +233,10 @@ def wrap_angle(a: torch.Tensor) -> torch.Tensor:
 def decode_boxes(reg: torch.Tensor, anchors: torch.Tensor, vel_scale: float = 1.0) -> torch.Tensor:
     """Inverse of :func:`encode_boxes`. reg: [..., 8]; anchors: [..., >=5]. Returns [..., 7]."""
     if reg.shape[-1] != REG_DIM:
-        raise ValueError(f"reg must be [..., {REG_DIM}] (dx, dy, dw, dl, sin, cos, vx, vy), got {tuple(reg.shape)}")
+        raise ValueError(
+            f"reg must be [..., {REG_DIM}] (dx, dy, dw, dl, sin, cos, vx, vy), "
+            f"got {tuple(reg.shape)}"
+        )
     _check_boxes(anchors, "anchors")
     xa, ya, wa, la, yaw_a = anchors[..., :5].unbind(-1)
     dx, dy, dw, dl, s, c, vx, vy = reg.unbind(-1)

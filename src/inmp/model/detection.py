@@ -50,15 +50,21 @@ class AnchorConfig:
         # Hydra hands over lists; freeze them into tuples of floats.
         sizes = tuple(tuple(float(v) for v in s) for s in self.sizes)
         if not sizes or any(len(s) != 3 or s[0] <= 0 or s[1] <= 0 for s in sizes):
-            raise ValueError(f"AnchorConfig.sizes must be a non-empty list of (w>0, l>0, yaw), got {self.sizes}")
+            raise ValueError(
+                f"AnchorConfig.sizes must be a non-empty list of (w>0, l>0, yaw), got {self.sizes}"
+            )
         object.__setattr__(self, "sizes", sizes)
         for name in ("pos_iou", "neg_iou"):
             v = tuple(float(t) for t in getattr(self, name))
             if len(v) != NUM_CLASSES - 1:
-                raise ValueError(f"AnchorConfig.{name} needs one value per class (vehicle, pedestrian), got {v}")
+                raise ValueError(
+                    f"AnchorConfig.{name} needs one value per class (vehicle, pedestrian), got {v}"
+                )
             object.__setattr__(self, name, v)
         if any(n > p for n, p in zip(self.neg_iou, self.pos_iou)):
-            raise ValueError(f"AnchorConfig: neg_iou {self.neg_iou} must not exceed pos_iou {self.pos_iou}")
+            raise ValueError(
+                f"AnchorConfig: neg_iou {self.neg_iou} must not exceed pos_iou {self.pos_iou}"
+            )
         if self.vel_scale <= 0:
             raise ValueError(f"AnchorConfig.vel_scale must be > 0, got {self.vel_scale}")
 
@@ -94,14 +100,21 @@ class DetectionHead(nn.Module):
     """
 
     def __init__(
-        self, in_ch: int, num_anchors: int, num_classes: int = NUM_CLASSES, hidden: int = 64, prior: float = 0.01
+        self,
+        in_ch: int,
+        num_anchors: int,
+        num_classes: int = NUM_CLASSES,
+        hidden: int = 64,
+        prior: float = 0.01,
     ) -> None:
         super().__init__()
         self.num_anchors, self.num_classes = num_anchors, num_classes
 
         def branch(out: int) -> nn.Sequential:
             return nn.Sequential(
-                nn.Conv2d(in_ch, hidden, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(hidden, out, 3, padding=1)
+                nn.Conv2d(in_ch, hidden, 3, padding=1),
+                nn.ReLU(inplace=True),
+                nn.Conv2d(hidden, out, 3, padding=1),
             )
 
         self.cls = branch(num_anchors * num_classes)
@@ -152,7 +165,9 @@ def _candidate_pairs(
     reach = (r_gt + r_anc.max())[..., None]
     mx = (xs - gt_boxes[..., 0:1]).abs() < reach  # [B, N, X]
     my = (ys - gt_boxes[..., 1:2]).abs() < reach  # [B, N, Y]
-    b, n, i, j = (mx[..., :, None] & my[..., None, :] & valid[..., None, None]).nonzero(as_tuple=True)
+    b, n, i, j = (mx[..., :, None] & my[..., None, :] & valid[..., None, None]).nonzero(
+        as_tuple=True
+    )
     a = torch.arange(na, device=anchors.device).repeat(len(b))
     b, n, i, j = (t.repeat_interleave(na) for t in (b, n, i, j))
     d = torch.hypot(xs[i] - gt_boxes[b, n, 0], ys[j] - gt_boxes[b, n, 1])
@@ -163,10 +178,14 @@ def _candidate_pairs(
 
 def _check_gt(gt_boxes: torch.Tensor, gt_cls: torch.Tensor, gt_valid: torch.Tensor) -> None:
     if gt_boxes.dim() != 3 or gt_boxes.shape[-1] != 7:
-        raise ValueError(f"gt_boxes must be [B, N, 7] (x, y, w, l, yaw, vx, vy), got {tuple(gt_boxes.shape)}")
+        raise ValueError(
+            f"gt_boxes must be [B, N, 7] (x, y, w, l, yaw, vx, vy), got {tuple(gt_boxes.shape)}"
+        )
     for name, t in (("gt_cls", gt_cls), ("gt_valid", gt_valid)):
         if t.shape != gt_boxes.shape[:2]:
-            raise ValueError(f"{name} must be [B, N] = {tuple(gt_boxes.shape[:2])}, got {tuple(t.shape)}")
+            raise ValueError(
+                f"{name} must be [B, N] = {tuple(gt_boxes.shape[:2])}, got {tuple(t.shape)}"
+            )
 
 
 def assign_targets(
@@ -185,7 +204,9 @@ def assign_targets(
     """
     _check_gt(gt_boxes, gt_cls, gt_valid)
     if anchors.dim() != 4 or anchors.shape[-1] < 5:
-        raise ValueError(f"anchors must be [X, Y, A, 5] from make_anchors, got {tuple(anchors.shape)}")
+        raise ValueError(
+            f"anchors must be [X, Y, A, 5] from make_anchors, got {tuple(anchors.shape)}"
+        )
     nb, ng = gt_cls.shape
     nx, ny, na, _ = anchors.shape
     n_anc = nx * ny * na
@@ -200,7 +221,9 @@ def assign_targets(
     g_anchor = b * n_anc + k  # anchor index over the batch
     g_gt = b * ng + n  # GT index over the batch
 
-    best = torch.zeros(nb * n_anc, dtype=iou.dtype, device=dev).scatter_reduce(0, g_anchor, iou, "amax")
+    best = torch.zeros(nb * n_anc, dtype=iou.dtype, device=dev).scatter_reduce(
+        0, g_anchor, iou, "amax"
+    )
     is_best = (iou > 0) & (iou == best[g_anchor])
     matched = torch.full((nb * n_anc,), ng, dtype=torch.long, device=dev)
     matched = matched.scatter_reduce(0, g_anchor[is_best], n[is_best], "amin")
@@ -272,7 +295,10 @@ def detect(
             f"got {tuple(cls_logits.shape)} and {tuple(reg.shape)}"
         )
     if anchors.shape[:3] != cls_logits.shape[1:4]:
-        raise ValueError(f"detect: anchors {tuple(anchors.shape)} do not match the head grid {tuple(cls_logits.shape[1:4])}")
+        raise ValueError(
+            f"detect: anchors {tuple(anchors.shape)} do not match the head grid "
+            f"{tuple(cls_logits.shape[1:4])}"
+        )
     nb, k = cls_logits.shape[0], cls_logits.shape[-1]
     prob = cls_logits.float().softmax(-1).reshape(nb, -1, k)[..., 1:]  # [B, XYA, K-1]
     reg = reg.reshape(nb, -1, REG_DIM)
@@ -289,7 +315,9 @@ def detect(
         top = torch.topk(p, min(pre_nms_topk, p.numel())).indices
         top = top[p[top] >= score_thresh]
         anchor_idx, cls = top // (k - 1), top % (k - 1) + 1
-        boxes = decode_boxes(reg[bi, anchor_idx].float(), flat_anchors[anchor_idx].float(), vel_scale)
+        boxes = decode_boxes(
+            reg[bi, anchor_idx].float(), flat_anchors[anchor_idx].float(), vel_scale
+        )
         keep = rotated_nms(boxes, p[top], nms_iou, labels=cls)[:max_det]
         d = len(keep)
         out.boxes[bi, :d] = boxes[keep]

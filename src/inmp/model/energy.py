@@ -42,9 +42,20 @@ class UnaryEnergy(nn.Module):
     at all (measured: L_P barely left its uniform value in 130 steps).
     """
 
-    def __init__(self, bev_ch: int, grid: BevGrid, F: int = 8, hidden: int = 128, rel_scale: float = 20.0,
-                 kinematic: bool = True, dt: float = 0.5, lon_scale: float = 5.0,
-                 lat_scale: float = 2.0, yaw_scale: float = 0.2, speed_scale: float = 20.0) -> None:
+    def __init__(
+        self,
+        bev_ch: int,
+        grid: BevGrid,
+        F: int = 8,
+        hidden: int = 128,
+        rel_scale: float = 20.0,
+        kinematic: bool = True,
+        dt: float = 0.5,
+        lon_scale: float = 5.0,
+        lat_scale: float = 2.0,
+        yaw_scale: float = 0.2,
+        speed_scale: float = 20.0,
+    ) -> None:
         super().__init__()
         self.grid, self.F, self.bev_ch, self.rel_scale = grid, F, bev_ch, rel_scale
         self.kinematic, self.dt = bool(kinematic), float(dt)
@@ -58,7 +69,9 @@ class UnaryEnergy(nn.Module):
             nn.Linear(hidden, 1),
         )
 
-    def forward(self, F_b: torch.Tensor, cand: torch.Tensor, state: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self, F_b: torch.Tensor, cand: torch.Tensor, state: torch.Tensor | None = None
+    ) -> torch.Tensor:
         B, V, K, F, _ = cand.shape
         if F != self.F or F_b.shape[:2] != (B, self.bev_ch) or F_b.dim() != 4:
             raise ValueError(
@@ -73,8 +86,10 @@ class UnaryEnergy(nn.Module):
         extra = []
         if self.kinematic:
             if state is None or state.shape != (B, V, 4):
-                raise ValueError(f"UnaryEnergy(kinematic=True) needs the node state [B, V, 4] = "
-                                 f"{(B, V, 4)}, got {None if state is None else tuple(state.shape)}")
+                raise ValueError(
+                    f"UnaryEnergy(kinematic=True) needs the node state [B, V, 4] = "
+                    f"{(B, V, 4)}, got {None if state is None else tuple(state.shape)}"
+                )
             kin, speed = self._kinematic(cand.to(F_b.dtype), state.to(F_b.dtype))
             parts.append(kin)
             extra.append(speed)
@@ -83,7 +98,9 @@ class UnaryEnergy(nn.Module):
         ego[:, 0] = 1.0
         return self.mlp(torch.cat([x, ego, *extra], -1)).squeeze(-1)
 
-    def _kinematic(self, cand: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _kinematic(
+        self, cand: torch.Tensor, state: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """cand [B, V, K, F, 3], state [B, V, 4] -> per-waypoint (lon lead, lat, dyaw) [B, V, K,
         F, 3] and the node speed [B, V, K, 1], both normalised (see the class docstring)."""
         lon_s, lat_s, yaw_s, v_s = self.scales
@@ -102,7 +119,9 @@ def sample_bev(F_b: torch.Tensor, grid: BevGrid, xy: torch.Tensor) -> torch.Tens
     """Bilinear F_b [B, C, X, Y] at metric points xy [B, ..., 2] -> [B, ..., C] (zero outside)."""
     B, C = F_b.shape[:2]
     g = grid.to_normalised(xy.to(F_b.dtype)).reshape(B, -1, 1, 2)
-    feat = Fn.grid_sample(F_b, g, mode="bilinear", padding_mode="zeros", align_corners=False)  # [B, C, P, 1]
+    feat = Fn.grid_sample(
+        F_b, g, mode="bilinear", padding_mode="zeros", align_corners=False
+    )  # [B, C, P, 1]
     return feat[..., 0].transpose(1, 2).reshape(*xy.shape[:-1], C)
 
 
@@ -166,7 +185,10 @@ class SafetyEnergy(nn.Module):
     ) -> None:
         super().__init__()
         if d_safe < 0 or n_circles < 1 or dt <= 0:
-            raise ValueError(f"SafetyEnergy: need d_safe >= 0, n_circles >= 1, dt > 0; got {d_safe}, {n_circles}, {dt}")
+            raise ValueError(
+                "SafetyEnergy: need d_safe >= 0, n_circles >= 1, dt > 0; "
+                f"got {d_safe}, {n_circles}, {dt}"
+            )
         self.d_safe, self.n_circles, self.dt, self.max_elems = d_safe, n_circles, dt, max_elems
         self.raw_w_c = nn.Parameter(torch.tensor(_inv_softplus(w_collision)))
         self.raw_w_d = nn.Parameter(torch.tensor(_inv_softplus(w_distance)))
@@ -188,22 +210,30 @@ class SafetyEnergy(nn.Module):
         ego_speed: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """cand [B, V, K, F, 3], size [B, V, 2] (w, l), valid [B, V] bool, cls [B, V] optional,
-        ego_speed [B] or [B, K, F] (default: from the SDV candidates' waypoints) -> [B, V, V, K, K]."""
+        ego_speed [B] or [B, K, F] (default: from the SDV candidates' waypoints) ->
+        [B, V, V, K, K]."""
         coll, viol = self.terms(cand, size, valid, cls, ego_speed)
         return self.w_c * coll + self.w_d * viol
 
     @torch.no_grad()
-    def terms(self, cand, size, valid, cls=None, ego_speed=None) -> tuple[torch.Tensor, torch.Tensor]:
+    def terms(
+        self, cand, size, valid, cls=None, ego_speed=None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """The unweighted (collision, violation) tensors, each [B, V, V, K, K]."""
         B, V, K, F, _ = cand.shape
         if size.shape != (B, V, 2) or valid.shape != (B, V) or valid.dtype != torch.bool:
-            raise ValueError(f"SafetyEnergy: size must be [B, V, 2] and valid bool [B, V] for cand {tuple(cand.shape)}")
+            raise ValueError(
+                "SafetyEnergy: size must be [B, V, 2] and valid bool [B, V] "
+                f"for cand {tuple(cand.shape)}"
+            )
         speed = _ego_speed(cand, ego_speed, self.dt)  # [B, K, F]
         cen, rad = footprint_circles(cand, size.to(cand.dtype), cls, self.n_circles)
         pos = cand[..., :2]
         # Circle centres lie within `off` of the box centre, so centre distance >= off_i + off_j
         # + r_i + r_j + d_safe means zero E_s (0.1 m margin for the fp32 matrix-product form).
-        off = torch.linalg.vector_norm(cen - pos[..., None, :], dim=-1).amax(dim=(2, 3, 4))  # [B, V]
+        off = torch.linalg.vector_norm(cen - pos[..., None, :], dim=-1).amax(
+            dim=(2, 3, 4)
+        )  # [B, V]
         reach = off + rad
         pairs = self._candidate_pairs(cen, rad, valid)  # [P, 3] (b, i, j), i < j
         coll = cand.new_zeros(B, V, V, K, K)
@@ -218,24 +248,36 @@ class SafetyEnergy(nn.Module):
             p, f, a, c = (_sq_dist(pi - mid, pj - mid) < lim**2).nonzero(as_tuple=True)
             bp, ip, jp = b[p], i[p], j[p]
             ci, cj = cen[bp, ip, a, f], cen[bp, jp, c, f]  # [M, n, 2]
-            d = torch.hypot(ci[:, :, None, 0] - cj[:, None, :, 0], ci[:, :, None, 1] - cj[:, None, :, 1])
+            d = torch.hypot(
+                ci[:, :, None, 0] - cj[:, None, :, 0], ci[:, :, None, 1] - cj[:, None, :, 1]
+            )
             clr = d.flatten(1).amin(-1) - rad[bp, ip] - rad[bp, jp]
             scale = torch.where(ip == 0, speed[bp, a, f], torch.ones_like(clr))
             flat = (p * K + a) * K + c
-            col = cand.new_zeros(P * K * K).index_add_(0, flat, (clr < 0).to(cand.dtype)).clamp_max_(1.0)
-            vio = cand.new_zeros(P * K * K).index_add_(0, flat, scale * (self.d_safe - clr).clamp_min(0.0) ** 2)
+            col = (
+                cand.new_zeros(P * K * K)
+                .index_add_(0, flat, (clr < 0).to(cand.dtype))
+                .clamp_max_(1.0)
+            )
+            vio = cand.new_zeros(P * K * K).index_add_(
+                0, flat, scale * (self.d_safe - clr).clamp_min(0.0) ** 2
+            )
             col, vio = col.view(P, K, K), vio.view(P, K, K)
             coll[b, i, j], coll[b, j, i] = col, col.transpose(1, 2)
             viol[b, i, j], viol[b, j, i] = vio, vio.transpose(1, 2)
         return coll, viol
 
-    def _candidate_pairs(self, cen: torch.Tensor, rad: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    def _candidate_pairs(
+        self, cen: torch.Tensor, rad: torch.Tensor, valid: torch.Tensor
+    ) -> torch.Tensor:
         """Valid node pairs (b, i, j), i < j, whose candidate sets come within d_safe at some step
         (per-step bounding boxes of all circle centres); the others have exactly zero E_s."""
         B, V = valid.shape
         lo = cen.amin(dim=(2, 4))  # [B, V, F, 2]
         hi = cen.amax(dim=(2, 4))
-        gap = torch.maximum(lo[:, None] - hi[:, :, None], lo[:, :, None] - hi[:, None]).amax(-1)  # [B, V, V, F]
+        gap = torch.maximum(lo[:, None] - hi[:, :, None], lo[:, :, None] - hi[:, None]).amax(
+            -1
+        )  # [B, V, V, F]
         reach = (rad[:, :, None] + rad[:, None] + self.d_safe)[..., None]
         near = (gap < reach).any(-1)
         upper = torch.triu(torch.ones(V, V, dtype=torch.bool, device=valid.device), 1)
@@ -260,10 +302,15 @@ def _ego_speed(cand: torch.Tensor, ego_speed: torch.Tensor | None, dt: float) ->
         return ego_speed[:, None, None].to(cand.dtype).expand(B, K, F)
     if ego_speed.shape == (B, K, F):
         return ego_speed.to(cand.dtype)
-    raise ValueError(f"SafetyEnergy: ego_speed must be [B] or [B, K, F] = {(B, K, F)}, got {tuple(ego_speed.shape)}")
+    raise ValueError(
+        f"SafetyEnergy: ego_speed must be [B] or [B, K, F] = {(B, K, F)}, "
+        f"got {tuple(ego_speed.shape)}"
+    )
 
 
-def goal_energy(ego_cand: torch.Tensor, route: torch.Tensor, route_valid: torch.Tensor | None = None) -> torch.Tensor:
+def goal_energy(
+    ego_cand: torch.Tensor, route: torch.Tensor, route_valid: torch.Tensor | None = None
+) -> torch.Tensor:
     """E_g: mean over the F steps of the distance from each waypoint to the route polyline.
 
     ego_cand [B, K, F, 3 or 2], route [B, P, 2], route_valid [B, P] bool (default: all points
@@ -272,12 +319,16 @@ def goal_energy(ego_cand: torch.Tensor, route: torch.Tensor, route_valid: torch.
     """
     B, K, F = ego_cand.shape[:3]
     if route.dim() != 3 or route.shape[0] != B or route.shape[-1] != 2:
-        raise ValueError(f"goal_energy: route must be [B, P, 2] with B={B}, got {tuple(route.shape)}")
+        raise ValueError(
+            f"goal_energy: route must be [B, P, 2] with B={B}, got {tuple(route.shape)}"
+        )
     P = route.shape[1]
     if route_valid is None:
         route_valid = torch.ones(B, P, dtype=torch.bool, device=route.device)
     if route_valid.shape != (B, P):
-        raise ValueError(f"goal_energy: route_valid must be [B, P] = {(B, P)}, got {tuple(route_valid.shape)}")
+        raise ValueError(
+            f"goal_energy: route_valid must be [B, P] = {(B, P)}, got {tuple(route_valid.shape)}"
+        )
     route = route.to(ego_cand.dtype)
     pts = ego_cand[..., :2].reshape(B, K * F, 1, 2)
     if P >= 2:
@@ -292,7 +343,9 @@ def goal_energy(ego_cand: torch.Tensor, route: torch.Tensor, route_valid: torch.
     t = ((pts - a) * ab).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-12)
     proj = a + t.clamp(0.0, 1.0)[..., None] * ab
     d_seg = torch.linalg.vector_norm(pts - proj, dim=-1).masked_fill(~seg_ok[:, None], float("inf"))
-    d_pt = torch.linalg.vector_norm(pts - route[:, None], dim=-1).masked_fill(~lone[:, None], float("inf"))
+    d_pt = torch.linalg.vector_norm(pts - route[:, None], dim=-1).masked_fill(
+        ~lone[:, None], float("inf")
+    )
     d = torch.minimum(d_seg.amin(-1), d_pt.amin(-1))  # [B, K*F]
     d = torch.where(torch.isfinite(d), d, torch.zeros_like(d))
     return d.view(B, K, F).mean(-1)
@@ -331,5 +384,7 @@ class GoalEnergy(nn.Module):
             return self.raw_w_g.new_tensor(self.eval_weight)
         return Fn.softplus(self.raw_w_g)
 
-    def forward(self, ego_cand: torch.Tensor, route: torch.Tensor, route_valid: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self, ego_cand: torch.Tensor, route: torch.Tensor, route_valid: torch.Tensor | None = None
+    ) -> torch.Tensor:
         return self.weight() * goal_energy(ego_cand, route, route_valid)

@@ -99,14 +99,25 @@ class InmpNet(nn.Module):
         self.bev_cfg, self.anchor_cfg, self.sampler = bev, anchors, sampler
         self.encoder = BevEncoder(bev)
         self.head = DetectionHead(bev.bev_channels, anchors.num_anchors, hidden=head_hidden)
-        self.E_a = UnaryEnergy(bev.bev_channels, bev.grid, sampler.F, energy_hidden,
-                               dt=sampler.dt, **(unary or {}))
+        self.E_a = UnaryEnergy(
+            bev.bev_channels, bev.grid, sampler.F, energy_hidden, dt=sampler.dt, **(unary or {})
+        )
         self.E_s = SafetyEnergy(dt=sampler.dt, **(safety or {}))
         self.E_g = GoalEnergy(goal_weight, eval_goal_weight)
         self.max_actors, self.gt_threshold = max_actors, gt_threshold
-        self.planner_cfg = {"mode": "interactive", "iters": 5, "damping": 0.5, "chunk": None,
-                            **(planner or {})}
-        self.detection_cfg = {"score_thresh": 0.3, "nms_iou": 0.2, "max_det": 64, **(detection or {})}
+        self.planner_cfg = {
+            "mode": "interactive",
+            "iters": 5,
+            "damping": 0.5,
+            "chunk": None,
+            **(planner or {}),
+        }
+        self.detection_cfg = {
+            "score_thresh": 0.3,
+            "nms_iou": 0.2,
+            "max_det": 64,
+            **(detection or {}),
+        }
         self.register_buffer("anchors", make_anchors(bev.grid, anchors), persistent=False)
 
     @property
@@ -116,27 +127,48 @@ class InmpNet(nn.Module):
     def encode(self, batch: Batch, return_depth: bool = False):
         """F_b [B, C, X, Y] from the batch's cameras (+ flow for the teacher) and HD map; with
         ``return_depth`` also the t0 frame's depth logits [B, C, D, h, w]."""
-        return self.encoder(batch.images, batch.intrinsics, batch.cam_to_ego, batch.ego_past_poses,
-                            batch.hd_map, batch.flow if self.use_flow else None,
-                            return_depth=return_depth)
+        return self.encoder(
+            batch.images,
+            batch.intrinsics,
+            batch.cam_to_ego,
+            batch.ego_past_poses,
+            batch.hd_map,
+            batch.flow if self.use_flow else None,
+            return_depth=return_depth,
+        )
 
     def gt_nodes(self, batch: Batch) -> Nodes:
-        """Ego + the ``max_actors`` nearest valid GT agents, with their futures (teacher forcing)."""
+        """Ego + the ``max_actors`` nearest valid GT agents, with their futures (teacher
+        forcing)."""
         order = _nearest(batch.agent_boxes[..., :2], batch.agent_valid, self.max_actors)
         take = order.clamp_min(0)
         valid = (order >= 0) & gather_rows(batch.agent_valid, take)
         fut_ok = gather_rows(batch.agent_future_valid, take).all(-1) & valid
-        return _nodes(batch, gather_rows(batch.agent_boxes, take), gather_rows(batch.agent_cls, take), valid,
-                      torch.where(valid, order, torch.full_like(order, -1)),
-                      gather_rows(batch.agent_future, take), fut_ok, ego_gt=True)
+        return _nodes(
+            batch,
+            gather_rows(batch.agent_boxes, take),
+            gather_rows(batch.agent_cls, take),
+            valid,
+            torch.where(valid, order, torch.full_like(order, -1)),
+            gather_rows(batch.agent_future, take),
+            fut_ok,
+            ego_gt=True,
+        )
 
     def gt_actor_nodes(self, batch: Batch) -> Nodes:
         """Privileged perception: the GT agents' exact present state as the actors, but no
         future for anyone (no GT candidate is inserted), as the planner would see them at
         inference with a perfect detector."""
         n = self.gt_nodes(batch)
-        return Nodes(n.state, n.size, n.cls, n.valid, torch.zeros_like(n.gt),
-                     torch.zeros_like(n.gt_valid), n.source)
+        return Nodes(
+            n.state,
+            n.size,
+            n.cls,
+            n.valid,
+            torch.zeros_like(n.gt),
+            torch.zeros_like(n.gt_valid),
+            n.source,
+        )
 
     def set_planner_mode(self, mode: str) -> None:
         """interactive (f_I, eq. 13) | non_interactive (f_NI): the cost at inference only, so
@@ -151,35 +183,61 @@ class InmpNet(nn.Module):
         take = order.clamp_min(0)
         B, N, F = batch.batch_size, self.max_actors, self.sampler.F
         none = torch.zeros(B, N, dtype=torch.bool, device=order.device)
-        return _nodes(batch, gather_rows(dets.boxes, take), gather_rows(dets.cls, take), order >= 0, order,
-                      dets.boxes.new_zeros(B, N, F, 3), none, ego_gt=False)
+        return _nodes(
+            batch,
+            gather_rows(dets.boxes, take),
+            gather_rows(dets.cls, take),
+            order >= 0,
+            order,
+            dets.boxes.new_zeros(B, N, F, 3),
+            none,
+            ego_gt=False,
+        )
 
-    def candidates(self, nodes: Nodes, generator: torch.Generator | Sequence[torch.Generator] | None = None,
-                   with_gt: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def candidates(
+        self,
+        nodes: Nodes,
+        generator: torch.Generator | Sequence[torch.Generator] | None = None,
+        with_gt: bool = True,
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """cand [B, V, K, F, 3] and U(tau_hat) [B, V, K] (GT at index 0) or None.
 
         ``generator``: one for the whole batch, or one per sample (B of them), so that a
         sample's candidates do not depend on its position in the batch."""
         if isinstance(generator, Sequence):
             if len(generator) != nodes.state.shape[0]:
-                raise ValueError(f"candidates: {len(generator)} generators for a batch of "
-                                 f"{nodes.state.shape[0]}; pass one per sample or a single one")
+                raise ValueError(
+                    f"candidates: {len(generator)} generators for a batch of "
+                    f"{nodes.state.shape[0]}; pass one per sample or a single one"
+                )
             state, cls = nodes.state.to(generator[0].device), nodes.cls.to(generator[0].device)
-            cand = torch.cat([self.sampler.sample(state[b:b + 1], g, cls[b:b + 1])
-                              for b, g in enumerate(generator)])
+            cand = torch.cat(
+                [
+                    self.sampler.sample(state[b : b + 1], g, cls[b : b + 1])
+                    for b, g in enumerate(generator)
+                ]
+            )
         else:
             gen_device = generator.device if generator is not None else nodes.state.device
-            cand = self.sampler.sample(nodes.state.to(gen_device), generator, nodes.cls.to(gen_device))
+            cand = self.sampler.sample(
+                nodes.state.to(gen_device), generator, nodes.cls.to(gen_device)
+            )
         cand = cand.to(nodes.state.device, nodes.state.dtype)
         if not with_gt:
             return cand, None
         return insert_ground_truth(cand, nodes.gt, nodes.gt_valid, self.gt_threshold)
 
-    def forward(self, batch: Batch, nodes: Nodes | None = None, cand: torch.Tensor | None = None,
-                U_mask: torch.Tensor | None = None,
-                generator: torch.Generator | Sequence[torch.Generator] | None = None,
-                run_detection: bool | None = None, F_b: torch.Tensor | None = None,
-                need_choice: bool = True) -> InmpOutput:
+    def forward(
+        self,
+        batch: Batch,
+        nodes: Nodes | None = None,
+        cand: torch.Tensor | None = None,
+        U_mask: torch.Tensor | None = None,
+        generator: torch.Generator | Sequence[torch.Generator] | None = None,
+        run_detection: bool | None = None,
+        F_b: torch.Tensor | None = None,
+        need_choice: bool = True,
+    ) -> InmpOutput:
         """Training (nodes given, usually ``gt_nodes``) or inference (nodes from detections).
         ``F_b`` of an earlier forward on the same batch skips the encoder. ``need_choice=False``
         (a training forward whose loss does not use tau_0*, i.e. without L_DP) plans with f_NI:
@@ -192,8 +250,13 @@ class InmpNet(nn.Module):
             run_detection = nodes is None
         dets = None
         if run_detection:
-            dets = detect(cls_logits.float(), reg.float(), self.anchors,
-                          vel_scale=self.anchor_cfg.vel_scale, **self.detection_cfg)
+            dets = detect(
+                cls_logits.float(),
+                reg.float(),
+                self.anchors,
+                vel_scale=self.anchor_cfg.vel_scale,
+                **self.detection_cfg,
+            )
         if nodes is None:
             nodes = self.detection_nodes(batch, dets)
         if cand is None:
@@ -204,11 +267,21 @@ class InmpNet(nn.Module):
         E_g = self.E_g(cand[:, 0], batch.route)
         cfg = self.planner_cfg if need_choice else {**self.planner_cfg, "mode": "non_interactive"}
         p = plan(E_a, E_s, E_g, nodes.valid, **cfg)
-        return InmpOutput(F_b, cls_logits, reg, nodes, cand, U_mask, E_a, E_s, E_g, p, dets, depth_logits)
+        return InmpOutput(
+            F_b, cls_logits, reg, nodes, cand, U_mask, E_a, E_s, E_g, p, dets, depth_logits
+        )
 
 
-def _nodes(batch: Batch, boxes: torch.Tensor, cls: torch.Tensor, valid: torch.Tensor,
-           source: torch.Tensor, fut: torch.Tensor, fut_ok: torch.Tensor, ego_gt: bool) -> Nodes:
+def _nodes(
+    batch: Batch,
+    boxes: torch.Tensor,
+    cls: torch.Tensor,
+    valid: torch.Tensor,
+    source: torch.Tensor,
+    fut: torch.Tensor,
+    fut_ok: torch.Tensor,
+    ego_gt: bool,
+) -> Nodes:
     """Node 0 = the SDV at the origin with the batch's speed and size, then the actors.
     ``ego_gt``: whether the SDV's expert future is known (training) or not (inference)."""
     B, dev = batch.batch_size, boxes.device
@@ -217,8 +290,13 @@ def _nodes(batch: Batch, boxes: torch.Tensor, cls: torch.Tensor, valid: torch.Te
     return Nodes(
         state=torch.cat([ego[:, None], _box_state(boxes)], 1),
         size=torch.cat([batch.ego_size[:, None], boxes[..., 2:4]], 1),
-        cls=torch.cat([torch.full((B, 1), VEHICLE, device=dev),
-                       torch.where(valid, cls, torch.zeros_like(cls))], 1),
+        cls=torch.cat(
+            [
+                torch.full((B, 1), VEHICLE, device=dev),
+                torch.where(valid, cls, torch.zeros_like(cls)),
+            ],
+            1,
+        ),
         valid=torch.cat([ones, valid], 1),
         gt=torch.cat([batch.ego_future[:, None], fut], 1),
         gt_valid=torch.cat([ones & ego_gt, fut_ok], 1),
@@ -228,8 +306,9 @@ def _nodes(batch: Batch, boxes: torch.Tensor, cls: torch.Tensor, valid: torch.Te
 
 def _box_state(boxes: torch.Tensor) -> torch.Tensor:
     """(x, y, w, l, yaw, vx, vy) [..., 7] -> (x, y, yaw, speed) [..., 4]."""
-    return torch.stack([boxes[..., 0], boxes[..., 1], boxes[..., 4],
-                        torch.hypot(boxes[..., 5], boxes[..., 6])], -1)
+    return torch.stack(
+        [boxes[..., 0], boxes[..., 1], boxes[..., 4], torch.hypot(boxes[..., 5], boxes[..., 6])], -1
+    )
 
 
 def _nearest(xy: torch.Tensor, valid: torch.Tensor, n: int) -> torch.Tensor:
@@ -254,12 +333,22 @@ def gather_rows(t: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
 def build_inmp(model: dict, planner: dict) -> InmpNet:
     """InmpNet from the ``model`` and ``planner`` config groups (plain dicts)."""
     m = dict(model)
-    bev = bev_preset(m["preset"], image_size=tuple(m["image_size"]), grid=dict(m["grid"]),
-                     use_flow=bool(m.get("use_flow", False)), num_past=int(m.get("num_past", 5)),
-                     map_channels=int(m.get("map_channels", 4)), **dict(m.get("bev") or {}))
+    bev = bev_preset(
+        m["preset"],
+        image_size=tuple(m["image_size"]),
+        grid=dict(m["grid"]),
+        use_flow=bool(m.get("use_flow", False)),
+        num_past=int(m.get("num_past", 5)),
+        map_channels=int(m.get("map_channels", 4)),
+        **dict(m.get("bev") or {}),
+    )
     s = dict(m.get("sampler") or {})
-    sampler = TrajectorySampler(K=int(s.pop("num_candidates", 30)), F=int(s.pop("future", 8)),
-                                dt=float(s.pop("dt", 0.5)), **s)
+    sampler = TrajectorySampler(
+        K=int(s.pop("num_candidates", 30)),
+        F=int(s.pop("future", 8)),
+        dt=float(s.pop("dt", 0.5)),
+        **s,
+    )
     return InmpNet(
         bev=bev,
         anchors=AnchorConfig(**dict(m.get("anchors") or {})),
@@ -268,15 +357,20 @@ def build_inmp(model: dict, planner: dict) -> InmpNet:
         energy_hidden=int(m.get("energy_hidden", 128)),
         safety=dict(m.get("safety") or {}),
         max_actors=int(m.get("max_actors", 8)),
-        planner={"mode": planner["mode"], "iters": int(planner.get("lbp_iters", 5)),
-                 "damping": float(planner.get("lbp_damping", 0.5)),
-                 "chunk": planner.get("chunk"),
-                 "yield_prob": float(planner.get("yield_prob", 1.0))},
+        planner={
+            "mode": planner["mode"],
+            "iters": int(planner.get("lbp_iters", 5)),
+            "damping": float(planner.get("lbp_damping", 0.5)),
+            "chunk": planner.get("chunk"),
+            "yield_prob": float(planner.get("yield_prob", 1.0)),
+        },
         detection=dict(m.get("detection") or {}),
         gt_threshold=float(m.get("gt_threshold", 1.0)),
         unary=dict(m.get("unary") or {}),
         goal_weight=float(m.get("goal_weight", 1.0)),
-        eval_goal_weight=None if m.get("eval_goal_weight") is None else float(m["eval_goal_weight"]),
+        eval_goal_weight=None
+        if m.get("eval_goal_weight") is None
+        else float(m["eval_goal_weight"]),
     )
 
 

@@ -40,9 +40,14 @@ def _check(unary: torch.Tensor, pairwise: torch.Tensor, valid: torch.Tensor) -> 
         raise ValueError(f"lbp: unary must be [B, V, K], got {tuple(unary.shape)}")
     B, V, K = unary.shape
     if pairwise.shape != (B, V, V, K, K):
-        raise ValueError(f"lbp: pairwise must be [B, V, V, K, K] = {(B, V, V, K, K)}, got {tuple(pairwise.shape)}")
+        raise ValueError(
+            f"lbp: pairwise must be [B, V, V, K, K] = {(B, V, V, K, K)}, "
+            f"got {tuple(pairwise.shape)}"
+        )
     if valid.shape != (B, V) or valid.dtype != torch.bool:
-        raise ValueError(f"lbp: valid must be bool [B, V] = {(B, V)}, got {valid.dtype} {tuple(valid.shape)}")
+        raise ValueError(
+            f"lbp: valid must be bool [B, V] = {(B, V)}, got {valid.dtype} {tuple(valid.shape)}"
+        )
 
 
 class _PairKernel:
@@ -55,7 +60,11 @@ class _PairKernel:
 
     def __init__(self, pairwise: torch.Tensor, valid: torch.Tensor) -> None:
         B, V, _, K, _ = pairwise.shape
-        ok = valid[:, :, None] & valid[:, None] & ~torch.eye(V, dtype=torch.bool, device=valid.device)
+        ok = (
+            valid[:, :, None]
+            & valid[:, None]
+            & ~torch.eye(V, dtype=torch.bool, device=valid.device)
+        )
         self.E = torch.where(ok[..., None, None], pairwise, torch.zeros_like(pairwise))
         self.colmin = self.E.amin(-2)[:, :, :, None, :]  # [B, V, V, 1, K]: min over x_i
         self.psi = torch.exp(-(self.E - self.colmin)).reshape(B * V * V, K, K)
@@ -162,11 +171,15 @@ def conditional_marginals(
     if method == "frozen":
         M = _run(unary[:, :, None], _PairKernel(pairwise, valid), iters, damping)[:, :, :, 0]
         incoming = M[:, 1:, 1:].sum(2)  # [B, N, K]: messages from the other actors only
-        logit = (incoming - unary[:, 1:])[:, None] - pairwise[:, 0, 1:].transpose(1, 2)  # [B, K0, N, K]
+        logit = (incoming - unary[:, 1:])[:, None] - pairwise[:, 0, 1:].transpose(
+            1, 2
+        )  # [B, K0, N, K]
         p = torch.softmax(logit, -1)
         return torch.where(valid[:, None, 1:, None], p, torch.zeros_like(p))
     if method != "clamped":
-        raise ValueError(f"conditional_marginals: method must be 'clamped' or 'frozen', got {method!r}")
+        raise ValueError(
+            f"conditional_marginals: method must be 'clamped' or 'frozen', got {method!r}"
+        )
     kernel = _PairKernel(pairwise[:, 1:, 1:], valid[:, 1:])
     chunk = K if chunk is None else max(1, int(chunk))
     out = []
@@ -196,8 +209,12 @@ def exact_marginals(
         if not nodes:
             continue
         if K ** len(nodes) > 1 << 22:
-            raise ValueError(f"exact_marginals: K^V = {K}^{len(nodes)} is too many assignments to enumerate")
-        grids = torch.cartesian_prod(*[torch.arange(K, device=unary.device)] * len(nodes)).reshape(-1, len(nodes))
+            raise ValueError(
+                f"exact_marginals: K^V = {K}^{len(nodes)} is too many assignments to enumerate"
+            )
+        grids = torch.cartesian_prod(*[torch.arange(K, device=unary.device)] * len(nodes)).reshape(
+            -1, len(nodes)
+        )
         e = unary.new_zeros(grids.shape[0])
         for a, i in enumerate(nodes):
             e = e + unary[b, i, grids[:, a]]
@@ -212,5 +229,7 @@ def exact_marginals(
                     pm[b, i, j] = flat.view(K, K)
         if nodes and nodes[0] == 0:
             for j in nodes[1:]:
-                cond[b, :, j - 1] = pm[b, 0, j] / marg[b, 0][:, None].clamp_min(torch.finfo(marg.dtype).tiny)
+                cond[b, :, j - 1] = pm[b, 0, j] / marg[b, 0][:, None].clamp_min(
+                    torch.finfo(marg.dtype).tiny
+                )
     return marg, pm, cond

@@ -1,6 +1,7 @@
 """The planner (paper §3.3 eq. 10-13, §4.3): pick tau_0* = argmin over the SDV candidates of
 
-    f_I(tau_0)  = E_a(tau_0) + E_g(tau_0) + sum_{i, tau_i} p(tau_i | tau_0) [E_a(tau_i) + E_s(tau_0, tau_i)]
+    f_I(tau_0)  = E_a(tau_0) + E_g(tau_0)
+                  + sum_{i, tau_i} p(tau_i | tau_0) [E_a(tau_i) + E_s(tau_0, tau_i)]
     f_NI(tau_0) = the same with the unconditioned marginals p(tau_i)
 
 f_I (interactive, INMP) lets the SDV expect the actors to react to its plan; f_NI
@@ -8,9 +9,10 @@ f_I (interactive, INMP) lets the SDV expect the actors to react to its plan; f_N
 runs over pi p(tau_i | tau_0) + (1 - pi) p(tau_i), i.e. an actor reacts to the plan with
 probability pi and keeps its unconditioned behaviour otherwise (pi = 1 is f_I, pi = 0 is f_NI's
 cost). Learned conditionals are optimistic: an actor whose E_a barely prefers one candidate gives
-way to any plan for free, so f_I alone expects every car to yield. Actor-actor safety terms are left out of the cost (as in the
-paper, after Liu et al. 2021) but do shape the marginals through LBP. The marginals come from
-``inmp.model.lbp`` on the joint with unary E_a (+ E_g on node 0) and pairwise E_s.
+way to any plan for free, so f_I alone expects every car to yield. Actor-actor safety terms are
+left out of the cost (as in the paper, after Liu et al. 2021) but do shape the marginals through
+LBP. The marginals come from ``inmp.model.lbp`` on the joint with unary E_a (+ E_g on node 0)
+and pairwise E_s.
 """
 
 from __future__ import annotations
@@ -71,7 +73,9 @@ def plan(
     if E_g.shape != (B, K):
         raise ValueError(f"plan: E_g must be [B, K] = {(B, K)}, got {tuple(E_g.shape)}")
     if valid.shape != (B, V) or not bool(valid[:, 0].all()):
-        raise ValueError("plan: valid must be bool [B, V] with node 0 (the SDV) valid in every sample")
+        raise ValueError(
+            "plan: valid must be bool [B, V] with node 0 (the SDV) valid in every sample"
+        )
     unary = E_a.clone()
     unary[:, 0] = unary[:, 0] + E_g
     marg, pair = lbp(unary, E_s, valid, iters, damping, pairs)
@@ -117,8 +121,21 @@ class Planner:
     ) -> None:
         if mode not in MODES:
             raise ValueError(f"Planner: mode must be one of {MODES}, got {mode!r}")
-        self.kw = dict(mode=mode, iters=iters, damping=damping, chunk=chunk, conditional=conditional,
-                       yield_prob=yield_prob)
+        self.kw = dict(
+            mode=mode,
+            iters=iters,
+            damping=damping,
+            chunk=chunk,
+            conditional=conditional,
+            yield_prob=yield_prob,
+        )
 
-    def __call__(self, E_a: torch.Tensor, E_s: torch.Tensor, E_g: torch.Tensor, valid: torch.Tensor, pairs: bool = True) -> PlanOutput:
+    def __call__(
+        self,
+        E_a: torch.Tensor,
+        E_s: torch.Tensor,
+        E_g: torch.Tensor,
+        valid: torch.Tensor,
+        pairs: bool = True,
+    ) -> PlanOutput:
         return plan(E_a, E_s, E_g, valid, pairs=pairs, **self.kw)

@@ -67,30 +67,49 @@ class TrajectorySampler:
         if K < 1:
             raise ValueError(f"TrajectorySampler.K must be >= 1, got {K}")
         if F < 1 or dt <= 0 or substeps < 1:
-            raise ValueError(f"TrajectorySampler: need F >= 1, dt > 0, substeps >= 1; got {F}, {dt}, {substeps}")
+            raise ValueError(
+                f"TrajectorySampler: need F >= 1, dt > 0, substeps >= 1; got {F}, {dt}, {substeps}"
+            )
         if not 0.0 <= keep_speed_prob <= 1.0:
-            raise ValueError(f"TrajectorySampler.keep_speed_prob must be in [0, 1], got {keep_speed_prob}")
+            raise ValueError(
+                f"TrajectorySampler.keep_speed_prob must be in [0, 1], got {keep_speed_prob}"
+            )
         if len(kind_probs) != 3 or min(kind_probs) < 0 or sum(kind_probs) <= 0:
-            raise ValueError(f"TrajectorySampler.kind_probs must be 3 non-negative weights, got {kind_probs}")
+            raise ValueError(
+                f"TrajectorySampler.kind_probs must be 3 non-negative weights, got {kind_probs}"
+            )
         self.K, self.F, self.dt, self.substeps = K, F, dt, substeps
         self.accel_range, self.keep_speed_prob = accel_range, keep_speed_prob
-        self.max_curvature, self.max_lat_accel, self.max_speed = max_curvature, max_lat_accel, max_speed
+        self.max_curvature, self.max_lat_accel, self.max_speed = (
+            max_curvature,
+            max_lat_accel,
+            max_speed,
+        )
         self.kind_probs = torch.tensor(kind_probs, dtype=torch.float64) / sum(kind_probs)
         self.ped_accel_range, self.ped_max_curvature = ped_accel_range, ped_max_curvature
         self.ped_max_speed = ped_max_speed
         self.stratified = bool(stratified)
         self.ego = None
         if ego:
-            own = dict(accel_range=accel_range, keep_speed_prob=keep_speed_prob,
-                       max_curvature=max_curvature, max_lat_accel=max_lat_accel,
-                       max_speed=max_speed, kind_probs=kind_probs, stratified=stratified)
+            own = dict(
+                accel_range=accel_range,
+                keep_speed_prob=keep_speed_prob,
+                max_curvature=max_curvature,
+                max_lat_accel=max_lat_accel,
+                max_speed=max_speed,
+                kind_probs=kind_probs,
+                stratified=stratified,
+            )
             bad = sorted(set(ego) - set(own))
             if bad:
                 raise ValueError(f"model.sampler.ego: unknown key(s) {bad}; valid: {sorted(own)}")
             self.ego = TrajectorySampler(K, F, dt, substeps=substeps, **{**own, **dict(ego)})
 
     def sample_params(
-        self, state: torch.Tensor, generator: torch.Generator | None = None, cls: torch.Tensor | None = None
+        self,
+        state: torch.Tensor,
+        generator: torch.Generator | None = None,
+        cls: torch.Tensor | None = None,
     ) -> CandidateParams:
         """Draw candidate parameters. state [B, V, 4] (x, y, yaw, speed); cls [B, V] optional."""
         _check_state(state)
@@ -107,7 +126,9 @@ class TrajectorySampler:
                 r = (perm.to(dt) + r) / self.K
             return lo + (hi - lo) * r
 
-        kind = torch.multinomial(self.kind_probs.to(dev), B * V * self.K, replacement=True, generator=generator)
+        kind = torch.multinomial(
+            self.kind_probs.to(dev), B * V * self.K, replacement=True, generator=generator
+        )
         kind = kind.view(shape)
         keep = torch.rand(shape, generator=generator, device=dev, dtype=dt) < self.keep_speed_prob
         a_veh = u(*self.accel_range)
@@ -117,7 +138,11 @@ class TrajectorySampler:
         v0 = state[..., 3:4].clamp_min(0.0)
         # Lateral acceleration bound at the fastest speed the candidate reaches.
         v_top = torch.maximum(v0, v0 + accel * self.F * self.dt)
-        kmax_static = torch.where(ped, torch.full_like(v0, self.ped_max_curvature), torch.full_like(v0, self.max_curvature))
+        kmax_static = torch.where(
+            ped,
+            torch.full_like(v0, self.ped_max_curvature),
+            torch.full_like(v0, self.max_curvature),
+        )
         kmax = torch.minimum(kmax_static, self.max_lat_accel / v_top.clamp_min(1e-3) ** 2)
         k0 = u(-1.0, 1.0) * kmax
         k_end = u(-1.0, 1.0) * kmax
@@ -168,7 +193,10 @@ class TrajectorySampler:
         return torch.stack([x[..., idx], y[..., idx], yaw[..., idx]], -1)
 
     def sample(
-        self, state: torch.Tensor, generator: torch.Generator | None = None, cls: torch.Tensor | None = None
+        self,
+        state: torch.Tensor,
+        generator: torch.Generator | None = None,
+        cls: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """state [B, V, 4] (x, y, yaw, speed), cls [B, V] optional -> cand [B, V, K, F, 3]."""
         cand = self.rollout(state, self.sample_params(state, generator, cls), cls)
@@ -189,9 +217,15 @@ def insert_ground_truth(
     <= ``threshold`` metres, GT (index 0) included; all False for nodes without a GT.
     """
     if gt.shape != cand.shape[:2] + cand.shape[3:]:
-        raise ValueError(f"insert_ground_truth: gt has shape {tuple(gt.shape)}, expected {tuple(cand.shape[:2] + cand.shape[3:])}")
+        raise ValueError(
+            f"insert_ground_truth: gt has shape {tuple(gt.shape)}, "
+            f"expected {tuple(cand.shape[:2] + cand.shape[3:])}"
+        )
     if gt_valid.shape != cand.shape[:2] or gt_valid.dtype != torch.bool:
-        raise ValueError(f"insert_ground_truth: gt_valid must be bool {tuple(cand.shape[:2])}, got {gt_valid.dtype} {tuple(gt_valid.shape)}")
+        raise ValueError(
+            f"insert_ground_truth: gt_valid must be bool {tuple(cand.shape[:2])}, "
+            f"got {gt_valid.dtype} {tuple(gt_valid.shape)}"
+        )
     first = torch.zeros(cand.shape[:3], dtype=torch.bool, device=cand.device)
     first[..., 0] = True
     put = (first & gt_valid[..., None])[..., None, None]
@@ -218,4 +252,7 @@ def _is_ped(cls: torch.Tensor | None, B: int, V: int, dev: torch.device) -> torc
 
 def _check_state(state: torch.Tensor) -> None:
     if state.dim() != 3 or state.shape[-1] != 4 or not state.is_floating_point():
-        raise ValueError(f"TrajectorySampler: state must be float [B, V, 4] (x, y, yaw, speed), got {state.dtype} {tuple(state.shape)}")
+        raise ValueError(
+            "TrajectorySampler: state must be float [B, V, 4] (x, y, yaw, speed), "
+            f"got {state.dtype} {tuple(state.shape)}"
+        )

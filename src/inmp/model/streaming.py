@@ -76,17 +76,27 @@ def check_keys(keys: torch.Tensor | Sequence[Sequence[int]], B: int, T: int) -> 
     rows = keys.tolist() if isinstance(keys, torch.Tensor) else [list(r) for r in keys]
     rows = [[int(k) for k in r] for r in rows]
     if len(rows) != B or any(len(r) != T for r in rows):
-        raise ValueError(f"frame keys must be [B, T] = [{B}, {T}] to match the images, got "
-                         f"{[len(r) for r in rows]}")
+        raise ValueError(
+            f"frame keys must be [B, T] = [{B}, {T}] to match the images, got "
+            f"{[len(r) for r in rows]}"
+        )
     for b, r in enumerate(rows):
         if any(a > c for a, c in zip(r, r[1:])):
-            raise OutOfOrderFrames(f"slot {b}: the window's frame keys {r} decrease; past frames "
-                                   "must be ordered oldest to newest (t0 last)")
+            raise OutOfOrderFrames(
+                f"slot {b}: the window's frame keys {r} decrease; past frames "
+                "must be ordered oldest to newest (t0 last)"
+            )
     return rows
 
 
-def pose_jump(prev_keys: list[int], prev_poses: torch.Tensor, keys: list[int],
-              poses: torch.Tensor, tol: float, max_jump_m: float) -> bool:
+def pose_jump(
+    prev_keys: list[int],
+    prev_poses: torch.Tensor,
+    keys: list[int],
+    poses: torch.Tensor,
+    tol: float,
+    max_jump_m: float,
+) -> bool:
     """Whether two windows of one slot fail to describe one continuous drive.
 
     prev_poses / poses [T, 4, 4] float64 (frame t -> that window's t0). With M = the previous
@@ -131,10 +141,17 @@ class StreamingBev:
         elif slot < len(self.slots):
             self.slots[slot] = _Slot()
 
-    def __call__(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_ego: torch.Tensor,
-                 ego_past_poses: torch.Tensor, hd_map: torch.Tensor, flow: torch.Tensor | None,
-                 keys: torch.Tensor | Sequence[Sequence[int]],
-                 episodes: Sequence[Hashable] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def __call__(
+        self,
+        images: torch.Tensor,
+        intrinsics: torch.Tensor,
+        cam_to_ego: torch.Tensor,
+        ego_past_poses: torch.Tensor,
+        hd_map: torch.Tensor,
+        flow: torch.Tensor | None,
+        keys: torch.Tensor | Sequence[Sequence[int]],
+        episodes: Sequence[Hashable] | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """(F_b [B, bev_ch, X, Y] in the t0 frame, t0 depth logits [B, C, D, h, w]).
 
         The tensors are ``BevEncoder.forward``'s (images [B, T, C, 3, H, W] uint8, intrinsics
@@ -144,9 +161,11 @@ class StreamingBev:
         """
         enc = self.encoder
         if enc.training:
-            raise RuntimeError("StreamingBev is inference-only: call .eval() first (train-mode "
-                               "BatchNorm normalises over the batch, so frames lifted one by "
-                               "one would differ from the full recompute)")
+            raise RuntimeError(
+                "StreamingBev is inference-only: call .eval() first (train-mode "
+                "BatchNorm normalises over the batch, so frames lifted one by "
+                "one would differ from the full recompute)"
+            )
         flow = flow if enc.cfg.use_flow else None
         enc._check(images, intrinsics, cam_to_ego, ego_past_poses, hd_map, flow)
         B, T = images.shape[:2]
@@ -159,8 +178,16 @@ class StreamingBev:
             todo: list[tuple[int, int]] = []
             for b in range(B):
                 ep = None if episodes is None else episodes[b]
-                todo += self._missing(b, rows[b], ep, intrinsics[b], cam_to_ego[b], poses64[b],
-                                      images[b], None if flow is None else flow[b])
+                todo += self._missing(
+                    b,
+                    rows[b],
+                    ep,
+                    intrinsics[b],
+                    cam_to_ego[b],
+                    poses64[b],
+                    images[b],
+                    None if flow is None else flow[b],
+                )
             self._lift(todo, rows, images, intrinsics, cam_to_ego, flow)
             maps = self._window_maps(rows)
             depth = torch.stack([self.slots[b].frames[rows[b][-1]].depth for b in range(B)])
@@ -177,14 +204,27 @@ class StreamingBev:
         bevs = [self.slots[b].frames[k].bev for b, r in enumerate(rows) for k in r]
         shape = (len(rows), len(rows[0]), *bevs[0].shape)
         buf = self._maps
-        if buf is None or buf.shape != shape or buf.dtype != bevs[0].dtype or buf.device != bevs[0].device:
+        if (
+            buf is None
+            or buf.shape != shape
+            or buf.dtype != bevs[0].dtype
+            or buf.device != bevs[0].device
+        ):
             buf = self._maps = bevs[0].new_empty(shape)
         torch.stack(bevs, out=buf.view(-1, *shape[2:]))
         return buf
 
-    def _missing(self, b: int, keys: list[int], episode: Hashable, intrinsics: torch.Tensor,
-                 cam_to_ego: torch.Tensor, poses: torch.Tensor, images: torch.Tensor,
-                 flow: torch.Tensor | None) -> list[tuple[int, int]]:
+    def _missing(
+        self,
+        b: int,
+        keys: list[int],
+        episode: Hashable,
+        intrinsics: torch.Tensor,
+        cam_to_ego: torch.Tensor,
+        poses: torch.Tensor,
+        images: torch.Tensor,
+        flow: torch.Tensor | None,
+    ) -> list[tuple[int, int]]:
         """(b, t) of the first occurrence of every key of slot b's window not yet lifted, after
         restarting the slot if its cache no longer fits the window."""
         slot = self.slots[b]
@@ -198,9 +238,18 @@ class StreamingBev:
         self.reused += sum(k in slot.frames for k in first)
         return [(b, t) for k, t in sorted(first.items()) if k not in slot.frames]
 
-    def _stale(self, b: int, slot: _Slot, keys: list[int], episode: Hashable,
-               intrinsics: torch.Tensor, cam_to_ego: torch.Tensor, poses: torch.Tensor,
-               images: torch.Tensor, flow: torch.Tensor | None) -> str | None:
+    def _stale(
+        self,
+        b: int,
+        slot: _Slot,
+        keys: list[int],
+        episode: Hashable,
+        intrinsics: torch.Tensor,
+        cam_to_ego: torch.Tensor,
+        poses: torch.Tensor,
+        images: torch.Tensor,
+        flow: torch.Tensor | None,
+    ) -> str | None:
         """Why slot b's cache cannot serve this window (a RESET_REASONS entry), or None."""
         if not slot.keys:
             return None
@@ -210,20 +259,31 @@ class StreamingBev:
             raise OutOfOrderFrames(
                 f"slot {b}: the window's newest frame {keys[-1]} is older than the previous "
                 f"window's {slot.keys[-1]} (keys {keys} after {slot.keys}); frames must arrive in "
-                "time order within an episode; call reset() or pass a new episode key to start over")
-        if not (torch.equal(intrinsics, slot.intrinsics) and torch.equal(cam_to_ego, slot.cam_to_ego)):
+                "time order within an episode; call reset() or pass a new episode key to start over"
+            )
+        if not (
+            torch.equal(intrinsics, slot.intrinsics) and torch.equal(cam_to_ego, slot.cam_to_ego)
+        ):
             return "calibration"
         if pose_jump(slot.keys, slot.poses, keys, poses, self.tol, self.max_jump_m):
             return "pose_jump"
         for t, k in enumerate(keys):
             f = slot.frames.get(k)
-            if f is not None and not (torch.equal(f.images, images[t])
-                                      and (flow is None or torch.equal(f.flow, flow[t]))):
+            if f is not None and not (
+                torch.equal(f.images, images[t]) and (flow is None or torch.equal(f.flow, flow[t]))
+            ):
                 return "content"
         return None
 
-    def _lift(self, todo: list[tuple[int, int]], rows: list[list[int]], images: torch.Tensor,
-              intrinsics: torch.Tensor, cam_to_ego: torch.Tensor, flow: torch.Tensor | None) -> None:
+    def _lift(
+        self,
+        todo: list[tuple[int, int]],
+        rows: list[list[int]],
+        images: torch.Tensor,
+        intrinsics: torch.Tensor,
+        cam_to_ego: torch.Tensor,
+        flow: torch.Tensor | None,
+    ) -> None:
         """Lift the frames ``todo`` [(b, t)] of every slot in one ``frame_maps`` call (each as a
         one-frame window with its slot's rig) and cache them."""
         if not todo:
@@ -232,13 +292,20 @@ class StreamingBev:
         b = torch.tensor([i for i, _ in todo], device=images.device)
         t = torch.tensor([j for _, j in todo], device=images.device)
         new_flow = None if flow is None else flow[b, t]
-        maps, depth = self.encoder.frame_maps(images[b, t][:, None], intrinsics[b], cam_to_ego[b],
-                                              None if new_flow is None else new_flow[:, None])
+        maps, depth = self.encoder.frame_maps(
+            images[b, t][:, None],
+            intrinsics[b],
+            cam_to_ego[b],
+            None if new_flow is None else new_flow[:, None],
+        )
         for n, (i, j) in enumerate(todo):
             # Clones: a view would keep the whole batch's tensors alive in the cache.
             self.slots[i].frames[rows[i][j]] = _Frame(
-                maps[n, 0].clone(), depth[n].clone(), images[i, j].clone(),
-                None if new_flow is None else new_flow[n].clone())
+                maps[n, 0].clone(),
+                depth[n].clone(),
+                images[i, j].clone(),
+                None if new_flow is None else new_flow[n].clone(),
+            )
 
     @staticmethod
     def _keep_window(slot: _Slot, keys: list[int], poses: torch.Tensor) -> None:
@@ -254,11 +321,15 @@ def batch_frame_keys(batch) -> tuple[list[list[int]], list[Hashable]]:
     metas = batch.meta if isinstance(batch.meta, list) else [batch.meta]
     missing = [b for b, m in enumerate(metas) if "frame_steps" not in (m or {})]
     if missing:
-        raise ValueError(f"streaming needs batch.meta[b]['frame_steps'] (the T past frames' "
-                         f"times) for every element; missing for {missing}. LiveObserver sets it; "
-                         "shuffled open-loop windows use the full encoder instead")
-    return ([list(m["frame_steps"]) for m in metas],
-            [(m.get("source"), m.get("episode")) for m in metas])
+        raise ValueError(
+            f"streaming needs batch.meta[b]['frame_steps'] (the T past frames' "
+            f"times) for every element; missing for {missing}. LiveObserver sets it; "
+            "shuffled open-loop windows use the full encoder instead"
+        )
+    return (
+        [list(m["frame_steps"]) for m in metas],
+        [(m.get("source"), m.get("episode")) for m in metas],
+    )
 
 
 @contextmanager
@@ -277,8 +348,16 @@ def streamed(net, state: StreamingBev) -> Iterator[None]:
 
     def encode(batch, return_depth: bool = False):
         keys, episodes = batch_frame_keys(batch)
-        F_b, depth = state(batch.images, batch.intrinsics, batch.cam_to_ego, batch.ego_past_poses,
-                           batch.hd_map, batch.flow, keys, episodes)
+        F_b, depth = state(
+            batch.images,
+            batch.intrinsics,
+            batch.cam_to_ego,
+            batch.ego_past_poses,
+            batch.hd_map,
+            batch.flow,
+            keys,
+            episodes,
+        )
         return (F_b, depth) if return_depth else F_b
 
     net.encode = encode
@@ -288,5 +367,12 @@ def streamed(net, state: StreamingBev) -> Iterator[None]:
         del net.encode
 
 
-__all__ = ["OutOfOrderFrames", "RESET_REASONS", "StreamingBev", "batch_frame_keys", "check_keys",
-           "pose_jump", "streamed"]
+__all__ = [
+    "OutOfOrderFrames",
+    "RESET_REASONS",
+    "StreamingBev",
+    "batch_frame_keys",
+    "check_keys",
+    "pose_jump",
+    "streamed",
+]

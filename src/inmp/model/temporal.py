@@ -56,7 +56,9 @@ class TemporalFusion(nn.Module):
     A 1x1 conv first shrinks T*Cl + Cm channels so the 3x3 convs run at out_ch on the full grid.
     """
 
-    def __init__(self, grid: BevGrid, lifted_ch: int, num_past: int, map_ch: int, out_ch: int) -> None:
+    def __init__(
+        self, grid: BevGrid, lifted_ch: int, num_past: int, map_ch: int, out_ch: int
+    ) -> None:
         super().__init__()
         self.grid = grid
         cin = lifted_ch * num_past + map_ch
@@ -75,5 +77,7 @@ class TemporalFusion(nn.Module):
         self, bev: torch.Tensor, ego_past_poses: torch.Tensor, map_feat: torch.Tensor
     ) -> torch.Tensor:
         B, T, Cl, X, Y = bev.shape
-        warped = warp_to_t0(bev.reshape(B * T, Cl, X, Y), ego_past_poses.reshape(B * T, 4, 4), self.grid)
+        warped = warp_to_t0(
+            bev.reshape(B * T, Cl, X, Y), ego_past_poses.reshape(B * T, 4, 4), self.grid
+        )
         return self.net(torch.cat([warped.view(B, T * Cl, X, Y), map_feat], 1))

@@ -24,11 +24,20 @@ import numpy as np
 from inmp.world.geometry import Polyline
 from inmp.world.sim import EGO_SIZE, MAX_STEER, World
 
-ON_LANE = 2.6     # [m] |lateral offset| under which a vehicle occupies a lane
+ON_LANE = 2.6  # [m] |lateral offset| under which a vehicle occupies a lane
 
 
-def idm(v: float, v0: float, gap: float | None, dv: float, a_max: float = 2.5,
-        b: float = 3.5, s0: float = 2.5, headway: float = 1.0, delta: float = 4.0) -> float:
+def idm(
+    v: float,
+    v0: float,
+    gap: float | None,
+    dv: float,
+    a_max: float = 2.5,
+    b: float = 3.5,
+    s0: float = 2.5,
+    headway: float = 1.0,
+    delta: float = 4.0,
+) -> float:
     """Intelligent Driver Model acceleration; gap is bumper to bumper, dv = v - v_leader."""
     acc = a_max * (1.0 - (max(v, 0.0) / max(v0, 0.1)) ** delta)
     if gap is not None:
@@ -56,8 +65,11 @@ class _LaneView:
     """The traffic on one lane, in its Frenet frame, sorted by s."""
 
     def __init__(self, path: Polyline, traffic: dict):
-        s, d = path.project(traffic["states"][:, :2]) if len(traffic["ids"]) else (
-            np.zeros(0), np.zeros(0))
+        s, d = (
+            path.project(traffic["states"][:, :2])
+            if len(traffic["ids"])
+            else (np.zeros(0), np.zeros(0))
+        )
         on = np.abs(d) < ON_LANE
         order = np.argsort(s[on], kind="stable")
         pick = np.flatnonzero(on)[order]
@@ -81,11 +93,20 @@ class _LaneView:
 class ExpertDriver:
     """Privileged merging / lane-changing driver (see the module docstring)."""
 
-    def __init__(self, world: World, desired_speed: float | None = None, min_gap: float = 2.0,
-                 front_headway: float = 0.5, rear_headway: float = 0.8,
-                 coop_rear_headway: float = 0.3, ttc_min: float = 3.0,
-                 lookahead_time: float = 1.1, end_margin: float = 12.0,
-                 slot_reach: float = 60.0, interactive: bool = True):
+    def __init__(
+        self,
+        world: World,
+        desired_speed: float | None = None,
+        min_gap: float = 2.0,
+        front_headway: float = 0.5,
+        rear_headway: float = 0.8,
+        coop_rear_headway: float = 0.3,
+        ttc_min: float = 3.0,
+        lookahead_time: float = 1.1,
+        end_margin: float = 12.0,
+        slot_reach: float = 60.0,
+        interactive: bool = True,
+    ):
         self.w = world
         self.interactive = bool(interactive)
         self.v0 = desired_speed or float(np.mean(world.cfg.speed_range)) + 2.0
@@ -95,9 +116,9 @@ class ExpertDriver:
         self.lookahead_time, self.end_margin = lookahead_time, end_margin
         self.slot_reach = slot_reach
         self.plan = [world.layout.paths[name] for name in world.layout.plan]
-        self.k = 0                 # index in plan of the lane we are on
-        self.changing = False      # moving to plan[k + 1]
-        self.slot: int | None = None   # id of the car we plan to merge behind (-2: none ahead)
+        self.k = 0  # index in plan of the lane we are on
+        self.changing = False  # moving to plan[k + 1]
+        self.slot: int | None = None  # id of the car we plan to merge behind (-2: none ahead)
 
     # -- gaps --------------------------------------------------------------------------
     def _gap_ok(self, lane: _LaneView, s_e: float, v_e: float, relax: float = 1.0) -> bool:
@@ -107,15 +128,17 @@ class ExpertDriver:
         if f is not None:
             gap = lane.s[f] - s_e - half - lane.length[f] / 2
             close = v_e - lane.v[f]
-            if gap < relax * (self.min_gap + self.front_headway * v_e) or \
-                    (close > 0 and gap / close < relax * self.ttc_min):
+            if gap < relax * (self.min_gap + self.front_headway * v_e) or (
+                close > 0 and gap / close < relax * self.ttc_min
+            ):
                 return False
         if r is not None:
             gap = s_e - lane.s[r] - half - lane.length[r] / 2
             close = lane.v[r] - v_e
             hw = self.coop_rear_headway if lane.coop[r] else self.rear_headway
-            if gap < relax * (self.min_gap + hw * lane.v[r]) or \
-                    (close > 0 and gap / close < relax * self.ttc_min):
+            if gap < relax * (self.min_gap + hw * lane.v[r]) or (
+                close > 0 and gap / close < relax * self.ttc_min
+            ):
                 return False
         return True
 
@@ -138,22 +161,35 @@ class ExpertDriver:
                 lo = lane.s[r] + lane.length[r] / 2 + half + self.min_gap + hw * lane.v[r]
                 v_slot = lane.v[r]
             if f is not None:
-                hi = lane.s[f] - lane.length[f] / 2 - half - self.min_gap - \
-                    self.front_headway * lane.v[f]
+                hi = (
+                    lane.s[f]
+                    - lane.length[f] / 2
+                    - half
+                    - self.min_gap
+                    - self.front_headway * lane.v[f]
+                )
                 v_slot = lane.v[f] if r is None else 0.5 * (lane.v[r] + lane.v[f])
             coop = r is not None and lane.coop[r]
             if (hi < lo and not coop) or lo > ahead_limit:
                 continue
             hi = min(hi, ahead_limit)
             # Aim at the slot's middle: its edges are exactly the acceptance thresholds.
-            target = float(np.clip(s_e, lo + 0.25 * (hi - lo), hi - 0.25 * (hi - lo))) \
-                if np.isfinite(hi - lo) and lo <= hi else float(np.clip(s_e, lo, hi)) \
-                if lo <= hi else lo
+            target = (
+                float(np.clip(s_e, lo + 0.25 * (hi - lo), hi - 0.25 * (hi - lo)))
+                if np.isfinite(hi - lo) and lo <= hi
+                else float(np.clip(s_e, lo, hi))
+                if lo <= hi
+                else lo
+            )
             if abs(target - s_e) > self.slot_reach:
                 continue
             rid = -2 if r is None else int(lane.ids[r])
-            cost = abs(target - s_e) + 2.0 * abs(v_slot - v_e) - (5.0 if coop else 0.0) - \
-                (10.0 if rid == self.slot else 0.0)
+            cost = (
+                abs(target - s_e)
+                + 2.0 * abs(v_slot - v_e)
+                - (5.0 if coop else 0.0)
+                - (10.0 if rid == self.slot else 0.0)
+            )
             if best is None or cost < best[0]:
                 best = (cost, target, v_slot, rid)
         if best is None:
@@ -195,8 +231,9 @@ class ExpertDriver:
         gap = lane.s[f] - s_e - EGO_SIZE[0] / 2 - lane.length[f] / 2
         return idm(v_e, self.v0, gap, v_e - lane.v[f])
 
-    def _change(self, traffic: dict, nxt: Polyline, here: Polyline, ego: np.ndarray,
-                v_e: float) -> float:
+    def _change(
+        self, traffic: dict, nxt: Polyline, here: Polyline, ego: np.ndarray, v_e: float
+    ) -> float:
         """Decide / abort the change to ``nxt``; returns the acceleration bound it imposes."""
         lane = _LaneView(nxt, traffic)
         x0, x1 = self.w.layout.change_window
@@ -211,21 +248,25 @@ class ExpertDriver:
                 return np.inf
         # Urgency: thresholds relax linearly to 60 % over the last 40 m before the deadline.
         relax = float(np.clip(0.6 + 0.4 * (deadline - ego[0]) / 40.0, 0.6, 1.0))
-        if x0 + 2.0 <= ego[0] < deadline + self.end_margin * 0.5 and \
-                self._gap_ok(lane, s_n, v_e, relax):
+        if x0 + 2.0 <= ego[0] < deadline + self.end_margin * 0.5 and self._gap_ok(
+            lane, s_n, v_e, relax
+        ):
             self.changing = True
             return np.inf
         own = _LaneView(here, traffic)
         s_h = float(here.project(ego[None, :2])[0][0])
         f = own.leader(s_h)
         # Our own IDM keeps ~(2.5 m + 1 s) behind our leader: slots beyond are unreachable.
-        limit = np.inf if f is None else s_n + own.s[f] - s_h - own.length[f] / 2 - \
-            EGO_SIZE[0] / 2 - 2.5 - v_e
+        limit = (
+            np.inf
+            if f is None
+            else s_n + own.s[f] - s_h - own.length[f] / 2 - EGO_SIZE[0] / 2 - 2.5 - v_e
+        )
         acc = self._slot_acc(lane, s_n, v_e, limit) if ego[0] < deadline else np.inf
         if lane_ends:
             stop = here.length - self.end_margin - EGO_SIZE[0] / 2 - s_h
             # Brake for the lane's end as late as comfortable, to keep speed for merging.
-            need = v_e ** 2 / (2.0 * max(stop, 0.1))
+            need = v_e**2 / (2.0 * max(stop, 0.1))
             if need > 4.0 or stop < 1.0:
                 acc = min(acc, -need)
         return acc

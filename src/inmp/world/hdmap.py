@@ -14,8 +14,12 @@ import numpy as np
 
 from inmp.grid import BevGrid
 from inmp.world.render_geom import (
-    dash_quads, left_normals, offset_strip, per_road_cache,
-    resample_polyline, world_to_ego_xy,
+    dash_quads,
+    left_normals,
+    offset_strip,
+    per_road_cache,
+    resample_polyline,
+    world_to_ego_xy,
 )
 from inmp.world.types import LINE_DASHED, LINE_SOLID, RoadGeometry
 
@@ -76,7 +80,12 @@ def _visible(polys: list[np.ndarray], grid: BevGrid) -> list[np.ndarray]:
     out = []
     for p in polys:
         lo, hi = p.min(0), p.max(0)
-        if hi[0] >= grid.x_min and lo[0] <= grid.x_max and hi[1] >= grid.y_min and lo[1] <= grid.y_max:
+        if (
+            hi[0] >= grid.x_min
+            and lo[0] <= grid.x_max
+            and hi[1] >= grid.y_min
+            and lo[1] <= grid.y_max
+        ):
             out.append(metric_to_pixel(p, grid))
     return out
 

@@ -14,8 +14,18 @@ from highway_env.vehicle.objects import RoadObject
 from inmp.world.scenarios import SIDEWALK_WIDTH, Layout
 
 WALK, CROSS = 0, 1
-CLOTHES = np.array([[40, 40, 60], [160, 30, 30], [30, 90, 160], [220, 200, 60],
-                    [70, 120, 60], [200, 200, 200], [110, 70, 50]], dtype=np.float64)
+CLOTHES = np.array(
+    [
+        [40, 40, 60],
+        [160, 30, 30],
+        [30, 90, 160],
+        [220, 200, 60],
+        [70, 120, 60],
+        [200, 200, 200],
+        [110, 70, 50],
+    ],
+    dtype=np.float64,
+)
 
 
 class WalkerMarker(RoadObject):
@@ -35,8 +45,15 @@ class Pedestrians:
     size: [N, 3] (length, width, height); color: [N, 3] uint8.
     """
 
-    def __init__(self, layout: Layout, count: int, crossing_prob: float, duration_s: float,
-                 rng: np.random.Generator, road=None):
+    def __init__(
+        self,
+        layout: Layout,
+        count: int,
+        crossing_prob: float,
+        duration_s: float,
+        rng: np.random.Generator,
+        road=None,
+    ):
         self.layout, self.road = layout, road
         n = count
         walks = layout.sidewalks
@@ -50,8 +67,9 @@ class Pedestrians:
         self.phase = np.full(n, WALK)
         self.y = self._sidewalk_y()
         self.target_y = self.y.copy()
-        self.size = np.stack([rng.uniform(0.5, 0.7, n), rng.uniform(0.5, 0.7, n),
-                              rng.uniform(1.6, 1.9, n)], 1)
+        self.size = np.stack(
+            [rng.uniform(0.5, 0.7, n), rng.uniform(0.5, 0.7, n), rng.uniform(1.6, 1.9, n)], 1
+        )
         base = CLOTHES[rng.integers(len(CLOTHES), size=n)]
         self.color = np.clip(base + rng.normal(0.0, 15.0, (n, 3)), 0, 255).astype(np.uint8)
         self.vel = np.stack([self.direction * self.speed, np.zeros(n)], 1)
@@ -112,6 +130,9 @@ class Pedestrians:
     def states(self) -> np.ndarray:
         """[N, 5] (x, y, yaw, vx, vy), yaw along the walking direction."""
         speed = np.linalg.norm(self.vel, axis=1)
-        yaw = np.where(speed > 1e-6, np.arctan2(self.vel[:, 1], self.vel[:, 0]),
-                       np.where(self.direction > 0, 0.0, np.pi))
+        yaw = np.where(
+            speed > 1e-6,
+            np.arctan2(self.vel[:, 1], self.vel[:, 0]),
+            np.where(self.direction > 0, 0.0, np.pi),
+        )
         return np.stack([self.x, self.y, yaw, self.vel[:, 0], self.vel[:, 1]], 1)

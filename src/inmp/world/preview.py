@@ -24,9 +24,15 @@ from inmp.world.render import WEATHERS, render_cameras
 from inmp.world.render_geom import box_corners_2d, world_to_ego_xy
 from inmp.world.rig import CameraRig
 
-LAYOUT = (("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT"), ("CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"))
+LAYOUT = (
+    ("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT"),
+    ("CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"),
+)
 MAP_COLOURS = {
-    "drivable": (105, 105, 108), "merge_area": (150, 125, 60), "sidewalk": (160, 135, 110), "lane_lines": (240, 240, 240),
+    "drivable": (105, 105, 108),
+    "merge_area": (150, 125, 60),
+    "sidewalk": (160, 135, 110),
+    "lane_lines": (240, 240, 240),
 }
 CLASS_COLOURS = {inmp.VEHICLE: (255, 150, 40), inmp.PEDESTRIAN: (255, 60, 200)}
 EGO_COLOUR, ROUTE_COLOUR, FRUSTUM_COLOUR = (60, 220, 90), (0, 200, 255), (120, 112, 50)
@@ -36,7 +42,9 @@ TITLE_H = 16
 def titled(img: np.ndarray, title: str) -> np.ndarray:
     """Image [H, W, 3] with a black title bar on top."""
     bar = np.zeros((TITLE_H, img.shape[1], 3), np.uint8)
-    cv2.putText(bar, title, (4, TITLE_H - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
+    cv2.putText(
+        bar, title, (4, TITLE_H - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA
+    )
     return np.concatenate([bar, img], 0)
 
 
@@ -47,8 +55,15 @@ def camera_mosaic(images: np.ndarray, names: tuple[str, ...]) -> np.ndarray:
     return np.concatenate(rows, 0)
 
 
-def map_image(hd_map: np.ndarray, grid: BevGrid, agents: dict, ego_state: np.ndarray,
-              route: np.ndarray | None, rig: CameraRig, frustum_m: float = 12.0) -> np.ndarray:
+def map_image(
+    hd_map: np.ndarray,
+    grid: BevGrid,
+    agents: dict,
+    ego_state: np.ndarray,
+    route: np.ndarray | None,
+    rig: CameraRig,
+    frustum_m: float = 12.0,
+) -> np.ndarray:
     """HD map [M, X, Y] + agents, ego, route and frusta -> RGB [X, Y, 3], forward up, left left."""
     img = np.full(grid.shape + (3,), 30, np.uint8)
     for name in ("drivable", "merge_area", "sidewalk", "lane_lines"):
@@ -57,7 +72,10 @@ def map_image(hd_map: np.ndarray, grid: BevGrid, agents: dict, ego_state: np.nda
     for k, t in zip(rig.intrinsics, rig.cam_to_ego):
         half = np.arctan(rig.width / 2 / k[0, 0])
         yaw = np.arctan2(t[1, 2], t[0, 2])
-        ends = [t[:2, 3] + frustum_m * np.array([np.cos(yaw + s * half), np.sin(yaw + s * half)]) for s in (-1, 1)]
+        ends = [
+            t[:2, 3] + frustum_m * np.array([np.cos(yaw + s * half), np.sin(yaw + s * half)])
+            for s in (-1, 1)
+        ]
         pts = metric_to_pixel(np.stack([ends[0], t[:2, 3], ends[1]]), grid, shift)
         cv2.polylines(img, [pts], False, FRUSTUM_COLOUR, 1, cv2.LINE_AA, shift)
     if route is not None and len(route) > 1:
@@ -65,17 +83,29 @@ def map_image(hd_map: np.ndarray, grid: BevGrid, agents: dict, ego_state: np.nda
         cv2.polylines(img, [pts], False, ROUTE_COLOUR, 1, cv2.LINE_AA, shift)
     states = np.asarray(agents["states"], float)
     xy = world_to_ego_xy(states[:, :2], ego_state)
-    corners = box_corners_2d(xy, states[:, 2] - ego_state[2], np.asarray(agents["size"], float)[:, :2] / 2)
+    corners = box_corners_2d(
+        xy, states[:, 2] - ego_state[2], np.asarray(agents["size"], float)[:, :2] / 2
+    )
     for a in range(len(states)):
         colour = EGO_COLOUR if a == 0 else CLASS_COLOURS.get(int(agents["cls"][a]), (255, 255, 255))
-        cv2.fillConvexPoly(img, metric_to_pixel(corners[a], grid, shift), colour, cv2.LINE_AA, shift)
+        cv2.fillConvexPoly(
+            img, metric_to_pixel(corners[a], grid, shift), colour, cv2.LINE_AA, shift
+        )
         nose = metric_to_pixel(np.stack([xy[a], corners[a, :2].mean(0)]), grid, shift)
         cv2.line(img, tuple(nose[0]), tuple(nose[1]), (0, 0, 0), 1, cv2.LINE_AA, shift)
     return np.ascontiguousarray(img[::-1, ::-1])
 
 
-def compose(images: np.ndarray, hd_map: np.ndarray, grid: BevGrid, agents: dict, ego_state: np.ndarray,
-            route: np.ndarray | None, rig: CameraRig, title: str) -> np.ndarray:
+def compose(
+    images: np.ndarray,
+    hd_map: np.ndarray,
+    grid: BevGrid,
+    agents: dict,
+    ego_state: np.ndarray,
+    route: np.ndarray | None,
+    rig: CameraRig,
+    title: str,
+) -> np.ndarray:
     """Cameras mosaic next to the BEV map (scaled to the mosaic's height), RGB."""
     cams = camera_mosaic(images, rig.names)
     bev = map_image(hd_map, grid, agents, ego_state, route, rig)
@@ -106,7 +136,9 @@ def main(argv: list[str] | None = None) -> Path:
     agents, ego = world.agents(), world.ego_state()
     images = render_cameras(world.road, agents, ego, rig, args.weather)
     hd_map = render_hdmap(world.road, ego, grid)
-    title = f"{args.scenario} seed {args.seed} t={world.t:.1f}s {args.weather} cmd {world.command()}"
+    title = (
+        f"{args.scenario} seed {args.seed} t={world.t:.1f}s {args.weather} cmd {world.command()}"
+    )
     img = compose(images, hd_map, grid, agents, ego, world.route, rig, title)
     img = cv2.resize(img, None, fx=args.scale, fy=args.scale, interpolation=cv2.INTER_NEAREST)
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -16,8 +16,18 @@ import cv2
 import numpy as np
 
 from inmp.world.render_geom import (
-    ASPHALT, BOX_FACES, MARKING, SHADOW, SIDEWALK, agent_parts, clip_near, frustum_planes,
-    ground_mesh, outside_frustum, to_pixels, world_to_ego_xy,
+    ASPHALT,
+    BOX_FACES,
+    MARKING,
+    SHADOW,
+    SIDEWALK,
+    agent_parts,
+    clip_near,
+    frustum_planes,
+    ground_mesh,
+    outside_frustum,
+    to_pixels,
+    world_to_ego_xy,
 )
 from inmp.world.rig import CameraRig
 from inmp.world.types import RoadGeometry
@@ -48,14 +58,66 @@ class Weather:
 
 
 WEATHERS = {
-    "clear_day": Weather((85, 135, 210), (190, 208, 232), 260.0, (92, 122, 62), (88, 88, 92), (236, 236, 228),
-                         (168, 163, 152), 140.0, 50.0, (1.0, 1.0, 0.97), 0.5, 0.6),
-    "rain_day": Weather((112, 117, 126), (158, 162, 168), 90.0, (70, 90, 58), (58, 60, 66), (205, 205, 200),
-                        (130, 130, 128), 140.0, 60.0, (0.86, 0.88, 0.92), 0.62, 0.15, 140, 0.85),
-    "clear_sunset": Weather((58, 68, 132), (250, 158, 92), 200.0, (72, 86, 48), (82, 74, 72), (232, 214, 196),
-                            (150, 130, 118), 200.0, 9.0, (1.0, 0.74, 0.52), 0.38, 0.75),
-    "rain_sunset": Weather((68, 64, 84), (168, 122, 98), 80.0, (58, 66, 46), (52, 50, 54), (196, 182, 170),
-                           (112, 102, 98), 200.0, 9.0, (0.82, 0.66, 0.56), 0.48, 0.2, 140, 0.85),
+    "clear_day": Weather(
+        (85, 135, 210),
+        (190, 208, 232),
+        260.0,
+        (92, 122, 62),
+        (88, 88, 92),
+        (236, 236, 228),
+        (168, 163, 152),
+        140.0,
+        50.0,
+        (1.0, 1.0, 0.97),
+        0.5,
+        0.6,
+    ),
+    "rain_day": Weather(
+        (112, 117, 126),
+        (158, 162, 168),
+        90.0,
+        (70, 90, 58),
+        (58, 60, 66),
+        (205, 205, 200),
+        (130, 130, 128),
+        140.0,
+        60.0,
+        (0.86, 0.88, 0.92),
+        0.62,
+        0.15,
+        140,
+        0.85,
+    ),
+    "clear_sunset": Weather(
+        (58, 68, 132),
+        (250, 158, 92),
+        200.0,
+        (72, 86, 48),
+        (82, 74, 72),
+        (232, 214, 196),
+        (150, 130, 118),
+        200.0,
+        9.0,
+        (1.0, 0.74, 0.52),
+        0.38,
+        0.75,
+    ),
+    "rain_sunset": Weather(
+        (68, 64, 84),
+        (168, 122, 98),
+        80.0,
+        (58, 66, 46),
+        (52, 50, 54),
+        (196, 182, 170),
+        (112, 102, 98),
+        200.0,
+        9.0,
+        (0.82, 0.66, 0.56),
+        0.48,
+        0.2,
+        140,
+        0.85,
+    ),
 }
 
 
@@ -168,8 +230,14 @@ def _rain(img: np.ndarray, p: Weather, rng: np.random.Generator) -> None:
     cv2.addWeighted(img, 0.55, overlay, 0.45, 0.0, dst=img)
 
 
-def render_cameras(road: RoadGeometry, agents: dict, ego_state: np.ndarray, rig: CameraRig,
-                   weather: str = "clear_day", rng: np.random.Generator | None = None) -> np.ndarray:
+def render_cameras(
+    road: RoadGeometry,
+    agents: dict,
+    ego_state: np.ndarray,
+    rig: CameraRig,
+    weather: str = "clear_day",
+    rng: np.random.Generator | None = None,
+) -> np.ndarray:
     """Render the scene into every camera of the rig.
 
     road: static geometry (world frame). agents: as World.agents() (states [A, 5] world frame,
@@ -182,8 +250,15 @@ def render_cameras(road: RoadGeometry, agents: dict, ego_state: np.ndarray, rig:
     ego_state = np.asarray(ego_state, float)
     out = _background(_rig_key(rig), weather)[0].copy()
     light = np.array(p.light)
-    colours = {SIDEWALK: p.sidewalk, ASPHALT: p.asphalt, MARKING: p.marking, SHADOW: 0.35 * np.array(p.asphalt)}
-    colours = {m: tuple(float(x) for x in np.clip(np.array(c) * light, 0, 255)) for m, c in colours.items()}
+    colours = {
+        SIDEWALK: p.sidewalk,
+        ASPHALT: p.asphalt,
+        MARKING: p.marking,
+        SHADOW: 0.35 * np.array(p.asphalt),
+    }
+    colours = {
+        m: tuple(float(x) for x in np.clip(np.array(c) * light, 0, 255)) for m, c in colours.items()
+    }
     mesh = ground_mesh(road)
     polys = [world_to_ego_xy(q, ego_state) for q in mesh.polygons]
     dashes = world_to_ego_xy(mesh.dashes, ego_state)
@@ -192,19 +267,40 @@ def render_cameras(road: RoadGeometry, agents: dict, ego_state: np.ndarray, rig:
     corners, normals = parts.corners(), parts.normals()
     sun = np.clip(normals @ _sun_ego(p, ego_state[2]), 0, None)
     shade = p.ambient * (0.8 + 0.2 * normals[..., 2]) + p.diffuse * sun  # sky light + Lambert
-    face_rgb = _haze(parts.rgb * shade[..., None] * light, np.linalg.norm(parts.centre, axis=1)[:, None], p)
+    face_rgb = _haze(
+        parts.rgb * shade[..., None] * light, np.linalg.norm(parts.centre, axis=1)[:, None], p
+    )
     face_rgb = np.clip(face_rgb, 0, 255)
     agent_xy = world_to_ego_xy(np.asarray(agents["states"], float)[:, :2], ego_state)
     e2c_all = rig.ego_to_cam()
     planes = [frustum_planes(k, rig.height, rig.width, NEAR) for k in rig.intrinsics]
     for c in range(rig.num_cameras):
-        _draw_ground(out[c], polys, mesh.materials, dashes, shadows, e2c_all[c], rig.intrinsics[c], planes[c],
-                     colours)
+        _draw_ground(
+            out[c],
+            polys,
+            mesh.materials,
+            dashes,
+            shadows,
+            e2c_all[c],
+            rig.intrinsics[c],
+            planes[c],
+            colours,
+        )
     keep, add = _haze_weights(_rig_key(rig), weather)
     out = ((out * keep + add) >> 8).astype(np.uint8)
     for c in range(rig.num_cameras):
-        _draw_boxes(out[c], corners, normals, face_rgb, parts.agent, agent_xy, e2c_all[c],
-                    rig.cam_to_ego[c, :3, 3], rig.intrinsics[c], planes[c])
+        _draw_boxes(
+            out[c],
+            corners,
+            normals,
+            face_rgb,
+            parts.agent,
+            agent_xy,
+            e2c_all[c],
+            rig.cam_to_ego[c, :3, 3],
+            rig.intrinsics[c],
+            planes[c],
+        )
     return _weather_effects(out, p, rng)
 
 

@@ -24,8 +24,12 @@ SHADOW_MARGIN = 0.25  # m around an agent's footprint
 
 # Unit box: corner k has x sign (k & 1), y sign (k & 2), top (k & 4). Faces as corner cycles,
 # with outward normals: front, back, left, right, top, bottom.
-_CORNER_SIGNS = np.array([[(k & 1) * 2 - 1, ((k >> 1) & 1) * 2 - 1, (k >> 2) & 1] for k in range(8)], float)
-BOX_FACES = np.array([[1, 3, 7, 5], [0, 2, 6, 4], [2, 3, 7, 6], [0, 1, 5, 4], [4, 5, 7, 6], [0, 1, 3, 2]])
+_CORNER_SIGNS = np.array(
+    [[(k & 1) * 2 - 1, ((k >> 1) & 1) * 2 - 1, (k >> 2) & 1] for k in range(8)], float
+)
+BOX_FACES = np.array(
+    [[1, 3, 7, 5], [0, 2, 6, 4], [2, 3, 7, 6], [0, 1, 5, 4], [4, 5, 7, 6], [0, 1, 3, 2]]
+)
 BOX_NORMALS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], float)
 
 
@@ -47,7 +51,10 @@ def resample_polyline(line: np.ndarray, step: float) -> tuple[np.ndarray, np.nda
     (points [Q, 2], arc length [Q])."""
     seg = np.linalg.norm(np.diff(line, axis=0), axis=1)
     s = np.concatenate([[0.0], np.cumsum(seg)])
-    extra = [np.linspace(s[k], s[k + 1], max(int(np.ceil(seg[k] / step)), 1) + 1)[:-1] for k in range(len(seg))]
+    extra = [
+        np.linspace(s[k], s[k + 1], max(int(np.ceil(seg[k] / step)), 1) + 1)[:-1]
+        for k in range(len(seg))
+    ]
     s_new = np.concatenate(extra + [s[-1:]])
     pts = np.stack([np.interp(s_new, s, line[:, 0]), np.interp(s_new, s, line[:, 1])], axis=1)
     return pts, s_new
@@ -67,10 +74,14 @@ def offset_strip(line: np.ndarray, normals: np.ndarray, a: float, b: float) -> n
     return np.concatenate([line + a * normals, (line + b * normals)[::-1]])
 
 
-def dash_quads(line: np.ndarray, s: np.ndarray, normals: np.ndarray, offset: float, phase: float) -> np.ndarray:
+def dash_quads(
+    line: np.ndarray, s: np.ndarray, normals: np.ndarray, offset: float, phase: float
+) -> np.ndarray:
     """[D, 4, 2] dash quads along the ``offset`` border; dashes start where
     ``(s + phase) mod DASH_PERIOD == 0`` so that neighbouring lanes share their dashes."""
-    start = np.arange(np.floor((s[0] + phase) / DASH_PERIOD), np.ceil((s[-1] + phase) / DASH_PERIOD) + 1)
+    start = np.arange(
+        np.floor((s[0] + phase) / DASH_PERIOD), np.ceil((s[-1] + phase) / DASH_PERIOD) + 1
+    )
     s0 = np.clip(start * DASH_PERIOD - phase, s[0], s[-1])
     s1 = np.clip(s0 + DASH_LENGTH, s[0], s[-1])
     keep = s1 - s0 > 0.3
@@ -82,7 +93,15 @@ def dash_quads(line: np.ndarray, s: np.ndarray, normals: np.ndarray, offset: flo
         n = np.stack([np.interp(sq, s, normals[:, 0]), np.interp(sq, s, normals[:, 1])], axis=1)
         return p + off * n
 
-    return np.stack([at(s0, offset - half), at(s1, offset - half), at(s1, offset + half), at(s0, offset + half)], 1)
+    return np.stack(
+        [
+            at(s0, offset - half),
+            at(s1, offset - half),
+            at(s1, offset + half),
+            at(s0, offset + half),
+        ],
+        1,
+    )
 
 
 def build_ground(road: RoadGeometry, step: float = 2.0) -> GroundMesh:
@@ -102,12 +121,16 @@ def build_ground(road: RoadGeometry, step: float = 2.0) -> GroundMesh:
         for style, side in ((lane.left_line, 1.0), (lane.right_line, -1.0)):
             if style == LINE_SOLID:
                 off = side * (half - MARKING_WIDTH / 2)  # inside the lane, so both borders show
-                polys.append(offset_strip(line, n, off - MARKING_WIDTH / 2, off + MARKING_WIDTH / 2))
+                polys.append(
+                    offset_strip(line, n, off - MARKING_WIDTH / 2, off + MARKING_WIDTH / 2)
+                )
                 mats.append(MARKING)
             elif style == LINE_DASHED:
                 dashes.append(dash_quads(line, s, n, side * half, float(lane.centreline[0][0])))
             elif style != LINE_NONE:
-                raise ValueError(f"Lane {lane.name!r}: unknown line style {style}; use inmp.world.types.LINE_*")
+                raise ValueError(
+                    f"Lane {lane.name!r}: unknown line style {style}; use inmp.world.types.LINE_*"
+                )
     # Marking strips after asphalt so that every lane's surface is under every marking.
     order = np.argsort(np.array(mats, int), kind="stable")
     return GroundMesh([polys[k] for k in order], np.array(mats, int)[order], np.concatenate(dashes))
@@ -162,7 +185,9 @@ class Parts:
         lx = _CORNER_SIGNS[None, :, 0] * self.half[:, :1]
         ly = _CORNER_SIGNS[None, :, 1] * self.half[:, 1:]
         z = np.where(_CORNER_SIGNS[None, :, 2] > 0, self.z[:, 1:], self.z[:, :1])
-        return np.stack([self.centre[:, :1] + c * lx - s * ly, self.centre[:, 1:] + s * lx + c * ly, z], -1)
+        return np.stack(
+            [self.centre[:, :1] + c * lx - s * ly, self.centre[:, 1:] + s * lx + c * ly, z], -1
+        )
 
     def normals(self) -> np.ndarray:
         """[N, 6, 3] outward face normals."""
@@ -175,13 +200,22 @@ class Parts:
 # Part layouts as (x offset, z0, z1, length, width) fractions of the agent's size, and the
 # face colour rule: "body", "glass" (sides; body-coloured roof), "tyre", "skin", "legs".
 _VEHICLE_PARTS = (
-    (0.0, 0.0, 0.22, 0.86, 0.94, "tyre"), (0.0, 0.2, 0.58, 1.0, 1.0, "body"), (-0.08, 0.58, 1.0, 0.56, 0.86, "glass"),
+    (0.0, 0.0, 0.22, 0.86, 0.94, "tyre"),
+    (0.0, 0.2, 0.58, 1.0, 1.0, "body"),
+    (-0.08, 0.58, 1.0, 0.56, 0.86, "glass"),
 )
 _TRUCK_PARTS = ((0.0, 0.0, 0.15, 0.9, 0.94, "tyre"), (0.0, 0.12, 1.0, 1.0, 1.0, "body"))
 _PEDESTRIAN_PARTS = (
-    (0.0, 0.0, 0.5, 0.5, 0.8, "legs"), (0.0, 0.5, 0.85, 1.0, 1.0, "body"), (0.0, 0.86, 1.0, 0.55, 0.55, "skin"),
+    (0.0, 0.0, 0.5, 0.5, 0.8, "legs"),
+    (0.0, 0.5, 0.85, 1.0, 1.0, "body"),
+    (0.0, 0.86, 1.0, 0.55, 0.55, "skin"),
 )
-_GLASS, _TYRE, _SKIN, _LEGS = (60.0, 74.0, 90.0), (28.0, 28.0, 30.0), (205.0, 160.0, 130.0), (45.0, 50.0, 75.0)
+_GLASS, _TYRE, _SKIN, _LEGS = (
+    (60.0, 74.0, 90.0),
+    (28.0, 28.0, 30.0),
+    (205.0, 160.0, 130.0),
+    (45.0, 50.0, 75.0),
+)
 
 
 def _face_colours(rule: str, body: np.ndarray) -> np.ndarray:
@@ -228,14 +262,17 @@ def agent_parts(agents: dict, ego_state: np.ndarray, max_range: float) -> tuple[
             cols["agent"].append(a)
     if not cols["agent"]:
         z2 = np.zeros((0, 2))
-        return Parts(z2, np.zeros(0), z2, z2, np.zeros((0, 6, 3)), np.zeros(0, int)), np.zeros((0, 4, 2))
+        return Parts(z2, np.zeros(0), z2, z2, np.zeros((0, 6, 3)), np.zeros(0, int)), np.zeros(
+            (0, 4, 2)
+        )
     parts = Parts(*(np.array(cols[k], int if k == "agent" else float) for k in cols))
     half = np.asarray(agents["size"], float)[drawn, :2] / 2 + SHADOW_MARGIN
     return parts, box_corners_2d(xy[drawn], states[drawn, 2] - ego_state[2], half)
 
 
 def box_corners_2d(centre: np.ndarray, yaw: np.ndarray, half: np.ndarray) -> np.ndarray:
-    """[N, 4, 2] corners (cycle) of boxes with centres [N, 2], yaws [N], half (length, width) [N, 2]."""
+    """[N, 4, 2] corners (cycle) of boxes with centres [N, 2], yaws [N], half (length, width)
+    [N, 2]."""
     sx = np.array([1.0, 1.0, -1.0, -1.0]) * half[:, :1]
     sy = np.array([1.0, -1.0, -1.0, 1.0]) * half[:, 1:]
     c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
@@ -263,7 +300,14 @@ def frustum_planes(k: np.ndarray, height: int, width: int, near: float) -> np.nd
     """[5, 4] planes (a, b, c, d), inside where a x + b y + c z + d >= 0, camera frame."""
     fx, fy, cx, cy = k[0, 0], k[1, 1], k[0, 2], k[1, 2]
     return np.array(
-        [[0, 0, 1, -near], [fx, 0, cx, 0], [-fx, 0, width - cx, 0], [0, fy, cy, 0], [0, -fy, height - cy, 0]], float
+        [
+            [0, 0, 1, -near],
+            [fx, 0, cx, 0],
+            [-fx, 0, width - cx, 0],
+            [0, fy, cy, 0],
+            [0, -fy, height - cy, 0],
+        ],
+        float,
     )
 
 

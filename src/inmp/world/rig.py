@@ -66,11 +66,17 @@ class CameraRig:
     def __post_init__(self) -> None:
         c = len(self.names)
         if self.intrinsics.shape != (c, 3, 3):
-            raise ValueError(f"CameraRig.intrinsics must be [{c}, 3, 3], got {self.intrinsics.shape}")
+            raise ValueError(
+                f"CameraRig.intrinsics must be [{c}, 3, 3], got {self.intrinsics.shape}"
+            )
         if self.cam_to_ego.shape != (c, 4, 4):
-            raise ValueError(f"CameraRig.cam_to_ego must be [{c}, 4, 4], got {self.cam_to_ego.shape}")
+            raise ValueError(
+                f"CameraRig.cam_to_ego must be [{c}, 4, 4], got {self.cam_to_ego.shape}"
+            )
         if self.height <= 0 or self.width <= 0:
-            raise ValueError(f"CameraRig image size must be positive, got {self.height}x{self.width}")
+            raise ValueError(
+                f"CameraRig image size must be positive, got {self.height}x{self.width}"
+            )
 
     @classmethod
     def nuscenes_like(cls, height: int = 128, width: int = 352) -> "CameraRig":

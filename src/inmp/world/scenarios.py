@@ -23,13 +23,25 @@ from inmp.world.traffic import CooperativeVehicle
 from inmp.world.types import LINE_DASHED, LINE_SOLID, Lane, RoadGeometry
 
 ROUTE_BLEND = 40.0
-RAMP_AMPLITUDE = 3.25      # [m] half the lateral offset of the ramp approach (as highway-env)
-SAMPLE_STEP = 2.0          # [m] centreline sampling of the exported lanes
-CURB = 0.5                 # [m] between the road edge and a sidewalk
-SIDEWALK_WIDTH = 3.0       # [m]
-CAR_COLOURS = np.array([[200, 200, 205], [30, 30, 35], [240, 240, 240], [150, 20, 25],
-                        [25, 60, 140], [90, 95, 100], [20, 90, 50], [210, 160, 30],
-                        [120, 70, 40], [180, 80, 20]], dtype=np.float64)
+RAMP_AMPLITUDE = 3.25  # [m] half the lateral offset of the ramp approach (as highway-env)
+SAMPLE_STEP = 2.0  # [m] centreline sampling of the exported lanes
+CURB = 0.5  # [m] between the road edge and a sidewalk
+SIDEWALK_WIDTH = 3.0  # [m]
+CAR_COLOURS = np.array(
+    [
+        [200, 200, 205],
+        [30, 30, 35],
+        [240, 240, 240],
+        [150, 20, 25],
+        [25, 60, 140],
+        [90, 95, 100],
+        [20, 90, 50],
+        [210, 160, 30],
+        [120, 70, 40],
+        [180, 80, 20],
+    ],
+    dtype=np.float64,
+)
 
 
 @dataclass
@@ -68,7 +80,7 @@ class Layout:
     goal_x: float
     end_x: float
     route: np.ndarray
-    ego_start: tuple[float, float, float]          # (x, y, yaw) our frame
+    ego_start: tuple[float, float, float]  # (x, y, yaw) our frame
     merge_zone: tuple[float, float] | None = None
     sidewalks: list[Sidewalk] = field(default_factory=list)
 
@@ -87,9 +99,17 @@ def _main_network(lanes: int, length: float, w: float) -> RoadNetwork:
     net = RoadNetwork()
     c, s, n = LineType.CONTINUOUS_LINE, LineType.STRIPED, LineType.NONE
     for i in range(lanes):
-        net.add_lane("a", "b", StraightLane(
-            [0.0, i * w], [length, i * w], width=w, speed_limit=None,
-            line_types=[c if i == 0 else s, c if i == lanes - 1 else n]))
+        net.add_lane(
+            "a",
+            "b",
+            StraightLane(
+                [0.0, i * w],
+                [length, i * w],
+                width=w,
+                speed_limit=None,
+                line_types=[c if i == 0 else s, c if i == lanes - 1 else n],
+            ),
+        )
     return net
 
 
@@ -101,19 +121,39 @@ def build_layout(cfg) -> Layout:
     left_edge = np.array([[0.0, w / 2], [length, w / 2]])
     right_main = -(n - 0.5) * w
     if cfg.scenario == "highway":
-        lanes = [Lane(paths[f"main/{i}"].points, w, LINE_SOLID if i == 0 else LINE_DASHED,
-                      LINE_SOLID if i == n - 1 else LINE_DASHED, "main", f"main/{i}")
-                 for i in range(n)]
+        lanes = [
+            Lane(
+                paths[f"main/{i}"].points,
+                w,
+                LINE_SOLID if i == 0 else LINE_DASHED,
+                LINE_SOLID if i == n - 1 else LINE_DASHED,
+                "main",
+                f"main/{i}",
+            )
+            for i in range(n)
+        ]
         ego_lane = n - 1 if cfg.ego_lane is None else cfg.ego_lane
         step = 1 if cfg.target_lane > ego_lane else -1
         plan = [f"main/{i}" for i in range(ego_lane, cfg.target_lane + step, step)]
         right = np.array([[0.0, right_main], [length, right_main]])
-        sidewalks = [Sidewalk(left_edge[:, 0], left_edge[:, 1], +1),
-                     Sidewalk(right[:, 0], right[:, 1], -1)]
-        return Layout(RoadGeometry(lanes, [], [s.polygon() for s in sidewalks]), net, paths, w,
-                      plan, (0.0, cfg.target_x), cfg.target_x + cfg.goal_margin, cfg.road_length,
-                      paths[plan[-1]].points.astype(np.float32),
-                      (cfg.ego_start_x, -ego_lane * w, 0.0), None, sidewalks)
+        sidewalks = [
+            Sidewalk(left_edge[:, 0], left_edge[:, 1], +1),
+            Sidewalk(right[:, 0], right[:, 1], -1),
+        ]
+        return Layout(
+            RoadGeometry(lanes, [], [s.polygon() for s in sidewalks]),
+            net,
+            paths,
+            w,
+            plan,
+            (0.0, cfg.target_x),
+            cfg.target_x + cfg.goal_margin,
+            cfg.road_length,
+            paths[plan[-1]].points.astype(np.float32),
+            (cfg.ego_start_x, -ego_lane * w, 0.0),
+            None,
+            sidewalks,
+        )
 
     m0 = cfg.merge_start
     m1 = m0 + cfg.ramp_length
@@ -125,23 +165,45 @@ def build_layout(cfg) -> Layout:
     approach = np.concatenate([_straight(0.0, c0, y_app), np.stack([xs_conv, y_conv], 1)])
     merge_lane = _straight(m0, m1, y_ramp)
     paths["ramp"] = Polyline(np.concatenate([approach, merge_lane[1:]]))
-    lanes = [Lane(paths[f"main/{i}"].points, w, LINE_SOLID if i == 0 else LINE_DASHED,
-                  LINE_DASHED, "main", f"main/{i}") for i in range(n - 1)]
+    lanes = [
+        Lane(
+            paths[f"main/{i}"].points,
+            w,
+            LINE_SOLID if i == 0 else LINE_DASHED,
+            LINE_DASHED,
+            "main",
+            f"main/{i}",
+        )
+        for i in range(n - 1)
+    ]
     left_style = LINE_SOLID if n == 1 else LINE_DASHED
-    for part, (x0, x1), right_style in (("pre", (0.0, m0), LINE_SOLID),
-                                        ("merge", (m0, m1), LINE_DASHED),
-                                        ("post", (m1, length), LINE_SOLID)):
-        lanes.append(Lane(_straight(x0, x1, -(n - 1) * w), w, left_style, right_style, "main",
-                          f"main/{n - 1}/{part}"))
+    for part, (x0, x1), right_style in (
+        ("pre", (0.0, m0), LINE_SOLID),
+        ("merge", (m0, m1), LINE_DASHED),
+        ("post", (m1, length), LINE_SOLID),
+    ):
+        lanes.append(
+            Lane(
+                _straight(x0, x1, -(n - 1) * w),
+                w,
+                left_style,
+                right_style,
+                "main",
+                f"main/{n - 1}/{part}",
+            )
+        )
     lanes.append(Lane(approach, w, LINE_SOLID, LINE_SOLID, "ramp", "ramp/approach"))
     lanes.append(Lane(merge_lane, w, LINE_DASHED, LINE_SOLID, "merge", "ramp/merge"))
-    merge_area = np.array([[m0, y_ramp - w / 2], [m1, y_ramp - w / 2],
-                           [m1, right_main + w], [m0, right_main + w]])
+    merge_area = np.array(
+        [[m0, y_ramp - w / 2], [m1, y_ramp - w / 2], [m1, right_main + w], [m0, right_main + w]]
+    )
     # Right sidewalk follows the ramp's outer edge, then steps in to the main road's edge.
     ramp_edge = paths["ramp"].points + np.array([0.0, -w / 2])
     right = np.concatenate([ramp_edge, [[m1 + 4.0, right_main], [length, right_main]]])
-    sidewalks = [Sidewalk(left_edge[:, 0], left_edge[:, 1], +1),
-                 Sidewalk(right[:, 0], right[:, 1], -1)]
+    sidewalks = [
+        Sidewalk(left_edge[:, 0], left_edge[:, 1], +1),
+        Sidewalk(right[:, 0], right[:, 1], -1),
+    ]
     # The route is the ego's intended path: along the ramp until merging is allowed, then over
     # ROUTE_BLEND metres into the rightmost main lane (E_g measures distance to it).
     y_main = -(n - 1) * w
@@ -151,13 +213,25 @@ def build_layout(cfg) -> Layout:
     s_e, _ = paths["ramp"].project(np.array([[x_e, y_app]]))
     ego_xy = paths["ramp"].point_at(s_e[0])
     ego_yaw = float(paths["ramp"].heading_at(s_e[0]))
-    return Layout(RoadGeometry(lanes, [merge_area], [s.polygon() for s in sidewalks]), net,
-                  paths, w, ["ramp", f"main/{n - 1}"], (m0, m1), m1 + cfg.goal_margin, length,
-                  route, (float(ego_xy[0]), float(ego_xy[1]), ego_yaw), (m0 - 30.0, m1),
-                  sidewalks)
+    return Layout(
+        RoadGeometry(lanes, [merge_area], [s.polygon() for s in sidewalks]),
+        net,
+        paths,
+        w,
+        ["ramp", f"main/{n - 1}"],
+        (m0, m1),
+        m1 + cfg.goal_margin,
+        length,
+        route,
+        (float(ego_xy[0]), float(ego_xy[1]), ego_yaw),
+        (m0 - 30.0, m1),
+        sidewalks,
+    )
 
 
-def vehicle_appearance(rng: np.random.Generator, truck_prob: float) -> tuple[np.ndarray, np.ndarray, bool]:
+def vehicle_appearance(
+    rng: np.random.Generator, truck_prob: float
+) -> tuple[np.ndarray, np.ndarray, bool]:
     """Random body: size (length, width, height) [3], colour RGB [3] uint8, is_truck."""
     truck = bool(rng.random() < truck_prob)
     if truck:
@@ -169,8 +243,15 @@ def vehicle_appearance(rng: np.random.Generator, truck_prob: float) -> tuple[np.
     return size, colour, truck
 
 
-def make_vehicle(road, rng: np.random.Generator, cfg, lane_id: int, x: float,
-                 speed: float | None = None, noncoop_run: int = 0) -> CooperativeVehicle:
+def make_vehicle(
+    road,
+    rng: np.random.Generator,
+    cfg,
+    lane_id: int,
+    x: float,
+    speed: float | None = None,
+    noncoop_run: int = 0,
+) -> CooperativeVehicle:
     """One traffic car on main lane ``lane_id`` at x (highway-env frame), with its looks attached.
 
     noncoop_run: how many non-cooperative cars directly precede it on its lane; at
@@ -184,11 +265,18 @@ def make_vehicle(road, rng: np.random.Generator, cfg, lane_id: int, x: float,
     lo, hi = cfg.speed_range
     v = float(rng.uniform(lo, hi)) if speed is None else speed
     target = v * (0.8 if truck else 1.0)
-    car = CooperativeVehicle(road, lane.position(x, 0.0), lane.heading_at(x), min(v, target),
-                             length=size[0], width=size[1],
-                             cooperative=bool(rng.random() < cfg.cooperative_prob) or (
-                                 cfg.cooperative_prob > 0 and noncoop_run >= cfg.max_noncoop_run),
-                             politeness=cfg.politeness, target_speed=target)
+    car = CooperativeVehicle(
+        road,
+        lane.position(x, 0.0),
+        lane.heading_at(x),
+        min(v, target),
+        length=size[0],
+        width=size[1],
+        cooperative=bool(rng.random() < cfg.cooperative_prob)
+        or (cfg.cooperative_prob > 0 and noncoop_run >= cfg.max_noncoop_run),
+        politeness=cfg.politeness,
+        target_speed=target,
+    )
     car.DELTA = float(rng.uniform(*CooperativeVehicle.DELTA_RANGE))
     car.TIME_WANTED = float(cfg.time_headway)
     car.size, car.color = size, colour

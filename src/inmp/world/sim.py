@@ -21,58 +21,64 @@ from inmp.world.types import Episode
 SCENARIOS = ("merge", "highway")
 EGO_SIZE = np.array([4.6, 1.9, 1.5])
 EGO_COLOR = np.array([230, 230, 235], dtype=np.uint8)
-MAX_STEER = 0.6          # [rad] front-wheel angle
+MAX_STEER = 0.6  # [rad] front-wheel angle
 ACC_RANGE = (-8.0, 4.0)  # [m/s^2]
-UNSAFE_BRAKE = 4.5       # [m/s^2] a follower forced to brake harder for the ego: unsafe merge
+UNSAFE_BRAKE = 4.5  # [m/s^2] a follower forced to brake harder for the ego: unsafe merge
 
 
 @dataclass
 class WorldConfig:
     """One scenario family; a World is this config plus a seed. Lengths in m, speeds in m/s."""
 
-    scenario: str = "merge"           # "merge" | "highway"
-    duration_s: float = 20.0          # episode time limit
-    sim_hz: int = 10                  # agent state rate (episodes record at this rate)
-    substeps: int = 1                 # highway-env integration steps per agent step
-    lanes: int = 2                    # main-road lanes
+    scenario: str = "merge"  # "merge" | "highway"
+    duration_s: float = 20.0  # episode time limit
+    sim_hz: int = 10  # agent state rate (episodes record at this rate)
+    substeps: int = 1  # highway-env integration steps per agent step
+    lanes: int = 2  # main-road lanes
     lane_width: float = 4.0
-    vehicles: int = 28                # initial traffic cars (density)
-    spawn_fraction: float = 0.8       # they are spread over this fraction of the road
-    inflow: bool = True               # new cars enter at x = 0 to keep the density
-    speed_range: tuple = (20.0, 28.0) # initial / desired speeds of traffic
+    vehicles: int = 28  # initial traffic cars (density)
+    spawn_fraction: float = 0.8  # they are spread over this fraction of the road
+    inflow: bool = True  # new cars enter at x = 0 to keep the density
+    speed_range: tuple = (20.0, 28.0)  # initial / desired speeds of traffic
     truck_prob: float = 0.05
-    road_length: float = 450.0        # main road length (x from 0)
-    merge_start: float = 120.0        # merge: x where the ramp meets the main road
-    converge_length: float = 50.0     # merge: length of the ramp's bend before merge_start
-    ramp_length: float = 110.0        # merge: length of the section where merging is possible
-    goal_margin: float = 20.0         # goal: this far past the ramp end (merge) or target_x
+    road_length: float = 450.0  # main road length (x from 0)
+    merge_start: float = 120.0  # merge: x where the ramp meets the main road
+    converge_length: float = 50.0  # merge: length of the ramp's bend before merge_start
+    ramp_length: float = 110.0  # merge: length of the section where merging is possible
+    goal_margin: float = 20.0  # goal: this far past the ramp end (merge) or target_x
     ego_start_x: float = 30.0
     ego_speed: float = 20.0
-    ego_lane: int | None = None       # highway: start lane (None: rightmost)
-    cooperative_prob: float = 0.5     # chance a main-road car yields to a merging car
-    max_noncoop_run: int = 3          # ... but at most this many non-yielding cars in a row
-    politeness: float = 0.0           # MOBIL politeness of all cars
-    time_headway: float = 1.0         # IDM time gap of traffic [s] (with vehicles: the density)
-    pedestrians: int = 6              # walkers on sidewalks
-    crossing_prob: float = 0.0        # chance a walker crosses the road
-    target_lane: int = 0              # highway: lane index (from the left) to reach ...
-    target_x: float = 300.0           # ... before this x
+    ego_lane: int | None = None  # highway: start lane (None: rightmost)
+    cooperative_prob: float = 0.5  # chance a main-road car yields to a merging car
+    max_noncoop_run: int = 3  # ... but at most this many non-yielding cars in a row
+    politeness: float = 0.0  # MOBIL politeness of all cars
+    time_headway: float = 1.0  # IDM time gap of traffic [s] (with vehicles: the density)
+    pedestrians: int = 6  # walkers on sidewalks
+    crossing_prob: float = 0.0  # chance a walker crosses the road
+    target_lane: int = 0  # highway: lane index (from the left) to reach ...
+    target_x: float = 300.0  # ... before this x
 
     def __post_init__(self):
         if self.scenario not in SCENARIOS:
-            raise ValueError(f"WorldConfig.scenario={self.scenario!r} is unknown; "
-                             f"valid choices: {', '.join(map(repr, SCENARIOS))}")
+            raise ValueError(
+                f"WorldConfig.scenario={self.scenario!r} is unknown; "
+                f"valid choices: {', '.join(map(repr, SCENARIOS))}"
+            )
         if self.lanes < 1:
             raise ValueError(f"WorldConfig.lanes={self.lanes} must be >= 1")
         if self.scenario == "highway":
             for name in ("target_lane", "ego_lane"):
                 val = getattr(self, name)
                 if val is not None and not 0 <= val < self.lanes:
-                    raise ValueError(f"WorldConfig.{name}={val} must be in [0, {self.lanes - 1}]"
-                                     f" (lanes={self.lanes})")
+                    raise ValueError(
+                        f"WorldConfig.{name}={val} must be in [0, {self.lanes - 1}]"
+                        f" (lanes={self.lanes})"
+                    )
         elif self.merge_start + self.ramp_length + self.goal_margin >= self.road_length:
-            raise ValueError("WorldConfig.road_length must exceed merge_start + ramp_length + "
-                             f"goal_margin ({self.merge_start + self.ramp_length + self.goal_margin})")
+            raise ValueError(
+                "WorldConfig.road_length must exceed merge_start + ramp_length + "
+                f"goal_margin ({self.merge_start + self.ramp_length + self.goal_margin})"
+            )
 
     @classmethod
     def from_dict(cls, d: dict) -> "WorldConfig":
@@ -128,8 +134,14 @@ class World:
         self._next_id = 1
         for car in spawn_traffic(self.hw, self.layout, cfg, rng):
             self._add(car)
-        self.walkers = Pedestrians(self.layout, cfg.pedestrians, cfg.crossing_prob,
-                                   cfg.duration_s, np.random.default_rng(ped_ss), self.hw)
+        self.walkers = Pedestrians(
+            self.layout,
+            cfg.pedestrians,
+            cfg.crossing_prob,
+            cfg.duration_s,
+            np.random.default_rng(ped_ss),
+            self.hw,
+        )
         self._walker_ids = np.arange(self._next_id, self._next_id + len(self.walkers))
         self._next_id += len(self.walkers)
         self._inflow_gap = self._draw_inflow_gaps()
@@ -144,8 +156,9 @@ class World:
         self._next_id += 1
         self.hw.vehicles.append(car)
 
-    def add_vehicle(self, lane: int, x: float, speed: float,
-                    cooperative: bool | None = None) -> int:
+    def add_vehicle(
+        self, lane: int, x: float, speed: float, cooperative: bool | None = None
+    ) -> int:
         """Put a traffic car on main lane ``lane`` (from the left) at x; returns its id.
 
         For scripted situations; cooperative=None draws it with cfg.cooperative_prob.
@@ -160,8 +173,12 @@ class World:
         return car.agent_id
 
     def _draw_inflow_gaps(self) -> np.ndarray:
-        mean = self.cfg.road_length * self.cfg.spawn_fraction * self.cfg.lanes / max(
-            self.cfg.vehicles, 1)
+        mean = (
+            self.cfg.road_length
+            * self.cfg.spawn_fraction
+            * self.cfg.lanes
+            / max(self.cfg.vehicles, 1)
+        )
         return mean * self._inflow_rng.uniform(0.7, 1.3, self.cfg.lanes)
 
     def _inflow(self) -> None:
@@ -172,15 +189,23 @@ class World:
             on_lane = [v for v in self.hw.vehicles[1:] if v.lane_index[2] == lane_id]
             last = min(on_lane, key=lambda v: v.position[0], default=None)
             if last is None or last.position[0] - 0.5 * last.LENGTH > self._inflow_gap[lane_id]:
-                speed = None if last is None else float(min(
-                    last.speed + 1.0, self._inflow_rng.uniform(*self.cfg.speed_range)))
+                speed = (
+                    None
+                    if last is None
+                    else float(
+                        min(last.speed + 1.0, self._inflow_rng.uniform(*self.cfg.speed_range))
+                    )
+                )
                 run = 0
                 for v in sorted(on_lane, key=lambda v: v.position[0]):
                     if v.cooperative:
                         break
                     run += 1
-                self._add(make_vehicle(self.hw, self._inflow_rng, self.cfg, lane_id, 0.0, speed,
-                                       noncoop_run=run))
+                self._add(
+                    make_vehicle(
+                        self.hw, self._inflow_rng, self.cfg, lane_id, 0.0, speed, noncoop_run=run
+                    )
+                )
                 self._inflow_gap[lane_id] = self._draw_inflow_gaps()[lane_id]
 
     def step(self, acceleration: float, steering: float) -> None:
@@ -188,8 +213,10 @@ class World:
         acc = float(np.clip(acceleration, *ACC_RANGE))
         # Never reverse: braking at most to a standstill within this step.
         acc = max(acc, -self.ego.speed / self.dt)
-        self.ego.action = {"acceleration": acc,
-                           "steering": -float(np.clip(steering, -MAX_STEER, MAX_STEER))}
+        self.ego.action = {
+            "acceleration": acc,
+            "steering": -float(np.clip(steering, -MAX_STEER, MAX_STEER)),
+        }
         self.walkers.step(self.dt, self.t)
         h = self.dt / self.cfg.substeps
         for _ in range(self.cfg.substeps):
@@ -199,9 +226,11 @@ class World:
             self.ego.speed = max(self.ego.speed, 0.0)
             self._unsafe = self._unsafe or any(
                 getattr(v, "merger_leader", None) is self.ego and v.required_decel() > UNSAFE_BRAKE
-                for v in self.hw.vehicles[1:])
-        self.hw.vehicles = [self.ego] + [v for v in self.hw.vehicles[1:]
-                                         if v.position[0] < self.cfg.road_length]
+                for v in self.hw.vehicles[1:]
+            )
+        self.hw.vehicles = [self.ego] + [
+            v for v in self.hw.vehicles[1:] if v.position[0] < self.cfg.road_length
+        ]
         self._inflow()
         self.t = round(self.t + self.dt, 9)
         self._status = self._compute_status()
@@ -217,8 +246,9 @@ class World:
             "cls": np.array([inmp.VEHICLE] * len(cars) + [inmp.PEDESTRIAN] * n_w, dtype=np.int64),
             "states": np.concatenate([_hw_to_ours(cars), self.walkers.states()]),
             "size": np.concatenate([np.array([v.size for v in cars]), self.walkers.size]),
-            "color": np.concatenate([np.array([v.color for v in cars]),
-                                     self.walkers.color]).astype(np.uint8),
+            "color": np.concatenate([np.array([v.color for v in cars]), self.walkers.color]).astype(
+                np.uint8
+            ),
         }
 
     def ego_state(self) -> np.ndarray:
@@ -233,12 +263,13 @@ class World:
         cars = self.hw.vehicles[1:]
         crossing = ~self.walkers.on_sidewalk()
         ped = self.walkers.states()[crossing]
-        return {"ids": np.array([v.agent_id for v in cars] + [-1] * len(ped), dtype=np.int64),
-                "states": np.concatenate([_hw_to_ours(cars), ped]),
-                "length": np.array([v.LENGTH for v in cars] + list(self.walkers.size[crossing, 0])),
-                "width": np.array([v.WIDTH for v in cars] + list(self.walkers.size[crossing, 1])),
-                "cooperative": np.array([v.cooperative for v in cars] + [False] * len(ped),
-                                        dtype=bool)}
+        return {
+            "ids": np.array([v.agent_id for v in cars] + [-1] * len(ped), dtype=np.int64),
+            "states": np.concatenate([_hw_to_ours(cars), ped]),
+            "length": np.array([v.LENGTH for v in cars] + list(self.walkers.size[crossing, 0])),
+            "width": np.array([v.WIDTH for v in cars] + list(self.walkers.size[crossing, 1])),
+            "cooperative": np.array([v.cooperative for v in cars] + [False] * len(ped), dtype=bool),
+        }
 
     def lane_name(self, xy) -> str | None:
         """Name of the exported lane containing point xy (our frame), or None if off-road."""
@@ -275,10 +306,15 @@ class World:
         box = np.array([ego[0], ego[1], ego[2], EGO_SIZE[0], EGO_SIZE[1]])
         others = self.traffic()
         walk = self.walkers.states()
-        boxes = np.concatenate([
-            np.concatenate([others["states"][:, :3], others["length"][:, None],
-                            others["width"][:, None]], 1),
-            np.concatenate([walk[:, :3], self.walkers.size[:, :2]], 1)])
+        boxes = np.concatenate(
+            [
+                np.concatenate(
+                    [others["states"][:, :3], others["length"][:, None], others["width"][:, None]],
+                    1,
+                ),
+                np.concatenate([walk[:, :3], self.walkers.size[:, :2]], 1),
+            ]
+        )
         collision = bool(boxes_overlap(box, boxes).any())
         here = self._main_lane_of(ego[:2])
         offroad = here is None
@@ -287,12 +323,20 @@ class World:
         else:
             if not self._reached_target:
                 self._reached_target = here == self.layout.plan[-1] and ego[0] <= self.cfg.target_x
-            goal = self._reached_target and here == self.layout.plan[-1] and \
-                ego[0] >= self.layout.goal_x
+            goal = (
+                self._reached_target
+                and here == self.layout.plan[-1]
+                and ego[0] >= self.layout.goal_x
+            )
         timeout = self.t >= self.cfg.duration_s - 1e-9
-        return {"collision": collision, "offroad": offroad, "goal": bool(goal),
-                "timeout": bool(timeout), "unsafe": self._unsafe,
-                "done": bool(collision or offroad or goal or timeout)}
+        return {
+            "collision": collision,
+            "offroad": offroad,
+            "goal": bool(goal),
+            "timeout": bool(timeout),
+            "unsafe": self._unsafe,
+            "done": bool(collision or offroad or goal or timeout),
+        }
 
     def status(self) -> dict:
         """Outcome flags after the last step: collision, offroad, goal, timeout, done, and
@@ -334,9 +378,26 @@ def to_episode(world: World, frames: list[dict], commands: list[int]) -> Episode
         valid[s, cols] = True
         cls[cols], size[cols], color[cols] = f["cls"], f["size"], f["color"]
     st = world.status()
-    info = {"scenario": world.cfg.scenario, "seed": world.seed, "success": st["goal"],
-            "collision": st["collision"], "offroad": st["offroad"], "goal": st["goal"],
-            "timeout": st["timeout"], "unsafe": st["unsafe"], "steps": S - 1}
-    return Episode(dt=world.dt, states=states, valid=valid, cls=cls, size=size, color=color,
-                   route=world.route.astype(np.float32), command=np.array(commands, np.int64),
-                   road=world.road, info=info)
+    info = {
+        "scenario": world.cfg.scenario,
+        "seed": world.seed,
+        "success": st["goal"],
+        "collision": st["collision"],
+        "offroad": st["offroad"],
+        "goal": st["goal"],
+        "timeout": st["timeout"],
+        "unsafe": st["unsafe"],
+        "steps": S - 1,
+    }
+    return Episode(
+        dt=world.dt,
+        states=states,
+        valid=valid,
+        cls=cls,
+        size=size,
+        color=color,
+        route=world.route.astype(np.float32),
+        command=np.array(commands, np.int64),
+        road=world.road,
+        info=info,
+    )

@@ -61,15 +61,22 @@ class MergeRoad(Road):
         if not lane_index:
             return None, None
         lane = self.network.get_lane(lane_index)
-        if self._snapshot is None or self.neighbour_vehicles_connected_lanes or \
-                type(lane) is not StraightLane or len(self._snapshot) == 0:
+        if (
+            self._snapshot is None
+            or self.neighbour_vehicles_connected_lanes
+            or type(lane) is not StraightLane
+            or len(self._snapshot) == 0
+        ):
             return super().neighbour_vehicles(vehicle, lane_index)
         others = self.vehicles + self.objects
         rel = self._snapshot - lane.start
         s_all, lat = rel @ lane.direction, rel @ lane.direction_lateral
         s = float((vehicle.position - lane.start) @ lane.direction)
-        ok = (np.abs(lat) <= lane.width / 2 + 1.0) & (s_all >= -lane.VEHICLE_LENGTH) & \
-            (s_all < lane.length + lane.VEHICLE_LENGTH)
+        ok = (
+            (np.abs(lat) <= lane.width / 2 + 1.0)
+            & (s_all >= -lane.VEHICLE_LENGTH)
+            & (s_all < lane.length + lane.VEHICLE_LENGTH)
+        )
         ok &= np.array([o is not vehicle for o in others])
         front = np.flatnonzero(ok & (s_all >= s))
         rear = np.flatnonzero(ok & (s_all < s))
@@ -101,17 +108,28 @@ class CooperativeVehicle(IDMVehicle):
         would only park the car next to it and block the gap it needs.
     """
 
-    YIELD_MIN_AHEAD = 2.0    # [m]
-    COMMIT_OFFSET = 0.6      # [m] a merger this far off the ramp centre towards us commits
-    COMMIT_RELEASE = 0.3     # [m] ... and stays committed until back within this
-    COOP_REACTION_TIME = 0.3 # [s] a commitment is noticed after this long
-    YIELD_DECEL_MAX = 3.5    # [m/s^2] yielding never brakes harder than this
-    REACTION_TIME = 0.8      # [s] a cut-in merger is ignored this long (non-cooperative cars)
-    CUTIN_DECEL_MAX = 3.5    # [m/s^2] ... then braked for at most this hard ...
-    CUTIN_BRAKE_TIME = 2.5   # [s] ... for this long
+    YIELD_MIN_AHEAD = 2.0  # [m]
+    COMMIT_OFFSET = 0.6  # [m] a merger this far off the ramp centre towards us commits
+    COMMIT_RELEASE = 0.3  # [m] ... and stays committed until back within this
+    COOP_REACTION_TIME = 0.3  # [s] a commitment is noticed after this long
+    YIELD_DECEL_MAX = 3.5  # [m/s^2] yielding never brakes harder than this
+    REACTION_TIME = 0.8  # [s] a cut-in merger is ignored this long (non-cooperative cars)
+    CUTIN_DECEL_MAX = 3.5  # [m/s^2] ... then braked for at most this hard ...
+    CUTIN_BRAKE_TIME = 2.5  # [s] ... for this long
 
-    def __init__(self, road, position, heading=0.0, speed=0.0, length=5.0, width=2.0,
-                 cooperative=False, politeness=0.0, yield_window=45.0, **kwargs):
+    def __init__(
+        self,
+        road,
+        position,
+        heading=0.0,
+        speed=0.0,
+        length=5.0,
+        width=2.0,
+        cooperative=False,
+        politeness=0.0,
+        yield_window=45.0,
+        **kwargs,
+    ):
         # Size must be set before the parent init: it derives the collision diagonal from it.
         self.LENGTH, self.WIDTH = float(length), float(width)
         super().__init__(road, position, heading, speed, **kwargs)
@@ -119,17 +137,22 @@ class CooperativeVehicle(IDMVehicle):
         self.cooperative = bool(cooperative)
         self.yield_window = float(yield_window)
         self.yielding = False
-        self.commit_age: dict[int, float] = {}   # id(merger) -> [s] how long it has committed
-        self.merger_leader: Vehicle | None = None   # the merger we follow now, if any
-        self.cutin_age = 0.0     # [s] how long merger_leader has been our leader
-        self._held_acc = 0.0     # acceleration before the cut-in, kept over the reaction time
+        self.commit_age: dict[int, float] = {}  # id(merger) -> [s] how long it has committed
+        self.merger_leader: Vehicle | None = None  # the merger we follow now, if any
+        self.cutin_age = 0.0  # [s] how long merger_leader has been our leader
+        self._held_acc = 0.0  # acceleration before the cut-in, kept over the reaction time
 
-    def desired_gap(self, ego_vehicle: Vehicle, front_vehicle: Vehicle = None,
-                    projected: bool = True) -> float:
+    def desired_gap(
+        self, ego_vehicle: Vehicle, front_vehicle: Vehicle = None, projected: bool = True
+    ) -> float:
         """IDM desired centre distance; jam distance counts both real lengths (trucks)."""
         d_star = super().desired_gap(ego_vehicle, front_vehicle, projected)
-        return d_star - self.DISTANCE_WANTED + BUMPER_GAP + 0.5 * (
-            ego_vehicle.LENGTH + front_vehicle.LENGTH)
+        return (
+            d_star
+            - self.DISTANCE_WANTED
+            + BUMPER_GAP
+            + 0.5 * (ego_vehicle.LENGTH + front_vehicle.LENGTH)
+        )
 
     def act(self, action=None) -> None:
         previous = float(self.action.get("acceleration", 0.0))
@@ -165,8 +188,11 @@ class CooperativeVehicle(IDMVehicle):
         """[m] how far ``merger`` is off the ramp centre towards the yield lane (None if there is
         no ramp beside our lane). The ramp's merge lane lies one lane width right of ours."""
         road = self.road
-        if not isinstance(road, MergeRoad) or road.yield_lane is None or \
-                self.lane_index[2] != road.yield_lane:
+        if (
+            not isinstance(road, MergeRoad)
+            or road.yield_lane is None
+            or self.lane_index[2] != road.yield_lane
+        ):
             return None
         ramp_y = self.lane.position(0.0, 0.0)[1] + self.lane.width
         return float(ramp_y - merger.position[1])
@@ -176,8 +202,9 @@ class CooperativeVehicle(IDMVehicle):
         for m in mergers:
             off = self._commit_offset(m)
             age = self.commit_age.get(id(m))
-            if off is None or off < (self.COMMIT_RELEASE if age is not None else
-                                     self.COMMIT_OFFSET):
+            if off is None or off < (
+                self.COMMIT_RELEASE if age is not None else self.COMMIT_OFFSET
+            ):
                 self.commit_age.pop(id(m), None)
             else:
                 self.commit_age[id(m)] = (age or 0.0) + dt
@@ -194,15 +221,19 @@ class CooperativeVehicle(IDMVehicle):
             return 0.0
         gap = self.lane_distance_to(m) - 0.5 * (self.LENGTH + m.LENGTH) - 0.5 * BUMPER_GAP
         closing = self.speed - m.speed * np.cos(m.heading - self.heading)
-        return 0.0 if closing <= 0.0 else float(closing ** 2 / (2.0 * max(gap, 0.1)))
+        return 0.0 if closing <= 0.0 else float(closing**2 / (2.0 * max(gap, 0.1)))
 
     def _leading_merger(self) -> Vehicle | None:
         """The merger that is our IDM leader on our lane now, or None."""
         road = self.road
         mergers = getattr(road, "mergers", ())
         lane = self.lane
-        near = [m for m in mergers if 0.0 < m.position[0] - self.position[0] < 100.0 and
-                abs(lane.local_coordinates(m.position)[1]) <= lane.width / 2 + 1.0]
+        near = [
+            m
+            for m in mergers
+            if 0.0 < m.position[0] - self.position[0] < 100.0
+            and abs(lane.local_coordinates(m.position)[1]) <= lane.width / 2 + 1.0
+        ]
         if not near:
             return None
         front, _ = road.neighbour_vehicles(self, self.lane_index)
@@ -229,14 +260,20 @@ class CooperativeVehicle(IDMVehicle):
             ahead = m.position[0] - self.position[0]
             in_zone = road.merge_zone[0] <= m.position[0] <= road.merge_zone[1]
             # Right of our lane centre (hw y grows to the right) = still on / coming from the ramp.
-            if in_zone and m.position[1] > lane_y + 1.0 and self.committed(m) and \
-                    self.YIELD_MIN_AHEAD <= ahead <= self.yield_window:
+            if (
+                in_zone
+                and m.position[1] > lane_y + 1.0
+                and self.committed(m)
+                and self.YIELD_MIN_AHEAD <= ahead <= self.yield_window
+            ):
                 if best is None or ahead < best[0]:
                     best = (ahead, m)
         if best is None:
             return None
         ahead, merger = best
         # IDM interaction term with the merger projected onto our lane at distance `ahead`.
-        acc = self.acceleration(ego_vehicle=self) - self.COMFORT_ACC_MAX * (
-            self.desired_gap(self, merger) / max(ahead, 0.1)) ** 2
+        acc = (
+            self.acceleration(ego_vehicle=self)
+            - self.COMFORT_ACC_MAX * (self.desired_gap(self, merger) / max(ahead, 0.1)) ** 2
+        )
         return float(np.clip(acc, -self.YIELD_DECEL_MAX, self.ACC_MAX))
