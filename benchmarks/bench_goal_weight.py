@@ -5,7 +5,8 @@ E_g's weight is learned (``GoalEnergy``, softplus, initialised by ``model.goal_w
 a few hundred CPU steps it barely moves (1.0 -> 0.96 in the 700-step main job) while E_a is still
 noisy: the SDV then leaves the ramp in its bend instead of following the route. Hence
 ``model.eval_goal_weight`` (10 in the cpu preset): the fixed w_g of eval mode. This script
-overrides the inference w_g (nothing is retrained) and drives the same held-out seeds with each
+overrides the inference w_g (nothing is retrained; ``inmp.evaluate inference=...`` does the same
+for one operating point) and drives the same held-out seeds with each
 weight, threshold and planner mode, printing SR (95 % Wilson interval), collision / off-road / timeout rates
 and, per weight, the paired f_I vs f_NI discordant counts with McNemar's exact p.
 
@@ -19,37 +20,26 @@ A lower score threshold trades missed cars (collisions) for phantom ones (timeou
 from __future__ import annotations
 
 import argparse
-from dataclasses import dataclass
-
 import numpy as np
 
+from inmp.closed_loop.modes import check_inference
 from inmp.closed_loop.policies import PolicySpec
 from inmp.closed_loop.runner import run_closed_loop
 from inmp.metrics.paired import mcnemar_exact, wilson_interval
 from inmp.world.sim import WorldConfig
 
 
-@dataclass(frozen=True)
-class GoalWeightSpec:
-    """A picklable network policy with w_g set to ``weight`` and the detection score threshold
-    to ``score_thresh`` (<= 0: the checkpoint's own)."""
-
-    ckpt: str
-    weight: float
-    mode: str
-    score_thresh: float = 0.0
-    yield_prob: float = 1.0
-    perception: str = "learned"
-
-    def __call__(self):
-        policy = PolicySpec("network", ckpt=self.ckpt, planner_mode=self.mode,
-                            perception=self.perception)()
-        policy.module.net.planner_cfg["yield_prob"] = self.yield_prob
-        if self.weight > 0:
-            policy.module.net.E_g.set_weight(self.weight)
-        if self.score_thresh > 0:
-            policy.module.net.detection_cfg["score_thresh"] = self.score_thresh
-        return policy
+def spec(ckpt: str, weight: float, mode: str, score_thresh: float, yield_prob: float,
+         perception: str) -> PolicySpec:
+    """The network policy with w_g set to ``weight`` and the detection score threshold to
+    ``score_thresh`` (each <= 0: the checkpoint's own) and planner.yield_prob ``yield_prob``."""
+    inference = {"yield_prob": yield_prob}
+    if weight > 0:
+        inference["goal_weight"] = weight
+    if score_thresh > 0:
+        inference["score_thresh"] = score_thresh
+    return PolicySpec("network", ckpt=ckpt, planner_mode=mode, perception=perception,
+                      inference=check_inference(inference))
 
 
 def main() -> None:
@@ -75,7 +65,7 @@ def main() -> None:
             arms = [(m, float(y)) for m in args.modes.split(",")
                     for y in (args.yield_probs.split(",") if m == "interactive" else ["1"])]
             for mode, y in arms:
-                eps = run_closed_loop(GoalWeightSpec(args.ckpt, w, mode, th, y, args.perception),
+                eps = run_closed_loop(spec(args.ckpt, w, mode, th, y, args.perception),
                                       [WorldConfig()], seeds, workers=args.workers)
                 mode = mode if mode != "interactive" or y == 1 else f"pi={y}"
                 success[mode] = np.array([e["success"] for e in eps], bool)

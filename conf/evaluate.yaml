@@ -27,6 +27,13 @@ perception: learned
 # null: the checkpoint's own planner (planner.mode of its training) | interactive (f_I) |
 # non_interactive (f_NI), set after loading; INMP checkpoints only (not the baselines)
 planner_mode: null
+# inference knobs of a trained INMP net, nothing retrained (open and closed loop), e.g.
+# inference.yield_prob=0.5 inference.score_thresh=0.3. null: the checkpoint's own. Results get
+# a suffix per knob set, e.g. eval_yield_prob0.5.json
+inference:
+  yield_prob: null     # f_I hedged with f_NI's marginals: pi of inmp.model.planner (1: f_I)
+  score_thresh: null   # the detection score an actor needs to enter the planner
+  goal_weight: null    # the fixed eval-mode w_g of E_g
 # written in the checkpoint's run dir (references: Hydra's output dir). null: eval<suffix>.json,
 # suffix _gt / _interactive / _non_interactive / _paired for each non-default mode (e.g.
 # eval_gt_paired.json), so modes never overwrite each other; eval.json is the default mode

@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
+from hydra.errors import ConfigCompositionException
 
 from inmp.closed_loop.checkpoint import CheckpointError, resolve_targets
 from inmp.evaluate import EvaluationError, evaluate
@@ -125,6 +126,14 @@ def test_planner_modes_of_one_checkpoint_paired_on_identical_seeds(trained, tmp_
         assert (e1["seed"], e1["steps"], e1["final_x"], e1["success"]) == \
             (e2["seed"], e2["steps"], e2["final_x"], e2["success"])
     assert "arms" not in single and single["metrics"]["episodes"] == 2
+    # f_I hedged all the way (inference.yield_prob=0) has f_NI's cost: the same episodes
+    evaluate(compose_eval(f"ckpt={trained}", "eval=closed_loop", "perception=gt",
+                          "planner_mode=interactive", "inference.yield_prob=0", *short),
+             tmp_path / "hydra")
+    hedged = json.loads((trained / "eval_gt_interactive_yield_prob0.json").read_text())
+    assert hedged["config"]["inference"] == {"yield_prob": 0.0}
+    for e1, e2 in zip(hedged["episodes"], eps["non_interactive"]):
+        assert (e1["seed"], e1["steps"], e1["final_x"]) == (e2["seed"], e2["steps"], e2["final_x"])
 
 
 @pytest.mark.slow
@@ -216,11 +225,17 @@ def test_bad_inputs_raise_one_clear_error(tmp_path):
         ("ckpt=expert eval=paired closed_loop.paired.level=95", "0 < level < 1"),
         (f"ckpt={baseline} planner_mode=interactive", "is a baseline .* use planner_mode=null"),
         (f"ckpt={baseline} eval=paired", "closed_loop.compare_modes=true needs an INMP checkpoint"),
+        ("ckpt=expert inference.yield_prob=0.5", "privileged reference driver"),
+        ("ckpt=expert inference.score_thresh=abc", r"inference.score_thresh='abc' must be a number"),
+        ("ckpt=expert inference.yield_prob=2", r"inference.yield_prob=2.0 is out of range"),
+        (f"ckpt={baseline} inference.score_thresh=0.3", "is a baseline with no planner"),
     ]
     for overrides, message in cases:
         with pytest.raises((CheckpointError, EvaluationError), match=message):
             evaluate(compose_eval(*overrides.split()), tmp_path / "out")
     assert not (tmp_path / "out").exists()  # nothing written for rejected input
+    with pytest.raises(ConfigCompositionException, match="yeld_prob"):  # a typo fails at composition
+        compose_eval("ckpt=expert", "inference.yeld_prob=0.5")
 
 
 @pytest.mark.slow

@@ -182,3 +182,44 @@ def test_a_scene_plans_the_same_alone_and_anywhere_in_a_batch():
     assert not torch.allclose(c1[0], c2[0])
     with pytest.raises(ValueError, match="one per sample"):
         net.candidates(nodes, candidate_generators(batch.meta, 3, -1, 3)[:2], with_gt=False)
+
+
+def test_inference_overrides_reach_the_net_and_change_only_what_they_name():
+    """inference={yield_prob, score_thresh, goal_weight} (inmp.closed_loop.modes): pi = 0 gives
+    f_NI's cost, the threshold filters the detections, w_g scales E_g; bad keys are refused."""
+    from types import SimpleNamespace
+
+    from inmp.closed_loop.modes import apply_inference, check_inference, output_suffix
+
+    torch.manual_seed(0)
+    cfg = _model_cfg("tiny")
+    net = build_inmp(cfg, PLANNER).eval()
+    module = SimpleNamespace(net=net)
+    batch = _batch(cfg)
+    nodes = net.gt_actor_nodes(batch)
+    cand, _ = net.candidates(nodes, torch.Generator().manual_seed(3), with_gt=False)
+
+    def run(**kw):
+        return net(batch, nodes=nodes, cand=cand, run_detection=True, **kw)
+
+    base = run()
+    w0 = float(net.E_g.weight())
+    assert apply_inference(module, {"yield_prob": 0.0}) == {"yield_prob": 0.0}
+    hedged = run()
+    net.set_planner_mode("non_interactive")
+    fni = run()
+    net.set_planner_mode("interactive")
+    torch.testing.assert_close(hedged.plan.cost, fni.plan.cost)
+    assert not torch.allclose(base.plan.cost, fni.plan.cost)
+    apply_inference(module, {"score_thresh": 0.99, "goal_weight": 7.0})
+    strict = run()
+    assert not bool(strict.detections.valid.any())  # nothing scores 0.99 on an untrained head
+    torch.testing.assert_close(strict.E_g, base.E_g * (7.0 / w0))
+    assert check_inference({"score_thresh": 0.3, "yield_prob": 0.5}) == (("score_thresh", 0.3), ("yield_prob", 0.5))
+    assert output_suffix("gt", None, True, {"yield_prob": 0.5}) == "_gt_yield_prob0.5_paired"
+    with pytest.raises(ValueError, match=r"inference.yeld_prob is unknown"):
+        check_inference({"yeld_prob": 0.5})
+    with pytest.raises(ValueError, match=r"inference.yield_prob=1.5 is out of range"):
+        check_inference({"yield_prob": 1.5})
+    with pytest.raises(ValueError, match="needs an INMP checkpoint"):
+        apply_inference(SimpleNamespace(net=None), {"yield_prob": 0.5})

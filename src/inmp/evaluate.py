@@ -16,6 +16,9 @@ Modes of a learned planner (``inmp.closed_loop.modes``), closed loop:
   state (no future); open loop only records it (validation already logs the GT-actor metrics);
 - ``planner_mode=null|interactive|non_interactive``: the checkpoint's own planner or f_I / f_NI
   set after loading (open and closed loop; an error for the baselines, which have none);
+- ``inference.yield_prob|score_thresh|goal_weight=...``: inference knobs of the
+  trained net (``modes.apply_inference``: f_I's hedge pi, the detection threshold, the fixed
+  eval-mode w_g), open and closed loop; INMP checkpoints only;
 - ``closed_loop.compare_modes=true`` (eval=closed_loop): both planner modes on identical seeds
   (ckpt=expert: expert vs expert_ni), paired (``inmp.closed_loop.compare``): per-arm metrics,
   per-episode success, McNemar's exact p and a paired bootstrap interval of SR_A - SR_B.
@@ -43,8 +46,9 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from inmp.closed_loop.checkpoint import module_from_checkpoint, read_checkpoint, resolve_targets
-from inmp.closed_loop.modes import (PLANNER_MODES, apply_planner_mode, check_perception,
-                                    check_planner_mode, output_suffix)
+from inmp.closed_loop.modes import (PLANNER_MODES, apply_inference, apply_planner_mode,
+                                    check_inference, check_perception, check_planner_mode,
+                                    output_suffix)
 from inmp.lit.eval_logging import MODES as WANDB_MODES
 from inmp.lit.eval_logging import log_evaluation, wants_wandb
 from inmp.record import is_completed
@@ -91,6 +95,7 @@ class EvalSettings:
     compare: bool              # closed_loop.compare_modes: both planner modes, paired
     output_name: str           # the result file's name in each out dir
     video_suffix: str          # "" in the default mode, else e.g. "_gt" (episode_<seed>_gt.mp4)
+    inference: tuple[tuple[str, float], ...] = ()   # sorted inference overrides
 
 
 def eval_settings(cfg: DictConfig, modes: list[str]) -> EvalSettings:
@@ -99,6 +104,9 @@ def eval_settings(cfg: DictConfig, modes: list[str]) -> EvalSettings:
     try:
         perception = check_perception(cfg.get("perception", "learned"))
         planner_mode = check_planner_mode(cfg.get("planner_mode"))
+        raw = cfg.get("inference")
+        inference = check_inference(OmegaConf.to_container(raw, resolve=True)
+                                    if isinstance(raw, DictConfig) else raw)
     except ValueError as exc:
         raise EvaluationError(str(exc)) from None
     cl = cfg.closed_loop
@@ -117,23 +125,29 @@ def eval_settings(cfg: DictConfig, modes: list[str]) -> EvalSettings:
         if int(pb.get("n_boot", 10000)) < 1 or not 0.0 < float(pb.get("level", 0.95)) < 1.0:
             raise EvaluationError(f"closed_loop.paired={dict(pb)} needs n_boot >= 1 and "
                                   "0 < level < 1, e.g. {n_boot: 10000, seed: 0, level: 0.95}")
-    suffix = output_suffix(perception, planner_mode)
-    name = cfg.get("output_name") or f"eval{output_suffix(perception, planner_mode, compare)}.json"
-    return EvalSettings(perception, planner_mode, compare, str(name), suffix)
+    suffix = output_suffix(perception, planner_mode, inference=inference)
+    name = cfg.get("output_name") or \
+        f"eval{output_suffix(perception, planner_mode, compare, inference)}.json"
+    return EvalSettings(perception, planner_mode, compare, str(name), suffix, inference)
 
 
 def check_target(ckpt: str, stage: str | None, st: EvalSettings) -> None:
     """The modes ``st`` make sense for ``ckpt`` (a reference) or a checkpoint of ``stage``."""
     if ckpt in REFERENCES:
-        if st.perception != "learned" or st.planner_mode is not None:
+        if st.perception != "learned" or st.planner_mode is not None or st.inference:
             raise EvaluationError(f"ckpt={ckpt} is a privileged reference driver (it reads the "
-                                  "world's true state): perception / planner_mode apply to "
-                                  "checkpoints only; leave perception=learned planner_mode=null "
-                                  "(ckpt=expert_ni is the non-interactive expert)")
+                                  "world's true state): perception / planner_mode / inference "
+                                  "apply to checkpoints only; leave perception=learned "
+                                  "planner_mode=null and inference.* null (ckpt=expert_ni is the "
+                                  "non-interactive expert)")
         if st.compare and ckpt == "lane_keep":
             raise EvaluationError("closed_loop.compare_modes=true: lane_keep has no "
                                   "non-interactive counterpart; use ckpt=expert (expert vs "
                                   "expert_ni) or a network checkpoint (f_I vs f_NI)")
+    elif stage == "baseline" and st.inference:
+        raise EvaluationError(f"inference={dict(st.inference)} needs an INMP checkpoint (teacher / "
+                              f"student); ckpt={ckpt} is a baseline with no planner, detector "
+                              "or E_g: leave inference.* null")
     elif stage == "baseline" and (st.planner_mode is not None or st.compare):
         key = f"planner_mode={st.planner_mode}" if st.planner_mode else "closed_loop.compare_modes=true"
         raise EvaluationError(f"{key} needs an INMP checkpoint (teacher / student); ckpt={ckpt} is "
@@ -262,12 +276,14 @@ def evaluate_target(cfg: DictConfig, ckpt: str, out_dir: Path, modes: list[str],
            "metrics": {}, "episodes": [], "seeds": seeds,
            "config": {"modes": modes, "device": cfg.device, "perception": st.perception,
                       "planner_mode": st.planner_mode, "output_name": st.output_name,
+                      "inference": dict(st.inference),
                       **{k: OmegaConf.to_container(cfg[k], resolve=True) for k in MODES}}}
     path = out_dir / st.output_name
     try:
         if "open_loop" in modes and not reference:
             module = module_from_checkpoint(loaded, cfg.device)
             apply_planner_mode(module, st.planner_mode)
+            apply_inference(module, st.inference)
             rec["metrics"].update(open_loop_metrics(module, train_cfg, cfg.open_loop, cfg.device, out_dir))
             del module
         del loaded  # closed-loop workers load the checkpoint themselves
@@ -313,7 +329,8 @@ def _closed_loop(cfg: DictConfig, ckpt: str, st: EvalSettings, worlds: list, see
                       float(cl.replan_hz), tuple(cl.weathers) if cl.weathers else None,
                       tracker, str(cfg.device),
                       perception="learned" if reference else st.perception,
-                      planner_mode=None if reference else st.planner_mode)
+                      planner_mode=None if reference else st.planner_mode,
+                      inference=() if reference else st.inference)
     max_steps = int(cl.max_steps) if cl.max_steps else None
     if not st.compare:
         episodes = run_closed_loop(spec, worlds, seeds, int(cl.workers), max_steps, cl.video_seed,

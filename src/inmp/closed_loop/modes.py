@@ -4,7 +4,11 @@
   agents' exact present state, futures unknown: separates planning from detection errors);
 - planner mode: ``None`` (the checkpoint's own, ``planner.mode`` of its training config) |
   ``interactive`` (f_I, eq. 13) | ``non_interactive`` (f_NI): the inference-time cost only, so
-  one checkpoint can be driven both ways.
+  one checkpoint can be driven both ways;
+- inference overrides (``inference.yield_prob=0.5 inference.score_thresh=0.3``):
+  knobs of a trained INMP net that change no weight — the planner's yield_prob (f_I hedged
+  with f_NI, ``inmp.model.planner``), the detection score threshold, and the fixed eval-mode
+  w_g of E_g — so one checkpoint can be probed at other operating points.
 
 ``output_suffix`` turns a mode into the file-name suffix of ``inmp.evaluate``'s results, so
 results of different modes never overwrite each other (``eval.json`` is the default mode).
@@ -15,6 +19,7 @@ from __future__ import annotations
 
 PERCEPTIONS = ("learned", "gt")
 PLANNER_MODES = ("interactive", "non_interactive")
+INFERENCE_KEYS = ("yield_prob", "score_thresh", "goal_weight")
 
 
 def check_perception(value) -> str:
@@ -33,15 +38,58 @@ def check_planner_mode(value) -> str | None:
     return None if value is None else str(value)
 
 
+def check_inference(overrides) -> tuple[tuple[str, float], ...]:
+    """Sorted (key, value) pairs of an ``inference`` mapping (None / empty / null values: none),
+    one ValueError naming the key for an unknown key or a value that is not a number in range."""
+    items = {k: v for k, v in dict(overrides or {}).items() if v is not None}
+    unknown = sorted(set(items) - set(INFERENCE_KEYS))
+    if unknown:
+        raise ValueError(f"inference.{unknown[0]} is unknown; the inference overrides are "
+                         f"{INFERENCE_KEYS}")
+    out = []
+    for key in sorted(items):
+        try:
+            value = float(items[key])
+        except (TypeError, ValueError):
+            raise ValueError(f"inference.{key}={items[key]!r} must be a number") from None
+        if (key == "yield_prob" and not 0.0 <= value <= 1.0) or \
+                (key == "score_thresh" and not 0.0 <= value < 1.0) or (key == "goal_weight" and value < 0):
+            raise ValueError(f"inference.{key}={value} is out of range (yield_prob and "
+                             "score_thresh in [0, 1], goal_weight >= 0)")
+        out.append((key, value))
+    return tuple(out)
+
+
+def apply_inference(module, overrides) -> dict[str, float]:
+    """Set the inference overrides on ``module.net`` (an InmpNet); returns them as a dict.
+    ValueError for a non-empty override on a module without an INMP net (the baselines)."""
+    items = dict(check_inference(overrides))
+    if not items:
+        return {}
+    net = getattr(module, "net", None)
+    if not callable(getattr(net, "set_planner_mode", None)):
+        raise ValueError(f"inference={items} needs an INMP checkpoint (teacher / student); "
+                         f"{type(module).__name__} has no planner, detector or E_g to set")
+    if "yield_prob" in items:
+        net.planner_cfg["yield_prob"] = items["yield_prob"]
+    if "score_thresh" in items:
+        net.detection_cfg["score_thresh"] = items["score_thresh"]
+    if "goal_weight" in items:
+        net.E_g.set_weight(items["goal_weight"])
+    return items
+
+
 def output_suffix(perception: str = "learned", planner_mode: str | None = None,
-                  paired: bool = False) -> str:
+                  paired: bool = False, inference=None) -> str:
     """File-name suffix of a mode: "" for learned perception with the checkpoint's own planner;
-    then ``_gt``, ``_interactive`` / ``_non_interactive`` and ``_paired`` (both modes), in that
-    order, e.g. ``eval_gt_non_interactive.json``, ``eval_paired.json``."""
+    then ``_gt``, ``_interactive`` / ``_non_interactive``, one ``_<key><value>`` per inference
+    override and ``_paired`` (both modes), in that order, e.g. ``eval_gt_non_interactive.json``,
+    ``eval_yield_prob0.5_paired.json``."""
     parts = ["gt"] if check_perception(perception) == "gt" else []
     mode = check_planner_mode(planner_mode)
     if mode is not None:
         parts.append(mode)
+    parts += [f"{k}{v:g}" for k, v in check_inference(inference)]
     if paired:
         parts.append("paired")
     return "".join(f"_{p}" for p in parts)

@@ -37,7 +37,8 @@ import numpy as np
 import torch
 
 from inmp.closed_loop.control import PlanTracker, TrackerConfig, plan_to_world
-from inmp.closed_loop.modes import apply_planner_mode, check_perception, check_planner_mode
+from inmp.closed_loop.modes import (apply_inference, apply_planner_mode, check_inference,
+                                    check_perception, check_planner_mode)
 from inmp.closed_loop.observation import LiveObserver
 from inmp.data.sample import collate
 from inmp.model.inmp import InmpNet
@@ -128,14 +129,16 @@ class NetworkPolicy(Policy):
     interactive / non_interactive sets it (``module.net.set_planner_mode``; an error for a
     module without planner modes, i.e. a baseline). streaming: reuse the lifted maps of the
     episode's earlier frames (INMP networks; ``stream`` is None otherwise, or when off).
+    inference: overrides of the trained net's inference knobs (``modes.apply_inference``).
     """
 
     def __init__(self, module, data_cfg: dict, replan_hz: float = 2.0,
                  weathers: list[str] | None = None, tracker: TrackerConfig | None = None,
                  device: str = "cpu", name: str = "network", perception: str = "learned",
-                 planner_mode: str | None = None, streaming: bool = True):
+                 planner_mode: str | None = None, streaming: bool = True, inference=None):
         self.perception = check_perception(perception)
         self.planner_mode = apply_planner_mode(module, planner_mode)  # the mode in effect
+        self.inference = apply_inference(module, inference)
         self.module, self.data_cfg = module, data_cfg
         self.replan_hz, self.device, self.name = float(replan_hz), device, name
         self.weathers = list(weathers or (data_cfg.get("synthetic") or {}).get("weathers")
@@ -208,8 +211,9 @@ class NetworkPolicy(Policy):
 class PolicySpec:
     """A picklable recipe for a policy, built inside each worker process (which loads the
     checkpoint itself). kind: expert | expert_ni | lane_keep | network (needs ckpt).
-    perception / planner_mode: a network's modes (``inmp.closed_loop.modes``); the references
-    are privileged and take neither. Both are fields, so the per-process policy cache
+    perception / planner_mode / inference: a network's modes and inference overrides
+    (``inmp.closed_loop.modes``); the references are privileged and take none. They are
+    fields, so the per-process policy cache
     (``inmp.closed_loop.runner``) never hands one mode's policy to another. streaming: a
     network's streaming encoder (``NetworkPolicy``); the references ignore it."""
 
@@ -222,6 +226,7 @@ class PolicySpec:
     perception: str = "learned"
     planner_mode: str | None = None
     streaming: bool = True
+    inference: tuple[tuple[str, float], ...] = field(default_factory=tuple)
 
     def __post_init__(self) -> None:
         if self.kind not in POLICY_KINDS:
@@ -230,9 +235,12 @@ class PolicySpec:
             raise ValueError("a network policy needs ckpt=<path of a .ckpt>")
         check_perception(self.perception)
         check_planner_mode(self.planner_mode)
-        if self.kind in REFERENCE_KINDS and (self.perception != "learned" or self.planner_mode):
+        check_inference(self.inference)
+        if self.kind in REFERENCE_KINDS and (self.perception != "learned" or self.planner_mode
+                                             or self.inference):
             raise ValueError(f"{self.kind} is a privileged reference driver (it reads the world's "
-                             "true state): perception / planner_mode apply to networks only")
+                             "true state): perception / planner_mode / inference apply to "
+                             "networks only")
         TrackerConfig(**dict(self.tracker))
 
     def __call__(self) -> Policy:
@@ -250,4 +258,4 @@ class PolicySpec:
                              TrackerConfig(**dict(self.tracker)), self.device,
                              name=str(cfg.get("experiment_name", "network")),
                              perception=self.perception, planner_mode=self.planner_mode,
-                             streaming=self.streaming)
+                             streaming=self.streaming, inference=self.inference)
