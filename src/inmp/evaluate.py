@@ -16,6 +16,9 @@ Modes of a learned planner (``inmp.closed_loop.modes``), closed loop:
   state (no future); open loop only records it (validation already logs the GT-actor metrics);
 - ``planner_mode=null|interactive|non_interactive``: the checkpoint's own planner or f_I / f_NI
   set after loading (open and closed loop; an error for the baselines, which have none);
+- ``inference.yield_prob|score_thresh|goal_weight=...``: inference knobs of the
+  trained net (``modes.apply_inference``: f_I's hedge pi, the detection threshold, the fixed
+  eval-mode w_g), open and closed loop; INMP checkpoints only;
 - ``closed_loop.compare_modes=true`` (eval=closed_loop): both planner modes on identical seeds
   (ckpt=expert: expert vs expert_ni), paired (``inmp.closed_loop.compare``): per-arm metrics,
   per-episode success, McNemar's exact p and a paired bootstrap interval of SR_A - SR_B.
@@ -45,7 +48,9 @@ from omegaconf import DictConfig, OmegaConf
 from inmp.closed_loop.checkpoint import module_from_checkpoint, read_checkpoint, resolve_targets
 from inmp.closed_loop.modes import (
     PLANNER_MODES,
+    apply_inference,
     apply_planner_mode,
+    check_inference,
     check_perception,
     check_planner_mode,
     output_suffix,
@@ -109,6 +114,7 @@ class EvalSettings:
     compare: bool  # closed_loop.compare_modes: both planner modes, paired
     output_name: str  # the result file's name in each out dir
     video_suffix: str  # "" in the default mode, else e.g. "_gt" (episode_<seed>_gt.mp4)
+    inference: tuple[tuple[str, float], ...] = ()  # sorted inference overrides
 
 
 def eval_settings(cfg: DictConfig, modes: list[str]) -> EvalSettings:
@@ -117,6 +123,10 @@ def eval_settings(cfg: DictConfig, modes: list[str]) -> EvalSettings:
     try:
         perception = check_perception(cfg.get("perception", "learned"))
         planner_mode = check_planner_mode(cfg.get("planner_mode"))
+        raw = cfg.get("inference")
+        inference = check_inference(
+            OmegaConf.to_container(raw, resolve=True) if isinstance(raw, DictConfig) else raw
+        )
     except ValueError as exc:
         raise EvaluationError(str(exc)) from None
     cl = cfg.closed_loop
@@ -140,20 +150,24 @@ def eval_settings(cfg: DictConfig, modes: list[str]) -> EvalSettings:
                 f"closed_loop.paired={dict(pb)} needs n_boot >= 1 and "
                 "0 < level < 1, e.g. {n_boot: 10000, seed: 0, level: 0.95}"
             )
-    suffix = output_suffix(perception, planner_mode)
-    name = cfg.get("output_name") or f"eval{output_suffix(perception, planner_mode, compare)}.json"
-    return EvalSettings(perception, planner_mode, compare, str(name), suffix)
+    suffix = output_suffix(perception, planner_mode, inference=inference)
+    name = (
+        cfg.get("output_name")
+        or f"eval{output_suffix(perception, planner_mode, compare, inference)}.json"
+    )
+    return EvalSettings(perception, planner_mode, compare, str(name), suffix, inference)
 
 
 def check_target(ckpt: str, stage: str | None, st: EvalSettings) -> None:
     """The modes ``st`` make sense for ``ckpt`` (a reference) or a checkpoint of ``stage``."""
     if ckpt in REFERENCES:
-        if st.perception != "learned" or st.planner_mode is not None:
+        if st.perception != "learned" or st.planner_mode is not None or st.inference:
             raise EvaluationError(
                 f"ckpt={ckpt} is a privileged reference driver (it reads the "
-                "world's true state): perception / planner_mode apply to "
-                "checkpoints only; leave perception=learned planner_mode=null "
-                "(ckpt=expert_ni is the non-interactive expert)"
+                "world's true state): perception / planner_mode / inference "
+                "apply to checkpoints only; leave perception=learned "
+                "planner_mode=null and inference.* null (ckpt=expert_ni is the "
+                "non-interactive expert)"
             )
         if st.compare and ckpt == "lane_keep":
             raise EvaluationError(
@@ -161,6 +175,12 @@ def check_target(ckpt: str, stage: str | None, st: EvalSettings) -> None:
                 "non-interactive counterpart; use ckpt=expert (expert vs "
                 "expert_ni) or a network checkpoint (f_I vs f_NI)"
             )
+    elif stage == "baseline" and st.inference:
+        raise EvaluationError(
+            f"inference={dict(st.inference)} needs an INMP checkpoint (teacher / "
+            f"student); ckpt={ckpt} is a baseline with no planner, detector "
+            "or E_g: leave inference.* null"
+        )
     elif stage == "baseline" and (st.planner_mode is not None or st.compare):
         key = (
             f"planner_mode={st.planner_mode}"
@@ -324,6 +344,7 @@ def evaluate_target(
             "perception": st.perception,
             "planner_mode": st.planner_mode,
             "output_name": st.output_name,
+            "inference": dict(st.inference),
             **{k: OmegaConf.to_container(cfg[k], resolve=True) for k in MODES},
         },
     }
@@ -332,6 +353,7 @@ def evaluate_target(
         if "open_loop" in modes and not reference:
             module = module_from_checkpoint(loaded, cfg.device)
             apply_planner_mode(module, st.planner_mode)
+            apply_inference(module, st.inference)
             rec["metrics"].update(
                 open_loop_metrics(module, train_cfg, cfg.open_loop, cfg.device, out_dir)
             )
@@ -396,6 +418,7 @@ def _closed_loop(
         str(cfg.device),
         perception="learned" if reference else st.perception,
         planner_mode=None if reference else st.planner_mode,
+        inference=() if reference else st.inference,
     )
     max_steps = int(cl.max_steps) if cl.max_steps else None
     if not st.compare:
