@@ -194,3 +194,18 @@ def test_open_loop_metrics_without_out_gt_gives_nan_gt_actor_keys():
     assert len(gt_keys) == 6 and all(math.isnan(res[k]) for k in gt_keys if k != "gt_actor_L2_agents")
     assert res["gt_actor_L2_agents"] == 0.0
     assert res["ego_best_cand_L2@4.0s"] == pytest.approx(1.0) and res["cv_gt_L2@4.0s"] == pytest.approx(3.0)
+
+
+def test_ap_ranks_the_ap_detections_and_nothing_else_changes():
+    """AP comes from ``ap_detections`` (InmpModule passes them at a low score threshold) when
+    given; the prediction and planning metrics still use the planner's detections."""
+    planner_only = _run(OpenLoopMetrics(future=F, dt=DT))
+    b = _batch()
+    perfect = Detections(b.agent_boxes, torch.ones(1, 3), b.agent_cls, b.agent_valid)
+    m = OpenLoopMetrics(future=F, dt=DT)
+    m.update(_learned(), b, out_gt=_privileged(), ap_detections=perfect)
+    res = m.compute()
+    assert planner_only["AP_vehicle@2.0"] < 0.5  # 1 of 3 cars found, and a false positive
+    assert res["AP_vehicle@2.0"] == pytest.approx(1.0)
+    for k in EXPECTED:
+        assert res[k] == pytest.approx(planner_only[k]), k

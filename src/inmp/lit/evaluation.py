@@ -59,7 +59,13 @@ from inmp.metrics import (
     random_candidate,
 )
 from inmp.metrics._common import horizon_name
+from inmp.model.detection import Detections
 from inmp.model.inmp import InmpOutput, gather_rows
+
+# AP ranks every detection down to this score (up to AP_MAX_DET per frame), whatever the
+# planner's score_thresh: focal-loss scores sit lower than mined ones, and a 0.2 cut ended the
+# precision-recall curve early
+AP_SCORE_THRESH, AP_MAX_DET = 0.05, 100
 
 MINMSD_SAMPLES, MINMSD_AGENTS = 12, 5
 RANDOM_CAND_SEED = 1
@@ -89,9 +95,14 @@ class OpenLoopMetrics(nn.Module):
         self._cand_gen = torch.Generator().manual_seed(RANDOM_CAND_SEED)
 
     @torch.no_grad()
-    def update(self, out: InmpOutput, batch: Batch, out_gt: InmpOutput | None = None) -> None:
+    def update(self, out: InmpOutput, batch: Batch, out_gt: InmpOutput | None = None,
+               ap_detections: Detections | None = None) -> None:
+        """``ap_detections``: the detections AP ranks (default ``out.detections``, the planner's);
+        ``InmpModule`` passes them at AP_SCORE_THRESH, so that the planner's operating point
+        does not cut the precision-recall curve."""
         d = out.detections
-        self.ap.update(d.boxes, d.scores, d.cls, d.valid, batch.agent_boxes, batch.agent_cls,
+        a = ap_detections if ap_detections is not None else d
+        self.ap.update(a.boxes, a.scores, a.cls, a.valid, batch.agent_boxes, batch.agent_cls,
                        batch.agent_valid)
         # the detections that became actors, in node order
         src = out.nodes.source

@@ -17,7 +17,7 @@ import lightning as L
 import torch
 
 from inmp.data.sample import Batch
-from inmp.lit.evaluation import OpenLoopMetrics
+from inmp.lit.evaluation import AP_MAX_DET, AP_SCORE_THRESH, OpenLoopMetrics
 from inmp.losses.depth import camera_rays, depth_bin_targets, l_depth, ray_depth
 from inmp.losses.detection import l_oc, l_oc_focal, l_or
 from inmp.losses.distill import l_doc, l_df, l_dor
@@ -149,7 +149,9 @@ class InmpModule(L.LightningModule):
         # separates prediction / planning errors from detection errors.
         out_gt = self.net(batch, nodes=self.net.gt_actor_nodes(batch), run_detection=False,
                           F_b=out.F_b, generator=self._generator(batch))
-        self.val_metrics.update(out, batch, out_gt=out_gt)
+        ap_dets = self.net.detect(out.cls_logits, out.reg, score_thresh=AP_SCORE_THRESH,
+                                  max_det=AP_MAX_DET)
+        self.val_metrics.update(out, batch, out_gt=out_gt, ap_detections=ap_dets)
 
     def on_validation_epoch_end(self) -> None:
         values = self.val_metrics.compute()

@@ -154,6 +154,12 @@ class InmpNet(nn.Module):
         return _nodes(batch, gather_rows(dets.boxes, take), gather_rows(dets.cls, take), order >= 0, order,
                       dets.boxes.new_zeros(B, N, F, 3), none, ego_gt=False)
 
+    def detect(self, cls_logits: torch.Tensor, reg: torch.Tensor, **overrides) -> Detections:
+        """Decoded detections of the head's outputs with ``detection_cfg`` (+ ``overrides``,
+        e.g. the low score threshold AP is measured at)."""
+        return detect(cls_logits.float(), reg.float(), self.anchors,
+                      vel_scale=self.anchor_cfg.vel_scale, **{**self.detection_cfg, **overrides})
+
     def candidates(self, nodes: Nodes, generator: torch.Generator | Sequence[torch.Generator] | None = None,
                    with_gt: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
         """cand [B, V, K, F, 3] and U(tau_hat) [B, V, K] (GT at index 0) or None.
@@ -190,10 +196,7 @@ class InmpNet(nn.Module):
         cls_logits, reg = self.head(F_b)
         if run_detection is None:
             run_detection = nodes is None
-        dets = None
-        if run_detection:
-            dets = detect(cls_logits.float(), reg.float(), self.anchors,
-                          vel_scale=self.anchor_cfg.vel_scale, **self.detection_cfg)
+        dets = self.detect(cls_logits, reg) if run_detection else None
         if nodes is None:
             nodes = self.detection_nodes(batch, dets)
         if cand is None:
