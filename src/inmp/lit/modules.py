@@ -17,7 +17,7 @@ import lightning as L
 import torch
 
 from inmp.data.sample import Batch
-from inmp.lit.evaluation import OpenLoopMetrics
+from inmp.lit.evaluation import AP_MAX_DET, AP_SCORE_THRESH, OpenLoopMetrics
 from inmp.losses.depth import camera_rays, depth_bin_targets, l_depth, ray_depth
 from inmp.losses.detection import l_oc, l_oc_focal, l_or
 from inmp.losses.distill import l_df, l_doc, l_dor
@@ -184,7 +184,10 @@ class InmpModule(L.LightningModule):
             F_b=out.F_b,
             generator=self._generator(batch),
         )
-        self.val_metrics.update(out, batch, out_gt=out_gt)
+        ap_dets = self.net.detect(
+            out.cls_logits, out.reg, score_thresh=AP_SCORE_THRESH, max_det=AP_MAX_DET
+        )
+        self.val_metrics.update(out, batch, out_gt=out_gt, ap_detections=ap_dets)
 
     def on_validation_epoch_end(self) -> None:
         values = self.val_metrics.compute()
@@ -332,10 +335,7 @@ def candidate_generators(
         metas = [{"position": b} for b in range(batch_size)]
     gens = []
     for m in metas:
-        key = (
-            f"{m.get('source', '')}/{m.get('episode', '')}/"
-            f"{m.get('t0', '')}/{m.get('position', '')}"
-        )
+        key = "/".join(str(m.get(k, "")) for k in ("source", "episode", "t0", "position"))
         g = torch.Generator(device="cpu")
         g.manual_seed((zlib.crc32(key.encode()) * 1_000_003 + seed * 7919 + step) % (2**63 - 1))
         gens.append(g)

@@ -194,6 +194,17 @@ class InmpNet(nn.Module):
             ego_gt=False,
         )
 
+    def detect(self, cls_logits: torch.Tensor, reg: torch.Tensor, **overrides) -> Detections:
+        """Decoded detections of the head's outputs with ``detection_cfg`` (+ ``overrides``,
+        e.g. the low score threshold AP is measured at)."""
+        return detect(
+            cls_logits.float(),
+            reg.float(),
+            self.anchors,
+            vel_scale=self.anchor_cfg.vel_scale,
+            **{**self.detection_cfg, **overrides},
+        )
+
     def candidates(
         self,
         nodes: Nodes,
@@ -248,15 +259,7 @@ class InmpNet(nn.Module):
         cls_logits, reg = self.head(F_b)
         if run_detection is None:
             run_detection = nodes is None
-        dets = None
-        if run_detection:
-            dets = detect(
-                cls_logits.float(),
-                reg.float(),
-                self.anchors,
-                vel_scale=self.anchor_cfg.vel_scale,
-                **self.detection_cfg,
-            )
+        dets = self.detect(cls_logits, reg) if run_detection else None
         if nodes is None:
             nodes = self.detection_nodes(batch, dets)
         if cand is None:
