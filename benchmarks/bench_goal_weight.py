@@ -8,7 +8,8 @@ noisy: the SDV then leaves the ramp in its bend instead of following the route. 
 overrides the inference w_g (nothing is retrained; ``inmp.evaluate inference.goal_weight=...``
 does the same for one operating point) and drives the same held-out seeds with each weight,
 threshold, planner mode and yield_prob, printing SR (95 % Wilson interval), collision / off-road /
-timeout rates and each arm's paired discordant counts against f_NI with McNemar's exact p.
+timeout rates and each arm's paired discordant counts against f_NI (else the first arm) with
+McNemar's exact p.
 
     python benchmarks/bench_goal_weight.py --ckpt RUN/checkpoints/last.ckpt --weights 1,10 \
         --episodes 40 --seed-start 31000 [--thresholds 0,0.1] [--yield-probs 1,0.5]
@@ -104,10 +105,11 @@ def main() -> None:
                     + "  ".join(f"{k} {v:.3f}" for k, v in rates.items()),
                     flush=True,
                 )
-            ref = "non_interactive"
-            for arm in (a for a in success if a != ref and ref in success):
+            # paired against f_NI when it ran, else against the first arm
+            ref = "non_interactive" if "non_interactive" in success else next(iter(success))
+            for arm in (a for a in success if a != ref):
                 m = mcnemar_exact(success[arm], success[ref])
-                print(f"{tag} {arm} vs f_NI paired: {m}")
+                print(f"{tag} {arm} vs {ref} paired: {m}")
 
 
 if __name__ == "__main__":
