@@ -217,7 +217,7 @@ def test_inference_overrides_reach_the_net_and_change_only_what_they_name():
         return net(batch, nodes=nodes, cand=cand, run_detection=True, **kw)
 
     base = run()
-    w0 = float(net.E_g.weight())
+    w0 = float(net.E_g.weight().detach())
     assert apply_inference(module, {"yield_prob": 0.0}) == {"yield_prob": 0.0}
     hedged = run()
     net.set_planner_mode("non_interactive")
