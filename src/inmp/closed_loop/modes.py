@@ -76,17 +76,12 @@ def apply_inference(module, overrides) -> dict[str, float]:
     if not items:
         return {}
     net = getattr(module, "net", None)
-    if not callable(getattr(net, "set_planner_mode", None)):
+    if not callable(getattr(net, "set_inference", None)):
         raise ValueError(
             f"inference={items} needs an INMP checkpoint (teacher / student); "
             f"{type(module).__name__} has no planner, detector or E_g to set"
         )
-    if "yield_prob" in items:
-        net.planner_cfg["yield_prob"] = items["yield_prob"]
-    if "score_thresh" in items:
-        net.detection_cfg["score_thresh"] = items["score_thresh"]
-    if "goal_weight" in items:
-        net.E_g.set_weight(items["goal_weight"])
+    net.set_inference(**items)
     return items
 
 

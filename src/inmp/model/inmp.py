@@ -177,6 +177,22 @@ class InmpNet(nn.Module):
             raise ValueError(f"planner.mode={mode!r} must be interactive or non_interactive")
         self.planner_cfg["mode"] = mode
 
+    def set_inference(
+        self,
+        yield_prob: float | None = None,
+        score_thresh: float | None = None,
+        goal_weight: float | None = None,
+    ) -> None:
+        """Inference knobs that change no weight (None leaves one as it is): the planner's
+        yield_prob (``inmp.model.planner``), the detection score threshold, and E_g's fixed
+        eval-mode weight."""
+        if yield_prob is not None:
+            self.planner_cfg["yield_prob"] = float(yield_prob)
+        if score_thresh is not None:
+            self.detection_cfg["score_thresh"] = float(score_thresh)
+        if goal_weight is not None:
+            self.E_g.set_weight(goal_weight)
+
     def detection_nodes(self, batch: Batch, dets: Detections) -> Nodes:
         """Ego + the ``max_actors`` nearest detections (what the network plans against)."""
         order = _nearest(dets.boxes[..., :2], dets.valid, self.max_actors)

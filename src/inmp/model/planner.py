@@ -86,7 +86,7 @@ def plan(
         with torch.no_grad():
             cond = conditional_marginals(unary, E_s, valid, iters, damping, chunk, conditional)
             if yield_prob < 1.0:
-                cond = yield_prob * cond + (1.0 - yield_prob) * marg[:, None, 1:].detach()
+                cond = yield_prob * cond + (1.0 - yield_prob) * marg[:, None, 1:]
         expect = (cond * actor_cost).sum((-1, -2))
     else:
         cond = None
