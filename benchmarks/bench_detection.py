@@ -17,7 +17,7 @@ import time
 import torch
 
 from inmp import PEDESTRIAN, VEHICLE
-from inmp.grid import BevGrid
+from inmp.core.grid import BevGrid
 from inmp.losses.detection import l_oc, l_or
 from inmp.model.boxes import rotated_iou_pairs
 from inmp.model.detection import AnchorConfig, DetectionHead, assign_targets, detect, make_anchors

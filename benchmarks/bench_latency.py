@@ -57,8 +57,8 @@ import numpy as np
 import torch
 import yaml
 
+from inmp.core.grid import BevGrid
 from inmp.data.flow import frame_flow
-from inmp.grid import BevGrid
 from inmp.model.detection import detect
 from inmp.model.inmp import build_inmp
 from inmp.model.planner import plan

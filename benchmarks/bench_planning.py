@@ -18,7 +18,7 @@ import time
 
 import torch
 
-from inmp.grid import BevGrid
+from inmp.core.grid import BevGrid
 from inmp.model.energy import SafetyEnergy, UnaryEnergy, goal_energy
 from inmp.model.lbp import conditional_marginals, lbp
 from inmp.model.planner import plan

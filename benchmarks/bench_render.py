@@ -14,10 +14,10 @@ import time
 
 import cv2
 
-from inmp.grid import BevGrid
+from inmp.core.grid import BevGrid
+from inmp.core.rig import CameraRig
 from inmp.world.hdmap import render_hdmap
 from inmp.world.render import render_cameras
-from inmp.world.rig import CameraRig
 from inmp.world.sim import World, WorldConfig
 
 

@@ -7,7 +7,7 @@ import math
 import torch
 
 from inmp import PEDESTRIAN, VEHICLE
-from inmp.data.sample import NUM_CAMERAS, Batch
+from inmp.core.sample import NUM_CAMERAS, Batch
 
 
 def random_rig(B: int, H: int, W: int) -> tuple[torch.Tensor, torch.Tensor]:

@@ -9,7 +9,7 @@ import pytest
 import timm
 import torch
 
-from inmp.grid import BevGrid
+from inmp.core.grid import BevGrid
 from inmp.model.backbones import FusedEncoder, WeightsError
 from inmp.model.bev import (
     BevEncoder,

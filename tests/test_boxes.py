@@ -1,12 +1,13 @@
-"""Box geometry: corners, exact rotated IoU, rotated NMS and the box coding (inmp.model.boxes)."""
+"""Box geometry: corners (inmp.core.boxes), exact rotated IoU, rotated NMS and the box coding
+(inmp.model.boxes)."""
 
 import math
 
 import pytest
 import torch
 
+from inmp.core.boxes import box_corners
 from inmp.model.boxes import (
-    box_corners,
     decode_boxes,
     encode_boxes,
     rotated_iou_matrix,

@@ -14,8 +14,9 @@ import pytest
 import torch
 
 import inmp
+from inmp.core.grid import BevGrid
+from inmp.core.sample import Batch
 from inmp.data.flow import FlowStore
-from inmp.data.sample import Batch
 from inmp.data.store import (
     EpisodeStore,
     StoredEpisode,
@@ -26,7 +27,6 @@ from inmp.data.store import (
 )
 from inmp.data.synthetic import SyntheticDataset
 from inmp.data.windows import WindowConfig, resample_route, window_geometry, window_t0_frames
-from inmp.grid import BevGrid
 from inmp.world.types import Episode, Lane, RoadGeometry
 
 ROAD_YAW = 0.3  # the road (and the ego) heads 0.3 rad from world +x: frames must rotate

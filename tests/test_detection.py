@@ -7,7 +7,7 @@ import torch
 import torch.nn.functional as F
 
 from inmp import BACKGROUND, PEDESTRIAN, VEHICLE
-from inmp.grid import BevGrid
+from inmp.core.grid import BevGrid
 from inmp.losses.detection import l_oc, l_oc_focal, l_or
 from inmp.losses.distill import l_df, l_doc, l_dor
 from inmp.model.boxes import decode_boxes, rotated_iou_pairs

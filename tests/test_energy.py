@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from inmp import PEDESTRIAN, VEHICLE
-from inmp.grid import BevGrid
+from inmp.core.grid import BevGrid
 from inmp.model.energy import (
     GoalEnergy,
     SafetyEnergy,

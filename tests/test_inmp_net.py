@@ -7,7 +7,7 @@ import torch
 import yaml
 
 from fakes import random_batch
-from inmp.grid import BevGrid
+from inmp.core.grid import BevGrid
 from inmp.model.inmp import build_inmp
 from inmp.runner import CONF_DIR
 
@@ -164,7 +164,7 @@ def test_planner_mode_switch_changes_only_the_cost():
 def test_a_scene_plans_the_same_alone_and_anywhere_in_a_batch():
     # candidates are seeded per sample from its identity (issue: episode 10000 at t0=20 planned
     # right in training's BEV picture and left in the notebook)
-    from inmp.data.sample import collate
+    from inmp.core.sample import collate
     from inmp.lit.modules import InmpModule, candidate_generators
     from inmp.viz import sample_of
 

@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from inmp import PEDESTRIAN, VEHICLE
+from inmp.core.boxes import boxes_overlap
 from inmp.metrics import (
     ClosedLoopStats,
     DetectionAP,
@@ -16,7 +17,6 @@ from inmp.metrics import (
     PlanCollisionRate,
     PlanningL2,
     PredictionL2,
-    boxes_overlap,
     constant_velocity,
     headings_from_xy,
     match_detections,

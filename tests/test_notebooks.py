@@ -15,7 +15,7 @@ import torch
 from nbclient import NotebookClient
 
 from fakes import random_batch
-from inmp.grid import BevGrid
+from inmp.core.grid import BevGrid
 from test_results import make_results_dir
 
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"

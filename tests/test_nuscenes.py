@@ -13,11 +13,11 @@ import torch
 pytest.importorskip("nuscenes")
 
 from inmp import PEDESTRIAN, VEHICLE  # noqa: E402
+from inmp.core.grid import BevGrid  # noqa: E402
+from inmp.core.sample import CAMERA_NAMES, COMMANDS, ContractError, collate  # noqa: E402
 from inmp.data import nuscenes_fixture as fx  # noqa: E402
 from inmp.data.nuscenes import NuScenesDataset, category_to_class, load_nuscenes  # noqa: E402
 from inmp.data.nuscenes_map import load_nuscenes_map  # noqa: E402
-from inmp.data.sample import CAMERA_NAMES, COMMANDS, ContractError, collate  # noqa: E402
-from inmp.grid import BevGrid  # noqa: E402
 
 OFFSET = 1.5  # NuScenesDataset's default ego_centre_offset (rear axle -> centre)
 KW = dict(version="v1.0-mini", image_size=(48, 80), max_agents=8)

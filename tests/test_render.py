@@ -1,4 +1,4 @@
-"""Camera rig, camera renderer and HD-map raster of the embedded world (inmp.world.rig /
+"""Camera rig, camera renderer and HD-map raster of the embedded world (inmp.core.rig /
 render / hdmap), against analytic projections and hand-computed grid cells."""
 
 from __future__ import annotations
@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 
 import inmp
-from inmp.data.sample import CAMERA_NAMES
-from inmp.grid import BevGrid
+from inmp.core.grid import BevGrid
+from inmp.core.rig import CameraRig
+from inmp.core.sample import CAMERA_NAMES
 from inmp.world.hdmap import MAP_CHANNELS, render_hdmap
 from inmp.world.render import WEATHERS, render_cameras
-from inmp.world.rig import CameraRig
 from inmp.world.types import LINE_DASHED, LINE_NONE, LINE_SOLID, Lane, RoadGeometry
 
 EGO = np.array([0.0, 0.0, 0.0, 20.0, 0.0])

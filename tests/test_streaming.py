@@ -13,7 +13,7 @@ import yaml
 from inmp.closed_loop.observation import LiveObserver
 from inmp.closed_loop.policies import NetworkPolicy, PolicySpec
 from inmp.closed_loop.runner import drive
-from inmp.data.sample import collate
+from inmp.core.sample import collate
 from inmp.model.inmp import build_inmp
 from inmp.model.streaming import OutOfOrderFrames, StreamingBev, batch_frame_keys, streamed
 from inmp.world.expert import ExpertDriver

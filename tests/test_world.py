@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 
 import inmp
+from inmp.core.boxes import box_corners, boxes_overlap, footprint
 from inmp.world.expert import LaneKeepingPolicy, NonInteractiveExpert, pure_pursuit
-from inmp.world.geometry import Polyline, box_corners, boxes_overlap
+from inmp.world.geometry import Polyline
 from inmp.world.sim import World, WorldConfig, run_episode
 from inmp.world.traffic import CooperativeVehicle
 from inmp.world.types import LINE_DASHED, LINE_SOLID
@@ -237,8 +238,10 @@ def test_box_overlap_matches_point_sampling():
         ],
         1,
     )
-    ref = np.array([0.0, 0.0, 0.3, 4.0, 1.8])
-    got = boxes_overlap(ref, boxes)
+    ref = np.array([0.0, 0.0, 0.3, 4.0, 1.8])  # (x, y, yaw, length, width)
+    got = boxes_overlap(
+        footprint(*ref[:2], ref[4], ref[3], ref[2]), footprint(*boxes[:, [0, 1, 4, 3, 2]].T)
+    )
     # Brute force: dense samples of each box tested for containment in the reference box.
     u = np.stack(np.meshgrid(np.linspace(-0.5, 0.5, 41), np.linspace(-0.5, 0.5, 41)), -1).reshape(
         -1, 2
@@ -251,7 +254,7 @@ def test_box_overlap_matches_point_sampling():
         if inside.any():
             assert g
     assert got.sum() > 10 and (~got).sum() > 10
-    assert np.allclose(box_corners(ref[None])[0].mean(0), 0.0)
+    assert np.allclose(box_corners(footprint(0.0, 0.0, 1.8, 4.0, 0.3)).mean(0), 0.0)
 
 
 def test_polyline_projection():

@@ -5,7 +5,7 @@ _target_: inmp.data.InmpDataModule
 source: synthetic
 cache_dir: ${paths.cache_dir}
 image_size: ${model.image_size}   # [H, W] of the stored camera frames (the network preset's)
-grid: ${model.grid}               # BEV grid of the map raster (inmp.grid), as the network's
+grid: ${model.grid}               # BEV grid of the map raster (inmp.core.grid), as the network's
 window:
   past: 5                       # T past frames at 2 Hz (t0 - 2 s .. t0)
   future: 8                     # F future steps at 0.5 s (4 s)

@@ -27,8 +27,10 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Polygon
 
 import inmp
-from inmp.data.sample import CAMERA_NAMES, Batch, Sample, collate
-from inmp.grid import BevGrid
+from inmp.core.boxes import box_corners
+from inmp.core.grid import BevGrid
+from inmp.core.rig import CameraRig
+from inmp.core.sample import CAMERA_NAMES, Batch, Sample, collate
 from inmp.world.hdmap import MAP_CHANNELS, render_hdmap
 from inmp.world.preview import (
     CLASS_COLOURS,
@@ -38,8 +40,6 @@ from inmp.world.preview import (
     camera_mosaic,
     map_image,
 )
-from inmp.world.render_geom import box_corners_2d
-from inmp.world.rig import CameraRig
 from inmp.world.types import Episode
 
 PLAN_COLOUR = (230, 30, 30)
@@ -70,7 +70,7 @@ def map_rgb(hd_map: np.ndarray) -> np.ndarray:
 
 def _box_polygons(boxes: np.ndarray) -> np.ndarray:
     """Boxes [N, 7] (x, y, w, l, yaw, ...) -> corners [N, 4, 2] in plot coordinates (y, x)."""
-    corners = box_corners_2d(boxes[:, :2], boxes[:, 4], np.stack([boxes[:, 3], boxes[:, 2]], 1) / 2)
+    corners = box_corners(boxes)
     return corners[..., ::-1]
 
 

@@ -34,15 +34,15 @@ import cv2
 import numpy as np
 
 from inmp.closed_loop.modes import check_perception
+from inmp.core.grid import BevGrid
+from inmp.core.rig import CameraRig
+from inmp.core.sample import Sample
 from inmp.data.flow import frame_flow, make_dis
-from inmp.data.sample import Sample
 from inmp.data.store import encode_frames
 from inmp.data.synthetic import assemble_sample
 from inmp.data.windows import WindowConfig, step_ratio, window_geometry
-from inmp.grid import BevGrid
 from inmp.world.hdmap import render_hdmap
 from inmp.world.render import render_cameras
-from inmp.world.rig import CameraRig
 from inmp.world.sim import World, to_episode
 
 # Never observable: the future. Observable only with perception="gt": the agents' present GT.

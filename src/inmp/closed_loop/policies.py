@@ -45,7 +45,7 @@ from inmp.closed_loop.modes import (
     check_planner_mode,
 )
 from inmp.closed_loop.observation import LiveObserver
-from inmp.data.sample import collate
+from inmp.core.sample import collate
 from inmp.model.inmp import InmpNet
 from inmp.model.streaming import StreamingBev, streamed
 from inmp.world.expert import ExpertDriver, LaneKeepingPolicy

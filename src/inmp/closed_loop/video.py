@@ -15,9 +15,9 @@ import cv2
 import numpy as np
 
 from inmp.closed_loop.policies import Policy
-from inmp.world.geometry import box_corners
+from inmp.core.boxes import box_corners, footprint
+from inmp.core.rig import CameraRig
 from inmp.world.render import render_cameras
-from inmp.world.rig import CameraRig
 from inmp.world.sim import World
 
 WIDTH, BEV_H, CAM_H = 480, 480, 176
@@ -75,11 +75,11 @@ class BevCanvas:
             for p in pts:
                 cv2.circle(self.img, (int(p[0]), int(p[1])), 3, color, -1, cv2.LINE_AA)
 
-    def boxes(self, xy_yaw_l_w: np.ndarray, colors, filled: bool = True) -> None:
-        """Boxes (x, y, yaw, length, width) [N, 5] in one colour or [N, 3] colours."""
-        if len(xy_yaw_l_w) == 0:
+    def boxes(self, boxes: np.ndarray, colors, filled: bool = True) -> None:
+        """Boxes [N, >=5] (``inmp.core.boxes.BOX_FIELDS``) in one colour or [N, 3] colours."""
+        if len(boxes) == 0:
             return
-        for k, corners in enumerate(box_corners(np.asarray(xy_yaw_l_w, np.float64))):
+        for k, corners in enumerate(box_corners(np.asarray(boxes, np.float64))):
             col = colors if isinstance(colors, tuple) else tuple(int(c) for c in colors[k])
             self.poly(corners, col, filled, 2)
 
@@ -106,14 +106,14 @@ def draw_frame(world: World, policy: Policy, rig: CameraRig | None = None) -> np
         cv.line(np.asarray(lane.centreline), COLORS["line"], 1)
     cv.line(np.asarray(world.route), COLORS["route"], 1)
     st, size = agents["states"], agents["size"]
-    boxes = np.concatenate([st[:, :3], size[:, :2]], 1)
+    boxes = footprint(st[:, 0], st[:, 1], size[:, 1], size[:, 0], st[:, 2])
     colors = agents["color"].copy()
     colors[0] = (255, 255, 255)
     cv.boxes(boxes, colors)
     ov = policy.overlay()
     if "det_boxes" in ov:
         d = ov["det_boxes"]
-        cv.boxes(np.stack([d[:, 0], d[:, 1], d[:, 4], d[:, 3], d[:, 2]], 1), COLORS["det"], False)
+        cv.boxes(d, COLORS["det"], False)
     for traj, ok in zip(ov.get("predictions", []), ov.get("pred_valid", [])):
         if ok:
             cv.line(traj, COLORS["pred"], 1)

@@ -1,10 +1,10 @@
 """Data: the sample / batch contract, the embedded world's episode store, flow, the datamodule.
 
 ``InmpDataModule`` is resolved lazily so that ``inmp.model`` / ``inmp.losses`` importing the
-contract (``inmp.data.sample``) never pulls in Lightning.
+contract (``inmp.core.sample``, re-exported here) never pulls in Lightning.
 """
 
-from inmp.data.sample import Batch, Sample, collate
+from inmp.core.sample import Batch, Sample, collate
 
 __all__ = ["Batch", "InmpDataModule", "Sample", "collate"]
 

@@ -19,9 +19,9 @@ from collections.abc import Callable
 import lightning as L
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
+from inmp.core.grid import BevGrid
+from inmp.core.sample import collate
 from inmp.data.resume import ResumableDataLoader, ResumableSampler
-from inmp.data.sample import collate
-from inmp.grid import BevGrid
 
 SPLITS = ("train", "val", "test")
 

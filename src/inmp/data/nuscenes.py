@@ -1,4 +1,4 @@
-"""nuScenes as a source of ``inmp.data.sample.Sample`` windows, through the official devkit.
+"""nuScenes as a source of ``inmp.core.sample.Sample`` windows, through the official devkit.
 
 Windows. A sample is a keyframe t0 (2 Hz) with ``past - 1`` keyframes before it and ``future``
 after it in the same scene (2 s / 4 s for 5 / 8). Keyframes too close to a scene's start or
@@ -37,11 +37,11 @@ import torch
 from pyquaternion import Quaternion
 
 from inmp import PEDESTRIAN, VEHICLE
+from inmp.core.grid import BevGrid
+from inmp.core.rig import CameraRig
+from inmp.core.sample import CAMERA_NAMES, COMMANDS, ContractError, Sample, numpy_to_sample
 from inmp.data.nuscenes_map import DEFAULT_LAYERS, MapRaster, load_nuscenes_map
-from inmp.data.sample import CAMERA_NAMES, COMMANDS, ContractError, Sample, numpy_to_sample
 from inmp.data.windows import WindowConfig, resample_route, select_agents, wrap
-from inmp.grid import BevGrid
-from inmp.world.rig import CameraRig
 
 TABLES = (
     "attribute",

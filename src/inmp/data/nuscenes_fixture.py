@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 from pyquaternion import Quaternion
 
-from inmp.world.rig import CameraRig
+from inmp.core.rig import CameraRig
 
 LOCATION = "singapore-onenorth"
 CANVAS_EDGE = (1585.6, 2025.0)  # onenorth's size in metres, as the devkit expects

@@ -1,7 +1,7 @@
 """The HD-map raster M_t0 (paper §3.1) of a nuScenes sample, from the devkit's map expansion.
 
 Geometry comes from ``NuScenesMap`` (``extract_polygon`` / ``extract_line``); it is rasterised
-here straight into the ``inmp.grid`` layout ([M, X, Y], i along x forward, j along y left) in
+here straight into the ``inmp.core.grid`` layout ([M, X, Y], i along x forward, j along y left) in
 the t0 ego frame, rather than through ``NuScenesMap.get_map_mask``, whose patch is north-up /
 rows-along-y and which fails on shapely 2 (it iterates a MultiPolygon: TypeError, checked with
 devkit 1.1.9 / shapely 2.2). Default channels, in the order of the synthetic world's
@@ -22,7 +22,7 @@ import numpy as np
 from shapely import STRtree
 from shapely.geometry import LineString, Polygon, box
 
-from inmp.grid import BevGrid
+from inmp.core.grid import BevGrid
 
 DEFAULT_LAYERS = ("drivable", "lane_lines", "junction", "walkway")
 _POLYGON_LAYERS = {

@@ -1,11 +1,11 @@
 """The embedded world as a dataset: episode generation (the store's default generator) and
-``SyntheticDataset``, windows over stored episodes -> ``inmp.data.sample.Sample``.
+``SyntheticDataset``, windows over stored episodes -> ``inmp.core.sample.Sample``.
 
 Generation config (plain dict, hashed into the store key):
     worlds: list of ``inmp.world.sim.WorldConfig`` kwargs (e.g. one merge, one highway);
     world_weights: optional list, probability of each world per episode (default uniform);
     weathers: list of weather names for ``render_cameras``;
-    image_size: [H, W]; grid: ``inmp.grid.BevGrid`` kwargs; codec: "jpg" | "png"; jpeg_quality.
+    image_size: [H, W]; grid: ``inmp.core.grid.BevGrid`` kwargs; codec: "jpg" | "png"; jpeg_quality.
 World and weather of an episode are drawn from its seed, so an episode is a function of
 (config, seed) alone.
 """
@@ -17,11 +17,11 @@ from collections import OrderedDict
 import numpy as np
 import torch
 
+from inmp.core.grid import BevGrid
+from inmp.core.sample import Sample, numpy_to_sample
 from inmp.data.flow import FlowStore
-from inmp.data.sample import Sample, numpy_to_sample
 from inmp.data.store import FRAME_HZ, EpisodeStore, StoredEpisode, encode_frames, pack_maps
 from inmp.data.windows import WindowConfig, step_ratio, window_geometry, window_t0_frames
-from inmp.grid import BevGrid
 from inmp.world.types import Episode
 
 
@@ -60,9 +60,9 @@ def agents_at(ep: Episode, step: int) -> dict[str, np.ndarray]:
 
 def generate_episode(gen_cfg: dict, seed: int) -> StoredEpisode:
     """Simulate episode ``seed`` with the expert and render its 2 Hz cameras and HD maps."""
+    from inmp.core.rig import CameraRig
     from inmp.world.hdmap import render_hdmap
     from inmp.world.render import render_cameras
-    from inmp.world.rig import CameraRig
     from inmp.world.sim import WorldConfig, run_episode
 
     world, weather = draw_world(gen_cfg, seed)

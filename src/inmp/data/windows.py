@@ -3,7 +3,7 @@
 A window is anchored at a 2 Hz frame t0: ``past`` frames t0 - (past-1)*0.5 s .. t0 (2 s for
 the paper's 5) and ``future`` steps t0 + 0.5 s .. t0 + future*0.5 s (4 s for 8). Every output
 is in the ego frame at t0 (x forward, y left, yaw counter-clockwise), as the contract
-``inmp.data.sample`` requires; the agents kept are those inside the BEV grid (+ margin) at t0,
+``inmp.core.sample`` requires; the agents kept are those inside the BEV grid (+ margin) at t0,
 nearest first, padded to ``max_agents``.
 """
 
@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from inmp.grid import BevGrid
+from inmp.core.grid import BevGrid
 from inmp.world.types import Episode
 
 
@@ -126,7 +126,7 @@ def window_geometry(
 ) -> dict[str, np.ndarray]:
     """Every non-sensor field of a Sample for the window at 10 Hz step ``t0_step``.
 
-    Returns numpy arrays named as in ``inmp.data.sample.Sample``: ego_past_poses [T, 4, 4],
+    Returns numpy arrays named as in ``inmp.core.sample.Sample``: ego_past_poses [T, 4, 4],
     agent_boxes [N, 7], agent_cls [N], agent_valid [N], agent_past [N, T, 3] + valid,
     agent_future [N, F, 3] + valid, ego_past [T, 3], ego_future [F, 3], ego_speed [],
     ego_size [2], route [P, 2], command [].

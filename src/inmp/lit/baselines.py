@@ -23,7 +23,7 @@ import lightning as L
 import torch
 import torch.nn.functional as F
 
-from inmp.data.sample import Batch
+from inmp.core.sample import Batch
 from inmp.lit.modules import check_finite, make_optimizer
 from inmp.metrics import PlanCollisionRate, PlanningL2, headings_from_xy
 from inmp.model.baselines import BaselineConfig, build_baseline

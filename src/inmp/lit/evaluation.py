@@ -44,7 +44,7 @@ import math
 import torch
 from torch import nn
 
-from inmp.data.sample import Batch
+from inmp.core.sample import Batch
 from inmp.metrics import (
     DetectionAP,
     MinMSD,

@@ -21,7 +21,7 @@ import cv2
 import lightning as L
 import numpy as np
 
-from inmp.grid import BevGrid
+from inmp.core.grid import BevGrid
 from inmp.viz import bev_image
 
 MEDIA_DIR = "media"

@@ -16,7 +16,7 @@ import zlib
 import lightning as L
 import torch
 
-from inmp.data.sample import Batch
+from inmp.core.sample import Batch
 from inmp.lit.evaluation import AP_MAX_DET, AP_SCORE_THRESH, OpenLoopMetrics
 from inmp.losses.depth import camera_rays, depth_bin_targets, l_depth, ray_depth
 from inmp.losses.detection import l_oc, l_oc_focal, l_or

@@ -7,7 +7,7 @@ rate, and closed-loop SR / RL / time aggregation (Table 3). Plain torch + torchm
 from inmp.metrics._common import MetricInputError
 from inmp.metrics.closed_loop import ClosedLoopStats
 from inmp.metrics.detection import DetectionAP, average_precision, greedy_match
-from inmp.metrics.planning import PlanCollisionRate, PlanningL2, boxes_overlap, headings_from_xy
+from inmp.metrics.planning import PlanCollisionRate, PlanningL2, headings_from_xy
 from inmp.metrics.prediction import MinMSD, PredictionL2, constant_velocity, match_detections
 
 __all__ = [
@@ -19,7 +19,6 @@ __all__ = [
     "PlanningL2",
     "PredictionL2",
     "average_precision",
-    "boxes_overlap",
     "constant_velocity",
     "greedy_match",
     "headings_from_xy",

@@ -17,43 +17,12 @@ from __future__ import annotations
 import torch
 from torchmetrics import Metric
 
+from inmp.core.boxes import boxes_overlap
 from inmp.metrics._common import check_shape, horizon_name
 from inmp.metrics.prediction import constant_velocity
 
 # Below this step length (m) a 2-D plan keeps its previous heading: atan2 of ~0 is noise.
 _MIN_STEP_FOR_HEADING = 1e-3
-
-
-def boxes_overlap(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Whether oriented BEV boxes overlap (touching counts), by the separating-axis theorem.
-
-    a, b: [..., 5] (x, y, w, l, yaw), broadcastable; w across and l along yaw -> bool [...].
-    Two convex rectangles are disjoint iff their projections are disjoint on one of the four
-    edge normals (each box's heading and its perpendicular).
-    """
-    d = b[..., :2] - a[..., :2]
-
-    def frame(box: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        c, s = torch.cos(box[..., 4]), torch.sin(box[..., 4])
-        return torch.stack([c, s], -1), torch.stack([-s, c], -1)
-
-    def radius(
-        box: torch.Tensor, u: torch.Tensor, n: torch.Tensor, axis: torch.Tensor
-    ) -> torch.Tensor:
-        return (
-            0.5 * box[..., 3] * (u * axis).sum(-1).abs()
-            + 0.5 * box[..., 2] * (n * axis).sum(-1).abs()
-        )
-
-    ua, na = frame(a)
-    ub, nb = frame(b)
-    separated = torch.zeros(
-        torch.broadcast_shapes(a.shape[:-1], b.shape[:-1]), dtype=torch.bool, device=a.device
-    )
-    for axis in (ua, na, ub, nb):
-        gap = (d * axis).sum(-1).abs() - radius(a, ua, na, axis) - radius(b, ub, nb, axis)
-        separated |= gap > 0
-    return ~separated
 
 
 def headings_from_xy(xy: torch.Tensor) -> torch.Tensor:

@@ -29,7 +29,7 @@ import torch.nn.functional as F
 from timm.data import IMAGENET_DEFAULT_MEAN, IMAGENET_DEFAULT_STD
 from torch import nn
 
-from inmp.data.sample import COMMANDS
+from inmp.core.sample import COMMANDS
 from inmp.model.backbones import create_trunk
 
 NUM_COMMANDS = len(COMMANDS)

@@ -4,7 +4,7 @@ Symbols: ``D`` the discrete depth set ``d_min, d_min + d_step, ... < d_max``; ``
 softmax distribution over D per feature cell; ``f`` the context feature; ``f_d = pi_d * f``
 (eq. 1) the feature of the 3-D point ``p_d``; ``P_t^k`` the frustum point cloud of camera k at
 time t. The points of all cameras are pooled (summed) into pillars, i.e. one z slab per BEV cell
-of ``inmp.grid.BevGrid``, giving ``F_t [C_f, X, Y]``.
+of ``inmp.core.grid.BevGrid``, giving ``F_t [C_f, X, Y]``.
 
 Splatting is ``index_add_`` on linear cell indices. The indices depend only on the calibration
 (intrinsics, cam_to_ego) and the fixed frustum, so they are computed once per distinct rig (on
@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
-from inmp.grid import BevGrid
+from inmp.core.grid import BevGrid
 from inmp.model.backbones import FusedEncoder, ImageEncoder, MapEncoder
 from inmp.model.temporal import TemporalFusion
 
@@ -294,7 +294,7 @@ class BevEncoder(nn.Module):
 
     forward(images [B, T, C, 3, H, W] uint8, intrinsics [B, C, 3, 3], cam_to_ego [B, C, 4, 4],
             ego_past_poses [B, T, 4, 4], hd_map [B, M, Hb, Wb], flow [B, T, C, 2, H, W] | None)
-        -> F_b [B, bev_channels, X, Y] in the t0 ego frame (layout of ``inmp.grid``).
+        -> F_b [B, bev_channels, X, Y] in the t0 ego frame (layout of ``inmp.core.grid``).
     """
 
     def __init__(self, cfg: BevConfig) -> None:

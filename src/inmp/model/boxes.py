@@ -1,8 +1,9 @@
-"""BEV box geometry for detection (paper §3.2): corners, rotated IoU, rotated NMS, box coding.
+"""BEV box geometry for detection (paper §3.2): rotated IoU, rotated NMS, box coding.
 
-Boxes are ``(x, y, w, l, yaw, vx, vy)`` in the ego frame (metres, x forward, y left, yaw
-counter-clockwise from +x); ``w`` is across the heading, ``l`` along it. Functions that only
-need the footprint read the first five fields, so ``[..., 5]`` anchors work too.
+Boxes are ``inmp.core.boxes.BOX_FIELDS`` ``(x, y, w, l, yaw, vx, vy)`` in the ego frame
+(metres, x forward, y left, yaw counter-clockwise from +x); ``w`` is across the heading, ``l``
+along it. Functions that only need the footprint read the first five fields, so ``[..., 5]``
+anchors work too; corners and the overlap test are ``inmp.core.boxes``'.
 
 Rotated IoU is exact: the intersection of two convex quadrilaterals is found by
 Sutherland-Hodgman clipping, vectorised over pairs with fixed-size vertex buffers (a convex
@@ -26,6 +27,8 @@ import math
 import numpy as np
 import torch
 
+from inmp.core.boxes import box_corners
+
 REG_DIM = 8
 # A 4-gon clipped by 4 half-planes gains at most one vertex per clip.
 _MAX_VERTS = 8
@@ -42,21 +45,6 @@ def _check_boxes(boxes: torch.Tensor, name: str, min_dim: int = 5) -> None:
         raise ValueError(
             f"{name} must be a tensor [..., >={min_dim}] of (x, y, w, l, yaw, ...), got {shape}"
         )
-
-
-def box_corners(boxes: torch.Tensor) -> torch.Tensor:
-    """Footprint corners, counter-clockwise: front-right, front-left, rear-left, rear-right.
-
-    boxes: [..., >=5] (x, y, w, l, yaw, ...). Returns [..., 4, 2] (x, y).
-    """
-    _check_boxes(boxes, "boxes")
-    x, y, w, l, yaw = boxes[..., :5].unbind(-1)
-    hl, hw = (0.5 * l)[..., None], (0.5 * w)[..., None]
-    sx = boxes.new_tensor([1.0, 1.0, -1.0, -1.0])
-    sy = boxes.new_tensor([-1.0, 1.0, 1.0, -1.0])
-    lx, ly = sx * hl, sy * hw  # local frame: x along the heading, y to its left
-    c, s = torch.cos(yaw)[..., None], torch.sin(yaw)[..., None]
-    return torch.stack((x[..., None] + c * lx - s * ly, y[..., None] + s * lx + c * ly), -1)
 
 
 def polygon_area(poly: torch.Tensor, n: torch.Tensor) -> torch.Tensor:

@@ -1,6 +1,6 @@
 """Single-shot BEV detection (paper §3.2): anchors, the detection header, targets, decoding.
 
-Given the BEV feature map F_b [B, C, X, Y] (``inmp.grid`` layout), every BEV cell carries A
+Given the BEV feature map F_b [B, C, X, Y] (``inmp.core.grid`` layout), every BEV cell carries A
 anchors (default: a vehicle 1.9 x 4.5 m at yaw 0 and 90 deg, a pedestrian 0.7 x 0.7 m). Two
 convolutional branches (SSD, as the paper) predict per anchor the class distribution C over
 (background, vehicle, pedestrian) and the regression state S (8 components, coded as in
@@ -19,7 +19,7 @@ import torch
 from torch import nn
 
 from inmp import BACKGROUND, PEDESTRIAN, VEHICLE
-from inmp.grid import BevGrid
+from inmp.core.grid import BevGrid
 from inmp.model.boxes import REG_DIM, decode_boxes, encode_boxes, rotated_iou_pairs, rotated_nms
 
 NUM_CLASSES = 3  # background, vehicle, pedestrian (ids from inmp)

@@ -19,7 +19,7 @@ import torch.nn.functional as Fn
 from torch import nn
 
 from inmp import PEDESTRIAN
-from inmp.grid import BevGrid
+from inmp.core.grid import BevGrid
 
 
 def _inv_softplus(x: float) -> float:

@@ -16,7 +16,7 @@ import torch
 from torch import nn
 
 from inmp import VEHICLE
-from inmp.data.sample import Batch
+from inmp.core.sample import Batch
 from inmp.model.bev import BevConfig, BevEncoder, bev_preset
 from inmp.model.detection import AnchorConfig, DetectionHead, Detections, detect, make_anchors
 from inmp.model.energy import GoalEnergy, SafetyEnergy, UnaryEnergy

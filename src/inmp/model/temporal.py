@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from inmp.grid import BevGrid
+from inmp.core.grid import BevGrid
 
 
 def _metric_to_normalised(grid: BevGrid, like: torch.Tensor) -> torch.Tensor:

@@ -1,4 +1,4 @@
-"""Small planar geometry shared by the world modules: lane polylines and oriented boxes.
+"""Lane polylines of the world modules (oriented boxes: ``inmp.core.boxes``).
 
 All coordinates are in our world frame (x forward along the road, y left).
 """
@@ -67,43 +67,3 @@ class Polyline:
         s = np.asarray(s, dtype=np.float64)
         k = np.clip(np.searchsorted(self._s0, s, side="right") - 1, 0, len(self._seg_len) - 1)
         return np.arctan2(self._tangent[k, 1], self._tangent[k, 0])
-
-
-def box_corners(boxes: np.ndarray) -> np.ndarray:
-    """Corners of oriented boxes (x, y, yaw, length, width) [N, 5] -> [N, 4, 2]."""
-    c, s = np.cos(boxes[:, 2]), np.sin(boxes[:, 2])
-    hl, hw = boxes[:, 3] / 2, boxes[:, 4] / 2
-    local = np.stack(
-        [
-            np.stack([hl, hw], 1),
-            np.stack([-hl, hw], 1),
-            np.stack([-hl, -hw], 1),
-            np.stack([hl, -hw], 1),
-        ],
-        1,
-    )  # [N, 4, 2]
-    rot = np.stack([np.stack([c, -s], 1), np.stack([s, c], 1)], 1)  # [N, 2, 2]
-    return np.einsum("nij,nkj->nki", rot, local) + boxes[:, None, :2]
-
-
-def boxes_overlap(box: np.ndarray, others: np.ndarray) -> np.ndarray:
-    """Separating-axis test of one box [5] against others [N, 5] (x, y, yaw, l, w) -> [N] bool."""
-    if len(others) == 0:
-        return np.zeros(0, dtype=bool)
-    a = box_corners(box[None])[0]  # [4, 2]
-    b = box_corners(others)  # [N, 4, 2]
-    n = len(others)
-    axes_yaw = np.stack(
-        [
-            np.full(n, box[2]),
-            np.full(n, box[2] + np.pi / 2),
-            others[:, 2],
-            others[:, 2] + np.pi / 2,
-        ],
-        1,
-    )  # [N, 4]
-    axes = np.stack([np.cos(axes_yaw), np.sin(axes_yaw)], -1)  # [N, 4, 2]
-    pa = np.einsum("kd,nad->nak", a, axes)  # [N, 4ax, 4c]
-    pb = np.einsum("nkd,nad->nak", b, axes)
-    separated = (pa.max(2) < pb.min(2)) | (pb.max(2) < pa.min(2))
-    return ~separated.any(1)

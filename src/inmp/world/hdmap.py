@@ -1,6 +1,6 @@
 """HD-map raster in BEV: road, lane lines, merge areas and sidewalks in the current ego frame.
 
-Layout of inmp.grid.BevGrid: ``map[m, i, j]`` with row i along x (forward) from x_min and
+Layout of inmp.core.grid.BevGrid: ``map[m, i, j]`` with row i along x (forward) from x_min and
 column j along y (left) from y_min. OpenCV draws (col, row) = (j, i), and every metric point
 goes through ``metric_to_pixel`` for that.
 """
@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from inmp.grid import BevGrid
+from inmp.core.grid import BevGrid
 from inmp.world.render_geom import (
     dash_quads,
     left_normals,

@@ -18,11 +18,12 @@ import cv2
 import numpy as np
 
 import inmp
-from inmp.grid import BevGrid
+from inmp.core.boxes import box_corners, footprint
+from inmp.core.grid import BevGrid
+from inmp.core.rig import CameraRig
 from inmp.world.hdmap import MAP_CHANNELS, metric_to_pixel, render_hdmap
 from inmp.world.render import WEATHERS, render_cameras
-from inmp.world.render_geom import box_corners_2d, world_to_ego_xy
-from inmp.world.rig import CameraRig
+from inmp.world.render_geom import world_to_ego_xy
 
 LAYOUT = (
     ("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT"),
@@ -83,9 +84,8 @@ def map_image(
         cv2.polylines(img, [pts], False, ROUTE_COLOUR, 1, cv2.LINE_AA, shift)
     states = np.asarray(agents["states"], float)
     xy = world_to_ego_xy(states[:, :2], ego_state)
-    corners = box_corners_2d(
-        xy, states[:, 2] - ego_state[2], np.asarray(agents["size"], float)[:, :2] / 2
-    )
+    size = np.asarray(agents["size"], float)
+    corners = box_corners(footprint(*xy.T, size[:, 1], size[:, 0], states[:, 2] - ego_state[2]))
     for a in range(len(states)):
         colour = EGO_COLOUR if a == 0 else CLASS_COLOURS.get(int(agents["cls"][a]), (255, 255, 255))
         cv2.fillConvexPoly(

@@ -15,6 +15,7 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
+from inmp.core.rig import CameraRig
 from inmp.world.render_geom import (
     ASPHALT,
     BOX_FACES,
@@ -29,7 +30,6 @@ from inmp.world.render_geom import (
     to_pixels,
     world_to_ego_xy,
 )
-from inmp.world.rig import CameraRig
 from inmp.world.types import RoadGeometry
 
 NEAR = 0.1  # m, near clipping plane

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 import inmp
+from inmp.core.boxes import box_corners, footprint, to_frame
 from inmp.world.types import LINE_DASHED, LINE_NONE, LINE_SOLID, RoadGeometry
 
 # Ground materials, in draw order.
@@ -181,13 +182,9 @@ class Parts:
 
     def corners(self) -> np.ndarray:
         """[N, 8, 3] box corners."""
-        c, s = np.cos(self.yaw)[:, None], np.sin(self.yaw)[:, None]
-        lx = _CORNER_SIGNS[None, :, 0] * self.half[:, :1]
-        ly = _CORNER_SIGNS[None, :, 1] * self.half[:, 1:]
+        xy = to_frame(self.centre, self.yaw, _CORNER_SIGNS[None, :, :2] * self.half[:, None])
         z = np.where(_CORNER_SIGNS[None, :, 2] > 0, self.z[:, 1:], self.z[:, :1])
-        return np.stack(
-            [self.centre[:, :1] + c * lx - s * ly, self.centre[:, 1:] + s * lx + c * ly, z], -1
-        )
+        return np.concatenate([xy, z[..., None]], -1)
 
     def normals(self) -> np.ndarray:
         """[N, 6, 3] outward face normals."""
@@ -266,17 +263,9 @@ def agent_parts(agents: dict, ego_state: np.ndarray, max_range: float) -> tuple[
             (0, 4, 2)
         )
     parts = Parts(*(np.array(cols[k], int if k == "agent" else float) for k in cols))
-    half = np.asarray(agents["size"], float)[drawn, :2] / 2 + SHADOW_MARGIN
-    return parts, box_corners_2d(xy[drawn], states[drawn, 2] - ego_state[2], half)
-
-
-def box_corners_2d(centre: np.ndarray, yaw: np.ndarray, half: np.ndarray) -> np.ndarray:
-    """[N, 4, 2] corners (cycle) of boxes with centres [N, 2], yaws [N], half (length, width)
-    [N, 2]."""
-    sx = np.array([1.0, 1.0, -1.0, -1.0]) * half[:, :1]
-    sy = np.array([1.0, -1.0, -1.0, 1.0]) * half[:, 1:]
-    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
-    return np.stack([centre[:, :1] + c * sx - s * sy, centre[:, 1:] + s * sx + c * sy], axis=-1)
+    size = np.asarray(agents["size"], float)[drawn, :2] + 2 * SHADOW_MARGIN
+    yaw = states[drawn, 2] - ego_state[2]
+    return parts, box_corners(footprint(*xy[drawn].T, size[:, 1], size[:, 0], yaw))
 
 
 def clip_near(poly: np.ndarray, near: float) -> np.ndarray | None:

@@ -12,7 +12,8 @@ import numpy as np
 from highway_env.vehicle.kinematics import Vehicle
 
 import inmp
-from inmp.world.geometry import Polyline, boxes_overlap
+from inmp.core.boxes import boxes_overlap, footprint
+from inmp.world.geometry import Polyline
 from inmp.world.pedestrians import Pedestrians
 from inmp.world.scenarios import build_layout, make_vehicle, spawn_traffic
 from inmp.world.traffic import MergeRoad
@@ -303,16 +304,14 @@ class World:
 
     def _compute_status(self) -> dict:
         ego = self.ego_state()
-        box = np.array([ego[0], ego[1], ego[2], EGO_SIZE[0], EGO_SIZE[1]])
+        box = footprint(ego[0], ego[1], EGO_SIZE[1], EGO_SIZE[0], ego[2])
         others = self.traffic()
         walk = self.walkers.states()
+        st, size = others["states"], self.walkers.size
         boxes = np.concatenate(
             [
-                np.concatenate(
-                    [others["states"][:, :3], others["length"][:, None], others["width"][:, None]],
-                    1,
-                ),
-                np.concatenate([walk[:, :3], self.walkers.size[:, :2]], 1),
+                footprint(st[:, 0], st[:, 1], others["width"], others["length"], st[:, 2]),
+                footprint(walk[:, 0], walk[:, 1], size[:, 1], size[:, 0], walk[:, 2]),
             ]
         )
         collision = bool(boxes_overlap(box, boxes).any())

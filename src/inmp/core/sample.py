@@ -29,7 +29,6 @@ CAMERA_NAMES = (
     "CAM_BACK_LEFT",
     "CAM_BACK_RIGHT",
 )
-BOX_FIELDS = ("x", "y", "w", "l", "yaw", "vx", "vy")
 COMMANDS = ("follow", "left", "right")
 
 
@@ -46,7 +45,7 @@ class Sample:
     cam_to_ego: [C, 4, 4] float32, camera -> ego frame (fixed rig).
     ego_past_poses: [T, 4, 4] float32, ego frame at past time t -> ego frame at t0
         (index T-1 is the identity).
-    hd_map: [M, Hb, Wb] float32 in [0, 1]; rows along x, columns along y (``inmp.grid``).
+    hd_map: [M, Hb, Wb] float32 in [0, 1]; rows along x, columns along y (``inmp.core.grid``).
     agent_boxes: [N, 7] float32 (x, y, w, l, yaw, vx, vy) at t0; w across, l along the heading.
     agent_cls: [N] int64, inmp.VEHICLE / inmp.PEDESTRIAN, 0 for padding.
     agent_valid: [N] bool.

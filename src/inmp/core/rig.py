@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from inmp.data.sample import CAMERA_NAMES
+from inmp.core.sample import CAMERA_NAMES
 
 # nuScenes-like mounting: (yaw deg counter-clockwise from ego +x, horizontal FOV deg,
 # x, y position in the ego frame, m). The back camera is the wide one, as in nuScenes.
@@ -52,7 +52,7 @@ def pinhole_intrinsics(hfov_deg: float, height: int, width: int) -> np.ndarray:
 class CameraRig:
     """C pinhole cameras rigidly mounted on the ego.
 
-    names: [C] camera names (inmp.data.sample.CAMERA_NAMES order for the nuScenes-like rig).
+    names: [C] camera names (inmp.core.sample.CAMERA_NAMES order for the nuScenes-like rig).
     intrinsics: [C, 3, 3] float64 K for images of (height, width).
     cam_to_ego: [C, 4, 4] float64 OpenCV camera frame -> ego frame.
     """
