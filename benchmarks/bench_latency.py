@@ -59,11 +59,11 @@ import yaml
 
 from inmp.core.grid import BevGrid
 from inmp.data.flow import frame_flow
+from inmp.jobs.config import conf_dir
 from inmp.model.detection import detect
 from inmp.model.inmp import build_inmp
 from inmp.model.planner import plan
 from inmp.model.streaming import StreamingBev, streamed
-from inmp.runner import CONF_DIR
 
 ROOT = Path(__file__).resolve().parents[1]
 PLANNER = {"mode": "interactive", "lbp_iters": 5, "lbp_damping": 0.5}
@@ -80,7 +80,7 @@ random_batch = _random_batch()
 
 
 def model_cfg(preset: str, use_flow: bool) -> dict:
-    cfg = yaml.safe_load((CONF_DIR / "model" / f"{preset}.yaml").read_text())
+    cfg = yaml.safe_load((conf_dir() / "model" / f"{preset}.yaml").read_text())
     cfg["use_flow"] = use_flow
     return cfg
 
@@ -242,7 +242,7 @@ def bench_preset(preset: str, repeats: int, device: str = "cpu") -> dict[str, li
 
 def data_cfg(model: dict) -> dict:
     """The data config a checkpoint of ``model`` would carry (conf/data/synthetic.yaml)."""
-    data = yaml.safe_load((CONF_DIR / "data" / "synthetic.yaml").read_text())
+    data = yaml.safe_load((conf_dir() / "data" / "synthetic.yaml").read_text())
     return {**data, "image_size": model["image_size"], "grid": model["grid"], "cache_dir": None}
 
 
@@ -251,7 +251,7 @@ def untrained_module(preset: str, use_flow: bool, device: str):
     training; streaming drives the same episode either way)."""
     from inmp.lit.modules import StudentModule, TeacherModule
 
-    loss = yaml.safe_load((CONF_DIR / "loss" / "default.yaml").read_text())
+    loss = yaml.safe_load((conf_dir() / "loss" / "default.yaml").read_text())
     cfg = {
         "model": model_cfg(preset, use_flow),
         "planner": PLANNER,
@@ -293,7 +293,7 @@ def memory_child(preset: str) -> dict:
     """One student training step at batch 2; peak RSS above the post-build RSS (MiB)."""
     from inmp.lit.modules import InmpModule
 
-    loss = yaml.safe_load((CONF_DIR / "loss" / "default.yaml").read_text())
+    loss = yaml.safe_load((conf_dir() / "loss" / "default.yaml").read_text())
     cfg = {
         "model": model_cfg(preset, False),
         "planner": PLANNER,

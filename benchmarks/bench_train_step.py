@@ -23,9 +23,9 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
+from inmp.jobs.config import conf_dir
 from inmp.lit.modules import InmpModule
 from inmp.model.lbp import conditional_marginals
-from inmp.runner import CONF_DIR
 from inmp.viz import validation_batch
 
 
@@ -58,7 +58,7 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=4)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    with initialize_config_dir(str(CONF_DIR), version_base=None):
+    with initialize_config_dir(str(conf_dir()), version_base=None):
         cfg = compose(
             "train",
             overrides=["experiment=inmp_s_nd", "hydra.run.dir=/tmp/bench"],
@@ -66,7 +66,7 @@ def main() -> None:
         )
     data = OmegaConf.to_container(cfg.data, resolve=False)
     data.update(
-        cache_dir=str(CONF_DIR.parent / ".cache" / "inmp"),
+        cache_dir=str(conf_dir().parent / ".cache" / "inmp"),
         image_size=list(cfg.model.image_size),
         grid=OmegaConf.to_container(cfg.model.grid),
     )

@@ -23,7 +23,8 @@ import numpy as np
 
 from inmp.metrics.paired import wilson_interval
 from inmp.world.expert import ExpertDriver, LaneKeepingPolicy, NonInteractiveExpert
-from inmp.world.sim import World, WorldConfig, run_episode
+from inmp.world.rollout import run_episode
+from inmp.world.sim import World, WorldConfig
 
 
 class NaiveMerger(ExpertDriver):

@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from fakes import random_batch
-from inmp.lit.baselines import BaselineModule, build_baseline_module
+from inmp.lit.baselines import BaselineModule
 from inmp.model.baselines import BaselineConfig, build_baseline
 
 IMG, MAP, F, T = (32, 88), (32, 32), 8, 5
@@ -124,7 +124,7 @@ def test_which_pixels_each_network_reads():
 @pytest.mark.parametrize("name", ["cil", "vtp", "ego_mlp"])
 def test_a_few_steps_overfit_a_fixed_batch(name):
     torch.manual_seed(0)
-    module = build_baseline_module(job_cfg(name))
+    module = BaselineModule(job_cfg(name))
     b = commanded_batch(3)
     opt = torch.optim.Adam(module.parameters(), lr=3e-3)
     losses = []

@@ -15,7 +15,7 @@ from inmp.closed_loop.observation import LiveObserver
 from inmp.closed_loop.policies import PolicySpec
 from inmp.closed_loop.runner import run_closed_loop, run_one
 from inmp.data.store import EpisodeStore
-from inmp.data.synthetic import SyntheticDataset, draw_world
+from inmp.data.synthetic import SyntheticDataset, draw_world, generate_episode
 from inmp.data.windows import to_frame_xyyaw
 from inmp.metrics.closed_loop import ClosedLoopStats
 from inmp.world.expert import ExpertDriver
@@ -110,7 +110,7 @@ def test_tracker_follows_a_left_circle():
 
 @pytest.fixture(scope="module")
 def stored(tmp_path_factory):
-    store = EpisodeStore(tmp_path_factory.mktemp("store"), TINY_DATA)
+    store = EpisodeStore(tmp_path_factory.mktemp("store"), TINY_DATA, generate_episode)
     store.ensure([31], workers=1)
     return store
 

@@ -6,13 +6,13 @@ import pytest
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf, open_dict
 
-from inmp.runner import CONF_DIR, ConfigError, check_config
+from inmp.jobs.config import ConfigError, check_config, conf_dir
 
 EXPERIMENTS = ["inmp_t", "inmp_s", "inmp_s_nd", "ninmp_s"]
 
 
 def _compose(overrides: list[str], tmp_path):
-    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
         cfg = compose(config_name="train", overrides=overrides, return_hydra_config=True)
     with open_dict(cfg):
         cfg.paths.root_dir = str(tmp_path)

@@ -14,9 +14,9 @@ import torch
 from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
 
-from inmp.closed_loop.checkpoint import CheckpointError, resolve_targets
 from inmp.evaluate import EvaluationError, evaluate
-from inmp.runner import CONF_DIR
+from inmp.jobs.checkpoint import CheckpointError, resolve_targets
+from inmp.jobs.config import conf_dir
 
 OPEN_LOOP_KEYS = (
     "AP_vehicle@1.0",
@@ -89,7 +89,7 @@ def trained(env) -> Path:
 
 
 def compose_eval(*overrides: str):
-    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+    with initialize_config_dir(str(conf_dir()), version_base="1.3"):
         return compose("evaluate", overrides=list(overrides))
 
 
@@ -460,7 +460,7 @@ def test_wandb_mode_follows_the_training_logger_and_reads_yaml_bools():
     from omegaconf import OmegaConf
 
     from inmp.evaluate import wandb_mode
-    from inmp.lit.eval_logging import wants_wandb
+    from inmp.jobs.eval_logging import wants_wandb
 
     wandb_run = {"logger": {"wandb": {"project": "inmp"}, "csv": {}}}
     assert wants_wandb("auto", wandb_run) and not wants_wandb("auto", {"logger": {"csv": {}}})

@@ -346,7 +346,7 @@ def test_a_truncated_last_ckpt_is_named_and_the_run_kept(env, completed, tmp_pat
 def test_resume_check_names_what_changes_the_model_and_allows_the_rest(tmp_path):
     import torch
 
-    from inmp.jobguard import check_resume
+    from inmp.jobs.config import check_resume
 
     old = {
         "stage": "teacher",
@@ -379,7 +379,7 @@ def test_resume_check_names_what_changes_the_model_and_allows_the_rest(tmp_path)
 
 
 def test_a_backup_left_by_a_killed_rerun_is_not_read_as_a_run(tmp_path):
-    from inmp.jobguard import GUARD_DIR
+    from inmp.jobs.guard import GUARD_DIR
     from inmp.results import find_run_dirs
 
     (tmp_path / "R" / GUARD_DIR).mkdir(parents=True)

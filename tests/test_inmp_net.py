@@ -8,12 +8,12 @@ import yaml
 
 from fakes import random_batch
 from inmp.core.grid import BevGrid
+from inmp.jobs.config import conf_dir
 from inmp.model.inmp import build_inmp
-from inmp.runner import CONF_DIR
 
 
 def _model_cfg(name: str, **kw) -> dict:
-    cfg = yaml.safe_load((CONF_DIR / "model" / f"{name}.yaml").read_text())
+    cfg = yaml.safe_load((conf_dir() / "model" / f"{name}.yaml").read_text())
     cfg.update(kw)
     return cfg
 

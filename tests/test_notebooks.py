@@ -188,10 +188,10 @@ def test_load_module_plans_without_the_teacher(tmp_path):
     from omegaconf import OmegaConf, open_dict
 
     from inmp import viz
+    from inmp.jobs.config import conf_dir
     from inmp.lit.modules import StudentModule
-    from inmp.runner import CONF_DIR
 
-    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
         cfg = compose(
             config_name="train",
             overrides=["experiment=inmp_s_nd", "data=synthetic_tiny", "model=tiny"],

@@ -1,7 +1,7 @@
 """inmp.results: run dirs -> runs / failures DataFrames -> the paper's Tables 1-4.
 
 The fake results tree (``make_results_dir``, also used by test_notebooks.py) holds records as
-``inmp.record.write_record`` and ``inmp.evaluate`` write them: a closed-loop sweep over four
+``inmp.jobs.record.write_record`` and ``inmp.evaluate`` write them: a closed-loop sweep over four
 experiments x 3 seeds, a Table 4 ablation sweep, one CIL run with an eval.json only, a failed
 job, a truncated metrics.json and a killed job (a .hydra/ without its record).
 """
@@ -683,7 +683,7 @@ def test_fingerprints_of_real_configs(tmp_path):
     INMP-S-ND / INMP-S; a resumed foreign checkpoint or an explicit teacher is another run."""
     from omegaconf import OmegaConf, open_dict
 
-    from inmp.lit.teacher import teacher_config
+    from inmp.jobs.teacher import teacher_config
     from inmp.results import run_fingerprint
     from test_config import _compose
 

@@ -19,9 +19,8 @@ import pytest
 from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-import inmp.runner
+from inmp.jobs.config import conf_dir
 from inmp.lit import teacher as T
-from inmp.runner import CONF_DIR
 
 _RANK_VARS = ("SLURM_NTASKS", "SLURM_JOB_NAME", "LOCAL_RANK", "WORLD_SIZE", "TORCHELASTIC_RUN_ID")
 STUDENT = [
@@ -46,14 +45,10 @@ def clean_env(monkeypatch, tmp_path):
 
 @pytest.fixture
 def slurm_tasks(clean_env):
-    """This process looks like one of 2 srun tasks; training a teacher here is a test failure."""
+    """This process looks like one of 2 srun tasks. The tests call resolve_teacher without
+    ``train``, so a teacher it would train here fails with its own error."""
     clean_env.setenv("SLURM_NTASKS", "2")
     clean_env.setenv("SLURM_JOB_NAME", "inmp")
-
-    def no_training(cfg):
-        raise AssertionError("resolve_teacher trained a teacher inside a SLURM task")
-
-    clean_env.setattr(inmp.runner, "run_job", no_training)
     return clean_env
 
 
@@ -83,7 +78,7 @@ def minimal_cfg(tmp_path: Path) -> DictConfig:
 def composed(overrides: list[str]) -> DictConfig:
     """The job config ``python -m inmp.train <overrides>`` runs (paths pinned as the runner
     does)."""
-    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+    with initialize_config_dir(str(conf_dir()), version_base="1.3"):
         cfg = compose("train", overrides=overrides)
     with open_dict(cfg):
         cfg.paths.root_dir = cfg.paths.output_dir = "/unused"
@@ -191,7 +186,7 @@ def test_slurm_launcher_gives_each_job_one_node_two_gpus_two_tasks(clean_env, tm
             clean_env.setenv("SLURM_PARTITION", partition)
         else:
             clean_env.delenv("SLURM_PARTITION", raising=False)
-        with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+        with initialize_config_dir(str(conf_dir()), version_base="1.3"):
             cfg = compose(
                 "train",
                 overrides=["hydra/launcher=slurm", f"hydra.sweep.dir={tmp_path}/sw"],

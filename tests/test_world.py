@@ -7,7 +7,8 @@ import inmp
 from inmp.core.boxes import box_corners, boxes_overlap, footprint
 from inmp.world.expert import LaneKeepingPolicy, NonInteractiveExpert, pure_pursuit
 from inmp.world.geometry import Polyline
-from inmp.world.sim import World, WorldConfig, run_episode
+from inmp.world.rollout import run_episode
+from inmp.world.sim import World, WorldConfig
 from inmp.world.traffic import CooperativeVehicle
 from inmp.world.types import LINE_DASHED, LINE_SOLID
 

@@ -8,7 +8,7 @@ job:
 job_logging:
   root:
     level: INFO
-# a rerun into a completed run dir must not lose its .hydra/ if it fails (inmp.jobguard)
+# a rerun into a completed run dir must not lose its .hydra/ if it fails (inmp.jobs.guard)
 callbacks:
   keep_completed_run:
-    _target_: inmp.jobguard.HydraBackup
+    _target_: inmp.jobs.guard.HydraBackup

@@ -1,4 +1,4 @@
-# 2 devices per job, correct inside `-m` multiruns (inmp.lit.ddp). Use
+# 2 devices per job, correct inside `-m` multiruns (inmp.jobs.ddp). Use
 # trainer.accelerator=cpu to run it with gloo on a CPU machine.
 defaults:
   - cpu

@@ -31,7 +31,7 @@ other and ``eval.json`` (which ``inmp.results`` reads) stays the default mode. F
 paired record: null, see "arms"), "metrics", "episodes", "seeds", "config"} and, paired,
 "arms" {label: {"perception", "planner_mode", "metrics"}} and "paired" (``paired_result``);
 metric keys carry no "val/" prefix (paired: ``<arm>/<metric>``, ``paired/<stat>``).
-``wandb=auto|on|off``: also a wandb run beside the training run (``inmp.lit.eval_logging``).
+``wandb=auto|on|off``: also a wandb run beside the training run (``inmp.jobs.eval_logging``).
 """
 
 from __future__ import annotations
@@ -45,7 +45,6 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from inmp.closed_loop.checkpoint import module_from_checkpoint, read_checkpoint, resolve_targets
 from inmp.closed_loop.modes import (
     PLANNER_MODES,
     apply_inference,
@@ -55,10 +54,11 @@ from inmp.closed_loop.modes import (
     check_planner_mode,
     output_suffix,
 )
-from inmp.lit.eval_logging import MODES as WANDB_MODES
-from inmp.lit.eval_logging import log_evaluation, wants_wandb
-from inmp.record import is_completed
-from inmp.runner import CONF_DIR
+from inmp.jobs.checkpoint import module_from_checkpoint, read_checkpoint, resolve_targets
+from inmp.jobs.config import conf_dir
+from inmp.jobs.eval_logging import MODES as WANDB_MODES
+from inmp.jobs.eval_logging import log_evaluation, wants_wandb
+from inmp.jobs.record import is_completed
 
 MODES = ("open_loop", "closed_loop")
 REFERENCES = ("expert", "expert_ni", "lane_keep")  # closed-loop reference drivers, no checkpoint
@@ -526,7 +526,7 @@ def evaluate(cfg: DictConfig, output_dir: Path) -> list[dict]:
     return records
 
 
-@hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="evaluate")
+@hydra.main(version_base="1.3", config_path=str(conf_dir()), config_name="evaluate")
 def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 

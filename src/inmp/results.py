@@ -1,6 +1,6 @@
 """Run and sweep directories -> tidy pandas DataFrames and the paper's tables (for notebooks).
 
-A run dir is any directory holding ``metrics.json`` (the training record, ``inmp.record``),
+A run dir is any directory holding ``metrics.json`` (the training record, ``inmp.jobs.record``),
 ``eval.json`` (``python -m inmp.evaluate``) or a Hydra ``.hydra/`` of a training job; they are
 found recursively under the given roots, so single runs, sweep dirs and whole output trees work.
 
@@ -37,8 +37,8 @@ from pathlib import Path
 import pandas as pd
 from omegaconf import OmegaConf
 
-from inmp.jobguard import GUARD_DIR
-from inmp.record import RECORD_FILE
+from inmp.jobs.guard import GUARD_DIR
+from inmp.jobs.record import RECORD_FILE
 from inmp.results_tables import (  # noqa: F401  (re-exported: the public API of inmp.results)
     PAPER_NAMES,
     TABLES,

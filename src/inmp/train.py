@@ -2,7 +2,7 @@
 
 With no arguments this is the main job on the embedded default world: the distilled student
 (``experiment=inmp_s``), whose teacher is found or trained first (``teacher.ckpt=auto``).
-``-m`` sweeps work, also with ``trainer=ddp2`` per job (see ``inmp.lit.ddp``).
+``-m`` sweeps work, also with ``trainer=ddp2`` per job (see ``inmp.jobs.ddp``).
 """
 
 from __future__ import annotations
@@ -12,11 +12,12 @@ import os
 import hydra
 from omegaconf import DictConfig
 
-from inmp.lit.ddp import CHILD_ENV
-from inmp.runner import CONF_DIR, run_child, run_from_hydra
+from inmp.jobs.config import conf_dir
+from inmp.jobs.ddp import CHILD_ENV
+from inmp.jobs.run import run_child, run_from_hydra
 
 
-@hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="train")
+@hydra.main(version_base="1.3", config_path=str(conf_dir()), config_name="train")
 def main(cfg: DictConfig) -> float | None:
     return run_from_hydra(cfg)
 

@@ -414,7 +414,7 @@ def find_checkpoint(
     trained baselines still shows an INMP); runs of experiment ``prefer`` first (not a Table 4
     (b)-(d) job, which records inmp_s too); then the newest best-*, else the newest other;
     never crash.ckpt."""
-    from inmp.closed_loop.checkpoint import run_dir_of
+    from inmp.jobs.checkpoint import run_dir_of
 
     def preferred(ckpt: Path) -> bool:
         run = run_dir_of(ckpt)
@@ -432,7 +432,7 @@ def find_checkpoint(
 def checkpoint_stage(ckpt: Path) -> str | None:
     """The ``stage`` of a checkpoint: from its run dir's record when there is one (cheap), else
     from the checkpoint's hyper-parameters."""
-    from inmp.closed_loop.checkpoint import CheckpointError, read_checkpoint, run_dir_of
+    from inmp.jobs.checkpoint import CheckpointError, read_checkpoint, run_dir_of
 
     stage = _run_record(run_dir_of(ckpt)).get("stage")
     if stage:
@@ -446,7 +446,7 @@ def checkpoint_stage(ckpt: Path) -> str | None:
 def load_module(ckpt: str | Path):
     """TeacherModule / StudentModule of a checkpoint, in eval mode on CPU. A distilled student is
     loaded without its teacher (planning does not need it)."""
-    from inmp.closed_loop.checkpoint import read_checkpoint
+    from inmp.jobs.checkpoint import read_checkpoint
     from inmp.lit.modules import StudentModule, TeacherModule
 
     cfg = read_checkpoint(ckpt)["hyper_parameters"]["cfg"]
@@ -490,7 +490,7 @@ def validation_batch(data_cfg: dict, size: int = 2, scan: int = 16):
 
 def data_config_from_runs(root: str | Path) -> dict | None:
     """The data config (resolved) of the newest completed training record under ``root``."""
-    from inmp.record import RECORD_FILE
+    from inmp.jobs.record import RECORD_FILE
     from inmp.results import find_run_dirs
 
     best: tuple[float, dict] | None = None
@@ -518,9 +518,9 @@ def default_data_config(name: str = "synthetic_tiny") -> dict:
     from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf, open_dict
 
-    from inmp.runner import CONF_DIR
+    from inmp.jobs.config import conf_dir
 
-    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
         cfg = compose(config_name="train", overrides=[f"data={name}"])
     with open_dict(cfg):
         cfg.paths.cache_dir = os.environ.get(

@@ -1,8 +1,8 @@
 # `python -m inmp.train -m ... hydra/launcher=slurm trainer=ddp2`: every sweep job is its own
 # SLURM allocation of 1 node x 2 GPUs, one task per GPU. Lightning reads the ranks from SLURM
-# (SLURMEnvironment) and starts no processes itself, so inmp.lit.ddp's child launcher is idle;
+# (SLURMEnvironment) and starts no processes itself, so inmp.jobs.ddp's child launcher is idle;
 # trainer.devices x trainer.num_nodes must equal tasks_per_node x nodes (Lightning checks).
-# teacher.ckpt=auto needs the teacher trained first (inmp.lit.teacher says how).
+# teacher.ckpt=auto needs the teacher trained first (inmp.jobs.teacher says how).
 defaults:
   - submitit_slurm
   - _self_

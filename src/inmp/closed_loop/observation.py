@@ -5,7 +5,7 @@
 that ``SyntheticDataset`` would have cut from a stored episode:
 
 - geometry from ``inmp.data.windows.window_geometry`` on the recorded history turned into an
-  ``Episode`` (``inmp.world.sim.to_episode``): past ego poses, ego past / speed / size, route,
+  ``Episode`` (``inmp.world.rollout.to_episode``): past ego poses, ego past / speed / size, route,
   command, all in the t0 ego frame of the same ``data.window`` config;
 - cameras rendered with ``render_cameras`` at the past frames t0 - (T-1) * 0.5 s .. t0 with the
   checkpoint's image size, the nuScenes-like rig and the episode's weather, passed through the
@@ -43,7 +43,8 @@ from inmp.data.synthetic import assemble_sample
 from inmp.data.windows import WindowConfig, step_ratio, window_geometry
 from inmp.world.hdmap import render_hdmap
 from inmp.world.render import render_cameras
-from inmp.world.sim import World, to_episode
+from inmp.world.rollout import to_episode
+from inmp.world.sim import World
 
 # Never observable: the future. Observable only with perception="gt": the agents' present GT.
 _FUTURE = ("agent_future", "agent_future_valid", "ego_future")

@@ -277,7 +277,7 @@ class PolicySpec:
             return ExpertNIPolicy()
         if self.kind == "lane_keep":
             return LaneKeepPolicy()
-        from inmp.closed_loop.checkpoint import load_module
+        from inmp.jobs.checkpoint import load_module
 
         module, cfg = load_module(self.ckpt, self.device)
         return NetworkPolicy(

@@ -127,9 +127,12 @@ class InmpDataModule(L.LightningDataModule):
     # -- Lightning hooks -------------------------------------------------------------------
     def episode_store(self):
         from inmp.data.store import EpisodeStore
+        from inmp.data.synthetic import generate_episode
 
         gen = generation_config(self.image_size, self.grid, self.synthetic)
-        return EpisodeStore(self.cache_dir, gen, generator=self.episode_generator)
+        return EpisodeStore(
+            self.cache_dir, gen, generator=self.episode_generator or generate_episode
+        )
 
     def prepare_data(self) -> None:
         """Generate the episode store (and the flow cache iff flow); Lightning runs it on local

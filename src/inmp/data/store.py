@@ -341,13 +341,12 @@ def _write_episode(path: Path, gen_cfg: dict, seed: int, generator: Callable) ->
 class EpisodeStore:
     """Episodes for one generation config under ``root/<config_key(gen_cfg)>/``.
 
-    generator(gen_cfg, seed) -> StoredEpisode; default ``inmp.data.synthetic.generate_episode``
-    (the embedded world). It must be a picklable top-level function (spawn workers).
+    generator(gen_cfg, seed) -> StoredEpisode, e.g. ``inmp.data.synthetic.generate_episode`` (the
+    embedded world); given by the caller, so that the store does not import its users. It must
+    be a picklable top-level function (spawn workers).
     """
 
-    def __init__(self, root: str | Path, gen_cfg: dict, generator: Callable | None = None):
-        if generator is None:
-            from inmp.data.synthetic import generate_episode as generator
+    def __init__(self, root: str | Path, gen_cfg: dict, generator: Callable):
         self.gen_cfg = gen_cfg
         self.key = config_key(gen_cfg)
         self.dir = Path(root).expanduser() / self.key

@@ -63,7 +63,8 @@ def generate_episode(gen_cfg: dict, seed: int) -> StoredEpisode:
     from inmp.core.rig import CameraRig
     from inmp.world.hdmap import render_hdmap
     from inmp.world.render import render_cameras
-    from inmp.world.sim import WorldConfig, run_episode
+    from inmp.world.rollout import run_episode
+    from inmp.world.sim import WorldConfig
 
     world, weather = draw_world(gen_cfg, seed)
     world = {k: tuple(v) if isinstance(v, list) else v for k, v in world.items()}

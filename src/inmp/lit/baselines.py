@@ -129,8 +129,3 @@ class BaselineModule(L.LightningModule):
 def with_headings(xy: torch.Tensor) -> torch.Tensor:
     """[B, F, 2] waypoints -> [B, F, 3] (x, y, yaw), yaw from consecutive waypoints."""
     return torch.cat([xy, headings_from_xy(xy)[..., None]], -1)
-
-
-def build_baseline_module(cfg: dict) -> BaselineModule:
-    """The LightningModule for stage=baseline; the network is ``cfg["baseline"]["name"]``."""
-    return BaselineModule(cfg)

@@ -4,7 +4,7 @@
   monitor does (Lightning 2.6 refreshes ``last.ckpt`` only when a top-k checkpoint is saved,
   so a monitor that stops improving leaves it at an old step). Lightning writes a local
   checkpoint to a temporary file and renames it (fsspec transaction): a ``kill -9`` during the
-  write leaves the previous file, and ``inmp.jobguard`` may hard-link checkpoints.
+  write leaves the previous file, and ``inmp.jobs.guard`` may hard-link checkpoints.
 - ``FiniteGuard``: keeps the training state (weights, buffers, optimiser) of the last two step
   starts. When a step goes non-finite (loss, gradients, or weights / buffers after it) it
   puts back the state from before the update that preceded the failure — whose loss, gradients

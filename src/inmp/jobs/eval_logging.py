@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from inmp.runner import wandb_identity, wandb_offline_without_key
+from inmp.jobs.wandb_run import wandb_identity, wandb_offline_without_key
 
 MODES = ("auto", "on", "off")
 EPISODE_COLUMNS = (

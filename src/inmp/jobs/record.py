@@ -69,12 +69,20 @@ def package_versions() -> dict[str, str | None]:
     return out
 
 
+def read_record(run_dir: str | Path, name: str = RECORD_FILE) -> dict:
+    """The json record ``run_dir/<name>`` (``metrics.json``, ``eval.json``, ...) written by
+    ``write_record``; {} when it is absent, unreadable or not a json object."""
+    try:
+        rec = json.loads((Path(run_dir) / name).read_text())
+    except (OSError, ValueError):
+        return {}
+    return rec if isinstance(rec, dict) else {}
+
+
 def is_completed(path: str | Path) -> bool:
     """Does the json record at ``path`` (``metrics.json``, ``eval.json``) say completed?"""
-    try:
-        return json.loads(Path(path).read_text()).get("status") == "completed"
-    except (OSError, ValueError, AttributeError):
-        return False
+    path = Path(path)
+    return read_record(path.parent, path.name).get("status") == "completed"
 
 
 def write_record(

@@ -18,13 +18,15 @@ import json
 import logging
 import os
 import shlex
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
 from filelock import FileLock
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-from inmp.record import RECORD_FILE
+from inmp.jobs.config import conf_dir
+from inmp.jobs.record import RECORD_FILE, read_record
 
 log = logging.getLogger(__name__)
 
@@ -63,9 +65,7 @@ class TeacherError(ValueError):
 
 def teacher_config(cfg: DictConfig) -> DictConfig:
     """The INMP-T config matching a student config: the student's, plus experiment/inmp_t."""
-    from inmp.runner import CONF_DIR
-
-    tcfg = OmegaConf.merge(cfg, OmegaConf.load(CONF_DIR / "experiment" / "inmp_t.yaml"))
+    tcfg = OmegaConf.merge(cfg, OmegaConf.load(conf_dir() / "experiment" / "inmp_t.yaml"))
     with open_dict(tcfg):
         tcfg.seed = int(cfg.teacher.seed)
         tcfg.ckpt_path = "last"
@@ -102,8 +102,10 @@ def teacher_key(cfg: DictConfig) -> str:
     return hashlib.sha1(json.dumps(blob, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
-def resolve_teacher(cfg: DictConfig) -> Path:
-    """Path of a usable teacher checkpoint for this student config (training it if needed)."""
+def resolve_teacher(cfg: DictConfig, train: Callable[[DictConfig], dict] | None = None) -> Path:
+    """Path of a usable teacher checkpoint for this student config, training it with
+    ``train(teacher_cfg)`` (``inmp.jobs.run.run_job``) if none is finished; without ``train`` a
+    missing teacher is an error."""
     spec = cfg.teacher.ckpt
     if spec is None:
         raise TeacherError("teacher.ckpt is null but this student distils; set auto or a path")
@@ -127,10 +129,10 @@ def resolve_teacher(cfg: DictConfig) -> Path:
                 "others wait on its lock and rank 0's DDP waits for them (deadlock). Train the "
                 f"teacher first, then rerun this job unchanged:\n  {train_first_command(cfg, tdir)}"
             )
+        if train is None:
+            raise TeacherError(f"teacher.ckpt=auto: no finished teacher in {tdir}, and no train")
         log.info("training the teacher once into %s", tdir)
-        from inmp.runner import run_job
-
-        run_job(tcfg)
+        train(tcfg)
         path = best_or_last(tdir / "checkpoints")
         (tdir / DONE_FILE).write_text(json.dumps({"ckpt": str(path), "key": tdir.name}))
         return path
@@ -138,7 +140,7 @@ def resolve_teacher(cfg: DictConfig) -> Path:
 
 def external_world_size() -> int:
     """Ranks started outside Lightning: SLURM_NTASKS under srun, WORLD_SIZE under a launcher
-    that sets LOCAL_RANK (torchrun); 1 otherwise. ``inmp.lit.ddp`` clears its own LOCAL_RANK
+    that sets LOCAL_RANK (torchrun); 1 otherwise. ``inmp.jobs.ddp`` clears its own LOCAL_RANK
     after every job, so one seen here was set from outside."""
     from lightning.fabric.plugins.environments import SLURMEnvironment
 
@@ -182,7 +184,7 @@ def _finished_teacher(tdir: Path) -> Path | None:
         log.warning("teacher record %s points at a missing checkpoint: retraining", done)
         return None
     record = tdir / RECORD_FILE
-    rec = json.loads(record.read_text()) if record.is_file() else {}
+    rec = read_record(tdir)
     if rec.get("status") != "completed" or rec.get("stage") != "teacher":
         return None
     run_cfg = OmegaConf.create(rec["config"])

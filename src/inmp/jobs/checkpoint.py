@@ -12,9 +12,8 @@ from pathlib import Path
 
 import torch
 
-from inmp.record import RECORD_FILE
-
-STAGES = ("teacher", "student", "baseline")
+from inmp.jobs.record import RECORD_FILE, read_record
+from inmp.lit import STAGES, module_class
 
 
 class CheckpointError(ValueError):
@@ -51,16 +50,9 @@ def module_from_checkpoint(ckpt: dict, device: str = "cpu"):
     open-loop metrics never use it, and its checkpoint path need not exist here.
     """
     cfg = copy.deepcopy(ckpt["hyper_parameters"]["cfg"])
-    stage = cfg["stage"]
-    if stage == "baseline":
-        from inmp.lit.baselines import BaselineModule as cls
-    else:
-        from inmp.lit.modules import StudentModule, TeacherModule
-
-        cls = TeacherModule if stage == "teacher" else StudentModule
-        if stage == "student":
-            cfg["loss"] = {**cfg["loss"], "do": False, "dp": False, "df": False}
-    module = cls(cfg)
+    if cfg["stage"] == "student":
+        cfg["loss"] = {**cfg["loss"], "do": False, "dp": False, "df": False}
+    module = module_class(cfg["stage"])(cfg)
     module.load_state_dict(ckpt["state_dict"])
     return module.to(device).eval()
 
@@ -78,7 +70,7 @@ def run_dir_of(ckpt: Path) -> Path:
 
 def best_checkpoint(run_dir: Path) -> Path:
     """The run's best checkpoint (newest ``best-*.ckpt``), else ``last.ckpt``."""
-    from inmp.lit.teacher import TeacherError, best_or_last
+    from inmp.jobs.teacher import TeacherError, best_or_last
 
     try:
         return best_or_last(run_dir / "checkpoints")
@@ -130,10 +122,5 @@ def resolve_targets(spec: str | Path, skipped: list[str] | None = None) -> list[
 
 def _recorded_error(run_dir: Path) -> str:
     """`` (the job failed: <error>)`` from the run's record, or ""."""
-    import json
-
-    try:
-        rec = json.loads((run_dir / RECORD_FILE).read_text())
-    except (OSError, ValueError):
-        return ""
+    rec = read_record(run_dir)
     return f" (the job failed: {rec.get('error')})" if rec.get("status") == "failed" else ""

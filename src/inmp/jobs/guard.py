@@ -7,10 +7,6 @@
   rewrites ``.hydra/`` before the job starts, so ``HydraBackup`` (a Hydra callback, see
   ``conf/hydra/default.yaml``) backs it up first.
 - ``failure_info``: the error line and traceback every failure record carries.
-- ``check_config_values``: numbers given as text (``trainer.max_steps=abc``) are rejected
-  naming the key, before Lightning fails on them with a bare ``TypeError``.
-- ``check_resume``: resuming a checkpoint with a config that changes what is being trained
-  (model, data, loss, planner, seed, stage) is refused, naming every key that differs.
 """
 
 from __future__ import annotations
@@ -24,9 +20,9 @@ from pathlib import Path
 from typing import Any
 
 from hydra.experimental.callback import Callback
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
-from inmp.record import RECORD_FILE, is_completed
+from inmp.jobs.record import RECORD_FILE, is_completed
 
 log = logging.getLogger(__name__)
 
@@ -160,139 +156,6 @@ def failure_path(run_dir: Path) -> Path:
     """Where a failure beside a protected completed run is recorded."""
     stamp = datetime.now(timezone.utc).strftime("%Y-%m-%dT%H-%M-%S.%fZ")
     return Path(run_dir) / FAILURES_DIR / f"{stamp}.json"
-
-
-# --- config value checks --------------------------------------------------------------------
-
-# keys Lightning / the data module read as numbers; given as text they fail deep inside with a
-# TypeError that names no key
-_INT_KEYS = (
-    "seed",
-    "trainer.max_steps",
-    "trainer.max_epochs",
-    "trainer.min_steps",
-    "trainer.log_every_n_steps",
-    "trainer.accumulate_grad_batches",
-    "trainer.num_nodes",
-    "trainer.check_val_every_n_epoch",
-    "data.batch_size",
-    "data.num_workers",
-    "optim.warmup_steps",
-)
-_NUMBER_KEYS = (
-    "trainer.val_check_interval",
-    "trainer.limit_train_batches",
-    "trainer.limit_val_batches",
-    "trainer.gradient_clip_val",
-    "optim.lr",
-    "optim.weight_decay",
-)
-
-
-def check_config_values(cfg: DictConfig, error: type[Exception] = ValueError) -> None:
-    """Raise ``error`` naming the first key whose value is not a number where one is needed."""
-    for key in _INT_KEYS + _NUMBER_KEYS:
-        value = OmegaConf.select(cfg, key, default=None)
-        if value is None:
-            continue
-        ok = isinstance(value, int) if key in _INT_KEYS else isinstance(value, (int, float))
-        if not ok or isinstance(value, bool):
-            kind = "an integer" if key in _INT_KEYS else "a number"
-            raise error(
-                f"{key}={value!r} must be {kind} (e.g. {key}="
-                f"{OmegaConf.select(_EXAMPLES, key, default=1)})"
-            )
-
-
-_EXAMPLES = OmegaConf.create(
-    {
-        "trainer": {"max_steps": 700, "val_check_interval": 50},
-        "optim": {"lr": 1.0e-3},
-        "data": {"batch_size": 4},
-    }
-)
-
-
-# --- resuming a checkpoint with a changed config ------------------------------------------
-
-# what is being trained: changing one of these under an existing checkpoint is a different run
-_IDENTITY_KEYS = ("stage", "experiment_name", "seed", "model", "planner", "loss", "data")
-# data keys that change how batches are served or where they are read, not what is learned
-# (as inmp.lit.teacher and inmp.results treat them)
-_SERVING_KEYS = (
-    "data.batch_size",
-    "data.num_workers",
-    "data.cache_dir",
-    "data.pin_memory",
-    "data.persistent_workers",
-    "data.synthetic.gen_workers",
-    "data.synthetic.cache_size",
-    "data.nuscenes.dataroot",
-)
-
-
-def flatten(d: Any, prefix: str = "") -> dict[str, Any]:
-    """``{"a": {"b": 1}}`` -> ``{"a.b": 1}`` (lists stay values)."""
-    if not isinstance(d, dict):
-        return {prefix: d}
-    out: dict[str, Any] = {}
-    for k, v in d.items():
-        out.update(flatten(v, f"{prefix}.{k}" if prefix else str(k)))
-    return out
-
-
-def config_diff(old: dict, new: dict) -> dict[str, tuple[Any, Any]]:
-    """Every dotted key whose value differs: ``{key: (old, new)}``; missing -> ``"<unset>"``."""
-    fo, fn = flatten(old), flatten(new)
-    return {
-        k: (fo.get(k, "<unset>"), fn.get(k, "<unset>"))
-        for k in sorted(set(fo) | set(fn))
-        if fo.get(k, "<unset>") != fn.get(k, "<unset>")
-    }
-
-
-def _is_identity(key: str) -> bool:
-    if any(key == s or key.startswith(s + ".") for s in _SERVING_KEYS):
-        return False
-    return any(key == p or key.startswith(p + ".") for p in _IDENTITY_KEYS)
-
-
-def check_resume(ckpt_path: str | Path, cfg: dict, error: type[Exception] = ValueError) -> dict:
-    """Refuse to resume ``ckpt_path`` with a config that trains something else, naming every
-    differing key; returns the other changed keys (optimiser, trainer, ...), which are allowed
-    (e.g. a lower ``optim.lr`` after a NaN) and get logged."""
-    import torch
-
-    try:
-        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-    except (
-        Exception
-    ) as exc:  # truncated / damaged: Lightning would fail with a bare unpickling error
-        raise error(
-            f"ckpt_path={ckpt_path} cannot be read ({type(exc).__name__}: {exc}); the file "
-            "is damaged: resume from another checkpoints/*.ckpt of the run (best-*, "
-            "crash.ckpt) or start a new run dir"
-        ) from exc
-    old = (ckpt.get("hyper_parameters") or {}).get("cfg") or {}
-    diff = config_diff(old, cfg)
-    bad = {k: v for k, v in diff.items() if _is_identity(k)}
-    if bad:
-        lines = [f"  {k}: {o!r} in the checkpoint, {n!r} now" for k, (o, n) in bad.items()]
-        raise error(
-            f"ckpt_path={ckpt_path} was trained with another config; resuming it would train a "
-            f"different model into the same run. Differing keys:\n"
-            + "\n".join(lines)
-            + "\nDrop those overrides to continue this run, or start a new run dir "
-            "(hydra.run.dir=...) without ckpt_path."
-        )
-    allowed = {
-        k: v
-        for k, v in diff.items()
-        if not k.startswith(("paths.", "run_info.", "ckpt_path", "logger.", "teacher.ckpt"))
-    }
-    for k, (o, n) in allowed.items():
-        log.warning("resuming %s with %s changed: %r -> %r", ckpt_path, k, o, n)
-    return allowed
 
 
 class HydraBackup(Callback):

@@ -2,7 +2,7 @@
 
 Rank 0 resolves everything that must be decided once per job (output dir, teacher checkpoint,
 wandb mode, tags) into a resolved config saved in the job dir; DDP children re-run exactly that
-file (``inmp.lit.ddp``), so every rank of job i runs job i's config.
+file (``inmp.jobs.ddp``), so every rank of job i runs job i's config.
 """
 
 from __future__ import annotations
@@ -19,28 +19,20 @@ import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-from inmp.jobguard import (
+from inmp.jobs.config import ConfigError, check_config, check_resume, distills, num_devices
+from inmp.jobs.ddp import JobScopedDDPStrategy, finish_job, is_ddp_child
+from inmp.jobs.guard import (
     RunDirGuard,
-    check_config_values,
-    check_resume,
     describe_interrupt,
     failure_info,
     failure_path,
     interrupt_signal,
 )
-from inmp.lit.ddp import JobScopedDDPStrategy, finish_job, is_ddp_child
+from inmp.jobs.record import RECORD_FILE, write_record
+from inmp.jobs.wandb_run import configure_wandb, finish_wandb
 from inmp.lit.guards import CRASH_FLAG
-from inmp.record import RECORD_FILE, write_record
 
 log = logging.getLogger(__name__)
-
-CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
-STAGES = ("teacher", "student", "baseline")
-DISTILL_TOGGLES = ("do", "dp", "df")
-
-
-class ConfigError(ValueError):
-    """A config value that cannot work; the message names the key and the fix."""
 
 
 def run_from_hydra(cfg: DictConfig) -> float | None:
@@ -74,7 +66,6 @@ def final_report(cfg: DictConfig, out: Path, metrics: dict) -> None:
     held-out seeds (``final_eval``; ``inmp.evaluate`` writes ``eval.json``) and the targets
     report of ``inmp.targets``. Sweeps skip both: evaluate a sweep dir with ``inmp.evaluate``."""
     import subprocess
-    import sys
 
     from inmp.targets import merge_metrics, report
 
@@ -121,47 +112,6 @@ def run_child(config_path: str) -> None:
     run_job(OmegaConf.load(config_path))
 
 
-def check_config(cfg: DictConfig) -> None:
-    """Reject configs that cannot mean anything, before any work starts."""
-    check_config_values(cfg, ConfigError)
-    if cfg.stage not in STAGES:
-        raise ConfigError(
-            f"stage={cfg.stage!r} is unknown; use one of {STAGES} (set by experiment=...)"
-        )
-    if cfg.stage == "teacher":
-        on = [t for t in DISTILL_TOGGLES if cfg.loss.get(t)]
-        if on:
-            raise ConfigError(
-                f"loss.{on[0]}=true is a distillation term, but experiment={cfg.experiment_name} "
-                "trains the teacher (INMP-T), which has no teacher to distil from. Drop the "
-                f"override, or use experiment=inmp_s to train a distilled student."
-            )
-        if not cfg.model.get("use_flow", False) or not cfg.data.get("flow", False):
-            raise ConfigError(
-                "the teacher needs optical flow: set model.use_flow=true and data.flow=true"
-            )
-    if cfg.stage == "student" and distills(cfg) and cfg.teacher.ckpt is None:
-        raise ConfigError(
-            "this student has distillation terms on (loss.do/dp/df) but teacher.ckpt=null; set "
-            "teacher.ckpt=auto (train or reuse one) or a TeacherModule checkpoint path, or use "
-            "experiment=inmp_s_nd for a student without distillation"
-        )
-    devices = _num_devices(OmegaConf.to_container(cfg.trainer, resolve=True))
-    world = devices * int(cfg.trainer.get("num_nodes", 1) or 1)
-    if int(cfg.data.batch_size) % world:
-        raise ConfigError(
-            f"data.batch_size={cfg.data.batch_size} is the global batch size and must divide by "
-            f"the world size {world} (trainer.devices x trainer.num_nodes); "
-            f"use a multiple of {world}"
-        )
-    if distills(cfg) and not cfg.data.get("flow", False):
-        raise ConfigError("distillation runs the teacher, which needs flow: set data.flow=true")
-
-
-def distills(cfg: DictConfig) -> bool:
-    return cfg.stage == "student" and any(bool(cfg.loss.get(t)) for t in DISTILL_TOGGLES)
-
-
 @dataclass
 class _Job:
     """What a job has built so far (a failure is recorded with whatever exists)."""
@@ -176,7 +126,7 @@ def run_job(cfg: DictConfig) -> dict:
 
     Every failure, also one before the trainer exists, leaves a record (error + traceback in
     ``metrics.json`` and ``train.log``); a failure in a dir that holds a completed run leaves
-    that run as it was and records itself under ``failures/`` (``inmp.jobguard``)."""
+    that run as it was and records itself under ``failures/`` (``inmp.jobs.guard``)."""
     out = Path(str(cfg.paths.output_dir))
     out.mkdir(parents=True, exist_ok=True)
     child = is_ddp_child()
@@ -285,85 +235,29 @@ def _launch_rank() -> int:
     return 0
 
 
-def finish_wandb(failed: bool) -> None:
-    """End this job's wandb run, so the next job in the process (the student after an
-    auto-trained teacher, job i+1 of a sweep) starts its own instead of logging into it."""
-    wandb = sys.modules.get("wandb")
-    if wandb is not None and getattr(wandb, "run", None) is not None:
-        wandb.finish(exit_code=1 if failed else 0)
-
-
 def _prepare_rank0(cfg: DictConfig, out: Path, resumed: bool = False) -> DictConfig:
     """Decide once per job what every rank must share, and save it for the DDP children."""
-    from inmp.lit.teacher import resolve_teacher
+    from inmp.jobs.teacher import resolve_teacher
 
     cfg = cfg.copy()
     with open_dict(cfg):
         if "run_info" not in cfg:
             cfg.run_info = {"overrides": [], "sweep": None, "job_num": 0}
         if distills(cfg):
-            cfg.teacher.ckpt = str(resolve_teacher(cfg))
+            cfg.teacher.ckpt = str(resolve_teacher(cfg, train=run_job))
         if "wandb" in cfg.get("logger", {}):
-            _configure_wandb(cfg, out, resumed)
+            configure_wandb(cfg, out, resumed)
     path = out / ".ddp" / "config.yaml"
     path.parent.mkdir(parents=True, exist_ok=True)
     OmegaConf.save(cfg, path, resolve=True)
     return cfg
 
 
-def _configure_wandb(cfg: DictConfig, out: Path, resumed: bool) -> None:
-    """Offline under the job dir unless an API key is available; group = sweep, tags = toggles;
-    a resumed job continues its run (the id kept in ``<job>/wandb/run_id``), a fresh one gets
-    a new id."""
-    wandb_offline_without_key()
-    w = cfg.logger.wandb
-    w.group, w.name, w.tags = wandb_identity(cfg)
-    id_file = out / "wandb" / "run_id"
-    if not (resumed and id_file.is_file()):
-        import secrets
-
-        id_file.parent.mkdir(parents=True, exist_ok=True)
-        id_file.write_text(secrets.token_hex(6))  # wandb ids: [a-z0-9]
-    w.id = id_file.read_text().strip()
-    w.resume = "allow"
-
-
-def wandb_identity(cfg) -> tuple[str, str, list[str]]:
-    """(group, name, tags) of a training job's wandb run: group = the sweep (else the experiment),
-    name = ``<experiment>-<job num>``, tags = stage, planner mode and distillation toggles. ``cfg``
-    is a job config, as a DictConfig or the plain dict a checkpoint keeps."""
-    w = (cfg.get("logger") or {}).get("wandb") or {}
-    info = cfg.get("run_info") or {}
-    group = w.get("group") or info.get("sweep") or cfg["experiment_name"]
-    loss = cfg["loss"]
-    toggles = [f"{'' if loss.get(t) else 'no-'}L_{t.upper()}" for t in DISTILL_TOGGLES]
-    tags = (
-        [t for t in (w.get("tags") or []) if t not in toggles]
-        + [cfg["stage"], str(cfg["planner"]["mode"])]
-        + (toggles if cfg["stage"] == "student" else [])
-    )
-    return group, f"{cfg['experiment_name']}-{info.get('job_num', 0)}", list(dict.fromkeys(tags))
-
-
-def wandb_offline_without_key() -> None:
-    """wandb offline (under the job dir; ``wandb sync`` later) unless WANDB_MODE is set or an API
-    key is available, so a machine without an account never waits on the network."""
-    if "WANDB_MODE" not in os.environ and not _wandb_key_available():
-        os.environ["WANDB_MODE"] = "offline"
-
-
-def _wandb_key_available() -> bool:
-    if os.environ.get("WANDB_API_KEY"):
-        return True
-    netrc = Path(os.environ.get("NETRC", Path.home() / ".netrc"))
-    return netrc.is_file() and "api.wandb.ai" in netrc.read_text(errors="ignore")
-
-
 def _build_trainer(cfg: DictConfig, child_config: Path) -> L.Trainer:
     tcfg = OmegaConf.to_container(cfg.trainer, resolve=True)
     loggers = [instantiate(c) for c in (cfg.get("logger") or {}).values()]
     callbacks = [instantiate(c) for c in (cfg.get("callbacks") or {}).values()]
-    if tcfg.get("strategy") == "ddp" and _num_devices(tcfg) > 1:
+    if tcfg.get("strategy") == "ddp" and num_devices(tcfg) > 1:
         tcfg["strategy"] = JobScopedDDPStrategy(
             child_config=child_config, find_unused_parameters=True
         )
@@ -372,15 +266,6 @@ def _build_trainer(cfg: DictConfig, child_config: Path) -> L.Trainer:
         tcfg["sync_batchnorm"] = False  # torch's SyncBatchNorm is GPU-only; gloo runs plain BN
     tcfg["default_root_dir"] = cfg.paths.output_dir
     return L.Trainer(**tcfg, logger=loggers or False, callbacks=callbacks)
-
-
-def _num_devices(tcfg: dict) -> int:
-    d = tcfg.get("devices", 1)
-    if isinstance(d, int):
-        return d if d > 0 else max(torch.cuda.device_count(), 1)
-    if isinstance(d, (list, tuple)):
-        return len(d)
-    return 2 if str(d) == "auto" and torch.cuda.device_count() > 1 else 1
 
 
 def _resume_path(cfg: DictConfig, out: Path) -> str | None:
