@@ -3,8 +3,8 @@
     python benchmarks/bench_render.py [--frames 30] [--scenario merge]
 
 Scene: the real simulator (inmp.world.sim) after a few steps. Times are process CPU time per
-call on one core (the machine is shared; wall time is printed as well). DESIGN.md's numpy
-prototype: ~48 ms per 6 cameras, ~6 ms per 200x200 map.
+call on one core (the machine is shared; wall time is printed as well). The design target
+(a numpy prototype measured before this renderer): ~48 ms per 6 cameras, ~6 ms per 200x200 map.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""``python -m inmp.train`` as users run it: subprocesses on the tiny configs (DESIGN.md §7).
+"""``python -m inmp.train`` as users run it: subprocesses on the tiny configs.
 
 Covers the run record, teacher reuse, DDP inside a multirun (the upstream Lightning bug this
 framework fixes), wandb offline without a key and without network, and resuming a killed run.

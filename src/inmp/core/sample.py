@@ -1,4 +1,4 @@
-"""The sample / batch contract shared by every data source (DESIGN.md §4).
+"""The sample / batch contract shared by every data source.
 
 All geometry is ego-centred at t0 (the newest past frame): metres, x forward, y left, z up,
 yaw counter-clockwise; the ego frame's origin is the ego's centre on the ground. Time axes are

@@ -1,4 +1,4 @@
-"""DDP that stays correct inside a Hydra multirun (DESIGN.md §7).
+"""DDP that stays correct inside a Hydra multirun.
 
 Upstream Lightning (#11300; fix #11617 reverted in #15737) re-launches ranks > 0 with the
 *original* ``sys.argv``: inside ``-m`` every child runs its own sweep into a second sweep dir,
