@@ -95,6 +95,7 @@ def wandb_mode(cfg: DictConfig) -> str:
 
 
 def eval_modes(cfg: DictConfig) -> list[str]:
+    """The checked ``eval.modes`` of an evaluation config (one of ``MODES`` each)."""
     modes = list(cfg.eval.modes)
     bad = [m for m in modes if m not in MODES]
     if bad or not modes:
@@ -528,6 +529,7 @@ def evaluate(cfg: DictConfig, output_dir: Path) -> list[dict]:
 
 @hydra.main(version_base="1.3", config_path=str(conf_dir()), config_name="evaluate")
 def main(cfg: DictConfig) -> None:
+    """Hydra entry of ``python -m inmp.evaluate``."""
     from hydra.core.hydra_config import HydraConfig
 
     evaluate(cfg, Path(HydraConfig.get().runtime.output_dir))

@@ -19,6 +19,7 @@ from inmp.jobs.run import run_child, run_from_hydra
 
 @hydra.main(version_base="1.3", config_path=str(conf_dir()), config_name="train")
 def main(cfg: DictConfig) -> float | None:
+    """Hydra entry of ``python -m inmp.train``; returns the monitored metric (for sweepers)."""
     return run_from_hydra(cfg)
 
 

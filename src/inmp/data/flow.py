@@ -42,6 +42,7 @@ PRESETS = {
 
 
 def make_dis(preset: str = "ultrafast") -> cv2.DISOpticalFlow:
+    """OpenCV's DIS optical flow at one of ``PRESETS`` (``data.flow_preset``)."""
     if preset not in PRESETS:
         raise ValueError(f"data.flow_preset must be one of {sorted(PRESETS)}, got {preset!r}")
     return cv2.DISOpticalFlow_create(PRESETS[preset])

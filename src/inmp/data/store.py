@@ -120,6 +120,7 @@ def warn_regenerating(paths: Iterable[Path]) -> None:
 
 
 def sidecar(path: Path) -> Path:
+    """The json sidecar (metadata + sha1) beside a store entry."""
     return path.with_name(path.name + ".json")
 
 
@@ -271,6 +272,7 @@ def _road_from(z) -> RoadGeometry:
 
 
 def to_arrays(se: StoredEpisode) -> dict[str, np.ndarray]:
+    """A stored episode as the named arrays of its npz entry (inverse: ``from_arrays``)."""
     ep = se.episode
     return {
         "dt": np.array(ep.dt),
@@ -296,6 +298,7 @@ def to_arrays(se: StoredEpisode) -> dict[str, np.ndarray]:
 
 
 def from_arrays(z) -> StoredEpisode:
+    """The stored episode of an npz entry's arrays (inverse of ``to_arrays``)."""
     ep = Episode(
         float(z["dt"]),
         z["states"],

@@ -85,10 +85,12 @@ def check_config(cfg: DictConfig) -> None:
 
 
 def distills(cfg: DictConfig) -> bool:
+    """Is this a student job with a distillation term (loss.do / dp / df) on?"""
     return cfg.stage == "student" and any(bool(cfg.loss.get(t)) for t in DISTILL_TOGGLES)
 
 
 def num_devices(tcfg: dict) -> int:
+    """How many devices ``trainer.devices`` (int, list or auto) asks for."""
     d = tcfg.get("devices", 1)
     if isinstance(d, int):
         return d if d > 0 else max(torch.cuda.device_count(), 1)

@@ -71,6 +71,7 @@ class JobScopedDDPStrategy(DDPStrategy):
 
 
 def is_ddp_child() -> bool:
+    """Is this process a DDP rank > 0 started by ``JobScopedDDPStrategy``?"""
     return CHILD_ENV in os.environ
 
 

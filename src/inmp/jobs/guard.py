@@ -126,7 +126,7 @@ def failure_info(exc: BaseException) -> dict[str, str]:
 
 
 def interrupt_signal(exc: BaseException) -> str | None:
-    """ "SIGTERM" / "SIGINT" when ``exc`` is how Lightning ends a run on that signal: its
+    """Return "SIGTERM" / "SIGINT" when ``exc`` is how Lightning ends a run on that signal: its
     ``SIGTERMException`` (a ``SystemExit`` without a code: the process would exit 0, and a
     scheduler would count the preempted job as a success) or the ``SystemExit(1)`` it raises
     after a ``KeyboardInterrupt``; None for any other exception."""

@@ -60,6 +60,7 @@ def git_state(root: str | Path) -> tuple[str | None, bool | None]:
 
 
 def package_versions() -> dict[str, str | None]:
+    """Versions of python and of the packages a run record names (None: not installed)."""
     out: dict[str, str | None] = {"python": platform.python_version()}
     for p in _PACKAGES:
         try:

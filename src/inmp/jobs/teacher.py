@@ -203,6 +203,7 @@ def _finished_teacher(tdir: Path) -> Path | None:
 
 
 def best_or_last(ckpt_dir: Path) -> Path:
+    """The newest ``best-*.ckpt`` in ``ckpt_dir``, else ``last.ckpt``."""
     best = sorted(ckpt_dir.glob("best-*.ckpt"), key=lambda p: p.stat().st_mtime)
     if best:
         return best[-1]

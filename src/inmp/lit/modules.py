@@ -374,6 +374,7 @@ def load_teacher_net(path: str) -> InmpNet:
 
 
 def check_finite(loss: torch.Tensor, terms: dict[str, torch.Tensor], step: int) -> None:
+    """Raise one clear error naming every loss term when the total loss is not finite."""
     if not torch.isfinite(loss):
         bad = {k: float(v) for k, v in terms.items()}
         # what is on disk is said by inmp.lit.guards.FiniteGuard, which writes crash.ckpt

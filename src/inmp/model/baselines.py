@@ -145,6 +145,7 @@ class CommandBranches(nn.Module):
 
 
 def check_command(command: torch.Tensor, B: int) -> None:
+    """Check the route command: int [B] with values in [0, NUM_COMMANDS)."""
     check_input("command", command, (B,), "one int per sample")
     if command.numel() and (int(command.min()) < 0 or int(command.max()) >= NUM_COMMANDS):
         raise ValueError(

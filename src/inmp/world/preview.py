@@ -115,6 +115,7 @@ def compose(
 
 
 def main(argv: list[str] | None = None) -> Path:
+    """``python -m inmp.world.preview``: write the preview PNG of one world state; its path."""
     from inmp.world.expert import ExpertDriver
     from inmp.world.sim import World, WorldConfig
 

@@ -30,6 +30,7 @@ def run_episode(cfg: WorldConfig, seed: int, policy=None) -> Episode:
 
 
 def to_episode(world: World, frames: list[dict], commands: list[int]) -> Episode:
+    """The ``Episode`` of recorded ``World.agents()`` frames and commands (ego = agent 0)."""
     ids = np.unique(np.concatenate([f["ids"] for f in frames]))
     col = {int(i): k for k, i in enumerate(ids)}
     S, A = len(frames), len(ids)
