@@ -100,6 +100,7 @@ class _DriverPolicy(Policy):
 
 class ExpertPolicy(_DriverPolicy):
     """The privileged expert with its gap acceptance: the upper bound."""
+
     name = "expert"
     driver_cls = ExpertDriver
     planner_mode = "interactive"
@@ -118,6 +119,7 @@ class ExpertNIPolicy(_DriverPolicy):
 
 class LaneKeepPolicy(_DriverPolicy):
     """Keeps its start lane and never merges: the floor."""
+
     name = "lane_keep"
     driver_cls = LaneKeepingPolicy
 
