@@ -199,8 +199,9 @@ def test_a_scene_plans_the_same_alone_and_anywhere_in_a_batch():
 
 
 def test_inference_overrides_reach_the_net_and_change_only_what_they_name():
-    """inference={yield_prob, score_thresh, goal_weight} (inmp.closed_loop.modes): pi = 0 gives
-    f_NI's cost, the threshold filters the detections, w_g scales E_g; bad keys are refused."""
+    """inference={yield_prob, score_thresh, goal_weight, safety_weight} (inmp.closed_loop.modes):
+    pi = 0 gives f_NI's cost, the threshold filters the detections, w_g scales E_g, lambda = 0
+    drops E_s from the SDV's cost only; bad keys are refused."""
     from types import SimpleNamespace
 
     from inmp.closed_loop.modes import apply_inference, check_inference, output_suffix
@@ -229,6 +230,11 @@ def test_inference_overrides_reach_the_net_and_change_only_what_they_name():
     strict = run()
     assert not bool(strict.detections.valid.any())  # nothing scores 0.99 on an untrained head
     torch.testing.assert_close(strict.E_g, base.E_g * (7.0 / w0))
+    apply_inference(module, {"yield_prob": 1.0, "safety_weight": 0.0})
+    blind = run()  # lambda = 0: the SDV's cost ignores E_s, the marginals keep it
+    torch.testing.assert_close(blind.plan.marginals, strict.plan.marginals)
+    expect = (blind.plan.conditionals * blind.E_a[:, None, 1:]).sum((-1, -2))
+    torch.testing.assert_close(blind.plan.cost, blind.E_a[:, 0] + blind.E_g + expect)
     assert check_inference({"score_thresh": 0.3, "yield_prob": 0.5}) == (
         ("score_thresh", 0.3),
         ("yield_prob", 0.5),

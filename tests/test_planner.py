@@ -114,6 +114,29 @@ def test_yield_prob_hedges_f_i_with_f_ni_and_changes_the_merge_decision():
         plan(E_a, E_s, E_g, valid, yield_prob=1.5)
 
 
+def test_safety_weight_scales_only_the_sdv_cost_terms():
+    """lambda scales E_s(tau_0, tau_i) in the cost, nothing else: cost(lambda) is affine in
+    lambda with slope sum p(tau_i | tau_0) E_s(tau_0, tau_i), the marginals and conditionals do
+    not move, and a large lambda turns the hedged planner away from the risky merge."""
+    _, _, E_a, E_s, E_g = merge_scene()
+    valid = torch.ones(1, 2, dtype=torch.bool)
+    for mode in ("interactive", "non_interactive"):
+        base = plan(E_a, E_s, E_g, valid, mode=mode, yield_prob=0.95)
+        probs = base.conditionals if mode == "interactive" else base.marginals[:, None, 1:]
+        slope = (probs * E_s[:, 0, 1:].transpose(1, 2)).sum((-1, -2))
+        for lam in (0.0, 0.5, 3.0):
+            out = plan(E_a, E_s, E_g, valid, mode=mode, yield_prob=0.95, safety_weight=lam)
+            torch.testing.assert_close(out.cost, base.cost + (lam - 1.0) * slope)
+            torch.testing.assert_close(out.marginals, base.marginals)
+            if mode == "interactive":
+                torch.testing.assert_close(out.conditionals, base.conditionals)
+    risky = plan(E_a, E_s, E_g, valid, mode="interactive", yield_prob=0.95)
+    careful = plan(E_a, E_s, E_g, valid, mode="interactive", yield_prob=0.95, safety_weight=3.0)
+    assert risky.ego_index.item() == 0 and careful.ego_index.item() in (1, 2)
+    with pytest.raises(ValueError, match="safety_weight"):
+        plan(E_a, E_s, E_g, valid, safety_weight=-1.0)
+
+
 def random_energies(B, V, K, seed):
     g = torch.Generator().manual_seed(seed)
     E_a = torch.randn(B, V, K, dtype=torch.float64, generator=g)

@@ -182,16 +182,19 @@ class InmpNet(nn.Module):
         yield_prob: float | None = None,
         score_thresh: float | None = None,
         goal_weight: float | None = None,
+        safety_weight: float | None = None,
     ) -> None:
         """Inference knobs that change no weight (None leaves one as it is): the planner's
-        yield_prob (``inmp.model.planner``), the detection score threshold, and E_g's fixed
-        eval-mode weight."""
+        yield_prob and safety_weight (``inmp.model.planner``), the detection score threshold,
+        and E_g's fixed eval-mode weight."""
         if yield_prob is not None:
             self.planner_cfg["yield_prob"] = float(yield_prob)
         if score_thresh is not None:
             self.detection_cfg["score_thresh"] = float(score_thresh)
         if goal_weight is not None:
             self.E_g.set_weight(goal_weight)
+        if safety_weight is not None:
+            self.planner_cfg["safety_weight"] = float(safety_weight)
 
     def detection_nodes(self, batch: Batch, dets: Detections) -> Nodes:
         """Ego + the ``max_actors`` nearest detections (what the network plans against)."""
@@ -382,6 +385,7 @@ def build_inmp(model: dict, planner: dict) -> InmpNet:
             "damping": float(planner.get("lbp_damping", 0.5)),
             "chunk": planner.get("chunk"),
             "yield_prob": float(planner.get("yield_prob", 1.0)),
+            "safety_weight": float(planner.get("safety_weight", 1.0)),
         },
         detection=dict(m.get("detection") or {}),
         gt_threshold=float(m.get("gt_threshold", 1.0)),

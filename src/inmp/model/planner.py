@@ -9,7 +9,10 @@ f_I (interactive, INMP) lets the SDV expect the actors to react to its plan; f_N
 runs over pi p(tau_i | tau_0) + (1 - pi) p(tau_i), i.e. an actor reacts to the plan with
 probability pi and keeps its unconditioned behaviour otherwise (pi = 1 is f_I, pi = 0 is f_NI's
 cost). Learned conditionals are optimistic: an actor whose E_a barely prefers one candidate gives
-way to any plan for free, so f_I alone expects every car to yield. Actor-actor safety terms are
+way to any plan for free, so f_I alone expects every car to yield. ``safety_weight`` lambda (also
+beyond the paper) scales E_s(tau_0, tau_i) in the SDV's cost only, lambda > 1 making the plan
+risk-averse; the marginals and conditionals keep the learned E_s, so what the SDV expects of the
+actors does not change (1: the paper's cost). Actor-actor safety terms are
 left out of the cost (as in the paper, after Liu et al. 2021) but do shape the marginals through
 LBP. The marginals come from ``inmp.model.lbp`` on the joint with unary E_a (+ E_g on node 0)
 and pairwise E_s.
@@ -59,14 +62,18 @@ def plan(
     conditional: str = "clamped",
     pairs: bool = True,
     yield_prob: float = 1.0,
+    safety_weight: float = 1.0,
 ) -> PlanOutput:
     """E_a [B, V, K], E_s [B, V, V, K, K], E_g [B, K], valid [B, V] bool (node 0, the SDV, must
     be valid) -> PlanOutput. ``mode``: "interactive" (f_I) or "non_interactive" (f_NI).
     ``conditional``: "clamped" (full clamped LBP) or "frozen" (approximation, see
     ``conditional_marginals``); ``pairs=False`` skips the pair marginals (inference only;
-    L_P needs them); ``yield_prob`` (interactive only): pi of the module docstring."""
+    L_P needs them); ``yield_prob`` (interactive only): pi, ``safety_weight``: lambda of the
+    module docstring."""
     if not 0.0 <= yield_prob <= 1.0:
         raise ValueError(f"plan: planner.yield_prob must lie in [0, 1], got {yield_prob}")
+    if safety_weight < 0:
+        raise ValueError(f"plan: planner.safety_weight must be >= 0, got {safety_weight}")
     if mode not in MODES:
         raise ValueError(f"plan: mode must be one of {MODES}, got {mode!r}")
     B, V, K = E_a.shape
@@ -79,7 +86,7 @@ def plan(
     unary = E_a.clone()
     unary[:, 0] = unary[:, 0] + E_g
     marg, pair = lbp(unary, E_s, valid, iters, damping, pairs)
-    actor_cost = E_a[:, None, 1:] + E_s[:, 0, 1:].transpose(1, 2)  # [B, K0, N, K]
+    actor_cost = E_a[:, None, 1:] + safety_weight * E_s[:, 0, 1:].transpose(1, 2)  # [B, K0, N, K]
     if mode == "interactive":
         # No loss differentiates the cost (tau_0* is an argmin): the K clamped LBP runs need
         # no autograd graph, which in training is most of their time and memory.
@@ -118,6 +125,7 @@ class Planner:
         chunk: int | None = None,
         conditional: str = "clamped",
         yield_prob: float = 1.0,
+        safety_weight: float = 1.0,
     ) -> None:
         if mode not in MODES:
             raise ValueError(f"Planner: mode must be one of {MODES}, got {mode!r}")
@@ -128,6 +136,7 @@ class Planner:
             chunk=chunk,
             conditional=conditional,
             yield_prob=yield_prob,
+            safety_weight=safety_weight,
         )
 
     def __call__(
