@@ -6,6 +6,7 @@ defaults:
   - model: cpu
   - loss: default
   - planner: interactive
+  - distill: teacher
   - trainer: cpu
   - logger: wandb
   - callbacks: default

@@ -20,7 +20,7 @@ from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 from inmp.jobs.config import conf_dir
-from inmp.lit import teacher as T
+from inmp.jobs import teacher as T
 
 _RANK_VARS = ("SLURM_NTASKS", "SLURM_JOB_NAME", "LOCAL_RANK", "WORLD_SIZE", "TORCHELASTIC_RUN_ID")
 STUDENT = [

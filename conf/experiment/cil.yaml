@@ -3,6 +3,8 @@
 # output branch per high-level command. Outputs F waypoints (not controls) so every planner
 # shares the closed-loop tracker (inmp.model.baselines). Of the model group only image_size,
 # num_past and sampler.future / dt are read.
+defaults:
+  - override /distill: no_teacher
 stage: baseline
 # checkpoint selection: baselines have no detection AP; lower planning L2 is better
 monitor: val/plan_L2@4.0s
@@ -12,12 +14,6 @@ callbacks:
     mode: min
 data:
   flow: false
-loss:
-  do: false
-  dp: false
-  df: false
-teacher:
-  ckpt: null
 experiment_name: cil
 baseline:
   name: cil

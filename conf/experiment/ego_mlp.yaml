@@ -1,6 +1,8 @@
 # @package _global_
 # Ego-status floor: an MLP on the ego's past states, speed and one-hot command, no cameras.
 # If a camera planner does not beat it, it is not using its images (arXiv 2312.03031).
+defaults:
+  - override /distill: no_teacher
 stage: baseline
 # checkpoint selection: baselines have no detection AP; lower planning L2 is better
 monitor: val/plan_L2@4.0s
@@ -10,12 +12,6 @@ callbacks:
     mode: min
 data:
   flow: false
-loss:
-  do: false
-  dp: false
-  df: false
-teacher:
-  ckpt: null
 experiment_name: ego_mlp
 baseline:
   name: ego_mlp

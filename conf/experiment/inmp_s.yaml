@@ -5,11 +5,3 @@ stage: student
 experiment_name: inmp_s
 model:
   use_flow: false
-data:
-  flow: true
-loss:
-  do: true
-  dp: true
-  df: true
-teacher:
-  ckpt: auto

@@ -1,14 +1,10 @@
 # @package _global_
 # INMP-S-ND: the student trained without distillation (Tables 1-3), no teacher, no flow.
+defaults:
+  - override /distill: no_teacher
 stage: student
 experiment_name: inmp_s_nd
 model:
   use_flow: false
 data:
   flow: false
-loss:
-  do: false
-  dp: false
-  df: false
-teacher:
-  ckpt: null

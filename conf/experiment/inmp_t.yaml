@@ -1,14 +1,10 @@
 # @package _global_
 # INMP-T: the teacher, with the optical-flow branch (paper §3.1), trained with L^T (§3.5).
+defaults:
+  - override /distill: no_teacher
 stage: teacher
 experiment_name: inmp_t
 model:
   use_flow: true
 data:
   flow: true
-loss:
-  do: false
-  dp: false
-  df: false
-teacher:
-  ckpt: null

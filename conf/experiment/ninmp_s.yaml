@@ -6,11 +6,3 @@ stage: student
 experiment_name: ninmp_s
 model:
   use_flow: false
-data:
-  flow: true
-loss:
-  do: true
-  dp: true
-  df: true
-teacher:
-  ckpt: auto

@@ -1,6 +1,8 @@
 # @package _global_
 # VTP (Cai et al. 2019, vision-based trajectory planning), Table 3: the CIL CNN on each of the
 # T past front frames, an LSTM over time, + speed, command branches regressing F waypoints.
+defaults:
+  - override /distill: no_teacher
 stage: baseline
 # checkpoint selection: baselines have no detection AP; lower planning L2 is better
 monitor: val/plan_L2@4.0s
@@ -10,12 +12,6 @@ callbacks:
     mode: min
 data:
   flow: false
-loss:
-  do: false
-  dp: false
-  df: false
-teacher:
-  ckpt: null
 experiment_name: vtp
 baseline:
   name: vtp

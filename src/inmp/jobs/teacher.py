@@ -65,7 +65,17 @@ class TeacherError(ValueError):
 
 def teacher_config(cfg: DictConfig) -> DictConfig:
     """The INMP-T config matching a student config: the student's, plus experiment/inmp_t."""
-    tcfg = OmegaConf.merge(cfg, OmegaConf.load(conf_dir() / "experiment" / "inmp_t.yaml"))
+    # experiment/inmp_t.yaml as Hydra would apply it on top of this config: its defaults list
+    # (override /distill: no_teacher) first, then its own keys
+    exp = OmegaConf.load(conf_dir() / "experiment" / "inmp_t.yaml")
+    with open_dict(exp):
+        defaults = exp.pop("defaults", [])
+    groups = [
+        OmegaConf.load(conf_dir() / k.removeprefix("override /") / f"{v}.yaml")
+        for d in defaults
+        for k, v in dict(d).items()
+    ]
+    tcfg = OmegaConf.merge(cfg, *groups, exp)
     with open_dict(tcfg):
         tcfg.seed = int(cfg.teacher.seed)
         tcfg.ckpt_path = "last"
