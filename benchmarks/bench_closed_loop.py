@@ -9,8 +9,8 @@ from __future__ import annotations
 import argparse
 import time
 
+from inmp.closed_loop.episodes import run_closed_loop
 from inmp.closed_loop.policies import PolicySpec
-from inmp.closed_loop.runner import run_closed_loop
 from inmp.evaluate import closed_loop_metrics
 from inmp.world.sim import WorldConfig
 

@@ -24,9 +24,9 @@ import argparse
 
 import numpy as np
 
+from inmp.closed_loop.episodes import run_closed_loop
 from inmp.closed_loop.modes import check_inference
 from inmp.closed_loop.policies import PolicySpec
-from inmp.closed_loop.runner import run_closed_loop
 from inmp.metrics.paired import mcnemar_exact, wilson_interval
 from inmp.world.sim import WorldConfig
 

@@ -268,8 +268,8 @@ def bench_closed_loop(
     preset: str, use_flow: bool, episodes: int, max_steps: int, device: str
 ) -> dict[bool, list[dict]]:
     """Episode records (``drive``) per streaming flag, the flags alternating per episode."""
+    from inmp.closed_loop.episodes import drive
     from inmp.closed_loop.policies import NetworkPolicy
-    from inmp.closed_loop.runner import drive
     from inmp.world.sim import World, WorldConfig
 
     module = untrained_module(preset, use_flow, device)

@@ -25,8 +25,8 @@ from omegaconf import OmegaConf
 
 from inmp.lit.modules import InmpModule
 from inmp.model.lbp import conditional_marginals
+from inmp.report.notebook import validation_batch
 from inmp.runner import CONF_DIR
-from inmp.viz import validation_batch
 
 
 def timed(fn, reps: int) -> float:

@@ -37,7 +37,7 @@ inference:
 # written in the checkpoint's run dir (references: Hydra's output dir). null: eval<suffix>.json,
 # suffix _gt / _interactive / _non_interactive / _paired for each non-default mode (e.g.
 # eval_gt_paired.json), so modes never overwrite each other; eval.json is the default mode
-# (what inmp.results reads). Videos get the same suffix: episode_<seed><suffix>.mp4.
+# (what inmp.report.results reads). Videos get the same suffix: episode_<seed><suffix>.mp4.
 output_name: null
 # auto: also log to wandb (metrics, episode table, the video_seed episode's video) when the
 # checkpoint's training run used logger=wandb | on | off

@@ -11,9 +11,9 @@ import pytest
 import torch
 
 from inmp.closed_loop.control import PlanTracker, plan_to_world
+from inmp.closed_loop.episodes import run_closed_loop, run_one
 from inmp.closed_loop.observation import LiveObserver
 from inmp.closed_loop.policies import PolicySpec
-from inmp.closed_loop.runner import run_closed_loop, run_one
 from inmp.data.store import EpisodeStore
 from inmp.data.synthetic import SyntheticDataset, draw_world
 from inmp.data.windows import to_frame_xyyaw

@@ -115,7 +115,7 @@ def test_failure_before_the_trainer_leaves_a_record_naming_the_key(env, tmp_path
     assert "Traceback" in rec["traceback"] and "check_config" in rec["traceback"]
     log = (r / "train.log").read_text()
     assert "job failed: ConfigError: trainer.max_steps='abc'" in log
-    from inmp.results import collect
+    from inmp.report.results import collect
 
     res = collect(r, warn=False)
     assert "trainer.max_steps='abc'" in res.failures.iloc[0]["error"]
@@ -380,7 +380,7 @@ def test_resume_check_names_what_changes_the_model_and_allows_the_rest(tmp_path)
 
 def test_a_backup_left_by_a_killed_rerun_is_not_read_as_a_run(tmp_path):
     from inmp.jobguard import GUARD_DIR
-    from inmp.results import find_run_dirs
+    from inmp.report.results import find_run_dirs
 
     (tmp_path / "R" / GUARD_DIR).mkdir(parents=True)
     for d in (tmp_path / "R", tmp_path / "R" / GUARD_DIR):

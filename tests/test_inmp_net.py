@@ -166,7 +166,7 @@ def test_a_scene_plans_the_same_alone_and_anywhere_in_a_batch():
     # right in training's BEV picture and left in the notebook)
     from inmp.data.sample import collate
     from inmp.lit.modules import InmpModule, candidate_generators
-    from inmp.viz import sample_of
+    from inmp.report.figures import sample_of
 
     torch.manual_seed(0)
     cfg = _model_cfg("tiny")

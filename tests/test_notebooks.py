@@ -1,5 +1,6 @@
 """The analysis notebooks run on a results dir (nbclient, as CI does) and are committed clean;
-plus the pictures they are made of (inmp.viz) and their logger callback (inmp.lit.media)."""
+plus the pictures they are made of (inmp.report.figures, inmp.report.notebook) and their logger
+callback (inmp.lit.media)."""
 
 from __future__ import annotations
 
@@ -104,7 +105,7 @@ def test_qualitative_notebook_runs_on_ground_truth(results_dir, monkeypatch):
 
 
 def test_bev_image_draws_boxes_and_plan_where_they_are():
-    from inmp import viz
+    from inmp.report import figures
     from inmp.world.preview import CLASS_COLOURS, EGO_COLOUR
 
     grid = BevGrid(-24.0, 24.0, -24.0, 24.0, 1.5)
@@ -116,7 +117,7 @@ def test_bev_image_draws_boxes_and_plan_where_they_are():
         [12.0, 8.0, 2.0, 5.0, 0.0, 0.0, 0.0]
     )  # ahead, on the left
     batch.ego_future.zero_()  # keep the ego's green to its box
-    img = viz.bev_image(batch, grid, 0, legend=False, size=4.0)
+    img = figures.bev_image(batch, grid, 0, legend=False, size=4.0)
     assert img.dtype == np.uint8 and img.shape == (400, 400, 3)
 
     def where(img: np.ndarray, rgb) -> np.ndarray:
@@ -137,7 +138,9 @@ def test_bev_image_draws_boxes_and_plan_where_they_are():
         "predictions": batch.agent_future[:, :1],
         "ego_plan": torch.tensor([[[2.0 * k, -1.5 * k, 0.0] for k in range(1, 9)]]),
     }
-    red = where(viz.bev_image(batch, grid, 0, plan, legend=False, size=4.0), viz.PLAN_COLOUR)
+    red = where(
+        figures.bev_image(batch, grid, 0, plan, legend=False, size=4.0), figures.PLAN_COLOUR
+    )
     assert red[0] < ego[0] - 10 and red[1] > ego[1] + 10  # the plan goes forward and to the right
 
 
@@ -187,8 +190,8 @@ def test_load_module_plans_without_the_teacher(tmp_path):
     from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf, open_dict
 
-    from inmp import viz
     from inmp.lit.modules import StudentModule
+    from inmp.report import figures, notebook
     from inmp.runner import CONF_DIR
 
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
@@ -217,8 +220,8 @@ def test_load_module_plans_without_the_teacher(tmp_path):
         },
         ckpt,
     )
-    assert viz.find_checkpoint(tmp_path) == ckpt
-    loaded = viz.load_module(ckpt)
+    assert notebook.find_checkpoint(tmp_path) == ckpt
+    loaded = notebook.load_module(ckpt)
     assert isinstance(loaded, StudentModule) and loaded.teacher is None and not loaded.training
     grid = BevGrid(**cfg["data"]["grid"])
     batch = random_batch(1, cfg["data"]["image_size"], grid.shape)
@@ -228,8 +231,8 @@ def test_load_module_plans_without_the_teacher(tmp_path):
     torch.testing.assert_close(plan["ego_plan"], module.eval().plan(batch)["ego_plan"])
     red = (
         np.abs(
-            viz.bev_image(batch, grid, 0, plan, legend=False).astype(int)
-            - np.array(viz.PLAN_COLOUR)
+            figures.bev_image(batch, grid, 0, plan, legend=False).astype(int)
+            - np.array(figures.PLAN_COLOUR)
         ).sum(-1)
         < 30
     )
@@ -243,7 +246,7 @@ def test_episode_videos_by_seed_and_experiment(tmp_path):
     import json
     import time
 
-    from inmp import viz
+    from inmp.report import notebook
 
     def job(
         name: str,
@@ -267,7 +270,7 @@ def test_episode_videos_by_seed_and_experiment(tmp_path):
     (tmp_path / "stray").mkdir()
     (tmp_path / "stray" / "episode_30000.mp4").write_bytes(b"\0")  # no record: whose?
     (tmp_path / "ni" / "episode_x.mp4").write_bytes(b"\0")  # not a seed
-    videos = viz.episode_videos(tmp_path)
+    videos = notebook.episode_videos(tmp_path)
     assert {s: sorted(v) for s, v in videos.items()} == {
         30000: ["inmp_s", "ninmp_s"],
         30001: ["ninmp_s"],
@@ -280,7 +283,7 @@ def test_find_checkpoint_prefers_the_experiment_then_best_then_newest(tmp_path):
     import json
     import time
 
-    from inmp import viz
+    from inmp.report import notebook
 
     def run(name: str, stage: str, exp: str, overrides: list[str], ckpts: tuple[str, ...]) -> Path:
         d = tmp_path / name
@@ -298,13 +301,17 @@ def test_find_checkpoint_prefers_the_experiment_then_best_then_newest(tmp_path):
     d = run("d", "student", "inmp_s", ["+ablation=d"], ("best-150.ckpt", "crash.ckpt"))
     run("cil", "baseline", "cil", [], ("best-200.ckpt",))  # newest, but not drawable
     assert (
-        viz.find_checkpoint(tmp_path) == d / "best-150.ckpt"
+        notebook.find_checkpoint(tmp_path) == d / "best-150.ckpt"
     )  # best-* before a newer last, crash never
-    assert viz.find_checkpoint(tmp_path, prefer="inmp_s") == s / "best-100.ckpt"  # not the (d) job
-    assert viz.find_checkpoint(tmp_path, prefer="inmp_t") == t / "last.ckpt"
-    assert viz.find_checkpoint(tmp_path, prefer="ego_mlp") == d / "best-150.ckpt"  # none: any INMP
     assert (
-        viz.find_checkpoint(tmp_path, stages=("baseline",))
+        notebook.find_checkpoint(tmp_path, prefer="inmp_s") == s / "best-100.ckpt"
+    )  # not the (d) job
+    assert notebook.find_checkpoint(tmp_path, prefer="inmp_t") == t / "last.ckpt"
+    assert (
+        notebook.find_checkpoint(tmp_path, prefer="ego_mlp") == d / "best-150.ckpt"
+    )  # none: any INMP
+    assert (
+        notebook.find_checkpoint(tmp_path, stages=("baseline",))
         == tmp_path / "cil" / "checkpoints" / "best-200.ckpt"
     )
 
@@ -313,7 +320,7 @@ def test_metric_bars_clip_rate_intervals_to_0_100():
     import pandas as pd
     from matplotlib.collections import LineCollection
 
-    from inmp import viz
+    from inmp.report import figures
 
     t = pd.DataFrame(
         {
@@ -323,7 +330,7 @@ def test_metric_bars_clip_rate_intervals_to_0_100():
         },
         index=["a", "b", "c"],
     )
-    ax = viz.metric_bars(t, "SR (%)").axes[0]
+    ax = figures.metric_bars(t, "SR (%)").axes[0]
     (bars,) = [c for c in ax.collections if isinstance(c, LineCollection)]
     ys = np.concatenate([np.asarray(seg).reshape(-1, 2)[:, 1] for seg in bars.get_segments()])
     ys = ys[np.isfinite(ys)]  # row c has no interval
@@ -333,7 +340,7 @@ def test_metric_bars_clip_rate_intervals_to_0_100():
     t2 = pd.DataFrame({"L2 (m)": [2.0], "L2 (m) ±95%": [3.0]}, index=["a"])
     (bars,) = [
         c
-        for c in viz.metric_bars(t2, "L2 (m)").axes[0].collections
+        for c in figures.metric_bars(t2, "L2 (m)").axes[0].collections
         if isinstance(c, LineCollection)
     ]
     assert sorted(bars.get_segments()[0][:, 1]) == [-1.0, 5.0]
@@ -343,12 +350,12 @@ def test_metric_bars_draw_the_pooled_interval_of_a_rate():
     import pandas as pd
     from matplotlib.collections import LineCollection
 
-    from inmp import viz
+    from inmp.report import figures
 
     t = pd.DataFrame(
         {"SR (%)": [90.0], "SR (%) 95% lo": [79.85], "SR (%) 95% hi": [95.34]}, index=["a"]
     )
-    ax = viz.metric_bars(t, "SR (%)").axes[0]
+    ax = figures.metric_bars(t, "SR (%)").axes[0]
     (bars,) = [c for c in ax.collections if isinstance(c, LineCollection)]
     assert sorted(np.asarray(bars.get_segments()[0])[:, 1]) == pytest.approx([79.85, 95.34])
     assert "over episodes" in ax.get_legend().get_texts()[0].get_text()

@@ -1,5 +1,6 @@
-"""The users' whole path on a real (tiny) sweep: train -m -> evaluate the sweep dir -> inmp.results
--> both notebooks, as README "Reproduce the paper" gives it. Subprocesses, tiny configs."""
+"""The users' whole path on a real (tiny) sweep: train -m -> evaluate the sweep dir ->
+inmp.report.results -> both notebooks, as README "Reproduce the paper" gives it. Subprocesses,
+tiny configs."""
 
 from __future__ import annotations
 
@@ -74,7 +75,7 @@ def test_every_job_of_the_sweep_has_its_record_and_evaluation(sweep):
 
 def test_results_cli_pools_the_seeds_of_each_row(sweep):
     proc = subprocess.run(
-        [sys.executable, "-m", "inmp.results", str(sweep), "--table", "3", "--markdown"],
+        [sys.executable, "-m", "inmp.report.results", str(sweep), "--table", "3", "--markdown"],
         capture_output=True,
         text=True,
         timeout=120,

@@ -1,4 +1,4 @@
-"""inmp.results: run dirs -> runs / failures DataFrames -> the paper's Tables 1-4.
+"""inmp.report.results: run dirs -> runs / failures DataFrames -> the paper's Tables 1-4.
 
 The fake results tree (``make_results_dir``, also used by test_notebooks.py) holds records as
 ``inmp.record.write_record`` and ``inmp.evaluate`` write them: a closed-loop sweep over four
@@ -19,13 +19,12 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from inmp.results import ResultsWarning, collect, find_run_dirs, variant_of
-from inmp.results_tables import (
+from inmp.report.results import ResultsWarning, collect, find_run_dirs, variant_of
+from inmp.report.stats import mean_ci, t_quantile_975
+from inmp.report.tables import (
     CHECK,
     DASH,
     VARIANT_TOGGLES,
-    mean_ci,
-    t_quantile_975,
     table1_detection,
     table2_prediction,
     table2b_prediction_floors,
@@ -542,7 +541,7 @@ def test_markdown_and_cli(results):
         [
             sys.executable,
             "-m",
-            "inmp.results",
+            "inmp.report.results",
             str(root),
             "--table",
             "3",
@@ -684,7 +683,7 @@ def test_fingerprints_of_real_configs(tmp_path):
     from omegaconf import OmegaConf, open_dict
 
     from inmp.lit.teacher import teacher_config
-    from inmp.results import run_fingerprint
+    from inmp.report.results import run_fingerprint
     from test_config import _compose
 
     def record_config(*overrides: str, teacher_for: bool = False) -> dict:

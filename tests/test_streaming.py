@@ -10,9 +10,9 @@ import pytest
 import torch
 import yaml
 
+from inmp.closed_loop.episodes import drive
 from inmp.closed_loop.observation import LiveObserver
 from inmp.closed_loop.policies import NetworkPolicy, PolicySpec
-from inmp.closed_loop.runner import drive
 from inmp.data.sample import collate
 from inmp.model.inmp import build_inmp
 from inmp.model.streaming import OutOfOrderFrames, StreamingBev, batch_frame_keys, streamed

@@ -26,7 +26,7 @@ Modes of a learned planner (``inmp.closed_loop.modes``), closed loop:
 Each result goes to ``output_name`` in the checkpoint's run dir (references: the Hydra output
 dir); null: ``eval<suffix>.json``, suffix ``_gt`` / ``_interactive`` / ``_non_interactive`` /
 ``_paired`` for the non-default modes (``modes.output_suffix``), so modes never overwrite each
-other and ``eval.json`` (which ``inmp.results`` reads) stays the default mode. Fields:
+other and ``eval.json`` (which ``inmp.report.results`` reads) stays the default mode. Fields:
 {"status", "error", "kind", "ckpt", "experiment", "perception", "planner_mode" (in effect; a
 paired record: null, see "arms"), "metrics", "episodes", "seeds", "config"} and, paired,
 "arms" {label: {"perception", "planner_mode", "metrics"}} and "paired" (``paired_result``);
@@ -399,8 +399,8 @@ def _closed_loop(
 ) -> dict:
     """The closed-loop part of a record: {"metrics", "episodes"} (+ "arms", "paired")."""
     from inmp.closed_loop.compare import compare_arms, run_paired
+    from inmp.closed_loop.episodes import run_closed_loop
     from inmp.closed_loop.policies import PolicySpec
-    from inmp.closed_loop.runner import run_closed_loop
 
     cl = cfg.closed_loop
     reference = ckpt in REFERENCES

@@ -218,7 +218,7 @@ _EXAMPLES = OmegaConf.create(
 # what is being trained: changing one of these under an existing checkpoint is a different run
 _IDENTITY_KEYS = ("stage", "experiment_name", "seed", "model", "planner", "loss", "data")
 # data keys that change how batches are served or where they are read, not what is learned
-# (as inmp.lit.teacher and inmp.results treat them)
+# (as inmp.lit.teacher and inmp.report.results treat them)
 _SERVING_KEYS = (
     "data.batch_size",
     "data.num_workers",

@@ -1,4 +1,4 @@
-"""The run record: ``metrics.json`` in every job dir (what ``inmp.results`` reads back).
+"""The run record: ``metrics.json`` in every job dir (what ``inmp.report.results`` reads back).
 
 Keys: ``status`` (completed | failed), ``error``, ``metrics`` (final validation / test numbers),
 ``world_size``, ``seed``, ``overrides`` (the job's Hydra overrides), ``sweep``, ``job_num``,

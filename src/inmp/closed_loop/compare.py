@@ -22,9 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
+from inmp.closed_loop.episodes import run_closed_loop
 from inmp.closed_loop.modes import PLANNER_MODES
 from inmp.closed_loop.policies import PolicySpec
-from inmp.closed_loop.runner import run_closed_loop
 from inmp.metrics.paired import mcnemar_exact, paired_bootstrap_diff, wilson_interval
 from inmp.world.sim import WorldConfig
 

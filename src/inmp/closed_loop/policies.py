@@ -238,7 +238,7 @@ class PolicySpec:
     perception / planner_mode / inference: a network's modes and inference overrides
     (``inmp.closed_loop.modes``); the references are privileged and take none. They are
     fields, so the per-process policy cache
-    (``inmp.closed_loop.runner``) never hands one mode's policy to another. streaming: a
+    (``inmp.closed_loop.episodes``) never hands one mode's policy to another. streaming: a
     network's streaming encoder (``NetworkPolicy``); the references ignore it."""
 
     kind: str

@@ -1,13 +1,13 @@
 """Pictures and videos for the experiment loggers (wandb) during validation and evaluation.
 
-``BevMediaCallback`` draws a BEV picture (``inmp.viz.bev_image``: map, ground truth and, for
-modules with ``plan()``, detections, predictions and tau_0*) of one validation sample every N
-validation steps on rank 0, and hands it to every logger that takes images
+``BevMediaCallback`` draws a BEV picture (``inmp.report.figures.bev_image``: map, ground truth
+and, for modules with ``plan()``, detections, predictions and tau_0*) of one validation sample
+every N validation steps on rank 0, and hands it to every logger that takes images
 (``WandbLogger.log_image``); when some logger cannot take images (CSVLogger) or there is none,
 the picture is also written as a PNG under ``<output_dir>/media/``.
 
-``log_video`` writes a closed-loop episode (frames from ``inmp.viz.episode_frames``) as MP4 and
-logs that file to a logger that takes videos (``WandbLogger.log_video``).
+``log_video`` writes a closed-loop episode (frames from ``inmp.report.figures.episode_frames``)
+as MP4 and logs that file to a logger that takes videos (``WandbLogger.log_video``).
 
 Enable with ``callbacks=media`` overrides or the lines in ``conf/callbacks/media.yaml``.
 """
@@ -22,7 +22,7 @@ import lightning as L
 import numpy as np
 
 from inmp.grid import BevGrid
-from inmp.viz import bev_image
+from inmp.report.figures import bev_image
 
 MEDIA_DIR = "media"
 
@@ -116,7 +116,7 @@ def log_video(
     if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8 or len(frames) == 0:
         raise ValueError(
             f"log_video: frames must be a non-empty [T, H, W, 3] uint8 RGB array, got "
-            f"{frames.dtype} {frames.shape} (use inmp.viz.episode_frames)"
+            f"{frames.dtype} {frames.shape} (use inmp.report.figures.episode_frames)"
         )
     base = Path(out_dir if out_dir is not None else getattr(logger, "save_dir", None) or ".")
     path = base / MEDIA_DIR / f"{_slug(key)}.mp4"

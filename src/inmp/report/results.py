@@ -19,9 +19,10 @@ found recursively under the given roots, so single runs, sweep dirs and whole ou
   Each is also reported with a warning; the rest still builds.
 
 The tables (``table1_detection`` .. ``table4_ablation``, plus ours only:
-``table2b_prediction_floors`` and ``table_planning``) live in ``inmp.results_tables``.
+``table2b_prediction_floors`` and ``table_planning``) live in ``inmp.report.tables``.
 
-    python -m inmp.results DIR [DIR ...] [--table 1|2|2b|plan|3|4|all] [--markdown] [--save OUT_DIR]
+    python -m inmp.report.results DIR [DIR ...] [--table 1|2|2b|plan|3|4|all] [--markdown]
+        [--save OUT_DIR]
 """
 
 from __future__ import annotations
@@ -39,19 +40,7 @@ from omegaconf import OmegaConf
 
 from inmp.jobguard import GUARD_DIR
 from inmp.record import RECORD_FILE
-from inmp.results_tables import (  # noqa: F401  (re-exported: the public API of inmp.results)
-    PAPER_NAMES,
-    TABLES,
-    TITLES,
-    mean_ci,
-    table1_detection,
-    table2_prediction,
-    table2b_prediction_floors,
-    table3_closed_loop,
-    table4_ablation,
-    table_planning,
-    to_markdown,
-)
+from inmp.report.tables import TABLES, TITLES, to_markdown
 
 EVAL_FILE = "eval.json"
 ID_COLUMNS = (
