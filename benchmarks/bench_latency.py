@@ -70,7 +70,9 @@ PLANNER = {"mode": "interactive", "lbp_iters": 5, "lbp_damping": 0.5}
 
 
 def _random_batch():
-    spec = importlib.util.spec_from_file_location("inmp_test_fakes", ROOT / "tests" / "fakes.py")
+    spec = importlib.util.spec_from_file_location(
+        "inmp_test_fakes", ROOT / "tests" / "helpers" / "fakes.py"
+    )
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod.random_batch

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import subprocess
 import sys
 from dataclasses import replace
@@ -12,9 +11,11 @@ from dataclasses import replace
 import pytest
 import torch
 
-from fakes import random_batch
 from inmp.lit.baselines import BaselineModule, build_baseline_module
 from inmp.model.baselines import BaselineConfig, build_baseline
+from tests.helpers.env import clean_env
+from tests.helpers.experiments import experiments
+from tests.helpers.fakes import random_batch
 
 IMG, MAP, F, T = (32, 88), (32, 32), 8, 5
 
@@ -167,20 +168,11 @@ def test_bad_configs_name_the_key():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["cil", "vtp", "ego_mlp"])
+@pytest.mark.parametrize("name", experiments(stage="baseline"))
 def test_cli_trains_each_baseline_with_an_l2_min_checkpoint(name, tmp_path_factory):
-    root = tmp_path_factory.getbasetemp() / "baselines_cli"  # one data cache for the three runs
+    root = tmp_path_factory.getbasetemp() / "baselines_cli"  # one data cache for every baseline
     root.mkdir(exist_ok=True)
-    env = {
-        k: v for k, v in os.environ.items() if not k.startswith(("WANDB", "LOCAL_RANK", "MASTER_"))
-    }
-    env.update(
-        INMP_OUTPUT_ROOT=str(root / "outputs"),
-        INMP_CACHE_DIR=str(root / "cache"),
-        OMP_NUM_THREADS="1",
-        HYDRA_FULL_ERROR="1",
-        HOME=str(root),
-    )
+    env = clean_env(root)
     run = root / name
     args = [
         f"experiment={name}",

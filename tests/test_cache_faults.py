@@ -17,9 +17,8 @@ import numpy as np
 import pytest
 
 from inmp.data.store import EpisodeStore, StoreError
-from test_data import fake_generator, gen_cfg, make_dm
-
-TESTS = Path(__file__).resolve().parent
+from tests.helpers.env import pythonpath
+from tests.helpers.fake_episodes import fake_generator, gen_cfg, make_dm
 
 
 def tree_hashes(root: Path) -> dict[str, str]:
@@ -54,7 +53,7 @@ def test_complete_cache_on_a_read_only_filesystem_is_usable(tmp_path):
     if not _can_mount_read_only(tmp_path):
         pytest.skip("needs unshare -m and a bind mount to make a read-only filesystem")
     script = (
-        "from test_data import make_dm\n"
+        "from tests.helpers.fake_episodes import make_dm\n"
         f"dm = make_dm({str(cache)!r})\n"
         "dm.prepare_data(); dm.setup('fit')\n"
         "b = next(iter(dm.train_dataloader()))\n"
@@ -75,7 +74,7 @@ def test_complete_cache_on_a_read_only_filesystem_is_usable(tmp_path):
         capture_output=True,
         text=True,
         timeout=300,
-        env={**os.environ, "PYTHONPATH": str(TESTS), "OMP_NUM_THREADS": "1"},
+        env={**os.environ, "PYTHONPATH": pythonpath(), "OMP_NUM_THREADS": "1"},
     )
     assert proc.returncode == 0, proc.stderr[-3000:]  # 9: the mount was not read-only
     assert "batch (4, 5, 6, 3, 16, 40)" in proc.stdout

@@ -305,9 +305,9 @@ def test_expert_ni_is_the_non_interactive_expert_in_the_loop():
 def test_modes_reach_the_policy_and_are_rejected_where_they_do_not_apply():
     from types import SimpleNamespace
 
-    from fakes import random_batch
     from inmp.closed_loop.modes import apply_planner_mode
     from inmp.lit.baselines import BaselineModule
+    from tests.helpers.fakes import random_batch
 
     with pytest.raises(ValueError, match="privileged reference driver"):
         PolicySpec("expert_ni", perception="gt")

@@ -3,29 +3,16 @@
 from __future__ import annotations
 
 import pytest
-from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf, open_dict
+from omegaconf import OmegaConf
 
-from inmp.runner import CONF_DIR, ConfigError, check_config
-
-EXPERIMENTS = ["inmp_t", "inmp_s", "inmp_s_nd", "ninmp_s"]
-
-
-def _compose(overrides: list[str], tmp_path):
-    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        cfg = compose(config_name="train", overrides=overrides, return_hydra_config=True)
-    with open_dict(cfg):
-        cfg.paths.root_dir = str(tmp_path)
-        cfg.paths.output_root = str(tmp_path / "outputs")
-        cfg.paths.cache_dir = str(tmp_path / "cache")
-        cfg.paths.output_dir = str(tmp_path / "run")
-        del cfg["hydra"]
-    return cfg
+from inmp.runner import ConfigError, check_config
+from tests.helpers.compose import compose
+from tests.helpers.experiments import experiments
 
 
-@pytest.mark.parametrize("exp", EXPERIMENTS)
+@pytest.mark.parametrize("exp", experiments())
 def test_experiments_compose_and_resolve(exp, tmp_path):
-    cfg = _compose([f"experiment={exp}", "data=synthetic_tiny", "model=tiny"], tmp_path)
+    cfg = compose([f"experiment={exp}", "data=synthetic_tiny", "model=tiny"], tmp_path)
     OmegaConf.resolve(cfg)
     check_config(cfg)
     assert cfg.experiment_name == exp
@@ -36,20 +23,20 @@ def test_experiments_compose_and_resolve(exp, tmp_path):
 
 
 def test_distillation_toggle_on_teacher_is_one_clear_error(tmp_path):
-    cfg = _compose(["experiment=inmp_t", "loss.dp=true"], tmp_path)
+    cfg = compose(["experiment=inmp_t", "loss.dp=true"], tmp_path)
     with pytest.raises(ConfigError, match=r"loss\.dp=true is a distillation term.*inmp_t"):
         check_config(cfg)
 
 
 def test_student_without_teacher_is_one_clear_error(tmp_path):
-    cfg = _compose(["experiment=inmp_s", "teacher.ckpt=null"], tmp_path)
+    cfg = compose(["experiment=inmp_s", "teacher.ckpt=null"], tmp_path)
     with pytest.raises(ConfigError, match=r"teacher\.ckpt=null"):
         check_config(cfg)
 
 
 def test_unknown_key_is_rejected(tmp_path):
     with pytest.raises(Exception, match="not_a_key"):
-        _compose(["loss.not_a_key=1"], tmp_path)
+        compose(["loss.not_a_key=1"], tmp_path)
 
 
 def test_ablation_variants_set_the_toggles(tmp_path):
@@ -61,12 +48,12 @@ def test_ablation_variants_set_the_toggles(tmp_path):
         "e": (True, True, True),
     }
     for v, (do, dp, df) in want.items():
-        cfg = _compose(["experiment=inmp_s", f"+ablation={v}"], tmp_path)
+        cfg = compose(["experiment=inmp_s", f"+ablation={v}"], tmp_path)
         assert (cfg.loss.do, cfg.loss.dp, cfg.loss.df) == (do, dp, df)
         check_config(cfg)
 
 
 def test_debug_fast_shortens_the_run(tmp_path):
-    cfg = _compose(["debug=fast", "data=synthetic_tiny", "model=tiny"], tmp_path)
+    cfg = compose(["debug=fast", "data=synthetic_tiny", "model=tiny"], tmp_path)
     assert cfg.trainer.max_steps == 4 and cfg.trainer.limit_val_batches == 2
     check_config(cfg)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -37,22 +36,6 @@ CLOSED_LOOP_KEYS = (
     "flow_time_median",
     "episodes",
 )
-
-
-@pytest.fixture(scope="module")
-def env(tmp_path_factory) -> dict:
-    root = tmp_path_factory.mktemp("evaluate")
-    e = {
-        k: v for k, v in os.environ.items() if not k.startswith(("WANDB", "LOCAL_RANK", "MASTER_"))
-    }
-    e.update(
-        INMP_OUTPUT_ROOT=str(root / "outputs"),
-        INMP_CACHE_DIR=str(root / "cache"),
-        OMP_NUM_THREADS="1",
-        PYTHONUNBUFFERED="1",
-        HOME=str(root),
-    )
-    return e
 
 
 def run(env: dict, module: str, *args: str, timeout: int = 600) -> subprocess.CompletedProcess:

@@ -3,23 +3,23 @@ a failure never replaces a completed run, a changed config is refused against it
 one bad sweep job does not stop the evaluation of the others, NaN leaves a finite crash.ckpt.
 
 Runs ``python -m inmp.train`` / ``inmp.evaluate`` as subprocesses on the tiny configs; faults
-mid-training come from ``tests/fault_inject.py``.
+mid-training come from ``tests/helpers/fault_inject.py``.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
+from tests.helpers.env import pythonpath
+
 pytestmark = pytest.mark.slow
 
-TESTS = Path(__file__).resolve().parent
 TINY = [
     "data=synthetic_tiny",
     "model=tiny",
@@ -33,23 +33,14 @@ _GROWS = ("train.log", "failures/")
 
 
 @pytest.fixture(scope="module")
-def env(tmp_path_factory) -> dict:
-    root = tmp_path_factory.mktemp("faults")
-    e = {
-        k: v for k, v in os.environ.items() if not k.startswith(("WANDB", "LOCAL_RANK", "MASTER_"))
+def env(env) -> dict:
+    """conftest's env, with the fault injector importable, no final closed loop, wandb offline."""
+    return {
+        **env,
+        "INMP_FINAL_EVAL_EPISODES": "0",
+        "PYTHONPATH": pythonpath(),
+        "WANDB_MODE": "offline",
     }
-    e.update(
-        INMP_OUTPUT_ROOT=str(root / "outputs"),
-        INMP_CACHE_DIR=str(root / "cache"),
-        OMP_NUM_THREADS="1",
-        HYDRA_FULL_ERROR="1",
-        PYTHONUNBUFFERED="1",
-        HOME=str(root),
-        INMP_FINAL_EVAL_EPISODES="0",
-        PYTHONPATH=str(TESTS),
-        WANDB_MODE="offline",
-    )
-    return e
 
 
 def run(env: dict, module: str, *args: str, check: bool = True) -> subprocess.CompletedProcess:
@@ -156,7 +147,7 @@ def test_a_rerun_failing_mid_training_leaves_the_completed_run_as_it_was(env, co
         "trainer.max_steps=12",
         "trainer.val_check_interval=3",
         "ckpt_path=last",
-        "+callbacks.fault._target_=fault_inject.RaiseAt",
+        "+callbacks.fault._target_=tests.helpers.fault_inject.RaiseAt",
         "+callbacks.fault.step=10",
         f"hydra.run.dir={completed}",
         check=False,
@@ -283,7 +274,7 @@ def test_last_ckpt_follows_every_validation_whatever_the_monitor(env, tmp_path):
         "trainer.val_check_interval=3",
         "monitor=val/mAP@1.0",
         "monitor_mode=max",
-        "+callbacks.fault._target_=fault_inject.RaiseAt",
+        "+callbacks.fault._target_=tests.helpers.fault_inject.RaiseAt",
         "+callbacks.fault.step=7",
         "+callbacks.fault.kill=true",
         f"hydra.run.dir={r}",
@@ -306,7 +297,7 @@ def test_a_signal_is_recorded_as_an_interruption_and_sigterm_does_not_exit_0(
         *TEACHER,
         "trainer.max_steps=8",
         "trainer.val_check_interval=3",
-        "+callbacks.fault._target_=fault_inject.RaiseAt",
+        "+callbacks.fault._target_=tests.helpers.fault_inject.RaiseAt",
         "+callbacks.fault.step=4",
         f"+callbacks.fault.signal={sig}",
         f"hydra.run.dir={r}",

@@ -6,10 +6,10 @@ import pytest
 import torch
 import yaml
 
-from fakes import random_batch
 from inmp.grid import BevGrid
 from inmp.model.inmp import build_inmp
 from inmp.runner import CONF_DIR
+from tests.helpers.fakes import random_batch
 
 
 def _model_cfg(name: str, **kw) -> dict:

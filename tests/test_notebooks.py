@@ -4,8 +4,6 @@ callback (inmp.lit.media)."""
 
 from __future__ import annotations
 
-import os
-import sys
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -13,44 +11,18 @@ import nbformat
 import numpy as np
 import pytest
 import torch
-from nbclient import NotebookClient
 
-from fakes import random_batch
 from inmp.grid import BevGrid
-from test_results import make_results_dir
+from tests.helpers.fakes import random_batch
+from tests.helpers.notebooks import NOTEBOOKS, execute_notebook, notebook_outputs
+from tests.helpers.results_dir import make_results_dir
 
-NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 NAMES = ("tables.ipynb", "qualitative.ipynb")
 
 
 @pytest.fixture(scope="module")
 def results_dir(tmp_path_factory) -> Path:
     return make_results_dir(tmp_path_factory.mktemp("results"))
-
-
-def _execute(
-    name: str, results_dir: Path, monkeypatch, cache_dir: Path | None = None
-) -> nbformat.NotebookNode:
-    nb = nbformat.read(NOTEBOOKS / name, as_version=4)
-    # the kernel inherits this environment: the results dir, and this interpreter's python first
-    monkeypatch.setenv("INMP_RESULTS_DIR", str(results_dir))
-    monkeypatch.setenv("INMP_CACHE_DIR", str(cache_dir or results_dir / "cache"))
-    monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
-    monkeypatch.setenv(
-        "PATH", f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"
-    )
-    NotebookClient(
-        nb,
-        timeout=120,
-        kernel_name="python3",
-        allow_errors=False,
-        resources={"metadata": {"path": str(NOTEBOOKS)}},
-    ).execute()
-    return nb
-
-
-def _outputs(nb) -> list:
-    return [o for c in nb.cells if c.cell_type == "code" for o in c.outputs]
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -67,8 +39,8 @@ def test_committed_notebooks_have_no_outputs(name):
 
 
 def test_tables_notebook_runs(results_dir, monkeypatch):
-    nb = _execute("tables.ipynb", results_dir, monkeypatch)
-    outs = _outputs(nb)
+    nb = execute_notebook("tables.ipynb", results_dir, monkeypatch)
+    outs = notebook_outputs(nb)
     assert not [o for o in outs if o.output_type == "error"]
     pngs = [o for o in outs if "image/png" in o.get("data", {})]
     assert len(pngs) == 2  # SR per Table 4 variant, SR per Table 3 approach
@@ -91,8 +63,8 @@ def test_tables_notebook_runs(results_dir, monkeypatch):
 
 
 def test_qualitative_notebook_runs_on_ground_truth(results_dir, monkeypatch):
-    nb = _execute("qualitative.ipynb", results_dir, monkeypatch)
-    outs = _outputs(nb)
+    nb = execute_notebook("qualitative.ipynb", results_dir, monkeypatch)
+    outs = notebook_outputs(nb)
     assert not [o for o in outs if o.output_type == "error"]
     text = "".join(o.get("text", "") for o in outs)
     assert "checkpoint: None" in text

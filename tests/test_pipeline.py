@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from test_notebooks import _execute, _outputs
-from test_train_cli import TINY, env, train  # noqa: F401  (env: the module fixture)
+from tests.helpers.cli import TINY, train
+from tests.helpers.notebooks import execute_notebook, notebook_outputs
 
 pytestmark = pytest.mark.slow
 
@@ -21,7 +21,7 @@ SEEDS = (0, 1)
 
 
 @pytest.fixture(scope="module")
-def sweep(env) -> Path:  # noqa: F811
+def sweep(env) -> Path:
     """A 2 x 2 sweep (INMP-S-ND, CIL over seeds 0, 1), 2 steps each, then evaluated in full."""
     train(
         env,
@@ -98,16 +98,18 @@ def test_results_cli_pools_the_seeds_of_each_row(sweep):
     assert rows["CIL"][header.index("n (seeds x episodes)")] == "2 x 1"
 
 
-def test_notebooks_run_on_the_sweep(sweep, env, monkeypatch):  # noqa: F811
-    nb = _execute("tables.ipynb", sweep, monkeypatch)
-    outs = _outputs(nb)
+def test_notebooks_run_on_the_sweep(sweep, env, monkeypatch):
+    nb = execute_notebook("tables.ipynb", sweep, monkeypatch)
+    outs = notebook_outputs(nb)
     assert not [o for o in outs if o.output_type == "error"]
     assert f"{len(EXPERIMENTS) * len(SEEDS)} run dirs" in "".join(o.get("text", "") for o in outs)
     assert len([o for o in outs if "image/png" in o.get("data", {})]) == 2
 
     monkeypatch.setenv("INMP_COMPARE", ",".join(EXPERIMENTS))  # both drove seed 30000 on video
-    nb = _execute("qualitative.ipynb", sweep, monkeypatch, cache_dir=Path(env["INMP_CACHE_DIR"]))
-    outs = _outputs(nb)
+    nb = execute_notebook(
+        "qualitative.ipynb", sweep, monkeypatch, cache_dir=Path(env["INMP_CACHE_DIR"])
+    )
+    outs = notebook_outputs(nb)
     text = "".join(o.get("text", "") for o in outs)
     assert not [o for o in outs if o.output_type == "error"]
     # the INMP-S-ND checkpoint, not a baseline's: its detections and plan are drawn

@@ -1,14 +1,11 @@
 """inmp.report.results: run dirs -> runs / failures DataFrames -> the paper's Tables 1-4.
 
-The fake results tree (``make_results_dir``, also used by test_notebooks.py) holds records as
-``inmp.record.write_record`` and ``inmp.evaluate`` write them: a closed-loop sweep over four
-experiments x 3 seeds, a Table 4 ablation sweep, one CIL run with an eval.json only, a failed
-job, a truncated metrics.json and a killed job (a .hydra/ without its record).
+On the fake results tree of ``tests.helpers.results_dir.make_results_dir`` (also used by
+test_notebooks.py): records as ``inmp.record.write_record`` and ``inmp.evaluate`` write them.
 """
 
 from __future__ import annotations
 
-import json
 import math
 import subprocess
 import sys
@@ -24,7 +21,6 @@ from inmp.report.stats import mean_ci, t_quantile_975
 from inmp.report.tables import (
     CHECK,
     DASH,
-    VARIANT_TOGGLES,
     table1_detection,
     table2_prediction,
     table2b_prediction_floors,
@@ -33,258 +29,19 @@ from inmp.report.tables import (
     table_planning,
     to_markdown,
 )
+from tests.helpers.results_dir import (
+    EPISODES,
+    SR,
+    SR_ABL,
+    data_config,
+    eval_record,
+    make_results_dir,
+    run_record,
+    train_metrics,
+    write_json,
+)
 
-# SR per seed 0, 1, 2 of each experiment of the closed-loop sweep.
-SR = {
-    "ninmp_s": (0.6, 0.7, 0.8),
-    "inmp_s_nd": (0.7, 0.7, 0.7),
-    "inmp_s": (0.8, 0.9, 1.0),
-    "inmp_t": (0.9, 1.0, 1.0),
-}
-# SR per seed 0, 1 of the ablation variants (b)-(d); (a) and (e) pool with inmp_s_nd / inmp_s.
-SR_ABL = {"a": (0.5, 0.6), "b": (0.8, 0.85), "c": (0.6, 0.65), "d": (0.7, 0.75), "e": (0.95, 1.0)}
 T2 = 4.302653  # t_{0.975, 2}
-
-
-def _data_config(cache_dir: Path) -> dict:
-    """The resolved synthetic_tiny data config (one short val episode) the records carry."""
-    return {
-        "_target_": "inmp.data.InmpDataModule",
-        "source": "synthetic",
-        "cache_dir": str(cache_dir),
-        "image_size": [32, 88],
-        "grid": {"x_min": -24.0, "x_max": 24.0, "y_min": -24.0, "y_max": 24.0, "res": 1.5},
-        "window": {
-            "past": 5,
-            "future": 8,
-            "stride": 1,
-            "max_agents": 8,
-            "route_points": 20,
-            "route_spacing": 3.0,
-            "agent_margin": 2.0,
-        },
-        "flow": False,
-        "batch_size": 2,
-        "num_workers": 0,
-        "persistent_workers": False,
-        "seed": 0,
-        "synthetic": {
-            "worlds": [{"scenario": "merge", "duration_s": 8.0, "vehicles": 6, "pedestrians": 2}],
-            "weathers": ["clear_day"],
-            "codec": "jpg",
-            "jpeg_quality": 90,
-            "splits": {"train": [0, 3], "val": [10000, 2]},
-            "gen_workers": 1,
-            "cache_size": 2,
-        },
-    }
-
-
-def _config(exp: str, seed: int, data: dict, variant: str | None) -> dict:
-    """What tells the runs apart in a real record: experiment, seed, loss toggles, planner."""
-    on = VARIANT_TOGGLES[variant] if variant else (exp in ("inmp_s", "ninmp_s"),) * 3
-    return {
-        "seed": seed,
-        "experiment_name": exp,
-        "data": data,
-        "paths": {"output_dir": f"/out/{exp}/{seed}"},
-        "loss": dict(zip(("do", "dp", "df"), on)),
-        "planner": {"mode": "non_interactive" if exp == "ninmp_s" else "interactive"},
-    }
-
-
-def _record(
-    exp: str,
-    seed: int,
-    overrides: list[str],
-    sweep: str | None,
-    job: int,
-    data: dict,
-    status: str = "completed",
-    error: str | None = None,
-    metrics: dict | None = None,
-) -> dict:
-    return {
-        "status": status,
-        "error": error,
-        "metrics": metrics or {},
-        "world_size": 1,
-        "seed": seed,
-        "experiment": exp,
-        "stage": "student" if exp != "inmp_t" else "teacher",
-        "overrides": overrides,
-        "sweep": sweep,
-        "job_num": job,
-        "config": _config(exp, seed, data, variant_of(overrides)),
-        "git_commit": "0" * 40,
-        "git_dirty": False,
-        "versions": {"python": "3.11"},
-    }
-
-
-EPISODES = 20  # closed-loop episodes per evaluated run
-
-
-def _episodes(sr: float, rl: float) -> list[dict]:
-    """EPISODES episode records with round(sr * EPISODES) successes and pooled RL = rl (10 s
-    drives, time on the route alternating 1 s below / above 10 rl)."""
-    k = round(sr * EPISODES)
-    return [
-        {
-            "success": i < k,
-            "on_route_time": 10 * rl + (-1.0 if i % 2 else 1.0) * min(1.0, 10 - 10 * rl),
-            "drive_time": 10.0,
-        }
-        for i in range(EPISODES)
-    ]
-
-
-def _eval(
-    exp: str,
-    metrics: dict,
-    status: str = "completed",
-    error: str | None = None,
-    per_episode: bool = True,
-) -> dict:
-    """An eval.json; ``per_episode=False``: only the episode count (as older records)."""
-    eps = _episodes(metrics["SR"], metrics["RL"]) if per_episode and "SR" in metrics else EPISODES
-    return {
-        "status": status,
-        "error": error,
-        "kind": "all",
-        "ckpt": "checkpoints/last.ckpt",
-        "experiment": exp,
-        "metrics": metrics,
-        "episodes": eps,
-        "seeds": list(range(EPISODES)),
-        "config": {},
-    }
-
-
-def _write(d: Path, name: str, obj: dict) -> None:
-    d.mkdir(parents=True, exist_ok=True)
-    (d / name).write_text(json.dumps(obj))
-
-
-# The open-loop floors of inmp.lit.evaluation (value at seed 0; seed s adds 0.01 * s, agents
-# excepted).
-FLOORS = {
-    "cv_gt_L2@4.0s": 3.5,
-    "best_cand_L2@4.0s": 1.0,
-    "random_cand_L2@4.0s": 6.0,
-    "L2_agents": 10.0,
-    "gt_actor_L2@4.0s": 1.8,
-    "gt_actor_cv_gt_L2@4.0s": 3.2,
-    "gt_actor_best_cand_L2@4.0s": 0.9,
-    "gt_actor_random_cand_L2@4.0s": 5.5,
-    "gt_actor_L2_agents": 12.0,
-    "plan_L2@4.0s": 1.6,
-    "gt_actor_plan_L2@4.0s": 1.4,
-    "ego_cv_L2@4.0s": 2.2,
-    "ego_best_cand_L2@4.0s": 0.7,
-    "ego_random_cand_L2@4.0s": 7.0,
-}
-
-
-def _train_metrics(k: float) -> dict:
-    floors = {
-        f"val/{key}": v + (0.0 if key.endswith("_agents") else k) for key, v in FLOORS.items()
-    }
-    return {
-        "val/mAP@1.0": 0.30 + k,
-        "val/AP_vehicle@1.0": 0.40 + k,
-        "val/AP_pedestrian@1.0": 0.20 + k,
-        "val/L2": 2.0 + k,
-        "val/cv_L2": 3.0 + k,
-        "val/minMSD": 2.5 + k,
-        "val/loss": 1.0,
-        **floors,
-    }
-
-
-def make_results_dir(root: Path) -> Path:
-    """Write the fake results tree under ``root`` (see the module docstring); returns root."""
-    data = _data_config(root / "cache")
-    main = root / "closed_loop_main" / "multiruns" / "2024-01-01_00-00-00"
-    job = 0
-    for exp, srs in SR.items():
-        for seed, sr in enumerate(srs):
-            d = main / str(job)
-            _write(
-                d,
-                "metrics.json",
-                _record(
-                    exp,
-                    seed,
-                    [f"experiment={exp}", f"seed={seed}"],
-                    main.name,
-                    job,
-                    data,
-                    metrics=_train_metrics(0.01 * seed),
-                ),
-            )
-            # eval.json's open-loop numbers win over metrics.json's val/ ones (mAP 0.5 + 0.1 seed)
-            _write(
-                d,
-                "eval.json",
-                _eval(
-                    exp,
-                    {
-                        "SR": sr,
-                        "RL": 0.9,
-                        "time_median": 0.05 + 0.01 * seed,
-                        "mAP@1.0": 0.5 + 0.1 * seed,
-                    },
-                ),
-            )
-            job += 1
-    abl = root / "ablation_distill" / "multiruns" / "2024-01-02_00-00-00"
-    job = 0
-    for v, srs in SR_ABL.items():
-        for seed, sr in enumerate(srs, start=3):  # seeds the main sweep has not: no duplicates
-            exp = "inmp_s_nd" if v == "a" else "inmp_s"
-            d = abl / str(job)
-            _write(
-                d,
-                "metrics.json",
-                _record(exp, seed, [f"+ablation={v}", f"seed={seed}"], abl.name, job, data),
-            )
-            _write(
-                d,
-                "eval.json",
-                _eval(exp, {"SR": sr, "RL": 0.8, "time_median": 0.06}, per_episode=False),
-            )
-            job += 1
-    # a failed job, a truncated record, a job killed before writing its record
-    _write(
-        abl / str(job),
-        "metrics.json",
-        _record(
-            "inmp_s",
-            2,
-            ["+ablation=b", "seed=2"],
-            abl.name,
-            job,
-            data,
-            status="failed",
-            error="FloatingPointError: non-finite loss",
-        ),
-    )
-    trunc = abl / str(job + 1)
-    trunc.mkdir()
-    (trunc / "metrics.json").write_text(
-        json.dumps(_record("inmp_s", 2, ["+ablation=c"], abl.name, job + 1, data))[:120]
-    )
-    killed = abl / str(job + 2) / ".hydra"
-    killed.mkdir(parents=True)
-    (killed / "hydra.yaml").write_text("hydra:\n  job:\n    name: train\n    num: 12\n")
-    # a baseline evaluated from a checkpoint outside a training run (eval.json only)
-    _write(
-        root / "evaluate" / "cil_ckpt",
-        "eval.json",
-        _eval("cil", {"SR": 0.55, "RL": 0.7, "time_median": 0.01}),
-    )
-    return root
 
 
 @pytest.fixture
@@ -572,30 +329,30 @@ def test_markdown_and_cli(results):
 
 
 def test_failed_eval_keeps_training_metrics_and_ego_mlp_row_appears(tmp_path):
-    data = _data_config(tmp_path / "cache")
+    data = data_config(tmp_path / "cache")
     run = tmp_path / "runs" / "inmp_t"
-    _write(
+    write_json(
         run,
         "metrics.json",
-        _record(
+        run_record(
             "inmp_t",
             0,
             ["(teacher for)", "+ablation=b"],
             "teachers",
             0,
             data,
-            metrics=_train_metrics(0.0),
+            metrics=train_metrics(0.0),
         ),
     )
-    _write(
+    write_json(
         run,
         "eval.json",
-        _eval("inmp_t", {}, status="failed", error="RuntimeError: simulator crashed"),
+        eval_record("inmp_t", {}, status="failed", error="RuntimeError: simulator crashed"),
     )
-    _write(
+    write_json(
         tmp_path / "runs" / "ego",
         "eval.json",
-        _eval("ego_mlp", {"SR": 0.4, "RL": 0.5, "time_median": 0.002}),
+        eval_record("ego_mlp", {"SR": 0.4, "RL": 0.5, "time_median": 0.002}),
     )
     with pytest.warns(ResultsWarning, match="simulator crashed"):
         res = collect(tmp_path)
@@ -619,23 +376,23 @@ def test_the_same_config_and_seed_counts_once(results):
     sweep with another run dir; an ablation (a) job is an INMP-S-ND job. Each pair is averaged once
     (the evaluated run kept), and a bookkeeping-only difference does not make a new config."""
     _, _, root = results
-    data = _data_config(root / "cache")
-    teacher = _record(
+    data = data_config(root / "cache")
+    teacher = run_record(
         "inmp_t",
         0,
         ["(teacher for)", "experiment=inmp_s"],
         "teachers",
         0,
         data,
-        metrics=_train_metrics(0.5),
+        metrics=train_metrics(0.5),
     )
     teacher["config"]["paths"] = {"output_dir": "/elsewhere"}
-    _write(root / "teachers" / "abc123", "metrics.json", teacher)
+    write_json(root / "teachers" / "abc123", "metrics.json", teacher)
     abl = root / "ablation_distill" / "multiruns" / "2024-01-03_00-00-00" / "0"
-    _write(
+    write_json(
         abl,
         "metrics.json",
-        _record("inmp_s_nd", 1, ["+ablation=a", "seed=1"], abl.parent.name, 0, data),
+        run_record("inmp_s_nd", 1, ["+ablation=a", "seed=1"], abl.parent.name, 0, data),
     )
     res = collect(root, warn=False)
     runs = res.runs.set_index("run_dir")
@@ -651,23 +408,23 @@ def test_the_same_config_and_seed_counts_once(results):
         table4_ablation(res.runs).loc["(a) INMP-S", "n"] == 3 + 2
     )  # 3 sweep seeds + (a) at seeds 3, 4
     # another seed is another run
-    other = _record(
-        "inmp_t", 7, ["(teacher for)"], "teachers", 0, data, metrics=_train_metrics(0.5)
+    other = run_record(
+        "inmp_t", 7, ["(teacher for)"], "teachers", 0, data, metrics=train_metrics(0.5)
     )
-    _write(root / "teachers" / "def456", "metrics.json", other)
+    write_json(root / "teachers" / "def456", "metrics.json", other)
     assert table1_detection(collect(root, warn=False).runs).loc["INMP-T", "n"] == 4
     # the teacher of NINMP-S students plans with f_NI: not the paper's INMP-T
-    ni = _record(
+    ni = run_record(
         "inmp_t",
         8,
         ["(teacher for)", "experiment=ninmp_s"],
         "teachers",
         0,
         data,
-        metrics=_train_metrics(0.5),
+        metrics=train_metrics(0.5),
     )
     ni["config"]["planner"]["mode"] = "non_interactive"
-    _write(root / "teachers" / "ghi789", "metrics.json", ni)
+    write_json(root / "teachers" / "ghi789", "metrics.json", ni)
     res = collect(root, warn=False)
     assert (
         res.runs.set_index("run_dir").loc[str(root / "teachers" / "ghi789"), "experiment"]
@@ -684,10 +441,10 @@ def test_fingerprints_of_real_configs(tmp_path):
 
     from inmp.lit.teacher import teacher_config
     from inmp.report.results import run_fingerprint
-    from test_config import _compose
+    from tests.helpers.compose import compose
 
     def record_config(*overrides: str, teacher_for: bool = False) -> dict:
-        cfg = _compose([*overrides, "trainer.max_steps=300"], tmp_path)
+        cfg = compose([*overrides, "trainer.max_steps=300"], tmp_path)
         with open_dict(cfg):
             cfg.run_info = {"overrides": list(overrides), "sweep": "s", "job_num": 3}
         return OmegaConf.to_container(teacher_config(cfg) if teacher_for else cfg, resolve=True)

@@ -7,16 +7,16 @@ from __future__ import annotations
 import csv
 import json
 import math
-import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
+from tests.helpers.env import clean_env, pythonpath
+
 pytestmark = pytest.mark.slow
 
-TESTS = Path(__file__).resolve().parent
 # 7 training batches per epoch: the kill at step 10 falls in epoch 1, after the
 # validation (and last.ckpt) at step 9
 ARGS = [
@@ -49,23 +49,13 @@ def same(a: float, b: float) -> bool:
 def test_kill_9_then_resume_equals_an_uninterrupted_run_exactly(tmp_path):
     import torch
 
-    env = {
-        k: v for k, v in os.environ.items() if not k.startswith(("WANDB", "LOCAL_RANK", "MASTER_"))
-    }
-    env.update(
-        INMP_OUTPUT_ROOT=str(tmp_path / "outputs"),
-        INMP_CACHE_DIR=str(tmp_path / "cache"),
-        OMP_NUM_THREADS="1",
-        HOME=str(tmp_path),
-        INMP_FINAL_EVAL_EPISODES="0",
-        PYTHONPATH=str(TESTS),
-    )
+    env = clean_env(tmp_path, INMP_FINAL_EVAL_EPISODES="0", PYTHONPATH=pythonpath())
     ref, run = tmp_path / "uninterrupted", tmp_path / "killed"
     assert train(env, tmp_path, f"hydra.run.dir={ref}").returncode == 0
     killed = train(
         env,
         tmp_path,
-        "+callbacks.fault._target_=fault_inject.RaiseAt",
+        "+callbacks.fault._target_=tests.helpers.fault_inject.RaiseAt",
         "+callbacks.fault.step=10",
         "+callbacks.fault.kill=true",
         f"hydra.run.dir={run}",

@@ -17,50 +17,9 @@ from pathlib import Path
 
 import pytest
 
+from tests.helpers.cli import TINY, train
+
 pytestmark = pytest.mark.slow
-
-TINY = [
-    "data=synthetic_tiny",
-    "model=tiny",
-    "data.batch_size=2",
-    "data.num_workers=0",
-    "trainer.limit_val_batches=2",
-    "trainer.log_every_n_steps=1",
-]
-
-
-@pytest.fixture(scope="module")
-def env(tmp_path_factory) -> dict:
-    root = tmp_path_factory.mktemp("train_cli")
-    e = {
-        k: v for k, v in os.environ.items() if not k.startswith(("WANDB", "LOCAL_RANK", "MASTER_"))
-    }
-    e.update(
-        INMP_OUTPUT_ROOT=str(root / "outputs"),
-        INMP_CACHE_DIR=str(root / "cache"),
-        OMP_NUM_THREADS="1",
-        HYDRA_FULL_ERROR="1",
-        PYTHONUNBUFFERED="1",
-        HOME=str(root),
-    )
-    return e
-
-
-def train(
-    env: dict, *args: str, timeout: int = 600, prefix: list[str] | None = None, check: bool = True
-) -> subprocess.CompletedProcess:
-    cmd = (prefix or []) + [sys.executable, "-m", "inmp.train", *args]
-    proc = subprocess.run(
-        cmd,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        cwd=env["INMP_OUTPUT_ROOT"].rsplit("/", 1)[0],
-    )
-    if check and proc.returncode != 0:
-        raise AssertionError(f"{' '.join(args)} exited {proc.returncode}:\n{proc.stderr[-4000:]}")
-    return proc
 
 
 def record(job_dir: Path) -> dict:

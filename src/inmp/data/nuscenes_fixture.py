@@ -1,4 +1,7 @@
-"""A tiny nuScenes-format dataset, written at test time (nothing of nuScenes is committed).
+"""A tiny nuScenes-format dataset, written at test time (nothing of nuScenes is committed). It
+ships in the package rather than under tests/helpers because the README names it
+(``inmp.data.nuscenes_fixture``) as where the nuScenes tests' data comes from, so users can build
+the same devkit-loadable layout without the real dataset.
 
 ``make_nuscenes_fixture`` writes, under ``root`` only: the 13 schema tables as JSON under
 ``root/<version>/``, 6 camera JPGs + a LIDAR_TOP point cloud per keyframe (2 Hz, keyframes

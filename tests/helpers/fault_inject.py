@@ -1,5 +1,6 @@
-"""Faults injected into ``python -m inmp.train`` by the fault tests (``tests/test_faults.py``):
-``+callbacks.fault={_target_: fault_inject.RaiseAt, step: N}`` with ``tests/`` on PYTHONPATH."""
+"""Faults injected into ``python -m inmp.train`` by the fault tests (``tests/test_faults.py``,
+``tests/test_resume.py``): ``+callbacks.fault={_target_: tests.helpers.fault_inject.RaiseAt,
+step: N}`` with the repository on PYTHONPATH (``tests.helpers.env.pythonpath``)."""
 
 from __future__ import annotations
 
