@@ -70,7 +70,9 @@ PLANNER = {"mode": "interactive", "lbp_iters": 5, "lbp_damping": 0.5}
 
 
 def _random_batch():
-    spec = importlib.util.spec_from_file_location("inmp_test_fakes", ROOT / "tests" / "fakes.py")
+    spec = importlib.util.spec_from_file_location(
+        "inmp_test_fakes", ROOT / "tests" / "helpers" / "fakes.py"
+    )
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod.random_batch
@@ -268,8 +270,8 @@ def bench_closed_loop(
     preset: str, use_flow: bool, episodes: int, max_steps: int, device: str
 ) -> dict[bool, list[dict]]:
     """Episode records (``drive``) per streaming flag, the flags alternating per episode."""
+    from inmp.closed_loop.episodes import drive
     from inmp.closed_loop.policies import NetworkPolicy
-    from inmp.closed_loop.runner import drive
     from inmp.world.sim import World, WorldConfig
 
     module = untrained_module(preset, use_flow, device)

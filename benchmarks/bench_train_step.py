@@ -26,7 +26,7 @@ from omegaconf import OmegaConf
 from inmp.jobs.config import conf_dir
 from inmp.lit.modules import InmpModule
 from inmp.model.lbp import conditional_marginals
-from inmp.viz import validation_batch
+from inmp.report.notebook import validation_batch
 
 
 def timed(fn, reps: int) -> float:

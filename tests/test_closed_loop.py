@@ -11,9 +11,9 @@ import pytest
 import torch
 
 from inmp.closed_loop.control import PlanTracker, plan_to_world
+from inmp.closed_loop.episodes import run_closed_loop, run_one
 from inmp.closed_loop.observation import LiveObserver
 from inmp.closed_loop.policies import PolicySpec
-from inmp.closed_loop.runner import run_closed_loop, run_one
 from inmp.data.store import EpisodeStore
 from inmp.data.synthetic import SyntheticDataset, draw_world, generate_episode
 from inmp.data.windows import to_frame_xyyaw
@@ -305,9 +305,9 @@ def test_expert_ni_is_the_non_interactive_expert_in_the_loop():
 def test_modes_reach_the_policy_and_are_rejected_where_they_do_not_apply():
     from types import SimpleNamespace
 
-    from fakes import random_batch
     from inmp.closed_loop.modes import apply_planner_mode
     from inmp.lit.baselines import BaselineModule
+    from tests.helpers.fakes import random_batch
 
     with pytest.raises(ValueError, match="privileged reference driver"):
         PolicySpec("expert_ni", perception="gt")
