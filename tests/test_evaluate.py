@@ -454,3 +454,16 @@ def test_wandb_mode_follows_the_training_logger_and_reads_yaml_bools():
     assert wandb_mode(OmegaConf.create({})) == "auto"
     with pytest.raises(EvaluationError, match="wandb=maybe must be one of"):
         wandb_mode(OmegaConf.create({"wandb": "maybe"}))
+
+
+def test_a_result_of_other_seeds_is_kept_not_overwritten(tmp_path):
+    from inmp.evaluate import keep_other_seeds
+
+    path = tmp_path / "eval_yield_prob0.5.json"
+    path.write_text(json.dumps({"status": "completed", "seeds": [31000, 31001, 31002]}))
+    assert keep_other_seeds(path, [31000, 31001, 31002]) is None and path.is_file()  # same seeds
+    aside = keep_other_seeds(path, [32000, 32001])
+    assert aside == tmp_path / "eval_yield_prob0.5.seeds31000-31002.json" and not path.exists()
+    assert json.loads(aside.read_text())["seeds"] == [31000, 31001, 31002]
+    path.write_text(json.dumps({"status": "failed", "seeds": [1, 2]}))
+    assert keep_other_seeds(path, [3, 4]) is None  # a failed record is not a result to keep

@@ -26,7 +26,9 @@ Modes of a learned planner (``inmp.closed_loop.modes``), closed loop:
 Each result goes to ``output_name`` in the checkpoint's run dir (references: the Hydra output
 dir); null: ``eval<suffix>.json``, suffix ``_gt`` / ``_interactive`` / ``_non_interactive`` /
 ``_paired`` for the non-default modes (``modes.output_suffix``), so modes never overwrite each
-other and ``eval.json`` (which ``inmp.report.results`` reads) stays the default mode. Fields:
+other and ``eval.json`` (which ``inmp.report.results`` reads) stays the default mode; a
+completed result of other closed-loop seeds is moved aside to ``<name>.seeds<a>-<b>.json``
+(``keep_other_seeds``), never overwritten. Fields:
 {"status", "error", "kind", "ckpt", "experiment", "perception", "planner_mode" (in effect; a
 paired record: null, see "arms"), "metrics", "episodes", "seeds", "config"} and, paired,
 "arms" {label: {"perception", "planner_mode", "metrics"}} and "paired" (``paired_result``);
@@ -58,7 +60,7 @@ from inmp.jobs.checkpoint import module_from_checkpoint, read_checkpoint, resolv
 from inmp.jobs.config import conf_dir
 from inmp.jobs.eval_logging import MODES as WANDB_MODES
 from inmp.jobs.eval_logging import log_evaluation, wants_wandb
-from inmp.jobs.record import is_completed
+from inmp.jobs.record import is_completed, read_record
 
 MODES = ("open_loop", "closed_loop")
 REFERENCES = ("expert", "expert_ni", "lane_keep")  # closed-loop reference drivers, no checkpoint
@@ -157,6 +159,20 @@ def eval_settings(cfg: DictConfig, modes: list[str]) -> EvalSettings:
         or f"eval{output_suffix(perception, planner_mode, compare, inference)}.json"
     )
     return EvalSettings(perception, planner_mode, compare, str(name), suffix, inference)
+
+
+def keep_other_seeds(path: Path, seeds: list[int] | None) -> Path | None:
+    """A completed result at ``path`` of other closed-loop seeds than ``seeds`` moves aside to
+    ``<name>.seeds<first>-<last>.json`` instead of being overwritten (the same checkpoint and
+    modes on another seed range is another measurement); returns where it went, or None."""
+    old = read_record(path.parent, path.name)
+    if not seeds or old.get("status") != "completed" or old.get("seeds") in (None, list(seeds)):
+        return None
+    first, last = old["seeds"][0], old["seeds"][-1]
+    aside = path.with_name(f"{path.stem}.seeds{first}-{last}.json")
+    path.replace(aside)
+    print(f"[inmp.evaluate] {path.name} held seeds {first}..{last}: kept as {aside}", flush=True)
+    return aside
 
 
 def check_target(ckpt: str, stage: str | None, st: EvalSettings) -> None:
@@ -378,6 +394,8 @@ def evaluate_target(
                 f"in {path}",
                 flush=True,
             )
+        if rec["status"] == "completed":
+            keep_other_seeds(path, rec.get("seeds"))
         tmp = path.with_suffix(".tmp")
         tmp.write_text(json.dumps(_clean(rec), indent=1, default=str))
         tmp.replace(path)
