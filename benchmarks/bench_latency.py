@@ -56,6 +56,7 @@ import cv2
 import numpy as np
 import torch
 import yaml
+from omegaconf import OmegaConf
 
 from inmp.core.grid import BevGrid
 from inmp.data.flow import frame_flow
@@ -245,7 +246,11 @@ def bench_preset(preset: str, repeats: int, device: str = "cpu") -> dict[str, li
 def data_cfg(model: dict) -> dict:
     """The data config a checkpoint of ``model`` would carry (conf/data/synthetic.yaml)."""
     data = yaml.safe_load((conf_dir() / "data" / "synthetic.yaml").read_text())
-    return {**data, "image_size": model["image_size"], "grid": model["grid"], "cache_dir": None}
+    data = {**data, "image_size": model["image_size"], "grid": model["grid"], "cache_dir": None}
+    # the window follows the model (${model.num_past}, ${model.sampler.future})
+    return OmegaConf.to_container(OmegaConf.create({"model": model, "data": data}), resolve=True)[
+        "data"
+    ]
 
 
 def untrained_module(preset: str, use_flow: bool, device: str):

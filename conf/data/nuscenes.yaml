@@ -6,8 +6,8 @@ source: nuscenes
 image_size: ${model.image_size}   # [H, W] the images are resized to (the network preset's)
 grid: ${model.grid}
 window:
-  past: 5
-  future: 8
+  past: ${model.num_past}
+  future: ${model.sampler.future}
   max_agents: 32
   route_points: 20
   route_spacing: 3.0

@@ -7,8 +7,8 @@ cache_dir: ${paths.cache_dir}
 image_size: ${model.image_size}   # [H, W] of the stored camera frames (the network preset's)
 grid: ${model.grid}               # BEV grid of the map raster (inmp.core.grid), as the network's
 window:
-  past: 5                       # T past frames at 2 Hz (t0 - 2 s .. t0)
-  future: 8                     # F future steps at 0.5 s (4 s)
+  past: ${model.num_past}       # T past frames at 2 Hz (t0 - 2 s .. t0): the network's
+  future: ${model.sampler.future}  # F future steps at 0.5 s (4 s): the sampler's horizon
   stride: 1                     # 2 Hz frames between successive windows
   max_agents: 32                # N agents kept (nearest first), padded
   route_points: 40              # P route points (longer than 4 s at 28 m/s, or E_g rewards braking) ...
