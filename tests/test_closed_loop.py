@@ -20,6 +20,7 @@ from inmp.data.windows import to_frame_xyyaw
 from inmp.metrics.closed_loop import ClosedLoopStats
 from inmp.world.expert import ExpertDriver
 from inmp.world.sim import World, WorldConfig
+from tests.helpers.tiny_data import GRID, IMAGE_SIZE, WINDOW
 
 EMPTY_ROAD = dict(
     scenario="highway",
@@ -31,22 +32,13 @@ EMPTY_ROAD = dict(
     duration_s=30.0,
 )
 TINY_DATA = {  # conf/data/synthetic_tiny.yaml, merge only
-    "image_size": [32, 88],
-    "grid": {"x_min": -24.0, "x_max": 24.0, "y_min": -24.0, "y_max": 24.0, "res": 1.5},
+    "image_size": IMAGE_SIZE,
+    "grid": GRID,
     "worlds": [{"scenario": "merge", "duration_s": 8.0, "vehicles": 6, "pedestrians": 2}],
     "world_weights": None,
     "weathers": ["rain_day"],
     "codec": "jpg",
     "jpeg_quality": 90,
-}
-WINDOW = {
-    "past": 5,
-    "future": 8,
-    "stride": 1,
-    "max_agents": 8,
-    "route_points": 20,
-    "route_spacing": 3.0,
-    "agent_margin": 2.0,
 }
 
 

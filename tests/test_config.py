@@ -57,3 +57,12 @@ def test_debug_fast_shortens_the_run(tmp_path):
     cfg = compose(["debug=fast", "data=synthetic_tiny", "model=tiny"], tmp_path)
     assert cfg.trainer.max_steps == 4 and cfg.trainer.limit_val_batches == 2
     check_config(cfg)
+
+
+def test_tiny_data_helper_matches_the_config(tmp_path):
+    from tests.helpers.tiny_data import GRID, IMAGE_SIZE, WINDOW
+
+    cfg = compose(["data=synthetic_tiny", "model=tiny"], tmp_path)
+    OmegaConf.resolve(cfg)
+    assert list(cfg.data.image_size) == IMAGE_SIZE and dict(cfg.data.grid) == GRID
+    assert dict(cfg.data.window) == WINDOW  # past / future follow the model (interpolated)

@@ -254,3 +254,13 @@ def test_local_launcher_runs_a_seed_sweep(tmp_path):
         assert rec["metrics"]["val/loss"] > 0
     logs = list((sweep / ".submitit").glob("*/*_0_log.out"))
     assert len(logs) == 2  # each job went through its own submitit job
+
+
+def test_a_bad_teacher_checkpoint_gets_one_teacher_error(tmp_path):
+    cfg = minimal_cfg(tmp_path)
+    with pytest.raises(T.TeacherError, match=r"teacher.ckpt=.*missing.ckpt does not exist; use"):
+        T.check_teacher_checkpoint(tmp_path / "missing.ckpt", cfg)
+    bad = tmp_path / "bad.ckpt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(T.TeacherError, match=r"teacher.ckpt=.*bad.ckpt cannot be read"):
+        T.check_teacher_checkpoint(bad, cfg)

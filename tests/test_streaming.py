@@ -18,21 +18,14 @@ from inmp.model.inmp import build_inmp
 from inmp.model.streaming import OutOfOrderFrames, StreamingBev, batch_frame_keys, streamed
 from inmp.world.expert import ExpertDriver
 from inmp.world.sim import World, WorldConfig
+from tests.helpers.tiny_data import GRID, IMAGE_SIZE, WINDOW
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 WORLD = {"scenario": "merge", "duration_s": 8.0, "vehicles": 6, "pedestrians": 2}
 DATA = {  # conf/data/synthetic_tiny.yaml's image size, grid and window
-    "image_size": [32, 88],
-    "grid": {"x_min": -24.0, "x_max": 24.0, "y_min": -24.0, "y_max": 24.0, "res": 1.5},
-    "window": {
-        "past": 5,
-        "future": 8,
-        "stride": 1,
-        "max_agents": 8,
-        "route_points": 20,
-        "route_spacing": 3.0,
-        "agent_margin": 2.0,
-    },
+    "image_size": IMAGE_SIZE,
+    "grid": GRID,
+    "window": WINDOW,
     "synthetic": {"weathers": ["rain_day"], "codec": "jpg", "jpeg_quality": 90},
 }
 PLANNER = {"mode": "interactive", "lbp_iters": 5, "lbp_damping": 0.5}

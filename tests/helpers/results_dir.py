@@ -10,6 +10,7 @@ from pathlib import Path
 
 from inmp.report.results import variant_of
 from inmp.report.tables import VARIANT_TOGGLES
+from tests.helpers.tiny_data import GRID, IMAGE_SIZE, WINDOW
 
 # SR per seed 0, 1, 2 of each experiment of the closed-loop sweep.
 SR = {
@@ -28,17 +29,9 @@ def data_config(cache_dir: Path) -> dict:
         "_target_": "inmp.data.InmpDataModule",
         "source": "synthetic",
         "cache_dir": str(cache_dir),
-        "image_size": [32, 88],
-        "grid": {"x_min": -24.0, "x_max": 24.0, "y_min": -24.0, "y_max": 24.0, "res": 1.5},
-        "window": {
-            "past": 5,
-            "future": 8,
-            "stride": 1,
-            "max_agents": 8,
-            "route_points": 20,
-            "route_spacing": 3.0,
-            "agent_margin": 2.0,
-        },
+        "image_size": IMAGE_SIZE,
+        "grid": GRID,
+        "window": WINDOW,
         "flow": False,
         "batch_size": 2,
         "num_workers": 0,

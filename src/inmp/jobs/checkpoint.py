@@ -68,13 +68,23 @@ def run_dir_of(ckpt: Path) -> Path:
     return ckpt.parent.parent if ckpt.parent.name == "checkpoints" else ckpt.parent
 
 
+def best_or_last(ckpt_dir: Path) -> Path:
+    """The newest ``best-*.ckpt`` in ``ckpt_dir``, else ``last.ckpt``; CheckpointError if neither
+    exists (never ``crash.ckpt``)."""
+    best = sorted(ckpt_dir.glob("best-*.ckpt"), key=lambda p: p.stat().st_mtime)
+    if best:
+        return best[-1]
+    last = ckpt_dir / "last.ckpt"
+    if last.is_file():
+        return last
+    raise CheckpointError(f"no best-*.ckpt or last.ckpt under {ckpt_dir}")
+
+
 def best_checkpoint(run_dir: Path) -> Path:
     """The run's best checkpoint (newest ``best-*.ckpt``), else ``last.ckpt``."""
-    from inmp.jobs.teacher import TeacherError, best_or_last
-
     try:
         return best_or_last(run_dir / "checkpoints")
-    except TeacherError:
+    except CheckpointError:
         raise CheckpointError(
             f"ckpt={run_dir} is a run dir without checkpoints/best-*.ckpt or "
             "checkpoints/last.ckpt; did its training finish?"

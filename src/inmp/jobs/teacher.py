@@ -21,10 +21,10 @@ import shlex
 from collections.abc import Callable
 from pathlib import Path
 
-import torch
 from filelock import FileLock
 from omegaconf import DictConfig, OmegaConf, open_dict
 
+from inmp.jobs.checkpoint import CheckpointError, best_or_last, read_checkpoint
 from inmp.jobs.config import conf_dir
 from inmp.jobs.record import RECORD_FILE, read_record
 
@@ -143,7 +143,7 @@ def resolve_teacher(cfg: DictConfig, train: Callable[[DictConfig], dict] | None 
             raise TeacherError(f"teacher.ckpt=auto: no finished teacher in {tdir}, and no train")
         log.info("training the teacher once into %s", tdir)
         train(tcfg)
-        path = best_or_last(tdir / "checkpoints")
+        path = _teacher_checkpoint(tdir)
         (tdir / DONE_FILE).write_text(json.dumps({"ckpt": str(path), "key": tdir.name}))
         return path
 
@@ -206,37 +206,32 @@ def _finished_teacher(tdir: Path) -> Path | None:
             f"key is {teacher_key(run_cfg)}, not {tdir.name}); move {tdir} away and train it "
             "again with the same data / model / planner / optim / trainer.max_steps overrides"
         )
-    path = best_or_last(tdir / "checkpoints")
+    path = _teacher_checkpoint(tdir)
     done.write_text(json.dumps({"ckpt": str(path), "key": tdir.name}))
     log.info("adopting the finished teacher run %s", tdir)
     return path
 
 
-def best_or_last(ckpt_dir: Path) -> Path:
-    """The newest ``best-*.ckpt`` in ``ckpt_dir``, else ``last.ckpt``."""
-    best = sorted(ckpt_dir.glob("best-*.ckpt"), key=lambda p: p.stat().st_mtime)
-    if best:
-        return best[-1]
-    last = ckpt_dir / "last.ckpt"
-    if last.is_file():
-        return last
-    raise TeacherError(f"teacher training wrote no checkpoint under {ckpt_dir}")
+def _teacher_checkpoint(tdir: Path) -> Path:
+    """The best (else last) checkpoint a teacher run left in ``tdir``."""
+    try:
+        return best_or_last(tdir / "checkpoints")
+    except CheckpointError:
+        raise TeacherError(
+            f"teacher training wrote no checkpoint under {tdir}/checkpoints"
+        ) from None
 
 
 def check_teacher_checkpoint(path: Path, cfg: DictConfig) -> None:
     """One clear error if ``path`` is not a TeacherModule checkpoint fitting this student."""
-    if not path.is_file():
-        raise TeacherError(
-            f"teacher.ckpt={path} does not exist; use teacher.ckpt=auto to train one, or the "
-            "path of a checkpoints/*.ckpt written by experiment=inmp_t"
-        )
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:  # corrupt or not a torch file
+        ckpt = read_checkpoint(path)
+    except CheckpointError as exc:  # missing, corrupt, or not from python -m inmp.train
         raise TeacherError(
-            f"teacher.ckpt={path} cannot be read ({exc}); retrain with teacher.ckpt=auto"
-        )
-    hp = ckpt.get("hyper_parameters", {}).get("cfg", {})
+            f"teacher.{str(exc).split(';')[0]}; use teacher.ckpt=auto to train one, or the path "
+            "of a checkpoints/*.ckpt written by experiment=inmp_t"
+        ) from None
+    hp = ckpt["hyper_parameters"]["cfg"]
     if hp.get("stage") != "teacher":
         raise TeacherError(
             f"teacher.ckpt={path} is a {hp.get('stage', 'unknown')!r} checkpoint, not a teacher "
