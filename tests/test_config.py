@@ -66,3 +66,16 @@ def test_tiny_data_helper_matches_the_config(tmp_path):
     OmegaConf.resolve(cfg)
     assert list(cfg.data.image_size) == IMAGE_SIZE and dict(cfg.data.grid) == GRID
     assert dict(cfg.data.window) == WINDOW  # past / future follow the model (interpolated)
+
+
+def test_conf_dir_names_the_editable_install_when_conf_is_missing(tmp_path, monkeypatch):
+    from inmp.jobs.config import conf_dir
+
+    real = conf_dir()
+    assert (real / "train.yaml").is_file() and real.parent.joinpath("src").is_dir()
+    monkeypatch.setenv("INMP_CONF_DIR", str(tmp_path))  # what a non-editable install sees
+    with pytest.raises(ConfigError, match=r"pip install -e \.") as err:
+        conf_dir()
+    assert str(tmp_path) in str(err.value) and "INMP_CONF_DIR" in str(err.value)
+    monkeypatch.setenv("INMP_CONF_DIR", str(real))
+    assert conf_dir() == real

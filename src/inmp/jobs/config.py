@@ -28,16 +28,16 @@ _REPO_CONF = Path(__file__).resolve().parents[3] / "conf"
 
 
 def conf_dir() -> Path:
-    """The config tree: ``$INMP_conf_dir()``, else the repository's ``conf/`` beside ``src/``.
+    """The config tree: ``$INMP_CONF_DIR``, else the repository's ``conf/`` beside ``src/``.
 
     A non-editable ``pip install .`` copies the package without conf/; it then fails here,
     naming the fix, instead of inside Hydra."""
-    env = os.environ.get("INMP_conf_dir()")
+    env = os.environ.get("INMP_CONF_DIR")
     path = Path(env).expanduser() if env else _REPO_CONF
     if not (path / "train.yaml").is_file():
         raise ConfigError(
             f"no inmp config tree at {path} (train.yaml missing): install the repository "
-            "editable (pip install -e .) so that its conf/ is found, or set INMP_conf_dir() to a "
+            "editable (pip install -e .) so that its conf/ is found, or set INMP_CONF_DIR to a "
             "copy of the repository's conf/"
         )
     return path
