@@ -18,17 +18,9 @@ from inmp.model.inmp import build_inmp
 from inmp.model.streaming import OutOfOrderFrames, StreamingBev, batch_frame_keys, streamed
 from inmp.world.expert import ExpertDriver
 from inmp.world.sim import World, WorldConfig
-from tests.helpers.tiny_data import GRID, IMAGE_SIZE, WINDOW
+from tests.helpers.tiny_model import DATA, PLANNER, WORLD, tiny_student
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
-WORLD = {"scenario": "merge", "duration_s": 8.0, "vehicles": 6, "pedestrians": 2}
-DATA = {  # conf/data/synthetic_tiny.yaml's image size, grid and window
-    "image_size": IMAGE_SIZE,
-    "grid": GRID,
-    "window": WINDOW,
-    "synthetic": {"weathers": ["rain_day"], "codec": "jpg", "jpeg_quality": 90},
-}
-PLANNER = {"mode": "interactive", "lbp_iters": 5, "lbp_damping": 0.5}
 STEPS = range(0, 40, 5)  # 2 Hz planning steps 0 .. 35: the padded start and the full window
 
 
@@ -221,25 +213,6 @@ def test_streamed_block_swaps_encode_for_one_call_and_needs_frame_keys(windows):
         net(shuffled)
     with pytest.raises(RuntimeError, match="inference-only"):
         StreamingBev(tiny_net(False).encoder.train())(*[None] * 7)
-
-
-def tiny_student():
-    """An untrained StudentModule of the tiny preset (no teacher), its F_b scaled as tiny_net's."""
-    from inmp.lit.modules import StudentModule
-
-    loss = yaml.safe_load((CONF / "loss" / "default.yaml").read_text())
-    cfg = {
-        "model": {**yaml.safe_load((CONF / "model" / "tiny.yaml").read_text()), "use_flow": False},
-        "planner": PLANNER,
-        "seed": 0,
-        "loss": {**loss, "do": False, "dp": False, "df": False},
-        "optim": {"lr": 1e-4, "weight_decay": 0.0, "scheduler": "none"},
-        "trainer": {"max_steps": 1},
-    }
-    torch.manual_seed(0)
-    module = StudentModule(cfg).eval()
-    module.net.encoder.temporal.net[-1].weight.data.mul_(50.0)
-    return module
 
 
 def test_the_closed_loop_streams_by_default_and_drives_as_the_full_recompute():

@@ -1,7 +1,8 @@
 """Evaluation modes of a learned planner: what it perceives and which planner cost it uses.
 
 - perception: ``learned`` (the network's own detections, the benchmark) | ``gt`` (the GT
-  agents' exact present state, futures unknown: separates planning from detection errors);
+  agents' exact present state, futures unknown: separates planning from detection errors) |
+  ``tracked`` (the network's detections through ``inmp.closed_loop.tracking.BevTracker``);
 - planner mode: ``None`` (the checkpoint's own, ``planner.mode`` of its training config) |
   ``interactive`` (f_I, eq. 13) | ``non_interactive`` (f_NI): the inference-time cost only, so
   one checkpoint can be driven both ways;
@@ -18,7 +19,7 @@ Light on purpose (no torch import): ``inmp.evaluate`` checks its config with it 
 
 from __future__ import annotations
 
-PERCEPTIONS = ("learned", "gt")
+PERCEPTIONS = ("learned", "gt", "tracked")
 PLANNER_MODES = ("interactive", "non_interactive")
 INFERENCE_KEYS = ("yield_prob", "score_thresh", "goal_weight", "safety_weight")
 
@@ -28,7 +29,8 @@ def check_perception(value) -> str:
     if value not in PERCEPTIONS:
         raise ValueError(
             f"perception={value!r} must be one of {PERCEPTIONS} (learned: the "
-            "network's detections; gt: the GT agents' present state, no future)"
+            "network's detections; gt: the GT agents' present state, no future; tracked: the "
+            "network's detections through a BEV tracker over replans)"
         )
     return str(value)
 
@@ -96,7 +98,8 @@ def output_suffix(
     then ``_gt``, ``_interactive`` / ``_non_interactive``, one ``_<key><value>`` per inference
     override and ``_paired`` (both modes), in that order, e.g. ``eval_gt_non_interactive.json``,
     ``eval_yield_prob0.5_paired.json``."""
-    parts = ["gt"] if check_perception(perception) == "gt" else []
+    perception = check_perception(perception)
+    parts = [perception] if perception != "learned" else []
     mode = check_planner_mode(planner_mode)
     if mode is not None:
         parts.append(mode)

@@ -64,7 +64,7 @@ class LiveObserver:
 
     def __init__(self, data_cfg: dict, weather: str = "clear_day", perception: str = "learned"):
         self.perception = check_perception(perception)
-        self._blanked = _FUTURE + (_PRESENT_GT if self.perception == "learned" else ())
+        self._blanked = _FUTURE + (_PRESENT_GT if self.perception != "gt" else ())
         self.window = WindowConfig(**(data_cfg.get("window") or {}))
         self.grid = BevGrid(**data_cfg["grid"])
         h, w = (int(s) for s in data_cfg["image_size"])

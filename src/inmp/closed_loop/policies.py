@@ -45,7 +45,9 @@ from inmp.closed_loop.modes import (
     check_planner_mode,
 )
 from inmp.closed_loop.observation import LiveObserver
+from inmp.closed_loop.tracking import BevTracker, BevTrackerConfig, ego_to_world, world_to_ego
 from inmp.core.sample import collate
+from inmp.model.detection import Detections
 from inmp.model.inmp import InmpNet
 from inmp.model.streaming import StreamingBev, streamed
 from inmp.world.expert import ExpertDriver, LaneKeepingPolicy
@@ -156,6 +158,7 @@ class NetworkPolicy(Policy):
         planner_mode: str | None = None,
         streaming: bool = True,
         inference=None,
+        tracking: BevTrackerConfig | None = None,
     ):
         self.perception = check_perception(perception)
         self.planner_mode = apply_planner_mode(module, planner_mode)  # the mode in effect
@@ -171,6 +174,7 @@ class NetworkPolicy(Policy):
         self.plan_dt = float(sampler.get("dt", 0.5))
         net = getattr(module, "net", None)
         self.stream = StreamingBev(net.encoder) if streaming and isinstance(net, InmpNet) else None
+        self.mot = BevTracker(tracking) if self.perception == "tracked" else None
 
     def reset(self, world: World) -> None:
         super().reset(world)
@@ -185,6 +189,8 @@ class NetworkPolicy(Policy):
             self.data_cfg, episode_weather(self.weathers, world.seed), self.perception
         )
         self.tracker = PlanTracker(self.tracker_cfg, world.dt)
+        if self.mot is not None:
+            self.mot.reset()
         self.last: dict = {}
         if self.stream is not None:
             self.stream.reset()  # also keyed by episode; an explicit reset costs nothing
@@ -202,7 +208,9 @@ class NetworkPolicy(Policy):
         batch = collate([sample]).to(self.device)
         t = time.perf_counter()
         with streamed(self.module.net, self.stream) if self.stream is not None else nullcontext():
-            out = self.module.plan(batch, perception=self.perception)
+            out = self.module.plan(
+                batch, perception=self.perception, **self._tracked(world.ego_state()[:3], world.t)
+            )
         plan = out["ego_plan"][0].double().cpu().numpy()
         net = time.perf_counter() - t
         self.net_times.append(net)
@@ -213,6 +221,36 @@ class NetworkPolicy(Policy):
         pose = world.ego_state()[:3]
         self.tracker.set_plan(plan, pose, world.t, self.plan_dt)
         self.last = {"pose": pose, "out": {k: v[0].cpu() for k, v in out.items()}}
+
+    def _tracked(self, pose: np.ndarray, t: float) -> dict:
+        """``module.plan``'s tracker argument for perception=tracked ({} otherwise): detections of
+        one sample (t0 ego frame) in, the confirmed tracks of this episode (same frame) out."""
+        if self.mot is None:
+            return {}
+
+        def track(d: Detections) -> Detections:
+            v = d.valid[0].cpu().numpy()
+            boxes = ego_to_world(d.boxes[0].double().cpu().numpy()[v], pose)
+            scores, cls = d.scores[0].cpu().numpy()[v], d.cls[0].cpu().numpy()[v]
+            keep = self.mot.update(boxes, scores, cls, t)
+            n, dev = max(len(keep), 1), d.boxes.device  # D >= 1 keeps the shapes non-empty
+            out = Detections(
+                torch.zeros(1, n, 7, device=dev),
+                torch.zeros(1, n, device=dev),
+                torch.zeros(1, n, dtype=torch.long, device=dev),
+                torch.zeros(1, n, dtype=torch.bool, device=dev),
+            )
+            k = len(keep)
+            out.boxes[0, :k] = torch.as_tensor(world_to_ego(self.mot.boxes[keep], pose)).to(
+                out.boxes
+            )
+            out.scores[0, :k] = torch.as_tensor(self.mot.score[keep]).to(out.scores)
+            out.cls[0, :k] = torch.as_tensor(self.mot.cls[keep]).to(out.cls)
+            out.valid[0, :k] = True
+            return out
+
+        track.birth_score = self.mot.cfg.birth_score
+        return {"tracker": track}
 
     def overlay(self) -> dict:
         if not self.last:

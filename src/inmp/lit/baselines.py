@@ -117,8 +117,8 @@ class BaselineModule(L.LightningModule):
 
         perception (learned | gt) is accepted for ``InmpModule.plan``'s API and otherwise
         ignored: a baseline plans from cameras and ego state, never from actors."""
-        if perception not in ("learned", "gt"):
-            raise ValueError(f"perception={perception!r} must be learned or gt")
+        if perception not in ("learned", "gt", "tracked"):
+            raise ValueError(f"perception={perception!r} must be learned, gt or tracked")
         return {"ego_plan": with_headings(self(batch))}
 
     # Adam + warm-up / cosine from cfg["optim"], exactly as the main model trains.

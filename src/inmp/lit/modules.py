@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import zlib
+from collections.abc import Callable
 
 import lightning as L
 import torch
@@ -196,7 +197,9 @@ class InmpModule(L.LightningModule):
 
     # --- inference (closed loop, evaluation) -------------------------------------------
     @torch.no_grad()
-    def plan(self, batch: Batch, perception: str = "learned") -> dict[str, torch.Tensor]:
+    def plan(
+        self, batch: Batch, perception: str = "learned", tracker: Callable | None = None
+    ) -> dict[str, torch.Tensor]:
         """One planning step at inference: ``ego_plan`` [B, F, 3] (tau_0*, t0 ego frame) plus
         ``boxes`` / ``scores`` / ``cls`` / ``valid`` of the detections and ``predictions``
         [B, N, F, 3] of the actors planned against (``actor_boxes`` [B, N, 7]). The candidates
@@ -204,7 +207,9 @@ class InmpModule(L.LightningModule):
 
         perception: ``learned`` plans against the network's own detections; ``gt`` against
         the batch's GT agents (exact present state; their futures must not be in the batch)
-        and skips detection: the boxes returned are then the GT agents'."""
+        and skips detection: the boxes returned are then the GT agents'; ``tracked`` hands the
+        detections (score >= ``tracker.birth_score``) to ``tracker(detections) -> detections``
+        (``inmp.closed_loop.tracking``) and plans against what it returns."""
         gen = self._generator(batch)
         if perception == "learned":
             out = self.net(batch, generator=gen)
@@ -216,8 +221,16 @@ class InmpModule(L.LightningModule):
             )
             boxes, cls, valid = batch.agent_boxes, batch.agent_cls, batch.agent_valid
             scores = valid.to(boxes.dtype)
+        elif perception == "tracked":
+            if tracker is None:
+                raise ValueError("perception=tracked needs a tracker (NetworkPolicy makes one)")
+            F_b = self.net.encode(batch)
+            d = tracker(self.net.detect(*self.net.head(F_b), score_thresh=tracker.birth_score))
+            nodes = self.net.detection_nodes(batch, d)
+            out = self.net(batch, nodes=nodes, run_detection=False, generator=gen, F_b=F_b)
+            boxes, scores, cls, valid = d.boxes, d.scores, d.cls, d.valid
         else:
-            raise ValueError(f"perception={perception!r} must be learned or gt")
+            raise ValueError(f"perception={perception!r} must be learned, gt or tracked")
         actor_boxes = gather_rows(boxes, out.nodes.source.clamp_min(0))
         return {
             "ego_plan": out.ego_plan,
