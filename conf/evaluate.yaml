@@ -21,7 +21,8 @@ experiment_name: eval
 ckpt: ???
 device: cpu                 # cpu | cuda
 # learned: the network plans against its own detections (the benchmark) | gt: against the GT
-# agents' present state (boxes, classes, past tracks; every future stays hidden). Closed loop;
+# agents' present state (boxes, classes, past tracks; every future stays hidden) | tracked: its
+# detections through a BEV tracker over replans (inmp.closed_loop.tracking). Closed loop;
 # open loop only records it (its validation already logs the GT-actor planner's metrics).
 perception: learned
 # null: the checkpoint's own planner (planner.mode of its training) | interactive (f_I) |

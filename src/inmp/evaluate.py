@@ -12,11 +12,13 @@ closed-loop reference: ``expert`` (the privileged ExpertDriver), ``expert_ni`` (
 ``interactive=False``: treats every car as non-cooperative) or ``lane_keep``.
 
 Modes of a learned planner (``inmp.closed_loop.modes``), closed loop:
-- ``perception=learned|gt``: its own detections (the benchmark) or the GT agents' present
-  state (no future); open loop only records it (validation already logs the GT-actor metrics);
+- ``perception=learned|gt|tracked``: its own detections (the benchmark), the GT agents'
+  present state (no future), or its detections through a BEV tracker over replans
+  (``inmp.closed_loop.tracking``); open loop only records it (validation already logs the
+  GT-actor metrics);
 - ``planner_mode=null|interactive|non_interactive``: the checkpoint's own planner or f_I / f_NI
   set after loading (open and closed loop; an error for the baselines, which have none);
-- ``inference.yield_prob|score_thresh|goal_weight=...``: inference knobs of the
+- ``inference.yield_prob|score_thresh|goal_weight|safety_weight=...``: inference knobs of the
   trained net (``modes.apply_inference``: f_I's hedge pi, the detection threshold, the fixed
   eval-mode w_g), open and closed loop; INMP checkpoints only;
 - ``closed_loop.compare_modes=true`` (eval=closed_loop): both planner modes on identical seeds
