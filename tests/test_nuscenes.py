@@ -303,6 +303,10 @@ def test_hydra_config_builds_the_datamodule(root, monkeypatch):
                 "nuscenes.version=v1.0-mini",
                 "image_size=[48,80]",
                 "window.max_agents=8",
+                # the data group alone: what it takes from the model group (image size, grid,
+                # past frames, future steps) is given here
+                "window.past=5",
+                "window.future=8",
                 "grid={x_min:-24.0,x_max:24.0,y_min:-24.0,y_max:24.0,res:1.5}",
                 "batch_size=2",
                 "num_workers=0",
