@@ -277,7 +277,9 @@ def test_gt_perception_keeps_the_present_ground_truth_and_blanks_every_future(st
         assert int(c) == int(ag["cls"][k])
     # the learned-perception observer of the same history blanks all of it
     assert not bool(blind.sample(world).agent_valid.any())
-    with pytest.raises(ValueError, match=r"perception='radar' must be one of \('learned', 'gt'\)"):
+    with pytest.raises(
+        ValueError, match=r"perception='radar' must be one of \('learned', 'gt', 'tracked'\)"
+    ):
         LiveObserver(data_cfg, weather, perception="radar")
 
 

@@ -334,7 +334,10 @@ def test_bad_inputs_raise_one_clear_error(tmp_path):
         ("ckpt=expert eval=open_loop", "use eval=closed_loop"),
         ("ckpt=expert closed_loop.replan_hz=3", "replan_hz=3 must divide"),
         ("ckpt=expert closed_loop.episodes=0", "episodes=0 must be >= 1"),
-        ("ckpt=expert perception=lidar", r"perception='lidar' must be one of \('learned', 'gt'\)"),
+        (
+            "ckpt=expert perception=lidar",
+            r"perception='lidar' must be one of \('learned', 'gt', 'tracked'\)",
+        ),
         (
             "ckpt=expert planner_mode=greedy",
             r"planner_mode='greedy' must be null .* \('interactive', "

@@ -133,7 +133,7 @@ def test_closed_loop_metrics_carry_the_wilson_interval_of_sr():
 def test_output_suffix_keeps_every_mode_apart():
     names = {
         (p, m, c): f"eval{output_suffix(p, m, c)}.json"
-        for p in ("learned", "gt")
+        for p in ("learned", "gt", "tracked")
         for m in (None, "interactive", "non_interactive")
         for c in (False, True)
         if not (m and c)
@@ -142,8 +142,11 @@ def test_output_suffix_keeps_every_mode_apart():
     assert names[("gt", None, False)] == "eval_gt.json"
     assert names[("learned", "non_interactive", False)] == "eval_non_interactive.json"
     assert names[("gt", None, True)] == "eval_gt_paired.json"
+    assert names[("tracked", "interactive", False)] == "eval_tracked_interactive.json"
     assert len(set(names.values())) == len(names)
-    with pytest.raises(ValueError, match=r"perception='lidar' must be one of \('learned', 'gt'\)"):
+    with pytest.raises(
+        ValueError, match=r"perception='lidar' must be one of \('learned', 'gt', 'tracked'\)"
+    ):
         output_suffix("lidar")
     with pytest.raises(ValueError, match="planner_mode='fni' must be null"):
         output_suffix("learned", "fni")
