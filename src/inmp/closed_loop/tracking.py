@@ -26,7 +26,7 @@ from inmp.data.windows import to_frame, to_frame_xyyaw
 
 @dataclass(frozen=True)
 class BevTrackerConfig:
-    """Knobs of ``BevTracker`` (see the module docstring); ``closed_loop.tracking`` in config."""
+    """Knobs of ``BevTracker`` (see the module docstring); ``NetworkPolicy(tracking=...)``."""
 
     birth_score: float = 0.15
     confirm_score: float = 0.3
