@@ -32,9 +32,13 @@ sampler:
 # closed loop; null: the learned one). Trained at 1, w_g stays ~1 and the SDV leaves the ramp's
 # bend (1.7 % SR, 97 % off road); run at 10 the same weights finish 52.5 % (n = 40,
 # bench_goal_weight.py). Trained from 10, E_a learns to crawl against it: 0 % SR, 62.5 %
-# timeouts, mean speed 9 m/s (n = 40, seeds 30000-30039).
+# timeouts, mean speed 9 m/s (n = 40, seeds 30000-30039). With the hedged planner (yield_prob
+# 0.5) 10 pushes the SDV into the main lane at the ramp's end: main job C weights, paired on the
+# same seeds, w_g 10 -> 3: SR 70.0 -> 87.5 %, collisions 27.5 -> 10.0 % (seeds 31000-31039, b 9,
+# c 2, p 0.065); 62.5 -> 75.0 %, 27.5 -> 20.0 % (32000-32039, b 11, c 6, p 0.33); main job D
+# weights (31000-31039): 55.0 -> 82.5 %, collisions 35.0 -> 17.5 % (b 12, c 1, p 0.0034).
 goal_weight: 1.0
-eval_goal_weight: 10.0
+eval_goal_weight: 3.0
 # velocities regressed as v / 10 (raw m/s were 91 % of the initial L_OR)
 anchors:
   vel_scale: 10.0
