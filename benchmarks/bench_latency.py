@@ -60,14 +60,14 @@ from omegaconf import OmegaConf
 
 from inmp.core.grid import BevGrid
 from inmp.data.flow import frame_flow
-from inmp.jobs.config import conf_dir
+from inmp.jobs.config import conf_dir, group_config
+from inmp.jobs.schema import build_net
 from inmp.model.detection import detect
-from inmp.model.inmp import build_inmp
 from inmp.model.planner import plan
 from inmp.model.streaming import StreamingBev, streamed
 
 ROOT = Path(__file__).resolve().parents[1]
-PLANNER = {"mode": "interactive", "lbp_iters": 5, "lbp_damping": 0.5}
+PLANNER = group_config("planner", "interactive")
 
 
 def _random_batch():
@@ -83,16 +83,14 @@ random_batch = _random_batch()
 
 
 def model_cfg(preset: str, use_flow: bool) -> dict:
-    cfg = yaml.safe_load((conf_dir() / "model" / f"{preset}.yaml").read_text())
-    cfg["use_flow"] = use_flow
-    return cfg
+    return group_config("model", preset, {"bev": {"use_flow": use_flow}})
 
 
 def make_batch(cfg: dict, B: int, flow: bool, seed: int = 0):
     """A contract-valid random batch with more GT agents than ``max_actors`` (all N slots used)."""
-    grid = BevGrid(**cfg["grid"])
+    grid = BevGrid(**{k: v for k, v in cfg["bev"]["grid"].items() if k != "_target_"})
     return random_batch(
-        B, cfg["image_size"], grid.shape, N=cfg["max_actors"] + 4, flow=flow, seed=seed
+        B, cfg["bev"]["image_size"], grid.shape, N=cfg["max_actors"] + 4, flow=flow, seed=seed
     ).validate()
 
 
@@ -198,8 +196,8 @@ def bench_preset(preset: str, repeats: int, device: str = "cpu") -> dict[str, li
     """Seconds of the student / teacher parts, full and streaming (``s_`` keys), in each of
     ``repeats`` alternating runs."""
     torch.manual_seed(0)
-    student = build_inmp(model_cfg(preset, False), PLANNER).to(device).eval()
-    teacher = build_inmp(model_cfg(preset, True), PLANNER).to(device).eval()
+    student = build_net(model_cfg(preset, False), PLANNER).to(device).eval()
+    teacher = build_net(model_cfg(preset, True), PLANNER).to(device).eval()
     cfg = model_cfg(preset, False)
     batch = make_batch(cfg, 1, flow=False).to(device)
     tbatch = make_batch(cfg, 1, flow=True).to(device)
@@ -246,8 +244,8 @@ def bench_preset(preset: str, repeats: int, device: str = "cpu") -> dict[str, li
 def data_cfg(model: dict) -> dict:
     """The data config a checkpoint of ``model`` would carry (conf/data/synthetic.yaml)."""
     data = yaml.safe_load((conf_dir() / "data" / "synthetic.yaml").read_text())
-    data = {**data, "image_size": model["image_size"], "grid": model["grid"], "cache_dir": None}
-    # the window follows the model (${model.num_past}, ${model.sampler.future})
+    data = {**data, "cache_dir": None}
+    # image size, grid and window follow the model (${model.bev.image_size}, ...)
     return OmegaConf.to_container(OmegaConf.create({"model": model, "data": data}), resolve=True)[
         "data"
     ]

@@ -56,7 +56,7 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     grid = BevGrid()
     state, size, valid, route, g = scene(args.N, args.spread, 0)
-    sampler = TrajectorySampler(K=args.K, F=8)
+    sampler = TrajectorySampler(num_candidates=args.K, future=8)
     unary_net = UnaryEnergy(args.bev_ch, grid, F=8, hidden=128).eval()
     safety = SafetyEnergy(d_safe=1.0)
     F_b = torch.randn(1, args.bev_ch, *grid.shape)

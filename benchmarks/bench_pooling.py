@@ -19,9 +19,10 @@ import time
 
 import torch
 
+from inmp.jobs.config import group_config
+from inmp.jobs.schema import build
 from inmp.model.bev import (
     BevEncoder,
-    bev_preset,
     depth_bins,
     frustum_to_ego,
     make_frustum,
@@ -50,6 +51,11 @@ class QuickCumsum(torch.autograd.Function):
         back = torch.cumsum(kept, 0)
         back[kept] -= 1
         return gradx[back], None, None
+
+
+def bev_config(preset: str):
+    """The BevConfig of ``conf/model/<preset>.yaml``."""
+    return build(group_config("model", preset)["bev"])
 
 
 def lss_pool(x: torch.Tensor, cells: torch.Tensor, num_cells: int, presorted=None) -> torch.Tensor:
@@ -109,7 +115,7 @@ def _time_interleaved(fns: dict, reps: int) -> dict[str, tuple[float, float]]:
 
 
 def bench_pooling(frames: int, reps: int, channels: int = 64) -> None:
-    cfg = bev_preset("paper")
+    cfg = bev_config("paper")
     X, Y = cfg.grid.shape
     K, c2e = paper_rig(1)
     frustum = make_frustum(cfg.image_size, cfg.feat_size, depth_bins(*cfg.depth))
@@ -202,7 +208,7 @@ def memory_one(preset: str, batch: int) -> None:
     is what one (cold) fwd + bwd adds; torch's CPU allocator has no peak statistics.
     """
     torch.manual_seed(0)
-    cfg = bev_preset(preset)
+    cfg = bev_config(preset)
     enc = BevEncoder(cfg)
     T, (H, W) = cfg.num_past, cfg.image_size
     K, c2e = paper_rig(batch)

@@ -67,8 +67,8 @@ def main() -> None:
     data = OmegaConf.to_container(cfg.data, resolve=False)
     data.update(
         cache_dir=str(conf_dir().parent / ".cache" / "inmp"),
-        image_size=list(cfg.model.image_size),
-        grid=OmegaConf.to_container(cfg.model.grid),
+        image_size=list(cfg.model.bev.image_size),
+        grid=OmegaConf.to_container(cfg.data.grid, resolve=True),
     )
     _, batch = validation_batch(data, size=args.batch)
     mcfg = {
@@ -82,7 +82,7 @@ def main() -> None:
         **mcfg,
         "model": {
             **mcfg["model"],
-            "bev": {**(mcfg["model"].get("bev") or {}), "channels_last": True},
+            "bev": {**mcfg["model"]["bev"], "channels_last": True},
         },
     }
     module_cl = InmpModule(mcfg_cl)

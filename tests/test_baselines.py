@@ -48,7 +48,10 @@ def job_cfg(name: str, **baseline) -> dict:
         }
         if name != "ego_mlp"
         else {"name": name, "hidden": 32, "loss": "l1", **baseline},
-        "model": {"image_size": list(IMG), "num_past": T, "sampler": {"future": F, "dt": 0.5}},
+        "model": {
+            "bev": {"image_size": list(IMG), "num_past": T},
+            "sampler": {"future": F, "dt": 0.5},
+        },
         "optim": {"lr": 1e-3, "scheduler": "none"},
         "trainer": {"max_steps": 10},
         "seed": 0,
@@ -163,7 +166,7 @@ def test_bad_configs_name_the_key():
     with pytest.raises(ValueError, match="baseline.loss"):
         BaselineModule(job_cfg("cil", loss="l3"))
     wrong = random_batch(1, (64, 176), MAP, T=T, F=F)
-    with pytest.raises(ValueError, match="model.image_size"):
+    with pytest.raises(ValueError, match="model.bev.image_size"):
         BaselineModule(job_cfg("cil")).plan(wrong)
 
 

@@ -14,12 +14,12 @@ from inmp.model.backbones import FusedEncoder, WeightsError
 from inmp.model.bev import (
     BevEncoder,
     LiftSplat,
-    bev_preset,
     depth_bins,
     points_to_cells,
     splat,
 )
 from inmp.model.temporal import warp_to_t0
+from tests.helpers.tiny_model import bev_config
 
 # OpenCV camera (x right, y down, z forward) -> ego (x forward, y left, z up), looking along +x.
 R_FRONT = torch.tensor([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
@@ -199,7 +199,7 @@ def _inputs(cfg, B=1, flow=False, seed=0):
 
 def test_tiny_forward_backward_reaches_image_backbone():
     torch.manual_seed(0)
-    cfg = bev_preset("tiny")
+    cfg = bev_config("tiny")
     enc = BevEncoder(cfg)
     x = _inputs(cfg)
     out = enc(**x)
@@ -212,8 +212,8 @@ def test_tiny_forward_backward_reaches_image_backbone():
 
 def test_flow_path_concatenates_and_is_required():
     torch.manual_seed(0)
-    student = BevEncoder(bev_preset("tiny", num_past=2)).eval()
-    teacher = BevEncoder(bev_preset("tiny", num_past=2, use_flow=True)).eval()
+    student = BevEncoder(bev_config("tiny", num_past=2)).eval()
+    teacher = BevEncoder(bev_config("tiny", num_past=2, use_flow=True)).eval()
     x = _inputs(teacher.cfg, flow=True)
     with torch.no_grad():
         fs, _ = student.frame_maps(x["images"], x["intrinsics"], x["cam_to_ego"])
@@ -227,7 +227,7 @@ def test_flow_path_concatenates_and_is_required():
 
 
 def test_bad_inputs_raise_clear_errors():
-    enc = BevEncoder(bev_preset("tiny", num_past=2))
+    enc = BevEncoder(bev_config("tiny", num_past=2))
     x = _inputs(enc.cfg)
     with pytest.raises(ValueError, match="cameras"):
         enc(**{**x, "images": x["images"][:, :, :5]})
@@ -238,13 +238,13 @@ def test_bad_inputs_raise_clear_errors():
     with pytest.raises(ValueError, match="ego_past_poses"):
         enc(**{**x, "ego_past_poses": x["ego_past_poses"][:, :1]})
     with pytest.raises(ValueError, match="divisible by stride"):
-        bev_preset("tiny", image_size=(30, 88))
+        bev_config("tiny", image_size=(30, 88))
 
 
 def test_channels_last_gives_same_result():
     torch.manual_seed(0)
-    plain = BevEncoder(bev_preset("tiny", num_past=2)).eval()
-    fast = BevEncoder(bev_preset("tiny", num_past=2, channels_last=True)).eval()
+    plain = BevEncoder(bev_config("tiny", num_past=2)).eval()
+    fast = BevEncoder(bev_config("tiny", num_past=2, channels_last=True)).eval()
     fast.load_state_dict(plain.state_dict())
     x = _inputs(plain.cfg)
     with torch.no_grad():
@@ -269,7 +269,7 @@ def test_weights_path_loads_local_state_dict(tmp_path):
 
 
 def test_paper_preset_shapes():
-    cfg = bev_preset("paper", num_past=2)
+    cfg = bev_config("paper", num_past=2)
     assert len(depth_bins(*cfg.depth)) == 41 and cfg.grid.shape == (200, 200) and cfg.stride == 16
     enc = BevEncoder(cfg).eval()
     x = _inputs(cfg)

@@ -326,7 +326,10 @@ def test_modes_reach_the_policy_and_are_rejected_where_they_do_not_apply():
     assert module.net.planner_cfg["mode"] == "non_interactive"
     cfg = {
         "baseline": {"name": "ego_mlp", "hidden": 16, "loss": "l1"},
-        "model": {"image_size": [32, 88], "num_past": 5, "sampler": {"future": 8, "dt": 0.5}},
+        "model": {
+            "bev": {"image_size": [32, 88], "num_past": 5},
+            "sampler": {"future": 8, "dt": 0.5},
+        },
         "optim": {"lr": 1e-3, "scheduler": "none"},
         "seed": 0,
     }

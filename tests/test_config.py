@@ -16,10 +16,10 @@ def test_experiments_compose_and_resolve(exp, tmp_path):
     OmegaConf.resolve(cfg)
     check_config(cfg)
     assert cfg.experiment_name == exp
-    assert cfg.model.use_flow == (exp == "inmp_t")
+    assert cfg.model.bev.use_flow == (exp == "inmp_t")
     assert cfg.planner.mode == ("non_interactive" if exp == "ninmp_s" else "interactive")
     # the data's image size and grid follow the network preset
-    assert list(cfg.data.image_size) == list(cfg.model.image_size)
+    assert list(cfg.data.image_size) == list(cfg.model.bev.image_size)
 
 
 def test_distillation_toggle_on_teacher_is_one_clear_error(tmp_path):

@@ -139,7 +139,7 @@ def test_safety_terms_match_reference():
         [[[0.0, 0.0, 0.0, 8.0], [6.0, 2.5, 0.3, 6.0], [3.0, -3.0, 2.0, 1.0], [0, 0, 0, 0]]],
         dtype=torch.float64,
     )
-    cand = TrajectorySampler(K=3, F=4).sample(state, g)
+    cand = TrajectorySampler(num_candidates=3, future=4).sample(state, g)
     size = torch.tensor([[VEH, VEH, [0.6, 0.6], VEH]], dtype=torch.float64)
     cls = torch.tensor([[VEHICLE, VEHICLE, PEDESTRIAN, VEHICLE]])
     valid = torch.tensor([[True, True, True, False]])

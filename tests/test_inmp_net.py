@@ -4,32 +4,33 @@ from __future__ import annotations
 
 import pytest
 import torch
-import yaml
 
 from inmp.core.grid import BevGrid
-from inmp.jobs.config import conf_dir
-from inmp.model.inmp import build_inmp
+from inmp.jobs.config import group_config
+from inmp.jobs.schema import build_net
 from tests.helpers.fakes import random_batch
 
 
-def _model_cfg(name: str, **kw) -> dict:
-    cfg = yaml.safe_load((conf_dir() / "model" / f"{name}.yaml").read_text())
-    cfg.update(kw)
-    return cfg
+def _model_cfg(name: str, **overrides) -> dict:
+    return group_config("model", name, overrides)
 
 
-PLANNER = {"mode": "interactive", "lbp_iters": 3, "lbp_damping": 0.5}
+PLANNER = group_config("planner", "interactive", {"iters": 3, "yield_prob": 1.0})
 
 
 def _batch(cfg, B=2, flow=False):
-    grid = BevGrid(**cfg["grid"])
-    return random_batch(B, cfg["image_size"], grid.shape, flow=flow).validate()
+    grid = _grid(cfg)
+    return random_batch(B, cfg["bev"]["image_size"], grid.shape, flow=flow).validate()
+
+
+def _grid(cfg: dict) -> BevGrid:
+    return BevGrid(**{k: v for k, v in cfg["bev"]["grid"].items() if k != "_target_"})
 
 
 def test_tiny_forward_backward_reaches_every_stage():
     torch.manual_seed(0)
     cfg = _model_cfg("tiny")
-    net = build_inmp(cfg, PLANNER)
+    net = build_net(cfg, PLANNER)
     batch = _batch(cfg)
     nodes = net.gt_nodes(batch)
     V, K = cfg["max_actors"] + 1, cfg["sampler"]["num_candidates"]
@@ -42,7 +43,7 @@ def test_tiny_forward_backward_reaches_every_stage():
     assert torch.allclose(cand[:, 0, 0], batch.ego_future)
     assert bool(U[:, 0, 0].all())
     out = net(batch, nodes=nodes, cand=cand, U_mask=U, run_detection=False)
-    X, Y = BevGrid(**cfg["grid"]).shape
+    X, Y = _grid(cfg).shape
     assert out.F_b.shape[2:] == (X, Y)
     assert out.plan.marginals.shape == (2, V, K)
     assert torch.allclose(out.plan.marginals.sum(-1), torch.ones(2, V), atol=1e-4)
@@ -63,7 +64,7 @@ def test_tiny_forward_backward_reaches_every_stage():
 
 def test_inference_plans_against_its_own_detections():
     cfg = _model_cfg("tiny")
-    net = build_inmp(cfg, PLANNER).eval()
+    net = build_net(cfg, PLANNER).eval()
     batch = _batch(cfg)
     batch.ego_future[..., 1] = 0.3 * torch.arange(1, 9)  # not a constant-velocity line
     with torch.no_grad():
@@ -78,8 +79,8 @@ def test_inference_plans_against_its_own_detections():
 
 
 def test_teacher_uses_flow_and_requires_it():
-    cfg = _model_cfg("tiny", use_flow=True)
-    net = build_inmp(cfg, PLANNER)
+    cfg = _model_cfg("tiny", bev={"use_flow": True})
+    net = build_net(cfg, PLANNER)
     with pytest.raises(Exception, match="flow"):
         net(_batch(cfg, flow=False))
     out = net(_batch(cfg, flow=True))
@@ -88,7 +89,7 @@ def test_teacher_uses_flow_and_requires_it():
 
 def test_paper_preset_shapes():
     cfg = _model_cfg("paper")
-    net = build_inmp(cfg, {"mode": "interactive", "lbp_iters": 2, "lbp_damping": 0.5}).eval()
+    net = build_net(cfg, {**PLANNER, "iters": 2}).eval()
     batch = _batch(cfg, B=1)
     with torch.no_grad():
         nodes = net.gt_nodes(batch)
@@ -101,9 +102,9 @@ def test_paper_preset_shapes():
 def test_grad_frames_changes_cost_not_values():
     cfg = _model_cfg("tiny")
     torch.manual_seed(0)
-    full = build_inmp(cfg, PLANNER).eval()  # eval: BatchNorm uses running stats in both
+    full = build_net(cfg, PLANNER).eval()  # eval: BatchNorm uses running stats in both
     torch.manual_seed(0)
-    part = build_inmp({**cfg, "bev": {"grad_frames": 1}}, PLANNER).eval()
+    part = build_net(_model_cfg("tiny", bev={"grad_frames": 1}), PLANNER).eval()
     part.load_state_dict(full.state_dict())
     batch = _batch(cfg)
     a, b = full.encode(batch), part.encode(batch)
@@ -117,7 +118,7 @@ def test_gt_perception_nodes_are_the_gt_agents_without_futures():
     """perception=gt: the actors are the nearest GT agents with their exact present state, and
     no future (no GT candidate) for anyone, the SDV included."""
     cfg = _model_cfg("tiny")
-    net = build_inmp(cfg, PLANNER).eval()
+    net = build_net(cfg, PLANNER).eval()
     batch = _batch(cfg)
     batch.ego_future[..., 1] = 0.3 * torch.arange(1, 9)  # not a constant-velocity line
     nodes = net.gt_actor_nodes(batch)
@@ -146,7 +147,7 @@ def test_gt_perception_nodes_are_the_gt_agents_without_futures():
 
 def test_planner_mode_switch_changes_only_the_cost():
     cfg = _model_cfg("tiny")
-    net = build_inmp(cfg, PLANNER).eval()
+    net = build_net(cfg, PLANNER).eval()
     batch = _batch(cfg)
     outs = {}
     for mode in ("interactive", "non_interactive"):
@@ -208,7 +209,7 @@ def test_inference_overrides_reach_the_net_and_change_only_what_they_name():
 
     torch.manual_seed(0)
     cfg = _model_cfg("tiny")
-    net = build_inmp(cfg, PLANNER).eval()
+    net = build_net(cfg, PLANNER).eval()
     module = SimpleNamespace(net=net)
     batch = _batch(cfg)
     nodes = net.gt_actor_nodes(batch)

@@ -28,7 +28,7 @@ def params(kind, accel, k0, dk):
 
 
 def test_shapes_and_determinism():
-    s = TrajectorySampler(K=30, F=6, dt=0.5)
+    s = TrajectorySampler(num_candidates=30, future=6, dt=0.5)
     a = s.sample(STATE, torch.Generator().manual_seed(3))
     b = s.sample(STATE, torch.Generator().manual_seed(3))
     c = s.sample(STATE, torch.Generator().manual_seed(4))
@@ -37,7 +37,7 @@ def test_shapes_and_determinism():
 
 
 def test_sampled_parameter_statistics():
-    s = TrajectorySampler(K=400, max_curvature=0.3, max_lat_accel=4.0)
+    s = TrajectorySampler(num_candidates=400, max_curvature=0.3, max_lat_accel=4.0)
     st = STATE.expand(8, 3, 4)
     p = s.sample_params(st, torch.Generator().manual_seed(0))
     kept = (p.accel[..., :-1] == 0).double().mean()
@@ -57,7 +57,7 @@ def test_sampled_parameter_statistics():
 
 
 def test_straight_lines_have_constant_heading():
-    s = TrajectorySampler(K=3, F=8)
+    s = TrajectorySampler(num_candidates=3, future=8)
     c = s.rollout(STATE[:, 1:2], params([0, 0, 0], [0.0, 2.0, -1.0], [0.0] * 3, [0.0] * 3))
     x0, y0, yaw0 = STATE[0, 1, :3]
     assert torch.allclose(c[..., 2], yaw0.expand_as(c[..., 2]))
@@ -73,7 +73,7 @@ def test_straight_lines_have_constant_heading():
 
 @pytest.mark.parametrize("k", [0.05, -0.2])
 def test_arcs_have_constant_curvature(k):
-    s = TrajectorySampler(K=2, F=8)
+    s = TrajectorySampler(num_candidates=2, future=8)
     c = s.rollout(STATE[:, 1:2], params([1, 1], [0.0, 1.5], [k, k], [0.0, 0.0]))[0, 0]
     x0, y0, yaw0 = STATE[0, 1, :3].tolist()
     cx, cy = x0 - math.sin(yaw0) / k, y0 + math.cos(yaw0) / k
@@ -85,27 +85,27 @@ def test_arcs_have_constant_curvature(k):
 
 
 def test_spirals_have_curvature_linear_in_arc_length():
-    s = TrajectorySampler(K=1, F=8, substeps=10)
+    s = TrajectorySampler(num_candidates=1, future=8, substeps=10)
     k0, dk = 0.02, 0.004
     c = s.rollout(STATE[:, 1:2], params([2], [0.0], [k0], [dk]))[0, 0, 0]
     sl = 4.0 * torch.arange(1, 9, dtype=torch.float64) * 0.5
     yaw0 = STATE[0, 1, 2].item()
     assert torch.allclose(c[:, 2] - yaw0, k0 * sl + 0.5 * dk * sl**2, atol=1e-9)
     # Positions: the Fresnel-type integral, against a 50x finer integration.
-    fine = TrajectorySampler(K=1, F=8, substeps=500).rollout(
+    fine = TrajectorySampler(num_candidates=1, future=8, substeps=500).rollout(
         STATE[:, 1:2], params([2], [0.0], [k0], [dk])
     )[0, 0, 0]
     assert (c[:, :2] - fine[:, :2]).abs().max() < 1e-3
 
 
 def test_speed_never_negative_and_braking_stops():
-    s = TrajectorySampler(K=1, F=8)
+    s = TrajectorySampler(num_candidates=1, future=8)
     c = s.rollout(STATE[:, 1:2], params([0], [-5.0], [0.0], [0.0]))[0, 0, 0]
     x0, y0, yaw0 = STATE[0, 1, :3].tolist()
     along = (c[:, 0] - x0) * math.cos(yaw0) + (c[:, 1] - y0) * math.sin(yaw0)
     assert torch.all(along[1:] - along[:-1] >= -1e-12)
     assert abs(along[-1].item() - 4.0**2 / (2 * 5.0)) < 1e-6  # stops after v^2 / 2a = 1.6 m
-    sampled = TrajectorySampler(K=200).sample(STATE, torch.Generator().manual_seed(1))
+    sampled = TrajectorySampler(num_candidates=200).sample(STATE, torch.Generator().manual_seed(1))
     step = sampled[..., 1:, :2] - sampled[..., :-1, :2]
     mid = 0.5 * (sampled[..., 1:, 2] + sampled[..., :-1, 2])
     heading = torch.stack([torch.cos(mid), torch.sin(mid)], -1)
@@ -113,7 +113,9 @@ def test_speed_never_negative_and_braking_stops():
 
 
 def test_pedestrians_are_slow():
-    s = TrajectorySampler(K=300, F=8, ped_max_speed=3.0, ped_accel_range=(-1.0, 1.0))
+    s = TrajectorySampler(
+        num_candidates=300, future=8, ped_max_speed=3.0, ped_accel_range=(-1.0, 1.0)
+    )
     st = torch.tensor([[[0.0, 0.0, 0.0, 1.4], [0.0, 0.0, 0.0, 1.4]]])
     cls = torch.tensor([[VEHICLE, PEDESTRIAN]])
     p = s.sample_params(st, torch.Generator().manual_seed(0), cls)
@@ -126,7 +128,7 @@ def test_pedestrians_are_slow():
 
 
 def test_insert_ground_truth_and_U():
-    s = TrajectorySampler(K=50, F=8)
+    s = TrajectorySampler(num_candidates=50, future=8)
     cand = s.sample(STATE.float(), torch.Generator().manual_seed(0))
     gt = cand[:, :, 7].clone()  # node's candidate 7 becomes the GT ...
     gt[:, :, :, 1] += 0.3  # ... shifted 0.3 m sideways
@@ -145,7 +147,9 @@ def test_insert_ground_truth_and_U():
 
 def test_stratified_draws_one_value_per_stratum():
     K = 16
-    s = TrajectorySampler(K=K, accel_range=(-4.0, 4.0), keep_speed_prob=0.0, stratified=True)
+    s = TrajectorySampler(
+        num_candidates=K, accel_range=(-4.0, 4.0), keep_speed_prob=0.0, stratified=True
+    )
     state = torch.tensor([[[0.0, 0.0, 0.0, 10.0]] * 3])
     p = s.sample_params(state, torch.Generator().manual_seed(0))
     acc = p.accel[0, :, :-1]  # the last slot is constant velocity
@@ -156,7 +160,7 @@ def test_stratified_draws_one_value_per_stratum():
 
 def test_ego_gets_its_own_prior():
     s = TrajectorySampler(
-        K=200,
+        num_candidates=200,
         accel_range=(-1.0, 1.0),
         keep_speed_prob=0.0,
         kind_probs=(1, 0, 0),
@@ -169,4 +173,4 @@ def test_ego_gets_its_own_prior():
     assert (x_end[0] >= 40.0 + 16.0 - 1e-3).all() and (x_end[0] <= 40.0 + 24.0 + 1e-3).all()
     assert (x_end[1] - 5.0 <= 48.0 + 1e-3).all() and (x_end[1] - 5.0 >= 32.0 - 1e-3).all()
     with pytest.raises(ValueError, match="model.sampler.ego"):
-        TrajectorySampler(K=4, ego={"acel_range": (0, 1)})
+        TrajectorySampler(num_candidates=4, ego={"acel_range": (0, 1)})

@@ -8,13 +8,13 @@ from pathlib import Path
 
 import pytest
 import torch
-import yaml
 
 from inmp.closed_loop.episodes import drive
 from inmp.closed_loop.observation import LiveObserver
 from inmp.closed_loop.policies import NetworkPolicy, PolicySpec
 from inmp.core.sample import collate
-from inmp.model.inmp import build_inmp
+from inmp.jobs.config import group_config
+from inmp.jobs.schema import build_net
 from inmp.model.streaming import OutOfOrderFrames, StreamingBev, batch_frame_keys, streamed
 from inmp.world.expert import ExpertDriver
 from inmp.world.sim import World, WorldConfig
@@ -25,9 +25,9 @@ STEPS = range(0, 40, 5)  # 2 Hz planning steps 0 .. 35: the padded start and the
 
 
 def tiny_net(use_flow: bool):
-    cfg = yaml.safe_load((CONF / "model" / "tiny.yaml").read_text())
+    cfg = group_config("model", "tiny", {"bev": {"use_flow": use_flow}})
     torch.manual_seed(0)
-    net = build_inmp({**cfg, "use_flow": use_flow}, PLANNER).eval()
+    net = build_net(cfg, PLANNER).eval()
     # Random init gives F_b ~ 1e-2; scaling the last BatchNorm makes it O(1), so the 1e-5
     # tolerance below is a relative one too.
     net.encoder.temporal.net[-1].weight.data.mul_(50.0)

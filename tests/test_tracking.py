@@ -71,7 +71,7 @@ def test_tracked_plans_as_learned_with_a_pass_through_tracker():
     module = tiny_student()
     module.net.set_inference(score_thresh=0.0)  # untrained scores are low: keep every box
     cfg = module.cfg["model"]
-    batch = random_batch(1, cfg["image_size"], (32, 32))
+    batch = random_batch(1, cfg["bev"]["image_size"], (32, 32))
     learned = module.plan(batch, perception="learned")
 
     def same(d):

@@ -42,7 +42,7 @@ def test_teacher_run_writes_a_complete_record(env, tmp_path):
         assert key in rec
     assert rec["status"] == "completed" and rec["world_size"] == 1 and rec["stage"] == "teacher"
     assert "trainer.max_steps=20" in rec["overrides"]
-    assert rec["config"]["model"]["use_flow"] is True
+    assert rec["config"]["model"]["bev"]["use_flow"] is True
     assert rec["versions"]["torch"] and rec["versions"]["lightning"]
     assert "val/loss" in rec["metrics"] and "val/mAP@1.0" in rec["metrics"]
     assert (run / "csv" / "metrics.csv").is_file()

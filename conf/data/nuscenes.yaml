@@ -3,10 +3,15 @@
 # Windows: keyframes (2 Hz) with 5 past / 8 future keyframes in the same scene; the rest are skipped.
 _target_: inmp.data.InmpDataModule
 source: nuscenes
-image_size: ${model.image_size}   # [H, W] the images are resized to (the network preset's)
-grid: ${model.grid}
+image_size: ${model.bev.image_size}   # [H, W] the images are resized to (the network preset's)
+grid:
+  x_min: ${model.bev.grid.x_min}
+  x_max: ${model.bev.grid.x_max}
+  y_min: ${model.bev.grid.y_min}
+  y_max: ${model.bev.grid.y_max}
+  res: ${model.bev.grid.res}
 window:
-  past: ${model.num_past}
+  past: ${model.bev.num_past}
   future: ${model.sampler.future}
   max_agents: 32
   route_points: 20

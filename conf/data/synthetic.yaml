@@ -4,10 +4,15 @@
 _target_: inmp.data.InmpDataModule
 source: synthetic
 cache_dir: ${paths.cache_dir}
-image_size: ${model.image_size}   # [H, W] of the stored camera frames (the network preset's)
-grid: ${model.grid}               # BEV grid of the map raster (inmp.core.grid), as the network's
+image_size: ${model.bev.image_size}   # [H, W] of the stored camera frames (the network preset's)
+grid:  # BEV grid of the map raster (inmp.core.grid), as the network's
+  x_min: ${model.bev.grid.x_min}
+  x_max: ${model.bev.grid.x_max}
+  y_min: ${model.bev.grid.y_min}
+  y_max: ${model.bev.grid.y_max}
+  res: ${model.bev.grid.res}
 window:
-  past: ${model.num_past}       # T past frames at 2 Hz (t0 - 2 s .. t0): the network's
+  past: ${model.bev.num_past}       # T past frames at 2 Hz (t0 - 2 s .. t0): the network's
   future: ${model.sampler.future}  # F future steps at 0.5 s (4 s): the sampler's horizon
   stride: 1                     # 2 Hz frames between successive windows
   max_agents: 32                # N agents kept (nearest first), padded

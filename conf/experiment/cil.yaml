@@ -1,8 +1,8 @@
 # @package _global_
 # CIL (Codevilla et al. 2018), Table 3: a CNN on the front image at t0 + the ego speed, one
 # output branch per high-level command. Outputs F waypoints (not controls) so every planner
-# shares the closed-loop tracker (inmp.model.baselines). Of the model group only image_size,
-# num_past and sampler.future / dt are read.
+# shares the closed-loop tracker (inmp.model.baselines). Of the model group only bev.image_size,
+# bev.num_past and sampler.future / dt are read.
 defaults:
   - override /distill: no_teacher
 stage: baseline

@@ -4,4 +4,5 @@
 stage: student
 experiment_name: inmp_s
 model:
-  use_flow: false
+  bev:
+    use_flow: false

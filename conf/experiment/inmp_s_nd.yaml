@@ -5,6 +5,7 @@ defaults:
 stage: student
 experiment_name: inmp_s_nd
 model:
-  use_flow: false
+  bev:
+    use_flow: false
 data:
   flow: false

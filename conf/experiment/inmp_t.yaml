@@ -5,6 +5,7 @@ defaults:
 stage: teacher
 experiment_name: inmp_t
 model:
-  use_flow: true
+  bev:
+    use_flow: true
 data:
   flow: true

@@ -5,4 +5,5 @@ defaults:
 stage: student
 experiment_name: ninmp_s
 model:
-  use_flow: false
+  bev:
+    use_flow: false

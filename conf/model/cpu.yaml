@@ -1,32 +1,72 @@
 # The main job on 2 CPU cores (minutes): small timm backbones, 64 x 64 grid at 1 m.
-preset: cpu
-use_flow: false
-image_size: [64, 176]
-grid: {x_min: -32.0, x_max: 32.0, y_min: -32.0, y_max: 32.0, res: 1.0}
-num_past: 5
-map_channels: 4
-bev:
-  grad_frames: 1      # past frames lifted without autograd (2.5x faster steps on CPU)
-head_hidden: 48
-energy_hidden: 64
-max_actors: 8
-gt_threshold: 1.0
+# Every key is an argument of inmp.model.inmp.InmpNet (or of the _target_ beside it); the
+# schema (inmp.jobs.schema) rejects a misspelt or a missing one. Points lifted per frame
+# (cameras x depth bins x feature cells): 6 * 32 * 8 * 22 = 33792.
+defaults:
+  - _schema
+  - _self_
+_target_: inmp.model.inmp.InmpNet
+bev:                    # F_b (§3.1): inmp.model.bev.BevConfig
+  _target_: inmp.model.bev.BevConfig
+  grid: {_target_: inmp.core.grid.BevGrid, x_min: -32.0, x_max: 32.0, y_min: -32.0, y_max: 32.0, res: 1.0}
+  image_size: [64, 176]
+  num_cameras: 6
+  num_past: 5
+  depth: [2.0, 34.0, 1.0]   # d_min, d_max (exclusive), d_step of the depth set D
+  z_bounds: [-10.0, 10.0]
+  stride: 8
+  context_channels: 32
+  fuse_channels: 64
+  bev_channels: 48
+  image_backbone: mobilenetv3_small_100
+  flow_backbone: mobilenetv3_small_050
+  map_backbone: mobilenetv3_small_050
+  use_flow: false           # true: the teacher INMP-T (flow features lifted beside f)
+  flow_scale: 10.0
+  map_channels: 4
+  map_feature_channels: 16
+  map_stride: 2
+  pretrained: false
+  weights_path: null
+  channels_last: false
+  cache_size: 64
+  grad_frames: 1            # past frames lifted without autograd (2.5x faster steps on CPU)
+anchors:                # §3.2: inmp.model.detection.AnchorConfig
+  _target_: inmp.model.detection.AnchorConfig
+  sizes: [[1.9, 4.5, 0.0], [1.9, 4.5, 1.5707963267948966], [0.7, 0.7, 0.0]]   # (w, l, yaw)
+  pos_iou: [0.5, 0.3]
+  neg_iou: [0.35, 0.15]
+  vel_scale: 10.0           # velocities regressed as v / 10 (raw m/s were 91 % of the initial L_OR)
 # The sampler prior is fitted to the embedded world (val windows, min over candidates of L2 at
 # 4 s to the expert's future: 4.9 m with the NMP defaults, 1.4 m with these): highway traffic
 # drifts little laterally (max_lat_accel 1 m/s^2) and rarely brakes hard; the SDV brakes on
 # the ramp and accelerates into gaps, so it gets its own wider, mostly-accelerating prior.
-sampler:
-  num_candidates: 64
-  future: 8
+sampler:                # §3.3: inmp.model.sampler.TrajectorySampler
+  _target_: inmp.model.sampler.TrajectorySampler
+  num_candidates: 64        # K per node
+  future: 8                 # F steps of dt seconds
   dt: 0.5
   accel_range: [-2.0, 2.0]
   keep_speed_prob: 0.8
+  max_curvature: 0.3
   max_lat_accel: 1.0
+  max_speed: 40.0
+  kind_probs: [0.2, 0.4, 0.4]   # lines, arcs, Euler spirals
+  ped_accel_range: [-1.0, 1.0]
+  ped_max_curvature: 1.0
+  ped_max_speed: 3.0
+  substeps: 10
   stratified: true          # Latin hypercube over a node's candidates
-  ego:
+  ego:                      # node 0's overrides of the fields above
     accel_range: [-5.0, 3.0]
     keep_speed_prob: 0.1
     max_lat_accel: 1.0
+unary: {hidden: 64, rel_scale: 20.0, kinematic: true, lon_scale: 5.0, lat_scale: 2.0, yaw_scale: 0.2, speed_scale: 20.0}   # E_a
+safety: {d_safe: 1.0, w_collision: 1.0, w_distance: 0.1, n_circles: 3, max_elems: 16777216}   # E_s
+detection: {score_thresh: 0.2, nms_iou: 0.2, max_det: 64, pre_nms_topk: 1000}   # inference decoding
+head_hidden: 48
+max_actors: 8             # N
+gt_threshold: 1.0         # radius (m) of U(tau_hat), the candidates L_P skips
 # E_g's weight: goal_weight initialises the learned one (softplus), used in training;
 # eval_goal_weight is the fixed w_g whenever the net plans in eval mode (validation, open and
 # closed loop; null: the learned one). Trained at 1, w_g stays ~1 and the SDV leaves the ramp's
@@ -39,10 +79,3 @@ sampler:
 # weights (31000-31039): 55.0 -> 82.5 %, collisions 35.0 -> 17.5 % (b 12, c 1, p 0.0034).
 goal_weight: 1.0
 eval_goal_weight: 3.0
-# velocities regressed as v / 10 (raw m/s were 91 % of the initial L_OR)
-anchors:
-  vel_scale: 10.0
-safety: {}
-detection:
-  score_thresh: 0.2
-  max_det: 64

@@ -1,25 +1,65 @@
 # The paper's network (§4.1): EfficientNet-B0 backbones, 128 x 352 images, 200 x 200 grid at
-# 0.5 m, 41 depth bins 4-45 m (LSS), N = 16 actors, K = 100 candidates.
-preset: paper
-use_flow: false
-image_size: [128, 352]
-grid: {x_min: -50.0, x_max: 50.0, y_min: -50.0, y_max: 50.0, res: 0.5}
-num_past: 5
-map_channels: 4
-bev: {}
-head_hidden: 64
-energy_hidden: 128
-max_actors: 16
-gt_threshold: 1.0
-sampler:
-  num_candidates: 100
-  future: 8
+# 0.5 m, 41 depth bins 4-45 m (LSS), N = 16 actors, K = 100 candidates. Every key is an
+# argument of inmp.model.inmp.InmpNet (or of the _target_ beside it); see cpu.yaml. Points
+# lifted per frame: 6 * 41 * 8 * 22 = 43296.
+defaults:
+  - _schema
+  - _self_
+_target_: inmp.model.inmp.InmpNet
+bev:                    # F_b (§3.1): inmp.model.bev.BevConfig
+  _target_: inmp.model.bev.BevConfig
+  grid: {_target_: inmp.core.grid.BevGrid, x_min: -50.0, x_max: 50.0, y_min: -50.0, y_max: 50.0, res: 0.5}
+  image_size: [128, 352]
+  num_cameras: 6
+  num_past: 5
+  depth: [4.0, 45.0, 1.0]   # d_min, d_max (exclusive), d_step of the depth set D
+  z_bounds: [-10.0, 10.0]
+  stride: 16
+  context_channels: 64
+  fuse_channels: 512
+  bev_channels: 64
+  image_backbone: efficientnet_b0
+  flow_backbone: efficientnet_b0
+  map_backbone: efficientnet_b0
+  use_flow: false           # true: the teacher INMP-T (flow features lifted beside f)
+  flow_scale: 10.0
+  map_channels: 4
+  map_feature_channels: 64
+  map_stride: 4
+  pretrained: false
+  weights_path: null
+  channels_last: false
+  cache_size: 64
+  grad_frames: null         # past frames lifted with autograd (null: all)
+anchors:                # §3.2: inmp.model.detection.AnchorConfig
+  _target_: inmp.model.detection.AnchorConfig
+  sizes: [[1.9, 4.5, 0.0], [1.9, 4.5, 1.5707963267948966], [0.7, 0.7, 0.0]]   # (w, l, yaw)
+  pos_iou: [0.5, 0.3]
+  neg_iou: [0.35, 0.15]
+  vel_scale: 1.0
+sampler:                # §3.3: inmp.model.sampler.TrajectorySampler
+  _target_: inmp.model.sampler.TrajectorySampler
+  num_candidates: 100       # K per node
+  future: 8                 # F steps of dt seconds
   dt: 0.5
-anchors: {}
-safety: {}
-detection:
-  score_thresh: 0.3
-  max_det: 100
+  accel_range: [-5.0, 5.0]
+  keep_speed_prob: 0.8
+  max_curvature: 0.3
+  max_lat_accel: 4.0
+  max_speed: 40.0
+  kind_probs: [0.2, 0.4, 0.4]   # lines, arcs, Euler spirals
+  ped_accel_range: [-1.0, 1.0]
+  ped_max_curvature: 1.0
+  ped_max_speed: 3.0
+  substeps: 10
+  stratified: false         # true: Latin hypercube over a node's candidates
+  ego: null                 # node 0's overrides of the fields above (see cpu.yaml)
+unary: {hidden: 128, rel_scale: 20.0, kinematic: true, lon_scale: 5.0, lat_scale: 2.0, yaw_scale: 0.2, speed_scale: 20.0}   # E_a
+safety: {d_safe: 1.0, w_collision: 1.0, w_distance: 0.1, n_circles: 3, max_elems: 16777216}   # E_s
+detection: {score_thresh: 0.3, nms_iou: 0.2, max_det: 100, pre_nms_topk: 1000}   # inference decoding
+head_hidden: 64
+max_actors: 16            # N
+gt_threshold: 1.0         # radius (m) of U(tau_hat), the candidates L_P skips
 # E_g: init of the learned w_g (training); fixed w_g in eval mode (null: the learned one; see cpu.yaml)
 goal_weight: 1.0
 eval_goal_weight: null

@@ -1,7 +1,14 @@
 # f_I (eq. 13): expectation over p(tau_i | tau_0), the SDV reasons about others' reactions.
+# Every key is an argument of inmp.model.planner.plan (schema: inmp.jobs.schema).
+defaults:
+  - _schema
+  - _self_
 mode: interactive
-lbp_iters: 5
-lbp_damping: 0.5
+iters: 5             # LBP iterations (inmp.model.lbp)
+damping: 0.5
+chunk: null          # LBP runs of f_I batched at most this many at a time (null: all)
+conditional: clamped # p(tau_i | tau_0): LBP with node 0 clamped (exact on a tree)
+pairs: true
 # beyond the paper: the probability pi that an actor reacts to the plan; the cost's expectation
 # runs over pi p(tau_i | tau_0) + (1 - pi) p(tau_i) (1: the paper's f_I; 0: f_NI's cost).
 # Main job C weights, learned perception, paired on the same seeds: pi 1 -> 0.5 SR 47.5 -> 70.0 %

@@ -1,5 +1,6 @@
-"""A tiny closed-loop setting for tests: the world, the data config and an untrained
-StudentModule of the tiny preset (used by test_streaming and test_tracking)."""
+"""A tiny closed-loop setting for tests: the world, the data config, an untrained
+StudentModule of the tiny preset (used by test_streaming and test_tracking), and the BevConfig
+of a model preset."""
 
 from __future__ import annotations
 
@@ -8,6 +9,9 @@ from pathlib import Path
 import torch
 import yaml
 
+from inmp.jobs.config import group_config
+from inmp.jobs.schema import build
+from inmp.model.bev import BevConfig
 from tests.helpers.tiny_data import GRID, IMAGE_SIZE, WINDOW
 
 CONF = Path(__file__).resolve().parents[2] / "conf"
@@ -18,7 +22,12 @@ DATA = {  # conf/data/synthetic_tiny.yaml's image size, grid and window
     "window": WINDOW,
     "synthetic": {"weathers": ["rain_day"], "codec": "jpg", "jpeg_quality": 90},
 }
-PLANNER = {"mode": "interactive", "lbp_iters": 5, "lbp_damping": 0.5}
+PLANNER = group_config("planner", "interactive", {"yield_prob": 1.0})
+
+
+def bev_config(name: str = "tiny", **overrides) -> BevConfig:
+    """The BevConfig of ``conf/model/<name>.yaml`` with field overrides, built as the job does."""
+    return build({**group_config("model", name)["bev"], **overrides})
 
 
 def tiny_student():
@@ -27,7 +36,7 @@ def tiny_student():
 
     loss = yaml.safe_load((CONF / "loss" / "default.yaml").read_text())
     cfg = {
-        "model": {**yaml.safe_load((CONF / "model" / "tiny.yaml").read_text()), "use_flow": False},
+        "model": group_config("model", "tiny"),
         "planner": PLANNER,
         "seed": 0,
         "loss": {**loss, "do": False, "dp": False, "df": False},

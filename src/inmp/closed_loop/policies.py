@@ -170,8 +170,7 @@ class NetworkPolicy(Policy):
         )
         self.tracker_cfg = tracker or TrackerConfig()
         self.use_flow = bool(getattr(getattr(module, "net", None), "use_flow", False))
-        sampler = (module.cfg.get("model") or {}).get("sampler") or {}
-        self.plan_dt = float(sampler.get("dt", 0.5))
+        self.plan_dt = float(module.cfg["model"]["sampler"]["dt"])
         net = getattr(module, "net", None)
         self.stream = StreamingBev(net.encoder) if streaming and isinstance(net, InmpNet) else None
         self.mot = BevTracker(tracking) if self.perception == "tracked" else None

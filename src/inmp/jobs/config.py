@@ -18,6 +18,8 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from inmp.jobs.legacy import upgrade
+from inmp.jobs.schema import ModelSchema, PlannerSchema, typed
 from inmp.lit import STAGES
 
 log = logging.getLogger(__name__)
@@ -47,9 +49,27 @@ class ConfigError(ValueError):
     """A config value that cannot work; the message names the key and the fix."""
 
 
+_SCHEMAS = {"model": ModelSchema, "planner": PlannerSchema}
+
+
+def group_config(group: str, name: str, overrides: dict | None = None) -> dict:
+    """``conf/<group>/<name>.yaml`` of the ``model`` or ``planner`` group as a plain dict,
+    ``overrides`` (nested, e.g. ``{"bev": {"use_flow": True}}``) merged on, checked by the
+    group's schema: what ``python -m inmp.train model=<name>`` composes, without Hydra."""
+    node = OmegaConf.load(conf_dir() / group / f"{name}.yaml")
+    node.pop("defaults", None)
+    cfg = typed(OmegaConf.merge(node, overrides or {}), _SCHEMAS[group], group)
+    return OmegaConf.to_container(cfg, resolve=True)
+
+
 def check_config(cfg: DictConfig) -> None:
     """Reject configs that cannot mean anything, before any work starts."""
     check_config_values(cfg, ConfigError)
+    for node, schema in (("model", ModelSchema), ("planner", PlannerSchema)):
+        try:
+            typed(cfg[node], schema, node)
+        except ValueError as err:
+            raise ConfigError(str(err)) from None
     if cfg.stage not in STAGES:
         raise ConfigError(
             f"stage={cfg.stage!r} is unknown; use one of {STAGES} (set by experiment=...)"
@@ -62,9 +82,9 @@ def check_config(cfg: DictConfig) -> None:
                 "trains the teacher (INMP-T), which has no teacher to distil from. Drop the "
                 f"override, or use experiment=inmp_s to train a distilled student."
             )
-        if not cfg.model.get("use_flow", False) or not cfg.data.get("flow", False):
+        if not cfg.model.bev.use_flow or not cfg.data.get("flow", False):
             raise ConfigError(
-                "the teacher needs optical flow: set model.use_flow=true and data.flow=true"
+                "the teacher needs optical flow: set model.bev.use_flow=true and data.flow=true"
             )
     if cfg.stage == "student" and distills(cfg) and cfg.teacher.ckpt is None:
         raise ConfigError(
@@ -208,7 +228,7 @@ def check_resume(ckpt_path: str | Path, cfg: dict, error: type[Exception] = Valu
             "is damaged: resume from another checkpoints/*.ckpt of the run (best-*, "
             "crash.ckpt) or start a new run dir"
         ) from exc
-    old = (ckpt.get("hyper_parameters") or {}).get("cfg") or {}
+    old = upgrade((ckpt.get("hyper_parameters") or {}).get("cfg") or {})  # old model layout
     diff = config_diff(old, cfg)
     bad = {k: v for k, v in diff.items() if _is_identity(k)}
     if bad:

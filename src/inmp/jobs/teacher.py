@@ -26,6 +26,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 
 from inmp.jobs.checkpoint import CheckpointError, best_or_last, read_checkpoint
 from inmp.jobs.config import conf_dir
+from inmp.jobs.legacy import upgrade
 from inmp.jobs.record import RECORD_FILE, read_record
 
 log = logging.getLogger(__name__)
@@ -46,7 +47,7 @@ _STUDENT_ONLY = (
     "seed",
     "ckpt_path",
     "teacher",
-    "model.use_flow",
+    "model.bev.use_flow",
     "data.flow",
     "loss.do",
     "loss.dp",
@@ -89,6 +90,23 @@ def teacher_config(cfg: DictConfig) -> DictConfig:
     return tcfg
 
 
+def _model_sans_flow(model: dict) -> dict:
+    """The model config less ``bev.use_flow`` (the one field teacher and student differ in)."""
+    bev = {k: v for k, v in (model.get("bev") or {}).items() if k != "use_flow"}
+    return {**model, "bev": bev}
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    """Nested dicts as one dict of dotted keys."""
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict) and v:
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
 def teacher_key(cfg: DictConfig) -> str:
     """Hash of what determines the teacher (student-only knobs excluded)."""
     data = {
@@ -96,9 +114,7 @@ def teacher_key(cfg: DictConfig) -> str:
         for k, v in OmegaConf.to_container(cfg.data, resolve=True).items()
         if k not in _DATA_SERVING_KEYS
     }
-    model = {
-        k: v for k, v in OmegaConf.to_container(cfg.model, resolve=True).items() if k != "use_flow"
-    }
+    model = _model_sans_flow(OmegaConf.to_container(cfg.model, resolve=True))
     loss = {k: cfg.loss[k] for k in ("lambda_o", "lambda_p") if k in cfg.loss}
     blob = {
         "data": data,
@@ -237,10 +253,8 @@ def check_teacher_checkpoint(path: Path, cfg: DictConfig) -> None:
             f"teacher.ckpt={path} is a {hp.get('stage', 'unknown')!r} checkpoint, not a teacher "
             "(experiment=inmp_t)"
         )
-    mine = {
-        k: v for k, v in OmegaConf.to_container(cfg.model, resolve=True).items() if k != "use_flow"
-    }
-    theirs = {k: v for k, v in hp.get("model", {}).items() if k != "use_flow"}
+    mine = _flat(_model_sans_flow(OmegaConf.to_container(cfg.model, resolve=True)))
+    theirs = _flat(_model_sans_flow(upgrade(hp).get("model", {})))
     diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
     if diff:
         raise TeacherError(

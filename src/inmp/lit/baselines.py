@@ -24,6 +24,7 @@ import torch
 import torch.nn.functional as F
 
 from inmp.core.sample import Batch
+from inmp.jobs.legacy import upgrade
 from inmp.lit.modules import check_finite, make_optimizer
 from inmp.metrics import PlanCollisionRate, PlanningL2, headings_from_xy
 from inmp.model.baselines import BaselineConfig, build_baseline
@@ -41,12 +42,11 @@ def baseline_config(cfg: dict) -> BaselineConfig:
         )
     b.pop("loss", None)
     m = cfg["model"]
-    s = m.get("sampler") or {}
     return BaselineConfig(
         **b,
-        image_size=tuple(m["image_size"]),
-        num_past=int(m.get("num_past", 5)),
-        future=int(s.get("future", 8)),
+        image_size=tuple(m["bev"]["image_size"]),
+        num_past=int(m["bev"]["num_past"]),
+        future=int(m["sampler"]["future"]),
     )
 
 
@@ -55,6 +55,7 @@ class BaselineModule(L.LightningModule):
 
     def __init__(self, cfg: dict) -> None:
         super().__init__()
+        cfg = upgrade(cfg)  # a checkpoint of the old model layout
         self.save_hyperparameters({"cfg": cfg})
         self.cfg = cfg
         self.bcfg = baseline_config(cfg)
@@ -63,7 +64,7 @@ class BaselineModule(L.LightningModule):
             raise ValueError(f"baseline.loss={loss!r} is unknown; use one of {sorted(LOSSES)}")
         self.loss_fn = LOSSES[loss]
         self.net = build_baseline(self.bcfg)
-        dt = float((cfg["model"].get("sampler") or {}).get("dt", 0.5))
+        dt = float(cfg["model"]["sampler"]["dt"])
         F_ = self.bcfg.future
         self.plan_l2 = PlanningL2(num_steps=F_, dt=dt)
         self.plan_col = PlanCollisionRate(num_steps=F_, dt=dt)

@@ -18,6 +18,8 @@ import lightning as L
 import torch
 
 from inmp.core.sample import Batch
+from inmp.jobs.legacy import upgrade
+from inmp.jobs.schema import build_net
 from inmp.lit.evaluation import AP_MAX_DET, AP_SCORE_THRESH, OpenLoopMetrics
 from inmp.losses.depth import camera_rays, depth_bin_targets, l_depth, ray_depth
 from inmp.losses.detection import l_oc, l_oc_focal, l_or
@@ -29,7 +31,7 @@ from inmp.losses.planning import (
     soft_planning_loss,
 )
 from inmp.model.detection import assign_targets
-from inmp.model.inmp import InmpNet, InmpOutput, build_inmp, gather_rows
+from inmp.model.inmp import InmpNet, InmpOutput, gather_rows
 
 
 class InmpModule(L.LightningModule):
@@ -37,9 +39,10 @@ class InmpModule(L.LightningModule):
 
     def __init__(self, cfg: dict) -> None:
         super().__init__()
+        cfg = upgrade(cfg)  # a checkpoint of the old model layout
         self.save_hyperparameters({"cfg": cfg})
         self.cfg = cfg
-        self.net: InmpNet = build_inmp(cfg["model"], cfg["planner"])
+        self.net: InmpNet = build_net(cfg["model"], cfg["planner"])
         self.loss_cfg = cfg["loss"]
         self.val_metrics = OpenLoopMetrics(future=self.net.sampler.F, dt=self.net.sampler.dt)
 
@@ -255,8 +258,10 @@ class TeacherModule(InmpModule):
     """INMP-T: the network with the optical-flow branch, trained with L^T."""
 
     def __init__(self, cfg: dict) -> None:
-        if not cfg["model"].get("use_flow"):
-            raise ValueError("TeacherModule needs model.use_flow=true (experiment=inmp_t sets it)")
+        if not upgrade(cfg)["model"]["bev"]["use_flow"]:
+            raise ValueError(
+                "TeacherModule needs model.bev.use_flow=true (experiment=inmp_t sets it)"
+            )
         super().__init__(cfg)
 
 

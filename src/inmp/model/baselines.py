@@ -110,7 +110,7 @@ class FrontCnn(nn.Module):
             "front images",
             images,
             (None, 3, *self.image_size),
-            "set model.image_size to the data's image_size",
+            "set model.bev.image_size to the data's image_size",
         )
         x = (images.float() / 255.0 - self.mean) / self.std
         lo, hi = self.trunk(x)
@@ -246,7 +246,7 @@ class EgoMlpNet(nn.Module):
             "ego_past",
             ego_past,
             (B, c.num_past, 3),
-            "baseline num_past comes from model.num_past: set it to data.window.past",
+            "baseline num_past comes from model.bev.num_past: set it to data.window.past",
         )
         check_command(command, B)
         pos = ego_past[..., :2] / c.scale

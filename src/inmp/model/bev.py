@@ -186,7 +186,8 @@ _IMAGENET_STD = (0.229, 0.224, 0.225)
 
 @dataclass
 class BevConfig:
-    """Everything that shapes F_b. Defaults are the paper preset (LSS geometry, EfficientNet-B0).
+    """Everything that shapes F_b. Defaults are the paper network (LSS geometry, EfficientNet-B0);
+    ``conf/model/*.yaml`` sets every field (``bev:``).
 
     depth: (d_min, d_max, d_step) of the depth set D (d_max exclusive). stride: feature stride
     of the image / flow encoders (8 or 16). context_channels: C of f (and of the flow feature
@@ -214,7 +215,7 @@ class BevConfig:
     map_backbone: str = "efficientnet_b0"
     use_flow: bool = False
     flow_scale: float = 10.0
-    map_channels: int = 3
+    map_channels: int = 4
     map_feature_channels: int = 64
     map_stride: int = 4
     pretrained: bool = False
@@ -245,48 +246,6 @@ class BevConfig:
     def lifted_channels(self) -> int:
         """Channels of each F_t: C, or 2C for the teacher (f' concatenated to f)."""
         return self.context_channels * (2 if self.use_flow else 1)
-
-
-# Overrides of the BevConfig defaults (= "paper"). Point counts per frame (C * D * h * w):
-# tiny 6*12*4*11 = 3168, cpu 6*32*8*22 = 33792, paper 6*41*8*22 = 43296.
-BEV_PRESETS: dict[str, dict] = {
-    "tiny": dict(
-        grid=BevGrid(-24.0, 24.0, -24.0, 24.0, 1.5),
-        image_size=(32, 88),
-        depth=(2.0, 26.0, 2.0),
-        stride=8,
-        context_channels=8,
-        fuse_channels=16,
-        bev_channels=16,
-        map_feature_channels=8,
-        map_stride=2,
-        image_backbone="mobilenetv3_small_050",
-        flow_backbone="mobilenetv3_small_050",
-        map_backbone="mobilenetv3_small_050",
-    ),
-    "cpu": dict(
-        grid=BevGrid(-32.0, 32.0, -32.0, 32.0, 1.0),
-        image_size=(64, 176),
-        depth=(2.0, 34.0, 1.0),
-        stride=8,
-        context_channels=32,
-        fuse_channels=64,
-        bev_channels=48,
-        map_feature_channels=16,
-        map_stride=2,
-        image_backbone="mobilenetv3_small_100",
-        flow_backbone="mobilenetv3_small_050",
-        map_backbone="mobilenetv3_small_050",
-    ),
-    "paper": dict(),
-}
-
-
-def bev_preset(name: str, **overrides) -> BevConfig:
-    """A fresh BevConfig of preset ``name`` ("tiny", "cpu", "paper") with field overrides."""
-    if name not in BEV_PRESETS:
-        raise ValueError(f"unknown BEV preset '{name}'; choose one of {sorted(BEV_PRESETS)}")
-    return BevConfig(**{**BEV_PRESETS[name], **overrides})
 
 
 class BevEncoder(nn.Module):

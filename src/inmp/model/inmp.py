@@ -17,7 +17,7 @@ from torch import nn
 
 from inmp import VEHICLE
 from inmp.core.sample import Batch
-from inmp.model.bev import BevConfig, BevEncoder, bev_preset
+from inmp.model.bev import BevConfig, BevEncoder
 from inmp.model.detection import AnchorConfig, DetectionHead, Detections, detect, make_anchors
 from inmp.model.energy import GoalEnergy, SafetyEnergy, UnaryEnergy
 from inmp.model.planner import PlanOutput, plan
@@ -77,47 +77,43 @@ class InmpOutput:
 
 
 class InmpNet(nn.Module):
-    """Paper §3 end to end. Built from plain config dicts by ``build_inmp``."""
+    """Paper §3 end to end. Every argument is a key of ``conf/model/*.yaml`` (built there by
+    ``inmp.jobs.schema.build_net``), except ``planner``, the planner group.
+
+    bev: F_b's encoder (§3.1); anchors: the detection head's anchors (§3.2); sampler: the K
+    candidates of every node (§3.3); unary / safety: keyword arguments of E_a (``UnaryEnergy``)
+    and E_s (``SafetyEnergy``); detection: of ``detect`` at inference (score threshold, NMS);
+    planner: of ``inmp.model.planner.plan`` (mode, LBP iterations, yield_prob, ...);
+    head_hidden: width of the detection branches; max_actors: N; gt_threshold: radius of
+    U(tau_hat); goal_weight: init of E_g's learned w_g; eval_goal_weight: the fixed w_g in eval
+    mode (None: the learned one).
+    """
 
     def __init__(
         self,
         bev: BevConfig,
         anchors: AnchorConfig,
         sampler: TrajectorySampler,
-        head_hidden: int = 64,
-        energy_hidden: int = 128,
-        safety: dict | None = None,
-        max_actors: int = 8,
-        planner: dict | None = None,
-        detection: dict | None = None,
-        gt_threshold: float = 1.0,
-        unary: dict | None = None,
-        goal_weight: float = 1.0,
-        eval_goal_weight: float | None = None,
+        unary: dict,
+        safety: dict,
+        detection: dict,
+        planner: dict,
+        head_hidden: int,
+        max_actors: int,
+        gt_threshold: float,
+        goal_weight: float,
+        eval_goal_weight: float | None,
     ) -> None:
         super().__init__()
         self.bev_cfg, self.anchor_cfg, self.sampler = bev, anchors, sampler
         self.encoder = BevEncoder(bev)
         self.head = DetectionHead(bev.bev_channels, anchors.num_anchors, hidden=head_hidden)
-        self.E_a = UnaryEnergy(
-            bev.bev_channels, bev.grid, sampler.F, energy_hidden, dt=sampler.dt, **(unary or {})
-        )
-        self.E_s = SafetyEnergy(dt=sampler.dt, **(safety or {}))
+        self.E_a = UnaryEnergy(bev.bev_channels, bev.grid, sampler.F, dt=sampler.dt, **unary)
+        self.E_s = SafetyEnergy(dt=sampler.dt, **safety)
         self.E_g = GoalEnergy(goal_weight, eval_goal_weight)
         self.max_actors, self.gt_threshold = max_actors, gt_threshold
-        self.planner_cfg = {
-            "mode": "interactive",
-            "iters": 5,
-            "damping": 0.5,
-            "chunk": None,
-            **(planner or {}),
-        }
-        self.detection_cfg = {
-            "score_thresh": 0.3,
-            "nms_iou": 0.2,
-            "max_det": 64,
-            **(detection or {}),
-        }
+        self.planner_cfg = dict(planner)
+        self.detection_cfg = dict(detection)
         self.register_buffer("anchors", make_anchors(bev.grid, anchors), persistent=False)
 
     @property
@@ -352,49 +348,4 @@ def gather_rows(t: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     return torch.where(inside, out, torch.zeros_like(out))
 
 
-def build_inmp(model: dict, planner: dict) -> InmpNet:
-    """InmpNet from the ``model`` and ``planner`` config groups (plain dicts)."""
-    m = dict(model)
-    bev = bev_preset(
-        m["preset"],
-        image_size=tuple(m["image_size"]),
-        grid=dict(m["grid"]),
-        use_flow=bool(m.get("use_flow", False)),
-        num_past=int(m.get("num_past", 5)),
-        map_channels=int(m.get("map_channels", 4)),
-        **dict(m.get("bev") or {}),
-    )
-    s = dict(m.get("sampler") or {})
-    sampler = TrajectorySampler(
-        K=int(s.pop("num_candidates", 30)),
-        F=int(s.pop("future", 8)),
-        dt=float(s.pop("dt", 0.5)),
-        **s,
-    )
-    return InmpNet(
-        bev=bev,
-        anchors=AnchorConfig(**dict(m.get("anchors") or {})),
-        sampler=sampler,
-        head_hidden=int(m.get("head_hidden", 64)),
-        energy_hidden=int(m.get("energy_hidden", 128)),
-        safety=dict(m.get("safety") or {}),
-        max_actors=int(m.get("max_actors", 8)),
-        planner={
-            "mode": planner["mode"],
-            "iters": int(planner.get("lbp_iters", 5)),
-            "damping": float(planner.get("lbp_damping", 0.5)),
-            "chunk": planner.get("chunk"),
-            "yield_prob": float(planner.get("yield_prob", 1.0)),
-            "safety_weight": float(planner.get("safety_weight", 1.0)),
-        },
-        detection=dict(m.get("detection") or {}),
-        gt_threshold=float(m.get("gt_threshold", 1.0)),
-        unary=dict(m.get("unary") or {}),
-        goal_weight=float(m.get("goal_weight", 1.0)),
-        eval_goal_weight=None
-        if m.get("eval_goal_weight") is None
-        else float(m["eval_goal_weight"]),
-    )
-
-
-__all__ = ["InmpNet", "InmpOutput", "Nodes", "build_inmp"]
+__all__ = ["InmpNet", "InmpOutput", "Nodes"]

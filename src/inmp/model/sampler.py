@@ -43,13 +43,14 @@ class TrajectorySampler:
     every node is the constant-velocity straight line (index K-1, so inserting the ground truth
     at index 0 keeps it). ``ego``: overrides of these parameters for node 0, the SDV (whose
     motion, e.g. braking on the ramp and accelerating into a gap, differs from the traffic's);
-    None samples the SDV like every actor.
+    None samples the SDV like every actor. ``num_candidates`` is K, ``future`` F (steps of
+    ``dt`` seconds); both are kept as ``self.K`` / ``self.F``.
     """
 
     def __init__(
         self,
-        K: int,
-        F: int = 8,
+        num_candidates: int,
+        future: int = 8,
         dt: float = 0.5,
         accel_range: tuple[float, float] = (-5.0, 5.0),
         keep_speed_prob: float = 0.8,
@@ -64,11 +65,13 @@ class TrajectorySampler:
         stratified: bool = False,
         ego: dict | None = None,
     ) -> None:
+        K, F = num_candidates, future
         if K < 1:
-            raise ValueError(f"TrajectorySampler.K must be >= 1, got {K}")
+            raise ValueError(f"TrajectorySampler.num_candidates (K) must be >= 1, got {K}")
         if F < 1 or dt <= 0 or substeps < 1:
             raise ValueError(
-                f"TrajectorySampler: need F >= 1, dt > 0, substeps >= 1; got {F}, {dt}, {substeps}"
+                "TrajectorySampler: need future (F) >= 1, dt > 0, substeps >= 1; "
+                f"got {F}, {dt}, {substeps}"
             )
         if not 0.0 <= keep_speed_prob <= 1.0:
             raise ValueError(
