@@ -36,6 +36,7 @@ inference:
   score_thresh: null   # the detection score an actor needs to enter the planner
   goal_weight: null    # the fixed eval-mode w_g of E_g
   safety_weight: null  # lambda of inmp.model.planner: E_s in the SDV's cost (1: the paper's)
+  drivable_weight: null  # w_r of E_r (inmp.model.drivable), the SDV's off-road energy (0: the paper's cost)
 # written in the checkpoint's run dir (references: Hydra's output dir). null: eval<suffix>.json,
 # suffix _gt / _interactive / _non_interactive / _paired for each non-default mode (e.g.
 # eval_gt_paired.json), so modes never overwrite each other; eval.json is the default mode

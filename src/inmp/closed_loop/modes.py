@@ -21,7 +21,7 @@ from __future__ import annotations
 
 PERCEPTIONS = ("learned", "gt", "tracked")
 PLANNER_MODES = ("interactive", "non_interactive")
-INFERENCE_KEYS = ("yield_prob", "score_thresh", "goal_weight", "safety_weight")
+INFERENCE_KEYS = ("yield_prob", "score_thresh", "goal_weight", "safety_weight", "drivable_weight")
 
 
 def check_perception(value) -> str:
@@ -62,11 +62,11 @@ def check_inference(overrides) -> tuple[tuple[str, float], ...]:
         if (
             (key == "yield_prob" and not 0.0 <= value <= 1.0)
             or (key == "score_thresh" and not 0.0 <= value < 1.0)
-            or (key in ("goal_weight", "safety_weight") and value < 0)
+            or (key in ("goal_weight", "safety_weight", "drivable_weight") and value < 0)
         ):
             raise ValueError(
                 f"inference.{key}={value} is out of range (yield_prob and "
-                "score_thresh in [0, 1], goal_weight and safety_weight >= 0)"
+                "score_thresh in [0, 1], goal_weight, safety_weight and drivable_weight >= 0)"
             )
         out.append((key, value))
     return tuple(out)

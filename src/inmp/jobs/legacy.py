@@ -63,6 +63,7 @@ _OLD_TOP = {
     "gt_threshold": 1.0,
     "goal_weight": 1.0,
     "eval_goal_weight": None,
+    "drivable_weight": 0.0,
 }
 _BEV_TOP = ("image_size", "grid", "num_past", "map_channels", "use_flow")
 

@@ -19,6 +19,7 @@ from inmp import VEHICLE
 from inmp.core.sample import Batch
 from inmp.model.bev import BevConfig, BevEncoder
 from inmp.model.detection import AnchorConfig, DetectionHead, Detections, detect, make_anchors
+from inmp.model.drivable import DrivableEnergy
 from inmp.model.energy import GoalEnergy, SafetyEnergy, UnaryEnergy
 from inmp.model.planner import PlanOutput, plan
 from inmp.model.sampler import TrajectorySampler, insert_ground_truth
@@ -86,7 +87,8 @@ class InmpNet(nn.Module):
     planner: of ``inmp.model.planner.plan`` (mode, LBP iterations, yield_prob, ...);
     head_hidden: width of the detection branches; max_actors: N; gt_threshold: radius of
     U(tau_hat); goal_weight: init of E_g's learned w_g; eval_goal_weight: the fixed w_g in eval
-    mode (None: the learned one).
+    mode (None: the learned one); drivable_weight: w_r of E_r, the SDV's off-road energy in
+    eval mode (``inmp.model.drivable``; 0: off, the paper's cost).
     """
 
     def __init__(
@@ -103,6 +105,7 @@ class InmpNet(nn.Module):
         gt_threshold: float,
         goal_weight: float,
         eval_goal_weight: float | None,
+        drivable_weight: float,
     ) -> None:
         super().__init__()
         self.bev_cfg, self.anchor_cfg, self.sampler = bev, anchors, sampler
@@ -111,6 +114,7 @@ class InmpNet(nn.Module):
         self.E_a = UnaryEnergy(bev.bev_channels, bev.grid, sampler.F, dt=sampler.dt, **unary)
         self.E_s = SafetyEnergy(dt=sampler.dt, **safety)
         self.E_g = GoalEnergy(goal_weight, eval_goal_weight)
+        self.E_r = DrivableEnergy(bev.grid, drivable_weight)
         self.max_actors, self.gt_threshold = max_actors, gt_threshold
         self.planner_cfg = dict(planner)
         self.detection_cfg = dict(detection)
@@ -179,10 +183,11 @@ class InmpNet(nn.Module):
         score_thresh: float | None = None,
         goal_weight: float | None = None,
         safety_weight: float | None = None,
+        drivable_weight: float | None = None,
     ) -> None:
         """Inference knobs that change no weight (None leaves one as it is): the planner's
         yield_prob and safety_weight (``inmp.model.planner``), the detection score threshold,
-        and E_g's fixed eval-mode weight."""
+        E_g's fixed eval-mode weight and E_r's w_r."""
         if yield_prob is not None:
             self.planner_cfg["yield_prob"] = float(yield_prob)
         if score_thresh is not None:
@@ -191,6 +196,8 @@ class InmpNet(nn.Module):
             self.E_g.set_weight(goal_weight)
         if safety_weight is not None:
             self.planner_cfg["safety_weight"] = float(safety_weight)
+        if drivable_weight is not None:
+            self.E_r.set_weight(drivable_weight)
 
     def detection_nodes(self, batch: Batch, dets: Detections) -> Nodes:
         """Ego + the ``max_actors`` nearest detections (what the network plans against)."""
@@ -283,6 +290,9 @@ class InmpNet(nn.Module):
         # ego_speed None: the safety violation scales with each SDV candidate's own speed
         E_s = self.E_s(cand, nodes.size, nodes.valid, nodes.cls, None)
         E_g = self.E_g(cand[:, 0], batch.route)
+        E_r = self.E_r(cand[:, 0], batch.hd_map)
+        if E_r is not None:  # the SDV's unary beside E_g (eval mode, w_r > 0)
+            E_g = E_g + E_r.to(E_g.dtype)
         cfg = self.planner_cfg if need_choice else {**self.planner_cfg, "mode": "non_interactive"}
         p = plan(E_a, E_s, E_g, nodes.valid, **cfg)
         return InmpOutput(
