@@ -201,11 +201,14 @@ EXPECTED = {
     "cv_L2@4.0s": 1.0,  # chosen (8, 1); CV of d0 (8, 4)
     "cv_gt_L2@4.0s": 3.0,  # CV of a0's GT state: (8, 0)
     "best_cand_L2@4.0s": 0.5,
+    # the marginal mean (uniform marginals: the candidates' centroid (16/3, 1.5)) vs (8, 3)
+    "mean_L2@4.0s": math.hypot(8 - 16 / 3, 1.5),
     # GT actors a0, a1 (a2 lacks its first step)
     "gt_actor_L2@4.0s": (2.0 + 5.0) / 2,
     "gt_actor_L2_agents": 2.0,
     "gt_actor_cv_gt_L2@4.0s": (3.0 + 5.0) / 2,  # (8, 0) vs (8, 3); (20, 4) vs (23, 8)
     "gt_actor_best_cand_L2@4.0s": (0.0 + 1.0) / 2,
+    "gt_actor_mean_L2@4.0s": (2.0 + 1.0) / 2,  # centroids (8, 5) and (22, 8)
     # ego: CV (12, 0) vs (12, 4); plan candidate 0; the GT-actor plan
     "plan_L2@4.0s": 2.0,
     "ego_cv_L2@4.0s": 4.0,
@@ -244,7 +247,7 @@ def test_open_loop_metrics_floors_hand_computed():
 def test_open_loop_metrics_without_out_gt_gives_nan_gt_actor_keys():
     res = _run(OpenLoopMetrics(future=F, dt=DT), with_gt=False)
     gt_keys = [k for k in res if k.startswith("gt_actor_")]
-    assert len(gt_keys) == 6 and all(
+    assert len(gt_keys) == 7 and all(
         math.isnan(res[k]) for k in gt_keys if k != "gt_actor_L2_agents"
     )
     assert res["gt_actor_L2_agents"] == 0.0

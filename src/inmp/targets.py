@@ -60,6 +60,13 @@ TARGETS = (
         floors=("cv_L2@4.0s", "cv_gt_L2@4.0s", "best_cand_L2@4.0s", "random_cand_L2@4.0s"),
     ),
     Target(
+        "  the same, marginal mean (m)",
+        "mean_L2@4.0s",
+        False,
+        relative_to="cv_L2@4.0s",
+        factor=0.9,
+    ),
+    Target(
         "prediction L2@4s, GT actors (m)",
         "gt_actor_L2@4.0s",
         False,
@@ -69,6 +76,12 @@ TARGETS = (
             "gt_actor_best_cand_L2@4.0s",
             "gt_actor_random_cand_L2@4.0s",
         ),
+    ),
+    Target(
+        "  the same, marginal mean (m)",
+        "gt_actor_mean_L2@4.0s",
+        False,
+        relative_to="gt_actor_cv_gt_L2@4.0s",
     ),
     Target("vehicle AP@2m", "AP_vehicle@2.0", True, bound=0.50),
     Target("vehicle AP@1m", "AP_vehicle@1.0", True, bound=0.25),

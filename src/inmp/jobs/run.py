@@ -62,8 +62,10 @@ def run_from_hydra(cfg: DictConfig) -> float | None:
 
 
 def final_report(cfg: DictConfig, out: Path, metrics: dict) -> None:
-    """A single run (e.g. the main job) ends with a closed-loop evaluation of its checkpoint on
-    held-out seeds (``final_eval``; ``inmp.evaluate`` writes ``eval.json``) and the targets
+    """A single run (e.g. the main job) ends with an evaluation of its checkpoint (``final_eval``;
+    ``inmp.evaluate`` writes ``eval.json``): open loop on the whole val split (an INMP network;
+    training's validation sees only ``trainer.limit_val_batches`` batches of it) and closed
+    loop on held-out seeds, then the targets
     report of ``inmp.targets``. Sweeps skip both: evaluate a sweep dir with ``inmp.evaluate``."""
     import subprocess
 
@@ -79,28 +81,29 @@ def final_report(cfg: DictConfig, out: Path, metrics: dict) -> None:
             "-m",
             "inmp.evaluate",
             f"ckpt={out / 'checkpoints' / 'last.ckpt'}",
-            "eval=closed_loop",
+            "eval=closed_loop" if cfg.stage == "baseline" else "eval=all",
             f"closed_loop.episodes={episodes}",
             f"closed_loop.seed_start={int(fe.seed_start)}",
             "wandb=off",
             f"hydra.run.dir={out / 'final_eval'}",
         ]
-        print(f"[inmp] final closed-loop evaluation: {' '.join(cmd[1:])}", flush=True)
+        print(f"[inmp] final evaluation: {' '.join(cmd[1:])}", flush=True)
         if subprocess.run(cmd).returncode == 0:
             rec = json.loads((out / "eval.json").read_text())
             closed = rec.get("metrics") or {}
         else:
             print(
-                "[inmp] the final closed-loop evaluation failed; the run itself is complete "
+                "[inmp] the final evaluation failed; the run itself is complete "
                 "(rerun the command above)",
                 flush=True,
             )
     lines = [
-        f"[inmp] targets ({cfg.experiment_name}; open loop: val split"
+        f"[inmp] targets ({cfg.experiment_name}; "
         + (
-            f", closed loop: {episodes} held-out episodes from seed {int(fe.seed_start)})"
+            f"open loop: the whole val split, closed loop: {episodes} held-out episodes from "
+            f"seed {int(fe.seed_start)})"
             if closed is not None
-            else ")"
+            else f"open loop: validation, {cfg.trainer.get('limit_val_batches')} val batches)"
         )
     ]
     lines += ["[inmp]   " + line for line in report(merge_metrics(metrics, closed))]

@@ -13,6 +13,8 @@ Prediction on matched detections: the actors of ``out`` whose detection matches 
 is valid. Every key of this group is on exactly these agents.
 - ``L2``, ``L2@0.5s`` .. ``L2@{T}``, ``L2_agents``: the actor's chosen candidate (argmax of the
   distribution the plan used); ``minMSD``: 12 samples of it, first 5 matched agents.
+- ``mean_L2@{T}``: the mean of the actor's candidates under its marginal (``actor_mean_xy``,
+  the point prediction of least expected L2; ``L2`` scores the mode).
 - ``cv_L2``, ``cv_L2@...``, ``cv_L2_agents``: constant velocity from the same detections' boxes.
 - ``cv_gt_L2@{T}``: constant velocity from the matched GT agents' own t0 state (x, y, vx, vy),
   so the detector's share of ``cv_L2`` shows beside it.
@@ -22,6 +24,7 @@ is valid. Every key of this group is on exactly these agents.
 Prediction with GT actors (``out_gt``; no matching: every actor node, i.e. one of the N nearest
 GT agents, whose whole future is valid):
 - ``gt_actor_L2@{T}``, ``gt_actor_L2_agents``: the chosen candidate, and how many agents.
+- ``gt_actor_mean_L2@{T}``: the marginal mean, as ``mean_L2`` above.
 - ``gt_actor_cv_gt_L2@{T}``: constant velocity from those agents' GT state.
 - ``gt_actor_best_cand_L2@{T}``, ``gt_actor_random_cand_L2@{T}``: as above, on ``out_gt.cand``.
 
@@ -71,6 +74,8 @@ MINMSD_SAMPLES, MINMSD_AGENTS = 12, 5
 RANDOM_CAND_SEED = 1
 # Floors scored at the last step only (key "{name}_L2@{T}"); the gt_actor_ ones need out_gt.
 PREDICTION_FLOORS = (
+    "mean",
+    "gt_actor_mean",
     "cv_gt",
     "best_cand",
     "random_cand",
@@ -147,7 +152,9 @@ class OpenLoopMetrics(nn.Module):
             batch.agent_future_valid,
             batch.agent_boxes[..., 2:4],
         )
-        self._update_prediction_floors("", out, batch, invert_index(match, src.shape[1]), gt_ok)
+        self._update_prediction_floors(
+            "", out, batch, invert_index(match, src.shape[1]), gt_ok, {"mean": out.actor_mean_xy}
+        )
         if out_gt is not None:
             # no matching: the actors are GT agents; only those with a whole known future count
             full = gt_ok & gt_ok.all(-1, keepdim=True)
@@ -157,7 +164,10 @@ class OpenLoopMetrics(nn.Module):
                 batch,
                 out_gt.nodes.source,
                 full,
-                {"gt_actor": out_gt.actor_predictions[..., :2]},
+                {
+                    "gt_actor": out_gt.actor_predictions[..., :2],
+                    "gt_actor_mean": out_gt.actor_mean_xy,
+                },
             )
         self._update_planning_floors(out, batch, out_gt)
 

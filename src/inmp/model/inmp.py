@@ -76,6 +76,15 @@ class InmpOutput:
         traj = self.cand[:, 1:].gather(2, idx).squeeze(2)
         return traj * (self.plan.predictions >= 0)[..., None, None]
 
+    @property
+    def actor_mean_xy(self) -> torch.Tensor:
+        """The mean (x, y) of each actor's candidates under its marginal p(tau_i) [B, N, F, 2]
+        (zeros for empty slots): the point prediction of least expected L2 under the model,
+        beside ``actor_predictions``, its mode."""
+        p = self.plan.marginals[:, 1:]  # [B, N, K]
+        xy = (p[..., None, None] * self.cand[:, 1:, ..., :2]).sum(2)
+        return xy * (self.plan.predictions >= 0)[..., None, None]
+
 
 class InmpNet(nn.Module):
     """Paper §3 end to end. Every argument is a key of ``conf/model/*.yaml`` (built there by
