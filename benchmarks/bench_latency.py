@@ -58,10 +58,9 @@ import torch
 import yaml
 from omegaconf import OmegaConf
 
-from inmp.core.grid import BevGrid
 from inmp.data.flow import frame_flow
 from inmp.jobs.config import conf_dir, group_config
-from inmp.jobs.schema import build_net
+from inmp.jobs.schema import build, build_net
 from inmp.model.detection import detect
 from inmp.model.planner import plan
 from inmp.model.streaming import StreamingBev, streamed
@@ -88,7 +87,7 @@ def model_cfg(preset: str, use_flow: bool) -> dict:
 
 def make_batch(cfg: dict, B: int, flow: bool, seed: int = 0):
     """A contract-valid random batch with more GT agents than ``max_actors`` (all N slots used)."""
-    grid = BevGrid(**{k: v for k, v in cfg["bev"]["grid"].items() if k != "_target_"})
+    grid = build(cfg["bev"]["grid"])
     return random_batch(
         B, cfg["bev"]["image_size"], grid.shape, N=cfg["max_actors"] + 4, flow=flow, seed=seed
     ).validate()

@@ -7,7 +7,7 @@ import torch
 
 from inmp.core.grid import BevGrid
 from inmp.jobs.config import group_config
-from inmp.jobs.schema import build_net
+from inmp.jobs.schema import build, build_net
 from tests.helpers.fakes import random_batch
 
 
@@ -24,7 +24,7 @@ def _batch(cfg, B=2, flow=False):
 
 
 def _grid(cfg: dict) -> BevGrid:
-    return BevGrid(**{k: v for k, v in cfg["bev"]["grid"].items() if k != "_target_"})
+    return build(cfg["bev"]["grid"])
 
 
 def test_tiny_forward_backward_reaches_every_stage():

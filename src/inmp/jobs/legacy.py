@@ -16,9 +16,9 @@ The renames (old key -> new key), all else unchanged:
 from __future__ import annotations
 
 import copy
-import inspect
 from collections.abc import Callable
 
+from inmp.jobs.schema import parameters
 from inmp.model.bev import BevConfig
 from inmp.model.detection import AnchorConfig, detect
 from inmp.model.energy import SafetyEnergy, UnaryEnergy
@@ -70,10 +70,9 @@ _BEV_TOP = ("image_size", "grid", "num_past", "map_channels", "use_flow")
 
 def _defaults(fn: Callable, exclude: tuple[str, ...] = ()) -> dict:
     """The default of every argument of ``fn`` (a class: its ``__init__``) that has one."""
-    init = fn.__init__ if inspect.isclass(fn) else fn
     return {
         p.name: _plain(p.default)
-        for p in inspect.signature(init).parameters.values()
+        for p in parameters(fn)
         if p.default is not p.empty and p.name not in exclude
     }
 

@@ -53,6 +53,16 @@ def _field_type(hint: Any) -> Any:
     return Any
 
 
+def parameters(fn: Callable) -> list[inspect.Parameter]:
+    """The named arguments of ``fn`` (a class: of its ``__init__``, less ``self``)."""
+    init = fn.__init__ if inspect.isclass(fn) else fn
+    return [
+        p
+        for p in inspect.signature(init).parameters.values()
+        if p.name != "self" and p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)
+    ]
+
+
 def signature_schema(
     fn: Callable,
     name: str,
@@ -63,14 +73,13 @@ def signature_schema(
     """A dataclass with one required field per argument of ``fn`` (a class: its ``__init__``),
     less ``exclude``; ``nested`` gives the schema of a field; ``target`` adds ``_target_``."""
     nested = dict(nested or {})
-    init = fn.__init__ if inspect.isclass(fn) else fn
-    hints = typing.get_type_hints(init)
+    hints = typing.get_type_hints(fn.__init__ if inspect.isclass(fn) else fn)
     fields: list[tuple] = []
     if target:
         path = f"{fn.__module__}.{fn.__qualname__}"
         fields.append(("_target_", str, dataclasses.field(default=path)))
-    for p in inspect.signature(init).parameters.values():
-        if p.name == "self" or p.name in exclude or p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD):
+    for p in parameters(fn):
+        if p.name in exclude:
             continue
         if p.name in nested:
             sub = nested.pop(p.name)
@@ -168,6 +177,7 @@ __all__ = [
     "PlannerSchema",
     "build",
     "build_net",
+    "parameters",
     "register",
     "signature_schema",
     "typed",

@@ -25,7 +25,7 @@ from filelock import FileLock
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 from inmp.jobs.checkpoint import CheckpointError, best_or_last, read_checkpoint
-from inmp.jobs.config import conf_dir
+from inmp.jobs.config import conf_dir, config_diff
 from inmp.jobs.legacy import upgrade
 from inmp.jobs.record import RECORD_FILE, read_record
 
@@ -94,17 +94,6 @@ def _model_sans_flow(model: dict) -> dict:
     """The model config less ``bev.use_flow`` (the one field teacher and student differ in)."""
     bev = {k: v for k, v in (model.get("bev") or {}).items() if k != "use_flow"}
     return {**model, "bev": bev}
-
-
-def _flat(d: dict, prefix: str = "") -> dict:
-    """Nested dicts as one dict of dotted keys."""
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict) and v:
-            out.update(_flat(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
 
 
 def teacher_key(cfg: DictConfig) -> str:
@@ -253,9 +242,8 @@ def check_teacher_checkpoint(path: Path, cfg: DictConfig) -> None:
             f"teacher.ckpt={path} is a {hp.get('stage', 'unknown')!r} checkpoint, not a teacher "
             "(experiment=inmp_t)"
         )
-    mine = _flat(_model_sans_flow(OmegaConf.to_container(cfg.model, resolve=True)))
-    theirs = _flat(_model_sans_flow(upgrade(hp).get("model", {})))
-    diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
+    mine = _model_sans_flow(OmegaConf.to_container(cfg.model, resolve=True))
+    diff = list(config_diff(_model_sans_flow(upgrade(hp).get("model", {})), mine))
     if diff:
         raise TeacherError(
             f"teacher.ckpt={path} was trained with a different model config (differs in "
