@@ -255,13 +255,12 @@ def untrained_module(preset: str, use_flow: bool, device: str):
     training; streaming drives the same episode either way)."""
     from inmp.lit.modules import StudentModule, TeacherModule
 
-    loss = yaml.safe_load((conf_dir() / "loss" / "default.yaml").read_text())
     cfg = {
         "model": model_cfg(preset, use_flow),
         "planner": PLANNER,
         "seed": 0,
-        "loss": {**loss, "do": False, "dp": False, "df": False},
-        "optim": {"lr": 1e-4, "weight_decay": 0.0, "scheduler": "none"},
+        "loss": group_config("loss", "default", {"do": False, "dp": False, "df": False}),
+        "optim": group_config("optim", "adam", {"lr": 1e-4, "scheduler": "none"}),
         "trainer": {"max_steps": 1},
     }
     torch.manual_seed(0)
@@ -297,13 +296,12 @@ def memory_child(preset: str) -> dict:
     """One student training step at batch 2; peak RSS above the post-build RSS (MiB)."""
     from inmp.lit.modules import InmpModule
 
-    loss = yaml.safe_load((conf_dir() / "loss" / "default.yaml").read_text())
     cfg = {
         "model": model_cfg(preset, False),
         "planner": PLANNER,
-        "loss": loss,
+        "loss": group_config("loss", "default"),
         "seed": 0,
-        "optim": {"lr": 1e-4, "weight_decay": 0.0, "scheduler": "none"},
+        "optim": group_config("optim", "adam", {"lr": 1e-4, "scheduler": "none"}),
         "trainer": {"max_steps": 1},
     }
     torch.manual_seed(0)

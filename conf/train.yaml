@@ -5,6 +5,7 @@ defaults:
   - data: synthetic
   - model: cpu
   - loss: default
+  - optim: adam
   - planner: interactive
   - distill: teacher
   - trainer: cpu
@@ -27,11 +28,6 @@ teacher:
   # a path: that TeacherModule checkpoint; null: no teacher (no distillation)
   ckpt: auto
   seed: 0
-optim:
-  lr: 1.0e-3          # Adam; the paper's 1e-4 (§4.1) is for pretrained backbones: from scratch it barely moves L_P in 300 steps
-  weight_decay: 0.0
-  scheduler: cosine   # cosine | none
-  warmup_steps: 20
 # A single run ends with a closed-loop evaluation of its checkpoint on held-out seeds and the
 # targets report (inmp.targets); 0 episodes skips it, sweeps (-m) always skip it. The tests set
 # INMP_FINAL_EVAL_EPISODES=0 (tests/conftest.py).

@@ -11,6 +11,7 @@ from dataclasses import replace
 import pytest
 import torch
 
+from inmp.jobs.config import group_config
 from inmp.lit.baselines import BaselineModule
 from inmp.model.baselines import BaselineConfig, build_baseline
 from tests.helpers.env import clean_env
@@ -52,7 +53,7 @@ def job_cfg(name: str, **baseline) -> dict:
             "bev": {"image_size": list(IMG), "num_past": T},
             "sampler": {"future": F, "dt": 0.5},
         },
-        "optim": {"lr": 1e-3, "scheduler": "none"},
+        "optim": group_config("optim", "adam", {"scheduler": "none"}),
         "trainer": {"max_steps": 10},
         "seed": 0,
     }

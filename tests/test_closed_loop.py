@@ -17,6 +17,7 @@ from inmp.closed_loop.policies import PolicySpec
 from inmp.data.store import EpisodeStore
 from inmp.data.synthetic import SyntheticDataset, draw_world, generate_episode
 from inmp.data.windows import to_frame_xyyaw
+from inmp.jobs.config import group_config
 from inmp.metrics.closed_loop import ClosedLoopStats
 from inmp.world.expert import ExpertDriver
 from inmp.world.sim import World, WorldConfig
@@ -330,7 +331,7 @@ def test_modes_reach_the_policy_and_are_rejected_where_they_do_not_apply():
             "bev": {"image_size": [32, 88], "num_past": 5},
             "sampler": {"future": 8, "dt": 0.5},
         },
-        "optim": {"lr": 1e-3, "scheduler": "none"},
+        "optim": group_config("optim", "adam", {"scheduler": "none"}),
         "seed": 0,
     }
     baseline = BaselineModule(cfg).eval()

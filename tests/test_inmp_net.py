@@ -176,8 +176,8 @@ def test_a_scene_plans_the_same_alone_and_anywhere_in_a_batch():
             "model": cfg,
             "planner": PLANNER,
             "seed": 3,
-            "loss": {"lambda_o": 1.0, "lambda_p": 1.0},
-            "optim": {"lr": 1e-3},
+            "loss": group_config("loss", "default", {"do": False, "dp": False, "df": False}),
+            "optim": group_config("optim", "adam"),
             "trainer": {"max_steps": 1},
         }
     ).eval()

@@ -1,9 +1,11 @@
-"""The model / planner groups are the constructors' arguments (inmp.jobs.schema): every field
-written out, a typo fails at composition, and configs of the old layout upgrade exactly."""
+"""The model / planner / loss / optim groups are the constructors' arguments (inmp.jobs.schema):
+every field written out, a typo fails at composition, and configs of the old layout upgrade
+exactly."""
 
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -13,7 +15,9 @@ from omegaconf import OmegaConf
 
 from inmp.jobs.config import ConfigError, check_config, conf_dir, group_config
 from inmp.jobs.legacy import is_legacy, upgrade, upgrade_model, upgrade_planner
-from inmp.jobs.schema import ModelSchema, PlannerSchema, build_net, signature_schema, typed
+from inmp.jobs.schema import SCHEMAS, ModelSchema, build_net, signature_schema, typed
+from inmp.lit.optim import OptimConfig, make_optimizer
+from inmp.losses.config import LossConfig
 from inmp.model.sampler import TrajectorySampler
 from tests.helpers.compose import compose
 
@@ -31,19 +35,62 @@ def _yaml_keys(d: dict) -> dict:
 
 @pytest.mark.parametrize(
     "group, name",
-    [(g, p.stem) for g in ("model", "planner") for p in sorted((conf_dir() / g).glob("*.yaml"))],
+    [(g, p.stem) for g in SCHEMAS for p in sorted((conf_dir() / g).glob("*.yaml"))],
 )
 def test_every_group_file_writes_out_exactly_the_constructor_arguments(group, name):
     raw = yaml.safe_load((conf_dir() / group / f"{name}.yaml").read_text())
     assert raw.pop("defaults") == ["_schema", "_self_"]
-    schema = {"model": ModelSchema, "planner": PlannerSchema}[group]
-    want = _fields(schema)
+    want = _fields(SCHEMAS[group])
     got = _yaml_keys(raw)
     if group == "model":  # sampler.ego holds only the fields node 0 overrides
         assert isinstance(raw["sampler"]["ego"], (dict, type(None)))
         got["sampler"]["ego"] = want["sampler"]["ego"] = None
     assert got == want
     group_config(group, name)  # and every value has the schema's type
+
+
+def test_loss_and_optim_groups_are_checked_when_composed_and_when_the_job_starts(tmp_path):
+    with pytest.raises(ConfigCompositionException, match="cls_los"):
+        compose(["loss.cls_los=focal"], tmp_path)
+    with pytest.raises(ConfigCompositionException, match="warmup"):
+        compose(["optim.warmup=5"], tmp_path)
+    for bad, msg in (
+        ("loss.cls_loss=focl", r"loss\.cls_loss='focl': one of \('focal', 'hard_negative'\)"),
+        ("loss.p_target=mixed", r"loss\.p_target='mixed'"),
+        ("loss.lambda_p=-1", r"loss\.lambda_p=-1.0: a weight must be >= 0"),
+        ("optim.scheduler=step", r"optim\.scheduler='step'"),
+        ("loss.lambda_o=???", r"loss\.lambda_o: Missing mandatory value.*conf/loss/default"),
+    ):
+        with pytest.raises(ConfigError, match=msg):
+            check_config(compose(["model=tiny", bad], tmp_path))
+    with pytest.raises(ValueError, match=r"unknown fields \['zz'\], missing fields \['lr'\]"):
+        OptimConfig.of({"zz": 1, "weight_decay": 0.0, "scheduler": "none", "warmup_steps": 0})
+    lc = LossConfig.of(group_config("loss", "default"))
+    assert (lc.cls_loss, lc.p_target, lc.p_temperature, lc.lambda_depth) == (
+        "focal",
+        "soft",
+        0.5,
+        1.0,
+    )
+
+
+def test_the_optimiser_follows_the_optim_group():
+    import torch
+
+    w = torch.nn.Parameter(torch.zeros(2))
+    cfg = {"optim": group_config("optim", "adam", {"lr": 0.01}), "trainer": {"max_steps": 120}}
+    out = make_optimizer(cfg, [w])
+    opt, sched = out["optimizer"], out["lr_scheduler"]["scheduler"]
+    lrs = []
+    for _ in range(120):
+        lrs.append(opt.param_groups[0]["lr"])
+        opt.step()
+        sched.step()
+    assert lrs[0] == pytest.approx(0.01 / 20) and lrs[19] == pytest.approx(0.01)
+    assert lrs[70] == pytest.approx(0.01 * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * 0.5))))
+    assert min(lrs) >= 0.05 * 0.01 - 1e-12
+    none = make_optimizer({**cfg, "optim": {**cfg["optim"], "scheduler": "none"}}, [w])
+    assert isinstance(none, torch.optim.Adam) and none.param_groups[0]["lr"] == 0.01
 
 
 def test_schema_fields_are_the_signature():
@@ -117,16 +164,36 @@ def test_old_layout_configs_upgrade_to_todays_files(case):
     assert not is_legacy(new["model"]) and upgrade(new) is new
 
 
+def test_old_loss_and_optim_blocks_keep_the_old_codes_defaults():
+    """Before the loss / optim schemas the code read absent keys with .get(key, default)."""
+    old = {
+        **LEGACY["experiment=inmp_s"],
+        "loss": {"lambda_o": 1.0, "lambda_p": 1.0, "lambda_d": 1.0, "dp": True},
+        "optim": {"lr": 1e-3},
+    }
+    for k in ("lambda_do", "lambda_dp", "lambda_df"):
+        old["loss"][k] = 1.0
+    new = upgrade(old)
+    lc = LossConfig.of(new["loss"])
+    assert (lc.cls_loss, lc.p_target, lc.lambda_depth, lc.do, lc.dp) == (
+        "hard_negative",
+        "hard",
+        0.0,
+        False,
+        True,
+    )
+    assert OptimConfig.of(new["optim"]) == OptimConfig(1e-3, 0.0, "none", 0)
+
+
 def test_a_checkpoint_config_of_the_old_layout_builds_the_same_network():
     from inmp.lit.modules import StudentModule, TeacherModule
 
     old = LEGACY["experiment=inmp_t model=tiny"]
-    loss = yaml.safe_load((conf_dir() / "loss" / "default.yaml").read_text())
     cfg = {
         **old,
         "seed": 0,
-        "loss": {**loss, "do": False, "dp": False, "df": False},
-        "optim": {"lr": 1e-4, "weight_decay": 0.0, "scheduler": "none"},
+        "loss": group_config("loss", "default", {"do": False, "dp": False, "df": False}),
+        "optim": group_config("optim", "adam", {"lr": 1e-4, "scheduler": "none"}),
         "trainer": {"max_steps": 1},
     }
     teacher = TeacherModule(cfg)

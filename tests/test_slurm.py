@@ -264,3 +264,21 @@ def test_a_bad_teacher_checkpoint_gets_one_teacher_error(tmp_path):
     bad.write_bytes(b"not a checkpoint")
     with pytest.raises(T.TeacherError, match=r"teacher.ckpt=.*bad.ckpt cannot be read"):
         T.check_teacher_checkpoint(bad, cfg)
+
+
+def test_the_teacher_key_follows_the_teachers_loss_not_the_students(tmp_path):
+    """Every loss field the teacher trains with changes its key; distillation fields do not."""
+    base = minimal_cfg(tmp_path)
+    key = T.teacher_key(base)
+    for field, value, changes in (
+        ("cls_loss", "hard_negative", True),
+        ("lambda_depth", 0.0, True),
+        ("lambda_p", 2.0, True),
+        ("dp", True, False),
+        ("lambda_dp", 3.0, False),
+        ("distill_temperature", 2.0, False),
+    ):
+        cfg = base.copy()
+        with open_dict(cfg):
+            cfg.loss[field] = value
+        assert (T.teacher_key(cfg) != key) is changes, field

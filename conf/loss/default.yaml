@@ -1,5 +1,9 @@
 # L^T = lambda_o L_O + lambda_p L_P;  L^S adds lambda_d (lambda_do L_DO + lambda_dp L_DP + lambda_df L_DF)
 # (paper §3.4-3.5). do / dp / df switch the distillation terms (student only).
+# Every key is a field of inmp.losses.config.LossConfig; the schema rejects a misspelt or missing one.
+defaults:
+  - _schema
+  - _self_
 lambda_o: 1.0
 lambda_p: 1.0
 lambda_d: 1.0

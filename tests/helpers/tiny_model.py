@@ -7,7 +7,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import torch
-import yaml
 
 from inmp.jobs.config import group_config
 from inmp.jobs.schema import build
@@ -34,13 +33,12 @@ def tiny_student():
     """An untrained StudentModule of the tiny preset (no teacher), its F_b scaled as tiny_net's."""
     from inmp.lit.modules import StudentModule
 
-    loss = yaml.safe_load((CONF / "loss" / "default.yaml").read_text())
     cfg = {
         "model": group_config("model", "tiny"),
         "planner": PLANNER,
         "seed": 0,
-        "loss": {**loss, "do": False, "dp": False, "df": False},
-        "optim": {"lr": 1e-4, "weight_decay": 0.0, "scheduler": "none"},
+        "loss": group_config("loss", "default", {"do": False, "dp": False, "df": False}),
+        "optim": group_config("optim", "adam", {"lr": 1e-4, "scheduler": "none"}),
         "trainer": {"max_steps": 1},
     }
     torch.manual_seed(0)

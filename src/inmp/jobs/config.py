@@ -19,8 +19,10 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from inmp.jobs.legacy import upgrade
-from inmp.jobs.schema import ModelSchema, PlannerSchema, typed
+from inmp.jobs.schema import SCHEMAS, typed
 from inmp.lit import STAGES
+from inmp.lit.optim import OptimConfig
+from inmp.losses.config import LossConfig
 
 log = logging.getLogger(__name__)
 
@@ -49,27 +51,29 @@ class ConfigError(ValueError):
     """A config value that cannot work; the message names the key and the fix."""
 
 
-_SCHEMAS = {"model": ModelSchema, "planner": PlannerSchema}
-
-
 def group_config(group: str, name: str, overrides: dict | None = None) -> dict:
-    """``conf/<group>/<name>.yaml`` of the ``model`` or ``planner`` group as a plain dict,
+    """``conf/<group>/<name>.yaml`` of a group with a schema (``SCHEMAS``) as a plain dict,
     ``overrides`` (nested, e.g. ``{"bev": {"use_flow": True}}``) merged on, checked by the
     group's schema: what ``python -m inmp.train model=<name>`` composes, without Hydra."""
     node = OmegaConf.load(conf_dir() / group / f"{name}.yaml")
     node.pop("defaults", None)
-    cfg = typed(OmegaConf.merge(node, overrides or {}), _SCHEMAS[group], group)
+    cfg = typed(OmegaConf.merge(node, overrides or {}), SCHEMAS[group], group)
     return OmegaConf.to_container(cfg, resolve=True)
 
 
 def check_config(cfg: DictConfig) -> None:
     """Reject configs that cannot mean anything, before any work starts."""
     check_config_values(cfg, ConfigError)
-    for node, schema in (("model", ModelSchema), ("planner", PlannerSchema)):
+    for node, schema in SCHEMAS.items():
         try:
             typed(cfg[node], schema, node)
         except ValueError as err:
             raise ConfigError(str(err)) from None
+    try:  # the choices and ranges the types cannot say
+        LossConfig.of(OmegaConf.to_container(cfg.loss, resolve=True))
+        OptimConfig.of(OmegaConf.to_container(cfg.optim, resolve=True))
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
     if cfg.stage not in STAGES:
         raise ConfigError(
             f"stage={cfg.stage!r} is unknown; use one of {STAGES} (set by experiment=...)"

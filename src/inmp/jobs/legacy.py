@@ -10,7 +10,8 @@ The renames (old key -> new key), all else unchanged:
 - ``model.energy_hidden`` -> ``model.unary.hidden``;
 - ``model.sampler.{num_candidates, future}`` keep their names (now TrajectorySampler's);
 - ``planner.{lbp_iters, lbp_damping}`` -> ``planner.{iters, damping}``;
-- fields the old code filled from defaults are written out with those defaults.
+- fields the old code filled from defaults (model, planner, loss and optim) are written out
+  with those defaults.
 """
 
 from __future__ import annotations
@@ -65,6 +66,21 @@ _OLD_TOP = {
     "eval_goal_weight": None,
     "drivable_weight": 0.0,
 }
+# What the old loss / optimiser code read with .get(key, default).
+_OLD_LOSS = {
+    "do": False,
+    "dp": False,
+    "df": False,
+    "p_target": "hard",
+    "p_temperature": 1.0,
+    "lambda_depth": 0.0,
+    "cls_loss": "hard_negative",
+    "focal_gamma": 2.0,
+    "focal_alpha": 0.25,
+    "neg_pos_ratio": 3.0,
+    "distill_temperature": 1.0,
+}
+_OLD_OPTIM = {"weight_decay": 0.0, "scheduler": "none", "warmup_steps": 0}
 _BEV_TOP = ("image_size", "grid", "num_past", "map_channels", "use_flow")
 
 
@@ -136,11 +152,13 @@ def upgrade_planner(old: dict) -> dict:
 
 
 def upgrade(cfg: dict) -> dict:
-    """A whole run config (``model`` and ``planner`` upgraded if they are of the old layout)."""
+    """A whole run config: ``model`` and ``planner`` upgraded if they are of the old layout,
+    and then the fields that ``loss`` and ``optim`` lacked filled with the old code's defaults."""
     if "model" not in cfg or not is_legacy(cfg["model"]):
         return cfg
     out = dict(cfg)
     out["model"] = upgrade_model(cfg["model"])
-    if "planner" in cfg:
-        out["planner"] = upgrade_planner(cfg["planner"])
+    for group, old in (("planner", None), ("loss", _OLD_LOSS), ("optim", _OLD_OPTIM)):
+        if group in cfg:
+            out[group] = upgrade_planner(cfg[group]) if old is None else {**old, **cfg[group]}
     return out

@@ -1,9 +1,11 @@
-"""The model and planner config groups as structured configs, generated from the constructors.
+"""The model, planner, loss and optim config groups as structured configs, generated from the
+constructors.
 
-One source for every field: the signatures in ``inmp.model``. ``signature_schema`` turns a
+One source for every field: the signatures in ``inmp.model`` (and the LossConfig / OptimConfig
+dataclasses). ``signature_schema`` turns a
 constructor (or function) into a dataclass whose fields are its arguments, all required, so that
 
-- ``conf/model/*.yaml`` and ``conf/planner/*.yaml`` must hold every field (``_schema`` first in
+- ``conf/{model,planner,loss,optim}/*.yaml`` must hold every field (``_schema`` first in
   their defaults list; a missing one fails when the job starts, naming the field);
 - a misspelt key fails at composition (``python -m inmp.train model.sampler.num_candiates=8``);
 - ``build_net`` is ``hydra.utils.instantiate`` of the ``model`` node: ``_target_`` nodes (InmpNet,
@@ -30,6 +32,8 @@ from hydra.utils import instantiate
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 from inmp.core.grid import BevGrid
+from inmp.lit.optim import OptimConfig
+from inmp.losses.config import LossConfig
 from inmp.model.bev import BevConfig
 from inmp.model.detection import AnchorConfig, detect
 from inmp.model.energy import SafetyEnergy, UnaryEnergy
@@ -117,22 +121,35 @@ ModelSchema = signature_schema(
         "detection": DetectionSchema,
     },
 )
+LossSchema = signature_schema(LossConfig, "LossSchema")
+OptimSchema = signature_schema(OptimConfig, "OptimSchema")
+SCHEMAS = {
+    "model": ModelSchema,
+    "planner": PlannerSchema,
+    "loss": LossSchema,
+    "optim": OptimSchema,
+}
 
 
 def register() -> None:
-    """``model/_schema`` and ``planner/_schema`` in Hydra's ConfigStore (idempotent); the
-    group files list ``_schema`` first in their defaults."""
+    """``<group>/_schema`` in Hydra's ConfigStore for each group of ``SCHEMAS`` (idempotent);
+    the group files list ``_schema`` first in their defaults."""
     cs = ConfigStore.instance()
-    cs.store(group="model", name="_schema", node=ModelSchema)
-    cs.store(group="planner", name="_schema", node=PlannerSchema)
+    for group, schema in SCHEMAS.items():
+        cs.store(group=group, name="_schema", node=schema)
 
 
-_COMPLETE = {"model": "conf/model/cpu.yaml", "planner": "conf/planner/interactive.yaml"}
+_COMPLETE = {
+    "model": "conf/model/cpu.yaml",
+    "planner": "conf/planner/interactive.yaml",
+    "loss": "conf/loss/default.yaml",
+    "optim": "conf/optim/adam.yaml",
+}
 
 
 def typed(node: Mapping | DictConfig, schema: type, where: str) -> DictConfig:
     """``node`` merged onto ``schema``: a ValueError naming the first unknown, missing or
-    ill-typed field of ``where`` (``model`` | ``planner``) and the fix."""
+    ill-typed field of ``where`` (a key of ``SCHEMAS``) and the fix."""
     if isinstance(node, DictConfig):  # typed by another schema object (e.g. after a pickle)
         node = OmegaConf.to_container(node, resolve=True)
     try:
@@ -173,7 +190,10 @@ def build_net(model: Mapping | DictConfig, planner: Mapping | DictConfig) -> Inm
 register()
 
 __all__ = [
+    "SCHEMAS",
+    "LossSchema",
     "ModelSchema",
+    "OptimSchema",
     "PlannerSchema",
     "build",
     "build_net",

@@ -1,7 +1,7 @@
 """Finding the frozen teacher INMP-T for a student run (``teacher.ckpt``).
 
 ``auto`` keys the teacher by everything that shapes it — the data, the network preset, the
-planner, the teacher's loss weights, optimiser, steps and seed — and keeps it under
+planner, the teacher's loss terms and weights, optimiser, steps and seed — and keeps it under
 ``paths.teachers_dir/<key>``. The first job that needs it trains it while holding a file lock;
 jobs that ask at the same time wait and then reuse it. A teacher dir killed mid-training is
 resumed from its last checkpoint. An explicit path is checked for kind and compatibility.
@@ -104,7 +104,12 @@ def teacher_key(cfg: DictConfig) -> str:
         if k not in _DATA_SERVING_KEYS
     }
     model = _model_sans_flow(OmegaConf.to_container(cfg.model, resolve=True))
-    loss = {k: cfg.loss[k] for k in ("lambda_o", "lambda_p") if k in cfg.loss}
+    # every term the teacher trains with (L_O, L_P, L_DEPTH and their settings)
+    loss = {
+        k: v
+        for k, v in OmegaConf.to_container(cfg.loss, resolve=True).items()
+        if f"loss.{k}" not in _STUDENT_ONLY
+    }
     blob = {
         "data": data,
         "model": model,

@@ -25,7 +25,8 @@ import torch.nn.functional as F
 
 from inmp.core.sample import Batch
 from inmp.jobs.legacy import upgrade
-from inmp.lit.modules import check_finite, make_optimizer
+from inmp.lit.modules import check_finite
+from inmp.lit.optim import make_optimizer
 from inmp.metrics import PlanCollisionRate, PlanningL2, headings_from_xy
 from inmp.model.baselines import BaselineConfig, build_baseline
 

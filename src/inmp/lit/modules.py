@@ -10,7 +10,6 @@ from its own detections) and logs the open-loop metrics of ``inmp.metrics``.
 
 from __future__ import annotations
 
-import math
 import zlib
 from collections.abc import Callable
 
@@ -21,6 +20,8 @@ from inmp.core.sample import Batch
 from inmp.jobs.legacy import upgrade
 from inmp.jobs.schema import build_net
 from inmp.lit.evaluation import AP_MAX_DET, AP_SCORE_THRESH, OpenLoopMetrics
+from inmp.lit.optim import make_optimizer
+from inmp.losses.config import LossConfig
 from inmp.losses.depth import camera_rays, depth_bin_targets, l_depth, ray_depth
 from inmp.losses.detection import l_oc, l_oc_focal, l_or
 from inmp.losses.distill import l_df, l_doc, l_dor
@@ -43,7 +44,7 @@ class InmpModule(L.LightningModule):
         self.save_hyperparameters({"cfg": cfg})
         self.cfg = cfg
         self.net: InmpNet = build_net(cfg["model"], cfg["planner"])
-        self.loss_cfg = cfg["loss"]
+        self.loss_cfg = LossConfig.of(cfg["loss"])
         self.val_metrics = OpenLoopMetrics(future=self.net.sampler.F, dt=self.net.sampler.dt)
 
     # --- training -----------------------------------------------------------------------
@@ -69,23 +70,16 @@ class InmpModule(L.LightningModule):
             "L_OR": l_or(out.reg, tg.reg_targets, tg.labels),
             "L_P": self.l_p(out),
         }
-        if self.loss_cfg.get("lambda_depth", 0.0) and out.depth_logits is not None:
+        if self.loss_cfg.lambda_depth and out.depth_logits is not None:
             terms["L_DEPTH"] = l_depth(out.depth_logits, self.depth_targets(batch))
         return terms, tg
 
     def _l_oc(self, cls_logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
         """L_OC as ``loss.cls_loss`` says: focal (every anchor) | hard_negative (SSD mining)."""
-        kind = self.loss_cfg.get("cls_loss", "hard_negative")
-        if kind == "focal":
-            return l_oc_focal(
-                cls_logits,
-                labels,
-                float(self.loss_cfg.get("focal_gamma", 2.0)),
-                float(self.loss_cfg.get("focal_alpha", 0.25)),
-            )
-        if kind == "hard_negative":
-            return l_oc(cls_logits, labels, self.loss_cfg.get("neg_pos_ratio", 3.0))
-        raise ValueError(f"loss.cls_loss={kind!r} must be focal or hard_negative")
+        lc = self.loss_cfg
+        if lc.cls_loss == "focal":
+            return l_oc_focal(cls_logits, labels, lc.focal_gamma, lc.focal_alpha)
+        return l_oc(cls_logits, labels, lc.neg_pos_ratio)
 
     def depth_targets(self, batch: Batch) -> torch.Tensor:
         """The t0 frame's depth bin per camera feature cell [B, C, h, w] (-1: no hit in D),
@@ -102,18 +96,15 @@ class InmpModule(L.LightningModule):
     def l_p(self, out: InmpOutput) -> torch.Tensor:
         """L_P (eq. 14) with the GT candidate as the target (``loss.p_target: hard``, the
         paper's) or distance-aware soft targets over all candidates (``soft``)."""
-        nodes, kind = out.nodes, self.loss_cfg.get("p_target", "hard")
-        if kind == "soft":
-            q, q_pair = distance_targets(
-                out.cand, nodes.gt, nodes.gt_valid, float(self.loss_cfg.get("p_temperature", 1.0))
-            )
+        nodes = out.nodes
+        if self.loss_cfg.p_target == "soft":
+            tau = self.loss_cfg.p_temperature
+            q, q_pair = distance_targets(out.cand, nodes.gt, nodes.gt_valid, tau)
             return soft_planning_loss(
                 out.plan.marginals, out.plan.pair_marginals, q, q_pair, nodes.valid & nodes.gt_valid
             )
         if out.U_mask is None:
             raise ValueError("loss.p_target=hard needs the GT inserted among the candidates")
-        if kind != "hard":
-            raise ValueError(f"loss.p_target={kind!r} must be hard or soft")
         target = torch.where(
             nodes.gt_valid, torch.zeros_like(nodes.cls), torch.full_like(nodes.cls, -1)
         )
@@ -123,16 +114,16 @@ class InmpModule(L.LightningModule):
 
     def total(self, terms: dict[str, torch.Tensor]) -> torch.Tensor:
         lc = self.loss_cfg
-        loss = lc["lambda_o"] * (terms["L_OC"] + terms["L_OR"]) + lc["lambda_p"] * terms["L_P"]
+        loss = lc.lambda_o * (terms["L_OC"] + terms["L_OR"]) + lc.lambda_p * terms["L_P"]
         if "L_DEPTH" in terms:
-            loss = loss + lc["lambda_depth"] * terms["L_DEPTH"]
+            loss = loss + lc.lambda_depth * terms["L_DEPTH"]
         return loss
 
     def forward_train(self, batch: Batch, batch_idx: int) -> tuple[InmpOutput, dict]:
         nodes = self.net.gt_nodes(batch)
         # Soft targets need no GT among the candidates: training then sees the candidate set
         # that inference sees (the GT is never sampled).
-        hard = self.loss_cfg.get("p_target", "hard") == "hard"
+        hard = self.loss_cfg.p_target == "hard"
         cand, U = self.net.candidates(
             nodes, self._generator(batch, train=self.training), with_gt=hard
         )
@@ -271,8 +262,8 @@ class StudentModule(InmpModule):
 
     def __init__(self, cfg: dict) -> None:
         super().__init__(cfg)
-        lc = cfg["loss"]
-        self.distill_on = {t: bool(lc.get(t)) for t in ("do", "dp", "df")}
+        lc = self.loss_cfg
+        self.distill_on = {"do": lc.do, "dp": lc.dp, "df": lc.df}
         # The teacher is kept out of the module's state dict and optimiser on purpose.
         self._teacher: list[InmpNet] = []
         if any(self.distill_on.values()):
@@ -311,7 +302,7 @@ class StudentModule(InmpModule):
             return {}
         lc, terms = self.loss_cfg, {}
         if self.distill_on["do"]:
-            terms["L_DOC"] = l_doc(out.cls_logits, t.cls_logits, lc.get("distill_temperature", 1.0))
+            terms["L_DOC"] = l_doc(out.cls_logits, t.cls_logits, lc.distill_temperature)
             terms["L_DOR"] = l_dor(out.reg, t.reg, tg.reg_targets, tg.labels)
         if self.distill_on["dp"]:
             n = out.nodes
@@ -336,11 +327,11 @@ class StudentModule(InmpModule):
         loss = super().total(terms)
         zero = loss.new_zeros(())
         d = (
-            lc["lambda_do"] * (terms.get("L_DOC", zero) + terms.get("L_DOR", zero))
-            + lc["lambda_dp"] * terms.get("L_DP", zero)
-            + lc["lambda_df"] * terms.get("L_DF", zero)
+            lc.lambda_do * (terms.get("L_DOC", zero) + terms.get("L_DOR", zero))
+            + lc.lambda_dp * terms.get("L_DP", zero)
+            + lc.lambda_df * terms.get("L_DF", zero)
         )
-        return loss + lc["lambda_d"] * d
+        return loss + lc.lambda_d * d
 
 
 def candidate_generators(
@@ -358,25 +349,6 @@ def candidate_generators(
         g.manual_seed((zlib.crc32(key.encode()) * 1_000_003 + seed * 7919 + step) % (2**63 - 1))
         gens.append(g)
     return gens
-
-
-def make_optimizer(cfg: dict, params) -> dict | torch.optim.Optimizer:
-    """Adam (paper §4.1: lr 1e-4) with optional linear warm-up + cosine decay to 5% per step."""
-    o = cfg["optim"]
-    opt = torch.optim.Adam(params, lr=o["lr"], weight_decay=o.get("weight_decay", 0.0))
-    total = int(cfg["trainer"].get("max_steps") or 0)
-    warm = int(o.get("warmup_steps", 0))
-    if o.get("scheduler", "none") == "none" or total <= 0:
-        return opt
-
-    def factor(step: int) -> float:
-        if step < warm:
-            return (step + 1) / max(warm, 1)
-        t = min(1.0, (step - warm) / max(total - warm, 1))
-        return 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * t))
-
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
-    return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
 
 def load_teacher_net(path: str) -> InmpNet:
