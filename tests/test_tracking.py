@@ -18,7 +18,9 @@ def _car(x: float, vx: float = 10.0) -> np.ndarray:
 
 def test_a_track_is_confirmed_coasts_and_dies():
     tr = BevTracker(
-        BevTrackerConfig(birth_score=0.1, confirm_score=0.5, confirm_hits=2, max_coast=2)
+        BevTrackerConfig(
+            birth_score=0.1, confirm_score=0.5, confirm_hits=2, max_coast=2, vel_gain=0.0
+        )
     )
     car = np.array([VEHICLE])
     assert tr.update(_car(0.0), np.array([0.2]), car, t=0.0).tolist() == []  # tentative
@@ -34,6 +36,25 @@ def test_a_track_is_confirmed_coasts_and_dies():
     tr.update(np.zeros((0, 7)), np.zeros(0), np.zeros(0, np.int64), t=3.5)
     assert len(tr.boxes) == 0
     assert tr.update(_car(0.0), np.array([0.9]), car, t=4.0).tolist() == [0]
+
+
+def test_a_tracks_velocity_is_filtered_from_its_displacement():
+    """The detector says 16 m/s, the car moves at 12 m/s: v_k = 12 + 4 * (1 - g)^k."""
+    car = np.array([VEHICLE])
+    for gain in (0.0, 0.5, 1.0):
+        tr = BevTracker(BevTrackerConfig(birth_score=0.0, confirm_score=0.0, vel_gain=gain))
+        for k in range(4):
+            tr.update(_car(6.0 * k, vx=16.0), np.array([0.9]), car, t=0.5 * k)
+            assert tr.boxes[0, 5] == pytest.approx(12 + 4 * (1 - gain) ** k)
+        assert tr.boxes[0, 6] == pytest.approx(0.0) and tr.hits[0] == 4
+    # after a coasted replan the displacement spans both intervals (1 s)
+    tr = BevTracker(BevTrackerConfig(birth_score=0.0, confirm_score=0.0, vel_gain=1.0))
+    tr.update(_car(0.0, vx=12.0), np.array([0.9]), car, t=0.0)
+    tr.update(np.zeros((0, 7)), np.zeros(0), np.zeros(0, np.int64), t=0.5)
+    tr.update(_car(11.0, vx=20.0), np.array([0.9]), car, t=1.0)
+    assert tr.boxes[0, 5] == pytest.approx(11.0) and tr.misses[0] == 0
+    with pytest.raises(ValueError, match="vel_gain"):
+        BevTrackerConfig(vel_gain=1.5)
 
 
 def test_matching_is_nearest_first_same_class_and_gated():

@@ -7,9 +7,17 @@ collision with a car at the ramp's end. A track is born from a detection with sc
 ``birth_score`` and becomes confirmed after ``confirm_hits`` matched replans (or at once with
 score >= ``confirm_score``); an unmatched confirmed track coasts at constant velocity for up to
 ``max_coast`` replans. Matching is greedy nearest-first within ``match_dist`` metres after the
-constant-velocity prediction, same class only (SORT-style, without a Kalman filter: the
-detector's velocity head already estimates the motion). Everything is in the world frame;
-``ego_to_world`` / ``world_to_ego`` move boxes in and out of the planner's t0 ego frame.
+constant-velocity prediction, same class only (SORT-style, without a Kalman filter).
+
+A track's velocity is filtered from its own displacement: on each match, v <- (1 - vel_gain) v +
+vel_gain (z - z_prev) / dt, with z the matched centre and z_prev the track's previous matched
+centre (born with the detector's velocity; vel_gain 0 keeps the detector's velocity). Why: the
+student's velocity head is biased toward the SDV's own speed (the slope of its error against
+the speed difference is ~0.7 in the loop, +3.3 m/s for cars 0-10 m ahead in the SDV's lane,
+main job F, 1170 matched detections over 12 episodes), and most collisions after the merge were
+rear-end ones into a car it saw as faster than it was. The positions are not biased (-0.16 m).
+Everything is in the world frame; ``ego_to_world`` / ``world_to_ego`` move boxes in and out of
+the planner's t0 ego frame.
 
 Boxes are ``inmp.core.boxes.BOX_FIELDS`` (x, y, w, l, yaw, vx, vy).
 """
@@ -33,6 +41,7 @@ class BevTrackerConfig:
     confirm_hits: int = 2
     max_coast: int = 2
     match_dist: float = 2.5
+    vel_gain: float = 0.5
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.birth_score <= self.confirm_score <= 1.0:
@@ -44,6 +53,8 @@ class BevTrackerConfig:
             raise ValueError(
                 "closed_loop.tracking needs confirm_hits >= 1, max_coast >= 0, match_dist > 0"
             )
+        if not 0.0 <= self.vel_gain <= 1.0:
+            raise ValueError(f"closed_loop.tracking needs 0 <= vel_gain <= 1, got {self.vel_gain}")
 
 
 def ego_to_world(boxes: np.ndarray, pose: np.ndarray) -> np.ndarray:
@@ -75,6 +86,8 @@ class BevTracker:
         self.score = np.zeros(0)
         self.hits = np.zeros(0, np.int64)
         self.misses = np.zeros(0, np.int64)
+        self.seen_xy = np.zeros((0, 2))  # the last matched centre of each track
+        self.seen_t = np.zeros(0)  # and when
         self.t: float | None = None
 
     def update(
@@ -89,7 +102,15 @@ class BevTracker:
         keep = scores >= cfg.birth_score
         boxes, scores, cls = boxes[keep], scores[keep], cls[keep]
         matched_t, matched_d = _greedy_match(self.boxes, self.cls, boxes, cls, cfg.match_dist)
+        vel = self.boxes[matched_t, 5:7]
+        gap = (t - self.seen_t[matched_t])[:, None]
+        disp = (boxes[matched_d, :2] - self.seen_xy[matched_t]) / np.maximum(gap, 1e-6)
         self.boxes[matched_t] = boxes[matched_d]
+        self.boxes[matched_t, 5:7] = np.where(
+            gap > 0, (1 - cfg.vel_gain) * vel + cfg.vel_gain * disp, boxes[matched_d, 5:7]
+        )
+        self.seen_xy[matched_t] = boxes[matched_d, :2]
+        self.seen_t[matched_t] = t
         self.score[matched_t] = np.maximum(scores[matched_d], 0.5 * self.score[matched_t])
         self.hits[matched_t] += 1
         self.misses[matched_t] = 0
@@ -101,9 +122,11 @@ class BevTracker:
         self.score = np.concatenate([self.score, scores[new]])
         self.hits = np.concatenate([self.hits, np.ones(len(new), np.int64)])
         self.misses = np.concatenate([self.misses, np.zeros(len(new), np.int64)])
+        self.seen_xy = np.concatenate([self.seen_xy, boxes[new, :2]])
+        self.seen_t = np.concatenate([self.seen_t, np.full(len(new), float(t))])
         confirmed = (self.hits >= cfg.confirm_hits) | (self.score >= cfg.confirm_score)
         alive = (self.misses == 0) | (confirmed & (self.misses <= cfg.max_coast))
-        for name in ("boxes", "cls", "score", "hits", "misses"):
+        for name in ("boxes", "cls", "score", "hits", "misses", "seen_xy", "seen_t"):
             setattr(self, name, getattr(self, name)[alive])
         confirmed = confirmed[alive]
         return np.flatnonzero(confirmed)
