@@ -47,6 +47,13 @@ def test_a_tracks_velocity_is_filtered_from_its_displacement():
             tr.update(_car(6.0 * k, vx=16.0), np.array([0.9]), car, t=0.5 * k)
             assert tr.boxes[0, 5] == pytest.approx(12 + 4 * (1 - gain) ** k)
         assert tr.boxes[0, 6] == pytest.approx(0.0) and tr.hits[0] == 4
+    # a stopped car the detector sees at 13 m/s: predicted 6.5 m away, yet matched to its last
+    # centre, so one track whose velocity decays to 0
+    tr = BevTracker(BevTrackerConfig(birth_score=0.0, confirm_score=0.0, vel_gain=0.5))
+    for k in range(4):
+        tr.update(_car(20.0, vx=13.0), np.array([0.9]), car, t=0.5 * k)
+    assert len(tr.boxes) == 1 and tr.hits[0] == 4
+    assert tr.boxes[0, 5] == pytest.approx(13.0 * 0.5**3)
     # after a coasted replan the displacement spans both intervals (1 s)
     tr = BevTracker(BevTrackerConfig(birth_score=0.0, confirm_score=0.0, vel_gain=1.0))
     tr.update(_car(0.0, vx=12.0), np.array([0.9]), car, t=0.0)

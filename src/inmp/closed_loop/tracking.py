@@ -6,8 +6,9 @@ replan vanishes from the planner's world, and the commonest failure of the learn
 collision with a car at the ramp's end. A track is born from a detection with score >=
 ``birth_score`` and becomes confirmed after ``confirm_hits`` matched replans (or at once with
 score >= ``confirm_score``); an unmatched confirmed track coasts at constant velocity for up to
-``max_coast`` replans. Matching is greedy nearest-first within ``match_dist`` metres after the
-constant-velocity prediction, same class only (SORT-style, without a Kalman filter).
+``max_coast`` replans. Matching is greedy nearest-first within ``match_dist`` metres of the
+constant-velocity prediction or of the track's last matched centre, same class only
+(SORT-style, without a Kalman filter).
 
 A track's velocity is filtered from its own displacement: on each match, v <- (1 - vel_gain) v +
 vel_gain (z - z_prev) / dt, with z the matched centre and z_prev the track's previous matched
@@ -101,7 +102,9 @@ class BevTracker:
         self.boxes[:, :2] += dt * self.boxes[:, 5:7]  # constant-velocity prediction
         keep = scores >= cfg.birth_score
         boxes, scores, cls = boxes[keep], scores[keep], cls[keep]
-        matched_t, matched_d = _greedy_match(self.boxes, self.cls, boxes, cls, cfg.match_dist)
+        matched_t, matched_d = _greedy_match(
+            self.boxes, self.cls, boxes, cls, cfg.match_dist, also=self.seen_xy
+        )
         vel = self.boxes[matched_t, 5:7]
         gap = (t - self.seen_t[matched_t])[:, None]
         disp = (boxes[matched_d, :2] - self.seen_xy[matched_t]) / np.maximum(gap, 1e-6)
@@ -133,13 +136,23 @@ class BevTracker:
 
 
 def _greedy_match(
-    a: np.ndarray, a_cls: np.ndarray, b: np.ndarray, b_cls: np.ndarray, max_dist: float
+    a: np.ndarray,
+    a_cls: np.ndarray,
+    b: np.ndarray,
+    b_cls: np.ndarray,
+    max_dist: float,
+    also: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Nearest-first one-to-one pairs (i into a, j into b) of same-class centres within
-    ``max_dist``."""
+    ``max_dist``; ``also`` [len(a), 2]: a second centre per track (its last matched one),
+    the nearer of the two counts. Why: a track born with a wrong velocity (a stopped car seen
+    at 13 m/s) is predicted away from its next detection and would never be matched, so its
+    velocity would never be corrected."""
     if len(a) == 0 or len(b) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     d = np.linalg.norm(a[:, None, :2] - b[None, :, :2], axis=-1)
+    if also is not None:
+        d = np.minimum(d, np.linalg.norm(also[:, None] - b[None, :, :2], axis=-1))
     d[a_cls[:, None] != b_cls[None, :]] = np.inf
     pairs_i, pairs_j = [], []
     for flat in np.argsort(d, axis=None):
