@@ -54,6 +54,13 @@ def test_a_tracks_velocity_is_filtered_from_its_displacement():
         tr.update(_car(20.0, vx=13.0), np.array([0.9]), car, t=0.5 * k)
     assert len(tr.boxes) == 1 and tr.hits[0] == 4
     assert tr.boxes[0, 5] == pytest.approx(13.0 * 0.5**3)
+    # a phantom at the last centre of a moving track does not steal its detection
+    tr = BevTracker(BevTrackerConfig(birth_score=0.0, confirm_score=0.0, vel_gain=0.5))
+    tr.update(_car(0.0, vx=12.0), np.array([0.9]), car, t=0.0)
+    both = np.concatenate([_car(0.3, vx=12.0), _car(6.0, vx=12.0)])
+    tr.update(both, np.array([0.9, 0.9]), np.array([VEHICLE, VEHICLE]), t=0.5)
+    assert tr.hits.tolist() == [2, 1] and tr.boxes[:, 0].tolist() == [6.0, 0.3]
+    assert tr.boxes[0, 5] == pytest.approx(12.0)
     # after a coasted replan the displacement spans both intervals (1 s)
     tr = BevTracker(BevTrackerConfig(birth_score=0.0, confirm_score=0.0, vel_gain=1.0))
     tr.update(_car(0.0, vx=12.0), np.array([0.9]), car, t=0.0)

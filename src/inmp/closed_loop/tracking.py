@@ -7,8 +7,8 @@ collision with a car at the ramp's end. A track is born from a detection with sc
 ``birth_score`` and becomes confirmed after ``confirm_hits`` matched replans (or at once with
 score >= ``confirm_score``); an unmatched confirmed track coasts at constant velocity for up to
 ``max_coast`` replans. Matching is greedy nearest-first within ``match_dist`` metres of the
-constant-velocity prediction or of the track's last matched centre, same class only
-(SORT-style, without a Kalman filter).
+constant-velocity prediction, then, for the tracks and detections left, of the track's last
+matched centre; same class only (SORT-style, without a Kalman filter).
 
 A track's velocity is filtered from its own displacement: on each match, v <- (1 - vel_gain) v +
 vel_gain (z - z_prev) / dt, with z the matched centre and z_prev the track's previous matched
@@ -102,9 +102,17 @@ class BevTracker:
         self.boxes[:, :2] += dt * self.boxes[:, 5:7]  # constant-velocity prediction
         keep = scores >= cfg.birth_score
         boxes, scores, cls = boxes[keep], scores[keep], cls[keep]
-        matched_t, matched_d = _greedy_match(
-            self.boxes, self.cls, boxes, cls, cfg.match_dist, also=self.seen_xy
+        matched_t, matched_d = _greedy_match(self.boxes, self.cls, boxes, cls, cfg.match_dist)
+        # second pass, the tracks and detections left: a track's last matched centre (a track
+        # born with a wrong velocity, e.g. a stopped car seen at 13 m/s, is predicted away from
+        # its next detection, and would be reborn with that velocity every replan)
+        rest_t = np.setdiff1d(np.arange(len(self.boxes)), matched_t)
+        rest_d = np.setdiff1d(np.arange(len(boxes)), matched_d)
+        i, j = _greedy_match(
+            self.seen_xy[rest_t], self.cls[rest_t], boxes[rest_d], cls[rest_d], cfg.match_dist
         )
+        matched_t = np.concatenate([matched_t, rest_t[i]])
+        matched_d = np.concatenate([matched_d, rest_d[j]])
         vel = self.boxes[matched_t, 5:7]
         gap = (t - self.seen_t[matched_t])[:, None]
         disp = (boxes[matched_d, :2] - self.seen_xy[matched_t]) / np.maximum(gap, 1e-6)
@@ -136,23 +144,13 @@ class BevTracker:
 
 
 def _greedy_match(
-    a: np.ndarray,
-    a_cls: np.ndarray,
-    b: np.ndarray,
-    b_cls: np.ndarray,
-    max_dist: float,
-    also: np.ndarray | None = None,
+    a: np.ndarray, a_cls: np.ndarray, b: np.ndarray, b_cls: np.ndarray, max_dist: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Nearest-first one-to-one pairs (i into a, j into b) of same-class centres within
-    ``max_dist``; ``also`` [len(a), 2]: a second centre per track (its last matched one),
-    the nearer of the two counts. Why: a track born with a wrong velocity (a stopped car seen
-    at 13 m/s) is predicted away from its next detection and would never be matched, so its
-    velocity would never be corrected."""
+    """Nearest-first one-to-one pairs (i into a, j into b) of same-class centres (the first two
+    columns) within ``max_dist``."""
     if len(a) == 0 or len(b) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     d = np.linalg.norm(a[:, None, :2] - b[None, :, :2], axis=-1)
-    if also is not None:
-        d = np.minimum(d, np.linalg.norm(also[:, None] - b[None, :, :2], axis=-1))
     d[a_cls[:, None] != b_cls[None, :]] = np.inf
     pairs_i, pairs_j = [], []
     for flat in np.argsort(d, axis=None):
