@@ -2,6 +2,8 @@
 
 import math
 
+import pytest
+
 from inmp.targets import TARGETS, Target, check, merge_metrics, report
 
 
@@ -28,3 +30,27 @@ def test_report_merges_validation_and_closed_loop():
     assert "met" in plan and "ego_cv_L2@4.0s 9.000" in plan
     ap = next(line for line in lines if line.startswith("vehicle AP@1m"))
     assert "n/a" in ap
+
+
+def test_the_markdown_report_of_a_run_dir(tmp_path, capsys):
+    import json
+
+    from inmp.targets import main, markdown, run_metrics
+
+    val = {"val/plan_L2@4.0s": 2.0, "val/ego_cv_L2@4.0s": 9.0, "val/AP_vehicle@1.0": 0.1}
+    (tmp_path / "metrics.json").write_text(json.dumps({"metrics": val}))
+    (tmp_path / "eval.json").write_text(json.dumps({"metrics": {"SR": 0.65, "plan_L2@4.0s": 4}}))
+    m = run_metrics(tmp_path)
+    assert m["SR"] == 0.65 and m["plan_L2@4.0s"] == 4 and m["AP_vehicle@1.0"] == 0.1
+    rows = markdown(m)
+    assert rows[0].startswith("| target |") and len(rows) == 2 + len(TARGETS)
+    plan = next(r for r in rows if r.startswith("| plan L2"))
+    assert plan.startswith("| plan L2@4s (m) | 4.000 | <= 3.000 | MISSED | ego_cv_L2@4.0s 9.000")
+    out = tmp_path / "t.md"
+    main([str(tmp_path), "--markdown", "--out", str(out)])
+    assert out.read_text().splitlines() == rows
+    main([str(tmp_path)])
+    assert capsys.readouterr().out.splitlines() == report(m)
+    (tmp_path / "metrics.json").unlink()
+    with pytest.raises(FileNotFoundError, match="finished training run"):
+        run_metrics(tmp_path)

@@ -5,12 +5,19 @@
 evaluation of the trained checkpoint on held-out seeds (``inmp.evaluate``, its ``eval.json``).
 A target is "met", "MISSED" or "n/a" (not measured by this job, e.g. the ego-status-only
 baseline, which needs its own run: ``python -m inmp.train experiment=ego_mlp``).
+
+``python -m inmp.targets <run dir> [--markdown] [--out FILE]`` prints (or writes) the same
+report of a finished run from its ``metrics.json`` and ``eval.json``: the generated tables of
+``docs/`` come from it.
 """
 
 from __future__ import annotations
 
+import argparse
+import json
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 
 @dataclass(frozen=True)
@@ -127,3 +134,46 @@ def merge_metrics(validation: dict, closed_loop: dict | None) -> dict:
     out = {k[4:] if k.startswith("val/") else k: v for k, v in validation.items()}
     out.update(closed_loop or {})
     return out
+
+
+def markdown(metrics: dict, targets: tuple[Target, ...] = TARGETS) -> list[str]:
+    """The report as a Markdown table: target | value | needs | verdict | floors."""
+    lines = ["| target | value | needs | verdict | floors |", "|---|---|---|---|---|"]
+    for t in targets:
+        value, threshold, verdict = check(t, metrics)
+        rel = ">=" if t.higher else "<="
+        floors = ", ".join(f"{k} {_num(metrics.get(k)):.3f}" for k in t.floors)
+        name = t.name.strip()
+        lines.append(f"| {name} | {value:.3f} | {rel} {threshold:.3f} | {verdict} | {floors} |")
+    return lines
+
+
+def run_metrics(run_dir: Path) -> dict:
+    """A finished run's validation metrics (``metrics.json``) merged with its final
+    evaluation (``eval.json``, when there is one)."""
+    record = Path(run_dir) / "metrics.json"
+    if not record.is_file():
+        raise FileNotFoundError(f"{record} is missing: pass the run dir of a finished training run")
+    validation = json.loads(record.read_text()).get("metrics") or {}
+    ev = Path(run_dir) / "eval.json"
+    closed = json.loads(ev.read_text()).get("metrics") if ev.is_file() else None
+    return merge_metrics(validation, closed)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """The command line (see the module docstring)."""
+    ap = argparse.ArgumentParser(prog="python -m inmp.targets", description=__doc__)
+    ap.add_argument("run_dir", type=Path)
+    ap.add_argument("--markdown", action="store_true", help="a Markdown table")
+    ap.add_argument("--out", type=Path, help="write to this file instead of printing")
+    args = ap.parse_args(argv)
+    m = run_metrics(args.run_dir)
+    text = "\n".join(markdown(m) if args.markdown else report(m)) + "\n"
+    if args.out:
+        args.out.write_text(text)
+    else:
+        print(text, end="")
+
+
+if __name__ == "__main__":
+    main()

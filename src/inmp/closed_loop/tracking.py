@@ -10,13 +10,18 @@ score >= ``confirm_score``); an unmatched confirmed track coasts at constant vel
 constant-velocity prediction, then, for the tracks and detections left, of the track's last
 matched centre; same class only (SORT-style, without a Kalman filter).
 
-A track's velocity is filtered from its own displacement: on each match, v <- (1 - vel_gain) v +
-vel_gain (z - z_prev) / dt, with z the matched centre and z_prev the track's previous matched
-centre (born with the detector's velocity; vel_gain 0 keeps the detector's velocity). Why: the
-student's velocity head is biased toward the SDV's own speed (the slope of its error against
-the speed difference is ~0.7 in the loop, +3.3 m/s for cars 0-10 m ahead in the SDV's lane,
-main job F, 1170 matched detections over 12 episodes), and most collisions after the merge were
-rear-end ones into a car it saw as faster than it was. The positions are not biased (-0.16 m).
+A track's velocity can be filtered from its own displacement: on each match, v <- (1 -
+vel_gain) v + vel_gain (z - z_prev) / dt, with z the matched centre and z_prev the track's
+previous matched centre (born with the detector's velocity). Why: the student's velocity head
+is biased toward the SDV's own speed (the slope of its error against the speed difference is
+~0.7 in the loop, +3.3 m/s for cars 0-10 m ahead in the SDV's lane; main job F, 1170 matched
+detections over 12 episodes). Measured on F's weights, seeds 32000-32039, against learned
+perception (65.0 %): tracked with vel_gain 0.5, before the second matching pass, 57.5 %
+(n = 40, McNemar p = 0.58); the same filter on every detection above score_thresh, no births
+or coasting, 55.6 % vs 77.8 % on the first 18 episodes. No gain, so the default is 0 (the
+detector's velocity): displacements over 0.5 s carry the detector's position noise, lateral
+included. The positions are not biased (-0.16 m).
+
 Everything is in the world frame; ``ego_to_world`` / ``world_to_ego`` move boxes in and out of
 the planner's t0 ego frame.
 
@@ -42,7 +47,7 @@ class BevTrackerConfig:
     confirm_hits: int = 2
     max_coast: int = 2
     match_dist: float = 2.5
-    vel_gain: float = 0.5
+    vel_gain: float = 0.0
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.birth_score <= self.confirm_score <= 1.0:
