@@ -30,6 +30,7 @@ bev:                    # F_b (§3.1): inmp.model.bev.BevConfig
   channels_last: false
   cache_size: 64
   grad_frames: null         # past frames lifted with autograd (null: all)
+  temporal_dilations: [1, 1]   # the temporal fusion's 3x3 convs (inmp.model.temporal)
 anchors:                # §3.2: inmp.model.detection.AnchorConfig
   _target_: inmp.model.detection.AnchorConfig
   sizes: [[1.9, 4.5, 0.0], [1.9, 4.5, 1.5707963267948966], [0.7, 0.7, 0.0]]   # (w, l, yaw)

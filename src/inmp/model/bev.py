@@ -198,6 +198,9 @@ class BevConfig:
     timm state dict for ``image_backbone``, also loaded into the flow / map backbones that use
     the same architecture. cache_size: calibrations whose pillar indices are kept.
     grad_frames: how many of the newest frames are lifted with autograd (None: all).
+    temporal_dilations: the dilations of the temporal fusion's 3x3 convs (one conv each); they
+    set how far F_b sees across the warped past frames, so how far a car may move between
+    frames and still have its motion seen (``inmp.model.temporal``).
     """
 
     grid: BevGrid = field(default_factory=BevGrid)
@@ -223,6 +226,7 @@ class BevConfig:
     channels_last: bool = False
     cache_size: int = 64
     grad_frames: int | None = None
+    temporal_dilations: tuple[int, ...] = (1, 1)
 
     def __post_init__(self) -> None:
         if isinstance(self.grid, Mapping):  # from Hydra / YAML
@@ -230,6 +234,11 @@ class BevConfig:
         self.image_size = tuple(int(v) for v in self.image_size)
         self.depth = tuple(float(v) for v in self.depth)
         self.z_bounds = tuple(float(v) for v in self.z_bounds)
+        self.temporal_dilations = tuple(int(v) for v in self.temporal_dilations)
+        if not self.temporal_dilations or min(self.temporal_dilations) < 1:
+            raise ValueError(
+                f"BevConfig.temporal_dilations must be >= 1 each, got {self.temporal_dilations}"
+            )
         H, W = self.image_size
         if H % self.stride or W % self.stride:
             raise ValueError(
@@ -300,7 +309,12 @@ class BevEncoder(nn.Module):
             cfg.grid, cfg.image_size, cfg.feat_size, bins, cfg.z_bounds, cfg.cache_size
         )
         self.temporal = TemporalFusion(
-            cfg.grid, cfg.lifted_channels, cfg.num_past, cfg.map_feature_channels, cfg.bev_channels
+            cfg.grid,
+            cfg.lifted_channels,
+            cfg.num_past,
+            cfg.map_feature_channels,
+            cfg.bev_channels,
+            cfg.temporal_dilations,
         )
         self.register_buffer(
             "mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False

@@ -53,25 +53,32 @@ class TemporalFusion(nn.Module):
 
     forward(bev [B, T, Cl, X, Y], ego_past_poses [B, T, 4, 4], map_feat [B, Cm, X, Y])
         -> F_b [B, out_ch, X, Y].
-    A 1x1 conv first shrinks T*Cl + Cm channels so the 3x3 convs run at out_ch on the full grid.
+    A 1x1 conv first shrinks T*Cl + Cm channels so the 3x3 convs (one per ``dilations`` entry,
+    dilated by it) run at out_ch on the full grid. Their receptive field, 1 + 2 sum(dilations)
+    cells, bounds how far back a cell sees a car's earlier frames: with (1, 1) it is 5 cells, so
+    at 1 m cells and 0.5 s between frames a car faster than ~5 m/s has left it.
     """
 
     def __init__(
-        self, grid: BevGrid, lifted_ch: int, num_past: int, map_ch: int, out_ch: int
+        self,
+        grid: BevGrid,
+        lifted_ch: int,
+        num_past: int,
+        map_ch: int,
+        out_ch: int,
+        dilations: tuple[int, ...] = (1, 1),
     ) -> None:
         super().__init__()
         self.grid = grid
         cin = lifted_ch * num_past + map_ch
-        self.net = nn.Sequential(
-            nn.Conv2d(cin, out_ch, 1, bias=False),
-            nn.BatchNorm2d(out_ch),
-            nn.ReLU(inplace=True),
-            nn.Conv2d(out_ch, out_ch, 3, padding=1, bias=False),
-            nn.BatchNorm2d(out_ch),
-            nn.ReLU(inplace=True),
-            nn.Conv2d(out_ch, out_ch, 3, padding=1, bias=False),
-            nn.BatchNorm2d(out_ch),
-        )
+        layers: list[nn.Module] = [nn.Conv2d(cin, out_ch, 1, bias=False), nn.BatchNorm2d(out_ch)]
+        for d in dilations:
+            layers += [
+                nn.ReLU(inplace=True),
+                nn.Conv2d(out_ch, out_ch, 3, padding=d, dilation=d, bias=False),
+                nn.BatchNorm2d(out_ch),
+            ]
+        self.net = nn.Sequential(*layers)
 
     def forward(
         self, bev: torch.Tensor, ego_past_poses: torch.Tensor, map_feat: torch.Tensor
