@@ -18,7 +18,7 @@ from inmp.model.bev import (
     points_to_cells,
     splat,
 )
-from inmp.model.temporal import warp_to_t0
+from inmp.model.temporal import TemporalFusion, warp_to_t0
 from tests.helpers.tiny_model import bev_config
 
 # OpenCV camera (x right, y down, z forward) -> ego (x forward, y left, z up), looking along +x.
@@ -149,6 +149,27 @@ def test_warp_rotation():
     out = warp_to_t0(m, _pose(yaw=math.pi / 2).unsqueeze(0), grid)
     assert out[0, 0, 3, 6] == pytest.approx(1.0, abs=1e-4)
     assert out.sum() == pytest.approx(1.0, abs=1e-4)
+
+
+@pytest.mark.parametrize("dilations, radius", [((1, 1), 2), ((1, 2, 4), 7)])
+def test_temporal_fusion_sees_exactly_its_receptive_field(dilations, radius):
+    """One lit cell of the oldest frame reaches the F_b cells within sum(dilations) of it
+    (Chebyshev distance), no further: how far back F_b sees a car's earlier frames."""
+    grid = BevGrid(-16.0, 16.0, -16.0, 16.0, 1.0)
+    fusion = TemporalFusion(grid, lifted_ch=2, num_past=3, map_ch=1, out_ch=4, dilations=dilations)
+    for m in fusion.modules():  # positive weights: every ReLU passes, nothing cancels
+        if isinstance(m, torch.nn.Conv2d):
+            torch.nn.init.constant_(m.weight, 0.1)
+    fusion.eval()
+    bev = torch.zeros(1, 3, 2, 32, 32)
+    bev[0, 0, :, 10, 20] = 1.0
+    out = fusion(bev, torch.eye(4).expand(1, 3, 4, 4), torch.zeros(1, 1, 32, 32))
+    lit = out[0].abs().sum(0) > 0
+    xs, ys = torch.nonzero(lit, as_tuple=True)
+    assert int((xs - 10).abs().max()) == radius and int((ys - 20).abs().max()) == radius
+    assert bool(lit[10 - radius : 11 + radius, 20 - radius : 21 + radius].all())
+    with pytest.raises(ValueError, match="temporal_dilations"):
+        bev_config(temporal_dilations=(1, 0))
 
 
 def test_index_cache_reused_per_calibration_and_bounded():
