@@ -269,3 +269,27 @@ def test_ap_ranks_the_ap_detections_and_nothing_else_changes():
     assert res["AP_vehicle@2.0"] == pytest.approx(1.0)
     for k in EXPECTED:
         assert res[k] == pytest.approx(planner_only[k]), k
+
+
+def test_velocity_error_and_its_ego_velocity_floor_by_hand():
+    from inmp.metrics import VelocityError
+
+    m = VelocityError()
+    det = torch.zeros(2, 3, 7)
+    det[0, 0, 5:7] = torch.tensor([10.0, 0.0])
+    det[0, 2, 5:7] = torch.tensor([3.0, 4.0])
+    det[1, 1, 5:7] = torch.tensor([12.0, 1.0])
+    gt = torch.zeros(2, 2, 7)
+    gt[0, 0, 5:7] = torch.tensor([13.0, 4.0])  # det 2 matched: |(-10, 0)| = 10
+    gt[0, 1, 5:7] = torch.tensor([10.0, 0.0])  # det 0 matched: 0
+    gt[1, 0, 5:7] = torch.tensor([9.0, 1.0])  # det 1 matched: 3
+    gt[1, 1, 5:7] = torch.tensor([50.0, 0.0])  # unmatched: not counted
+    match = torch.tensor([[2, 0], [1, -1]])
+    m.update(det, gt, match, torch.tensor([10.0, 9.0]))
+    r = m.compute()
+    assert float(r["vel_err"]) == pytest.approx((10 + 0 + 3) / 3)
+    # floor: ego (10, 0) vs (13, 4) -> 5, vs (10, 0) -> 0; ego (9, 0) vs (9, 1) -> 1
+    assert float(r["ego_vel_err"]) == pytest.approx((5 + 0 + 1) / 3)
+    assert int(r["vel_err_agents"]) == 3
+    m.reset()
+    assert math.isnan(float(m.compute()["vel_err"]))

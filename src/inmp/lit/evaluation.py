@@ -20,6 +20,8 @@ is valid. Every key of this group is on exactly these agents.
   so the detector's share of ``cv_L2`` shows beside it.
 - ``best_cand_L2@{T}``: the actor's candidate nearest the GT at T (the sampler's ceiling).
 - ``random_cand_L2@{T}``: one of the actor's K candidates drawn uniformly (no-skill scorer).
+- ``vel_err``, ``vel_err_agents``: the matched detections' velocity error |v_det - v_gt| (m/s);
+  ``ego_vel_err`` its floor, every agent given the SDV's own velocity.
 
 Prediction with GT actors (``out_gt``; no matching: every actor node, i.e. one of the N nearest
 GT agents, whose whole future is valid):
@@ -54,6 +56,7 @@ from inmp.metrics import (
     PlanCollisionRate,
     PlanningL2,
     PredictionL2,
+    VelocityError,
     best_candidate,
     constant_velocity,
     ego_constant_velocity,
@@ -99,6 +102,7 @@ class OpenLoopMetrics(nn.Module):
         self.l2 = PredictionL2(num_steps=future, dt=dt)
         self.l2_cv = PredictionL2(num_steps=future, dt=dt)
         self.minmsd = MinMSD(num_samples=MINMSD_SAMPLES, max_agents=MINMSD_AGENTS)
+        self.vel = VelocityError()
         self.plan_l2 = PlanningL2(num_steps=future, dt=dt)
         self.plan_col = PlanCollisionRate(num_steps=future, dt=dt)
         self.pred_floors = nn.ModuleDict(
@@ -144,6 +148,7 @@ class OpenLoopMetrics(nn.Module):
         cv = constant_velocity(nb["boxes"], self.future, self.dt)
         self.l2_cv.update(cv, gt_fut, gt_ok, match=match)
         self._update_minmsd(out, match, gt_fut, gt_ok)
+        self.vel.update(nb["boxes"], batch.agent_boxes, match, batch.ego_speed)
         self.plan_l2.update(out.ego_plan, batch.ego_future)
         self.plan_col.update(
             out.ego_plan,
@@ -246,6 +251,7 @@ class OpenLoopMetrics(nn.Module):
         res.update(_floats(self.l2.compute()))
         res.update({f"cv_{k}": v for k, v in _floats(self.l2_cv.compute()).items()})
         res.update(_floats(self.minmsd.compute()))
+        res.update(_floats(self.vel.compute()))
         res.update(_floats(self.plan_l2.compute()))
         res.update(_floats(self.plan_col.compute()))
         t = self.horizon
@@ -265,6 +271,7 @@ class OpenLoopMetrics(nn.Module):
             self.l2,
             self.l2_cv,
             self.minmsd,
+            self.vel,
             self.plan_l2,
             self.plan_col,
             *self.pred_floors.values(),

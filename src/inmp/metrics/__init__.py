@@ -8,7 +8,13 @@ from inmp.metrics._common import MetricInputError
 from inmp.metrics.closed_loop import ClosedLoopStats
 from inmp.metrics.detection import DetectionAP, average_precision, greedy_match
 from inmp.metrics.planning import PlanCollisionRate, PlanningL2, headings_from_xy
-from inmp.metrics.prediction import MinMSD, PredictionL2, constant_velocity, match_detections
+from inmp.metrics.prediction import (
+    MinMSD,
+    PredictionL2,
+    VelocityError,
+    constant_velocity,
+    match_detections,
+)
 
 __all__ = [
     "ClosedLoopStats",
@@ -18,6 +24,7 @@ __all__ = [
     "PlanCollisionRate",
     "PlanningL2",
     "PredictionL2",
+    "VelocityError",
     "average_precision",
     "constant_velocity",
     "greedy_match",

@@ -263,3 +263,54 @@ class MinMSD(Metric):
 
     def compute(self) -> dict[str, torch.Tensor]:
         return {"minMSD": self.msd_sum / self.scenes, "minMSD_scenes": self.scenes}
+
+
+class VelocityError(Metric):
+    """Mean |v_det - v_gt| (m/s, BEV) of the detections matched to GT agents (``match``), and
+    the same for the floor that gives every agent the SDV's own velocity (``ego_vel_err``):
+    a detector that cannot see motion scores near the floor, since traffic moves with the SDV.
+
+    update(det_boxes [B, D, 7], gt_boxes [B, M, 7], match [B, M] (detection index or -1),
+    ego_speed [B]); boxes carry (vx, vy) at 5:7 in the t0 ego frame (the SDV moves along +x).
+    compute() -> {"vel_err", "ego_vel_err", "vel_err_agents"}.
+    """
+
+    full_state_update = False
+
+    def __init__(self) -> None:
+        super().__init__()
+        for name in ("err", "floor", "n"):
+            self.add_state(
+                name, default=torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum"
+            )
+
+    def update(
+        self,
+        det_boxes: torch.Tensor,
+        gt_boxes: torch.Tensor,
+        match: torch.Tensor,
+        ego_speed: torch.Tensor,
+    ) -> None:
+        b: dict[str, int] = {}
+        check_shape("det_boxes", det_boxes, ("B", "D", "7+"), b)
+        check_shape("gt_boxes", gt_boxes, ("B", "M", "7+"), b)
+        check_shape("match", match, ("B", "M"), b)
+        check_shape("ego_speed", ego_speed, ("B",), b)
+        ok = match >= 0
+        det_v = torch.gather(
+            det_boxes[..., 5:7].double(), 1, match.clamp_min(0)[..., None].expand(-1, -1, 2)
+        )
+        gt_v = gt_boxes[..., 5:7].double()
+        ego_v = torch.stack([ego_speed.double(), torch.zeros_like(ego_speed.double())], -1)
+        self.err += torch.linalg.vector_norm(det_v - gt_v, dim=-1)[ok].sum()
+        self.floor += torch.linalg.vector_norm(ego_v[:, None] - gt_v, dim=-1)[ok].sum()
+        self.n += ok.sum()
+
+    def compute(self) -> dict[str, torch.Tensor]:
+        n = self.n.clamp_min(1)
+        nan = torch.tensor(float("nan"), dtype=torch.float64)
+        return {
+            "vel_err": self.err / n if self.n > 0 else nan,
+            "ego_vel_err": self.floor / n if self.n > 0 else nan,
+            "vel_err_agents": self.n,
+        }
