@@ -115,18 +115,21 @@ def check(target: Target, metrics: dict) -> tuple[float, float, str]:
     return value, threshold, "met" if ok else "MISSED"
 
 
-def report(metrics: dict, targets: tuple[Target, ...] = TARGETS) -> list[str]:
-    """One line per target: name, value, the threshold it needs, the verdict, its floors."""
-    lines = []
+def _rows(metrics: dict, targets: tuple[Target, ...]):
+    """Per target: (target, value, ">=" | "<=", threshold, verdict, its floors as text)."""
     for t in targets:
         value, threshold, verdict = check(t, metrics)
-        rel = ">=" if t.higher else "<="
         floors = ", ".join(f"{k} {_num(metrics.get(k)):.3f}" for k in t.floors)
-        lines.append(
-            f"{t.name:<34} {value:8.3f}  needs {rel} {threshold:7.3f}  {verdict:<6}"
-            + (f"  [{floors}]" if floors else "")
-        )
-    return lines
+        yield t, value, ">=" if t.higher else "<=", threshold, verdict, floors
+
+
+def report(metrics: dict, targets: tuple[Target, ...] = TARGETS) -> list[str]:
+    """One line per target: name, value, the threshold it needs, the verdict, its floors."""
+    return [
+        f"{t.name:<34} {value:8.3f}  needs {rel} {threshold:7.3f}  {verdict:<6}"
+        + (f"  [{floors}]" if floors else "")
+        for t, value, rel, threshold, verdict, floors in _rows(metrics, targets)
+    ]
 
 
 def merge_metrics(validation: dict, closed_loop: dict | None) -> dict:
@@ -138,14 +141,10 @@ def merge_metrics(validation: dict, closed_loop: dict | None) -> dict:
 
 def markdown(metrics: dict, targets: tuple[Target, ...] = TARGETS) -> list[str]:
     """The report as a Markdown table: target | value | needs | verdict | floors."""
-    lines = ["| target | value | needs | verdict | floors |", "|---|---|---|---|---|"]
-    for t in targets:
-        value, threshold, verdict = check(t, metrics)
-        rel = ">=" if t.higher else "<="
-        floors = ", ".join(f"{k} {_num(metrics.get(k)):.3f}" for k in t.floors)
-        name = t.name.strip()
-        lines.append(f"| {name} | {value:.3f} | {rel} {threshold:.3f} | {verdict} | {floors} |")
-    return lines
+    return ["| target | value | needs | verdict | floors |", "|---|---|---|---|---|"] + [
+        f"| {t.name.strip()} | {value:.3f} | {rel} {threshold:.3f} | {verdict} | {floors} |"
+        for t, value, rel, threshold, verdict, floors in _rows(metrics, targets)
+    ]
 
 
 def run_metrics(run_dir: Path) -> dict:

@@ -158,7 +158,9 @@ def upgrade(cfg: dict) -> dict:
         return cfg
     out = dict(cfg)
     out["model"] = upgrade_model(cfg["model"])
-    for group, old in (("planner", None), ("loss", _OLD_LOSS), ("optim", _OLD_OPTIM)):
+    if "planner" in cfg:
+        out["planner"] = upgrade_planner(cfg["planner"])
+    for group, old in (("loss", _OLD_LOSS), ("optim", _OLD_OPTIM)):
         if group in cfg:
-            out[group] = upgrade_planner(cfg[group]) if old is None else {**old, **cfg[group]}
+            out[group] = {**old, **cfg[group]}
     return out

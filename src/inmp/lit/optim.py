@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
 import torch
+
+from inmp.core.fields import from_node
 
 SCHEDULERS = ("cosine", "none")
 
@@ -36,13 +37,8 @@ class OptimConfig:
 
     @classmethod
     def of(cls, node: Mapping) -> OptimConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        if set(node) != names:
-            raise ValueError(
-                f"optim: unknown fields {sorted(set(node) - names)}, missing fields "
-                f"{sorted(names - set(node))}; compare with conf/optim/adam.yaml"
-            )
-        return cls(**dict(node))
+        """From the group's node (every field, nothing else: a ValueError names the others)."""
+        return from_node(cls, node, "optim", "conf/optim/adam.yaml")
 
 
 def make_optimizer(

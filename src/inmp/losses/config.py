@@ -11,6 +11,8 @@ import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
 
+from inmp.core.fields import from_node
+
 CLS_LOSSES = ("focal", "hard_negative")
 P_TARGETS = ("hard", "soft")
 
@@ -65,11 +67,4 @@ class LossConfig:
     @classmethod
     def of(cls, node: Mapping) -> LossConfig:
         """From the group's node (every field, nothing else: a ValueError names the others)."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        extra, missing = set(node) - names, names - set(node)
-        if extra or missing:
-            raise ValueError(
-                f"loss: unknown fields {sorted(extra)}, missing fields {sorted(missing)}; "
-                "compare with conf/loss/default.yaml"
-            )
-        return cls(**dict(node))
+        return from_node(cls, node, "loss", "conf/loss/default.yaml")

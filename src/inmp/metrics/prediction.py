@@ -307,10 +307,11 @@ class VelocityError(Metric):
         self.n += ok.sum()
 
     def compute(self) -> dict[str, torch.Tensor]:
-        n = self.n.clamp_min(1)
-        nan = torch.tensor(float("nan"), dtype=torch.float64)
+        if self.n == 0:
+            nan = torch.tensor(float("nan"), dtype=torch.float64)
+            return {"vel_err": nan, "ego_vel_err": nan, "vel_err_agents": self.n}
         return {
-            "vel_err": self.err / n if self.n > 0 else nan,
-            "ego_vel_err": self.floor / n if self.n > 0 else nan,
+            "vel_err": self.err / self.n,
+            "ego_vel_err": self.floor / self.n,
             "vel_err_agents": self.n,
         }
