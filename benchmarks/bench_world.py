@@ -22,23 +22,14 @@ import time
 import numpy as np
 
 from inmp.metrics.paired import wilson_interval
-from inmp.world.expert import ExpertDriver, LaneKeepingPolicy, NonInteractiveExpert
+from inmp.world.expert import (
+    CarelessMerger,
+    ExpertDriver,
+    LaneKeepingPolicy,
+    NonInteractiveExpert,
+)
 from inmp.world.rollout import run_episode
 from inmp.world.sim import World, WorldConfig
-
-
-class NaiveMerger(ExpertDriver):
-    """The careless merger: the expert minus gap acceptance; changes lane as soon as allowed."""
-
-    def __init__(self, world: World):
-        super().__init__(
-            world,
-            min_gap=-1e3,
-            front_headway=0.0,
-            rear_headway=0.0,
-            coop_rear_headway=0.0,
-            ttc_min=0.0,
-        )
 
 
 def steps_per_s(cfg: WorldConfig, steps: int, expert: bool) -> float:
@@ -95,7 +86,7 @@ def main() -> None:
     for name, pol in (
         ("expert", None),
         ("expert_ni", NonInteractiveExpert),
-        ("careless merger", NaiveMerger),
+        ("careless merger", CarelessMerger),
         ("lane keeping", LaneKeepingPolicy),
     ):
         r = runs[name] = success_rate(cfg, seeds, pol)

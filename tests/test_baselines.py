@@ -212,3 +212,20 @@ def test_cli_trains_each_baseline_with_an_l2_min_checkpoint(name, tmp_path_facto
     assert module.cfg["baseline"]["name"] == name
     plan = module.plan(random_batch(2, IMG, MAP, T=T, F=F))["ego_plan"]
     assert plan.shape == (2, F, 3) and bool(torch.isfinite(plan).all())
+
+
+def test_plan_loss_skips_samples_without_an_expert_future():
+    torch.manual_seed(0)
+    module = BaselineModule(job_cfg("ego_mlp"))
+    b = commanded_batch(3)
+    xy = module(b)
+    b.ego_future_valid = torch.tensor([True, False, True])
+    moved = replace(b, ego_future=b.ego_future.clone())
+    moved.ego_future[1] += 5.0  # the masked sample's future changes nothing
+    torch.testing.assert_close(module.plan_loss(xy, b), module.plan_loss(xy, moved))
+    keep = replace(b, ego_future_valid=None)
+    ref = module.loss_fn(xy[[0, 2]], b.ego_future[[0, 2], :, :2])
+    torch.testing.assert_close(module.plan_loss(xy, b), ref)
+    assert not torch.allclose(module.plan_loss(xy, keep), module.plan_loss(xy, moved))
+    none = replace(b, ego_future_valid=torch.zeros(3, dtype=torch.bool))
+    assert float(module.plan_loss(xy, none)) == 0.0

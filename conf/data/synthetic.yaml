@@ -39,5 +39,12 @@ synthetic:
     train: [0, 80]
     val: [10000, 16]
     test: [20000, 16]
+  # beyond the paper: extra train episodes whose SDV is driven by a data driver of
+  # inmp.world.expert.DRIVERS (close: tailgates and hugs the lane's left edge; careless: no gap
+  # acceptance), in a store of their own. They train every term except the SDV's L_P (their
+  # SDV future is not an expert's). Why: in the expert's episodes no car ever comes within
+  # 3.5 m beside the SDV or 9 m ahead in its lane, where the student's closed-loop collisions
+  # happen. null: none; e.g. {driver: close, seeds: [40000, 40]}
+  extra_train: null
   gen_workers: 2                # processes generating episodes / flow
   cache_size: 16                # episodes kept in memory per DataLoader worker

@@ -58,6 +58,9 @@ class Sample:
     command: [] int64 index into COMMANDS.
     flow: [T, C, 2, H, W] float32 backward flow in pixels (teacher only), else None; index 0
         (no previous frame) is zero.
+    ego_future_valid: [] bool, whether ``ego_future`` is an expert's (the SDV's L_P target);
+        None means True. False for episodes of a data driver (``data.synthetic.extra_train``),
+        which train every other term.
     meta: free-form identifiers (source, episode, t0 step); not collated into tensors.
     """
 
@@ -80,6 +83,7 @@ class Sample:
     route: torch.Tensor
     command: torch.Tensor
     flow: torch.Tensor | None = None
+    ego_future_valid: torch.Tensor | None = None
     meta: dict = field(default_factory=dict)
 
     def validate(self, num_cameras: int = NUM_CAMERAS) -> "Sample":
@@ -137,7 +141,9 @@ _SPEC: dict[str, tuple[tuple, torch.dtype]] = {
     "route": (("P", 2), torch.float32),
     "command": ((), torch.int64),
     "flow": (("T", "C", 2, "H", "W"), torch.float32),
+    "ego_future_valid": ((), torch.bool),
 }
+OPTIONAL = ("flow", "ego_future_valid")  # None, or a tensor as in _SPEC
 
 
 def _validate(s: Sample, batched: bool, num_cameras: int) -> None:
@@ -147,7 +153,7 @@ def _validate(s: Sample, batched: bool, num_cameras: int) -> None:
     bound: dict[str, int] = {"C": num_cameras}
     for name, (dims, dtype) in _SPEC.items():
         v = getattr(s, name)
-        if v is None and name == "flow":
+        if v is None and name in OPTIONAL:
             continue
         if not isinstance(v, torch.Tensor):
             raise ContractError(
@@ -192,10 +198,10 @@ def collate(samples: list[Sample]) -> Batch:
         vals = [getattr(s, f.name) for s in samples]
         if f.name == "meta":
             out[f.name] = vals
-        elif f.name == "flow":
+        elif f.name in OPTIONAL:
             has = [v is not None for v in vals]
             if any(has) and not all(has):
-                raise ContractError("collate: some samples carry flow and some do not")
+                raise ContractError(f"collate: some samples carry {f.name} and some do not")
             out[f.name] = torch.stack(vals) if all(has) else None
         else:
             out[f.name] = torch.stack(vals)
@@ -208,7 +214,7 @@ def numpy_to_sample(d: dict[str, np.ndarray], meta: dict | None = None) -> Sampl
     for name, (_, dtype) in _SPEC.items():
         v = d.get(name)
         if v is None:
-            if name == "flow":
+            if name in OPTIONAL:
                 kw[name] = None
                 continue
             raise ContractError(f"numpy_to_sample: field '{name}' is missing")

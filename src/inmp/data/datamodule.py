@@ -17,7 +17,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import lightning as L
-from torch.utils.data import DataLoader, Dataset, DistributedSampler
+from torch.utils.data import ConcatDataset, DataLoader, Dataset, DistributedSampler
 
 from inmp.core.grid import BevGrid
 from inmp.core.sample import collate
@@ -46,14 +46,40 @@ def split_seeds(splits: dict, split: str) -> list[int]:
     return list(range(int(first), int(first) + int(count)))
 
 
-def generation_config(image_size: list, grid: dict, synthetic: dict) -> dict:
-    """The part of the data config that determines the stored episodes (the cache key)."""
+def generation_config(
+    image_size: list, grid: dict, synthetic: dict, driver: str = "expert"
+) -> dict:
+    """The part of the data config that determines the stored episodes (the cache key); a
+    data driver's episodes (``driver`` other than the expert) are a store of their own."""
     keys = ("worlds", "world_weights", "weathers", "codec", "jpeg_quality")
-    return {
+    gen = {
         "image_size": [int(s) for s in image_size],
         "grid": dict(grid),
         **{k: synthetic.get(k) for k in keys},
     }
+    return gen if driver == "expert" else {**gen, "driver": driver}
+
+
+def extra_train(synthetic: dict) -> tuple[str, list[int]] | None:
+    """(driver, seeds) of ``synthetic.extra_train`` ({driver, seeds: [first, count]}), or None.
+    Its seeds must not be val / test seeds: the same seed is the same traffic."""
+    extra = synthetic.get("extra_train")
+    if not extra:
+        return None
+    if not isinstance(extra, dict) or set(extra) != {"driver", "seeds"}:
+        raise ValueError(
+            f"data.synthetic.extra_train={extra!r}: give {{driver: close, seeds: [first, "
+            "count]}} or null"
+        )
+    seeds = split_seeds({"extra": extra["seeds"]}, "extra")
+    splits = synthetic.get("splits", {})
+    for sp in ("val", "test"):
+        if sp in splits and set(seeds) & set(split_seeds(splits, sp)):
+            raise ValueError(
+                f"data.synthetic.extra_train.seeds={list(extra['seeds'])} overlap the {sp} "
+                f"split {list(splits[sp])}: pick seeds outside every val / test range"
+            )
+    return str(extra["driver"]), seeds
 
 
 class InmpDataModule(L.LightningDataModule):
@@ -64,7 +90,8 @@ class InmpDataModule(L.LightningDataModule):
     flow: load backward flow (teacher). flow_preset: DIS preset (ultrafast | fast | medium).
     batch_size: GLOBAL batch size. num_workers, pin_memory, persistent_workers: DataLoader.
     seed: shuffling seed. synthetic: {worlds, world_weights, weathers, codec, jpeg_quality,
-    splits: {train: [first_seed, count], val: ..., test: ...}, gen_workers, cache_size}.
+    splits: {train: [first_seed, count], val: ..., test: ...}, extra_train: {driver, seeds}
+    (train episodes of a data driver, no SDV L_P target) or null, gen_workers, cache_size}.
     nuscenes: kwargs for ``inmp.data.nuscenes.NuScenesDataset(split, image_size, grid, window, flow,
     flow_preset, **nuscenes)`` (dataroot, version, ...; keys here override the shared ones).
     """
@@ -106,6 +133,8 @@ class InmpDataModule(L.LightningDataModule):
         self.synthetic = _plain(synthetic) or {}
         self.nuscenes = _plain(nuscenes) or {}
         self.episode_generator = episode_generator  # tests inject a fake episode generator
+        if source == "synthetic":
+            extra_train(self.synthetic)  # a bad extra_train fails here, before any work
         self.datasets: dict[str, Dataset] = {}
 
     # -- sizes -----------------------------------------------------------------------------
@@ -125,11 +154,11 @@ class InmpDataModule(L.LightningDataModule):
         return self.global_batch_size // ws
 
     # -- Lightning hooks -------------------------------------------------------------------
-    def episode_store(self):
+    def episode_store(self, driver: str = "expert"):
         from inmp.data.store import EpisodeStore
         from inmp.data.synthetic import generate_episode
 
-        gen = generation_config(self.image_size, self.grid, self.synthetic)
+        gen = generation_config(self.image_size, self.grid, self.synthetic, driver)
         return EpisodeStore(
             self.cache_dir, gen, generator=self.episode_generator or generate_episode
         )
@@ -147,12 +176,18 @@ class InmpDataModule(L.LightningDataModule):
             for s in split_seeds(self.synthetic["splits"], sp)
         ]
         workers = int(self.synthetic.get("gen_workers", 1))
-        store.ensure(seeds, workers)
+        stores = [(store, seeds)]
+        extra = extra_train(self.synthetic)
+        if extra is not None:
+            stores.append((self.episode_store(extra[0]), extra[1]))
+        for st, sd in stores:
+            st.ensure(sd, workers)
         if self.flow:
             from inmp.data.flow import FlowStore
 
             # in-process: DIS takes ~5 ms per 6-camera frame at 128x352, less than a pool start-up
-            FlowStore(store, self.flow_preset).ensure(seeds, workers=1)
+            for st, sd in stores:
+                FlowStore(st, self.flow_preset).ensure(sd, workers=1)
 
     def setup(self, stage: str | None = None) -> None:
         self.per_device_batch_size  # noqa: B018 - raise early on a bad global batch size
@@ -214,14 +249,20 @@ class InmpDataModule(L.LightningDataModule):
 def _build_synthetic(dm: InmpDataModule, split: str) -> Dataset:
     from inmp.data.synthetic import SyntheticDataset
 
-    return SyntheticDataset(
-        dm.episode_store(),
-        split_seeds(dm.synthetic.get("splits", {}), split),
-        dm.window,
-        flow=dm.flow,
-        flow_preset=dm.flow_preset,
-        cache_size=int(dm.synthetic.get("cache_size", 8)),
-    )
+    def dataset(driver: str, seeds: list[int]) -> SyntheticDataset:
+        return SyntheticDataset(
+            dm.episode_store(driver),
+            seeds,
+            dm.window,
+            flow=dm.flow,
+            flow_preset=dm.flow_preset,
+            cache_size=int(dm.synthetic.get("cache_size", 8)),
+            ego_label=driver == "expert",
+        )
+
+    ds = dataset("expert", split_seeds(dm.synthetic.get("splits", {}), split))
+    extra = extra_train(dm.synthetic) if split == "train" else None
+    return ds if extra is None else ConcatDataset([ds, dataset(*extra)])
 
 
 def _build_nuscenes(dm: InmpDataModule, split: str) -> Dataset:

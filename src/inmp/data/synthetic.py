@@ -5,7 +5,8 @@ Generation config (plain dict, hashed into the store key):
     worlds: list of ``inmp.world.sim.WorldConfig`` kwargs (e.g. one merge, one highway);
     world_weights: optional list, probability of each world per episode (default uniform);
     weathers: list of weather names for ``render_cameras``;
-    image_size: [H, W]; grid: ``inmp.core.grid.BevGrid`` kwargs; codec: "jpg" | "png"; jpeg_quality.
+    image_size: [H, W]; grid: ``inmp.core.grid.BevGrid`` kwargs; codec: "jpg" | "png"; jpeg_quality;
+    driver: the SDV's driver, a key of ``inmp.world.expert.DRIVERS`` (absent: the expert).
 World and weather of an episode are drawn from its seed, so an episode is a function of
 (config, seed) alone.
 """
@@ -59,17 +60,27 @@ def agents_at(ep: Episode, step: int) -> dict[str, np.ndarray]:
 
 
 def generate_episode(gen_cfg: dict, seed: int) -> StoredEpisode:
-    """Simulate episode ``seed`` with the expert and render its 2 Hz cameras and HD maps."""
+    """Simulate episode ``seed`` with the config's driver (the expert unless ``driver`` says
+    otherwise) and render its 2 Hz cameras and HD maps."""
     from inmp.core.rig import CameraRig
+    from inmp.world.expert import DRIVERS
     from inmp.world.hdmap import render_hdmap
     from inmp.world.render import render_cameras
     from inmp.world.rollout import run_episode
     from inmp.world.sim import WorldConfig
 
+    driver = gen_cfg.get("driver", "expert")
+    if driver not in DRIVERS:
+        raise ValueError(f"data.synthetic.extra_train.driver={driver!r}: one of {sorted(DRIVERS)}")
     world, weather = draw_world(gen_cfg, seed)
     world = {k: tuple(v) if isinstance(v, list) else v for k, v in world.items()}
-    ep = run_episode(WorldConfig(**world), seed)
-    ep.info = {**ep.info, "scenario": world.get("scenario", "merge"), "weather": weather}
+    ep = run_episode(WorldConfig(**world), seed, DRIVERS[driver])
+    ep.info = {
+        **ep.info,
+        "scenario": world.get("scenario", "merge"),
+        "weather": weather,
+        "driver": driver,
+    }
     h, w = gen_cfg["image_size"]
     rig = CameraRig.nuscenes_like(int(h), int(w))
     grid = BevGrid(**gen_cfg["grid"])
@@ -108,6 +119,8 @@ class SyntheticDataset(torch.utils.data.Dataset):
     Episodes are loaded lazily and kept in a small LRU cache owned by each DataLoader worker
     (the cache is dropped when the dataset is pickled into a worker). ``flow`` adds the
     teacher's backward flow from the FlowStore of ``flow_preset`` (which must be ensured).
+    ``ego_label``: whether the SDV's recorded future is an expert's, i.e. an L_P target
+    (``Sample.ego_future_valid``); False for the episodes of a data driver.
     """
 
     def __init__(
@@ -118,8 +131,10 @@ class SyntheticDataset(torch.utils.data.Dataset):
         flow: bool = False,
         flow_preset: str = "ultrafast",
         cache_size: int = 8,
+        ego_label: bool = True,
     ):
         self.store = store
+        self.ego_label = bool(ego_label)
         self.cfg = window if isinstance(window, WindowConfig) else WindowConfig(**(window or {}))
         self.grid = BevGrid(**store.gen_cfg["grid"])
         self.flow = FlowStore(store, flow_preset) if flow else None
@@ -164,7 +179,9 @@ class SyntheticDataset(torch.utils.data.Dataset):
             "t0": step,
             "weather": se.weather,
             "scenario": se.episode.info.get("scenario", ""),
+            "driver": se.episode.info.get("driver", "expert"),
         }
+        d["ego_future_valid"] = np.array(self.ego_label)
         return assemble_sample(d, imgs, se.hd_map(k), se.intrinsics, se.cam_to_ego, flow, meta)
 
 
@@ -193,4 +210,6 @@ def assemble_sample(
     s = numpy_to_sample(d, meta)
     # numpy_to_sample's np.ascontiguousarray turns 0-d fields into [1]; the contract wants []
     s.ego_speed, s.command = s.ego_speed.reshape(()), s.command.reshape(())
+    if s.ego_future_valid is not None:
+        s.ego_future_valid = s.ego_future_valid.reshape(())
     return s.validate(num_cameras=len(intrinsics))

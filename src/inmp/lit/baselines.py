@@ -81,6 +81,11 @@ class BaselineModule(L.LightningModule):
                 f"ego_future has {expert.shape[1]} steps, the baseline predicts "
                 f"{xy.shape[1]}; set model.sampler.future to data.window.future"
             )
+        if batch.ego_future_valid is not None:  # a data driver's future is not a target
+            keep = batch.ego_future_valid
+            if not bool(keep.any()):
+                return xy.sum() * 0.0
+            xy, expert = xy[keep], expert[keep]
         return self.loss_fn(xy, expert)
 
     def training_step(self, batch: Batch, batch_idx: int) -> torch.Tensor:

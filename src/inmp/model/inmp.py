@@ -148,7 +148,7 @@ class InmpNet(nn.Module):
 
     def gt_nodes(self, batch: Batch) -> Nodes:
         """Ego + the ``max_actors`` nearest valid GT agents, with their futures (teacher
-        forcing)."""
+        forcing); the SDV's future only where ``batch.ego_future_valid`` (None: everywhere)."""
         order = _nearest(batch.agent_boxes[..., :2], batch.agent_valid, self.max_actors)
         take = order.clamp_min(0)
         valid = (order >= 0) & gather_rows(batch.agent_valid, take)
@@ -161,7 +161,7 @@ class InmpNet(nn.Module):
             torch.where(valid, order, torch.full_like(order, -1)),
             gather_rows(batch.agent_future, take),
             fut_ok,
-            ego_gt=True,
+            ego_gt=True if batch.ego_future_valid is None else batch.ego_future_valid,
         )
 
     def gt_actor_nodes(self, batch: Batch) -> Nodes:
@@ -317,10 +317,11 @@ def _nodes(
     source: torch.Tensor,
     fut: torch.Tensor,
     fut_ok: torch.Tensor,
-    ego_gt: bool,
+    ego_gt: bool | torch.Tensor,
 ) -> Nodes:
     """Node 0 = the SDV at the origin with the batch's speed and size, then the actors.
-    ``ego_gt``: whether the SDV's expert future is known (training) or not (inference)."""
+    ``ego_gt``: whether the SDV's expert future is known (training) or not (inference), for
+    the batch (bool) or per sample ([B] bool)."""
     B, dev = batch.batch_size, boxes.device
     ones = torch.ones(B, 1, dtype=torch.bool, device=dev)
     ego = torch.stack([torch.zeros_like(batch.ego_speed)] * 3 + [batch.ego_speed], -1)
@@ -336,7 +337,7 @@ def _nodes(
         ),
         valid=torch.cat([ones, valid], 1),
         gt=torch.cat([batch.ego_future[:, None], fut], 1),
-        gt_valid=torch.cat([ones & ego_gt, fut_ok], 1),
+        gt_valid=torch.cat([ones & torch.as_tensor(ego_gt, device=dev).view(-1, 1), fut_ok], 1),
         source=source,
     )
 

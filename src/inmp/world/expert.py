@@ -15,6 +15,9 @@ non-cooperative (no shorter rear headway, no preference for a cooperative car's 
 plans as if nobody reacted to it. The SR gap between the two bounds what an interactive planner
 (f_I) can gain over a non-interactive one (f_NI) in this world.
 LaneKeepingPolicy is the naive reference: keeps its start lane and speed, never merges.
+CarelessMerger (the expert without gap acceptance) and CloseDriver (a tailgater that hugs the
+lane's left edge) are data drivers beyond the paper: they take the SDV where the expert never
+goes, for perception data (``DRIVERS``, ``data.synthetic.extra_train``).
 """
 
 from __future__ import annotations
@@ -106,6 +109,9 @@ class ExpertDriver:
         end_margin: float = 12.0,
         slot_reach: float = 60.0,
         interactive: bool = True,
+        follow_s0: float = 2.5,
+        follow_headway: float = 1.0,
+        lateral_offset: float = 0.0,
     ):
         self.w = world
         self.interactive = bool(interactive)
@@ -115,6 +121,10 @@ class ExpertDriver:
         self.coop_rear_headway = coop_rear_headway
         self.lookahead_time, self.end_margin = lookahead_time, end_margin
         self.slot_reach = slot_reach
+        # IDM's jam distance and time headway behind the leader; lateral_offset [m]: the path
+        # followed is the lane's centreline shifted that far to the left (data drivers only)
+        self.follow_s0, self.follow_headway = follow_s0, follow_headway
+        self.lateral_offset = lateral_offset
         self.plan = [world.layout.paths[name] for name in world.layout.plan]
         self.k = 0  # index in plan of the lane we are on
         self.changing = False  # moving to plan[k + 1]
@@ -221,6 +231,10 @@ class ExpertDriver:
         if nxt is not None:
             acc = min(acc, self._change(traffic, nxt, here, ego, v_e))
         lookahead = float(np.clip(self.lookahead_time * v_e + 4.0, 6.0, 35.0))
+        if self.lateral_offset:  # steer the point lateral_offset to the right onto the path
+            ego = ego.copy()
+            ego[0] += self.lateral_offset * np.sin(ego[2])
+            ego[1] -= self.lateral_offset * np.cos(ego[2])
         return acc, pure_pursuit(ego, nxt if self.changing else here, lookahead)
 
     def _follow(self, lane: _LaneView, path: Polyline, ego: np.ndarray, v_e: float) -> float:
@@ -229,7 +243,9 @@ class ExpertDriver:
         if f is None:
             return idm(v_e, self.v0, None, 0.0)
         gap = lane.s[f] - s_e - EGO_SIZE[0] / 2 - lane.length[f] / 2
-        return idm(v_e, self.v0, gap, v_e - lane.v[f])
+        return idm(
+            v_e, self.v0, gap, v_e - lane.v[f], s0=self.follow_s0, headway=self.follow_headway
+        )
 
     def _change(
         self, traffic: dict, nxt: Polyline, here: Polyline, ego: np.ndarray, v_e: float
@@ -282,6 +298,46 @@ class NonInteractiveExpert(ExpertDriver):
         super().__init__(world, interactive=False, **params)
 
 
+class CarelessMerger(ExpertDriver):
+    """The careless merger: the expert minus gap acceptance; changes lane as soon as allowed."""
+
+    def __init__(self, world: World):
+        super().__init__(
+            world,
+            min_gap=-1e3,
+            front_headway=0.0,
+            rear_headway=0.0,
+            coop_rear_headway=0.0,
+            ttc_min=0.0,
+        )
+
+
+class CloseDriver(ExpertDriver):
+    """A data driver for close-range perception: it tailgates (IDM jam distance 0.5 m, 0.15 s
+    headway, 4 m/s above the expert's desired speed), accepts tight gaps (0.5 m + 0.1 s, TTC
+    1 s) and follows its lane 0.6-1.4 m left of the centreline (drawn from the world's seed),
+    so cars pass right beside it and right ahead. The expert keeps its distance: in the train
+    split no car comes within 3.5 m beside it or 9 m ahead in its lane. Seeds 40000-40029 of
+    the default data mix, a t0 every 0.5 s with 4 s of future: a car within 3 m beside (|dx| <
+    5 m) in 28 of 403, in its lane < 9 m ahead in 174 (expert: 0 and 0 of 483); all 30 reach
+    the goal."""
+
+    def __init__(self, world: World):
+        offset = float(np.random.default_rng([int(world.seed), 41]).uniform(0.6, 1.4))
+        super().__init__(
+            world,
+            min_gap=0.5,
+            front_headway=0.1,
+            rear_headway=0.1,
+            coop_rear_headway=0.0,
+            ttc_min=1.0,
+            follow_s0=0.5,
+            follow_headway=0.15,
+            lateral_offset=offset,
+        )
+        self.v0 += 4.0
+
+
 class LaneKeepingPolicy:
     """Naive driver: follows the lane it starts on at its start speed (IDM), never changes."""
 
@@ -302,3 +358,11 @@ class LaneKeepingPolicy:
 
     def __call__(self, world: World) -> tuple[float, float]:
         return self.act()
+
+
+# Drivers an episode of the store can be generated with (``data.synthetic.extra_train.driver``).
+DRIVERS: dict[str, type] = {
+    "expert": ExpertDriver,
+    "careless": CarelessMerger,
+    "close": CloseDriver,
+}
