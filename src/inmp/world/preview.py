@@ -1,9 +1,10 @@
 """Look at the embedded world: one PNG with the 6 cameras and the HD map with agents in BEV.
 
     python -m inmp.world.preview --out world.png --seed 0 [--scenario merge]
-        [--weather clear_day] [--steps 30]
+        [--weather clear_day] [--steps 30] [--driver expert]
 
-The world is advanced ``--steps`` steps by its ExpertDriver first. Cameras in the nuScenes
+The world is advanced ``--steps`` steps by its ExpertDriver (or ``--driver``, a data driver of
+``inmp.world.expert.DRIVERS``) first. Cameras in the nuScenes
 layout (front row FL F FR, back row BL B BR); the map has forward up and left on the left,
 with the agents (vehicles orange, pedestrians magenta), the ego (green), the route (cyan) and
 the camera frusta (yellow).
@@ -116,7 +117,7 @@ def compose(
 
 def main(argv: list[str] | None = None) -> Path:
     """``python -m inmp.world.preview``: write the preview PNG of one world state; its path."""
-    from inmp.world.expert import ExpertDriver
+    from inmp.world.expert import DRIVERS
     from inmp.world.sim import World, WorldConfig
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -124,21 +125,23 @@ def main(argv: list[str] | None = None) -> Path:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--scenario", default="merge")
     ap.add_argument("--weather", default="clear_day", choices=tuple(WEATHERS))
-    ap.add_argument("--steps", type=int, default=30, help="expert steps before the snapshot")
+    ap.add_argument("--steps", type=int, default=30, help="driver steps before the snapshot")
+    ap.add_argument("--driver", default="expert", choices=tuple(DRIVERS))
     ap.add_argument("--scale", type=float, default=1.0, help="upscale of the written PNG")
     args = ap.parse_args(argv)
     world = World(WorldConfig(scenario=args.scenario), seed=args.seed)
-    expert = ExpertDriver(world)
+    driver = DRIVERS[args.driver](world)
     for _ in range(args.steps):
         if world.status()["done"]:
             break
-        world.step(*expert.act())
+        world.step(*driver.act())
     rig, grid = CameraRig.nuscenes_like(), BevGrid()
     agents, ego = world.agents(), world.ego_state()
     images = render_cameras(world.road, agents, ego, rig, args.weather)
     hd_map = render_hdmap(world.road, ego, grid)
     title = (
         f"{args.scenario} seed {args.seed} t={world.t:.1f}s {args.weather} cmd {world.command()}"
+        + ("" if args.driver == "expert" else f" {args.driver}")
     )
     img = compose(images, hd_map, grid, agents, ego, world.route, rig, title)
     img = cv2.resize(img, None, fx=args.scale, fy=args.scale, interpolation=cv2.INTER_NEAREST)
