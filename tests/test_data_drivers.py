@@ -100,6 +100,8 @@ def test_extra_train_bad_config(tmp_path):
         make_dm(tmp_path, synthetic=_synthetic(extra_train={"driver": "close", "seeds": [9999, 3]}))
     with pytest.raises(ValueError, match="extra_train="):
         make_dm(tmp_path, synthetic=_synthetic(extra_train={"driver": "close"}))
+    with pytest.raises(ValueError, match="extra_train.driver='clos'"):
+        make_dm(tmp_path, synthetic=_synthetic(extra_train={"driver": "clos", "seeds": [500, 1]}))
 
 
 def test_collate_needs_ego_future_valid_on_all_or_none():

@@ -71,6 +71,12 @@ def extra_train(synthetic: dict) -> tuple[str, list[int]] | None:
             f"data.synthetic.extra_train={extra!r}: give {{driver: close, seeds: [first, "
             "count]}} or null"
         )
+    from inmp.world.expert import DRIVERS
+
+    if extra["driver"] not in DRIVERS:
+        raise ValueError(
+            f"data.synthetic.extra_train.driver={extra['driver']!r}: one of {sorted(DRIVERS)}"
+        )
     seeds = split_seeds({"extra": extra["seeds"]}, "extra")
     splits = synthetic.get("splits", {})
     for sp in ("val", "test"):
