@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
-import torch
 
 import inmp
 from inmp.closed_loop.episodes import drive
@@ -77,18 +76,7 @@ def correct(d: Detections, g: np.ndarray, mode: str) -> Detections:
         miss = g[~matched]
         b, s = np.r_[b, miss], np.r_[s, np.ones(len(miss))]
         c = np.r_[c, np.full(len(miss), inmp.VEHICLE)]
-    m = max(len(b), 1)  # D >= 1 keeps the shapes non-empty
-    out = Detections(
-        torch.zeros(1, m, 7),
-        torch.zeros(1, m),
-        torch.zeros(1, m, dtype=torch.long),
-        torch.zeros(1, m, dtype=torch.bool),
-    )
-    out.boxes[0, : len(b)] = torch.as_tensor(b, dtype=torch.float32)
-    out.scores[0, : len(b)] = torch.as_tensor(s, dtype=torch.float32)
-    out.cls[0, : len(b)] = torch.as_tensor(c)
-    out.valid[0, : len(b)] = True
-    return out
+    return Detections.of_sample(b, s, c, d.boxes.device)
 
 
 def episode(ckpt: str, seed: int, mode: str) -> dict:

@@ -232,21 +232,12 @@ class NetworkPolicy(Policy):
             boxes = ego_to_world(d.boxes[0].double().cpu().numpy()[v], pose)
             scores, cls = d.scores[0].cpu().numpy()[v], d.cls[0].cpu().numpy()[v]
             keep = self.mot.update(boxes, scores, cls, t)
-            n, dev = max(len(keep), 1), d.boxes.device  # D >= 1 keeps the shapes non-empty
-            out = Detections(
-                torch.zeros(1, n, 7, device=dev),
-                torch.zeros(1, n, device=dev),
-                torch.zeros(1, n, dtype=torch.long, device=dev),
-                torch.zeros(1, n, dtype=torch.bool, device=dev),
+            return Detections.of_sample(
+                world_to_ego(self.mot.boxes[keep], pose),
+                self.mot.score[keep],
+                self.mot.cls[keep],
+                d.boxes.device,
             )
-            k = len(keep)
-            out.boxes[0, :k] = torch.as_tensor(world_to_ego(self.mot.boxes[keep], pose)).to(
-                out.boxes
-            )
-            out.scores[0, :k] = torch.as_tensor(self.mot.score[keep]).to(out.scores)
-            out.cls[0, :k] = torch.as_tensor(self.mot.cls[keep]).to(out.cls)
-            out.valid[0, :k] = True
-            return out
 
         track.birth_score = self.mot.cfg.birth_score
         return {"tracker": track}

@@ -209,14 +209,16 @@ def collate(samples: list[Sample]) -> Batch:
 
 
 def numpy_to_sample(d: dict[str, np.ndarray], meta: dict | None = None) -> Sample:
-    """Build a Sample from a dict of numpy arrays named as the fields (dtypes coerced)."""
+    """Build a Sample from a dict of numpy arrays named as the fields (dtypes coerced; a
+    one-element value of a 0-d field, e.g. [1], becomes [])."""
     kw = {}
-    for name, (_, dtype) in _SPEC.items():
+    for name, (dims, dtype) in _SPEC.items():
         v = d.get(name)
         if v is None:
             if name in OPTIONAL:
                 kw[name] = None
                 continue
             raise ContractError(f"numpy_to_sample: field '{name}' is missing")
-        kw[name] = torch.as_tensor(np.array(v, copy=True)).to(dtype)
+        t = torch.as_tensor(np.array(v, copy=True)).to(dtype)
+        kw[name] = t.reshape(()) if not dims and t.numel() == 1 else t
     return Sample(**kw, meta=meta or {})

@@ -71,12 +71,9 @@ def extra_train(synthetic: dict) -> tuple[str, list[int]] | None:
             f"data.synthetic.extra_train={extra!r}: give {{driver: close, seeds: [first, "
             "count]}} or null"
         )
-    from inmp.world.expert import DRIVERS
+    from inmp.data.synthetic import driver_class
 
-    if extra["driver"] not in DRIVERS:
-        raise ValueError(
-            f"data.synthetic.extra_train.driver={extra['driver']!r}: one of {sorted(DRIVERS)}"
-        )
+    driver_class(extra["driver"])
     seeds = split_seeds({"extra": extra["seeds"]}, "extra")
     splits = synthetic.get("splits", {})
     for sp in ("val", "test"):
@@ -139,8 +136,8 @@ class InmpDataModule(L.LightningDataModule):
         self.synthetic = _plain(synthetic) or {}
         self.nuscenes = _plain(nuscenes) or {}
         self.episode_generator = episode_generator  # tests inject a fake episode generator
-        if source == "synthetic":
-            extra_train(self.synthetic)  # a bad extra_train fails here, before any work
+        # (driver, seeds) of the extra train episodes or None; a bad one fails here, before any work
+        self.extra_train = extra_train(self.synthetic) if source == "synthetic" else None
         self.datasets: dict[str, Dataset] = {}
 
     # -- sizes -----------------------------------------------------------------------------
@@ -183,9 +180,9 @@ class InmpDataModule(L.LightningDataModule):
         ]
         workers = int(self.synthetic.get("gen_workers", 1))
         stores = [(store, seeds)]
-        extra = extra_train(self.synthetic)
-        if extra is not None:
-            stores.append((self.episode_store(extra[0]), extra[1]))
+        if self.extra_train is not None:
+            driver, extra_seeds = self.extra_train
+            stores.append((self.episode_store(driver), extra_seeds))
         for st, sd in stores:
             st.ensure(sd, workers)
         if self.flow:
@@ -267,7 +264,7 @@ def _build_synthetic(dm: InmpDataModule, split: str) -> Dataset:
         )
 
     ds = dataset("expert", split_seeds(dm.synthetic.get("splits", {}), split))
-    extra = extra_train(dm.synthetic) if split == "train" else None
+    extra = dm.extra_train if split == "train" else None
     return ds if extra is None else ConcatDataset([ds, dataset(*extra)])
 
 

@@ -264,10 +264,7 @@ class NuScenesDataset(torch.utils.data.Dataset):
             "t0": tokens[t - 1],
             "sample_token": tokens[t - 1],
         }
-        sample = numpy_to_sample(d, meta)
-        # numpy_to_sample's np.ascontiguousarray turns 0-d fields into shape [1]
-        sample.ego_speed, sample.command = sample.ego_speed.reshape(()), sample.command.reshape(())
-        return sample.validate()
+        return numpy_to_sample(d, meta).validate()
 
     def _ego_pose(self, sample: dict) -> np.ndarray:
         """world <- t ego-centre frame [4, 4], from LIDAR_TOP's ego pose."""

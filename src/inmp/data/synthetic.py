@@ -59,22 +59,30 @@ def agents_at(ep: Episode, step: int) -> dict[str, np.ndarray]:
     }
 
 
+def driver_class(name: str) -> type:
+    """The driver class ``name`` of ``inmp.world.expert.DRIVERS``; a ValueError naming the
+    config field otherwise."""
+    from inmp.world.expert import DRIVERS
+
+    if name not in DRIVERS:
+        raise ValueError(f"data.synthetic.extra_train.driver={name!r}: one of {sorted(DRIVERS)}")
+    return DRIVERS[name]
+
+
 def generate_episode(gen_cfg: dict, seed: int) -> StoredEpisode:
     """Simulate episode ``seed`` with the config's driver (the expert unless ``driver`` says
     otherwise) and render its 2 Hz cameras and HD maps."""
     from inmp.core.rig import CameraRig
-    from inmp.world.expert import DRIVERS
     from inmp.world.hdmap import render_hdmap
     from inmp.world.render import render_cameras
     from inmp.world.rollout import run_episode
     from inmp.world.sim import WorldConfig
 
     driver = gen_cfg.get("driver", "expert")
-    if driver not in DRIVERS:
-        raise ValueError(f"data.synthetic.extra_train.driver={driver!r}: one of {sorted(DRIVERS)}")
+    policy = driver_class(driver)
     world, weather = draw_world(gen_cfg, seed)
     world = {k: tuple(v) if isinstance(v, list) else v for k, v in world.items()}
-    ep = run_episode(WorldConfig(**world), seed, DRIVERS[driver])
+    ep = run_episode(WorldConfig(**world), seed, policy)
     ep.info = {
         **ep.info,
         "scenario": world.get("scenario", "merge"),
@@ -207,9 +215,4 @@ def assemble_sample(
     d["cam_to_ego"] = cam_to_ego
     if flow is not None:
         d["flow"] = flow
-    s = numpy_to_sample(d, meta)
-    # numpy_to_sample's np.ascontiguousarray turns 0-d fields into [1]; the contract wants []
-    s.ego_speed, s.command = s.ego_speed.reshape(()), s.command.reshape(())
-    if s.ego_future_valid is not None:
-        s.ego_future_valid = s.ego_future_valid.reshape(())
-    return s.validate(num_cameras=len(intrinsics))
+    return numpy_to_sample(d, meta).validate(num_cameras=len(intrinsics))

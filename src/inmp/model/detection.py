@@ -271,6 +271,24 @@ class Detections:
     cls: torch.Tensor
     valid: torch.Tensor
 
+    @classmethod
+    def of_sample(cls, boxes, scores, classes, device=None) -> Detections:
+        """One sample's detections (B = 1) from rows: boxes [n, 7], scores [n], classes [n]
+        (arrays or tensors). D = max(n, 1): an empty sample keeps non-empty shapes."""
+        n, d = len(boxes), max(len(boxes), 1)
+        out = Detections(
+            torch.zeros(1, d, 7, device=device),
+            torch.zeros(1, d, device=device),
+            torch.zeros(1, d, dtype=torch.long, device=device),
+            torch.zeros(1, d, dtype=torch.bool, device=device),
+        )
+        if n:
+            out.boxes[0, :n] = torch.as_tensor(boxes).to(out.boxes)
+            out.scores[0, :n] = torch.as_tensor(scores).to(out.scores)
+            out.cls[0, :n] = torch.as_tensor(classes).to(out.cls)
+            out.valid[0, :n] = True
+        return out
+
 
 @torch.no_grad()
 def detect(
