@@ -68,6 +68,26 @@ def test_unary_energy_shape_and_locality():
         net(F_b, cand)
 
 
+def test_unary_scene_context_sees_the_map_off_the_path():
+    """With context > 0, F_b far from every candidate changes E_a (the pooled scene vector);
+    context 0 is blind to it, and the context vector is the mean of F_b over each pooled cell."""
+    torch.manual_seed(0)
+    cand = straight(0, 0, 1.0)[None, None, None].float().expand(1, 1, 2, 8, 3).contiguous()
+    state = torch.tensor([[[0.0, 0.0, 0.0, 2.0]]])
+    F_b = torch.randn(1, 4, GRID.nx, GRID.ny)
+    F2 = F_b.clone()
+    F2[:, :, :10, :10] += 3.0  # x < -15 m, y < -5 m: no candidate comes near
+    plain = UnaryEnergy(4, GRID, F=8, hidden=16)
+    assert torch.equal(plain(F_b, cand, state), plain(F2, cand, state))
+    net = UnaryEnergy(4, GRID, F=8, hidden=16, context=8, context_pool=2)
+    assert (net(F_b, cand, state) - net(F2, cand, state)).abs().max() > 1e-4
+    pooled = net.context[1](net.context[0](F_b))  # [1, 4 * 2 * 2]
+    ref = F_b[0, :, : GRID.nx // 2, : GRID.ny // 2].mean((-1, -2))  # cell (0, 0) per channel
+    torch.testing.assert_close(pooled.view(4, 2, 2)[:, 0, 0], ref)
+    with pytest.raises(ValueError, match="model.unary.context"):
+        UnaryEnergy(4, GRID, F=8, context=-1)
+
+
 def test_unary_kinematic_features_in_the_node_frame():
     """An actor heading +90 deg at 2 m/s whose candidate runs 1 m/s faster and drifts 1 m left
     of its heading: lead over CV = t m, lateral = +1 m, heading change 0."""

@@ -40,6 +40,13 @@ class UnaryEnergy(nn.Module):
     (/ ``speed_scale``). Candidates of one node differ by a few metres, i.e. by ~0.05 in grid
     units, so without these features the MLP must grow large weights before it can rank them
     at all (measured: L_P barely left its uniform value in 130 steps).
+
+    ``context`` > 0 (beyond the paper) adds a scene vector to every candidate's input: F_b
+    average-pooled to ``context_pool`` x ``context_pool`` cells, then a linear layer to
+    ``context`` features (ReLU). The waypoint samples only see F_b under a candidate's own path,
+    so E_a cannot tell a merge into a gap from one into a car beside the ramp's end unless the
+    path crosses it; the pooled map is what the expert's brake-or-go decision depends on
+    (0: the paper's E_a).
     """
 
     def __init__(
@@ -55,14 +62,31 @@ class UnaryEnergy(nn.Module):
         lat_scale: float = 2.0,
         yaw_scale: float = 0.2,
         speed_scale: float = 20.0,
+        context: int = 0,
+        context_pool: int = 4,
     ) -> None:
         super().__init__()
+        if context < 0 or context_pool < 1:
+            raise ValueError(
+                f"UnaryEnergy: model.unary.context must be >= 0 and context_pool >= 1, "
+                f"got {context} / {context_pool}"
+            )
         self.grid, self.F, self.bev_ch, self.rel_scale = grid, F, bev_ch, rel_scale
+        self.context = (
+            nn.Sequential(
+                nn.AdaptiveAvgPool2d(context_pool),
+                nn.Flatten(),
+                nn.Linear(bev_ch * context_pool * context_pool, context),
+                nn.ReLU(inplace=True),
+            )
+            if context
+            else None
+        )
         self.kinematic, self.dt = bool(kinematic), float(dt)
         self.scales = (lon_scale, lat_scale, yaw_scale, speed_scale)
         per_wp = bev_ch + 6 + (3 if self.kinematic else 0)
         self.mlp = nn.Sequential(
-            nn.Linear(F * per_wp + 1 + (1 if self.kinematic else 0), hidden),
+            nn.Linear(F * per_wp + 1 + (1 if self.kinematic else 0) + context, hidden),
             nn.ReLU(inplace=True),
             nn.Linear(hidden, hidden),
             nn.ReLU(inplace=True),
@@ -96,6 +120,8 @@ class UnaryEnergy(nn.Module):
         x = torch.cat(parts, -1).reshape(B, V, K, -1)
         ego = torch.zeros(B, V, K, 1, dtype=x.dtype, device=x.device)
         ego[:, 0] = 1.0
+        if self.context is not None:
+            extra.append(self.context(F_b)[:, None, None].expand(B, V, K, -1))
         return self.mlp(torch.cat([x, ego, *extra], -1)).squeeze(-1)
 
     def _kinematic(
