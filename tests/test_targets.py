@@ -54,3 +54,38 @@ def test_the_markdown_report_of_a_run_dir(tmp_path, capsys):
     (tmp_path / "metrics.json").unlink()
     with pytest.raises(FileNotFoundError, match="finished training run"):
         run_metrics(tmp_path)
+
+
+def _run(root, name, experiment, sr, seeds):
+    import json
+
+    d = root / name
+    d.mkdir()
+    (d / "metrics.json").write_text(json.dumps({"metrics": {}}))
+    rec = {"status": "completed", "experiment": experiment, "seeds": seeds, "metrics": {"SR": sr}}
+    (d / "eval.json").write_text(json.dumps(rec))
+    return d
+
+
+def test_the_ego_mlp_floor_comes_from_a_sibling_run_on_the_same_seeds(tmp_path, capsys):
+    from inmp.targets import baseline_metrics, main
+
+    run = _run(tmp_path, "2026-01-02_10-00-00_inmp_s", "inmp_s", 0.65, [1, 2])
+    old = _run(tmp_path, "2026-01-01_10-00-00_ego_mlp", "ego_mlp", 0.10, [1, 2])
+    _run(tmp_path, "2026-01-03_10-00-00_ego_mlp", "ego_mlp", 0.90, [3, 4])  # other seeds
+    _run(tmp_path, "2026-01-04_10-00-00_inmp_s", "inmp_s", 0.99, [1, 2])  # not a baseline
+    assert baseline_metrics(run) == {"ego_mlp/SR": 0.10, "ego_mlp/run": str(old)}
+    newer = _run(tmp_path, "2026-01-01_12-00-00_ego_mlp", "ego_mlp", 0.70, [1, 2])
+    assert baseline_metrics(run)["ego_mlp/run"] == str(newer)  # the newest one
+    main([str(run)])
+    sr = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("SR above"))
+    assert "needs >=   0.700  MISSED" in sr and "ego_mlp/SR 0.700" in sr
+    main([str(run), "--baseline", str(old)])
+    sr = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("SR above"))
+    assert "needs >=   0.100  met" in sr
+    with pytest.raises(ValueError, match="other closed-loop seeds"):
+        baseline_metrics(run, [tmp_path / "2026-01-03_10-00-00_ego_mlp"])
+    with pytest.raises(ValueError, match="not a finished run"):
+        baseline_metrics(run, [tmp_path / "2026-01-04_10-00-00_inmp_s"])
+    (run / "eval.json").unlink()  # no closed loop of its own: nothing to compare with
+    assert baseline_metrics(run) == {}

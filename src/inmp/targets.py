@@ -3,8 +3,10 @@
 ``python -m inmp.train`` ends with this table (``runner``), from the final validation metrics
 (open loop, val split) and, when ``final_eval.closed_loop_episodes > 0``, from a closed-loop
 evaluation of the trained checkpoint on held-out seeds (``inmp.evaluate``, its ``eval.json``).
-A target is "met", "MISSED" or "n/a" (not measured by this job, e.g. the ego-status-only
-baseline, which needs its own run: ``python -m inmp.train experiment=ego_mlp``).
+A target is "met", "MISSED" or "n/a" (not measured). The ego-status-only baseline needs a run
+of its own, ``python -m inmp.train experiment=ego_mlp``: its closed-loop SR is taken from the
+newest such run in the same runs folder that was evaluated on the same closed-loop seeds
+(``baseline_metrics``), or from ``--baseline <its run dir>``.
 
 ``python -m inmp.targets <run dir> [--markdown] [--out FILE]`` prints (or writes) the same
 report of a finished run from its ``metrics.json`` and ``eval.json``: the generated tables of
@@ -38,7 +40,9 @@ class Target:
 TARGETS = (
     Target("closed loop SR (dense merge)", "SR", True, bound=0.60, floors=("SR_lo", "SR_hi")),
     Target("closed loop collision rate", "collision_rate", False, bound=0.10),
-    Target("SR above the ego-status MLP", "SR", True, relative_to="ego_mlp/SR"),
+    Target(
+        "SR above the ego-status MLP", "SR", True, relative_to="ego_mlp/SR", floors=("ego_mlp/SR",)
+    ),
     Target(
         "plan L2@4s (m)",
         "plan_L2@4.0s",
@@ -159,14 +163,71 @@ def run_metrics(run_dir: Path) -> dict:
     return merge_metrics(validation, closed)
 
 
+# experiment name of a baseline run -> the metric key its closed-loop SR fills
+BASELINES = {"ego_mlp": "ego_mlp/SR"}
+
+
+def _closed_loop_record(run_dir: Path) -> dict | None:
+    ev = Path(run_dir) / "eval.json"
+    if not ev.is_file():
+        return None
+    try:
+        rec = json.loads(ev.read_text())
+    except json.JSONDecodeError:
+        return None
+    return rec if rec.get("status") == "completed" and rec.get("seeds") else None
+
+
+def baseline_metrics(run_dir: Path, explicit: list[Path] | None = None) -> dict:
+    """The baselines' closed-loop SR for ``run_dir``'s targets: ``{"ego_mlp/SR": ...,
+    "ego_mlp/run": its dir}``. ``explicit`` run dirs are used as they are (their seeds must
+    equal this run's, else ValueError); otherwise the newest sibling run (same parent; run dirs
+    are named by start time) of each baseline experiment evaluated on the same seeds. Nothing
+    found: {} (the target stays n/a)."""
+    own = _closed_loop_record(run_dir)
+    if own is None:
+        return {}
+    found: dict = {}
+    for d in explicit or []:
+        rec = _closed_loop_record(d)
+        key = BASELINES.get((rec or {}).get("experiment"))
+        if key is None:
+            raise ValueError(
+                f"--baseline {d}: not a finished run of {sorted(BASELINES)} with an eval.json"
+            )
+        if rec["seeds"] != own["seeds"]:
+            raise ValueError(
+                f"--baseline {d} was evaluated on other closed-loop seeds than {run_dir}: "
+                "evaluate it on the same ones (inmp.evaluate closed_loop.seed_start=...)"
+            )
+        found[key], found[key.replace("/SR", "/run")] = rec["metrics"]["SR"], str(d)
+    if explicit:
+        return found
+    for d in sorted(Path(run_dir).parent.iterdir(), reverse=True):
+        rec = _closed_loop_record(d) if d.is_dir() and d != Path(run_dir) else None
+        key = BASELINES.get((rec or {}).get("experiment"))
+        if key is None or key in found or rec["seeds"] != own["seeds"]:
+            continue
+        sr = (rec.get("metrics") or {}).get("SR")
+        if sr is not None:
+            found[key], found[key.replace("/SR", "/run")] = sr, str(d)
+    return found
+
+
 def main(argv: list[str] | None = None) -> None:
     """The command line (see the module docstring)."""
     ap = argparse.ArgumentParser(prog="python -m inmp.targets", description=__doc__)
     ap.add_argument("run_dir", type=Path)
     ap.add_argument("--markdown", action="store_true", help="a Markdown table")
     ap.add_argument("--out", type=Path, help="write to this file instead of printing")
+    ap.add_argument(
+        "--baseline",
+        type=Path,
+        action="append",
+        help="run dir of an ego_mlp run evaluated on the same seeds (default: the newest sibling)",
+    )
     args = ap.parse_args(argv)
-    m = run_metrics(args.run_dir)
+    m = run_metrics(args.run_dir) | baseline_metrics(args.run_dir, args.baseline)
     text = "\n".join(markdown(m) if args.markdown else report(m)) + "\n"
     if args.out:
         args.out.write_text(text)

@@ -69,7 +69,7 @@ def final_report(cfg: DictConfig, out: Path, metrics: dict) -> None:
     report of ``inmp.targets``. Sweeps skip both: evaluate a sweep dir with ``inmp.evaluate``."""
     import subprocess
 
-    from inmp.targets import merge_metrics, report
+    from inmp.targets import baseline_metrics, merge_metrics, report
 
     fe = cfg.get("final_eval") or {}
     episodes = int(fe.get("closed_loop_episodes", 0) or 0)
@@ -106,7 +106,8 @@ def final_report(cfg: DictConfig, out: Path, metrics: dict) -> None:
             else f"open loop: validation, {cfg.trainer.get('limit_val_batches')} val batches)"
         )
     ]
-    lines += ["[inmp]   " + line for line in report(merge_metrics(metrics, closed))]
+    merged = merge_metrics(metrics, closed) | (baseline_metrics(out) if closed is not None else {})
+    lines += ["[inmp]   " + line for line in report(merged)]
     print("\n".join(lines), flush=True)
 
 
