@@ -180,36 +180,35 @@ def _closed_loop_record(run_dir: Path) -> dict | None:
 
 def baseline_metrics(run_dir: Path, explicit: list[Path] | None = None) -> dict:
     """The baselines' closed-loop SR for ``run_dir``'s targets: ``{"ego_mlp/SR": ...,
-    "ego_mlp/run": its dir}``. ``explicit`` run dirs are used as they are (their seeds must
-    equal this run's, else ValueError); otherwise the newest sibling run (same parent; run dirs
-    are named by start time) of each baseline experiment evaluated on the same seeds. Nothing
-    found: {} (the target stays n/a)."""
+    "ego_mlp/run": its dir}``. ``explicit`` run dirs must be finished baseline runs evaluated on
+    this run's seeds (else ValueError); without them, the newest sibling run of each baseline
+    (same parent; run dirs are ``<start time>_<experiment>``, so only those named after a
+    baseline are read) evaluated on the same seeds. Nothing found: {} (the target stays n/a)."""
     own = _closed_loop_record(run_dir)
     if own is None:
         return {}
+    siblings = (
+        d
+        for d in sorted(Path(run_dir).parent.iterdir(), reverse=True)
+        if d.is_dir() and d != Path(run_dir) and d.name.endswith(tuple(f"_{b}" for b in BASELINES))
+    )
     found: dict = {}
-    for d in explicit or []:
-        rec = _closed_loop_record(d)
-        key = BASELINES.get((rec or {}).get("experiment"))
-        if key is None:
-            raise ValueError(
-                f"--baseline {d}: not a finished run of {sorted(BASELINES)} with an eval.json"
-            )
-        if rec["seeds"] != own["seeds"]:
-            raise ValueError(
-                f"--baseline {d} was evaluated on other closed-loop seeds than {run_dir}: "
-                "evaluate it on the same ones (inmp.evaluate closed_loop.seed_start=...)"
-            )
-        found[key], found[key.replace("/SR", "/run")] = rec["metrics"]["SR"], str(d)
-    if explicit:
-        return found
-    for d in sorted(Path(run_dir).parent.iterdir(), reverse=True):
-        rec = _closed_loop_record(d) if d.is_dir() and d != Path(run_dir) else None
-        key = BASELINES.get((rec or {}).get("experiment"))
-        if key is None or key in found or rec["seeds"] != own["seeds"]:
-            continue
+    for d in explicit or siblings:
+        rec = _closed_loop_record(d) or {}
+        key = BASELINES.get(rec.get("experiment"))
         sr = (rec.get("metrics") or {}).get("SR")
-        if sr is not None:
+        if key is None or sr is None:
+            problem = f"not a finished run of {sorted(BASELINES)} with an eval.json"
+        elif rec["seeds"] != own["seeds"]:
+            problem = (
+                f"was evaluated on other closed-loop seeds than {run_dir}: evaluate it on the "
+                "same ones (inmp.evaluate closed_loop.seed_start=...)"
+            )
+        else:
+            problem = None
+        if problem and explicit:
+            raise ValueError(f"--baseline {d}: {problem}")
+        if not problem and key not in found:
             found[key], found[key.replace("/SR", "/run")] = sr, str(d)
     return found
 
