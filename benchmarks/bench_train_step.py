@@ -64,12 +64,8 @@ def main() -> None:
             overrides=["experiment=inmp_s_nd", "hydra.run.dir=/tmp/bench"],
             return_hydra_config=True,
         )
-    data = OmegaConf.to_container(cfg.data, resolve=False)
-    data.update(
-        cache_dir=str(conf_dir().parent / ".cache" / "inmp"),
-        image_size=list(cfg.model.bev.image_size),
-        grid=OmegaConf.to_container(cfg.data.grid, resolve=True),
-    )
+    # resolved in the full config: data interpolates model.bev (past, image size, grid)
+    data = OmegaConf.to_container(cfg.data, resolve=True)
     _, batch = validation_batch(data, size=args.batch)
     mcfg = {
         k: OmegaConf.to_container(cfg[k], resolve=True)

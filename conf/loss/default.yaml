@@ -22,6 +22,9 @@ p_temperature: 0.5       # [m] (1.0: the SDV target spreads over ~18 of 64 candi
 # INMP-S-ND, 300 steps, seed 0, 48 val windows: vehicle AP@2m 0.028 -> 0.101 (lambda 1), 0.079
 # (lambda 3); AP@4m 0.145 -> 0.207 / 0.191.
 lambda_depth: 1.0
+# L_OCC (beyond the paper, FIERY): dense BEV occupancy + velocity on every cell a GT agent
+# covers (inmp.losses.occupancy); needs model.occupancy_hidden > 0. 0 switches it off.
+lambda_occ: 0.0
 # detection details
 # L_OC: focal (RetinaNet, every anchor) | hard_negative (SSD mining, neg_pos_ratio negatives per
 # positive). With mining the easy background is never in the loss and drifts: after the 700-step

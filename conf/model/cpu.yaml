@@ -66,6 +66,7 @@ unary: {hidden: 64, rel_scale: 20.0, kinematic: true, lon_scale: 5.0, lat_scale:
 safety: {d_safe: 1.0, w_collision: 1.0, w_distance: 0.1, n_circles: 3, max_elems: 16777216}   # E_s
 detection: {score_thresh: 0.2, nms_iou: 0.2, max_det: 64, pre_nms_topk: 1000}   # inference decoding
 head_hidden: 48
+occupancy_hidden: 0      # dense BEV occupancy + velocity head (inmp.model.occupancy, beyond the paper; 0: none)
 max_actors: 8             # N
 gt_threshold: 1.0         # radius (m) of U(tau_hat), the candidates L_P skips
 # E_g's weight: goal_weight initialises the learned one (softplus), used in training;

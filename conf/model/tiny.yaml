@@ -58,6 +58,7 @@ unary: {hidden: 32, rel_scale: 20.0, kinematic: true, lon_scale: 5.0, lat_scale:
 safety: {d_safe: 1.0, w_collision: 1.0, w_distance: 0.1, n_circles: 3, max_elems: 16777216}   # E_s
 detection: {score_thresh: 0.2, nms_iou: 0.2, max_det: 32, pre_nms_topk: 1000}   # inference decoding
 head_hidden: 16
+occupancy_hidden: 0      # dense BEV occupancy + velocity head (inmp.model.occupancy, beyond the paper; 0: none)
 max_actors: 4             # N
 gt_threshold: 1.0         # radius (m) of U(tau_hat), the candidates L_P skips
 # E_g: init of the learned w_g (training); fixed w_g in eval mode (null: the learned one; see cpu.yaml)

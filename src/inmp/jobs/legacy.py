@@ -81,6 +81,10 @@ _OLD_LOSS = {
     "distill_temperature": 1.0,
 }
 _OLD_OPTIM = {"weight_decay": 0.0, "scheduler": "none", "warmup_steps": 0}
+# Keys added after the schema layout, with the value that reproduces the older runs.
+_ADDED = {"model": {"occupancy_hidden": 0}, "loss": {"lambda_occ": 0.0}}
+
+
 _BEV_TOP = ("image_size", "grid", "num_past", "map_channels", "use_flow")
 
 
@@ -138,6 +142,7 @@ def upgrade_model(old: dict) -> dict:
             **_OLD_DETECTION,
             **(old.pop("detection", None) or {}),
         },
+        **_ADDED["model"],
         **old,
     }
 
@@ -151,11 +156,19 @@ def upgrade_planner(old: dict) -> dict:
     return {**_defaults(plan), "chunk": None, **old}
 
 
+def _added(cfg: dict) -> dict:
+    """``cfg`` with the groups' later keys (``_ADDED``) filled in where they are absent."""
+    if not any(g in cfg and set(new) - set(cfg[g]) for g, new in _ADDED.items()):
+        return cfg
+    return {**cfg, **{g: {**new, **cfg[g]} for g, new in _ADDED.items() if g in cfg}}
+
+
 def upgrade(cfg: dict) -> dict:
     """A whole run config: ``model`` and ``planner`` upgraded if they are of the old layout,
-    and then the fields that ``loss`` and ``optim`` lacked filled with the old code's defaults."""
+    then the fields that ``loss`` and ``optim`` lacked filled with the old code's defaults,
+    and the keys added since (``_ADDED``) with the values older runs had."""
     if "model" not in cfg or not is_legacy(cfg["model"]):
-        return cfg
+        return _added(cfg)
     out = dict(cfg)
     out["model"] = upgrade_model(cfg["model"])
     if "planner" in cfg:
@@ -163,4 +176,4 @@ def upgrade(cfg: dict) -> dict:
     for group, old in (("loss", _OLD_LOSS), ("optim", _OLD_OPTIM)):
         if group in cfg:
             out[group] = {**old, **cfg[group]}
-    return out
+    return _added(out)

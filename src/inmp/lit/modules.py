@@ -25,6 +25,7 @@ from inmp.losses.config import LossConfig
 from inmp.losses.depth import camera_rays, depth_bin_targets, l_depth, ray_depth
 from inmp.losses.detection import l_oc, l_oc_focal, l_or
 from inmp.losses.distill import l_df, l_doc, l_dor
+from inmp.losses.occupancy import agent_raster, l_occ
 from inmp.losses.planning import (
     distance_targets,
     distill_planning_loss,
@@ -45,6 +46,11 @@ class InmpModule(L.LightningModule):
         self.cfg = cfg
         self.net: InmpNet = build_net(cfg["model"], cfg["planner"])
         self.loss_cfg = LossConfig.of(cfg["loss"])
+        if self.loss_cfg.lambda_occ and self.net.occupancy is None:
+            raise ValueError(
+                f"loss.lambda_occ={self.loss_cfg.lambda_occ} trains the occupancy head, but "
+                "model.occupancy_hidden is 0 (no head): set it > 0, or loss.lambda_occ=0"
+            )
         self.val_metrics = OpenLoopMetrics(future=self.net.sampler.F, dt=self.net.sampler.dt)
 
     # --- training -----------------------------------------------------------------------
@@ -72,6 +78,11 @@ class InmpModule(L.LightningModule):
         }
         if self.loss_cfg.lambda_depth and out.depth_logits is not None:
             terms["L_DEPTH"] = l_depth(out.depth_logits, self.depth_targets(batch))
+        if self.loss_cfg.lambda_occ and out.occupancy is not None:
+            occ, vel = agent_raster(
+                batch.agent_boxes, batch.agent_cls, batch.agent_valid, self.net.bev_cfg.grid
+            )
+            terms["L_OCC"] = l_occ(*out.occupancy, occ, vel, self.net.anchor_cfg.vel_scale)
         return terms, tg
 
     def _l_oc(self, cls_logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
@@ -117,6 +128,8 @@ class InmpModule(L.LightningModule):
         loss = lc.lambda_o * (terms["L_OC"] + terms["L_OR"]) + lc.lambda_p * terms["L_P"]
         if "L_DEPTH" in terms:
             loss = loss + lc.lambda_depth * terms["L_DEPTH"]
+        if "L_OCC" in terms:
+            loss = loss + lc.lambda_occ * terms["L_OCC"]
         return loss
 
     def forward_train(self, batch: Batch, batch_idx: int) -> tuple[InmpOutput, dict]:

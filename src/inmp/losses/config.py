@@ -1,6 +1,7 @@
 """The ``loss`` config group (``conf/loss/*.yaml``): weights and switches of L^T and L^S.
 
-L^T = lambda_o (L_OC + L_OR) + lambda_p L_P (+ lambda_depth L_DEPTH, beyond the paper);
+L^T = lambda_o (L_OC + L_OR) + lambda_p L_P (+ lambda_depth L_DEPTH + lambda_occ L_OCC, beyond
+the paper);
 L^S = L^T + lambda_d (lambda_do (L_DOC + L_DOR) + lambda_dp L_DP + lambda_df L_DF) (paper §3.5).
 The fields are the schema of the group (``inmp.jobs.schema``): every one is required.
 """
@@ -28,6 +29,8 @@ class LossConfig:
         excluded) or ``soft`` (softmax(-D(tau, tau_hat) / p_temperature) over the sampled
         candidates, no GT inserted). p_temperature in metres.
     lambda_depth: L_DEPTH (BEVDepth-style depth supervision of the lift), 0 switches it off.
+    lambda_occ: L_OCC (dense BEV occupancy + velocity, ``inmp.losses.occupancy``; needs
+        ``model.occupancy_hidden`` > 0), 0 switches it off.
     cls_loss: L_OC as ``focal`` (every anchor; focal_gamma, focal_alpha) or ``hard_negative``
         (SSD mining, neg_pos_ratio negatives per positive).
     distill_temperature: of L_DOC's soft labels.
@@ -45,6 +48,7 @@ class LossConfig:
     p_target: str
     p_temperature: float
     lambda_depth: float
+    lambda_occ: float
     cls_loss: str
     focal_gamma: float
     focal_alpha: float

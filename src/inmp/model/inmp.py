@@ -21,6 +21,7 @@ from inmp.model.bev import BevConfig, BevEncoder
 from inmp.model.detection import AnchorConfig, DetectionHead, Detections, detect, make_anchors
 from inmp.model.drivable import DrivableEnergy
 from inmp.model.energy import GoalEnergy, SafetyEnergy, UnaryEnergy
+from inmp.model.occupancy import OccupancyHead
 from inmp.model.planner import PlanOutput, plan
 from inmp.model.sampler import TrajectorySampler, insert_ground_truth
 
@@ -47,7 +48,8 @@ class InmpOutput:
     [B, V, K, F, 3]; U_mask [B, V, K] (None at inference); E_a [B, V, K]; E_s [B, V, V, K, K];
     E_g [B, K]; plan (PlanOutput: marginals, conditionals, tau_0*, predictions);
     detections (inference only); depth_logits [B, C, D, h, w] of the t0 frame (when the
-    encoder ran in this forward, for ``inmp.losses.depth``)."""
+    encoder ran in this forward, for ``inmp.losses.depth``); occupancy: the occupancy head's
+    (logits [B, 2, X, Y], velocity [B, 2, X, Y]) when the net has one."""
 
     F_b: torch.Tensor
     cls_logits: torch.Tensor
@@ -61,6 +63,7 @@ class InmpOutput:
     plan: PlanOutput
     detections: Detections | None
     depth_logits: torch.Tensor | None = None
+    occupancy: tuple[torch.Tensor, torch.Tensor] | None = None
 
     @property
     def ego_plan(self) -> torch.Tensor:
@@ -97,7 +100,9 @@ class InmpNet(nn.Module):
     head_hidden: width of the detection branches; max_actors: N; gt_threshold: radius of
     U(tau_hat); goal_weight: init of E_g's learned w_g; eval_goal_weight: the fixed w_g in eval
     mode (None: the learned one); drivable_weight: w_r of E_r, the SDV's off-road energy in
-    eval mode (``inmp.model.drivable``; 0: off, the paper's cost).
+    eval mode (``inmp.model.drivable``; 0: off, the paper's cost); occupancy_hidden: width of
+    the dense BEV occupancy + velocity head (``inmp.model.occupancy``, beyond the paper; 0:
+    none, the paper's network).
     """
 
     def __init__(
@@ -115,11 +120,15 @@ class InmpNet(nn.Module):
         goal_weight: float,
         eval_goal_weight: float | None,
         drivable_weight: float,
+        occupancy_hidden: int,
     ) -> None:
         super().__init__()
         self.bev_cfg, self.anchor_cfg, self.sampler = bev, anchors, sampler
         self.encoder = BevEncoder(bev)
         self.head = DetectionHead(bev.bev_channels, anchors.num_anchors, hidden=head_hidden)
+        self.occupancy = (
+            OccupancyHead(bev.bev_channels, occupancy_hidden) if occupancy_hidden else None
+        )
         self.E_a = UnaryEnergy(bev.bev_channels, bev.grid, sampler.F, dt=sampler.dt, **unary)
         self.E_s = SafetyEnergy(dt=sampler.dt, **safety)
         self.E_g = GoalEnergy(goal_weight, eval_goal_weight)
@@ -304,8 +313,9 @@ class InmpNet(nn.Module):
             E_g = E_g + E_r.to(E_g.dtype)
         cfg = self.planner_cfg if need_choice else {**self.planner_cfg, "mode": "non_interactive"}
         p = plan(E_a, E_s, E_g, nodes.valid, **cfg)
+        occ = self.occupancy(F_b) if self.occupancy is not None and self.training else None
         return InmpOutput(
-            F_b, cls_logits, reg, nodes, cand, U_mask, E_a, E_s, E_g, p, dets, depth_logits
+            F_b, cls_logits, reg, nodes, cand, U_mask, E_a, E_s, E_g, p, dets, depth_logits, occ
         )
 
 
