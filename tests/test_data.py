@@ -138,8 +138,9 @@ def test_window_geometry_values():
     np.testing.assert_allclose(d["agent_past"][1, :, :2], np.tile([-10, 6], (5, 1)), atol=1e-4)
     np.testing.assert_allclose(d["agent_future"][2, :, 0], 15 + 5.0 * np.arange(1, 9), atol=1e-4)
     assert d["agent_future_valid"][:3].all() and not d["agent_future_valid"][3:].any()
-    np.testing.assert_allclose(d["route"][:, 0], 2.0 * np.arange(10), atol=1e-4)
-    np.testing.assert_allclose(d["route"][:, 1], 0.0, atol=1e-4)
+    assert d["route"].shape == (3, 10, 2)  # one lane, repeated to route_branches
+    np.testing.assert_allclose(d["route"][..., 0], np.tile(2.0 * np.arange(10), (3, 1)), atol=1e-4)
+    np.testing.assert_allclose(d["route"][..., 1], 0.0, atol=1e-4)
 
 
 def test_resample_route_clamps_and_projects():
@@ -159,7 +160,7 @@ def test_datamodule_batches_match_contract(tmp_path):
     assert b.images.shape == (4, 5, 6, 3, 16, 40) and b.images.dtype == torch.uint8
     assert b.hd_map.shape == (4, 4, 32, 32) and b.hd_map.dtype == torch.float32
     assert b.agent_boxes.shape == (4, 6, 7) and b.agent_future.shape == (4, 6, 8, 3)
-    assert b.route.shape == (4, 10, 2) and b.ego_past_poses.shape == (4, 5, 4, 4)
+    assert b.route.shape == (4, 3, 10, 2) and b.ego_past_poses.shape == (4, 5, 4, 4)
     assert b.flow is None
     torch.testing.assert_close(b.ego_past_poses[:, -1], torch.eye(4).expand(4, 4, 4))
     assert (b.ego_past[:, -1] == 0).all()

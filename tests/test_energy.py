@@ -245,6 +245,33 @@ def test_goal_energy_geometry():
         goal_energy(cand, route[0])
 
 
+def test_goal_energy_of_a_route_of_lanes_takes_each_waypoint_to_its_nearest_lane():
+    # Two lanes: y = 0 for x in [0, 30] (the ramp, which ends) and y = 4 for x in [10, 60].
+    ramp = torch.stack([torch.linspace(0, 30, 4), torch.zeros(4)], -1)
+    main = torch.stack([torch.linspace(10, 60, 4), torch.full((4,), 4.0)], -1)
+    lanes = torch.stack([ramp, main])[None].double()  # [1, R=2, P=4, 2]
+    # a candidate that stays on the ramp, one that changes lanes at x 15-20, one beyond the end
+    stay = [[x, 0.0, 0.0] for x in (5.0, 10.0, 15.0, 20.0)]
+    change = [[5.0, 0.0, 0.0], [10.0, 1.0, 0.0], [15.0, 3.0, 0.0], [20.0, 4.0, 0.0]]
+    beyond = [[30.0, 0.0, 0.0], [35.0, 0.0, 0.0], [40.0, 0.0, 0.0], [45.0, 0.0, 0.0]]
+    cand = torch.tensor([[stay, change, beyond]], dtype=torch.float64)  # [1, 3, 4, 3]
+    got = goal_energy(cand, lanes)
+    # brute force: each waypoint's distance to each lane by dense sampling, min over lanes
+    dense = [
+        torch.stack([torch.linspace(0, 30, 3001), torch.zeros(3001)], -1),
+        torch.stack([torch.linspace(10, 60, 5001), torch.full((5001,), 4.0)], -1),
+    ]
+    pts = cand[0, ..., :2].float()
+    d = torch.stack([torch.cdist(pts.reshape(-1, 2), ln).amin(-1) for ln in dense]).amin(0)
+    torch.testing.assert_close(got[0].float(), d.view(3, 4).mean(-1), atol=2e-3, rtol=0)
+    # by hand: change is 0, 1 (ramp), 1 (main), 0 away; beyond is 0 (the ramp's end), 4, 4, 4
+    torch.testing.assert_close(got, torch.tensor([[0.0, 0.5, 3.0]], dtype=torch.float64))
+    # one lane given as [B, 1, P, 2] equals the polyline form; an all-invalid lane is no lane
+    torch.testing.assert_close(goal_energy(cand, lanes[:, :1]), goal_energy(cand, lanes[:, 0]))
+    none = torch.tensor([[[True] * 4, [False] * 4]])
+    torch.testing.assert_close(goal_energy(cand, lanes, none), goal_energy(cand, lanes[:, 0]))
+
+
 def test_goal_weight_is_learned_in_training_and_fixed_in_eval():
     from inmp.model.energy import GoalEnergy, goal_energy
 

@@ -149,7 +149,8 @@ def test_ego_trajectory_speed_route_command(train, tmp_path):
     np.testing.assert_allclose(s.ego_past_poses[0, :3, 3].numpy(), [-10.0, 0.0, 0.0], atol=1e-4)
     assert torch.equal(s.ego_past_poses[-1], torch.eye(4))
     assert abs(float(s.ego_speed) - 5.0) < 1e-4
-    np.testing.assert_allclose(s.route[:, 0].numpy(), 3.0 * np.arange(20), atol=1e-4)
+    assert s.route.shape == (3, 20, 2)  # the path, repeated to route_branches
+    np.testing.assert_allclose(s.route[0, :, 0].numpy(), 3.0 * np.arange(20), atol=1e-4)
     assert COMMANDS[int(s.command)] == "follow"
     turning = fx.make_nuscenes_fixture(tmp_path / "turn", n_samples=13, ego_yaw_rate=0.15)
     t = NuScenesDataset(turning, split="train", **KW)[0]

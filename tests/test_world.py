@@ -191,6 +191,31 @@ def test_road_geometry_merge():
     assert len(w.road.merge_areas) == 1 and len(w.road.sidewalks) == 2
 
 
+def test_route_lanes_leave_the_lane_change_open():
+    """WorldConfig.route_lanes: the planner's route is every lane the route allows (merge: the
+    ramp to its end and the target lane from the merge start on), not the fixed path."""
+    path = World(WorldConfig(**EMPTY), seed=0)
+    assert path.planner_route is path.route and path.route.ndim == 2
+    w = World(WorldConfig(route_lanes=True, **EMPTY), seed=0)
+    ramp, main = w.planner_route
+    assert w.planner_route.shape[0] == 2 and w.planner_route.shape[2] == 2
+    m0, m1 = w.cfg.merge_start, w.cfg.merge_start + w.cfg.ramp_length
+    # the ramp: from the ego's start along the approach to its end at y = -8 (padded there)
+    assert ramp[0, 0] <= w.ego_state()[0] and ramp[-1].tolist() == pytest.approx([m1, -8.0])
+    assert np.all(np.diff(ramp[:, 0]) >= 0)
+    # the target lane: y = -4 from m0 to the road's end
+    assert main[0, 0] == pytest.approx(m0) and np.allclose(main[:, 1], -4.0)
+    assert main[:, 0].max() == pytest.approx(450.0)
+    # highway: each lane of the plan, all but the last up to target_x
+    h = World(WorldConfig(scenario="highway", lanes=3, route_lanes=True, **EMPTY), seed=0)
+    assert len(h.planner_route) == 3
+    assert np.allclose(h.planner_route[:, 0, 1], [-8.0, -4.0, 0.0])
+    assert h.planner_route[0, :, 0].max() == pytest.approx(h.cfg.target_x)
+    assert h.planner_route[2, :, 0].max() == pytest.approx(450.0)
+    ep = run_episode(WorldConfig(route_lanes=True, duration_s=0.3, **EMPTY), 0, LaneKeepingPolicy)
+    assert ep.route.shape == w.planner_route.shape
+
+
 def test_pedestrians_walk_on_sidewalks_unless_crossing():
     def run(prob):
         cfg = WorldConfig(

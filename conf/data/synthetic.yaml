@@ -18,6 +18,7 @@ window:
   max_agents: 32                # N agents kept (nearest first), padded
   route_points: 40              # P route points (longer than 4 s at 28 m/s, or E_g rewards braking) ...
   route_spacing: 3.0            # ... every 3 m ahead
+  route_branches: 3             # R lanes of the route per window (world route_lanes: the lanes it allows)
   agent_margin: 2.0             # m beyond the grid within which agents are kept
 flow: false                     # teacher: true (backward DIS flow, cached on first use)
 flow_preset: ultrafast          # ultrafast | fast | medium

@@ -3,7 +3,7 @@ defaults:
   - synthetic
   - _self_
 
-window: {stride: 1, max_agents: 8, route_points: 20, route_spacing: 3.0, agent_margin: 2.0}
+window: {stride: 1, max_agents: 8, route_points: 20, route_spacing: 3.0, route_branches: 3, agent_margin: 2.0}
 batch_size: 2
 num_workers: 0
 persistent_workers: false

@@ -68,8 +68,9 @@ def random_batch(
     past[..., 1] = boxes[..., None, 1]
     ego_fut = torch.zeros(B, F, 3)
     ego_fut[..., 0] = 4.0 * t
-    route = torch.zeros(B, 20, 2)
+    route = torch.zeros(B, 2, 20, 2)  # two lanes: straight ahead and one lane to the left
     route[..., 0] = torch.arange(20) * 3.0
+    route[:, 1, :, 1] = 3.5
     return Batch(
         images=torch.randint(0, 255, (B, T, NUM_CAMERAS, 3, H, W), generator=g, dtype=torch.uint8),
         intrinsics=intr,

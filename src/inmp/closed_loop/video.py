@@ -104,7 +104,9 @@ def draw_frame(world: World, policy: Policy, rig: CameraRig | None = None) -> np
         cv.poly(q, COLORS["merge"])
     for lane in road.lanes:
         cv.line(np.asarray(lane.centreline), COLORS["line"], 1)
-    cv.line(np.asarray(world.route), COLORS["route"], 1)
+    route = np.asarray(world.planner_route)
+    for lane in route[None] if route.ndim == 2 else route:  # the route the planner gets
+        cv.line(lane, COLORS["route"], 1)
     st, size = agents["states"], agents["size"]
     boxes = footprint(st[:, 0], st[:, 1], size[:, 1], size[:, 0], st[:, 2])
     colors = agents["color"].copy()

@@ -54,7 +54,8 @@ class Sample:
     ego_past: [T, 3] float32 (x, y, yaw); ego_future: [F, 3] float32.
     ego_speed: [] float32 m/s at t0.
     ego_size: [2] float32 (w, l).
-    route: [P, 2] float32 route polyline ahead of the ego.
+    route: [R, P, 2] float32: the route ahead of the ego as R polylines, the lanes it allows
+        (E_g takes the nearest; a route of one lane repeats it).
     command: [] int64 index into COMMANDS.
     flow: [T, C, 2, H, W] float32 backward flow in pixels (teacher only), else None; index 0
         (no previous frame) is zero.
@@ -138,7 +139,7 @@ _SPEC: dict[str, tuple[tuple, torch.dtype]] = {
     "ego_future": (("F", 3), torch.float32),
     "ego_speed": ((), torch.float32),
     "ego_size": ((2,), torch.float32),
-    "route": (("P", 2), torch.float32),
+    "route": (("R", "P", 2), torch.float32),
     "command": ((), torch.int64),
     "flow": (("T", "C", 2, "H", "W"), torch.float32),
     "ego_future_valid": ((), torch.bool),

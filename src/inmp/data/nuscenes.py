@@ -41,7 +41,7 @@ from inmp.core.grid import BevGrid
 from inmp.core.rig import CameraRig
 from inmp.core.sample import CAMERA_NAMES, COMMANDS, ContractError, Sample, numpy_to_sample
 from inmp.data.nuscenes_map import DEFAULT_LAYERS, MapRaster, load_nuscenes_map
-from inmp.data.windows import WindowConfig, resample_route, select_agents, wrap
+from inmp.data.windows import WindowConfig, resample_routes, select_agents, wrap
 
 TABLES = (
     "attribute",
@@ -372,8 +372,11 @@ class NuScenesDataset(torch.utils.data.Dataset):
         last = future[-1]
         reach = cfg.route_points * cfg.route_spacing
         tip = last[:2] + reach * np.array([np.cos(last[2]), np.sin(last[2])])
-        route = resample_route(
-            np.vstack([np.zeros(2), future[:, :2], tip]), cfg.route_points, cfg.route_spacing
+        route = resample_routes(  # one lane: the path itself, repeated to route_branches
+            np.vstack([np.zeros(2), future[:, :2], tip]),
+            cfg.route_points,
+            cfg.route_spacing,
+            cfg.route_branches,
         )
         lateral = last[1]
         command = (

@@ -21,6 +21,7 @@ from inmp.world.types import Episode
 class WindowConfig:
     """past: frames (T); future: steps (F); stride: 2 Hz frames between successive t0;
     max_agents: N; route_points / route_spacing: P route samples every ``route_spacing`` m;
+    route_branches: R, the route's lanes per window (a route of fewer repeats its first);
     agent_margin: metres beyond the BEV grid within which agents are still kept."""
 
     past: int = 5
@@ -29,11 +30,12 @@ class WindowConfig:
     max_agents: int = 32
     route_points: int = 20
     route_spacing: float = 3.0
+    route_branches: int = 3
     agent_margin: float = 2.0
     frame_dt: float = 0.5
 
     def __post_init__(self) -> None:
-        for name in ("past", "future", "stride", "max_agents", "route_points"):
+        for name in ("past", "future", "stride", "max_agents", "route_points", "route_branches"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"data.window.{name} must be >= 1, got {getattr(self, name)}")
 
@@ -103,6 +105,21 @@ def resample_route(route: np.ndarray, n: int, spacing: float) -> np.ndarray:
     return np.stack([np.interp(s, s_cum, pts[:, 0]), np.interp(s, s_cum, pts[:, 1])], -1)
 
 
+def resample_routes(route: np.ndarray, n: int, spacing: float, branches: int) -> np.ndarray:
+    """A route of one polyline [Q, 2] or of several lanes [R, Q, 2] (ego frame) -> [branches,
+    n, 2]: each lane resampled as ``resample_route``; fewer lanes than ``branches`` repeat the
+    first (E_g takes the nearest lane, so a repeated one changes nothing), more are an error."""
+    lanes = np.asarray(route, np.float64)
+    lanes = lanes[None] if lanes.ndim == 2 else lanes
+    if lanes.ndim != 3 or not 1 <= len(lanes) <= branches:
+        raise ValueError(
+            f"route must be [Q, 2] or [R, Q, 2] with 1 <= R <= data.window.route_branches = "
+            f"{branches}, got {tuple(np.shape(route))}: raise data.window.route_branches"
+        )
+    out = [resample_route(lane, n, spacing) for lane in lanes]
+    return np.stack(out + [out[0]] * (branches - len(out)))
+
+
 def select_agents(
     xy: np.ndarray, valid: np.ndarray, grid: BevGrid, margin: float, n: int
 ) -> np.ndarray:
@@ -129,7 +146,7 @@ def window_geometry(
     Returns numpy arrays named as in ``inmp.core.sample.Sample``: ego_past_poses [T, 4, 4],
     agent_boxes [N, 7], agent_cls [N], agent_valid [N], agent_past [N, T, 3] + valid,
     agent_future [N, F, 3] + valid, ego_past [T, 3], ego_future [F, 3], ego_speed [],
-    ego_size [2], route [P, 2], command [].
+    ego_size [2], route [R, P, 2], command [].
     """
     r = step_ratio(ep.dt, cfg.frame_dt)
     past_steps = t0_step + r * (np.arange(cfg.past) - (cfg.past - 1))
@@ -175,8 +192,11 @@ def window_geometry(
     t0_inv = np.linalg.inv(se2(*pose))
     ego_past_poses = np.stack([t0_inv @ se2(*st[i, 0, :3]) for i in past_steps])
     ego_past_poses[-1] = np.eye(4)  # exact identity, not inv(T) @ T
-    route = resample_route(
-        to_frame(pose, np.asarray(ep.route, np.float64)), cfg.route_points, cfg.route_spacing
+    route = resample_routes(
+        to_frame(pose, np.asarray(ep.route, np.float64)),
+        cfg.route_points,
+        cfg.route_spacing,
+        cfg.route_branches,
     )
     return {
         "ego_past_poses": ego_past_poses,

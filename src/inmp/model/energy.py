@@ -339,11 +339,21 @@ def goal_energy(
 ) -> torch.Tensor:
     """E_g: mean over the F steps of the distance from each waypoint to the route polyline.
 
-    ego_cand [B, K, F, 3 or 2], route [B, P, 2], route_valid [B, P] bool (default: all points
+    ego_cand [B, K, F, 3 or 2], route [B, P, 2] or [B, R, P, 2] (R lanes: each waypoint's
+    distance is to the nearest), route_valid [B, P] / [B, R, P] bool (default: all points
     valid; repeated points, e.g. padding with the last point, are zero-length segments and
     harmless) -> [B, K]. A route with one valid point is that point; with none, E_g = 0.
     """
     B, K, F = ego_cand.shape[:3]
+    if route.dim() == 4:  # lanes: per-waypoint minimum over R one-lane routes
+        R = route.shape[1]
+        valid = [None] * R if route_valid is None else route_valid.unbind(1)
+        pts = ego_cand[..., :2].reshape(B, K * F, 1, 2)
+        d = torch.stack([goal_energy(pts, route[:, r], valid[r]) for r in range(R)])
+        if route_valid is not None:  # a lane without a valid point is no lane (not distance 0)
+            empty = ~route_valid.any(-1).T  # [R, B]
+            d = d.masked_fill(empty[..., None] & ~empty.all(0)[None, :, None], float("inf"))
+        return d.amin(0).view(B, K, F).mean(-1)
     if route.dim() != 3 or route.shape[0] != B or route.shape[-1] != 2:
         raise ValueError(
             f"goal_energy: route must be [B, P, 2] with B={B}, got {tuple(route.shape)}"

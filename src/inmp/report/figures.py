@@ -128,7 +128,8 @@ def draw_bev(ax, batch: Batch, b: int, grid: BevGrid, plan: dict | None = None) 
             _box_polygons(ego)[0], closed=True, facecolor=_c(EGO_COLOUR), edgecolor="white", lw=0.5
         )
     )
-    _path(ax, _np(batch.route[b]), color=_c(ROUTE_COLOUR), lw=1.0, alpha=0.8)
+    for lane in _np(batch.route[b]).reshape(-1, batch.route.shape[-2], 2):  # [R, P, 2]
+        _path(ax, lane, color=_c(ROUTE_COLOUR), lw=1.0, alpha=0.8)
     _path(
         ax,
         np.concatenate([np.zeros((1, 3)), _np(batch.ego_future[b])]),

@@ -67,3 +67,12 @@ class Polyline:
         s = np.asarray(s, dtype=np.float64)
         k = np.clip(np.searchsorted(self._s0, s, side="right") - 1, 0, len(self._seg_len) - 1)
         return np.arctan2(self._tangent[k, 1], self._tangent[k, 0])
+
+
+def stack_polylines(lines: list[np.ndarray]) -> np.ndarray:
+    """Polylines [Q_r, 2] as one array [R, max Q_r, 2], each padded with its last point (a
+    repeated point is a zero-length segment, so distances to each line are unchanged)."""
+    if not lines:
+        raise ValueError("stack_polylines needs at least one polyline")
+    q = max(len(p) for p in lines)
+    return np.stack([np.concatenate([p, np.repeat(p[-1:], q - len(p), 0)]) for p in lines])

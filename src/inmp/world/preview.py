@@ -80,9 +80,11 @@ def map_image(
         ]
         pts = metric_to_pixel(np.stack([ends[0], t[:2, 3], ends[1]]), grid, shift)
         cv2.polylines(img, [pts], False, FRUSTUM_COLOUR, 1, cv2.LINE_AA, shift)
-    if route is not None and len(route) > 1:
-        pts = metric_to_pixel(world_to_ego_xy(np.asarray(route, float), ego_state), grid, shift)
-        cv2.polylines(img, [pts], False, ROUTE_COLOUR, 1, cv2.LINE_AA, shift)
+    lanes = [] if route is None else np.asarray(route, float)
+    for lane in lanes[None] if np.ndim(lanes) == 2 else lanes:  # [Q, 2] or [R, Q, 2]
+        if len(lane) > 1:
+            pts = metric_to_pixel(world_to_ego_xy(lane, ego_state), grid, shift)
+            cv2.polylines(img, [pts], False, ROUTE_COLOUR, 1, cv2.LINE_AA, shift)
     states = np.asarray(agents["states"], float)
     xy = world_to_ego_xy(states[:, :2], ego_state)
     size = np.asarray(agents["size"], float)
@@ -143,7 +145,7 @@ def main(argv: list[str] | None = None) -> Path:
         f"{args.scenario} seed {args.seed} t={world.t:.1f}s {args.weather} cmd {world.command()}"
         + ("" if args.driver == "expert" else f" {args.driver}")
     )
-    img = compose(images, hd_map, grid, agents, ego, world.route, rig, title)
+    img = compose(images, hd_map, grid, agents, ego, world.planner_route, rig, title)
     img = cv2.resize(img, None, fx=args.scale, fy=args.scale, interpolation=cv2.INTER_NEAREST)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(args.out), cv2.cvtColor(img, cv2.COLOR_RGB2BGR)):

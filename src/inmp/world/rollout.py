@@ -63,7 +63,7 @@ def to_episode(world: World, frames: list[dict], commands: list[int]) -> Episode
         cls=cls,
         size=size,
         color=color,
-        route=world.route.astype(np.float32),
+        route=world.planner_route.astype(np.float32),
         command=np.array(commands, np.int64),
         road=world.road,
         info=info,

@@ -69,6 +69,10 @@ class Layout:
     paths: drivable lanes as full centrelines ("main/i", and "ramp" for the whole ramp).
     plan: the lane sequence the ego must take, from its start lane to the route lane.
     change_window: (x_from, x_to) where the ego may change lanes along ``plan``.
+    route: the ego's intended path, one polyline that changes lanes at a fixed place.
+    route_lanes: the lanes the route allows, one centreline each (merge: the ramp to its end and
+        the target lane from the change window on; highway: each lane of ``plan``, the last in
+        full, the others up to the change window's end): when to change lanes is left open.
     """
 
     road: RoadGeometry
@@ -83,6 +87,7 @@ class Layout:
     ego_start: tuple[float, float, float]  # (x, y, yaw) our frame
     merge_zone: tuple[float, float] | None = None
     sidewalks: list[Sidewalk] = field(default_factory=list)
+    route_lanes: list[np.ndarray] = field(default_factory=list)
 
 
 def _xs(x0: float, x1: float) -> np.ndarray:
@@ -153,6 +158,7 @@ def build_layout(cfg) -> Layout:
             (cfg.ego_start_x, -ego_lane * w, 0.0),
             None,
             sidewalks,
+            [_upto(paths[p].points, cfg.target_x) for p in plan[:-1]] + [paths[plan[-1]].points],
         )
 
     m0 = cfg.merge_start
@@ -226,7 +232,18 @@ def build_layout(cfg) -> Layout:
         (float(ego_xy[0]), float(ego_xy[1]), ego_yaw),
         (m0 - 30.0, m1),
         sidewalks,
+        [paths["ramp"].points, _from(paths[f"main/{n - 1}"].points, m0)],
     )
+
+
+def _upto(pts: np.ndarray, x: float) -> np.ndarray:
+    """The points of a centreline [Q, 2] with x <= ``x`` (at least two)."""
+    return pts[: max(2, int(np.searchsorted(pts[:, 0], x, side="right")))]
+
+
+def _from(pts: np.ndarray, x: float) -> np.ndarray:
+    """The points of a centreline [Q, 2] with x >= ``x`` (at least two)."""
+    return pts[min(len(pts) - 2, int(np.searchsorted(pts[:, 0], x, side="left"))) :]
 
 
 def vehicle_appearance(

@@ -13,7 +13,7 @@ from highway_env.vehicle.kinematics import Vehicle
 
 import inmp
 from inmp.core.boxes import boxes_overlap, footprint
-from inmp.world.geometry import Polyline
+from inmp.world.geometry import Polyline, stack_polylines
 from inmp.world.pedestrians import Pedestrians
 from inmp.world.scenarios import build_layout, make_vehicle, spawn_traffic
 from inmp.world.traffic import MergeRoad
@@ -57,6 +57,9 @@ class WorldConfig:
     crossing_prob: float = 0.0  # chance a walker crosses the road
     target_lane: int = 0  # highway: lane index (from the left) to reach ...
     target_x: float = 300.0  # ... before this x
+    # what the planner gets as its route (Episode.route): false, the path that changes lanes at
+    # a fixed place (Layout.route); true, every lane the route allows (Layout.route_lanes)
+    route_lanes: bool = False
 
     def __post_init__(self):
         if self.scenario not in SCENARIOS:
@@ -118,6 +121,9 @@ class World:
         self.layout = build_layout(cfg)
         self.road = self.layout.road
         self.route = self.layout.route
+        self.planner_route = (
+            stack_polylines(self.layout.route_lanes) if cfg.route_lanes else self.route
+        )
         self._inflow_rng = np.random.default_rng(inflow_ss)
         rng = np.random.default_rng(traffic_ss)
         self.hw = MergeRoad(network=self.layout.network, np_random=rng)
