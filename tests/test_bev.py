@@ -172,6 +172,37 @@ def test_temporal_fusion_sees_exactly_its_receptive_field(dilations, radius):
         bev_config(temporal_dilations=(1, 0))
 
 
+def test_temporal_frames_pick_the_warped_the_unwarped_or_both_stacks():
+    """A car that moved with the SDV (same cell in every unwarped frame) while the SDV drove 4 m:
+    ``world`` sees it at 4 cells apart over the frames, ``ego`` in one cell; ``both`` sees both
+    stacks (twice the input channels) and ``ego`` ignores the poses."""
+    grid = BevGrid(-8.0, 8.0, -8.0, 8.0, 1.0)
+    bev = torch.zeros(1, 2, 1, 16, 16)
+    bev[0, :, 0, 10, 8] = 1.0  # frame t-1 and t0: the same cell of their own ego frames
+    poses = torch.eye(4).repeat(1, 2, 1, 1)
+    poses[0, 0, 0, 3] = -4.0  # frame t-1 sat 4 m behind
+    fused = {}
+    for frames in ("world", "ego", "both"):
+        f = TemporalFusion(grid, lifted_ch=1, num_past=2, map_ch=1, out_ch=2, frames=frames)
+        assert f.net[0].in_channels == (5 if frames == "both" else 3)
+        for m in f.modules():  # positive weights: every ReLU passes, nothing cancels
+            if isinstance(m, torch.nn.Conv2d):
+                torch.nn.init.constant_(m.weight, 0.1)
+        fused[frames] = f
+    warped = warp_to_t0(bev[0], poses[0], grid)  # what "world" stacks
+    assert warped[0, 0, 6, 8] == pytest.approx(1.0) and warped[1, 0, 10, 8] == 1.0
+    ego = fused["ego"].eval()
+    out = ego(bev, poses, torch.zeros(1, 1, 16, 16))
+    torch.testing.assert_close(out, ego(bev, torch.eye(4).repeat(1, 2, 1, 1), bev[:, 0, :1] * 0))
+    world = fused["world"].eval()
+    assert not torch.allclose(
+        world(bev, poses, torch.zeros(1, 1, 16, 16)),
+        world(bev, torch.eye(4).repeat(1, 2, 1, 1), torch.zeros(1, 1, 16, 16)),
+    )
+    with pytest.raises(ValueError, match="temporal_frames"):
+        TemporalFusion(grid, 1, 2, 1, 2, frames="car")
+
+
 def test_index_cache_reused_per_calibration_and_bounded():
     grid = BevGrid(-10.0, 10.0, -10.0, 10.0, 1.0)
     ls = LiftSplat(grid, (16, 32), (2, 4), depth_bins(2.0, 10.0, 2.0), cache_size=2)

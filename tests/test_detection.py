@@ -312,3 +312,41 @@ def test_end_to_end_losses_backprop_through_head():
     loss.backward()
     assert torch.isfinite(loss) and loss.item() > 0
     assert head.cls[-1].weight.grad.abs().sum() > 0 and head.reg[-1].weight.grad.abs().sum() > 0
+
+
+def test_relative_velocity_targets_decode_to_the_absolute_velocity():
+    """AnchorConfig.vel_relative: targets are v - (v_sdv, 0); InmpNet.detect adds it back, so
+    perfect relative targets decode to the true (absolute) velocities, padding untouched."""
+    from inmp.jobs.config import group_config
+    from inmp.jobs.schema import build_net
+
+    m = group_config("model", "tiny", {"anchors": {"vel_relative": True, "vel_scale": 10.0}})
+    net = build_net(m, group_config("planner", "interactive"))
+    grid = net.bev_cfg.grid
+    boxes = torch.zeros(2, 3, 7)
+    boxes[:, :2] = torch.tensor(
+        [[4.5, 0.5, 1.9, 4.5, 0.0, 21.0, 0.5], [-8.5, 4.5, 1.9, 4.5, 0.0, 17.0, 0.0]]
+    )
+    cls = torch.tensor([[VEHICLE, VEHICLE, 0]] * 2)
+    valid = torch.tensor([[True, True, False]] * 2)
+    ego_speed = torch.tensor([20.0, 15.0])
+    rel = net.sdv_relative(boxes, ego_speed, valid)
+    assert rel[0, 0, 5] == pytest.approx(1.0) and rel[1, 1, 5] == pytest.approx(2.0)
+    assert torch.equal(rel[:, 2], boxes[:, 2])  # padding rows keep zeros
+    tg = assign_targets(net.anchors, rel, cls, valid, net.anchor_cfg)
+    pos = tg.labels > 0
+    # vx targets / vel_scale: sample 0 (SDV 20 m/s) 0.1 and -0.3, sample 1 (15 m/s) 0.6 and 0.2
+    for b, want in ((0, {0.1, -0.3}), (1, {0.6, 0.2})):
+        got = {round(v, 4) for v in tg.reg_targets[b][..., 6][pos[b]].tolist()}
+        assert got == want
+    logits = torch.full((*tg.labels.shape, 3), -10.0)
+    logits[..., 0] = 10.0
+    logits[pos] = torch.tensor([-10.0, 10.0, -10.0])
+    d = net.detect(logits, tg.reg_targets, ego_speed)
+    for b in range(2):
+        got = d.boxes[b, d.valid[b]]
+        for want in boxes[b, :2]:
+            near = (got[:, :2] - want[:2]).norm(dim=-1) < 1e-3
+            assert near.any() and torch.allclose(got[near][0, 5:7], want[5:7], atol=1e-4)
+    plain = build_net(group_config("model", "tiny"), group_config("planner", "interactive"))
+    assert torch.equal(plain.sdv_relative(boxes, ego_speed, valid), boxes)

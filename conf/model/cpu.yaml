@@ -32,12 +32,14 @@ bev:                    # F_b (§3.1): inmp.model.bev.BevConfig
   cache_size: 64
   grad_frames: 1            # past frames lifted without autograd (2.5x faster steps on CPU)
   temporal_dilations: [1, 1]   # the temporal fusion's 3x3 convs (inmp.model.temporal)
+  temporal_frames: world      # past maps the fusion sees: world (warped to t0) | ego (unwarped: motion relative to the SDV) | both
 anchors:                # §3.2: inmp.model.detection.AnchorConfig
   _target_: inmp.model.detection.AnchorConfig
   sizes: [[1.9, 4.5, 0.0], [1.9, 4.5, 1.5707963267948966], [0.7, 0.7, 0.0]]   # (w, l, yaw)
   pos_iou: [0.5, 0.3]
   neg_iou: [0.35, 0.15]
   vel_scale: 10.0           # velocities regressed as v / 10 (raw m/s were 91 % of the initial L_OR)
+  vel_relative: false       # true: regressed relative to the SDV (beyond the paper, inmp.model.detection)
 # The sampler prior is fitted to the embedded world (val windows, min over candidates of L2 at
 # 4 s to the expert's future: 4.9 m with the NMP defaults, 1.4 m with these): highway traffic
 # drifts little laterally (max_lat_accel 1 m/s^2) and rarely brakes hard; the SDV brakes on

@@ -31,12 +31,14 @@ bev:                    # F_b (§3.1): inmp.model.bev.BevConfig
   cache_size: 64
   grad_frames: null         # past frames lifted with autograd (null: all)
   temporal_dilations: [1, 1]   # the temporal fusion's 3x3 convs (inmp.model.temporal)
+  temporal_frames: world      # past maps the fusion sees: world (warped to t0) | ego (unwarped: motion relative to the SDV) | both
 anchors:                # §3.2: inmp.model.detection.AnchorConfig
   _target_: inmp.model.detection.AnchorConfig
   sizes: [[1.9, 4.5, 0.0], [1.9, 4.5, 1.5707963267948966], [0.7, 0.7, 0.0]]   # (w, l, yaw)
   pos_iou: [0.5, 0.3]
   neg_iou: [0.35, 0.15]
   vel_scale: 1.0
+  vel_relative: false
 sampler:                # §3.3: inmp.model.sampler.TrajectorySampler
   _target_: inmp.model.sampler.TrajectorySampler
   num_candidates: 12        # K per node

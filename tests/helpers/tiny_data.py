@@ -10,5 +10,6 @@ WINDOW = {
     "max_agents": 8,
     "route_points": 20,
     "route_spacing": 3.0,
+    "route_branches": 3,
     "agent_margin": 2.0,
 }

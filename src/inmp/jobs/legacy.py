@@ -82,7 +82,23 @@ _OLD_LOSS = {
 }
 _OLD_OPTIM = {"weight_decay": 0.0, "scheduler": "none", "warmup_steps": 0}
 # Keys added after the schema layout, with the value that reproduces the older runs.
-_ADDED = {"model": {"occupancy_hidden": 0}, "loss": {"lambda_occ": 0.0}}
+_ADDED = {
+    "model": {
+        "occupancy_hidden": 0,
+        "bev": {"temporal_frames": "world"},
+        "anchors": {"vel_relative": False},
+    },
+    "loss": {"lambda_occ": 0.0},
+}
+
+
+def _fill(cfg: dict, new: dict) -> dict:
+    """``cfg`` with the keys of ``new`` it lacks, nested dicts filled the same way."""
+    out = {**new, **cfg}
+    for k, v in new.items():
+        if isinstance(v, dict) and isinstance(cfg.get(k), dict):
+            out[k] = _fill(cfg[k], v)
+    return out
 
 
 _BEV_TOP = ("image_size", "grid", "num_past", "map_channels", "use_flow")
@@ -122,7 +138,7 @@ def upgrade_model(old: dict) -> dict:
     bev["grid"] = {"_target_": "inmp.core.grid.BevGrid", **bev["grid"]}
     sampler = {**_defaults(TrajectorySampler), **(old.pop("sampler", None) or {})}
     sampler.setdefault("num_candidates", 30)
-    return {
+    new = {
         "_target_": "inmp.model.inmp.InmpNet",
         "bev": {"_target_": "inmp.model.bev.BevConfig", **bev},
         "anchors": {
@@ -142,9 +158,9 @@ def upgrade_model(old: dict) -> dict:
             **_OLD_DETECTION,
             **(old.pop("detection", None) or {}),
         },
-        **_ADDED["model"],
         **old,
     }
+    return _fill(new, _ADDED["model"])
 
 
 def upgrade_planner(old: dict) -> dict:
@@ -158,9 +174,8 @@ def upgrade_planner(old: dict) -> dict:
 
 def _added(cfg: dict) -> dict:
     """``cfg`` with the groups' later keys (``_ADDED``) filled in where they are absent."""
-    if not any(g in cfg and set(new) - set(cfg[g]) for g, new in _ADDED.items()):
-        return cfg
-    return {**cfg, **{g: {**new, **cfg[g]} for g, new in _ADDED.items() if g in cfg}}
+    out = {**cfg, **{g: _fill(cfg[g], new) for g, new in _ADDED.items() if g in cfg}}
+    return cfg if out == cfg else out
 
 
 def upgrade(cfg: dict) -> dict:

@@ -66,7 +66,7 @@ class InmpModule(L.LightningModule):
         """L_OC, L_OR (§3.2) and L_P (eq. 14) of one forward pass; also the anchor targets."""
         tg = assign_targets(
             self.net.anchors,
-            batch.agent_boxes,
+            self.net.sdv_relative(batch.agent_boxes, batch.ego_speed, batch.agent_valid),
             batch.agent_cls,
             batch.agent_valid,
             self.net.anchor_cfg,
@@ -193,7 +193,11 @@ class InmpModule(L.LightningModule):
             generator=self._generator(batch),
         )
         ap_dets = self.net.detect(
-            out.cls_logits, out.reg, score_thresh=AP_SCORE_THRESH, max_det=AP_MAX_DET
+            out.cls_logits,
+            out.reg,
+            batch.ego_speed,
+            score_thresh=AP_SCORE_THRESH,
+            max_det=AP_MAX_DET,
         )
         self.val_metrics.update(out, batch, out_gt=out_gt, ap_detections=ap_dets)
 
@@ -232,7 +236,11 @@ class InmpModule(L.LightningModule):
             if tracker is None:
                 raise ValueError("perception=tracked needs a tracker (NetworkPolicy makes one)")
             F_b = self.net.encode(batch)
-            d = tracker(self.net.detect(*self.net.head(F_b), score_thresh=tracker.birth_score))
+            d = tracker(
+                self.net.detect(
+                    *self.net.head(F_b), batch.ego_speed, score_thresh=tracker.birth_score
+                )
+            )
             nodes = self.net.detection_nodes(batch, d)
             out = self.net(batch, nodes=nodes, run_detection=False, generator=gen, F_b=F_b)
             boxes, scores, cls, valid = d.boxes, d.scores, d.cls, d.valid

@@ -200,7 +200,9 @@ class BevConfig:
     grad_frames: how many of the newest frames are lifted with autograd (None: all).
     temporal_dilations: the dilations of the temporal fusion's 3x3 convs (one conv each); they
     set how far F_b sees across the warped past frames, so how far a car may move between
-    frames and still have its motion seen (``inmp.model.temporal``).
+    frames and still have its motion seen (``inmp.model.temporal``). temporal_frames: the
+    past maps the fusion sees, ``world`` (warped to t0, FIERY's), ``ego`` (unwarped: motion
+    relative to the SDV) or ``both`` (``inmp.model.temporal``).
     """
 
     grid: BevGrid = field(default_factory=BevGrid)
@@ -227,6 +229,7 @@ class BevConfig:
     cache_size: int = 64
     grad_frames: int | None = None
     temporal_dilations: tuple[int, ...] = (1, 1)
+    temporal_frames: str = "world"
 
     def __post_init__(self) -> None:
         if isinstance(self.grid, Mapping):  # from Hydra / YAML
@@ -315,6 +318,7 @@ class BevEncoder(nn.Module):
             cfg.map_feature_channels,
             cfg.bev_channels,
             cfg.temporal_dilations,
+            cfg.temporal_frames,
         )
         self.register_buffer(
             "mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False

@@ -35,6 +35,10 @@ class AnchorConfig:
         anchor of some GT, background if best IoU < neg_iou[class], ignored (-1) in between.
         Small objects get lower thresholds: at 0.5 m cells a pedestrian rarely reaches 0.5 IoU.
     vel_scale: velocities are regressed as v / vel_scale (use the same value in ``detect``).
+    vel_relative: regress the velocity relative to the SDV's, (v - (v_sdv, 0)) / vel_scale, and
+        add the SDV's back on decoding (``InmpNet.detect``); beyond the paper: traffic moves
+        with the SDV, so the absolute target is mostly the SDV's own speed, which F_b does not
+        see (no ego speed input), while the relative one is what an unwarped stack shows.
     """
 
     sizes: tuple[tuple[float, float, float], ...] = (
@@ -45,6 +49,7 @@ class AnchorConfig:
     pos_iou: tuple[float, float] = (0.5, 0.3)
     neg_iou: tuple[float, float] = (0.35, 0.15)
     vel_scale: float = 1.0
+    vel_relative: bool = False
 
     def __post_init__(self) -> None:
         # Hydra hands over lists; freeze them into tuples of floats.

@@ -234,16 +234,37 @@ class InmpNet(nn.Module):
             ego_gt=False,
         )
 
-    def detect(self, cls_logits: torch.Tensor, reg: torch.Tensor, **overrides) -> Detections:
+    def detect(
+        self, cls_logits: torch.Tensor, reg: torch.Tensor, ego_speed: torch.Tensor, **overrides
+    ) -> Detections:
         """Decoded detections of the head's outputs with ``detection_cfg`` (+ ``overrides``,
-        e.g. the low score threshold AP is measured at)."""
-        return detect(
+        e.g. the low score threshold AP is measured at); ego_speed [B] adds the SDV's velocity
+        back where the anchors regress it relative (``AnchorConfig.vel_relative``)."""
+        d = detect(
             cls_logits.float(),
             reg.float(),
             self.anchors,
             vel_scale=self.anchor_cfg.vel_scale,
             **{**self.detection_cfg, **overrides},
         )
+        d.boxes = self.sdv_relative(d.boxes, ego_speed, d.valid, sign=1.0)
+        return d
+
+    def sdv_relative(
+        self,
+        boxes: torch.Tensor,
+        ego_speed: torch.Tensor,
+        valid: torch.Tensor,
+        sign: float = -1.0,
+    ) -> torch.Tensor:
+        """boxes [B, M, 7] with ``sign`` x the SDV's velocity (ego_speed [B] along +x) added to
+        the valid rows' (vx, vy) if the anchors regress relative velocity, else unchanged:
+        sign -1 makes regression targets, +1 decodes."""
+        if not self.anchor_cfg.vel_relative:
+            return boxes
+        add = torch.zeros_like(boxes)
+        add[..., 5] = sign * ego_speed.to(boxes.dtype)[:, None]
+        return boxes + add * valid[..., None]
 
     def candidates(
         self,
@@ -299,7 +320,7 @@ class InmpNet(nn.Module):
         cls_logits, reg = self.head(F_b)
         if run_detection is None:
             run_detection = nodes is None
-        dets = self.detect(cls_logits, reg) if run_detection else None
+        dets = self.detect(cls_logits, reg, batch.ego_speed) if run_detection else None
         if nodes is None:
             nodes = self.detection_nodes(batch, dets)
         if cand is None:

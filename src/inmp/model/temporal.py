@@ -4,6 +4,11 @@ Each past frame's map F_t lives in the ego frame at time t. It is warped into th
 ``ego_past_poses`` (frame t -> frame t0, as FIERY: ``affine_grid`` + ``grid_sample``), the T
 warped maps are concatenated with F_m (the map backbone's output) and convolved into the BEV
 feature map F_b [B, bev_ch, X, Y] used by detection (§3.2) and planning (§3.3).
+
+``frames`` (beyond the paper) picks which stacks the fusion sees: ``world`` the warped maps
+(the static world aligned, FIERY's); ``ego`` the maps as they are, each in its own ego frame
+(whatever moves with the SDV stays in place, so a car's motion *relative to the SDV* falls
+inside the convs' few-cell field while its motion over the ground does not); ``both``.
 """
 
 from __future__ import annotations
@@ -48,6 +53,9 @@ def warp_to_t0(maps: torch.Tensor, poses: torch.Tensor, grid: BevGrid) -> torch.
     return F.grid_sample(maps, sampling, mode="bilinear", padding_mode="zeros", align_corners=False)
 
 
+TEMPORAL_FRAMES = ("world", "ego", "both")
+
+
 class TemporalFusion(nn.Module):
     """[F_t (warped) for all T frames, F_m] -> F_b.
 
@@ -67,10 +75,13 @@ class TemporalFusion(nn.Module):
         map_ch: int,
         out_ch: int,
         dilations: tuple[int, ...] = (1, 1),
+        frames: str = "world",
     ) -> None:
         super().__init__()
-        self.grid = grid
-        cin = lifted_ch * num_past + map_ch
+        if frames not in TEMPORAL_FRAMES:
+            raise ValueError(f"model.bev.temporal_frames={frames!r}: one of {TEMPORAL_FRAMES}")
+        self.grid, self.frames = grid, frames
+        cin = lifted_ch * num_past * (2 if frames == "both" else 1) + map_ch
         layers: list[nn.Module] = [nn.Conv2d(cin, out_ch, 1, bias=False), nn.BatchNorm2d(out_ch)]
         for d in dilations:
             layers += [
@@ -84,7 +95,12 @@ class TemporalFusion(nn.Module):
         self, bev: torch.Tensor, ego_past_poses: torch.Tensor, map_feat: torch.Tensor
     ) -> torch.Tensor:
         B, T, Cl, X, Y = bev.shape
-        warped = warp_to_t0(
-            bev.reshape(B * T, Cl, X, Y), ego_past_poses.reshape(B * T, 4, 4), self.grid
-        )
-        return self.net(torch.cat([warped.view(B, T * Cl, X, Y), map_feat], 1))
+        stacks = []
+        if self.frames in ("world", "both"):
+            warped = warp_to_t0(
+                bev.reshape(B * T, Cl, X, Y), ego_past_poses.reshape(B * T, 4, 4), self.grid
+            )
+            stacks.append(warped.view(B, T * Cl, X, Y))
+        if self.frames in ("ego", "both"):
+            stacks.append(bev.reshape(B, T * Cl, X, Y))
+        return self.net(torch.cat([*stacks, map_feat], 1))
