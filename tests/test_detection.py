@@ -322,7 +322,6 @@ def test_relative_velocity_targets_decode_to_the_absolute_velocity():
 
     m = group_config("model", "tiny", {"anchors": {"vel_relative": True, "vel_scale": 10.0}})
     net = build_net(m, group_config("planner", "interactive"))
-    grid = net.bev_cfg.grid
     boxes = torch.zeros(2, 3, 7)
     boxes[:, :2] = torch.tensor(
         [[4.5, 0.5, 1.9, 4.5, 0.0, 21.0, 0.5], [-8.5, 4.5, 1.9, 4.5, 0.0, 17.0, 0.0]]
