@@ -295,6 +295,14 @@ class Detections:
         return out
 
 
+def shift_velocity(boxes: torch.Tensor, speed: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """boxes [B, M, 7] with ``speed`` [B] added to vx of the valid rows: the SDV's velocity
+    (ego frame, along +x) in or out of ``AnchorConfig.vel_relative``'s relative coding."""
+    add = torch.zeros_like(boxes)
+    add[..., 5] = speed.to(boxes.dtype)[:, None]
+    return boxes + add * valid[..., None]
+
+
 @torch.no_grad()
 def detect(
     cls_logits: torch.Tensor,

@@ -18,7 +18,14 @@ from torch import nn
 from inmp import VEHICLE
 from inmp.core.sample import Batch
 from inmp.model.bev import BevConfig, BevEncoder
-from inmp.model.detection import AnchorConfig, DetectionHead, Detections, detect, make_anchors
+from inmp.model.detection import (
+    AnchorConfig,
+    DetectionHead,
+    Detections,
+    detect,
+    make_anchors,
+    shift_velocity,
+)
 from inmp.model.drivable import DrivableEnergy
 from inmp.model.energy import GoalEnergy, SafetyEnergy, UnaryEnergy
 from inmp.model.occupancy import OccupancyHead
@@ -247,24 +254,18 @@ class InmpNet(nn.Module):
             vel_scale=self.anchor_cfg.vel_scale,
             **{**self.detection_cfg, **overrides},
         )
-        d.boxes = self.sdv_relative(d.boxes, ego_speed, d.valid, sign=1.0)
+        if self.anchor_cfg.vel_relative:
+            d.boxes = shift_velocity(d.boxes, ego_speed, d.valid)
         return d
 
     def sdv_relative(
-        self,
-        boxes: torch.Tensor,
-        ego_speed: torch.Tensor,
-        valid: torch.Tensor,
-        sign: float = -1.0,
+        self, boxes: torch.Tensor, ego_speed: torch.Tensor, valid: torch.Tensor
     ) -> torch.Tensor:
-        """boxes [B, M, 7] with ``sign`` x the SDV's velocity (ego_speed [B] along +x) added to
-        the valid rows' (vx, vy) if the anchors regress relative velocity, else unchanged:
-        sign -1 makes regression targets, +1 decodes."""
+        """The boxes [B, M, 7] whose velocities the anchors regress: relative to the SDV's
+        (``AnchorConfig.vel_relative``) or as they are."""
         if not self.anchor_cfg.vel_relative:
             return boxes
-        add = torch.zeros_like(boxes)
-        add[..., 5] = sign * ego_speed.to(boxes.dtype)[:, None]
-        return boxes + add * valid[..., None]
+        return shift_velocity(boxes, -ego_speed, valid)
 
     def candidates(
         self,
