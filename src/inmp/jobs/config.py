@@ -233,7 +233,7 @@ def check_resume(ckpt_path: str | Path, cfg: dict, error: type[Exception] = Valu
             "crash.ckpt) or start a new run dir"
         ) from exc
     old = upgrade((ckpt.get("hyper_parameters") or {}).get("cfg") or {})  # old model layout
-    diff = config_diff(old, cfg)
+    diff = config_diff(old, upgrade(cfg))  # keys added since: both sides at their old values
     bad = {k: v for k, v in diff.items() if _is_identity(k)}
     if bad:
         lines = [f"  {k}: {o!r} in the checkpoint, {n!r} now" for k, (o, n) in bad.items()]
