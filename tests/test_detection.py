@@ -349,3 +349,10 @@ def test_relative_velocity_targets_decode_to_the_absolute_velocity():
             assert near.any() and torch.allclose(got[near][0, 5:7], want[5:7], atol=1e-4)
     plain = build_net(group_config("model", "tiny"), group_config("planner", "interactive"))
     assert torch.equal(plain.sdv_relative(boxes, ego_speed, valid), boxes)
+    # the head sees the SDV's speed (one more input channel) only with relative velocities
+    C = net.bev_cfg.bev_channels
+    assert net.head.cls[0].in_channels == C + 1 and plain.head.cls[0].in_channels == C
+    F_b = torch.randn(2, C, *net.bev_cfg.grid.shape)
+    _, r1 = net.heads(F_b, ego_speed)
+    _, r2 = net.heads(F_b, ego_speed + 5.0)
+    assert not torch.allclose(r1, r2)

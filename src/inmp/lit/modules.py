@@ -238,7 +238,9 @@ class InmpModule(L.LightningModule):
             F_b = self.net.encode(batch)
             d = tracker(
                 self.net.detect(
-                    *self.net.head(F_b), batch.ego_speed, score_thresh=tracker.birth_score
+                    *self.net.heads(F_b, batch.ego_speed),
+                    batch.ego_speed,
+                    score_thresh=tracker.birth_score,
                 )
             )
             nodes = self.net.detection_nodes(batch, d)

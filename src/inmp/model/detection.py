@@ -36,9 +36,9 @@ class AnchorConfig:
         Small objects get lower thresholds: at 0.5 m cells a pedestrian rarely reaches 0.5 IoU.
     vel_scale: velocities are regressed as v / vel_scale (use the same value in ``detect``).
     vel_relative: regress the velocity relative to the SDV's, (v - (v_sdv, 0)) / vel_scale, and
-        add the SDV's back on decoding (``InmpNet.detect``); beyond the paper: traffic moves
-        with the SDV, so the absolute target is mostly the SDV's own speed, which F_b does not
-        see (no ego speed input), while the relative one is what an unwarped stack shows.
+        add the SDV's back on decoding (``InmpNet.detect``); the head then also gets the SDV's
+        speed as an input channel (``InmpNet.heads``: F_b does not carry it). Beyond the paper:
+        the relative velocity is what the unwarped past maps show (``temporal_frames``).
     """
 
     sizes: tuple[tuple[float, float, float], ...] = (

@@ -132,7 +132,9 @@ class InmpNet(nn.Module):
         super().__init__()
         self.bev_cfg, self.anchor_cfg, self.sampler = bev, anchors, sampler
         self.encoder = BevEncoder(bev)
-        self.head = DetectionHead(bev.bev_channels, anchors.num_anchors, hidden=head_hidden)
+        # relative velocities need the SDV's speed, which F_b does not carry: one more channel
+        head_in = bev.bev_channels + int(anchors.vel_relative)
+        self.head = DetectionHead(head_in, anchors.num_anchors, hidden=head_hidden)
         self.occupancy = (
             OccupancyHead(bev.bev_channels, occupancy_hidden) if occupancy_hidden else None
         )
@@ -258,6 +260,16 @@ class InmpNet(nn.Module):
             d.boxes = shift_velocity(d.boxes, ego_speed, d.valid)
         return d
 
+    def heads(
+        self, F_b: torch.Tensor, ego_speed: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The detection head on F_b [B, C, X, Y] (+ a constant channel of the SDV's speed [B] /
+        vel_scale where velocities are relative) -> (cls_logits, reg)."""
+        if self.anchor_cfg.vel_relative:
+            v = (ego_speed.to(F_b.dtype) / self.anchor_cfg.vel_scale).view(-1, 1, 1, 1)
+            F_b = torch.cat([F_b, v.expand(-1, 1, *F_b.shape[2:])], 1)
+        return self.head(F_b)
+
     def sdv_relative(
         self, boxes: torch.Tensor, ego_speed: torch.Tensor, valid: torch.Tensor
     ) -> torch.Tensor:
@@ -318,7 +330,7 @@ class InmpNet(nn.Module):
         depth_logits = None
         if F_b is None:
             F_b, depth_logits = self.encode(batch, return_depth=True)
-        cls_logits, reg = self.head(F_b)
+        cls_logits, reg = self.heads(F_b, batch.ego_speed)
         if run_detection is None:
             run_detection = nodes is None
         dets = self.detect(cls_logits, reg, batch.ego_speed) if run_detection else None
