@@ -17,6 +17,7 @@ import numpy as np
 from inmp.closed_loop.policies import Policy
 from inmp.core.boxes import box_corners, footprint
 from inmp.core.rig import CameraRig
+from inmp.world.geometry import route_lanes
 from inmp.world.render import render_cameras
 from inmp.world.sim import World
 
@@ -104,8 +105,7 @@ def draw_frame(world: World, policy: Policy, rig: CameraRig | None = None) -> np
         cv.poly(q, COLORS["merge"])
     for lane in road.lanes:
         cv.line(np.asarray(lane.centreline), COLORS["line"], 1)
-    route = np.asarray(world.planner_route)
-    for lane in route[None] if route.ndim == 2 else route:  # the route the planner gets
+    for lane in route_lanes(world.planner_route):  # the route the planner gets
         cv.line(lane, COLORS["route"], 1)
     st, size = agents["states"], agents["size"]
     boxes = footprint(st[:, 0], st[:, 1], size[:, 1], size[:, 0], st[:, 2])

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from inmp.core.grid import BevGrid
+from inmp.world.geometry import route_lanes
 from inmp.world.types import Episode
 
 
@@ -109,8 +110,7 @@ def resample_routes(route: np.ndarray, n: int, spacing: float, branches: int) ->
     """A route of one polyline [Q, 2] or of several lanes [R, Q, 2] (ego frame) -> [branches,
     n, 2]: each lane resampled as ``resample_route``; fewer lanes than ``branches`` repeat the
     first (E_g takes the nearest lane, so a repeated one changes nothing), more are an error."""
-    lanes = np.asarray(route, np.float64)
-    lanes = lanes[None] if lanes.ndim == 2 else lanes
+    lanes = route_lanes(route)
     if lanes.ndim != 3 or not 1 <= len(lanes) <= branches:
         raise ValueError(
             f"route must be [Q, 2] or [R, Q, 2] with 1 <= R <= data.window.route_branches = "

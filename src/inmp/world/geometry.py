@@ -69,6 +69,12 @@ class Polyline:
         return np.arctan2(self._tangent[k, 1], self._tangent[k, 0])
 
 
+def route_lanes(route) -> np.ndarray:
+    """A route as lanes [R, Q, 2]: one polyline [Q, 2] becomes one lane; [R, Q, 2] stays."""
+    lanes = np.asarray(route, np.float64)
+    return lanes[None] if lanes.ndim == 2 else lanes
+
+
 def stack_polylines(lines: list[np.ndarray]) -> np.ndarray:
     """Polylines [Q_r, 2] as one array [R, max Q_r, 2], each padded with its last point (a
     repeated point is a zero-length segment, so distances to each line are unchanged)."""

@@ -22,6 +22,7 @@ import inmp
 from inmp.core.boxes import box_corners, footprint
 from inmp.core.grid import BevGrid
 from inmp.core.rig import CameraRig
+from inmp.world.geometry import route_lanes
 from inmp.world.hdmap import MAP_CHANNELS, metric_to_pixel, render_hdmap
 from inmp.world.render import WEATHERS, render_cameras
 from inmp.world.render_geom import world_to_ego_xy
@@ -80,8 +81,7 @@ def map_image(
         ]
         pts = metric_to_pixel(np.stack([ends[0], t[:2, 3], ends[1]]), grid, shift)
         cv2.polylines(img, [pts], False, FRUSTUM_COLOUR, 1, cv2.LINE_AA, shift)
-    lanes = [] if route is None else np.asarray(route, float)
-    for lane in lanes[None] if np.ndim(lanes) == 2 else lanes:  # [Q, 2] or [R, Q, 2]
+    for lane in [] if route is None else route_lanes(route):
         if len(lane) > 1:
             pts = metric_to_pixel(world_to_ego_xy(lane, ego_state), grid, shift)
             cv2.polylines(img, [pts], False, ROUTE_COLOUR, 1, cv2.LINE_AA, shift)
