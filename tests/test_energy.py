@@ -122,8 +122,9 @@ def test_footprint_circles_cover_the_box():
         assert d.min() <= r[0, 0] + 1e-6
 
 
-def reference_terms(cand, size, valid, cls, d_safe, n, dt):
-    """Loop-by-loop E_s terms (collision, speed-weighted squared violation)."""
+def reference_terms(cand, size, valid, cls, d_safe, n, dt, d_lon=None):
+    """Loop-by-loop E_s terms (collision, speed-weighted squared violation); d_lon: the SDV's
+    margin along its heading (d(phi) of SafetyEnergy)."""
     B, V, K, F, _ = cand.shape
     cen, rad = footprint_circles(cand, size, cls, n)
     coll = torch.zeros(B, V, V, K, K, dtype=cand.dtype)
@@ -143,13 +144,21 @@ def reference_terms(cand, size, valid, cls, d_safe, n, dt):
                             )
                             clr = d - rad[b, i].item() - rad[b, j].item()
                             coll[b, i, j, a, c] = max(coll[b, i, j, a, c].item(), float(clr < 0))
+                            m = d_safe
+                            if d_lon is not None and 0 in (i, j):
+                                e, o = (cand[b, i, a, f], cand[b, j, c, f])[:: 1 if i == 0 else -1]
+                                dx, dy = (o[:2] - e[:2]).tolist()
+                                cos = (dx * math.cos(e[2]) + dy * math.sin(e[2])) / math.hypot(
+                                    dx, dy
+                                )
+                                m = d_safe + (d_lon - d_safe) * cos**2
                             if 0 in (i, j):
                                 ego = cand[b, 0, a if i == 0 else c]
                                 g = max(f, 1)
                                 s = math.dist(ego[g, :2].tolist(), ego[g - 1, :2].tolist()) / dt
                             else:
                                 s = 1.0
-                            viol[b, i, j, a, c] += s * max(0.0, d_safe - clr) ** 2
+                            viol[b, i, j, a, c] += s * max(0.0, m - clr) ** 2
     return coll, viol
 
 
@@ -175,6 +184,13 @@ def test_safety_terms_match_reference():
     e = E(cand, size, valid, cls)
     torch.testing.assert_close(e, e.transpose(1, 2).transpose(-1, -2))
     assert torch.all(e[:, 3] == 0) and torch.all(e[:, :, 3] == 0)
+    # the eval-mode headway margin along the SDV's heading, against the loops
+    lon = SafetyEnergy(d_safe=2.0, eval_d_lon=3.5).eval()
+    coll, viol = lon.terms(cand, size, valid, cls)
+    rc, rv = reference_terms(cand, size, valid, cls, 2.0, 3, 0.5, d_lon=3.5)
+    torch.testing.assert_close(coll, rc)
+    torch.testing.assert_close(viol, rv)
+    assert (viol > torch.as_tensor(E.terms(cand, size, valid, cls)[1])).any()
 
 
 def pair_energy(gap, ego_speed=10.0, d_safe=2.0, other_x=0.0):
@@ -201,6 +217,36 @@ def test_collision_indicator_and_safety_distance():
     assert abs(vs[1] - 8 * 10.0 * 1.0**2) < 1e-6
     slow = pair_energy(gaps[1], ego_speed=5.0)[1][0, 0, 1, 0, 0].item()
     assert abs(slow - vs[1] / 2) < 1e-6
+
+
+def test_eval_margins_apply_in_eval_mode_only():
+    r = math.hypot(4.5 / 6, 0.9)
+    size, valid = (
+        torch.tensor([[VEH, VEH]], dtype=torch.float64),
+        torch.ones(1, 2, dtype=torch.bool),
+    )
+
+    def viol(E, x, y):  # the SDV at the origin heading +x, the other car's centre at (x, y)
+        cand = torch.stack([straight(0, 0, 10.0), straight(x, y, 10.0)])[None, :, None]
+        return E.terms(cand, size, valid)[1][0, 0, 1, 0, 0].item()
+
+    beside = (0.0, 2 * r + 1.5)  # clearance 1.5 m across
+    ahead = (3.0 + 2 * r + 1.5, 0.0)  # clearance 1.5 m along (circle centres +-1.5 m)
+    E = SafetyEnergy(d_safe=1.0, eval_d_safe=2.0)
+    assert E.eval().margin == (2.0, 2.0) and E.train().margin == (1.0, 1.0)
+    assert viol(E, *beside) == 0 and viol(E, *ahead) == 0  # outside d_safe 1 in training
+    E.eval()
+    assert abs(viol(E, *beside) - 8 * 10.0 * 0.5**2) < 1e-6  # 8 steps, ego speed 10 m/s
+    assert abs(viol(E, *ahead) - 8 * 10.0 * 0.5**2) < 1e-6
+    # along the heading only: 3 m ahead, d_safe 1 beside
+    E = SafetyEnergy(d_safe=1.0, eval_d_lon=3.0).eval()
+    assert E.margin == (1.0, 3.0)
+    assert viol(E, *beside) == 0
+    assert abs(viol(E, *ahead) - 8 * 10.0 * 1.5**2) < 1e-6
+    E.set_eval_margin(eval_d_safe=1.2)  # None leaves the other one as it is
+    assert E.margin == (1.2, 3.0)
+    with pytest.raises(ValueError, match="eval_d_lon"):
+        E.set_eval_margin(eval_d_lon=-1.0)
 
 
 def test_safety_weights_are_learnable():

@@ -200,9 +200,10 @@ def test_a_scene_plans_the_same_alone_and_anywhere_in_a_batch():
 
 
 def test_inference_overrides_reach_the_net_and_change_only_what_they_name():
-    """inference={yield_prob, score_thresh, goal_weight, safety_weight} (inmp.closed_loop.modes):
-    pi = 0 gives f_NI's cost, the threshold filters the detections, w_g scales E_g, lambda = 0
-    drops E_s from the SDV's cost only; bad keys are refused."""
+    """inference={yield_prob, score_thresh, goal_weight, safety_weight, d_safe}
+    (inmp.closed_loop.modes): pi = 0 gives f_NI's cost, the threshold filters the detections, w_g
+    scales E_g, lambda = 0 drops E_s from the SDV's cost only, d_safe sets E_s's eval margin;
+    bad keys are refused."""
     from types import SimpleNamespace
 
     from inmp.closed_loop.modes import apply_inference, check_inference, output_suffix
@@ -245,5 +246,11 @@ def test_inference_overrides_reach_the_net_and_change_only_what_they_name():
         check_inference({"yeld_prob": 0.5})
     with pytest.raises(ValueError, match=r"inference.yield_prob=1.5 is out of range"):
         check_inference({"yield_prob": 1.5})
+    with pytest.raises(ValueError, match=r"inference.d_safe=-1.0 is out of range"):
+        check_inference({"d_safe": -1})
+    d = cfg["safety"]["d_safe"]
+    assert net.E_s.margin == (d, d)
+    apply_inference(module, {"d_safe": 2.5, "d_lon": 4.0})
+    assert net.E_s.margin == (2.5, 4.0) and net.E_s.train().margin == (d, d)
     with pytest.raises(ValueError, match="needs an INMP checkpoint"):
         apply_inference(SimpleNamespace(net=None), {"yield_prob": 0.5})

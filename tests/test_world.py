@@ -191,6 +191,18 @@ def test_road_geometry_merge():
     assert len(w.road.merge_areas) == 1 and len(w.road.sidewalks) == 2
 
 
+def test_route_blend_sets_where_the_route_reaches_the_target_lane():
+    m0 = WorldConfig().merge_start
+    for blend in (40.0, 80.0):
+        r = World(WorldConfig(route_blend=blend, **EMPTY), seed=0).route
+        on_ramp, joined = r[r[:, 0] <= m0], r[r[:, 0] >= m0 + blend]
+        assert on_ramp[-1].tolist() == pytest.approx([m0, -8.0])  # the ramp's merge lane
+        assert joined[0, 0] == pytest.approx(m0 + blend) and np.allclose(joined[:, 1], -4.0)
+        assert not np.any((r[:, 0] > m0) & (r[:, 0] < m0 + blend))  # one straight segment
+    with pytest.raises(ValueError, match="route_blend"):
+        WorldConfig(route_blend=0.0)
+
+
 def test_route_lanes_leave_the_lane_change_open():
     """WorldConfig.route_lanes: the planner's route is every lane the route allows (merge: the
     ramp to its end and the target lane from the merge start on), not the fixed path."""

@@ -9,8 +9,8 @@
 - inference overrides (``inference.yield_prob=0.5 inference.score_thresh=0.3``):
   knobs of a trained INMP net that change no weight — the planner's yield_prob (f_I hedged
   with f_NI, ``inmp.model.planner``), its safety_weight (E_s in the SDV's cost), the detection
-  score threshold, and the fixed eval-mode w_g of E_g — so one checkpoint can be probed at other
-  operating points.
+  score threshold, the fixed eval-mode w_g of E_g, E_r's w_r and E_s's eval-mode margins d_safe / d_lon
+  — so one checkpoint can be probed at other operating points.
 
 ``output_suffix`` turns a mode into the file-name suffix of ``inmp.evaluate``'s results, so
 results of different modes never overwrite each other (``eval.json`` is the default mode).
@@ -21,7 +21,16 @@ from __future__ import annotations
 
 PERCEPTIONS = ("learned", "gt", "tracked")
 PLANNER_MODES = ("interactive", "non_interactive")
-INFERENCE_KEYS = ("yield_prob", "score_thresh", "goal_weight", "safety_weight", "drivable_weight")
+INFERENCE_KEYS = (
+    "yield_prob",
+    "score_thresh",
+    "goal_weight",
+    "safety_weight",
+    "drivable_weight",
+    "d_safe",
+    "d_lon",
+)
+_NON_NEGATIVE = ("goal_weight", "safety_weight", "drivable_weight", "d_safe", "d_lon")
 
 
 def check_perception(value) -> str:
@@ -62,11 +71,11 @@ def check_inference(overrides) -> tuple[tuple[str, float], ...]:
         if (
             (key == "yield_prob" and not 0.0 <= value <= 1.0)
             or (key == "score_thresh" and not 0.0 <= value < 1.0)
-            or (key in ("goal_weight", "safety_weight", "drivable_weight") and value < 0)
+            or (key in _NON_NEGATIVE and value < 0)
         ):
             raise ValueError(
                 f"inference.{key}={value} is out of range (yield_prob and "
-                "score_thresh in [0, 1], goal_weight, safety_weight and drivable_weight >= 0)"
+                f"score_thresh in [0, 1], {', '.join(_NON_NEGATIVE)} >= 0)"
             )
         out.append((key, value))
     return tuple(out)

@@ -198,6 +198,14 @@ class SafetyEnergy(nn.Module):
     come within reach are skipped, then box-centre distances (one matrix product) select the
     (candidate pair, step) entries that can matter, and only those get the exact
     circle-by-circle distances; node pairs go in chunks of at most ``max_elems`` entries.
+
+    Beyond the paper, margins for eval mode only (validation, open and closed loop), which
+    absorb the detector's position and velocity errors that the trained margin does not:
+    ``eval_d_safe`` replaces d_safe (None: d_safe); ``eval_d_lon`` is the SDV's margin along
+    its heading (None: the same as across), so for pairs with the SDV
+    d(phi) = d_lat + (d_lon - d_lat) cos^2 phi, phi the angle between the SDV's heading and the
+    line to the other box's centre at that step: a headway ahead and behind without pushing the
+    SDV away from a car in the next lane.
     """
 
     def __init__(
@@ -208,6 +216,8 @@ class SafetyEnergy(nn.Module):
         n_circles: int = 3,
         dt: float = 0.5,
         max_elems: int = 1 << 24,
+        eval_d_safe: float | None = None,
+        eval_d_lon: float | None = None,
     ) -> None:
         super().__init__()
         if d_safe < 0 or n_circles < 1 or dt <= 0:
@@ -218,6 +228,27 @@ class SafetyEnergy(nn.Module):
         self.d_safe, self.n_circles, self.dt, self.max_elems = d_safe, n_circles, dt, max_elems
         self.raw_w_c = nn.Parameter(torch.tensor(_inv_softplus(w_collision)))
         self.raw_w_d = nn.Parameter(torch.tensor(_inv_softplus(w_distance)))
+        self.eval_d_safe = self.eval_d_lon = None
+        self.set_eval_margin(eval_d_safe, eval_d_lon)
+
+    def set_eval_margin(
+        self, eval_d_safe: float | None = None, eval_d_lon: float | None = None
+    ) -> None:
+        """The eval-mode margins of the class docstring (None leaves one as it is); what
+        ``inference.d_safe`` / ``inference.d_lon`` set."""
+        for key, value in (("eval_d_safe", eval_d_safe), ("eval_d_lon", eval_d_lon)):
+            if value is not None:
+                if value < 0:
+                    raise ValueError(f"E_s: model.safety.{key} must be >= 0, got {value}")
+                setattr(self, key, float(value))
+
+    @property
+    def margin(self) -> tuple[float, float]:
+        """(across, along the SDV's heading): the margins in effect (both d_safe in training)."""
+        if self.training:
+            return self.d_safe, self.d_safe
+        lat = self.d_safe if self.eval_d_safe is None else self.eval_d_safe
+        return lat, lat if self.eval_d_lon is None else self.eval_d_lon
 
     @property
     def w_c(self) -> torch.Tensor:
@@ -260,7 +291,8 @@ class SafetyEnergy(nn.Module):
         off = torch.linalg.vector_norm(cen - pos[..., None, :], dim=-1).amax(
             dim=(2, 3, 4)
         )  # [B, V]
-        reach = off + rad
+        reach, (d_lat, d_lon) = off + rad, self.margin
+        d_max = max(d_lat, d_lon)
         pairs = self._candidate_pairs(cen, rad, valid)  # [P, 3] (b, i, j), i < j
         coll = cand.new_zeros(B, V, V, K, K)
         viol = cand.new_zeros(B, V, V, K, K)
@@ -270,7 +302,7 @@ class SafetyEnergy(nn.Module):
             P = b.shape[0]
             pi, pj = pos[b, i].transpose(1, 2), pos[b, j].transpose(1, 2)  # [P, F, K, 2]
             mid = 0.5 * (pi.mean(2, keepdim=True) + pj.mean(2, keepdim=True))
-            lim = (reach[b, i] + reach[b, j] + self.d_safe + 0.1)[:, None, None, None]
+            lim = (reach[b, i] + reach[b, j] + d_max + 0.1)[:, None, None, None]
             p, f, a, c = (_sq_dist(pi - mid, pj - mid) < lim**2).nonzero(as_tuple=True)
             bp, ip, jp = b[p], i[p], j[p]
             ci, cj = cen[bp, ip, a, f], cen[bp, jp, c, f]  # [M, n, 2]
@@ -279,6 +311,7 @@ class SafetyEnergy(nn.Module):
             )
             clr = d.flatten(1).amin(-1) - rad[bp, ip] - rad[bp, jp]
             scale = torch.where(ip == 0, speed[bp, a, f], torch.ones_like(clr))
+            d_safe = self._pair_margin(cand, bp, ip, jp, a, c, f, d_lat, d_lon)
             flat = (p * K + a) * K + c
             col = (
                 cand.new_zeros(P * K * K)
@@ -286,12 +319,24 @@ class SafetyEnergy(nn.Module):
                 .clamp_max_(1.0)
             )
             vio = cand.new_zeros(P * K * K).index_add_(
-                0, flat, scale * (self.d_safe - clr).clamp_min(0.0) ** 2
+                0, flat, scale * (d_safe - clr).clamp_min(0.0) ** 2
             )
             col, vio = col.view(P, K, K), vio.view(P, K, K)
             coll[b, i, j], coll[b, j, i] = col, col.transpose(1, 2)
             viol[b, i, j], viol[b, j, i] = vio, vio.transpose(1, 2)
         return coll, viol
+
+    @staticmethod
+    def _pair_margin(cand, b, i, j, a, c, f, d_lat: float, d_lon: float) -> torch.Tensor | float:
+        """The margin of each (b, i, j, a, c, f) entry [M]: d(phi) of the class docstring for
+        pairs with the SDV (i = 0, as i < j), d_lat for the others."""
+        if d_lon == d_lat:
+            return d_lat
+        ego = cand[b, i, a, f]  # [M, 3]
+        off = cand[b, j, c, f, :2] - ego[:, :2]
+        along = off[:, 0] * torch.cos(ego[:, 2]) + off[:, 1] * torch.sin(ego[:, 2])
+        cos2 = along**2 / (off**2).sum(-1).clamp_min(1e-12)
+        return torch.where(i == 0, d_lat + (d_lon - d_lat) * cos2, torch.full_like(cos2, d_lat))
 
     def _candidate_pairs(
         self, cen: torch.Tensor, rad: torch.Tensor, valid: torch.Tensor
@@ -304,7 +349,7 @@ class SafetyEnergy(nn.Module):
         gap = torch.maximum(lo[:, None] - hi[:, :, None], lo[:, :, None] - hi[:, None]).amax(
             -1
         )  # [B, V, V, F]
-        reach = (rad[:, :, None] + rad[:, None] + self.d_safe)[..., None]
+        reach = (rad[:, :, None] + rad[:, None] + max(self.margin))[..., None]
         near = (gap < reach).any(-1)
         upper = torch.triu(torch.ones(V, V, dtype=torch.bool, device=valid.device), 1)
         keep = near & upper & valid[:, :, None] & valid[:, None]

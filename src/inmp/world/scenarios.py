@@ -22,7 +22,6 @@ from inmp.world.geometry import Polyline
 from inmp.world.traffic import CooperativeVehicle
 from inmp.world.types import LINE_DASHED, LINE_SOLID, Lane, RoadGeometry
 
-ROUTE_BLEND = 40.0
 RAMP_AMPLITUDE = 3.25  # [m] half the lateral offset of the ramp approach (as highway-env)
 SAMPLE_STEP = 2.0  # [m] centreline sampling of the exported lanes
 CURB = 0.5  # [m] between the road edge and a sidewalk
@@ -211,9 +210,9 @@ def build_layout(cfg) -> Layout:
         Sidewalk(right[:, 0], right[:, 1], -1),
     ]
     # The route is the ego's intended path: along the ramp until merging is allowed, then over
-    # ROUTE_BLEND metres into the rightmost main lane (E_g measures distance to it).
+    # route_blend metres into the rightmost main lane (E_g measures distance to it).
     y_main = -(n - 1) * w
-    join = _straight(m0 + ROUTE_BLEND, length, y_main)
+    join = _straight(m0 + cfg.route_blend, length, y_main)
     route = np.concatenate([approach[approach[:, 0] < m0], [[m0, y_ramp]], join]).astype(np.float32)
     x_e = cfg.ego_start_x
     s_e, _ = paths["ramp"].project(np.array([[x_e, y_app]]))

@@ -45,6 +45,7 @@ class WorldConfig:
     merge_start: float = 120.0  # merge: x where the ramp meets the main road
     converge_length: float = 50.0  # merge: length of the ramp's bend before merge_start
     ramp_length: float = 110.0  # merge: length of the section where merging is possible
+    route_blend: float = 40.0  # merge: the route changes lanes over this many m after merge_start
     goal_margin: float = 20.0  # goal: this far past the ramp end (merge) or target_x
     ego_start_x: float = 30.0
     ego_speed: float = 20.0
@@ -81,6 +82,11 @@ class WorldConfig:
             raise ValueError(
                 "WorldConfig.road_length must exceed merge_start + ramp_length + "
                 f"goal_margin ({self.merge_start + self.ramp_length + self.goal_margin})"
+            )
+        elif not 0 < self.route_blend <= self.ramp_length:
+            raise ValueError(
+                f"WorldConfig.route_blend={self.route_blend} must be in (0, ramp_length="
+                f"{self.ramp_length}]: the route's lane change has to end on the ramp"
             )
 
     @classmethod
