@@ -9,8 +9,8 @@
 - inference overrides (``inference.yield_prob=0.5 inference.score_thresh=0.3``):
   knobs of a trained INMP net that change no weight — the planner's yield_prob (f_I hedged
   with f_NI, ``inmp.model.planner``), its safety_weight (E_s in the SDV's cost), the detection
-  score threshold, the fixed eval-mode w_g of E_g, E_r's w_r and E_s's eval-mode margins d_safe / d_lon
-  — so one checkpoint can be probed at other operating points.
+  score threshold, the fixed eval-mode w_g of E_g, E_r's w_r and E_s's eval-mode margins
+  d_safe / d_lon — so one checkpoint can be probed at other operating points.
 
 ``output_suffix`` turns a mode into the file-name suffix of ``inmp.evaluate``'s results, so
 results of different modes never overwrite each other (``eval.json`` is the default mode).
