@@ -37,8 +37,9 @@ inference:
   goal_weight: null    # the fixed eval-mode w_g of E_g
   safety_weight: null  # lambda of inmp.model.planner: E_s in the SDV's cost (1: the paper's)
   drivable_weight: null  # w_r of E_r (inmp.model.drivable), the SDV's off-road energy (0: the paper's cost)
-  d_safe: null         # E_s's margin d_safe in eval mode (model.safety.eval_d_safe)
+  d_safe: null         # E_s's margin for the SDV in eval mode (model.safety.eval_d_safe)
   d_lon: null          # E_s's margin along the SDV's heading in eval mode (model.safety.eval_d_lon)
+  d_actors: null       # E_s's margin between actors in eval mode (model.safety.eval_d_actors)
 # written in the checkpoint's run dir (references: Hydra's output dir). null: eval<suffix>.json,
 # suffix _gt / _interactive / _non_interactive / _paired for each non-default mode (e.g.
 # eval_gt_paired.json), so modes never overwrite each other; eval.json is the default mode

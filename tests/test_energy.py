@@ -122,9 +122,10 @@ def test_footprint_circles_cover_the_box():
         assert d.min() <= r[0, 0] + 1e-6
 
 
-def reference_terms(cand, size, valid, cls, d_safe, n, dt, d_lon=None):
-    """Loop-by-loop E_s terms (collision, speed-weighted squared violation); d_lon: the SDV's
-    margin along its heading (d(phi) of SafetyEnergy)."""
+def reference_terms(cand, size, valid, cls, d_safe, n, dt, d_lat=None, d_lon=None, d_act=None):
+    """Loop-by-loop E_s terms (collision, speed-weighted squared violation); d_lat / d_lon: the
+    SDV's margins across / along its heading (d(phi) of SafetyEnergy), d_act the actors' (None:
+    d_safe)."""
     B, V, K, F, _ = cand.shape
     cen, rad = footprint_circles(cand, size, cls, n)
     coll = torch.zeros(B, V, V, K, K, dtype=cand.dtype)
@@ -144,14 +145,14 @@ def reference_terms(cand, size, valid, cls, d_safe, n, dt, d_lon=None):
                             )
                             clr = d - rad[b, i].item() - rad[b, j].item()
                             coll[b, i, j, a, c] = max(coll[b, i, j, a, c].item(), float(clr < 0))
-                            m = d_safe
-                            if d_lon is not None and 0 in (i, j):
+                            m = d_safe if d_act is None else d_act
+                            if 0 in (i, j):
+                                lat = d_safe if d_lat is None else d_lat
+                                lon = lat if d_lon is None else d_lon
                                 e, o = (cand[b, i, a, f], cand[b, j, c, f])[:: 1 if i == 0 else -1]
                                 dx, dy = (o[:2] - e[:2]).tolist()
-                                cos = (dx * math.cos(e[2]) + dy * math.sin(e[2])) / math.hypot(
-                                    dx, dy
-                                )
-                                m = d_safe + (d_lon - d_safe) * cos**2
+                                cos = dx * math.cos(e[2]) + dy * math.sin(e[2])
+                                m = lat + (lon - lat) * (cos / math.hypot(dx, dy)) ** 2
                             if 0 in (i, j):
                                 ego = cand[b, 0, a if i == 0 else c]
                                 g = max(f, 1)
@@ -184,13 +185,19 @@ def test_safety_terms_match_reference():
     e = E(cand, size, valid, cls)
     torch.testing.assert_close(e, e.transpose(1, 2).transpose(-1, -2))
     assert torch.all(e[:, 3] == 0) and torch.all(e[:, :, 3] == 0)
-    # the eval-mode headway margin along the SDV's heading, against the loops
-    lon = SafetyEnergy(d_safe=2.0, eval_d_lon=3.5).eval()
+    # the eval-mode margins (the SDV's across below d_safe, along above it), against the loops:
+    # the pairs of actors keep d_safe unless eval_d_actors says otherwise
+    lon = SafetyEnergy(d_safe=2.0, eval_d_safe=1.0, eval_d_lon=3.5).eval()
     coll, viol = lon.terms(cand, size, valid, cls)
-    rc, rv = reference_terms(cand, size, valid, cls, 2.0, 3, 0.5, d_lon=3.5)
+    rc, rv = reference_terms(cand, size, valid, cls, 2.0, 3, 0.5, d_lat=1.0, d_lon=3.5)
     torch.testing.assert_close(coll, rc)
     torch.testing.assert_close(viol, rv)
-    assert (viol > torch.as_tensor(E.terms(cand, size, valid, cls)[1])).any()
+    base = E.terms(cand, size, valid, cls)[1]
+    torch.testing.assert_close(viol[:, 1:, 1:], base[:, 1:, 1:])
+    assert (viol[:, 0] != base[:, 0]).any()
+    lon.set_eval_margin(eval_d_actors=3.0)
+    rv = reference_terms(cand, size, valid, cls, 2.0, 3, 0.5, d_lat=1.0, d_lon=3.5, d_act=3.0)[1]
+    torch.testing.assert_close(lon.terms(cand, size, valid, cls)[1], rv)
 
 
 def pair_energy(gap, ego_speed=10.0, d_safe=2.0, other_x=0.0):
@@ -233,18 +240,30 @@ def test_eval_margins_apply_in_eval_mode_only():
     beside = (0.0, 2 * r + 1.5)  # clearance 1.5 m across
     ahead = (3.0 + 2 * r + 1.5, 0.0)  # clearance 1.5 m along (circle centres +-1.5 m)
     E = SafetyEnergy(d_safe=1.0, eval_d_safe=2.0)
-    assert E.eval().margin == (2.0, 2.0) and E.train().margin == (1.0, 1.0)
+    assert E.eval().margin == (2.0, 2.0, 1.0) and E.train().margin == (1.0, 1.0, 1.0)
     assert viol(E, *beside) == 0 and viol(E, *ahead) == 0  # outside d_safe 1 in training
     E.eval()
     assert abs(viol(E, *beside) - 8 * 10.0 * 0.5**2) < 1e-6  # 8 steps, ego speed 10 m/s
     assert abs(viol(E, *ahead) - 8 * 10.0 * 0.5**2) < 1e-6
     # along the heading only: 3 m ahead, d_safe 1 beside
     E = SafetyEnergy(d_safe=1.0, eval_d_lon=3.0).eval()
-    assert E.margin == (1.0, 3.0)
+    assert E.margin == (1.0, 3.0, 1.0)
     assert viol(E, *beside) == 0
     assert abs(viol(E, *ahead) - 8 * 10.0 * 1.5**2) < 1e-6
     E.set_eval_margin(eval_d_safe=1.2)  # None leaves the other one as it is
-    assert E.margin == (1.2, 3.0)
+    assert E.margin == (1.2, 3.0, 1.0)
+    # two actors side by side, 1.5 m apart, far from the SDV: only eval_d_actors reaches them
+    cand = torch.stack(
+        [straight(0, 0, 10.0), straight(0, 30.0, 10.0), straight(0, 30.0 + 2 * r + 1.5, 10.0)]
+    )[None, :, None]
+    size3, valid3 = (
+        torch.tensor([[VEH] * 3], dtype=torch.float64),
+        torch.ones(1, 3, dtype=torch.bool),
+    )
+    assert E.terms(cand, size3, valid3)[1].sum() == 0
+    E.set_eval_margin(eval_d_actors=2.0)
+    viol = E.terms(cand, size3, valid3)[1]
+    assert abs(viol[0, 1, 2, 0, 0].item() - 8 * 0.5**2) < 1e-6 and viol[0, 0].sum() == 0
     with pytest.raises(ValueError, match="eval_d_lon"):
         E.set_eval_margin(eval_d_lon=-1.0)
 

@@ -249,8 +249,18 @@ def test_inference_overrides_reach_the_net_and_change_only_what_they_name():
     with pytest.raises(ValueError, match=r"inference.d_safe=-1.0 is out of range"):
         check_inference({"d_safe": -1})
     d = cfg["safety"]["d_safe"]
-    assert net.E_s.margin == (d, d)
-    apply_inference(module, {"d_safe": 2.5, "d_lon": 4.0})
-    assert net.E_s.margin == (2.5, 4.0) and net.E_s.train().margin == (d, d)
+    assert net.E_s.margin == (d, d, d)
+    apply_inference(module, {"d_safe": 2.5, "d_lon": 4.0, "d_actors": 1.5})
+    assert net.E_s.margin == (2.5, 4.0, 1.5) and net.E_s.train().margin == (d, d, d)
     with pytest.raises(ValueError, match="needs an INMP checkpoint"):
         apply_inference(SimpleNamespace(net=None), {"yield_prob": 0.5})
+
+
+def test_config_margins_reach_E_s_in_eval_mode_only():
+    """model.safety.eval_d_safe / eval_d_lon and model.drivable_weight are built into the net;
+    training keeps d_safe."""
+    safety = {"eval_d_safe": 2.0, "eval_d_lon": 3.0, "eval_d_actors": 2.5}
+    cfg = _model_cfg("tiny", safety=safety, drivable_weight=10.0)
+    net = build_net(cfg, PLANNER)
+    assert net.E_s.margin == (cfg["safety"]["d_safe"],) * 3
+    assert net.eval().E_s.margin == (2.0, 3.0, 2.5) and net.E_r.weight == 10.0

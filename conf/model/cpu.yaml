@@ -65,7 +65,14 @@ sampler:                # §3.3: inmp.model.sampler.TrajectorySampler
     keep_speed_prob: 0.1
     max_lat_accel: 1.0
 unary: {hidden: 64, rel_scale: 20.0, kinematic: true, lon_scale: 5.0, lat_scale: 2.0, yaw_scale: 0.2, speed_scale: 20.0, context: 0, context_pool: 4}   # E_a (context: beyond the paper, inmp.model.energy.UnaryEnergy)
-safety: {d_safe: 1.0, w_collision: 1.0, w_distance: 0.1, n_circles: 3, max_elems: 16777216, eval_d_safe: null, eval_d_lon: null}   # E_s (eval_*: its margins in eval mode, inmp.model.energy.SafetyEnergy)
+# E_s; eval_*: its margins in eval mode (inmp.model.energy.SafetyEnergy, beyond the paper;
+# null: d_safe). Main job F's weights, learned perception, 200 paired closed-loop episodes (seeds
+# 30000-34000, 5 x 40): eval_d_safe = eval_d_actors = 2 with drivable_weight 10 -> collisions
+# 22.0 -> 15.0 % (b 25, c 11, McNemar p 0.029), SR 77.0 -> 77.0 %; the SDV's margin only
+# (eval_d_actors null) 17.5 %, SR 75.5 %; without E_r the SDV leaves the road in the ramp's bend
+# (seeds 32000: 10 of 40); along the heading only (eval_d_lon 3) 65.0 % SR on seeds 32000 vs
+# 80.0 % (docs/results.md).
+safety: {d_safe: 1.0, w_collision: 1.0, w_distance: 0.1, n_circles: 3, max_elems: 16777216, eval_d_safe: 2.0, eval_d_lon: null, eval_d_actors: 2.0}
 detection: {score_thresh: 0.2, nms_iou: 0.2, max_det: 64, pre_nms_topk: 1000}   # inference decoding
 head_hidden: 48
 occupancy_hidden: 0      # dense BEV occupancy + velocity head (inmp.model.occupancy, beyond the paper; 0: none)
@@ -83,4 +90,4 @@ gt_threshold: 1.0         # radius (m) of U(tau_hat), the candidates L_P skips
 # weights (31000-31039): 55.0 -> 82.5 %, collisions 35.0 -> 17.5 % (b 12, c 1, p 0.0034).
 goal_weight: 1.0
 eval_goal_weight: 3.0
-drivable_weight: 0.0       # w_r of E_r, the SDV's off-road energy in eval mode (inmp.model.drivable; beyond the paper)
+drivable_weight: 10.0      # w_r of E_r, the SDV's off-road energy in eval mode (inmp.model.drivable; beyond the paper; 0: off)

@@ -10,7 +10,7 @@
   knobs of a trained INMP net that change no weight — the planner's yield_prob (f_I hedged
   with f_NI, ``inmp.model.planner``), its safety_weight (E_s in the SDV's cost), the detection
   score threshold, the fixed eval-mode w_g of E_g, E_r's w_r and E_s's eval-mode margins
-  d_safe / d_lon — so one checkpoint can be probed at other operating points.
+  d_safe / d_lon / d_actors — so one checkpoint can be probed at other operating points.
 
 ``output_suffix`` turns a mode into the file-name suffix of ``inmp.evaluate``'s results, so
 results of different modes never overwrite each other (``eval.json`` is the default mode).
@@ -29,8 +29,9 @@ INFERENCE_KEYS = (
     "drivable_weight",
     "d_safe",
     "d_lon",
+    "d_actors",
 )
-_NON_NEGATIVE = ("goal_weight", "safety_weight", "drivable_weight", "d_safe", "d_lon")
+_NON_NEGATIVE = ("goal_weight", "safety_weight", "drivable_weight", "d_safe", "d_lon", "d_actors")
 
 
 def check_perception(value) -> str:

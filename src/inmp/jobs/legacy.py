@@ -87,7 +87,7 @@ _ADDED = {
         "occupancy_hidden": 0,
         "bev": {"temporal_frames": "world"},
         "anchors": {"vel_relative": False},
-        "safety": {"eval_d_safe": None, "eval_d_lon": None},
+        "safety": {"eval_d_safe": None, "eval_d_lon": None, "eval_d_actors": None},
     },
     "loss": {"lambda_occ": 0.0},
 }

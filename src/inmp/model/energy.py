@@ -199,13 +199,13 @@ class SafetyEnergy(nn.Module):
     (candidate pair, step) entries that can matter, and only those get the exact
     circle-by-circle distances; node pairs go in chunks of at most ``max_elems`` entries.
 
-    Beyond the paper, margins for eval mode only (validation, open and closed loop), which
-    absorb the detector's position and velocity errors that the trained margin does not:
-    ``eval_d_safe`` replaces d_safe (None: d_safe); ``eval_d_lon`` is the SDV's margin along
-    its heading (None: the same as across), so for pairs with the SDV
-    d(phi) = d_lat + (d_lon - d_lat) cos^2 phi, phi the angle between the SDV's heading and the
-    line to the other box's centre at that step: a headway ahead and behind without pushing the
-    SDV away from a car in the next lane.
+    Beyond the paper, margins in eval mode (validation, open and closed loop), which absorb the
+    detector's position and velocity errors that the trained margin does not (None: d_safe):
+    ``eval_d_safe`` is the SDV's margin across its heading, ``eval_d_lon`` (None: the same) the
+    one along it, d(phi) = d_lat + (d_lon - d_lat) cos^2 phi for a pair with the SDV, phi the
+    angle between the SDV's heading and the line to the other box's centre at that step (a
+    headway ahead and behind without pushing the SDV away from a car in the next lane);
+    ``eval_d_actors`` is the margin of the pairs of actors (their marginals' spacing).
     """
 
     def __init__(
@@ -218,6 +218,7 @@ class SafetyEnergy(nn.Module):
         max_elems: int = 1 << 24,
         eval_d_safe: float | None = None,
         eval_d_lon: float | None = None,
+        eval_d_actors: float | None = None,
     ) -> None:
         super().__init__()
         if d_safe < 0 or n_circles < 1 or dt <= 0:
@@ -228,27 +229,36 @@ class SafetyEnergy(nn.Module):
         self.d_safe, self.n_circles, self.dt, self.max_elems = d_safe, n_circles, dt, max_elems
         self.raw_w_c = nn.Parameter(torch.tensor(_inv_softplus(w_collision)))
         self.raw_w_d = nn.Parameter(torch.tensor(_inv_softplus(w_distance)))
-        self.eval_d_safe = self.eval_d_lon = None
-        self.set_eval_margin(eval_d_safe, eval_d_lon)
+        self.eval_d_safe = self.eval_d_lon = self.eval_d_actors = None
+        self.set_eval_margin(eval_d_safe, eval_d_lon, eval_d_actors)
 
     def set_eval_margin(
-        self, eval_d_safe: float | None = None, eval_d_lon: float | None = None
+        self,
+        eval_d_safe: float | None = None,
+        eval_d_lon: float | None = None,
+        eval_d_actors: float | None = None,
     ) -> None:
         """The eval-mode margins of the class docstring (None leaves one as it is); what
         ``inference.d_safe`` / ``inference.d_lon`` set."""
-        for key, value in (("eval_d_safe", eval_d_safe), ("eval_d_lon", eval_d_lon)):
+        for key, value in (
+            ("eval_d_safe", eval_d_safe),
+            ("eval_d_lon", eval_d_lon),
+            ("eval_d_actors", eval_d_actors),
+        ):
             if value is not None:
                 if value < 0:
                     raise ValueError(f"E_s: model.safety.{key} must be >= 0, got {value}")
                 setattr(self, key, float(value))
 
     @property
-    def margin(self) -> tuple[float, float]:
-        """(across, along the SDV's heading): the margins in effect (both d_safe in training)."""
+    def margin(self) -> tuple[float, float, float]:
+        """The margins in effect, (the SDV's across and along its heading, the actors'): all
+        d_safe in training."""
         if self.training:
-            return self.d_safe, self.d_safe
+            return self.d_safe, self.d_safe, self.d_safe
         lat = self.d_safe if self.eval_d_safe is None else self.eval_d_safe
-        return lat, lat if self.eval_d_lon is None else self.eval_d_lon
+        lon = lat if self.eval_d_lon is None else self.eval_d_lon
+        return lat, lon, self.d_safe if self.eval_d_actors is None else self.eval_d_actors
 
     @property
     def w_c(self) -> torch.Tensor:
@@ -291,8 +301,8 @@ class SafetyEnergy(nn.Module):
         off = torch.linalg.vector_norm(cen - pos[..., None, :], dim=-1).amax(
             dim=(2, 3, 4)
         )  # [B, V]
-        reach, (d_lat, d_lon) = off + rad, self.margin
-        d_max = max(d_lat, d_lon)
+        reach, margins = off + rad, self.margin
+        d_max = max(margins)
         pairs = self._candidate_pairs(cen, rad, valid)  # [P, 3] (b, i, j), i < j
         coll = cand.new_zeros(B, V, V, K, K)
         viol = cand.new_zeros(B, V, V, K, K)
@@ -311,7 +321,7 @@ class SafetyEnergy(nn.Module):
             )
             clr = d.flatten(1).amin(-1) - rad[bp, ip] - rad[bp, jp]
             scale = torch.where(ip == 0, speed[bp, a, f], torch.ones_like(clr))
-            d_safe = self._pair_margin(cand, bp, ip, jp, a, c, f, d_lat, d_lon)
+            d_safe = self._pair_margin(cand, bp, ip, jp, a, c, f, *margins)
             flat = (p * K + a) * K + c
             col = (
                 cand.new_zeros(P * K * K)
@@ -327,16 +337,19 @@ class SafetyEnergy(nn.Module):
         return coll, viol
 
     @staticmethod
-    def _pair_margin(cand, b, i, j, a, c, f, d_lat: float, d_lon: float) -> torch.Tensor | float:
-        """The margin of each (b, i, j, a, c, f) entry [M]: d(phi) of the class docstring for
-        pairs with the SDV (i = 0, as i < j), d_lat for the others."""
+    def _pair_margin(
+        cand, b, i, j, a, c, f, d_lat: float, d_lon: float, d_actors: float
+    ) -> torch.Tensor:
+        """The margin [M] of each entry (b, i, j, a, c, f), j > i: d(phi) of the class docstring
+        for pairs with the SDV (i = 0), d_actors for pairs of actors."""
+        actors = torch.full_like(f, d_actors, dtype=cand.dtype)
         if d_lon == d_lat:
-            return d_lat
-        ego = cand[b, i, a, f]  # [M, 3]
+            return torch.where(i == 0, torch.full_like(actors, d_lat), actors)
+        ego = cand[b, 0, a, f]  # [M, 3]
         off = cand[b, j, c, f, :2] - ego[:, :2]
         along = off[:, 0] * torch.cos(ego[:, 2]) + off[:, 1] * torch.sin(ego[:, 2])
         cos2 = along**2 / (off**2).sum(-1).clamp_min(1e-12)
-        return torch.where(i == 0, d_lat + (d_lon - d_lat) * cos2, torch.full_like(cos2, d_lat))
+        return torch.where(i == 0, d_lat + (d_lon - d_lat) * cos2, actors)
 
     def _candidate_pairs(
         self, cen: torch.Tensor, rad: torch.Tensor, valid: torch.Tensor

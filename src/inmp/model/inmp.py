@@ -213,11 +213,12 @@ class InmpNet(nn.Module):
         drivable_weight: float | None = None,
         d_safe: float | None = None,
         d_lon: float | None = None,
+        d_actors: float | None = None,
     ) -> None:
         """Inference knobs that change no weight (None leaves one as it is): the planner's
         yield_prob and safety_weight (``inmp.model.planner``), the detection score threshold,
-        E_g's fixed eval-mode weight, E_r's w_r and E_s's eval-mode margins (across, along the
-        SDV's heading)."""
+        E_g's fixed eval-mode weight, E_r's w_r and E_s's eval-mode margins (the SDV's across
+        and along its heading, the actors')."""
         if yield_prob is not None:
             self.planner_cfg["yield_prob"] = float(yield_prob)
         if score_thresh is not None:
@@ -228,7 +229,7 @@ class InmpNet(nn.Module):
             self.planner_cfg["safety_weight"] = float(safety_weight)
         if drivable_weight is not None:
             self.E_r.set_weight(drivable_weight)
-        self.E_s.set_eval_margin(d_safe, d_lon)
+        self.E_s.set_eval_margin(d_safe, d_lon, d_actors)
 
     def detection_nodes(self, batch: Batch, dets: Detections) -> Nodes:
         """Ego + the ``max_actors`` nearest detections (what the network plans against)."""
