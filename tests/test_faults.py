@@ -352,11 +352,15 @@ def test_resume_check_names_what_changes_the_model_and_allows_the_rest(tmp_path)
         **old,
         "optim": {"lr": 1e-3},
         "data": {"batch_size": 4, "synthetic": {"gen_workers": 2, "splits": {"train": [0, 3]}}},
+        # eval-mode knobs: no weight depends on them
+        "model": {"head_hidden": 16, "drivable_weight": 10.0, "safety": {"eval_d_safe": 2.0}},
     }
     assert set(check_resume(ckpt, serving)) == {
         "optim.lr",
         "data.batch_size",
         "data.synthetic.gen_workers",
+        "model.drivable_weight",
+        "model.safety.eval_d_safe",
     }
     changed = {
         **old,

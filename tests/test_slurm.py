@@ -282,3 +282,17 @@ def test_the_teacher_key_follows_the_teachers_loss_not_the_students(tmp_path):
         with open_dict(cfg):
             cfg.loss[field] = value
         assert (T.teacher_key(cfg) != key) is changes, field
+    # the eval-mode knobs change no weight: the teacher is the same; a trained field is not
+    with open_dict(base):
+        base.model.safety = {"d_safe": 1.0}
+    key = T.teacher_key(base)
+    for field, value, changes in (
+        ("drivable_weight", 10.0, False),
+        ("eval_goal_weight", 3.0, False),
+        ("safety", {"d_safe": 1.0, "eval_d_safe": 2.0, "eval_d_actors": 2.0}, False),
+        ("safety", {"d_safe": 2.0}, True),
+    ):
+        cfg = base.copy()
+        with open_dict(cfg):
+            cfg.model[field] = value
+        assert (T.teacher_key(cfg) != key) is changes, field

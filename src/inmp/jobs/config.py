@@ -190,6 +190,15 @@ _SERVING_KEYS = (
     "data.synthetic.cache_size",
     "data.nuscenes.dataroot",
 )
+# model keys that act in eval mode only (validation, open and closed loop): they change no
+# weight, so a resumed run and a teacher (inmp.jobs.teacher) ignore them
+EVAL_ONLY_KEYS = (
+    "model.eval_goal_weight",
+    "model.drivable_weight",
+    "model.safety.eval_d_safe",
+    "model.safety.eval_d_lon",
+    "model.safety.eval_d_actors",
+)
 
 
 def flatten(d: Any, prefix: str = "") -> dict[str, Any]:
@@ -199,6 +208,18 @@ def flatten(d: Any, prefix: str = "") -> dict[str, Any]:
     out: dict[str, Any] = {}
     for k, v in d.items():
         out.update(flatten(v, f"{prefix}.{k}" if prefix else str(k)))
+    return out
+
+
+def without_keys(d: dict, keys: tuple[str, ...]) -> dict:
+    """A copy of the nested dict ``d`` less the dotted ``keys`` (relative to ``d``)."""
+    out = dict(d)
+    for key in keys:
+        head, _, rest = key.partition(".")
+        if rest and isinstance(out.get(head), dict):
+            out[head] = without_keys(out[head], (rest,))
+        elif not rest:
+            out.pop(head, None)
     return out
 
 
@@ -213,7 +234,7 @@ def config_diff(old: dict, new: dict) -> dict[str, tuple[Any, Any]]:
 
 
 def _is_identity(key: str) -> bool:
-    if any(key == s or key.startswith(s + ".") for s in _SERVING_KEYS):
+    if any(key == s or key.startswith(s + ".") for s in _SERVING_KEYS + EVAL_ONLY_KEYS):
         return False
     return any(key == p or key.startswith(p + ".") for p in _IDENTITY_KEYS)
 

@@ -25,7 +25,7 @@ from filelock import FileLock
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 from inmp.jobs.checkpoint import CheckpointError, best_or_last, read_checkpoint
-from inmp.jobs.config import conf_dir, config_diff
+from inmp.jobs.config import EVAL_ONLY_KEYS, conf_dir, config_diff, without_keys
 from inmp.jobs.legacy import upgrade
 from inmp.jobs.record import RECORD_FILE, read_record
 
@@ -91,9 +91,10 @@ def teacher_config(cfg: DictConfig) -> DictConfig:
 
 
 def _model_sans_flow(model: dict) -> dict:
-    """The model config less ``bev.use_flow`` (the one field teacher and student differ in)."""
-    bev = {k: v for k, v in (model.get("bev") or {}).items() if k != "use_flow"}
-    return {**model, "bev": bev}
+    """The model config less ``bev.use_flow`` (the one field teacher and student differ in) and
+    the eval-only keys (``EVAL_ONLY_KEYS``: no weight depends on them)."""
+    eval_only = tuple(k.removeprefix("model.") for k in EVAL_ONLY_KEYS)
+    return without_keys(model, ("bev.use_flow", *eval_only))
 
 
 def teacher_key(cfg: DictConfig) -> str:
