@@ -18,9 +18,9 @@ Modes of a learned planner (``inmp.closed_loop.modes``), closed loop:
   GT-actor metrics);
 - ``planner_mode=null|interactive|non_interactive``: the checkpoint's own planner or f_I / f_NI
   set after loading (open and closed loop; an error for the baselines, which have none);
-- ``inference.yield_prob|score_thresh|goal_weight|safety_weight|drivable_weight|d_safe=...``:
-  inference knobs of the trained net (``modes.apply_inference``: f_I's hedge pi, the detection
-  threshold, the fixed eval-mode w_g, E_r's w_r, E_s's eval-mode margin), open and closed loop;
+- ``inference.<key>=...`` for a key of ``modes.INFERENCE_KEYS``: inference knobs of the trained
+  net (``modes.apply_inference``: f_I's hedge pi, the detection threshold, the fixed eval-mode
+  w_g, E_r's w_r, E_s's eval-mode margins d_safe / d_lon / d_actors), open and closed loop;
   INMP checkpoints only;
 - ``closed_loop.compare_modes=true`` (eval=closed_loop): both planner modes on identical seeds
   (ckpt=expert: expert vs expert_ni), paired (``inmp.closed_loop.compare``): per-arm metrics,

@@ -239,7 +239,7 @@ class SafetyEnergy(nn.Module):
         eval_d_actors: float | None = None,
     ) -> None:
         """The eval-mode margins of the class docstring (None leaves one as it is); what
-        ``inference.d_safe`` / ``inference.d_lon`` set."""
+        ``inference.d_safe`` / ``d_lon`` / ``d_actors`` set."""
         for key, value in (
             ("eval_d_safe", eval_d_safe),
             ("eval_d_lon", eval_d_lon),
@@ -339,9 +339,11 @@ class SafetyEnergy(nn.Module):
     @staticmethod
     def _pair_margin(
         cand, b, i, j, a, c, f, d_lat: float, d_lon: float, d_actors: float
-    ) -> torch.Tensor:
+    ) -> torch.Tensor | float:
         """The margin [M] of each entry (b, i, j, a, c, f), j > i: d(phi) of the class docstring
-        for pairs with the SDV (i = 0), d_actors for pairs of actors."""
+        for pairs with the SDV (i = 0), d_actors for pairs of actors (a float where all agree)."""
+        if d_lat == d_lon == d_actors:  # training and the paper's cost: one scalar margin
+            return d_lat
         actors = torch.full_like(f, d_actors, dtype=cand.dtype)
         if d_lon == d_lat:
             return torch.where(i == 0, torch.full_like(actors, d_lat), actors)
