@@ -19,7 +19,8 @@ import time
 import torch
 
 from inmp.core.grid import BevGrid
-from inmp.model.energy import SafetyEnergy, UnaryEnergy, goal_energy
+from inmp.model.energy import SafetyEnergy, UnaryEnergy
+from inmp.model.goal import goal_energy
 from inmp.model.lbp import conditional_marginals, lbp
 from inmp.model.planner import plan
 from inmp.model.sampler import TrajectorySampler

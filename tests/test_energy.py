@@ -8,13 +8,12 @@ import torch
 from inmp import PEDESTRIAN, VEHICLE
 from inmp.core.grid import BevGrid
 from inmp.model.energy import (
-    GoalEnergy,
     SafetyEnergy,
     UnaryEnergy,
     footprint_circles,
-    goal_energy,
     sample_bev,
 )
+from inmp.model.goal import GoalEnergy, goal_energy
 from inmp.model.sampler import TrajectorySampler
 
 GRID = BevGrid(-20.0, 20.0, -10.0, 10.0, 0.5)  # 80 x 40, deliberately not square
@@ -337,9 +336,42 @@ def test_goal_energy_of_a_route_of_lanes_takes_each_waypoint_to_its_nearest_lane
     torch.testing.assert_close(goal_energy(cand, lanes, none), goal_energy(cand, lanes[:, 0]))
 
 
-def test_goal_weight_is_learned_in_training_and_fixed_in_eval():
-    from inmp.model.energy import GoalEnergy, goal_energy
+def test_dead_end_cost_grows_toward_the_end_of_a_lane_that_ends():
+    # the ramp y = 0, x in [0, 30] ends; the main lane y = 4, x in [10, 60] goes on
+    ramp = torch.stack([torch.linspace(0, 30, 4), torch.zeros(4)], -1)
+    main = torch.stack([torch.linspace(10, 60, 6), torch.full((6,), 4.0)], -1)
+    main = main[[0, 1, 2, 3, 4, 5, 5]]  # padded with its last point: still 50 m long
+    ramp = ramp[[0, 1, 2, 3, 3, 3, 3]]
+    lanes = torch.stack([ramp, main])[None].double()  # [1, 2, 7, 2]
+    xy = [(5.0, 0.0), (20.0, 0.0), (25.0, 0.0), (28.0, 0.0), (30.0, 0.0), (20.0, 3.0), (40, 4.0)]
+    cand = torch.tensor([[[[x, y, 0.0]] for x, y in xy]], dtype=torch.float64)  # [1, 7, 1, 3]
+    got = goal_energy(cand, lanes, dead_end=(20.0, 4.0))
+    # by hand: the ramp's last 20 m (x 10-30) add 4 * (x - 10) / 20; the main lane is 4 m away
+    want = torch.tensor([[0.0, 2.0, 3.0, 3.6, 4.0, 1.0, 0.0]], dtype=torch.float64)
+    torch.testing.assert_close(got, want)
+    torch.testing.assert_close(
+        goal_energy(cand, lanes, dead_end=(20.0, 0.0)), goal_energy(cand, lanes)
+    )
+    # lanes of one length (no dead end) and one polyline: the paper's E_g whatever (L, c)
+    same = torch.stack([ramp, ramp + torch.tensor([0.0, 4.0])])[None].double()
+    torch.testing.assert_close(
+        goal_energy(cand, same, dead_end=(20.0, 4.0)), goal_energy(cand, same)
+    )
+    torch.testing.assert_close(
+        goal_energy(cand, lanes[:, 0], dead_end=(20.0, 4.0)), goal_energy(cand, lanes[:, 0])
+    )
+    E_g = GoalEnergy(w_goal=1.0, eval_weight=2.0, dead_end_length=20.0, dead_end_cost=4.0)
+    torch.testing.assert_close(E_g.eval()(cand, lanes), 2.0 * want)
+    E_g.set_dead_end(cost=0.0)
+    torch.testing.assert_close(E_g.eval()(cand, lanes), 2.0 * goal_energy(cand, lanes))
+    assert E_g.dead_end == (20.0, 0.0)
+    with pytest.raises(ValueError, match="dead_end_length"):
+        E_g.set_dead_end(length=0.0)
+    with pytest.raises(ValueError, match="dead_end_cost"):
+        GoalEnergy(dead_end_cost=-1.0)
 
+
+def test_goal_weight_is_learned_in_training_and_fixed_in_eval():
     cand = torch.tensor([[[[0.0, 1.0, 0.0]] * 3, [[0.0, 3.0, 0.0]] * 3]])  # [B=1, K=2, F=3, 3]
     route = torch.stack([torch.linspace(-5, 20, 26), torch.zeros(26)], -1)[None]
     base = goal_energy(cand, route)

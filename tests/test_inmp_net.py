@@ -252,6 +252,11 @@ def test_inference_overrides_reach_the_net_and_change_only_what_they_name():
     assert net.E_s.margin == (d, d, d)
     apply_inference(module, {"d_safe": 2.5, "d_lon": 4.0, "d_actors": 1.5})
     assert net.E_s.margin == (2.5, 4.0, 1.5) and net.E_s.train().margin == (d, d, d)
+    assert net.E_g.dead_end == (cfg["goal"]["dead_end_length"], 0.0)
+    apply_inference(module, {"dead_end_cost": 4.0, "dead_end_length": 40.0})
+    assert net.E_g.dead_end == (40.0, 4.0)
+    with pytest.raises(ValueError, match=r"inference.dead_end_length=0.0 is out of range"):
+        check_inference({"dead_end_length": 0})
     with pytest.raises(ValueError, match="needs an INMP checkpoint"):
         apply_inference(SimpleNamespace(net=None), {"yield_prob": 0.5})
 
@@ -264,3 +269,5 @@ def test_config_margins_reach_E_s_in_eval_mode_only():
     net = build_net(cfg, PLANNER)
     assert net.E_s.margin == (cfg["safety"]["d_safe"],) * 3
     assert net.eval().E_s.margin == (2.0, 3.0, 2.5) and net.E_r.weight == 10.0
+    goal = {"dead_end_length": 30.0, "dead_end_cost": 5.0}
+    assert build_net(_model_cfg("tiny", goal=goal), PLANNER).E_g.dead_end == (30.0, 5.0)

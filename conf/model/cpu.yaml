@@ -90,4 +90,5 @@ gt_threshold: 1.0         # radius (m) of U(tau_hat), the candidates L_P skips
 # weights (31000-31039): 55.0 -> 82.5 %, collisions 35.0 -> 17.5 % (b 12, c 1, p 0.0034).
 goal_weight: 1.0
 eval_goal_weight: 3.0
+goal: {dead_end_length: 60.0, dead_end_cost: 0.0}   # E_g's dead-end cost on a route of lanes (inmp.model.goal, beyond the paper; 0: none)
 drivable_weight: 10.0      # w_r of E_r, the SDV's off-road energy in eval mode (inmp.model.drivable; beyond the paper; 0: off)

@@ -30,8 +30,18 @@ INFERENCE_KEYS = (
     "d_safe",
     "d_lon",
     "d_actors",
+    "dead_end_length",
+    "dead_end_cost",
 )
-_NON_NEGATIVE = ("goal_weight", "safety_weight", "drivable_weight", "d_safe", "d_lon", "d_actors")
+_NON_NEGATIVE = (
+    "goal_weight",
+    "safety_weight",
+    "drivable_weight",
+    "d_safe",
+    "d_lon",
+    "d_actors",
+    "dead_end_cost",
+)
 
 
 def check_perception(value) -> str:
@@ -73,10 +83,11 @@ def check_inference(overrides) -> tuple[tuple[str, float], ...]:
             (key == "yield_prob" and not 0.0 <= value <= 1.0)
             or (key == "score_thresh" and not 0.0 <= value < 1.0)
             or (key in _NON_NEGATIVE and value < 0)
+            or (key == "dead_end_length" and value <= 0)
         ):
             raise ValueError(
                 f"inference.{key}={value} is out of range (yield_prob and "
-                f"score_thresh in [0, 1], {', '.join(_NON_NEGATIVE)} >= 0)"
+                f"score_thresh in [0, 1], dead_end_length > 0, {', '.join(_NON_NEGATIVE)} >= 0)"
             )
         out.append((key, value))
     return tuple(out)

@@ -37,6 +37,7 @@ from inmp.losses.config import LossConfig
 from inmp.model.bev import BevConfig
 from inmp.model.detection import AnchorConfig, detect
 from inmp.model.energy import SafetyEnergy, UnaryEnergy
+from inmp.model.goal import GoalEnergy
 from inmp.model.inmp import InmpNet
 from inmp.model.planner import plan
 from inmp.model.sampler import TrajectorySampler
@@ -103,6 +104,7 @@ AnchorSchema = signature_schema(AnchorConfig, "AnchorSchema", target=True)
 SamplerSchema = signature_schema(TrajectorySampler, "SamplerSchema", target=True)
 UnarySchema = signature_schema(UnaryEnergy, "UnarySchema", exclude=("bev_ch", "grid", "F", "dt"))
 SafetySchema = signature_schema(SafetyEnergy, "SafetySchema", exclude=("dt",))
+GoalSchema = signature_schema(GoalEnergy, "GoalSchema", exclude=("w_goal", "eval_weight"))
 DetectionSchema = signature_schema(
     detect, "DetectionSchema", exclude=("cls_logits", "reg", "anchors", "vel_scale")
 )
@@ -118,6 +120,7 @@ ModelSchema = signature_schema(
         "sampler": SamplerSchema,
         "unary": UnarySchema,
         "safety": SafetySchema,
+        "goal": GoalSchema,
         "detection": DetectionSchema,
     },
 )

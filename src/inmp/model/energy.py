@@ -9,7 +9,8 @@ E = sum_i E_a(tau_i) + sum_{i<j} E_s(tau_i, tau_j) + E_g(tau_0)
 - E_s, the safety term (Sadat et al. 2019): a collision indicator (footprints, approximated by
   circles, overlap at some step) plus a squared safety-distance violation, scaled by the SDV's
   speed for pairs with the SDV; weighted by learnable costs.
-- E_g, the goal term: mean projected (point-to-polyline) distance of tau_0 to the route.
+- E_g, the goal term: mean projected (point-to-polyline) distance of tau_0 to the route
+  (``inmp.model.goal``).
 """
 
 from __future__ import annotations
@@ -20,10 +21,7 @@ from torch import nn
 
 from inmp import PEDESTRIAN
 from inmp.core.grid import BevGrid
-
-
-def _inv_softplus(x: float) -> float:
-    return float(torch.log(torch.expm1(torch.tensor(float(x)))))
+from inmp.model.goal import inv_softplus
 
 
 class UnaryEnergy(nn.Module):
@@ -227,8 +225,8 @@ class SafetyEnergy(nn.Module):
                 f"got {d_safe}, {n_circles}, {dt}"
             )
         self.d_safe, self.n_circles, self.dt, self.max_elems = d_safe, n_circles, dt, max_elems
-        self.raw_w_c = nn.Parameter(torch.tensor(_inv_softplus(w_collision)))
-        self.raw_w_d = nn.Parameter(torch.tensor(_inv_softplus(w_distance)))
+        self.raw_w_c = nn.Parameter(torch.tensor(inv_softplus(w_collision)))
+        self.raw_w_d = nn.Parameter(torch.tensor(inv_softplus(w_distance)))
         self.eval_d_safe = self.eval_d_lon = self.eval_d_actors = None
         self.set_eval_margin(eval_d_safe, eval_d_lon, eval_d_actors)
 
@@ -392,95 +390,3 @@ def _ego_speed(cand: torch.Tensor, ego_speed: torch.Tensor | None, dt: float) ->
         f"SafetyEnergy: ego_speed must be [B] or [B, K, F] = {(B, K, F)}, "
         f"got {tuple(ego_speed.shape)}"
     )
-
-
-def goal_energy(
-    ego_cand: torch.Tensor, route: torch.Tensor, route_valid: torch.Tensor | None = None
-) -> torch.Tensor:
-    """E_g: mean over the F steps of the distance from each waypoint to the route polyline.
-
-    ego_cand [B, K, F, 3 or 2], route [B, P, 2] or [B, R, P, 2] (R lanes: each waypoint's
-    distance is to the nearest), route_valid [B, P] / [B, R, P] bool (default: all points
-    valid; repeated points, e.g. padding with the last point, are zero-length segments and
-    harmless) -> [B, K]. A route with one valid point is that point; with none, E_g = 0.
-    """
-    B, K, F = ego_cand.shape[:3]
-    if route.dim() == 4:  # lanes: per-waypoint minimum over R one-lane routes
-        R = route.shape[1]
-        valid = [None] * R if route_valid is None else route_valid.unbind(1)
-        pts = ego_cand[..., :2].reshape(B, K * F, 1, 2)
-        d = torch.stack([goal_energy(pts, route[:, r], valid[r]) for r in range(R)])
-        if route_valid is not None:  # a lane without a valid point is no lane (not distance 0)
-            empty = ~route_valid.any(-1).T  # [R, B]
-            d = d.masked_fill(empty[..., None] & ~empty.all(0)[None, :, None], float("inf"))
-        return d.amin(0).view(B, K, F).mean(-1)
-    if route.dim() != 3 or route.shape[0] != B or route.shape[-1] != 2:
-        raise ValueError(
-            f"goal_energy: route must be [B, P, 2] with B={B}, got {tuple(route.shape)}"
-        )
-    P = route.shape[1]
-    if route_valid is None:
-        route_valid = torch.ones(B, P, dtype=torch.bool, device=route.device)
-    if route_valid.shape != (B, P):
-        raise ValueError(
-            f"goal_energy: route_valid must be [B, P] = {(B, P)}, got {tuple(route_valid.shape)}"
-        )
-    route = route.to(ego_cand.dtype)
-    pts = ego_cand[..., :2].reshape(B, K * F, 1, 2)
-    if P >= 2:
-        a, b = route[:, None, :-1], route[:, None, 1:]  # [B, 1, P-1, 2]
-        seg_ok = route_valid[:, :-1] & route_valid[:, 1:]
-    else:
-        a = b = route[:, None]
-        seg_ok = route_valid
-    # Lone valid points (no valid neighbour) act as zero-length segments.
-    lone = route_valid & ~_has_valid_neighbour(route_valid)
-    ab = b - a
-    t = ((pts - a) * ab).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-12)
-    proj = a + t.clamp(0.0, 1.0)[..., None] * ab
-    d_seg = torch.linalg.vector_norm(pts - proj, dim=-1).masked_fill(~seg_ok[:, None], float("inf"))
-    d_pt = torch.linalg.vector_norm(pts - route[:, None], dim=-1).masked_fill(
-        ~lone[:, None], float("inf")
-    )
-    d = torch.minimum(d_seg.amin(-1), d_pt.amin(-1))  # [B, K*F]
-    d = torch.where(torch.isfinite(d), d, torch.zeros_like(d))
-    return d.view(B, K, F).mean(-1)
-
-
-def _has_valid_neighbour(valid: torch.Tensor) -> torch.Tensor:
-    prev = torch.zeros_like(valid)
-    nxt = torch.zeros_like(valid)
-    prev[:, 1:] = valid[:, :-1]
-    nxt[:, :-1] = valid[:, 1:]
-    return prev | nxt
-
-
-class GoalEnergy(nn.Module):
-    """E_g with a learnable (softplus) scale: w_g * goal_energy(ego_cand, route, route_valid).
-
-    ``eval_weight``: the fixed w_g used whenever the module is in eval mode (validation, open and
-    closed loop); None uses the learned one there too. Training always uses the learned w_g, so
-    E_a learns the expert's preferences next to a weak route prior and inference adds a strong
-    one (trained against a strong prior, E_a learns to crawl; the numbers are in
-    conf/model/cpu.yaml)."""
-
-    def __init__(self, w_goal: float = 1.0, eval_weight: float | None = None) -> None:
-        super().__init__()
-        self.raw_w_g = nn.Parameter(torch.tensor(_inv_softplus(w_goal)))
-        self.eval_weight = None if eval_weight is None else float(eval_weight)
-
-    def set_weight(self, w_goal: float | None) -> None:
-        """Set the inference w_g (e.g. to probe a trained planner at another goal weight); None
-        falls back to the learned one. The learned parameter is left as trained."""
-        self.eval_weight = None if w_goal is None else float(w_goal)
-
-    def weight(self) -> torch.Tensor:
-        """The w_g in effect: the learned one in training mode, ``eval_weight`` (if set) in eval."""
-        if self.eval_weight is not None and not self.training:
-            return self.raw_w_g.new_tensor(self.eval_weight)
-        return Fn.softplus(self.raw_w_g)
-
-    def forward(
-        self, ego_cand: torch.Tensor, route: torch.Tensor, route_valid: torch.Tensor | None = None
-    ) -> torch.Tensor:
-        return self.weight() * goal_energy(ego_cand, route, route_valid)

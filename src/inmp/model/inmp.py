@@ -27,7 +27,8 @@ from inmp.model.detection import (
     shift_velocity,
 )
 from inmp.model.drivable import DrivableEnergy
-from inmp.model.energy import GoalEnergy, SafetyEnergy, UnaryEnergy
+from inmp.model.energy import SafetyEnergy, UnaryEnergy
+from inmp.model.goal import GoalEnergy
 from inmp.model.occupancy import OccupancyHead
 from inmp.model.planner import PlanOutput, plan
 from inmp.model.sampler import TrajectorySampler, insert_ground_truth
@@ -106,7 +107,8 @@ class InmpNet(nn.Module):
     planner: of ``inmp.model.planner.plan`` (mode, LBP iterations, yield_prob, ...);
     head_hidden: width of the detection branches; max_actors: N; gt_threshold: radius of
     U(tau_hat); goal_weight: init of E_g's learned w_g; eval_goal_weight: the fixed w_g in eval
-    mode (None: the learned one); drivable_weight: w_r of E_r, the SDV's off-road energy in
+    mode (None: the learned one); goal: E_g's other keyword arguments (``GoalEnergy``: the
+    dead-end cost of a route of lanes); drivable_weight: w_r of E_r, the SDV's off-road energy in
     eval mode (``inmp.model.drivable``; 0: off, the paper's cost); occupancy_hidden: width of
     the dense BEV occupancy + velocity head (``inmp.model.occupancy``, beyond the paper; 0:
     none, the paper's network).
@@ -126,6 +128,7 @@ class InmpNet(nn.Module):
         gt_threshold: float,
         goal_weight: float,
         eval_goal_weight: float | None,
+        goal: dict,
         drivable_weight: float,
         occupancy_hidden: int,
     ) -> None:
@@ -140,7 +143,7 @@ class InmpNet(nn.Module):
         )
         self.E_a = UnaryEnergy(bev.bev_channels, bev.grid, sampler.F, dt=sampler.dt, **unary)
         self.E_s = SafetyEnergy(dt=sampler.dt, **safety)
-        self.E_g = GoalEnergy(goal_weight, eval_goal_weight)
+        self.E_g = GoalEnergy(goal_weight, eval_goal_weight, **goal)
         self.E_r = DrivableEnergy(bev.grid, drivable_weight)
         self.max_actors, self.gt_threshold = max_actors, gt_threshold
         self.planner_cfg = dict(planner)
@@ -214,11 +217,13 @@ class InmpNet(nn.Module):
         d_safe: float | None = None,
         d_lon: float | None = None,
         d_actors: float | None = None,
+        dead_end_length: float | None = None,
+        dead_end_cost: float | None = None,
     ) -> None:
         """Inference knobs that change no weight (None leaves one as it is): the planner's
         yield_prob and safety_weight (``inmp.model.planner``), the detection score threshold,
-        E_g's fixed eval-mode weight, E_r's w_r and E_s's eval-mode margins (the SDV's across
-        and along its heading, the actors')."""
+        E_g's fixed eval-mode weight and its dead-end cost (L, c), E_r's w_r and E_s's
+        eval-mode margins (the SDV's across and along its heading, the actors')."""
         if yield_prob is not None:
             self.planner_cfg["yield_prob"] = float(yield_prob)
         if score_thresh is not None:
@@ -230,6 +235,7 @@ class InmpNet(nn.Module):
         if drivable_weight is not None:
             self.E_r.set_weight(drivable_weight)
         self.E_s.set_eval_margin(d_safe, d_lon, d_actors)
+        self.E_g.set_dead_end(dead_end_length, dead_end_cost)
 
     def detection_nodes(self, batch: Batch, dets: Detections) -> Nodes:
         """Ego + the ``max_actors`` nearest detections (what the network plans against)."""
