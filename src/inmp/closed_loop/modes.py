@@ -33,15 +33,8 @@ INFERENCE_KEYS = (
     "dead_end_length",
     "dead_end_cost",
 )
-_NON_NEGATIVE = (
-    "goal_weight",
-    "safety_weight",
-    "drivable_weight",
-    "d_safe",
-    "d_lon",
-    "d_actors",
-    "dead_end_cost",
-)
+_IN_RANGE = ("yield_prob", "score_thresh", "dead_end_length")  # checked one by one below
+_NON_NEGATIVE = tuple(k for k in INFERENCE_KEYS if k not in _IN_RANGE)
 
 
 def check_perception(value) -> str:
