@@ -63,6 +63,10 @@ closed_loop:
   seed_start: 30000         # seeds seed_start .. seed_start + episodes - 1, held out of every split
   scenarios:                # inmp.world.sim.WorldConfig kwargs, cycled over the episodes
     - {scenario: merge}     # the paper's showcase: merge from the ramp into dense traffic
+  # the route the planner gets: null = as in the checkpoint's training worlds (route_lanes:
+  # true in all of them -> every lane the route allows, else the fixed lane change); true |
+  # false for every scenario (a scenario's own route_lanes wins)
+  route_lanes: null
   duration_s: null          # overrides every scenario's time limit (s)
   max_steps: null           # optional cap on simulation steps per episode (a timeout when hit)
   workers: 2                # spawn processes; each loads the checkpoint once

@@ -470,3 +470,38 @@ def test_a_result_of_other_seeds_is_kept_not_overwritten(tmp_path):
     assert json.loads(aside.read_text())["seeds"] == [31000, 31001, 31002]
     path.write_text(json.dumps({"status": "failed", "seeds": [1, 2]}))
     assert keep_other_seeds(path, [3, 4]) is None  # a failed record is not a result to keep
+
+
+def test_closed_loop_route_follows_the_checkpoints_training_worlds():
+    """closed_loop.route_lanes null: a net trained on routes of lanes drives on them (and one
+    trained on the fixed route on it); true / false force every scenario but its own key."""
+    from omegaconf import OmegaConf
+
+    from inmp.evaluate import trained_route_lanes, world_configs
+
+    def train_cfg(*flags):
+        worlds = [{"scenario": "merge", **({} if f is None else {"route_lanes": f})} for f in flags]
+        return {"data": {"source": "synthetic", "synthetic": {"worlds": worlds}}}
+
+    assert trained_route_lanes(train_cfg(True, True))
+    assert not trained_route_lanes(train_cfg(True, None))
+    assert not trained_route_lanes(None)  # the references
+    assert not trained_route_lanes({"data": {"source": "nuscenes"}})
+
+    def lanes(route_lanes, train, scenarios=({"scenario": "merge"},)):
+        cl = OmegaConf.create(
+            {
+                "scenarios": list(scenarios),
+                "route_lanes": route_lanes,
+                "duration_s": None,
+                "replan_hz": 2.0,
+            }
+        )
+        return [w.route_lanes for w in world_configs(cl, train)]
+
+    assert lanes(None, train_cfg(True, True)) == [True]
+    assert lanes(None, train_cfg(False)) == [False]
+    assert lanes(False, train_cfg(True)) == [False]
+    assert lanes(True, None) == [True]
+    own = ({"scenario": "merge", "route_lanes": False}, {"scenario": "highway"})
+    assert lanes(None, train_cfg(True), own) == [False, True]

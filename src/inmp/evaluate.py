@@ -226,9 +226,27 @@ def planner_mode_in_effect(ckpt: str, train_cfg: dict | None, st: EvalSettings) 
     return st.planner_mode or (train_cfg.get("planner") or {}).get("mode")
 
 
-def world_configs(cl: DictConfig) -> list:
-    """The closed-loop WorldConfigs, one clear error per bad scenario entry."""
+def trained_route_lanes(train_cfg: dict | None) -> bool:
+    """Whether a checkpoint planned on routes of lanes in training: every world of its
+    synthetic data config set ``route_lanes`` (False for nuScenes data and the references)."""
+    data = (train_cfg or {}).get("data") or {}
+    worlds = (data.get("synthetic") or {}).get("worlds") or []
+    return (
+        data.get("source", "synthetic") == "synthetic"
+        and bool(worlds)
+        and all(bool(w.get("route_lanes", False)) for w in worlds)
+    )
+
+
+def world_configs(cl: DictConfig, train_cfg: dict | None = None) -> list:
+    """The closed-loop WorldConfigs, one clear error per bad scenario entry. The route the
+    planner gets follows ``closed_loop.route_lanes`` (null: the checkpoint's training worlds',
+    so a net trained on routes of lanes is not driven on the fixed route; a scenario's own
+    ``route_lanes`` wins)."""
     from inmp.world.sim import WorldConfig
+
+    lanes = cl.get("route_lanes")
+    lanes = trained_route_lanes(train_cfg) if lanes is None else bool(lanes)
 
     scenarios = OmegaConf.to_container(cl.scenarios, resolve=True) if cl.scenarios else []
     if not scenarios:
@@ -245,6 +263,7 @@ def world_configs(cl: DictConfig) -> list:
             )
         if cl.duration_s is not None:
             d = {**d, "duration_s": float(cl.duration_s)}
+        d = {"route_lanes": lanes, **d}
         try:
             w = WorldConfig.from_dict(d)
         except (ValueError, TypeError) as exc:
@@ -345,7 +364,7 @@ def evaluate_target(
             "metrics; use eval=closed_loop"
         )
     check_target(ckpt, None if reference else train_cfg["stage"], st)
-    worlds = world_configs(cl) if "closed_loop" in modes else []
+    worlds = world_configs(cl, train_cfg) if "closed_loop" in modes else []
     seeds = episode_seeds(cl, train_cfg) if "closed_loop" in modes else []
     rec = {
         "status": "failed",
