@@ -28,10 +28,15 @@ pin_memory: false
 persistent_workers: true
 seed: 0                         # shuffling seed
 synthetic:
+  # route_lanes: the planner's route is every lane the route allows (the ramp to its end and
+  # the target lane), not a path that changes lanes at a fixed place, so E_g leaves *when* to
+  # merge to the cost; with E_g's dead-end cost (model.goal) the open-loop plan L2 @4 s drops
+  # 6.13 -> 5.11 m (main jobs P / Q, docs/results.md); closed-loop evaluation follows it
+  # (closed_loop.route_lanes: null)
   worlds:
-    - {scenario: merge}
-    - {scenario: merge, vehicles: 28, cooperative_prob: 0.3}
-    - {scenario: highway, lanes: 3, target_lane: 0}
+    - {scenario: merge, route_lanes: true}
+    - {scenario: merge, vehicles: 28, cooperative_prob: 0.3, route_lanes: true}
+    - {scenario: highway, lanes: 3, target_lane: 0, route_lanes: true}
   world_weights: [0.4, 0.3, 0.3]
   weathers: [clear_day, rain_day, clear_sunset, rain_sunset]
   codec: jpg                    # jpg (small) | png (lossless)
