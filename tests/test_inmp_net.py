@@ -271,3 +271,43 @@ def test_config_margins_reach_E_s_in_eval_mode_only():
     assert net.eval().E_s.margin == (2.0, 3.0, 2.5) and net.E_r.weight == 10.0
     goal = {"dead_end_length": 30.0, "dead_end_cost": 5.0}
     assert build_net(_model_cfg("tiny", goal=goal), PLANNER).E_g.dead_end == (30.0, 5.0)
+
+
+def test_a_frozen_teacher_scores_as_in_training_whatever_its_eval_keys(monkeypatch):
+    """The eval-only keys (EVAL_ONLY_KEYS) change no weight, so they must not change the
+    marginals a teacher distils either: load_teacher_net undoes them."""
+    from types import SimpleNamespace
+
+    from inmp.lit import modules
+
+    eval_keys = {
+        "safety": {"eval_d_safe": 4.0, "eval_d_lon": 8.0, "eval_d_actors": 3.0},
+        "drivable_weight": 60.0,
+        "eval_goal_weight": 7.0,
+    }
+    plain_cfg, keyed_cfg = _model_cfg("tiny"), _model_cfg("tiny", **eval_keys)
+    torch.manual_seed(0)
+    plain = build_net(plain_cfg, PLANNER).eval()
+    keyed = build_net(keyed_cfg, PLANNER)
+    keyed.load_state_dict(plain.state_dict())
+    batch = _batch(plain_cfg)
+
+    def run(net):
+        with torch.no_grad():
+            return net(batch, generator=torch.Generator().manual_seed(0))
+
+    ref, before = run(plain), run(keyed.eval())
+    assert not torch.allclose(ref.E_g, before.E_g)  # w_g 7 and E_r act in eval mode
+
+    monkeypatch.setattr(
+        modules.TeacherModule,
+        "load_from_checkpoint",
+        classmethod(lambda cls, path, map_location=None: SimpleNamespace(net=keyed.train())),
+    )
+    teacher = modules.load_teacher_net("teacher.ckpt")
+    assert not teacher.training and not any(p.requires_grad for p in teacher.parameters())
+    assert teacher.E_s.margin == (plain_cfg["safety"]["d_safe"],) * 3 and teacher.E_r.weight == 0
+    after = run(teacher)
+    for name in ("E_a", "E_s", "E_g"):
+        assert torch.allclose(getattr(after, name), getattr(ref, name)), name
+    assert torch.allclose(after.plan.marginals, ref.plan.marginals)

@@ -378,9 +378,10 @@ def load_teacher_net(path: str) -> InmpNet:
     """The frozen teacher network from a TeacherModule checkpoint (eval mode, no grad)."""
     module = TeacherModule.load_from_checkpoint(path, map_location="cpu")
     net = module.net.eval()
-    # distillation needs the marginals the teacher was trained to produce (learned w_g), not
-    # the inference-time route prior
-    net.E_g.set_weight(None)
+    # distillation needs the marginals the teacher was trained to produce, not the ones of the
+    # eval-only keys (EVAL_ONLY_KEYS: w_g's route prior, E_r, E_s's eval margins), which would
+    # make a student depend on keys that are meant to change no weight
+    net.use_training_energies()
     for p in net.parameters():
         p.requires_grad_(False)
     return net

@@ -248,6 +248,10 @@ class SafetyEnergy(nn.Module):
                     raise ValueError(f"E_s: model.safety.{key} must be >= 0, got {value}")
                 setattr(self, key, float(value))
 
+    def clear_eval_margin(self) -> None:
+        """Eval-mode margins back to d_safe (what training uses)."""
+        self.eval_d_safe = self.eval_d_lon = self.eval_d_actors = None
+
     @property
     def margin(self) -> tuple[float, float, float]:
         """The margins in effect, (the SDV's across and along its heading, the actors'): all

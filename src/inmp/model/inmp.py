@@ -237,6 +237,14 @@ class InmpNet(nn.Module):
         self.E_s.set_eval_margin(d_safe, d_lon, d_actors)
         self.E_g.set_dead_end(dead_end_length, dead_end_cost)
 
+    def use_training_energies(self) -> None:
+        """Undo the eval-only knobs of ``set_inference`` (learned w_g, E_r off, E_s margins
+        d_safe), so that eval mode scores candidates as training did: a frozen teacher's
+        marginals are then what it was trained to produce, whatever its config's eval keys."""
+        self.E_g.set_weight(None)
+        self.E_r.set_weight(0.0)
+        self.E_s.clear_eval_margin()
+
     def detection_nodes(self, batch: Batch, dets: Detections) -> Nodes:
         """Ego + the ``max_actors`` nearest detections (what the network plans against)."""
         order = _nearest(dets.boxes[..., :2], dets.valid, self.max_actors)
