@@ -9,9 +9,9 @@ from __future__ import annotations
 import argparse
 import time
 
+from inmp.closed_loop.compare import closed_loop_metrics
 from inmp.closed_loop.episodes import run_closed_loop
 from inmp.closed_loop.policies import PolicySpec
-from inmp.evaluate import closed_loop_metrics
 from inmp.world.sim import WorldConfig
 
 

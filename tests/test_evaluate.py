@@ -445,7 +445,7 @@ def test_wandb_auto_follows_the_training_logger(env, trained):
 def test_wandb_mode_follows_the_training_logger_and_reads_yaml_bools():
     from omegaconf import OmegaConf
 
-    from inmp.evaluate import wandb_mode
+    from inmp.jobs.eval_config import wandb_mode
     from inmp.jobs.eval_logging import wants_wandb
 
     wandb_run = {"logger": {"wandb": {"project": "inmp"}, "csv": {}}}
@@ -477,7 +477,7 @@ def test_closed_loop_route_follows_the_checkpoints_training_worlds():
     trained on the fixed route on it); true / false force every scenario but its own key."""
     from omegaconf import OmegaConf
 
-    from inmp.evaluate import trained_route_lanes, world_configs
+    from inmp.jobs.eval_config import trained_route_lanes, world_configs
 
     def train_cfg(*flags):
         worlds = [{"scenario": "merge", **({} if f is None else {"route_lanes": f})} for f in flags]

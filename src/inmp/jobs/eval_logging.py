@@ -31,8 +31,8 @@ EPISODE_COLUMNS = (
 
 
 def wants_wandb(mode: str, train_cfg: dict | None) -> bool:
-    """``auto`` (of ``MODES``, checked by ``inmp.evaluate.wandb_mode``): when the checkpoint's
-    training run logged to wandb; ``on`` / ``off``: always / never."""
+    """``auto`` (of ``MODES``, checked by ``inmp.jobs.eval_config.wandb_mode``): when the
+    checkpoint's training run logged to wandb; ``on`` / ``off``: always / never."""
     if mode != "auto":
         return mode == "on"
     return "wandb" in ((train_cfg or {}).get("logger") or {})
