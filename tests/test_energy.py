@@ -384,3 +384,18 @@ def test_goal_weight_is_learned_in_training_and_fixed_in_eval():
     torch.testing.assert_close(E_g.eval()(cand, route), 3.0 * base)
     assert torch.allclose(torch.nn.functional.softplus(E_g.raw_w_g), torch.tensor(1.0))
     assert base[0, 1] > base[0, 0] > 0  # 3 m off the route costs more than 1 m
+
+
+def test_progress_reward_pays_per_metre_ahead_in_eval_mode_only():
+    """w_p * x_F off E_g: a candidate that stops (last waypoint 2 m ahead) against one that
+    drives on (30 m ahead), both on the route."""
+    x = torch.tensor([[0.0, 1.0, 2.0], [0.0, 15.0, 30.0]])
+    cand = torch.stack([x, torch.zeros_like(x), torch.zeros_like(x)], -1)[None]  # [1, 2, 3, 3]
+    route = torch.stack([torch.linspace(-5, 40, 46), torch.zeros(46)], -1)[None]
+    E_g = GoalEnergy(w_goal=1.0, eval_weight=3.0, eval_progress_weight=0.1)
+    torch.testing.assert_close(E_g.eval()(cand, route), torch.tensor([[-0.2, -3.0]]))
+    torch.testing.assert_close(E_g.train()(cand, route), torch.zeros(1, 2))
+    E_g.set_progress(0.0)
+    torch.testing.assert_close(E_g.eval()(cand, route), torch.zeros(1, 2))
+    with pytest.raises(ValueError, match="eval_progress_weight"):
+        E_g.set_progress(-0.1)

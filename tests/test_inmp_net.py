@@ -255,6 +255,9 @@ def test_inference_overrides_reach_the_net_and_change_only_what_they_name():
     assert net.E_g.dead_end == (cfg["goal"]["dead_end_length"], 0.0)
     apply_inference(module, {"dead_end_cost": 4.0, "dead_end_length": 40.0})
     assert net.E_g.dead_end == (40.0, 4.0)
+    assert net.E_g.progress_weight == 0.0
+    apply_inference(module, {"progress_weight": 0.2})
+    assert net.E_g.progress_weight == 0.2
     with pytest.raises(ValueError, match=r"inference.dead_end_length=0.0 is out of range"):
         check_inference({"dead_end_length": 0})
     with pytest.raises(ValueError, match="needs an INMP checkpoint"):
@@ -284,6 +287,7 @@ def test_a_frozen_teacher_scores_as_in_training_whatever_its_eval_keys(monkeypat
         "safety": {"eval_d_safe": 4.0, "eval_d_lon": 8.0, "eval_d_actors": 3.0},
         "drivable_weight": 60.0,
         "eval_goal_weight": 7.0,
+        "goal": {"dead_end_length": 60.0, "dead_end_cost": 0.0, "eval_progress_weight": 0.5},
     }
     plain_cfg, keyed_cfg = _model_cfg("tiny"), _model_cfg("tiny", **eval_keys)
     torch.manual_seed(0)
@@ -297,7 +301,7 @@ def test_a_frozen_teacher_scores_as_in_training_whatever_its_eval_keys(monkeypat
             return net(batch, generator=torch.Generator().manual_seed(0))
 
     ref, before = run(plain), run(keyed.eval())
-    assert not torch.allclose(ref.E_g, before.E_g)  # w_g 7 and E_r act in eval mode
+    assert not torch.allclose(ref.E_g, before.E_g)  # w_g 7, w_p and E_r act in eval mode
 
     monkeypatch.setattr(
         modules.TeacherModule,
@@ -307,6 +311,7 @@ def test_a_frozen_teacher_scores_as_in_training_whatever_its_eval_keys(monkeypat
     teacher = modules.load_teacher_net("teacher.ckpt")
     assert not teacher.training and not any(p.requires_grad for p in teacher.parameters())
     assert teacher.E_s.margin == (plain_cfg["safety"]["d_safe"],) * 3 and teacher.E_r.weight == 0
+    assert teacher.E_g.progress_weight == 0
     after = run(teacher)
     for name in ("E_a", "E_s", "E_g"):
         assert torch.allclose(getattr(after, name), getattr(ref, name)), name

@@ -93,7 +93,7 @@ eval_goal_weight: 3.0
 # E_g's dead-end cost on a route of lanes (inmp.model.goal, beyond the paper; 0: none): a
 # waypoint in the last 60 m of a lane that ends pays up to 8 m, so waiting at the ramp's end
 # is not free; trained with it (main job Q) the plan L2 @4 s is 5.11 m vs 6.13 on the fixed route
-goal: {dead_end_length: 60.0, dead_end_cost: 8.0}
+goal: {dead_end_length: 60.0, dead_end_cost: 8.0, eval_progress_weight: 0.0}
 # w_r of E_r, the SDV's off-road energy in eval mode (inmp.model.drivable; beyond the paper; 0:
 # off). 60 since the route of lanes: at 10, 39 of 200 closed-loop episodes of main job Q cut the
 # ramp's bend toward the target lane (SR 68.0 %); at 60, 1 of 120 (SR 83.3 %; docs/results.md)

@@ -66,5 +66,5 @@ gt_threshold: 1.0         # radius (m) of U(tau_hat), the candidates L_P skips
 # E_g: init of the learned w_g (training); fixed w_g in eval mode (null: the learned one; see cpu.yaml)
 goal_weight: 1.0
 eval_goal_weight: null
-goal: {dead_end_length: 60.0, dead_end_cost: 0.0}   # E_g's dead-end cost on a route of lanes (inmp.model.goal, beyond the paper; 0: none)
+goal: {dead_end_length: 60.0, dead_end_cost: 0.0, eval_progress_weight: 0.0}   # E_g's dead-end cost on a route of lanes and eval-mode progress reward (inmp.model.goal, beyond the paper; 0: none)
 drivable_weight: 0.0       # w_r of E_r, the SDV's off-road energy in eval mode (inmp.model.drivable; beyond the paper)

@@ -32,6 +32,7 @@ INFERENCE_KEYS = (
     "d_actors",
     "dead_end_length",
     "dead_end_cost",
+    "progress_weight",
 )
 _IN_RANGE = ("yield_prob", "score_thresh", "dead_end_length")  # checked one by one below
 _NON_NEGATIVE = tuple(k for k in INFERENCE_KEYS if k not in _IN_RANGE)

@@ -198,6 +198,7 @@ EVAL_ONLY_KEYS = (
     "model.safety.eval_d_safe",
     "model.safety.eval_d_lon",
     "model.safety.eval_d_actors",
+    "model.goal.eval_progress_weight",
 )
 
 

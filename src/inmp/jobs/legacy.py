@@ -88,7 +88,7 @@ _ADDED = {
         "bev": {"temporal_frames": "world"},
         "anchors": {"vel_relative": False},
         "safety": {"eval_d_safe": None, "eval_d_lon": None, "eval_d_actors": None},
-        "goal": {"dead_end_length": 60.0, "dead_end_cost": 0.0},
+        "goal": {"dead_end_length": 60.0, "dead_end_cost": 0.0, "eval_progress_weight": 0.0},
     },
     "loss": {"lambda_occ": 0.0},
 }

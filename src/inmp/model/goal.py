@@ -14,6 +14,11 @@ with s_r(p) the arc length of p's projection on lane r and S_r the lane's length
 lane counts as a dead end when it is more than ``DEAD_END_TOL`` shorter than the longest lane of
 its route (a lane that runs out of the window's P points is not one). One polyline, or c = 0,
 is the paper's E_g.
+
+A cost on position alone leaves the start of those L metres free to wait at: beyond the paper,
+an eval-mode progress reward ``w_p`` (metres of E_g per metre) subtracts w_p * x_F, x_F how far
+the candidate's last waypoint lies ahead of the SDV (along its heading at t0), so that waiting
+costs what driving on would earn (0: none; never in training, so no weight depends on it).
 """
 
 from __future__ import annotations
@@ -128,7 +133,8 @@ class GoalEnergy(nn.Module):
     E_a learns the expert's preferences next to a weak route prior and inference adds a strong
     one (trained against a strong prior, E_a learns to crawl; the numbers are in
     conf/model/cpu.yaml). ``dead_end_length`` / ``dead_end_cost``: L and c of the module
-    docstring, in training and eval (c = 0: none; only a route of lanes has dead ends)."""
+    docstring, in training and eval (c = 0: none; only a route of lanes has dead ends).
+    ``eval_progress_weight``: w_p of the module docstring, eval mode only."""
 
     def __init__(
         self,
@@ -136,12 +142,14 @@ class GoalEnergy(nn.Module):
         eval_weight: float | None = None,
         dead_end_length: float = 60.0,
         dead_end_cost: float = 0.0,
+        eval_progress_weight: float = 0.0,
     ) -> None:
         super().__init__()
         self.raw_w_g = nn.Parameter(torch.tensor(inv_softplus(w_goal)))
         self.eval_weight = None if eval_weight is None else float(eval_weight)
         self.dead_end = (1.0, 0.0)
         self.set_dead_end(dead_end_length, dead_end_cost)
+        self.set_progress(eval_progress_weight)
 
     def set_weight(self, w_goal: float | None) -> None:
         """Set the inference w_g (e.g. to probe a trained planner at another goal weight); None
@@ -159,6 +167,12 @@ class GoalEnergy(nn.Module):
             )
         self.dead_end = (L, c)
 
+    def set_progress(self, weight: float) -> None:
+        """Set the eval-mode progress reward w_p (>= 0; 0: none)."""
+        if not weight >= 0:
+            raise ValueError(f"E_g: model.goal.eval_progress_weight must be >= 0, got {weight}")
+        self.progress_weight = float(weight)
+
     def weight(self) -> torch.Tensor:
         """The w_g in effect: the learned one in training mode, ``eval_weight`` (if set) in eval."""
         if self.eval_weight is not None and not self.training:
@@ -168,4 +182,8 @@ class GoalEnergy(nn.Module):
     def forward(
         self, ego_cand: torch.Tensor, route: torch.Tensor, route_valid: torch.Tensor | None = None
     ) -> torch.Tensor:
-        return self.weight() * goal_energy(ego_cand, route, route_valid, self.dead_end)
+        """ego_cand [B, K, F, 3] in the SDV's frame at t0 -> E_g [B, K]."""
+        E = self.weight() * goal_energy(ego_cand, route, route_valid, self.dead_end)
+        if self.progress_weight > 0 and not self.training:
+            E = E - self.progress_weight * ego_cand[..., -1, 0].to(E.dtype)
+        return E

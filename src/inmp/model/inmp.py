@@ -219,11 +219,12 @@ class InmpNet(nn.Module):
         d_actors: float | None = None,
         dead_end_length: float | None = None,
         dead_end_cost: float | None = None,
+        progress_weight: float | None = None,
     ) -> None:
         """Inference knobs that change no weight (None leaves one as it is): the planner's
         yield_prob and safety_weight (``inmp.model.planner``), the detection score threshold,
-        E_g's fixed eval-mode weight and its dead-end cost (L, c), E_r's w_r and E_s's
-        eval-mode margins (the SDV's across and along its heading, the actors')."""
+        E_g's fixed eval-mode weight, its dead-end cost (L, c) and progress reward w_p, E_r's w_r
+        and E_s's eval-mode margins (the SDV's across and along its heading, the actors')."""
         if yield_prob is not None:
             self.planner_cfg["yield_prob"] = float(yield_prob)
         if score_thresh is not None:
@@ -236,12 +237,15 @@ class InmpNet(nn.Module):
             self.E_r.set_weight(drivable_weight)
         self.E_s.set_eval_margin(d_safe, d_lon, d_actors)
         self.E_g.set_dead_end(dead_end_length, dead_end_cost)
+        if progress_weight is not None:
+            self.E_g.set_progress(progress_weight)
 
     def use_training_energies(self) -> None:
-        """Undo the eval-only knobs of ``set_inference`` (learned w_g, E_r off, E_s margins
-        d_safe), so that eval mode scores candidates as training did: a frozen teacher's
-        marginals are then what it was trained to produce, whatever its config's eval keys."""
+        """Undo the eval-only knobs of ``set_inference`` (learned w_g, no progress reward, E_r
+        off, E_s margins d_safe), so that eval mode scores candidates as training did: a frozen
+        teacher's marginals are then what it was trained to produce, whatever its eval keys."""
         self.E_g.set_weight(None)
+        self.E_g.set_progress(0.0)
         self.E_r.set_weight(0.0)
         self.E_s.clear_eval_margin()
 
