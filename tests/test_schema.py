@@ -151,8 +151,8 @@ def test_build_net_builds_what_the_yaml_says():
 def test_old_layout_configs_upgrade_to_todays_files(case):
     """The resolved model / planner configs of commit 4bdf42d (before this layout) upgrade to
     exactly what today's files compose, for the cpu, tiny and paper presets, except the
-    eval-mode E_s margins, E_r and E_g's dead-end cost that the cpu preset turned on later: an
-    old run keeps its own (none), so it evaluates as it did."""
+    eval-mode E_s margins, E_r and E_g's dead-end cost and progress reward that the cpu preset
+    turned on later: an old run keeps its own (none), so it evaluates as it did."""
     old = LEGACY[case]
     assert is_legacy(old["model"])
     overrides = dict(kv.split("=") for kv in case.split())
@@ -161,13 +161,13 @@ def test_old_layout_configs_upgrade_to_todays_files(case):
     want = group_config("model", name, {"bev": {"use_flow": use_flow}})
     if name == "cpu":
         assert (want["drivable_weight"], want["safety"]["eval_d_safe"]) == (60.0, 2.0)
-        assert want["goal"]["dead_end_cost"] == 8.0
+        assert (want["goal"]["dead_end_cost"], want["goal"]["eval_progress_weight"]) == (8.0, 0.05)
         unset = {"eval_d_safe": None, "eval_d_lon": None, "eval_d_actors": None}
         want = {
             **want,
             "drivable_weight": 0.0,
             "safety": {**want["safety"], **unset},
-            "goal": {**want["goal"], "dead_end_cost": 0.0},
+            "goal": {**want["goal"], "dead_end_cost": 0.0, "eval_progress_weight": 0.0},
         }
     assert upgrade_model(old["model"]) == want
     planner = overrides.get("planner", "interactive")

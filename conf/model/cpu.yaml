@@ -93,7 +93,11 @@ eval_goal_weight: 3.0
 # E_g's dead-end cost on a route of lanes (inmp.model.goal, beyond the paper; 0: none): a
 # waypoint in the last 60 m of a lane that ends pays up to 8 m, so waiting at the ramp's end
 # is not free; trained with it (main job Q) the plan L2 @4 s is 5.11 m vs 6.13 on the fixed route
-goal: {dead_end_length: 60.0, dead_end_cost: 8.0, eval_progress_weight: 0.0}
+# eval_progress_weight: E_g's eval-mode progress reward w_p (per m the plan's last waypoint lies
+# ahead; an eval-only key, no weight depends on it): main job S's weights, held-out seeds
+# 30000-30039 + 31000-31039 paired (n = 80): SR 75.0 -> 86.2 % (b 4, c 13, McNemar p 0.049),
+# timeouts 13 -> 0, collisions 5.0 -> 8.8 % (p 0.38); 0.15 cuts the ramp's bend (docs/results.md)
+goal: {dead_end_length: 60.0, dead_end_cost: 8.0, eval_progress_weight: 0.05}
 # w_r of E_r, the SDV's off-road energy in eval mode (inmp.model.drivable; beyond the paper; 0:
 # off). 60 since the route of lanes: at 10, 39 of 200 closed-loop episodes of main job Q cut the
 # ramp's bend toward the target lane (SR 68.0 %); at 60, 1 of 120 (SR 83.3 %; docs/results.md)
