@@ -49,7 +49,6 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from inmp.closed_loop.compare import closed_loop_metrics
 from inmp.closed_loop.modes import apply_inference, apply_planner_mode
 from inmp.jobs.checkpoint import module_from_checkpoint, read_checkpoint, resolve_targets
 from inmp.jobs.config import conf_dir
@@ -231,7 +230,7 @@ def _closed_loop(
     cfg: DictConfig, ckpt: str, st: EvalSettings, worlds: list, seeds: list[int], out_dir: Path
 ) -> dict:
     """The closed-loop part of a record: {"metrics", "episodes"} (+ "arms", "paired")."""
-    from inmp.closed_loop.compare import compare_arms, run_paired
+    from inmp.closed_loop.compare import closed_loop_metrics, compare_arms, run_paired
     from inmp.closed_loop.episodes import run_closed_loop
     from inmp.closed_loop.policies import PolicySpec
 
