@@ -28,6 +28,9 @@ teacher:
   # a path: that TeacherModule checkpoint; null: no teacher (no distillation)
   ckpt: auto
   seed: 0
+  # a distilled student starts from the teacher's weights (inmp.model.transfer; beyond the
+  # paper); false: from scratch. Experiments without a teacher (distill=no_teacher) set false
+  init_student: false
 # A single run ends with a closed-loop evaluation of its checkpoint on held-out seeds and the
 # targets report (inmp.targets); 0 episodes skips it, sweeps (-m) always skip it. The tests set
 # INMP_FINAL_EVAL_EPISODES=0 (tests/conftest.py).

@@ -34,6 +34,7 @@ from inmp.losses.planning import (
 )
 from inmp.model.detection import assign_targets
 from inmp.model.inmp import InmpNet, InmpOutput, gather_rows
+from inmp.model.transfer import init_from_teacher
 
 
 class InmpModule(L.LightningModule):
@@ -291,6 +292,8 @@ class StudentModule(InmpModule):
         self._teacher: list[InmpNet] = []
         if any(self.distill_on.values()):
             self._teacher.append(load_teacher_net(cfg["teacher"]["ckpt"]))
+            if cfg["teacher"].get("init_student", False):
+                init_from_teacher(self.net, self._teacher[0])
 
     @property
     def needs_choice(self) -> bool:

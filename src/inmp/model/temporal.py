@@ -81,7 +81,8 @@ class TemporalFusion(nn.Module):
         if frames not in TEMPORAL_FRAMES:
             raise ValueError(f"model.bev.temporal_frames={frames!r}: one of {TEMPORAL_FRAMES}")
         self.grid, self.frames = grid, frames
-        cin = lifted_ch * num_past * (2 if frames == "both" else 1) + map_ch
+        self.lifted_ch, self.num_past, self.map_ch = lifted_ch, num_past, map_ch
+        cin = lifted_ch * num_past * self.num_stacks + map_ch
         layers: list[nn.Module] = [nn.Conv2d(cin, out_ch, 1, bias=False), nn.BatchNorm2d(out_ch)]
         for d in dilations:
             layers += [
@@ -90,6 +91,33 @@ class TemporalFusion(nn.Module):
                 nn.BatchNorm2d(out_ch),
             ]
         self.net = nn.Sequential(*layers)
+
+    @property
+    def num_stacks(self) -> int:
+        return 2 if self.frames == "both" else 1
+
+    def input_index(self, wider: "TemporalFusion") -> torch.Tensor:
+        """Where this fusion's input channels sit among ``wider``'s: the teacher's frames lift
+        [f, f'] (f first), so Cl' >= Cl channels each, in the same stacks and F_m.
+
+        -> [cin] long indices into wider's cin' input channels (the student's 1x1 conv weight
+        is the teacher's at these columns: the teacher's response with f' = 0)."""
+        mine = (self.frames, self.num_past, self.map_ch)
+        theirs = (wider.frames, wider.num_past, wider.map_ch)
+        if mine != theirs or wider.lifted_ch < self.lifted_ch:
+            raise ValueError(
+                f"temporal fusion: (frames, T, map_ch) {mine} and {self.lifted_ch} lifted "
+                f"channels cannot be taken from {theirs} and {wider.lifted_ch}"
+            )
+        T, Cl, Cw = self.num_past, self.lifted_ch, wider.lifted_ch
+        idx = [
+            (s * T + t) * Cw + c
+            for s in range(self.num_stacks)
+            for t in range(T)
+            for c in range(Cl)
+        ]
+        idx += [self.num_stacks * T * Cw + m for m in range(self.map_ch)]
+        return torch.tensor(idx, dtype=torch.long)
 
     def forward(
         self, bev: torch.Tensor, ego_past_poses: torch.Tensor, map_feat: torch.Tensor

@@ -1,0 +1,45 @@
+"""INMP-S initialised from INMP-T (beyond the paper, whose §3.5 distils through losses only).
+
+Teacher and student are one network but for the flow branch: every tensor of the student has a
+namesake of the same shape in the teacher, except the temporal fusion's first 1x1 conv, whose
+input holds each frame's lifted [f, f'] in the teacher and f alone in the student. That conv
+takes the teacher's columns of f and of F_m (``TemporalFusion.input_index``), i.e. the teacher's
+response with f' = 0. A student started there has the teacher's training steps behind it at no
+cost in wall time; the distillation losses then pull it towards the teacher's outputs as before.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from inmp.model.temporal import TemporalFusion
+
+
+@torch.no_grad()
+def init_from_teacher(student: nn.Module, teacher: nn.Module) -> int:
+    """Copy ``teacher``'s weights and buffers into ``student`` (both ``InmpNet``) in place.
+
+    Returns how many tensors were copied. Raises ValueError naming the first tensor the
+    teacher lacks or cannot supply (another architecture than the student's plus flow)."""
+    wider = {name: mod for name, mod in teacher.named_modules() if isinstance(mod, TemporalFusion)}
+    sliced: dict[str, torch.Tensor] = {}
+    for name, mod in student.named_modules():
+        if isinstance(mod, TemporalFusion):
+            if name not in wider:
+                raise ValueError(f"init from the teacher: it has no temporal fusion {name!r}")
+            key = f"{name}.net.0.weight" if name else "net.0.weight"
+            sliced[key] = wider[name].net[0].weight[:, mod.input_index(wider[name])]
+    theirs = teacher.state_dict()
+    own = student.state_dict()
+    for key, v in own.items():
+        t = sliced.get(key, theirs.get(key))
+        if t is None or t.shape != v.shape:
+            got = "nothing" if t is None else f"shape {tuple(t.shape)}"
+            raise ValueError(
+                f"init from the teacher: the student's {key} {tuple(v.shape)} gets {got} from "
+                "the teacher; teacher and student must share the model config but for "
+                "model.bev.use_flow (or set teacher.init_student=false)"
+            )
+        v.copy_(t)
+    return len(own)
