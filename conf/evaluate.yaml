@@ -15,7 +15,7 @@ hydra:
 
 task_name: evaluate
 experiment_name: eval
-# a .ckpt file | a run dir (its best checkpoint, else last.ckpt) | a sweep dir (every job in it)
+# a .ckpt file | a run dir (its final last.ckpt, else its best-*.ckpt) | a sweep dir (every job in it)
 # | expert (the privileged ExpertDriver) | expert_ni (the same, interactive=False: treats every
 # car as non-cooperative) | lane_keep (the lane keeper); the references are closed-loop only
 ckpt: ???

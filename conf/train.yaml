@@ -29,8 +29,9 @@ teacher:
   ckpt: auto
   seed: 0
   # a distilled student starts from the teacher's weights (inmp.model.transfer; beyond the
-  # paper); false: from scratch. Experiments without a teacher (distill=no_teacher) set false
-  init_student: false
+  # paper: AP @1 m 0.095 -> 0.267 at the same wall time, docs/results.md); false: from
+  # scratch, as the paper. Experiments without a teacher (distill=no_teacher) set false
+  init_student: true
 # A single run ends with a closed-loop evaluation of its checkpoint on held-out seeds and the
 # targets report (inmp.targets); 0 episodes skips it, sweeps (-m) always skip it. The tests set
 # INMP_FINAL_EVAL_EPISODES=0 (tests/conftest.py).

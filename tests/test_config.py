@@ -34,6 +34,16 @@ def test_student_without_teacher_is_one_clear_error(tmp_path):
         check_config(cfg)
 
 
+def test_teacher_init_without_a_teacher_is_one_clear_error(tmp_path):
+    off = ["loss.do=false", "loss.dp=false", "loss.df=false", "teacher.ckpt=null"]
+    cfg = compose(["experiment=inmp_s", *off], tmp_path)
+    assert cfg.teacher.init_student  # the default of a distilled student
+    with pytest.raises(ConfigError, match=r"teacher\.init_student=false"):
+        check_config(cfg)
+    check_config(compose(["experiment=inmp_s", *off, "teacher.init_student=false"], tmp_path))
+    assert not compose(["experiment=inmp_s_nd"], tmp_path).teacher.init_student
+
+
 def test_unknown_key_is_rejected(tmp_path):
     with pytest.raises(Exception, match="not_a_key"):
         compose(["loss.not_a_key=1"], tmp_path)
@@ -50,6 +60,7 @@ def test_ablation_variants_set_the_toggles(tmp_path):
     for v, (do, dp, df) in want.items():
         cfg = compose(["experiment=inmp_s", f"+ablation={v}"], tmp_path)
         assert (cfg.loss.do, cfg.loss.dp, cfg.loss.df) == (do, dp, df)
+        assert cfg.teacher.init_student == (v != "a")  # (a) has no teacher to start from
         check_config(cfg)
 
 

@@ -284,10 +284,10 @@ def test_expert_ni_and_the_paired_experts_on_the_same_seeds(tmp_path):
     assert rec["paired"]["SR_diff"] == pytest.approx(p["SR_A"] - p["SR_B"])
 
 
-def test_resolve_targets_picks_best_then_last_and_walks_sweeps(tmp_path):
+def test_resolve_targets_picks_last_then_best_and_walks_sweeps(tmp_path):
     for job, names in (
         ("0", ["last.ckpt", "best-7.ckpt"]),
-        ("1", ["last.ckpt"]),
+        ("1", ["best-3.ckpt"]),
         ("10", ["last.ckpt"]),
     ):
         (tmp_path / job / "checkpoints").mkdir(parents=True)
@@ -296,12 +296,12 @@ def test_resolve_targets_picks_best_then_last_and_walks_sweeps(tmp_path):
     (tmp_path / "notes").mkdir()
     got = resolve_targets(tmp_path)
     assert [(c.name, d.name) for c, d in got] == [
-        ("best-7.ckpt", "0"),
-        ("last.ckpt", "1"),
+        ("last.ckpt", "0"),  # the final weights, which the run's own report is on
+        ("best-3.ckpt", "1"),
         ("last.ckpt", "10"),
     ]
     assert resolve_targets(tmp_path / "1") == [
-        (tmp_path / "1/checkpoints/last.ckpt", tmp_path / "1")
+        (tmp_path / "1/checkpoints/best-3.ckpt", tmp_path / "1")
     ]
     f = tmp_path / "0/checkpoints/best-7.ckpt"
     assert resolve_targets(f) == [(f, tmp_path / "0")]

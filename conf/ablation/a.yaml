@@ -6,6 +6,7 @@ loss:
   df: false
 teacher:
   ckpt: null
+  init_student: false
 data:
   flow: false
 experiment_name: inmp_s_nd

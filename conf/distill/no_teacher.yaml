@@ -7,3 +7,4 @@ loss:
   df: false
 teacher:
   ckpt: null
+  init_student: false

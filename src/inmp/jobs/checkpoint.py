@@ -68,26 +68,29 @@ def run_dir_of(ckpt: Path) -> Path:
     return ckpt.parent.parent if ckpt.parent.name == "checkpoints" else ckpt.parent
 
 
-def best_or_last(ckpt_dir: Path) -> Path:
-    """The newest ``best-*.ckpt`` in ``ckpt_dir``, else ``last.ckpt``; CheckpointError if neither
-    exists (never ``crash.ckpt``)."""
-    best = sorted(ckpt_dir.glob("best-*.ckpt"), key=lambda p: p.stat().st_mtime)
-    if best:
-        return best[-1]
+def last_or_best(ckpt_dir: Path) -> Path:
+    """``last.ckpt`` in ``ckpt_dir`` (the run's final weights, which its final evaluation and
+    targets report on), else the newest ``best-*.ckpt``; CheckpointError if neither exists
+    (never ``crash.ckpt``). Not best-by-monitor first: the main job validates twice, on 48
+    windows, and its monitor (the plan L2) picked a half-trained step-250 checkpoint whose AP
+    was half the final one's (docs/results.md)."""
     last = ckpt_dir / "last.ckpt"
     if last.is_file():
         return last
-    raise CheckpointError(f"no best-*.ckpt or last.ckpt under {ckpt_dir}")
+    best = sorted(ckpt_dir.glob("best-*.ckpt"), key=lambda p: p.stat().st_mtime)
+    if best:
+        return best[-1]
+    raise CheckpointError(f"no last.ckpt or best-*.ckpt under {ckpt_dir}")
 
 
-def best_checkpoint(run_dir: Path) -> Path:
-    """The run's best checkpoint (newest ``best-*.ckpt``), else ``last.ckpt``."""
+def run_checkpoint(run_dir: Path) -> Path:
+    """The checkpoint a run dir stands for: ``last_or_best`` of its ``checkpoints/``."""
     try:
-        return best_or_last(run_dir / "checkpoints")
+        return last_or_best(run_dir / "checkpoints")
     except CheckpointError:
         raise CheckpointError(
-            f"ckpt={run_dir} is a run dir without checkpoints/best-*.ckpt or "
-            "checkpoints/last.ckpt; did its training finish?"
+            f"ckpt={run_dir} is a run dir without checkpoints/last.ckpt or "
+            "checkpoints/best-*.ckpt; did its training finish?"
         ) from None
 
 
@@ -109,7 +112,7 @@ def resolve_targets(spec: str | Path, skipped: list[str] | None = None) -> list[
             "dir, or a reference: expert / expert_ni / lane_keep"
         )
     if _is_run_dir(p):
-        return [(best_checkpoint(p), p)]
+        return [(run_checkpoint(p), p)]
     runs = sorted(
         (d for d in p.iterdir() if d.is_dir() and _is_run_dir(d)),
         key=lambda d: (not d.name.isdigit(), int(d.name) if d.name.isdigit() else 0, d.name),
@@ -122,7 +125,7 @@ def resolve_targets(spec: str | Path, skipped: list[str] | None = None) -> list[
     targets = []
     for d in runs:
         try:
-            targets.append((best_checkpoint(d), d))
+            targets.append((run_checkpoint(d), d))
         except CheckpointError as exc:
             if skipped is None:
                 raise

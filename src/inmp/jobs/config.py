@@ -96,6 +96,12 @@ def check_config(cfg: DictConfig) -> None:
             "teacher.ckpt=auto (train or reuse one) or a TeacherModule checkpoint path, or use "
             "experiment=inmp_s_nd for a student without distillation"
         )
+    if cfg.stage == "student" and cfg.teacher.get("init_student") and not distills(cfg):
+        raise ConfigError(
+            "teacher.init_student=true starts the student from its teacher's weights, but no "
+            "distillation term is on (loss.do/dp/df), so no teacher is loaded: set "
+            "teacher.init_student=false (as experiment=inmp_s_nd and ablation=a do)"
+        )
     devices = num_devices(OmegaConf.to_container(cfg.trainer, resolve=True))
     world = devices * int(cfg.trainer.get("num_nodes", 1) or 1)
     if int(cfg.data.batch_size) % world:

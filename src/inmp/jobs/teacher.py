@@ -24,7 +24,7 @@ from pathlib import Path
 from filelock import FileLock
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-from inmp.jobs.checkpoint import CheckpointError, best_or_last, read_checkpoint
+from inmp.jobs.checkpoint import CheckpointError, last_or_best, read_checkpoint
 from inmp.jobs.config import EVAL_ONLY_KEYS, conf_dir, config_diff, without_keys
 from inmp.jobs.legacy import upgrade
 from inmp.jobs.record import RECORD_FILE, read_record
@@ -224,9 +224,9 @@ def _finished_teacher(tdir: Path) -> Path | None:
 
 
 def _teacher_checkpoint(tdir: Path) -> Path:
-    """The best (else last) checkpoint a teacher run left in ``tdir``."""
+    """The final (else best) checkpoint a teacher run left in ``tdir`` (``last_or_best``)."""
     try:
-        return best_or_last(tdir / "checkpoints")
+        return last_or_best(tdir / "checkpoints")
     except CheckpointError:
         raise TeacherError(
             f"teacher training wrote no checkpoint under {tdir}/checkpoints"
