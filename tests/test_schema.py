@@ -152,13 +152,16 @@ def test_old_layout_configs_upgrade_to_todays_files(case):
     """The resolved model / planner configs of commit 4bdf42d (before this layout) upgrade to
     exactly what today's files compose, for the cpu, tiny and paper presets, except the
     eval-mode E_s margins, E_r and E_g's dead-end cost and progress reward that the cpu preset
-    turned on later: an old run keeps its own (none), so it evaluates as it did."""
+    turned on later, and E_a's node features that every preset turned on later: an old run
+    keeps its own (none), so it evaluates as it did."""
     old = LEGACY[case]
     assert is_legacy(old["model"])
     overrides = dict(kv.split("=") for kv in case.split())
     name = overrides.get("model", "cpu")
     use_flow = overrides.get("experiment") == "inmp_t"
     want = group_config("model", name, {"bev": {"use_flow": use_flow}})
+    assert want["unary"]["node_feature"] is True
+    want = {**want, "unary": {**want["unary"], "node_feature": False}}
     if name == "cpu":
         assert (want["drivable_weight"], want["safety"]["eval_d_safe"]) == (60.0, 2.0)
         assert (want["goal"]["dead_end_cost"], want["goal"]["eval_progress_weight"]) == (8.0, 0.05)

@@ -25,6 +25,13 @@ lambda_depth: 1.0
 # L_OCC (beyond the paper, FIERY): dense BEV occupancy + velocity on every cell a GT agent
 # covers (inmp.losses.occupancy); needs model.occupancy_hidden > 0. 0 switches it off.
 lambda_occ: 0.0
+# State noise on the teacher-forced actor nodes (inmp.model.node_noise, beyond the paper): stds
+# [lon m, lat m, yaw rad, speed m/s] in each node's heading frame, fitted to main job U's matched
+# vehicle detections (robust std, 452 val matches at 2 m: 0.87, 0.16, 0.04, 1.03; std of speed
+# 1.17), each actor noised with probability node_noise_prob; the GT future stays the target, so
+# E_a learns to correct a detection's state. [0, 0, 0, 0]: the GT state, as the paper.
+node_noise: [0.9, 0.2, 0.04, 1.2]
+node_noise_prob: 0.5
 # detection details
 # L_OC: focal (RetinaNet, every anchor) | hard_negative (SSD mining, neg_pos_ratio negatives per
 # positive). With mining the easy background is never in the loss and drifts: after the 700-step

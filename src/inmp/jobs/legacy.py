@@ -87,10 +87,11 @@ _ADDED = {
         "occupancy_hidden": 0,
         "bev": {"temporal_frames": "world"},
         "anchors": {"vel_relative": False},
+        "unary": {"node_feature": False},
         "safety": {"eval_d_safe": None, "eval_d_lon": None, "eval_d_actors": None},
         "goal": {"dead_end_length": 60.0, "dead_end_cost": 0.0, "eval_progress_weight": 0.0},
     },
-    "loss": {"lambda_occ": 0.0},
+    "loss": {"lambda_occ": 0.0, "node_noise": [0.0, 0.0, 0.0, 0.0], "node_noise_prob": 0.0},
 }
 
 

@@ -34,6 +34,7 @@ from inmp.losses.planning import (
 )
 from inmp.model.detection import assign_targets
 from inmp.model.inmp import InmpNet, InmpOutput, gather_rows
+from inmp.model.node_noise import perturb_actor_nodes
 from inmp.model.transfer import init_from_teacher
 
 
@@ -134,13 +135,15 @@ class InmpModule(L.LightningModule):
         return loss
 
     def forward_train(self, batch: Batch, batch_idx: int) -> tuple[InmpOutput, dict]:
+        gens = self._generator(batch, train=self.training)
         nodes = self.net.gt_nodes(batch)
+        if self.training:  # validation's losses stay on the GT state (comparable across runs)
+            lc = self.loss_cfg
+            nodes = perturb_actor_nodes(nodes, lc.node_noise, lc.node_noise_prob, gens)
         # Soft targets need no GT among the candidates: training then sees the candidate set
         # that inference sees (the GT is never sampled).
         hard = self.loss_cfg.p_target == "hard"
-        cand, U = self.net.candidates(
-            nodes, self._generator(batch, train=self.training), with_gt=hard
-        )
+        cand, U = self.net.candidates(nodes, gens, with_gt=hard)
         out = self.net(
             batch,
             nodes=nodes,

@@ -13,6 +13,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 from inmp.core.fields import from_node
+from inmp.model.node_noise import check_noise
 
 CLS_LOSSES = ("focal", "hard_negative")
 P_TARGETS = ("hard", "soft")
@@ -34,6 +35,9 @@ class LossConfig:
     cls_loss: L_OC as ``focal`` (every anchor; focal_gamma, focal_alpha) or ``hard_negative``
         (SSD mining, neg_pos_ratio negatives per positive).
     distill_temperature: of L_DOC's soft labels.
+    node_noise, node_noise_prob: stds (lon m, lat m, yaw rad, speed m/s) of the state noise on
+        the teacher-forced actor nodes, each node noised with probability node_noise_prob
+        (``inmp.model.node_noise``, beyond the paper; zeros: the GT state, as the paper).
     """
 
     lambda_o: float
@@ -54,6 +58,8 @@ class LossConfig:
     focal_alpha: float
     neg_pos_ratio: float
     distill_temperature: float
+    node_noise: tuple[float, float, float, float]
+    node_noise_prob: float
 
     def __post_init__(self) -> None:
         if self.cls_loss not in CLS_LOSSES:
@@ -64,6 +70,7 @@ class LossConfig:
             v = getattr(self, f.name)
             if f.name.startswith("lambda_") and not v >= 0:
                 raise ValueError(f"loss.{f.name}={v}: a weight must be >= 0")
+        check_noise(self.node_noise, self.node_noise_prob)
         for name in ("p_temperature", "distill_temperature", "neg_pos_ratio"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"loss.{name}={getattr(self, name)} must be > 0")

@@ -45,6 +45,11 @@ class UnaryEnergy(nn.Module):
     so E_a cannot tell a merge into a gap from one into a car beside the ramp's end unless the
     path crosses it; the pooled map is what the expert's brake-or-go decision depends on
     (0: the paper's E_a).
+
+    ``node_feature`` (beyond the paper) adds the C features of F_b at the node's own present
+    position to each of its candidates: the first waypoint lies 0.5 s ahead (~10 m at highway
+    speed), so without them E_a never sees the cells whose features carry the actor's motion,
+    and cannot correct a detection's state (``inmp.model.node_noise``).
     """
 
     def __init__(
@@ -62,6 +67,7 @@ class UnaryEnergy(nn.Module):
         speed_scale: float = 20.0,
         context: int = 0,
         context_pool: int = 4,
+        node_feature: bool = False,
     ) -> None:
         super().__init__()
         if context < 0 or context_pool < 1:
@@ -82,9 +88,13 @@ class UnaryEnergy(nn.Module):
         )
         self.kinematic, self.dt = bool(kinematic), float(dt)
         self.scales = (lon_scale, lat_scale, yaw_scale, speed_scale)
+        self.node_feature = bool(node_feature)
+        if self.node_feature and not self.kinematic:
+            raise ValueError("UnaryEnergy: model.unary.node_feature needs kinematic=true (the state)")
         per_wp = bev_ch + 6 + (3 if self.kinematic else 0)
+        n_in = F * per_wp + 1 + (1 if self.kinematic else 0) + context
         self.mlp = nn.Sequential(
-            nn.Linear(F * per_wp + 1 + (1 if self.kinematic else 0) + context, hidden),
+            nn.Linear(n_in + (bev_ch if self.node_feature else 0), hidden),
             nn.ReLU(inplace=True),
             nn.Linear(hidden, hidden),
             nn.ReLU(inplace=True),
@@ -120,6 +130,9 @@ class UnaryEnergy(nn.Module):
         ego[:, 0] = 1.0
         if self.context is not None:
             extra.append(self.context(F_b)[:, None, None].expand(B, V, K, -1))
+        if self.node_feature:
+            here = sample_bev(F_b, self.grid, state[..., :2])  # [B, V, C]
+            extra.append(here[:, :, None].expand(B, V, K, -1))
         return self.mlp(torch.cat([x, ego, *extra], -1)).squeeze(-1)
 
     def _kinematic(
