@@ -89,8 +89,6 @@ class UnaryEnergy(nn.Module):
         self.kinematic, self.dt = bool(kinematic), float(dt)
         self.scales = (lon_scale, lat_scale, yaw_scale, speed_scale)
         self.node_feature = bool(node_feature)
-        if self.node_feature and not self.kinematic:
-            raise ValueError("UnaryEnergy: model.unary.node_feature needs kinematic=true (the state)")
         per_wp = bev_ch + 6 + (3 if self.kinematic else 0)
         n_in = F * per_wp + 1 + (1 if self.kinematic else 0) + context
         self.mlp = nn.Sequential(
@@ -131,6 +129,8 @@ class UnaryEnergy(nn.Module):
         if self.context is not None:
             extra.append(self.context(F_b)[:, None, None].expand(B, V, K, -1))
         if self.node_feature:
+            if state is None or state.shape != (B, V, 4):
+                raise ValueError("UnaryEnergy(node_feature=True) needs the node state [B, V, 4]")
             here = sample_bev(F_b, self.grid, state[..., :2])  # [B, V, C]
             extra.append(here[:, :, None].expand(B, V, K, -1))
         return self.mlp(torch.cat([x, ego, *extra], -1)).squeeze(-1)
