@@ -101,12 +101,17 @@ def test_training_nodes_are_noised_and_validation_nodes_are_not(tmp_path):
     with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
         cfg = compose(
             config_name="train",
-            overrides=["data=synthetic_tiny", "model=tiny", "experiment=inmp_t"],
+            overrides=[
+                "data=synthetic_tiny",
+                "model=tiny",
+                "experiment=inmp_t",
+                "loss.node_noise=[0.9,0.2,0.04,1.2]",
+                "loss.node_noise_prob=0.5",
+            ],
         )
     with open_dict(cfg):
         cfg.paths = {"root_dir": str(tmp_path), "output_dir": str(tmp_path), "cache_dir": "c"}
     c = OmegaConf.to_container(cfg, resolve=True)
-    assert c["loss"]["node_noise_prob"] > 0
     module = modules.TeacherModule(c)
     m = c["model"]
     batch = random_batch(2, m["bev"]["image_size"], _grid(m).shape, flow=True).validate()

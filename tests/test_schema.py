@@ -160,8 +160,6 @@ def test_old_layout_configs_upgrade_to_todays_files(case):
     name = overrides.get("model", "cpu")
     use_flow = overrides.get("experiment") == "inmp_t"
     want = group_config("model", name, {"bev": {"use_flow": use_flow}})
-    assert want["unary"]["node_feature"] is True
-    want = {**want, "unary": {**want["unary"], "node_feature": False}}
     if name == "cpu":
         assert (want["drivable_weight"], want["safety"]["eval_d_safe"]) == (60.0, 2.0)
         assert (want["goal"]["dead_end_cost"], want["goal"]["eval_progress_weight"]) == (8.0, 0.05)

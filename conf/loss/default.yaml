@@ -26,12 +26,14 @@ lambda_depth: 1.0
 # covers (inmp.losses.occupancy); needs model.occupancy_hidden > 0. 0 switches it off.
 lambda_occ: 0.0
 # State noise on the teacher-forced actor nodes (inmp.model.node_noise, beyond the paper): stds
-# [lon m, lat m, yaw rad, speed m/s] in each node's heading frame, fitted to main job U's matched
-# vehicle detections (robust std, 452 val matches at 2 m: 0.87, 0.16, 0.04, 1.03; std of speed
-# 1.17), each actor noised with probability node_noise_prob; the GT future stays the target, so
-# E_a learns to correct a detection's state. [0, 0, 0, 0]: the GT state, as the paper.
-node_noise: [0.9, 0.2, 0.04, 1.2]
-node_noise_prob: 0.5
+# [lon m, lat m, yaw rad, speed m/s] in each node's heading frame, each actor noised with
+# probability node_noise_prob; the GT future stays the target. [0, 0, 0, 0]: the GT state, as
+# the paper. Fitted to main job U's matched vehicle detections ([0.9, 0.2, 0.04, 1.2], prob
+# 0.5) with model.unary.node_feature=true, the teacher (500 steps, whole val split, 361 windows)
+# against U's: matched prediction mode 6.59 -> 7.87 m, mean 5.55 -> 5.52 m; GT actors mode
+# 2.86 -> 4.66 m; plan L2 @4 s 6.03 -> 6.57 m: the marginals flatten, so off (docs/results.md)
+node_noise: [0.0, 0.0, 0.0, 0.0]
+node_noise_prob: 0.0
 # detection details
 # L_OC: focal (RetinaNet, every anchor) | hard_negative (SSD mining, neg_pos_ratio negatives per
 # positive). With mining the easy background is never in the loss and drifts: after the 700-step

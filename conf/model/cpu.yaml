@@ -64,7 +64,7 @@ sampler:                # §3.3: inmp.model.sampler.TrajectorySampler
     accel_range: [-5.0, 3.0]
     keep_speed_prob: 0.1
     max_lat_accel: 1.0
-unary: {hidden: 64, rel_scale: 20.0, kinematic: true, lon_scale: 5.0, lat_scale: 2.0, yaw_scale: 0.2, speed_scale: 20.0, context: 0, context_pool: 4, node_feature: true}   # E_a (context, node_feature: beyond the paper, inmp.model.energy.UnaryEnergy)
+unary: {hidden: 64, rel_scale: 20.0, kinematic: true, lon_scale: 5.0, lat_scale: 2.0, yaw_scale: 0.2, speed_scale: 20.0, context: 0, context_pool: 4, node_feature: false}   # E_a (context, node_feature: beyond the paper, inmp.model.energy.UnaryEnergy)
 # E_s; eval_*: its margins in eval mode (inmp.model.energy.SafetyEnergy, beyond the paper;
 # null: d_safe). Main job F's weights, learned perception, 200 paired closed-loop episodes (seeds
 # 30000-34000, 5 x 40): eval_d_safe = eval_d_actors = 2 with drivable_weight 10 -> collisions

@@ -12,6 +12,11 @@ noise of std ``std = (lon, lat, yaw, speed)`` (lon / lat in the node's own headi
 detector errs) and moves the node's state by it; the GT future stays, so the distance-aware L_P
 targets rank the candidates sampled around the noisy state by how close they come to the truth.
 Node 0 (the SDV, whose state is exact at inference too) and the nodes' sizes are never changed.
+
+Off by default (``loss.node_noise`` zeros): with U's fitted stds at probability 0.5 and E_a's
+node features (``model.unary.node_feature``), the teacher's mean predictions stayed where they
+were and its most likely candidates moved away (GT actors 2.86 -> 4.66 m on the whole val
+split): E_a learned to hedge over the state, which flattens the marginals (docs/results.md).
 """
 
 from __future__ import annotations
