@@ -90,27 +90,15 @@ def test_a_bad_noise_config_is_one_error_naming_the_field(noise, prob, msg):
 
 
 def test_training_nodes_are_noised_and_validation_nodes_are_not(tmp_path):
-    from hydra import compose, initialize_config_dir
-    from omegaconf import OmegaConf, open_dict
+    from omegaconf import OmegaConf
 
-    from inmp.jobs.config import conf_dir
     from inmp.lit import modules
+    from tests.helpers.compose import compose
     from tests.helpers.fakes import random_batch
     from tests.test_inmp_net import _grid
 
-    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
-        cfg = compose(
-            config_name="train",
-            overrides=[
-                "data=synthetic_tiny",
-                "model=tiny",
-                "experiment=inmp_t",
-                "loss.node_noise=[0.9,0.2,0.04,1.2]",
-                "loss.node_noise_prob=0.5",
-            ],
-        )
-    with open_dict(cfg):
-        cfg.paths = {"root_dir": str(tmp_path), "output_dir": str(tmp_path), "cache_dir": "c"}
+    noise = ["loss.node_noise=[0.9,0.2,0.04,1.2]", "loss.node_noise_prob=0.5"]
+    cfg = compose(["data=synthetic_tiny", "model=tiny", "experiment=inmp_t", *noise], tmp_path)
     c = OmegaConf.to_container(cfg, resolve=True)
     module = modules.TeacherModule(c)
     m = c["model"]
