@@ -49,7 +49,8 @@ class UnaryEnergy(nn.Module):
     ``node_feature`` (beyond the paper) adds the C features of F_b at the node's own present
     position to each of its candidates: the first waypoint lies 0.5 s ahead (~10 m at highway
     speed), so without them E_a never sees the cells whose features carry the actor's motion,
-    and cannot correct a detection's state (``inmp.model.node_noise``).
+    and cannot correct a detection's state (``inmp.model.node_noise``). Off in every preset:
+    with the node noise it flattened the marginals (docs/results.md).
     """
 
     def __init__(
