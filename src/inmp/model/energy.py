@@ -91,9 +91,9 @@ class UnaryEnergy(nn.Module):
         self.scales = (lon_scale, lat_scale, yaw_scale, speed_scale)
         self.node_feature = bool(node_feature)
         per_wp = bev_ch + 6 + (3 if self.kinematic else 0)
-        n_in = F * per_wp + 1 + (1 if self.kinematic else 0) + context
+        extra = (1 if self.kinematic else 0) + context + (bev_ch if self.node_feature else 0)
         self.mlp = nn.Sequential(
-            nn.Linear(n_in + (bev_ch if self.node_feature else 0), hidden),
+            nn.Linear(F * per_wp + 1 + extra, hidden),
             nn.ReLU(inplace=True),
             nn.Linear(hidden, hidden),
             nn.ReLU(inplace=True),
