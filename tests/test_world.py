@@ -218,12 +218,19 @@ def test_route_lanes_leave_the_lane_change_open():
     # the target lane: y = -4 from m0 to the road's end
     assert main[0, 0] == pytest.approx(m0) and np.allclose(main[:, 1], -4.0)
     assert main[:, 0].max() == pytest.approx(450.0)
-    # highway: each lane of the plan, all but the last up to target_x
+    # highway: each lane of the plan, the last in full; lane 2 (two changes to go) ends
+    # route_stagger m before lane 1, which ends at target_x
     h = World(WorldConfig(scenario="highway", lanes=3, route_lanes=True, **EMPTY), seed=0)
     assert len(h.planner_route) == 3
     assert np.allclose(h.planner_route[:, 0, 1], [-8.0, -4.0, 0.0])
-    assert h.planner_route[0, :, 0].max() == pytest.approx(h.cfg.target_x)
-    assert h.planner_route[2, :, 0].max() == pytest.approx(450.0)
+    ends = [lane[:, 0].max() for lane in h.planner_route]
+    assert ends == pytest.approx([h.cfg.target_x - h.cfg.route_stagger, h.cfg.target_x, 450.0])
+    assert h.cfg.route_stagger == 80.0
+    cfg = WorldConfig(scenario="highway", lanes=3, route_lanes=True, route_stagger=0.0, **EMPTY)
+    ends = [lane[:, 0].max() for lane in World(cfg, seed=0).planner_route]
+    assert ends == pytest.approx([cfg.target_x, cfg.target_x, 450.0])
+    with pytest.raises(ValueError, match="route_stagger"):
+        WorldConfig(route_stagger=-1.0)
     ep = run_episode(WorldConfig(route_lanes=True, duration_s=0.3, **EMPTY), 0, LaneKeepingPolicy)
     assert ep.route.shape == w.planner_route.shape
 

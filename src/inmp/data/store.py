@@ -33,8 +33,9 @@ from inmp.world.types import Episode, Lane, RoadGeometry
 
 log = logging.getLogger(__name__)
 
-FORMAT_VERSION = 4  # 2: merge route follows the ramp, stateless DIS flow; 3: late cut-in reactions;
-#                    4: cooperative cars yield only to a committing merger
+FORMAT_VERSION = 5  # 2: merge route follows the ramp, stateless DIS flow; 3: late cut-in reactions;
+#                    4: cooperative cars yield only to a committing merger;
+#                    5: highway route lanes end route_stagger m apart
 FRAME_HZ = 2.0  # camera frames and HD maps are stored at 2 Hz (the paper's 0.5 s steps)
 
 

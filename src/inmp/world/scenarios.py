@@ -71,7 +71,8 @@ class Layout:
     route: the ego's intended path, one polyline that changes lanes at a fixed place.
     route_lanes: the lanes the route allows, one centreline each (merge: the ramp to its end and
         the target lane from the change window on; highway: each lane of ``plan``, the last in
-        full, the others up to the change window's end): when to change lanes is left open.
+        full, the others up to the change window's end, or ``route_stagger`` m apart before it):
+        when to change lanes is left open.
     """
 
     road: RoadGeometry
@@ -157,7 +158,11 @@ def build_layout(cfg) -> Layout:
             (cfg.ego_start_x, -ego_lane * w, 0.0),
             None,
             sidewalks,
-            [_upto(paths[p].points, cfg.target_x) for p in plan[:-1]] + [paths[plan[-1]].points],
+            [
+                _upto(paths[p].points, cfg.target_x - (len(plan) - 2 - k) * cfg.route_stagger)
+                for k, p in enumerate(plan[:-1])
+            ]
+            + [paths[plan[-1]].points],
         )
 
     m0 = cfg.merge_start

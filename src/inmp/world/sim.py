@@ -61,6 +61,12 @@ class WorldConfig:
     # what the planner gets as its route (Episode.route): false, the path that changes lanes at
     # a fixed place (Layout.route); true, every lane the route allows (Layout.route_lanes)
     route_lanes: bool = False
+    # highway with route_lanes: each lane of the plan before the target lane ends route_stagger
+    # m before the next one's end (the last before it at target_x), as lane-level navigation
+    # says "be in lane 1 by x". 0: all end at target_x, where E_g's dead-end cost then asks for
+    # every remaining change at once: U timed out in 22 of 40 three-lane episodes (37.5 % SR),
+    # with 80 m on the same weights and seeds 92.5 % (docs/results.md)
+    route_stagger: float = 80.0
 
     def __post_init__(self):
         if self.scenario not in SCENARIOS:
@@ -70,6 +76,10 @@ class WorldConfig:
             )
         if self.lanes < 1:
             raise ValueError(f"WorldConfig.lanes={self.lanes} must be >= 1")
+        if self.route_stagger < 0:
+            raise ValueError(
+                f"WorldConfig.route_stagger={self.route_stagger} must be >= 0 (m; 0: none)"
+            )
         if self.scenario == "highway":
             for name in ("target_lane", "ego_lane"):
                 val = getattr(self, name)
