@@ -36,8 +36,12 @@ synthetic:
   worlds:
     - {scenario: merge, route_lanes: true}
     - {scenario: merge, vehicles: 28, cooperative_prob: 0.3, route_lanes: true}
+    # denser than any evaluation default: trained on 28-car worlds only, U's detector broke at
+    # 32 cars (held out: 25.0 % SR, 62.5 % collisions; GT perception 87.5 %); with this world
+    # main job W 77.5 % / 17.5 % there (docs/results.md)
+    - {scenario: merge, vehicles: 36, route_lanes: true}
     - {scenario: highway, lanes: 3, target_lane: 0, route_lanes: true}
-  world_weights: [0.4, 0.3, 0.3]
+  world_weights: [0.3, 0.2, 0.2, 0.3]
   weathers: [clear_day, rain_day, clear_sunset, rain_sunset]
   codec: jpg                    # jpg (small) | png (lossless)
   jpeg_quality: 90
