@@ -231,6 +231,14 @@ def test_route_lanes_leave_the_lane_change_open():
     assert ends == pytest.approx([cfg.target_x, cfg.target_x, 450.0])
     with pytest.raises(ValueError, match="route_stagger"):
         WorldConfig(route_stagger=-1.0)
+    # five lanes: four changes, lane ends 80 m apart from x = 60 (ahead of the start at 30);
+    # at 100 m the first would end at x = 0, behind the ego: one error naming the fix
+    cfg = WorldConfig(scenario="highway", lanes=5, route_lanes=True, **EMPTY)
+    ends = [lane[:, 0].max() for lane in World(cfg, seed=0).planner_route]
+    assert ends == pytest.approx([60.0, 140.0, 220.0, 300.0, 450.0])
+    with pytest.raises(ValueError, match="stagger=100.0 .* x=0.*below 90"):
+        WorldConfig(scenario="highway", lanes=5, route_lanes=True, route_stagger=100.0)
+    WorldConfig(scenario="highway", lanes=5, route_stagger=100.0)  # no route lanes, no check
     ep = run_episode(WorldConfig(route_lanes=True, duration_s=0.3, **EMPTY), 0, LaneKeepingPolicy)
     assert ep.route.shape == w.planner_route.shape
 

@@ -88,6 +88,7 @@ class WorldConfig:
                         f"WorldConfig.{name}={val} must be in [0, {self.lanes - 1}]"
                         f" (lanes={self.lanes})"
                     )
+            self._check_route_stagger()
         elif self.merge_start + self.ramp_length + self.goal_margin >= self.road_length:
             raise ValueError(
                 "WorldConfig.road_length must exceed merge_start + ramp_length + "
@@ -97,6 +98,21 @@ class WorldConfig:
             raise ValueError(
                 f"WorldConfig.route_blend={self.route_blend} must be in (0, ramp_length="
                 f"{self.ramp_length}]: the route's lane change has to end on the ramp"
+            )
+
+    def _check_route_stagger(self) -> None:
+        """The first lane of a staggered highway route must end ahead of the ego's start."""
+        if not self.route_lanes:
+            return
+        ego_lane = self.lanes - 1 if self.ego_lane is None else self.ego_lane
+        changes = abs(self.target_lane - ego_lane)
+        first_end = self.target_x - max(changes - 1, 0) * self.route_stagger
+        if changes > 1 and first_end <= self.ego_start_x:
+            raise ValueError(
+                f"WorldConfig.route_stagger={self.route_stagger} puts the end of the route's "
+                f"first lane at x={first_end:g}, behind ego_start_x={self.ego_start_x:g} "
+                f"({changes} lane changes): lower route_stagger below "
+                f"{(self.target_x - self.ego_start_x) / (changes - 1):g} or raise target_x"
             )
 
     @classmethod
