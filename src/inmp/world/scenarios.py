@@ -137,7 +137,7 @@ def build_layout(cfg) -> Layout:
             )
             for i in range(n)
         ]
-        ego_lane = n - 1 if cfg.ego_lane is None else cfg.ego_lane
+        ego_lane = cfg.start_lane()
         step = 1 if cfg.target_lane > ego_lane else -1
         plan = [f"main/{i}" for i in range(ego_lane, cfg.target_lane + step, step)]
         right = np.array([[0.0, right_main], [length, right_main]])
@@ -158,10 +158,7 @@ def build_layout(cfg) -> Layout:
             (cfg.ego_start_x, -ego_lane * w, 0.0),
             None,
             sidewalks,
-            [
-                _upto(paths[p].points, cfg.target_x - (len(plan) - 2 - k) * cfg.route_stagger)
-                for k, p in enumerate(plan[:-1])
-            ]
+            [_upto(paths[p].points, x) for p, x in zip(plan[:-1], cfg.route_lane_ends())]
             + [paths[plan[-1]].points],
         )
 

@@ -100,19 +100,25 @@ class WorldConfig:
                 f"{self.ramp_length}]: the route's lane change has to end on the ramp"
             )
 
+    def start_lane(self) -> int:
+        """highway: the ego's start lane (``ego_lane``; None: the rightmost)."""
+        return self.lanes - 1 if self.ego_lane is None else self.ego_lane
+
+    def route_lane_ends(self) -> list[float]:
+        """highway: x where each lane of the plan before the target lane ends (from the start
+        lane on), ``route_stagger`` m apart, the last at ``target_x``."""
+        changes = abs(self.target_lane - self.start_lane())
+        return [self.target_x - (changes - 1 - k) * self.route_stagger for k in range(changes)]
+
     def _check_route_stagger(self) -> None:
         """The first lane of a staggered highway route must end ahead of the ego's start."""
-        if not self.route_lanes:
-            return
-        ego_lane = self.lanes - 1 if self.ego_lane is None else self.ego_lane
-        changes = abs(self.target_lane - ego_lane)
-        first_end = self.target_x - max(changes - 1, 0) * self.route_stagger
-        if changes > 1 and first_end <= self.ego_start_x:
+        ends = self.route_lane_ends() if self.route_lanes else []
+        if len(ends) > 1 and ends[0] <= self.ego_start_x:
             raise ValueError(
                 f"WorldConfig.route_stagger={self.route_stagger} puts the end of the route's "
-                f"first lane at x={first_end:g}, behind ego_start_x={self.ego_start_x:g} "
-                f"({changes} lane changes): lower route_stagger below "
-                f"{(self.target_x - self.ego_start_x) / (changes - 1):g} or raise target_x"
+                f"first lane at x={ends[0]:g}, behind ego_start_x={self.ego_start_x:g} "
+                f"({len(ends)} lane changes): lower route_stagger below "
+                f"{(self.target_x - self.ego_start_x) / (len(ends) - 1):g} or raise target_x"
             )
 
     @classmethod
