@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -10,6 +11,7 @@ import pytest
 from inmp.closed_loop.compare import check_same_episodes, closed_loop_metrics, paired_result
 from inmp.closed_loop.modes import output_suffix
 from inmp.metrics import MetricInputError, mcnemar_exact, paired_bootstrap_diff, wilson_interval
+from inmp.report.paired import load_episodes, main, pair_episodes
 
 
 def test_mcnemar_exact_p_values_by_hand():
@@ -150,3 +152,63 @@ def test_output_suffix_keeps_every_mode_apart():
         output_suffix("lidar")
     with pytest.raises(ValueError, match="planner_mode='fni' must be null"):
         output_suffix("learned", "fni")
+
+
+def _record(path, episodes, status="completed", **extra):
+    rec = {
+        "status": status,
+        "error": None,
+        "ckpt": "w.ckpt",
+        "perception": "learned",
+        "planner_mode": "interactive",
+        "config": {"inference": {"progress_weight": 0.1}},
+        "episodes": episodes,
+        **extra,
+    }
+    path.write_text(json.dumps(rec))
+    return str(path)
+
+
+def test_two_records_pair_by_world_and_seed_whatever_their_order(tmp_path, capsys):
+    # A: seeds 0-5 succeed except 4, 5; B (other order, two files): only 0, 1 and 5 succeed
+    a_ok = {0: True, 1: True, 2: True, 3: True, 4: False, 5: False}
+    b_ok = {0: True, 1: True, 2: False, 3: False, 4: False, 5: True}
+    a = _record(tmp_path / "a.json", [_episode(s, a_ok[s]) for s in range(6)])
+    b1 = _record(tmp_path / "b1.json", [_episode(s, b_ok[s]) for s in (5, 3, 1)])
+    b2 = _record(tmp_path / "b2.json", [_episode(s, b_ok[s], s == 2) for s in (4, 2, 0)])
+    res = main([a, f"{b1},{b2}", "--labels", "wp01", "wp005", "--json", str(tmp_path / "o")])
+    p = res["paired"]
+    assert p["seeds"] == list(range(6)) and p["success_B"] == [1, 1, 0, 0, 0, 1]
+    # only A: seeds 2, 3; only B: seed 5 -> p = 2 (C(3,0) + C(3,1)) / 8 = 1
+    assert (p["b"], p["c"], p["both"], p["neither"]) == (2, 1, 2, 1)
+    assert p["p_value"] == pytest.approx(1.0) and p["SR_diff"] == pytest.approx(1 / 6)
+    assert res["arms"]["wp01"]["SR"] == pytest.approx(4 / 6)
+    assert res["arms"]["wp005"]["collision_rate"] == pytest.approx(1 / 6)
+    out = capsys.readouterr().out
+    assert "only wp01 2, only wp005 1" in out and "p = 1.0000" in out
+    assert json.loads((tmp_path / "o").read_text())["paired"]["b"] == 2
+    # the same seed in another world is another episode
+    hw = [dict(_episode(s, True), world={"scenario": "highway"}) for s in range(6)]
+    res = pair_episodes([_episode(s, a_ok[s]) for s in range(6)] + hw, hw, common=True)
+    assert res["n_left_out"] == {"A": 6, "B": 0} and res["paired"]["both"] == 6
+
+
+def test_pairing_two_records_refuses_what_it_cannot_pair(tmp_path):
+    eps = [_episode(s, True) for s in range(4)]
+    with pytest.raises(ValueError, match="1 only in A .* --common"):
+        pair_episodes(eps, eps[:3])
+    assert pair_episodes(eps, eps[:3], common=True)["paired"]["n"] == 3
+    with pytest.raises(ValueError, match="share no episode"):
+        pair_episodes(eps[:2], eps[2:], common=True)
+    with pytest.raises(ValueError, match="side B holds seed 1 .* twice"):
+        pair_episodes(eps, eps + eps[1:2])
+    failed = _record(tmp_path / "f.json", [], status="failed", error="boom")
+    with pytest.raises(ValueError, match="status 'failed' \\(boom\\)"):
+        load_episodes([failed])
+    paired = _record(tmp_path / "p.json", eps, arms={"interactive": {}})
+    with pytest.raises(ValueError, match="already a paired record"):
+        load_episodes([paired])
+    with pytest.raises(ValueError, match="not a readable"):
+        load_episodes([tmp_path / "missing.json"])
+    with pytest.raises(SystemExit):
+        main([paired, paired])

@@ -6,6 +6,8 @@
   the intervals of ``inmp.report.stats``,
 - ``inmp.report.figures``: matplotlib Figures and RGB arrays of samples, plans, episodes and
   table columns,
+- ``inmp.report.paired``: two closed-loop evaluation records paired episode by episode
+  (``python -m inmp.report.paired A.json B.json``),
 - ``inmp.report.notebook``: the checkpoints, modules, batches and videos of a results dir that
   the qualitative notebook draws.
 
