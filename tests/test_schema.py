@@ -162,7 +162,7 @@ def test_old_layout_configs_upgrade_to_todays_files(case):
     want = group_config("model", name, {"bev": {"use_flow": use_flow}})
     if name == "cpu":
         assert (want["drivable_weight"], want["safety"]["eval_d_safe"]) == (60.0, 2.0)
-        assert (want["goal"]["dead_end_cost"], want["goal"]["eval_progress_weight"]) == (8.0, 0.05)
+        assert (want["goal"]["dead_end_cost"], want["goal"]["eval_progress_weight"]) == (8.0, 0.1)
         unset = {"eval_d_safe": None, "eval_d_lon": None, "eval_d_actors": None}
         want = {
             **want,
