@@ -132,7 +132,7 @@ def test_build_net_builds_what_the_yaml_says():
     m = group_config("model", "cpu", {"sampler": {"num_candidates": 7}})
     net = build_net(m, group_config("planner", "non_interactive"))
     assert net.sampler.K == 7 and net.sampler.F == 8 and net.sampler.stratified
-    assert net.sampler.ego is not None and net.sampler.ego.accel_range == [-5.0, 3.0]
+    assert net.sampler.ego is not None and net.sampler.ego.accel_range == [-4.0, 2.0]
     assert net.bev_cfg.grid.shape == (64, 64) and net.bev_cfg.depth == (2.0, 34.0, 1.0)
     assert net.anchor_cfg.vel_scale == 10.0 and net.anchor_cfg.sizes[1][2] == pytest.approx(
         1.5708, abs=1e-4
@@ -169,6 +169,11 @@ def test_old_layout_configs_upgrade_to_todays_files(case):
             "drivable_weight": 0.0,
             "safety": {**want["safety"], **unset},
             "goal": {**want["goal"], "dead_end_cost": 0.0, "eval_progress_weight": 0.0},
+            # the SDV's prior changed after these configs were written: they keep their own
+            "sampler": {
+                **want["sampler"],
+                "ego": {**want["sampler"]["ego"], "accel_range": [-5.0, 3.0]},
+            },
         }
     assert upgrade_model(old["model"]) == want
     planner = overrides.get("planner", "interactive")

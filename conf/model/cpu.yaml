@@ -60,8 +60,12 @@ sampler:                # §3.3: inmp.model.sampler.TrajectorySampler
   ped_max_speed: 3.0
   substeps: 10
   stratified: true          # Latin hypercube over a node's candidates
-  ego:                      # node 0's overrides of the fields above
-    accel_range: [-5.0, 3.0]
+  # node 0's overrides of the fields above. accel_range [-5, 3] -> [-4, 2] (the SDV rarely
+  # accelerates harder than 2 m/s^2): best candidate L2 @4 s 1.47 -> 1.38 m, plan L2 5.69 ->
+  # 5.34 m (one run each, main jobs Y / Z), closed loop unchanged (Z vs Y, seeds 30000-30039 +
+  # 46000-46039, n = 80: 96.3 vs 96.3 %, 3 / 3, p = 1.0; collisions 1 vs 3)
+  ego:
+    accel_range: [-4.0, 2.0]
     keep_speed_prob: 0.1
     max_lat_accel: 1.0
 unary: {hidden: 64, rel_scale: 20.0, kinematic: true, lon_scale: 5.0, lat_scale: 2.0, yaw_scale: 0.2, speed_scale: 20.0, context: 0, context_pool: 4, node_feature: false}   # E_a (context, node_feature: beyond the paper, inmp.model.energy.UnaryEnergy)
