@@ -102,9 +102,10 @@ eval_goal_weight: 3.0
 # 30000-30039 + 31000-31039, n = 80 paired): SR 75.0 -> 86.2 % (b 4, c 13, McNemar p 0.049),
 # timeouts 13 -> 0. 0.05 -> 0.1 on the density-mix weights (main jobs X and Y, default merge,
 # seeds 35000-35029, 40000-40039, 30000-30039, 46000-46039, n = 150 paired): only 0.1 finished
-# 22, only 0.05 7 (p 0.008), timeouts 17 -> 2, collisions 10 -> 8, off road 0 -> 2; at 32 cars
-# (Y, 47000-47039) no gain (6 / 7, p 1.0; off road 0 -> 3); open-loop plan L2 @4 s 5.35 -> 5.69
-# m (Y). 0.15 cuts the ramp's bend (docs/results.md)
+# 22, only 0.05 7 (p 0.008), timeouts 17 -> 2, collisions 10 -> 8, off road 0 -> 2. Its cost:
+# denser traffic than the default, 32 cars (47000-47039): Y 50.0 vs 52.5 % (6 / 7, p 1.0), Z
+# 65.0 vs 85.0 % (0 / 8, p 0.008; collisions 8 vs 3, off road 6 vs 1); open-loop plan L2 @4 s
+# 5.35 -> 5.69 m (Y). 0.15 cuts the ramp's bend (docs/results.md)
 goal: {dead_end_length: 60.0, dead_end_cost: 8.0, eval_progress_weight: 0.1}
 # w_r of E_r, the SDV's off-road energy in eval mode (inmp.model.drivable; beyond the paper; 0:
 # off). 60 since the route of lanes: at 10, 39 of 200 closed-loop episodes of main job Q cut the
