@@ -25,7 +25,6 @@ from pathlib import Path
 from inmp.closed_loop.compare import closed_loop_metrics, paired_result
 
 EpisodeKey = tuple[str, int]
-SUMMARY = ("SR", "SR_lo", "SR_hi", "collision_rate", "offroad_rate", "timeout_rate")
 
 
 def load_episodes(paths: list[str | Path]) -> tuple[list[dict], list[dict]]:
