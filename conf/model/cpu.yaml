@@ -111,3 +111,7 @@ goal: {dead_end_length: 60.0, dead_end_cost: 8.0, eval_progress_weight: 0.1}
 # off). 60 since the route of lanes: at 10, 39 of 200 closed-loop episodes of main job Q cut the
 # ramp's bend toward the target lane (SR 68.0 %); at 60, 1 of 120 (SR 83.3 %; docs/results.md)
 drivable_weight: 60.0
+# h and W of E_r (m; inmp.model.drivable): the road on either side of each waypoint, and the
+# route's lanes as the road beyond the 32 m raster (0, 0: the waypoint, inside the raster only)
+drivable_margin: 0.0
+drivable_lane_width: 0.0

@@ -69,3 +69,5 @@ goal_weight: 1.0
 eval_goal_weight: null
 goal: {dead_end_length: 60.0, dead_end_cost: 0.0, eval_progress_weight: 0.0}   # E_g's dead-end cost on a route of lanes and eval-mode progress reward (inmp.model.goal, beyond the paper; 0: none)
 drivable_weight: 0.0       # w_r of E_r, the SDV's off-road energy in eval mode (inmp.model.drivable; beyond the paper)
+drivable_margin: 0.0       # h (m) of E_r: the road must also go on h to either side of each waypoint (0: the waypoint only)
+drivable_lane_width: 0.0   # W (m) of E_r: beyond the raster, the route's lanes +- W / 2 are the road (0: not judged)

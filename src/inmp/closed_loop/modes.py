@@ -27,6 +27,8 @@ INFERENCE_KEYS = (
     "goal_weight",
     "safety_weight",
     "drivable_weight",
+    "drivable_margin",
+    "drivable_lane_width",
     "d_safe",
     "d_lon",
     "d_actors",

@@ -201,6 +201,8 @@ _SERVING_KEYS = (
 EVAL_ONLY_KEYS = (
     "model.eval_goal_weight",
     "model.drivable_weight",
+    "model.drivable_margin",
+    "model.drivable_lane_width",
     "model.safety.eval_d_safe",
     "model.safety.eval_d_lon",
     "model.safety.eval_d_actors",

@@ -85,6 +85,8 @@ _OLD_OPTIM = {"weight_decay": 0.0, "scheduler": "none", "warmup_steps": 0}
 _ADDED = {
     "model": {
         "occupancy_hidden": 0,
+        "drivable_margin": 0.0,
+        "drivable_lane_width": 0.0,
         "bev": {"temporal_frames": "world"},
         "anchors": {"vel_relative": False},
         "unary": {"node_feature": False},

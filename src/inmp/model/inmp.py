@@ -109,7 +109,10 @@ class InmpNet(nn.Module):
     U(tau_hat); goal_weight: init of E_g's learned w_g; eval_goal_weight: the fixed w_g in eval
     mode (None: the learned one); goal: E_g's other keyword arguments (``GoalEnergy``: the
     dead-end cost of a route of lanes); drivable_weight: w_r of E_r, the SDV's off-road energy in
-    eval mode (``inmp.model.drivable``; 0: off, the paper's cost); occupancy_hidden: width of
+    eval mode (``inmp.model.drivable``; 0: off, the paper's cost); drivable_margin: E_r's h, how
+    far to either side of a waypoint the road must go on (m; 0: the waypoint only);
+    drivable_lane_width: E_r's W, the route's lanes stand in for the raster beyond it (m; 0:
+    nothing judged there); occupancy_hidden: width of
     the dense BEV occupancy + velocity head (``inmp.model.occupancy``, beyond the paper; 0:
     none, the paper's network).
     """
@@ -130,6 +133,8 @@ class InmpNet(nn.Module):
         eval_goal_weight: float | None,
         goal: dict,
         drivable_weight: float,
+        drivable_margin: float,
+        drivable_lane_width: float,
         occupancy_hidden: int,
     ) -> None:
         super().__init__()
@@ -144,7 +149,7 @@ class InmpNet(nn.Module):
         self.E_a = UnaryEnergy(bev.bev_channels, bev.grid, sampler.F, dt=sampler.dt, **unary)
         self.E_s = SafetyEnergy(dt=sampler.dt, **safety)
         self.E_g = GoalEnergy(goal_weight, eval_goal_weight, **goal)
-        self.E_r = DrivableEnergy(bev.grid, drivable_weight)
+        self.E_r = DrivableEnergy(bev.grid, drivable_weight, drivable_margin, drivable_lane_width)
         self.max_actors, self.gt_threshold = max_actors, gt_threshold
         self.planner_cfg = dict(planner)
         self.detection_cfg = dict(detection)
@@ -214,6 +219,8 @@ class InmpNet(nn.Module):
         goal_weight: float | None = None,
         safety_weight: float | None = None,
         drivable_weight: float | None = None,
+        drivable_margin: float | None = None,
+        drivable_lane_width: float | None = None,
         d_safe: float | None = None,
         d_lon: float | None = None,
         d_actors: float | None = None,
@@ -223,8 +230,9 @@ class InmpNet(nn.Module):
     ) -> None:
         """Inference knobs that change no weight (None leaves one as it is): the planner's
         yield_prob and safety_weight (``inmp.model.planner``), the detection score threshold,
-        E_g's fixed eval-mode weight, its dead-end cost (L, c) and progress reward w_p, E_r's w_r
-        and E_s's eval-mode margins (the SDV's across and along its heading, the actors')."""
+        E_g's fixed eval-mode weight, its dead-end cost (L, c) and progress reward w_p, E_r's
+        w_r, margin h and lane width W, and E_s's eval-mode margins (the SDV's across and along
+        its heading, the actors')."""
         if yield_prob is not None:
             self.planner_cfg["yield_prob"] = float(yield_prob)
         if score_thresh is not None:
@@ -235,6 +243,10 @@ class InmpNet(nn.Module):
             self.planner_cfg["safety_weight"] = float(safety_weight)
         if drivable_weight is not None:
             self.E_r.set_weight(drivable_weight)
+        if drivable_margin is not None:
+            self.E_r.set_margin(drivable_margin)
+        if drivable_lane_width is not None:
+            self.E_r.set_lane_width(drivable_lane_width)
         self.E_s.set_eval_margin(d_safe, d_lon, d_actors)
         self.E_g.set_dead_end(dead_end_length, dead_end_cost)
         if progress_weight is not None:
@@ -365,7 +377,7 @@ class InmpNet(nn.Module):
         # ego_speed None: the safety violation scales with each SDV candidate's own speed
         E_s = self.E_s(cand, nodes.size, nodes.valid, nodes.cls, None)
         E_g = self.E_g(cand[:, 0], batch.route)
-        E_r = self.E_r(cand[:, 0], batch.hd_map)
+        E_r = self.E_r(cand[:, 0], batch.hd_map, batch.route)
         if E_r is not None:  # the SDV's unary beside E_g (eval mode, w_r > 0)
             E_g = E_g + E_r.to(E_g.dtype)
         cfg = self.planner_cfg if need_choice else {**self.planner_cfg, "mode": "non_interactive"}
