@@ -92,17 +92,27 @@ def test_beyond_the_raster_the_route_lanes_are_the_road():
         offroad_fraction(cand, _road(), GRID, route=lane, lane_width=4.0),
         torch.tensor([[1 / 4, 2 / 4]]),
     )
-    # h = 1 narrows the corridor to |y| <= 1: (40, 1.5) leaves it too; (0.5, 0.5) is in the
-    # raster, whose cells at y = -0.5 and 1.5 are drivable
+    # h = 1 (heading 0): the sides of (40, 1.5) at y = 2.5 leave the corridor too; (0.5, 0.5)
+    # is in the raster, whose cells at y = -0.5 and 1.5 are drivable
     torch.testing.assert_close(
         offroad_fraction(cand, _road(), GRID, margin=1.0, route=lane, lane_width=4.0),
         torch.tensor([[2 / 4, 2 / 4]]),
     )
-    # R lanes: the nearest counts; a second lane along y = 3 puts (20, 3) back on the road
-    two = torch.stack([lane[0], lane[0] + torch.tensor([0.0, 3.0])])[None]
+    # R lanes: the nearest counts; a second lane along y = 4 puts (20, 3) back on the road, and
+    # with h = 1.5 its sides (y = 1.5 and 4.5) lie in one lane each: on the road between lanes
+    two = torch.stack([lane[0], lane[0] + torch.tensor([0.0, 4.0])])[None]
     torch.testing.assert_close(
         offroad_fraction(cand, _road(), GRID, route=two, lane_width=4.0),
         torch.tensor([[1 / 4, 1 / 4]]),
+    )
+    between = _cand([[(20.0, 3.0)] * 4])
+    torch.testing.assert_close(
+        offroad_fraction(between, _road(), GRID, margin=1.5, route=two, lane_width=4.0),
+        torch.tensor([[0.0]]),
+    )
+    torch.testing.assert_close(
+        offroad_fraction(between, _road(), GRID, margin=1.5, route=lane, lane_width=4.0),
+        torch.tensor([[1.0]]),
     )
 
 

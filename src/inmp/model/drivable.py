@@ -8,15 +8,18 @@ with o_t = 1 - D(x_t, y_t) inside the HD-map raster (D its drivable channel, sam
 bilinearly) and m_t = 1 there. The raster covers the grid only (32 m ahead in the cpu preset),
 less than half of a 4 s candidate at speed, so a candidate that runs past the ramp's end
 beyond the grid looked drivable. With a lane width W > 0 (``lane_width``) the route's lanes
-stand in beyond the raster: o_t = 1 where the waypoint lies more than W / 2 - h from every lane
-of the route (the world's own off-road test is the same: the centre in no lane), and m_t = 1
-for every waypoint; W = 0 leaves the waypoints beyond the raster out (the map says nothing).
+stand in beyond the raster: o_t = 1 where the waypoint lies more than W / 2 from every lane of
+the route (the world's own off-road test is the same: the centre in no lane), and m_t = 1 for
+every waypoint; W = 0 leaves the waypoints beyond the raster out (the map says nothing).
 
 A margin h > 0 (``margin``, e.g. the SDV's half width) asks the road to go on h to either side
 of the waypoint's heading: D is the least of the centre's and those two points' values, and
-the lanes' corridor narrows to W / 2 - h; h = 0 tests the centre only. E_r joins E_g on node 0
-in eval mode only (``w_r`` 0, the default, is the paper's cost): the learned E_a sees the map
-through F_b but does not keep the SDV on the road when the route prior is weak.
+beyond the raster each of the three points must lie within W / 2 of some lane (so that a
+candidate between two adjacent lanes stays on the road); h = 0 tests the centre only.
+
+E_r joins E_g on node 0 in eval mode only (``w_r`` 0, the default, is the paper's cost): the
+learned E_a sees the map through F_b but does not keep the SDV on the road when the route
+prior is weak.
 """
 
 from __future__ import annotations
@@ -66,7 +69,9 @@ def offroad_fraction(
     if route is None or lane_width <= 0:
         judged = inside.to(off.dtype)
         return (off * judged).sum(-1) / judged.sum(-1).clamp_min(1)
-    far = route_distance(xy[:, :, 0], route).reshape(B, K, F) > lane_width / 2 - margin
+    S = xy.shape[2]
+    far = route_distance(xy.reshape(B, K * F * S, 2), route) > lane_width / 2
+    far = far.reshape(B, K, F, S).any(-1)
     off = torch.where(inside, off, far.to(off.dtype))
     return off.mean(-1)
 
