@@ -112,6 +112,11 @@ goal: {dead_end_length: 60.0, dead_end_cost: 8.0, eval_progress_weight: 0.1}
 # ramp's bend toward the target lane (SR 68.0 %); at 60, 1 of 120 (SR 83.3 %; docs/results.md)
 drivable_weight: 60.0
 # h and W of E_r (m; inmp.model.drivable): the road on either side of each waypoint, and the
-# route's lanes as the road beyond the 32 m raster (0, 0: the waypoint, inside the raster only)
-drivable_margin: 0.0
+# route's lanes as the road beyond the 32 m raster (0, 0: the waypoint, inside the raster only).
+# h = the SDV's half width (1.9 m / 2): at 0 a candidate that merges at the ramp's very end
+# looked drivable, and w_p 0.1 drove Z off the ramp's end in 6 of 40 episodes at 32 cars; with
+# h 0.95, Z / Y at 32 cars (47000-47039) 85.0 / 52.5 % vs 65.0 / 50.0 % (9 / 1, p 0.021; 7 / 6),
+# the default merge (30000 + 46000, n 80 each) 95.0 / 97.5 vs 96.3 / 96.3 % (2 / 3; 2 / 1);
+# over the 240 only h 0.95 finished 20, only h 0 11 (p 0.15), off road 11 -> 3 (docs/results.md)
+drivable_margin: 0.95
 drivable_lane_width: 0.0
