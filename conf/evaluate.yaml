@@ -38,7 +38,7 @@ inference:
   safety_weight: null  # lambda of inmp.model.planner: E_s in the SDV's cost (1: the paper's)
   drivable_weight: null  # w_r of E_r (inmp.model.drivable), the SDV's off-road energy (0: the paper's cost)
   drivable_margin: null  # h (m) of E_r: the road must also go on h to either side of each waypoint (0: the waypoint only)
-  drivable_lane_width: null  # W (m) of E_r: beyond the raster, off road = farther than W / 2 - h from the route's lanes (0: not judged)
+  drivable_lane_width: null  # W (m) of E_r: beyond the raster, off road = the centre or a side farther than W / 2 from every lane of the route (0: not judged)
   d_safe: null         # E_s's margin for the SDV in eval mode (model.safety.eval_d_safe)
   d_lon: null          # E_s's margin along the SDV's heading in eval mode (model.safety.eval_d_lon)
   d_actors: null       # E_s's margin between actors in eval mode (model.safety.eval_d_actors)

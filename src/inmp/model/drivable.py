@@ -29,17 +29,13 @@ import torch.nn.functional as Fn
 from torch import nn
 
 from inmp.core.grid import BevGrid
-from inmp.model.goal import polyline_projection
+from inmp.model.goal import lane_projections
 
 
 def route_distance(xy: torch.Tensor, route: torch.Tensor) -> torch.Tensor:
     """xy [B, N, 2], route [B, P, 2] or [B, R, P, 2] (every point valid; padding repeats the
     last one) -> [B, N]: each point's distance to the nearest lane of the route."""
-    lanes = route if route.dim() == 4 else route[:, None]
-    valid = torch.ones(lanes.shape[:3], dtype=torch.bool, device=lanes.device)
-    lanes = lanes.to(xy.dtype)
-    d = [polyline_projection(xy, lanes[:, r], valid[:, r])[0] for r in range(lanes.shape[1])]
-    return torch.stack(d, 1).amin(1)
+    return lane_projections(xy, route, where="E_r")[0].amin(1)
 
 
 def offroad_fraction(

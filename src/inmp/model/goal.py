@@ -78,6 +78,36 @@ def polyline_projection(
     return torch.minimum(d_s, d_p), torch.where(d_s <= d_p, s_s, s_p), seg_len.sum(-1)
 
 
+def lane_projections(
+    pts: torch.Tensor,
+    route: torch.Tensor,
+    route_valid: torch.Tensor | None = None,
+    where: str = "lane_projections",
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``polyline_projection`` of pts [B, N, 2] on each lane of a route [B, P, 2] or [B, R, P, 2]
+    (route_valid [B, P] / [B, R, P] bool, default all valid) -> distance [B, R, N], arc length s
+    [B, R, N] and each lane's length S [B, R]. One ValueError naming ``where`` for a bad shape."""
+    B = pts.shape[0]
+    if route.dim() not in (3, 4) or route.shape[0] != B or route.shape[-1] != 2:
+        raise ValueError(
+            f"{where}: route must be [B, P, 2] or [B, R, P, 2] with B={B}, got {tuple(route.shape)}"
+        )
+    lanes = route if route.dim() == 4 else route[:, None]
+    R, P = lanes.shape[1:3]
+    if route_valid is None:
+        route_valid = torch.ones(B, R, P, dtype=torch.bool, device=route.device)
+    valid = route_valid if route_valid.dim() == 3 else route_valid[:, None]
+    if valid.shape != (B, R, P):
+        raise ValueError(
+            f"{where}: route_valid must be {tuple(route.shape[:-1])}, got "
+            f"{tuple(route_valid.shape)}"
+        )
+    lanes = lanes.to(pts.dtype)
+    proj = [polyline_projection(pts, lanes[:, r], valid[:, r]) for r in range(R)]
+    d, s, S = (torch.stack([p[i] for p in proj], 1) for i in range(3))
+    return d, s, S
+
+
 def goal_energy(
     ego_cand: torch.Tensor,
     route: torch.Tensor,
@@ -94,29 +124,11 @@ def goal_energy(
     E_g = 0.
     """
     B, K, F = ego_cand.shape[:3]
-    if route.dim() not in (3, 4) or route.shape[0] != B or route.shape[-1] != 2:
-        raise ValueError(
-            f"goal_energy: route must be [B, P, 2] or [B, R, P, 2] with B={B}, got "
-            f"{tuple(route.shape)}"
-        )
-    lanes = route if route.dim() == 4 else route[:, None]
-    R, P = lanes.shape[1:3]
-    if route_valid is None:
-        route_valid = torch.ones(B, R, P, dtype=torch.bool, device=route.device)
-    valid = route_valid if route_valid.dim() == 3 else route_valid[:, None]
-    if valid.shape != (B, R, P):
-        raise ValueError(
-            f"goal_energy: route_valid must be {tuple(route.shape[:-1])}, got "
-            f"{tuple(route_valid.shape)}"
-        )
     pts = ego_cand[..., :2].reshape(B, K * F, 2)
-    lanes = lanes.to(pts.dtype)
-    proj = [polyline_projection(pts, lanes[:, r], valid[:, r]) for r in range(R)]
-    d = torch.stack([p[0] for p in proj], 1)  # [B, R, K*F]
+    d, s, S = lane_projections(pts, route, route_valid, "goal_energy")
+    R = d.shape[1]
     if dead_end is not None and dead_end[1] > 0 and R > 1:
         L, c = dead_end
-        s = torch.stack([p[1] for p in proj], 1)
-        S = torch.stack([p[2] for p in proj], 1)  # [B, R]
         dead = S < S.amax(1, keepdim=True) - DEAD_END_TOL
         into = ((s - (S - L)[..., None]) / L).clamp(0.0, 1.0)
         d = d + c * into * dead[..., None]
