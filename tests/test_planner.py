@@ -236,6 +236,33 @@ def test_planning_loss_ignores_candidates_in_U():
     )
 
 
+def test_ego_weight_counts_the_sdv_node_as_that_many_actors():
+    # Two samples, three nodes; node terms by hand: H = -log p(target). Sample 0 has every node,
+    # sample 1 lacks node 2. Pair marginals are zero off the GT pair (their term is unchanged).
+    B, V, K = 2, 3, 4
+    tgt = torch.tensor([[0, 1, 2], [3, 0, 1]])
+    valid = torch.tensor([[True, True, True], [True, True, False]])
+    p_gt = torch.tensor([[0.5, 0.25, 0.125], [0.2, 0.4, 0.9]], dtype=torch.float64)
+    m = torch.zeros(B, V, K, dtype=torch.float64)
+    m.scatter_(-1, tgt[..., None], p_gt[..., None])
+    m = m + (1 - m.sum(-1, keepdim=True)) / (K - 1) * (1 - torch.nn.functional.one_hot(tgt, K))
+    _, pm = one_hot_marginals(tgt, K)
+    H = -p_gt.log()
+    for w in (1.0, 3.0, 0.5):
+        node = (w * (H[0, 0] + H[1, 0]) + H[0, 1] + H[0, 2] + H[1, 1]) / (2 * w + 3)
+        got = planning_loss(m, pm, valid, tgt, ego_weight=w).item()
+        assert got == pytest.approx(node.item(), rel=1e-9)
+        per = planning_loss(m, pm, valid, tgt, reduction="none", ego_weight=w)
+        want = [(w * H[0, 0] + H[0, 1] + H[0, 2]) / (w + 2), (w * H[1, 0] + H[1, 1]) / (w + 1)]
+        assert per.tolist() == pytest.approx([x.item() for x in want], rel=1e-9)
+    # the soft form weighs the same way (one-hot targets: the same cross-entropies)
+    q, qp = one_hot_marginals(tgt, K)
+    got = soft_planning_loss(m, pm, q, qp, valid, ego_weight=3.0).item()
+    assert got == pytest.approx(planning_loss(m, pm, valid, tgt, ego_weight=3.0).item(), rel=1e-9)
+    with pytest.raises(ValueError, match="p_ego_weight"):
+        planning_loss(m, pm, valid, tgt, ego_weight=0.0)
+
+
 def test_soft_planning_loss_is_minimal_at_the_teacher():
     B, V, K = 1, 3, 4
     E_a, P, _ = random_energies(B, V, K, 1)

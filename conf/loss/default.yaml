@@ -17,6 +17,9 @@ lambda_df: 1.0
 # softmax(-D(tau, tau_hat) / p_temperature) over all candidates, teaches ranking the sampled ones)
 p_target: soft
 p_temperature: 0.5       # [m] (1.0: the SDV target spreads over ~18 of 64 candidates)
+# the SDV's node term of L_P counts as this many actors' (1: the paper's plain mean over up to
+# 1 + N = 9 nodes, so the plan gets a ninth of the node loss; inmp.losses.planning)
+p_ego_weight: 1.0
 # L_DEPTH (beyond the paper, BEVDepth): cross-entropy of the t0 lift's depth distribution
 # against the depth where each camera ray first hits the ground or a GT box (0 switches it off).
 # INMP-S-ND, 300 steps, seed 0, 48 val windows: vehicle AP@2m 0.028 -> 0.101 (lambda 1), 0.079

@@ -93,7 +93,12 @@ _ADDED = {
         "safety": {"eval_d_safe": None, "eval_d_lon": None, "eval_d_actors": None},
         "goal": {"dead_end_length": 60.0, "dead_end_cost": 0.0, "eval_progress_weight": 0.0},
     },
-    "loss": {"lambda_occ": 0.0, "node_noise": [0.0, 0.0, 0.0, 0.0], "node_noise_prob": 0.0},
+    "loss": {
+        "lambda_occ": 0.0,
+        "p_ego_weight": 1.0,
+        "node_noise": [0.0, 0.0, 0.0, 0.0],
+        "node_noise_prob": 0.0,
+    },
 }
 
 

@@ -114,7 +114,12 @@ class InmpModule(L.LightningModule):
             tau = self.loss_cfg.p_temperature
             q, q_pair = distance_targets(out.cand, nodes.gt, nodes.gt_valid, tau)
             return soft_planning_loss(
-                out.plan.marginals, out.plan.pair_marginals, q, q_pair, nodes.valid & nodes.gt_valid
+                out.plan.marginals,
+                out.plan.pair_marginals,
+                q,
+                q_pair,
+                nodes.valid & nodes.gt_valid,
+                ego_weight=self.loss_cfg.p_ego_weight,
             )
         if out.U_mask is None:
             raise ValueError("loss.p_target=hard needs the GT inserted among the candidates")
@@ -122,7 +127,12 @@ class InmpModule(L.LightningModule):
             nodes.gt_valid, torch.zeros_like(nodes.cls), torch.full_like(nodes.cls, -1)
         )
         return planning_loss(
-            out.plan.marginals, out.plan.pair_marginals, nodes.valid, target.long(), out.U_mask
+            out.plan.marginals,
+            out.plan.pair_marginals,
+            nodes.valid,
+            target.long(),
+            out.U_mask,
+            ego_weight=self.loss_cfg.p_ego_weight,
         )
 
     def total(self, terms: dict[str, torch.Tensor]) -> torch.Tensor:

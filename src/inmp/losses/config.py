@@ -29,6 +29,8 @@ class LossConfig:
     p_target: L_P's target: ``hard`` (the paper's: the GT candidate, its neighbourhood U
         excluded) or ``soft`` (softmax(-D(tau, tau_hat) / p_temperature) over the sampled
         candidates, no GT inserted). p_temperature in metres.
+    p_ego_weight: the SDV's node term of L_P counts as that many actors' (1: the paper's mean
+        over nodes; beyond the paper, ``inmp.losses.planning``).
     lambda_depth: L_DEPTH (BEVDepth-style depth supervision of the lift), 0 switches it off.
     lambda_occ: L_OCC (dense BEV occupancy + velocity, ``inmp.losses.occupancy``; needs
         ``model.occupancy_hidden`` > 0), 0 switches it off.
@@ -51,6 +53,7 @@ class LossConfig:
     lambda_df: float
     p_target: str
     p_temperature: float
+    p_ego_weight: float
     lambda_depth: float
     lambda_occ: float
     cls_loss: str
@@ -71,7 +74,7 @@ class LossConfig:
             if f.name.startswith("lambda_") and not v >= 0:
                 raise ValueError(f"loss.{f.name}={v}: a weight must be >= 0")
         check_noise(self.node_noise, self.node_noise_prob)
-        for name in ("p_temperature", "distill_temperature", "neg_pos_ratio"):
+        for name in ("p_temperature", "p_ego_weight", "distill_temperature", "neg_pos_ratio"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"loss.{name}={getattr(self, name)} must be > 0")
 

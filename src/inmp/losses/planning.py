@@ -3,7 +3,9 @@
 L_P(T_hat, T) = sum_i H(p_hat(tau_i), p(tau_i)) + sum_{i<j} H(p_hat(tau_i, tau_j), p(tau_i, tau_j))
 
 cross-entropies of the LBP marginals p (and pairwise marginals) against targets p_hat, each sum
-normalised by its number of terms (valid nodes, valid unordered pairs). Targets are either
+normalised by its number of terms (valid nodes, valid unordered pairs). Beyond the paper,
+``ego_weight`` (``loss.p_ego_weight``) counts the SDV's node term as that many actors': with up
+to N = 8 actors the plain mean gives the plan a ninth of the node loss. Targets are either
 
 - hard: the GT candidate index per node. U(tau_hat), the candidates near the GT, is excluded
   as in Liu et al. 2021: with U' = U minus the GT itself, the marginal is renormalised over the
@@ -46,14 +48,21 @@ def _reduce(
     pair: torch.Tensor,
     pair_ok: torch.Tensor,
     reduction: str,
+    ego_weight: float = 1.0,
 ) -> torch.Tensor:
-    """node [B, V], pair [B, V, V] per-term losses with their masks -> scalar or [B]."""
-    node = torch.where(node_ok, node, torch.zeros_like(node))
+    """node [B, V], pair [B, V, V] per-term losses with their masks -> scalar or [B]. The node
+    terms are a weighted mean, the SDV's (node 0) counting ``ego_weight`` actors."""
+    if not ego_weight > 0:
+        raise ValueError(f"loss.p_ego_weight={ego_weight} must be > 0")
+    w = torch.ones_like(node)
+    w[:, 0] = ego_weight
+    w = torch.where(node_ok, w, torch.zeros_like(w))
+    node = torch.where(node_ok, node, torch.zeros_like(node)) * w
     pair = torch.where(pair_ok, pair, torch.zeros_like(pair))
     if reduction == "mean":
-        return node.sum() / node_ok.sum().clamp_min(1) + pair.sum() / pair_ok.sum().clamp_min(1)
+        return node.sum() / w.sum().clamp_min(_TINY) + pair.sum() / pair_ok.sum().clamp_min(1)
     if reduction == "none":
-        n = node.sum(1) / node_ok.sum(1).clamp_min(1)
+        n = node.sum(1) / w.sum(1).clamp_min(_TINY)
         return n + pair.sum((1, 2)) / pair_ok.sum((1, 2)).clamp_min(1)
     raise ValueError(f"planning loss: reduction must be 'mean' or 'none', got {reduction!r}")
 
@@ -65,13 +74,15 @@ def planning_loss(
     target_index: torch.Tensor,
     U_mask: torch.Tensor | None = None,
     reduction: str = "mean",
+    ego_weight: float = 1.0,
 ) -> torch.Tensor:
     """L_P with hard targets.
 
     marginals [B, V, K], pair_marginals [B, V, V, K, K] (from ``lbp``), valid [B, V] bool,
     target_index [B, V] int64 (the GT candidate, -1 for nodes without a GT), U_mask [B, V, K]
     bool (U(tau_hat) from ``insert_ground_truth``; may include the GT) -> scalar ('mean') or
-    per-sample [B] ('none').
+    per-sample [B] ('none'). ``ego_weight``: the SDV's node term counts as that many actors'
+    (1: the paper's plain mean).
     """
     B, V, K = marginals.shape
     if target_index.shape != (B, V) or target_index.dtype != torch.int64:
@@ -94,7 +105,7 @@ def planning_loss(
     keep_pair = keep[:, :, None, :, None] & keep[:, None, :, None, :]
     pair = -_log(pj) + _log((pair_marginals * keep_pair).sum((-1, -2)))
     pair_ok = has[:, :, None] & has[:, None] & _upper(V, tgt.device)
-    return _reduce(node, has, pair, pair_ok, reduction)
+    return _reduce(node, has, pair, pair_ok, reduction, ego_weight)
 
 
 def soft_planning_loss(
@@ -104,9 +115,11 @@ def soft_planning_loss(
     target_pair_marginals: torch.Tensor,
     valid: torch.Tensor,
     reduction: str = "mean",
+    ego_weight: float = 1.0,
 ) -> torch.Tensor:
     """L_P with soft targets (teacher marginals, detached): H(q, p) = -sum q log p over valid
-    nodes and valid unordered pairs. Shapes as ``planning_loss``; targets like the inputs."""
+    nodes and valid unordered pairs. Shapes and ``ego_weight`` as ``planning_loss``; targets
+    like the inputs."""
     if (
         target_marginals.shape != marginals.shape
         or target_pair_marginals.shape != pair_marginals.shape
@@ -119,7 +132,7 @@ def soft_planning_loss(
     node = -(q * _log(marginals)).sum(-1)
     pair = -(qp * _log(pair_marginals)).sum((-1, -2))
     pair_ok = valid[:, :, None] & valid[:, None] & _upper(V, valid.device)
-    return _reduce(node, valid, pair, pair_ok, reduction)
+    return _reduce(node, valid, pair, pair_ok, reduction, ego_weight)
 
 
 def distance_targets(
