@@ -54,9 +54,8 @@ def _reduce(
     terms are a weighted mean, the SDV's (node 0) counting ``ego_weight`` actors."""
     if not ego_weight > 0:
         raise ValueError(f"loss.p_ego_weight={ego_weight} must be > 0")
-    w = torch.ones_like(node)
-    w[:, 0] = ego_weight
-    w = torch.where(node_ok, w, torch.zeros_like(w))
+    w = node_ok.to(node.dtype)
+    w[:, 0] *= ego_weight
     node = torch.where(node_ok, node, torch.zeros_like(node)) * w
     pair = torch.where(pair_ok, pair, torch.zeros_like(pair))
     if reduction == "mean":
