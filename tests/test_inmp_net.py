@@ -316,3 +316,44 @@ def test_a_frozen_teacher_scores_as_in_training_whatever_its_eval_keys(monkeypat
     for name in ("E_a", "E_s", "E_g"):
         assert torch.allclose(getattr(after, name), getattr(ref, name)), name
     assert torch.allclose(after.plan.marginals, ref.plan.marginals)
+
+
+def test_mbr_decoding_acts_in_eval_mode_only():
+    """model.eval_plan_mbr picks tau_0* by minimum Bayes risk in eval mode; training (and a
+    teacher under use_training_energies) keeps the argmin of the same cost."""
+    from inmp.model.planner import min_bayes_risk
+
+    torch.manual_seed(0)
+    cfg = _model_cfg("tiny", eval_plan_mbr=50.0, eval_prediction_mbr=2.0)
+    net = build_net(cfg, PLANNER)
+    batch = _batch(cfg)
+    batch.ego_speed.fill_(10.0)  # distinct candidates (at rest many coincide)
+    nodes = net.gt_actor_nodes(batch)
+    E_a = net.E_a.forward
+
+    def outlier_first(*args):  # the lowest cost on SDV candidate 1, far from the others' mass
+        e = E_a(*args).clone()
+        e[:, 0, 1] -= 5.0
+        return e
+
+    net.E_a.forward = outlier_first
+    gen = lambda: torch.Generator().manual_seed(3)  # noqa: E731
+
+    def run(training: bool):
+        with torch.no_grad():
+            return net.train(training)(batch, nodes=nodes, generator=gen())
+
+    for out, mbr in ((run(True), False), (run(False), True)):
+        q = torch.softmax(-out.plan.cost / 50.0, -1)
+        want = min_bayes_risk(q, out.cand[:, 0, ..., :2]) if mbr else out.plan.cost.argmin(-1)
+        assert torch.equal(out.plan.ego_index, want)
+    # the two rules disagree here, so the test tells them apart
+    assert not torch.equal(out.plan.ego_index, out.plan.cost.argmin(-1))
+    net.use_training_energies()
+    assert net.mbr == {"plan_mbr": 0.0, "prediction_mbr": 0.0}
+    net.set_inference(prediction_mbr=2.0)
+    assert net.mbr == {"plan_mbr": 0.0, "prediction_mbr": 2.0}
+    with pytest.raises(ValueError, match="inference.plan_mbr"):
+        net.set_inference(plan_mbr=-1.0)
+    with pytest.raises(ValueError, match="model.eval_prediction_mbr"):
+        build_net(_model_cfg("tiny", eval_prediction_mbr=-1.0), PLANNER)

@@ -19,7 +19,7 @@ from inmp.losses.planning import (
 )
 from inmp.model.energy import SafetyEnergy
 from inmp.model.lbp import exact_marginals, lbp
-from inmp.model.planner import Planner, plan
+from inmp.model.planner import Planner, min_bayes_risk, plan
 
 VEH = [1.8, 4.5]
 T = torch.arange(1, 9, dtype=torch.float64) * 0.5
@@ -345,3 +345,62 @@ def test_modes_share_the_trained_marginals_and_the_cost_carries_no_conditional_g
     )
     assert p_i.conditionals is not None and not p_i.conditionals.requires_grad
     assert p_i.marginals.requires_grad
+
+
+def _lines(ends: list[float], F: int = 4) -> torch.Tensor:
+    """Candidates [K, F, 3] that drift sideways at a constant rate to y = end at the last step."""
+    t = torch.arange(1, F + 1, dtype=torch.float32) / F
+    return torch.stack([torch.stack([10 * t, e * t, torch.zeros_like(t)], -1) for e in ends])
+
+
+def test_min_bayes_risk_against_a_loop():
+    torch.manual_seed(0)
+    traj = torch.randn(3, 5, 4, 2)
+    q = torch.softmax(torch.randn(3, 5), -1)
+    got = min_bayes_risk(q, traj)
+    for b in range(3):
+        risk = [
+            sum(
+                float(q[b, j]) * float((traj[b, k] - traj[b, j]).norm(dim=-1).mean())
+                for j in range(5)
+            )
+            for k in range(5)
+        ]
+        assert int(got[b]) == min(range(5), key=risk.__getitem__)
+
+
+@pytest.mark.parametrize("mode", ["interactive", "non_interactive"])
+def test_mbr_decoding_picks_the_candidate_of_least_expected_displacement(mode):
+    """SDV candidates ending 0 / 5 / 10 m to the side with costs 0 / 0.5 / 0.2: argmin takes the
+    first; with q = softmax(-cost) the expected displacements (mean over the 4 waypoints, 5/8 of
+    the end offsets) are 0.625 (5 q_1 + 10 q_2), 0.625 (5 q_0 + 5 q_2), 0.625 (10 q_0 + 5 q_1)
+    times 1 / sum(exp(-c)): 11.2, 9.1, 13.0 -> the middle one."""
+    cand = torch.zeros(1, 2, 3, 4, 3)
+    cand[0, 0] = _lines([0.0, 5.0, 10.0])
+    cand[0, 1] = _lines([50.0, 51.0, 52.0])
+    E_a = torch.zeros(1, 2, 3)
+    E_a[0, 0] = torch.tensor([0.0, 0.5, 0.2])
+    E_a[0, 1] = torch.tensor([0.0, 1.0, 0.05])  # actor: q = 0.43 / 0.16 / 0.41, mode 0
+    E_s = torch.zeros(1, 2, 2, 3, 3)
+    valid = torch.ones(1, 2, dtype=torch.bool)
+    E_g = torch.zeros(1, 3)
+    argmin = plan(E_a, E_s, E_g, valid, mode=mode)
+    mbr = plan(E_a, E_s, E_g, valid, mode=mode, plan_mbr=1.0, prediction_mbr=1.0, cand=cand)
+    assert int(argmin.ego_index) == 0 and int(mbr.ego_index) == 1
+    assert torch.equal(mbr.cost, argmin.cost)  # decoding changes the choice, not the cost
+    # the actor's ends 1 m apart: risks 0.98, 0.84, 1.02 (x 5/8) -> the middle one
+    assert int(argmin.predictions[0, 0]) == 0 and int(mbr.predictions[0, 0]) == 1
+    # a low temperature gives the argmin / argmax back
+    cold = plan(E_a, E_s, E_g, valid, mode=mode, plan_mbr=1e-3, prediction_mbr=1e-3, cand=cand)
+    assert int(cold.ego_index) == 0 and int(cold.predictions[0, 0]) == 0
+    # T flattens the actors' p too: E_a 0 / 2 / 0.3 gives q = 0.53 / 0.07 / 0.39, risks 0.86,
+    # 0.93, 1.14 at T 1 (the mode) and, at T 2 (q ∝ p^(1/2): 0.45 / 0.17 / 0.39), 0.94, 0.83,
+    # 1.06 (the middle one)
+    E_a[0, 1] = torch.tensor([0.0, 2.0, 0.3])
+    t1 = plan(E_a, E_s, E_g, valid, mode=mode, prediction_mbr=1.0, cand=cand)
+    t2 = plan(E_a, E_s, E_g, valid, mode=mode, prediction_mbr=2.0, cand=cand)
+    assert int(t1.predictions[0, 0]) == 0 and int(t2.predictions[0, 0]) == 1
+    assert int(t2.ego_index) == 0  # each temperature decodes its own nodes only
+    for key in ("plan_mbr", "prediction_mbr"):
+        with pytest.raises(ValueError, match=key):
+            plan(E_a, E_s, E_g, valid, mode=mode, **{key: 1.0})

@@ -77,6 +77,9 @@ unary: {hidden: 64, rel_scale: 20.0, kinematic: true, lon_scale: 5.0, lat_scale:
 # (seeds 32000: 10 of 40); along the heading only (eval_d_lon 3) 65.0 % SR on seeds 32000 vs
 # 80.0 % (docs/results.md).
 safety: {d_safe: 1.0, w_collision: 1.0, w_distance: 0.1, n_circles: 3, max_elems: 16777216, eval_d_safe: 2.0, eval_d_lon: null, eval_d_actors: 2.0}
+interaction: {hidden: 0, reach: 25.0, lon_scale: 20.0, lat_scale: 4.0, speed_scale: 10.0}   # E_x, learned SDV-actor pairwise energy beside E_s (inmp.model.interaction, beyond the paper; hidden 0: none)
+eval_plan_mbr: 0.0         # T > 0: tau_0* by minimum Bayes risk in eval mode (inmp.model.planner, beyond the paper; 0: argmin)
+eval_prediction_mbr: 0.0   # T > 0: the actors' predictions by minimum Bayes risk in eval mode (0: argmax)
 detection: {score_thresh: 0.2, nms_iou: 0.2, max_det: 64, pre_nms_topk: 1000}   # inference decoding
 head_hidden: 48
 occupancy_hidden: 0      # dense BEV occupancy + velocity head (inmp.model.occupancy, beyond the paper; 0: none)

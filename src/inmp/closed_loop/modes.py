@@ -35,6 +35,8 @@ INFERENCE_KEYS = (
     "dead_end_length",
     "dead_end_cost",
     "progress_weight",
+    "plan_mbr",
+    "prediction_mbr",
 )
 _IN_RANGE = ("yield_prob", "score_thresh", "dead_end_length")  # checked one by one below
 _NON_NEGATIVE = tuple(k for k in INFERENCE_KEYS if k not in _IN_RANGE)

@@ -207,6 +207,8 @@ EVAL_ONLY_KEYS = (
     "model.safety.eval_d_lon",
     "model.safety.eval_d_actors",
     "model.goal.eval_progress_weight",
+    "model.eval_plan_mbr",
+    "model.eval_prediction_mbr",
 )
 
 

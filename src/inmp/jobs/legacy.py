@@ -85,6 +85,15 @@ _OLD_OPTIM = {"weight_decay": 0.0, "scheduler": "none", "warmup_steps": 0}
 _ADDED = {
     "model": {
         "occupancy_hidden": 0,
+        "eval_plan_mbr": 0.0,
+        "eval_prediction_mbr": 0.0,
+        "interaction": {
+            "hidden": 0,
+            "reach": 25.0,
+            "lon_scale": 20.0,
+            "lat_scale": 4.0,
+            "speed_scale": 10.0,
+        },
         "drivable_margin": 0.0,
         "drivable_lane_width": 0.0,
         "bev": {"temporal_frames": "world"},
@@ -179,7 +188,7 @@ def upgrade_planner(old: dict) -> dict:
     for a, b in (("lbp_iters", "iters"), ("lbp_damping", "damping")):
         if a in old:
             old[b] = old.pop(a)
-    return {**_defaults(plan), "chunk": None, **old}
+    return {**_defaults(plan, ("plan_mbr", "prediction_mbr", "cand")), "chunk": None, **old}
 
 
 def _added(cfg: dict) -> dict:

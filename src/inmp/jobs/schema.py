@@ -39,6 +39,7 @@ from inmp.model.detection import AnchorConfig, detect
 from inmp.model.energy import SafetyEnergy, UnaryEnergy
 from inmp.model.goal import GoalEnergy
 from inmp.model.inmp import InmpNet
+from inmp.model.interaction import InteractionEnergy
 from inmp.model.planner import plan
 from inmp.model.sampler import TrajectorySampler
 
@@ -104,11 +105,16 @@ AnchorSchema = signature_schema(AnchorConfig, "AnchorSchema", target=True)
 SamplerSchema = signature_schema(TrajectorySampler, "SamplerSchema", target=True)
 UnarySchema = signature_schema(UnaryEnergy, "UnarySchema", exclude=("bev_ch", "grid", "F", "dt"))
 SafetySchema = signature_schema(SafetyEnergy, "SafetySchema", exclude=("dt",))
+InteractionSchema = signature_schema(InteractionEnergy, "InteractionSchema", exclude=("F",))
 GoalSchema = signature_schema(GoalEnergy, "GoalSchema", exclude=("w_goal", "eval_weight"))
 DetectionSchema = signature_schema(
     detect, "DetectionSchema", exclude=("cls_logits", "reg", "anchors", "vel_scale")
 )
-PlannerSchema = signature_schema(plan, "PlannerSchema", exclude=("E_a", "E_s", "E_g", "valid"))
+PlannerSchema = signature_schema(
+    plan,
+    "PlannerSchema",
+    exclude=("E_a", "E_s", "E_g", "valid", "plan_mbr", "prediction_mbr", "cand"),
+)
 ModelSchema = signature_schema(
     InmpNet,
     "ModelSchema",
@@ -120,6 +126,7 @@ ModelSchema = signature_schema(
         "sampler": SamplerSchema,
         "unary": UnarySchema,
         "safety": SafetySchema,
+        "interaction": InteractionSchema,
         "goal": GoalSchema,
         "detection": DetectionSchema,
     },

@@ -78,6 +78,10 @@ def teacher_config(cfg: DictConfig) -> DictConfig:
     ]
     tcfg = OmegaConf.merge(cfg, *groups, exp)
     with open_dict(tcfg):
+        # E_x is the student's (inmp.model.interaction): a teacher serves students with and
+        # without it, and the student's E_x starts at zero energy (inmp.model.transfer)
+        if "interaction" in tcfg.model:
+            tcfg.model.interaction.hidden = 0
         tcfg.seed = int(cfg.teacher.seed)
         tcfg.ckpt_path = "last"
         tcfg.monitor = cfg.monitor
@@ -91,10 +95,10 @@ def teacher_config(cfg: DictConfig) -> DictConfig:
 
 
 def _model_sans_flow(model: dict) -> dict:
-    """The model config less ``bev.use_flow`` (the one field teacher and student differ in) and
-    the eval-only keys (``EVAL_ONLY_KEYS``: no weight depends on them)."""
+    """The model config less ``bev.use_flow`` and ``interaction`` (the fields teacher and
+    student differ in) and the eval-only keys (``EVAL_ONLY_KEYS``: no weight depends on them)."""
     eval_only = tuple(k.removeprefix("model.") for k in EVAL_ONLY_KEYS)
-    return without_keys(model, ("bev.use_flow", *eval_only))
+    return without_keys(model, ("bev.use_flow", "interaction", *eval_only))
 
 
 def teacher_key(cfg: DictConfig) -> str:

@@ -29,6 +29,7 @@ from inmp.model.detection import (
 from inmp.model.drivable import DrivableEnergy
 from inmp.model.energy import SafetyEnergy, UnaryEnergy
 from inmp.model.goal import GoalEnergy
+from inmp.model.interaction import InteractionEnergy
 from inmp.model.occupancy import OccupancyHead
 from inmp.model.planner import PlanOutput, plan
 from inmp.model.sampler import TrajectorySampler, insert_ground_truth
@@ -53,11 +54,12 @@ class Nodes:
 @dataclass
 class InmpOutput:
     """F_b [B, C, X, Y]; cls_logits [B, X, Y, A, 3]; reg [B, X, Y, A, 8]; nodes; cand
-    [B, V, K, F, 3]; U_mask [B, V, K] (None at inference); E_a [B, V, K]; E_s [B, V, V, K, K];
-    E_g [B, K]; plan (PlanOutput: marginals, conditionals, tau_0*, predictions);
-    detections (inference only); depth_logits [B, C, D, h, w] of the t0 frame (when the
-    encoder ran in this forward, for ``inmp.losses.depth``); occupancy: the occupancy head's
-    (logits [B, 2, X, Y], velocity [B, 2, X, Y]) when the net has one."""
+    [B, V, K, F, 3]; U_mask [B, V, K] (None at inference); E_a [B, V, K]; E_s [B, V, V, K, K]
+    (with E_x added where the net has one); E_g [B, K]; plan (PlanOutput: marginals,
+    conditionals, tau_0*, predictions); detections (inference only); depth_logits
+    [B, C, D, h, w] of the t0 frame (when the encoder ran in this forward, for
+    ``inmp.losses.depth``); occupancy: the occupancy head's (logits [B, 2, X, Y], velocity
+    [B, 2, X, Y]) when the net has one."""
 
     F_b: torch.Tensor
     cls_logits: torch.Tensor
@@ -114,7 +116,11 @@ class InmpNet(nn.Module):
     drivable_lane_width: E_r's W, the route's lanes stand in for the raster beyond it (m; 0:
     nothing judged there); occupancy_hidden: width of
     the dense BEV occupancy + velocity head (``inmp.model.occupancy``, beyond the paper; 0:
-    none, the paper's network).
+    none, the paper's network); interaction: keyword arguments of E_x, the learned SDV-actor
+    interaction energy added to E_s (``inmp.model.interaction``, beyond the paper; hidden 0:
+    none, the paper's joint); eval_plan_mbr / eval_prediction_mbr: T of the minimum-Bayes-risk
+    decoding of tau_0* / the actors' predictions in eval mode (``inmp.model.planner``, beyond the
+    paper; 0: argmin / argmax, the paper's; training always takes those).
     """
 
     def __init__(
@@ -136,6 +142,9 @@ class InmpNet(nn.Module):
         drivable_margin: float,
         drivable_lane_width: float,
         occupancy_hidden: int,
+        interaction: dict,
+        eval_plan_mbr: float,
+        eval_prediction_mbr: float,
     ) -> None:
         super().__init__()
         self.bev_cfg, self.anchor_cfg, self.sampler = bev, anchors, sampler
@@ -148,10 +157,15 @@ class InmpNet(nn.Module):
         )
         self.E_a = UnaryEnergy(bev.bev_channels, bev.grid, sampler.F, dt=sampler.dt, **unary)
         self.E_s = SafetyEnergy(dt=sampler.dt, **safety)
+        self.E_x = (
+            InteractionEnergy(sampler.F, **interaction) if interaction.get("hidden", 0) else None
+        )
         self.E_g = GoalEnergy(goal_weight, eval_goal_weight, **goal)
         self.E_r = DrivableEnergy(bev.grid, drivable_weight, drivable_margin, drivable_lane_width)
         self.max_actors, self.gt_threshold = max_actors, gt_threshold
         self.planner_cfg = dict(planner)
+        self.mbr = {"plan_mbr": 0.0, "prediction_mbr": 0.0}  # eval mode's decoding
+        self.set_mbr("model.eval_", eval_plan_mbr, eval_prediction_mbr)
         self.detection_cfg = dict(detection)
         self.register_buffer("anchors", make_anchors(bev.grid, anchors), persistent=False)
 
@@ -227,12 +241,14 @@ class InmpNet(nn.Module):
         dead_end_length: float | None = None,
         dead_end_cost: float | None = None,
         progress_weight: float | None = None,
+        plan_mbr: float | None = None,
+        prediction_mbr: float | None = None,
     ) -> None:
         """Inference knobs that change no weight (None leaves one as it is): the planner's
-        yield_prob and safety_weight (``inmp.model.planner``), the detection score threshold,
-        E_g's fixed eval-mode weight, its dead-end cost (L, c) and progress reward w_p, E_r's
-        w_r, margin h and lane width W, and E_s's eval-mode margins (the SDV's across and along
-        its heading, the actors')."""
+        yield_prob, safety_weight and decoding T (``inmp.model.planner``), the detection
+        score threshold, E_g's fixed eval-mode weight, its dead-end cost (L, c) and progress
+        reward w_p, E_r's w_r, margin h and lane width W, and E_s's eval-mode margins (the SDV's
+        across and along its heading, the actors')."""
         if yield_prob is not None:
             self.planner_cfg["yield_prob"] = float(yield_prob)
         if score_thresh is not None:
@@ -241,6 +257,7 @@ class InmpNet(nn.Module):
             self.E_g.set_weight(goal_weight)
         if safety_weight is not None:
             self.planner_cfg["safety_weight"] = float(safety_weight)
+        self.set_mbr("inference.", plan_mbr, prediction_mbr)
         if drivable_weight is not None:
             self.E_r.set_weight(drivable_weight)
         if drivable_margin is not None:
@@ -254,12 +271,23 @@ class InmpNet(nn.Module):
 
     def use_training_energies(self) -> None:
         """Undo the eval-only knobs of ``set_inference`` (learned w_g, no progress reward, E_r
-        off, E_s margins d_safe), so that eval mode scores candidates as training did: a frozen
-        teacher's marginals are then what it was trained to produce, whatever its eval keys."""
+        off, E_s margins d_safe, argmin decoding), so that eval mode scores and picks candidates
+        as training did: a frozen teacher's marginals and choices are then what it was trained to
+        produce, whatever its eval keys."""
         self.E_g.set_weight(None)
         self.E_g.set_progress(0.0)
         self.E_r.set_weight(0.0)
         self.E_s.clear_eval_margin()
+        self.mbr = {"plan_mbr": 0.0, "prediction_mbr": 0.0}
+
+    def set_mbr(self, where: str, plan_mbr: float | None, prediction_mbr: float | None) -> None:
+        """Eval mode's decoding temperatures (None leaves one as it is); ``where`` prefixes the
+        key that a negative one is refused under."""
+        for key, T in (("plan_mbr", plan_mbr), ("prediction_mbr", prediction_mbr)):
+            if T is not None:
+                if T < 0:
+                    raise ValueError(f"{where}{key}={T} must be >= 0 (0: argmin / argmax)")
+                self.mbr[key] = float(T)
 
     def detection_nodes(self, batch: Batch, dets: Detections) -> Nodes:
         """Ego + the ``max_actors`` nearest detections (what the network plans against)."""
@@ -376,12 +404,15 @@ class InmpNet(nn.Module):
         E_a = self.E_a(F_b, cand, nodes.state)
         # ego_speed None: the safety violation scales with each SDV candidate's own speed
         E_s = self.E_s(cand, nodes.size, nodes.valid, nodes.cls, None)
+        if self.E_x is not None:
+            E_s = E_s + self.E_x(cand, nodes.valid, nodes.cls, self.sampler.dt).to(E_s.dtype)
         E_g = self.E_g(cand[:, 0], batch.route)
         E_r = self.E_r(cand[:, 0], batch.hd_map, batch.route)
         if E_r is not None:  # the SDV's unary beside E_g (eval mode, w_r > 0)
             E_g = E_g + E_r.to(E_g.dtype)
         cfg = self.planner_cfg if need_choice else {**self.planner_cfg, "mode": "non_interactive"}
-        p = plan(E_a, E_s, E_g, nodes.valid, **cfg)
+        mbr = {} if self.training else self.mbr
+        p = plan(E_a, E_s, E_g, nodes.valid, cand=cand, **mbr, **cfg)
         occ = self.occupancy(F_b) if self.occupancy is not None and self.training else None
         return InmpOutput(
             F_b, cls_logits, reg, nodes, cand, U_mask, E_a, E_s, E_g, p, dets, depth_logits, occ

@@ -16,6 +16,14 @@ actors does not change (1: the paper's cost). Actor-actor safety terms are
 left out of the cost (as in the paper, after Liu et al. 2021) but do shape the marginals through
 LBP. The marginals come from ``inmp.model.lbp`` on the joint with unary E_a (+ E_g on node 0)
 and pairwise E_s.
+
+Decoding (beyond the paper): at temperature 0 tau_0* is the argmin of the cost and each actor's
+prediction its argmax, as the paper. ``plan_mbr`` / ``prediction_mbr`` T > 0 take the
+minimum-Bayes-risk candidate instead, the one of least expected mean waypoint displacement,
+argmin_k sum_j q_j D(tau_k, tau_j), under q = softmax(-cost / T) for the SDV and q ∝ p^(1/T) of
+the prediction probabilities p for an actor (T > 1 flattens an overconfident p). An L2 metric
+rewards the expected trajectory, which the mode of a spread distribution is not; a plan that
+averages a merge and a yield is, in closed loop, neither (docs/results.md).
 """
 
 from __future__ import annotations
@@ -63,9 +71,14 @@ def plan(
     pairs: bool = True,
     yield_prob: float = 1.0,
     safety_weight: float = 1.0,
+    plan_mbr: float = 0.0,
+    prediction_mbr: float = 0.0,
+    cand: torch.Tensor | None = None,
 ) -> PlanOutput:
     """E_a [B, V, K], E_s [B, V, V, K, K], E_g [B, K], valid [B, V] bool (node 0, the SDV, must
     be valid) -> PlanOutput. ``mode``: "interactive" (f_I) or "non_interactive" (f_NI).
+    ``plan_mbr`` / ``prediction_mbr``: T of the module docstring's decoding of tau_0* / the
+    predictions (0: argmin / argmax); T > 0 needs the candidates ``cand`` [B, V, K, F, >= 2].
     ``conditional``: "clamped" (full clamped LBP) or "frozen" (approximation, see
     ``conditional_marginals``); ``pairs=False`` skips the pair marginals (inference only;
     L_P needs them); ``yield_prob`` (interactive only): pi, ``safety_weight``: lambda of the
@@ -74,6 +87,9 @@ def plan(
         raise ValueError(f"plan: planner.yield_prob must lie in [0, 1], got {yield_prob}")
     if safety_weight < 0:
         raise ValueError(f"plan: planner.safety_weight must be >= 0, got {safety_weight}")
+    for key, T in (("plan_mbr", plan_mbr), ("prediction_mbr", prediction_mbr)):
+        if T < 0 or (T > 0 and cand is None):
+            raise ValueError(f"plan: {key}={T} must be >= 0, and > 0 needs cand")
     if mode not in MODES:
         raise ValueError(f"plan: mode must be one of {MODES}, got {mode!r}")
     B, V, K = E_a.shape
@@ -99,9 +115,18 @@ def plan(
         cond = None
         expect = (marg[:, None, 1:] * actor_cost).sum((-1, -2))
     cost = E_a[:, 0] + E_g + expect
-    ego = cost.argmin(-1)
+    if plan_mbr > 0:
+        q = torch.softmax(-cost.detach() / plan_mbr, -1)
+        ego = min_bayes_risk(q, cand[:, 0, ..., :2])
+    else:
+        ego = cost.argmin(-1)
     probs = cond[torch.arange(B), ego] if cond is not None else marg[:, 1:]
-    pred = torch.where(valid[:, 1:], probs.argmax(-1), torch.full_like(ego[:, None], -1))
+    if prediction_mbr > 0:
+        q = torch.softmax(probs.detach().clamp_min(1e-30).log() / prediction_mbr, -1)
+        best = min_bayes_risk(q, cand[:, 1:, ..., :2])
+    else:
+        best = probs.argmax(-1)
+    pred = torch.where(valid[:, 1:], best, torch.full_like(ego[:, None], -1))
     return PlanOutput(
         ego_index=ego,
         cost=cost,
@@ -112,6 +137,14 @@ def plan(
         predictions=pred,
         chosen=torch.cat([ego[:, None], pred], 1),
     )
+
+
+@torch.no_grad()
+def min_bayes_risk(q: torch.Tensor, traj: torch.Tensor) -> torch.Tensor:
+    """q [..., K] probabilities over candidates traj [..., K, F, 2] -> [...] int64: the candidate
+    k of least sum_j q_j D(traj_k, traj_j), D the mean waypoint L2 distance."""
+    D = torch.linalg.vector_norm(traj[..., :, None, :, :] - traj[..., None, :, :, :], dim=-1)
+    return (D.mean(-1) * q[..., None, :]).sum(-1).argmin(-1)
 
 
 class Planner:

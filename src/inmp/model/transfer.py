@@ -6,6 +6,8 @@ input holds each frame's lifted [f, f'] in the teacher and f alone in the studen
 takes the teacher's columns of f and of F_m (``TemporalFusion.input_index``), i.e. the teacher's
 response with f' = 0. A student started there has the teacher's training steps behind it at no
 cost in wall time; the distillation losses then pull it towards the teacher's outputs as before.
+A student with E_x (``inmp.model.interaction``) from a teacher without one keeps E_x's own
+initialisation (zero energy), so a cached teacher serves a student that adds the term.
 """
 
 from __future__ import annotations
@@ -20,8 +22,9 @@ from inmp.model.temporal import TemporalFusion
 def init_from_teacher(student: nn.Module, teacher: nn.Module) -> int:
     """Copy ``teacher``'s weights and buffers into ``student`` (both ``InmpNet``) in place.
 
-    Returns how many tensors were copied. Raises ValueError naming the first tensor the
-    teacher lacks or cannot supply (another architecture than the student's plus flow)."""
+    Returns how many tensors were copied (E_x's are not where the teacher has none). Raises
+    ValueError naming the first tensor the teacher lacks or cannot supply (another architecture
+    than the student's plus flow)."""
     wider = {name: mod for name, mod in teacher.named_modules() if isinstance(mod, TemporalFusion)}
     sliced: dict[str, torch.Tensor] = {}
     for name, mod in student.named_modules():
@@ -32,8 +35,11 @@ def init_from_teacher(student: nn.Module, teacher: nn.Module) -> int:
             sliced[key] = wider[name].net[0].weight[:, mod.input_index(wider[name])]
     theirs = teacher.state_dict()
     own = student.state_dict()
+    copied = 0
     for key, v in own.items():
         t = sliced.get(key, theirs.get(key))
+        if t is None and key.startswith("E_x.") and not any(k.startswith("E_x.") for k in theirs):
+            continue
         if t is None or t.shape != v.shape:
             got = "nothing" if t is None else f"shape {tuple(t.shape)}"
             raise ValueError(
@@ -42,4 +48,5 @@ def init_from_teacher(student: nn.Module, teacher: nn.Module) -> int:
                 "model.bev.use_flow (or set teacher.init_student=false)"
             )
         v.copy_(t)
-    return len(own)
+        copied += 1
+    return copied
