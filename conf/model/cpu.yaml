@@ -78,8 +78,16 @@ unary: {hidden: 64, rel_scale: 20.0, kinematic: true, lon_scale: 5.0, lat_scale:
 # 80.0 % (docs/results.md).
 safety: {d_safe: 1.0, w_collision: 1.0, w_distance: 0.1, n_circles: 3, max_elems: 16777216, eval_d_safe: 2.0, eval_d_lon: null, eval_d_actors: 2.0}
 interaction: {hidden: 0, reach: 25.0, lon_scale: 20.0, lat_scale: 4.0, speed_scale: 10.0}   # E_x, learned SDV-actor pairwise energy beside E_s (inmp.model.interaction, beyond the paper; hidden 0: none)
-eval_plan_mbr: 0.0         # T > 0: tau_0* by minimum Bayes risk in eval mode (inmp.model.planner, beyond the paper; 0: argmin)
-eval_prediction_mbr: 0.0   # T > 0: the actors' predictions by minimum Bayes risk in eval mode (0: argmax)
+# tau_0* by minimum Bayes risk in eval mode (beyond the paper; 0: argmin). Z at T 2: open-loop
+# plan L2 @4 s 5.334 -> 4.909 m, but closed loop (30000 / 46000 at 28 cars, 47000 at 32, n = 120
+# paired) 91.7 -> 79.2 % SR (only argmin 20, only T 2 5, McNemar p = 0.004): a plan that averages
+# merging and yielding does neither
+eval_plan_mbr: 0.0
+# the actors' point predictions by minimum Bayes risk in eval mode (inmp.model.planner, beyond the
+# paper; 0: argmax). tau_0* is chosen before and without them, so the closed loop is unchanged.
+# Main job Z, open loop (380 val windows), argmax -> T 1: prediction L2 @4 s on matched agents
+# 7.464 -> 7.280 m, GT actors 3.223 -> 2.773 m; T 2 (a flattened p): 7.779 m.
+eval_prediction_mbr: 1.0
 detection: {score_thresh: 0.2, nms_iou: 0.2, max_det: 64, pre_nms_topk: 1000}   # inference decoding
 head_hidden: 48
 occupancy_hidden: 0      # dense BEV occupancy + velocity head (inmp.model.occupancy, beyond the paper; 0: none)
