@@ -36,6 +36,7 @@ from inmp.lit.optim import OptimConfig
 from inmp.losses.config import LossConfig
 from inmp.model.bev import BevConfig
 from inmp.model.detection import AnchorConfig, detect
+from inmp.model.ego_history import EgoHistoryEnergy
 from inmp.model.energy import SafetyEnergy, UnaryEnergy
 from inmp.model.goal import GoalEnergy
 from inmp.model.inmp import InmpNet
@@ -106,6 +107,7 @@ SamplerSchema = signature_schema(TrajectorySampler, "SamplerSchema", target=True
 UnarySchema = signature_schema(UnaryEnergy, "UnarySchema", exclude=("bev_ch", "grid", "F", "dt"))
 SafetySchema = signature_schema(SafetyEnergy, "SafetySchema", exclude=("dt",))
 InteractionSchema = signature_schema(InteractionEnergy, "InteractionSchema", exclude=("F",))
+EgoHistorySchema = signature_schema(EgoHistoryEnergy, "EgoHistorySchema", exclude=("F", "T", "dt"))
 GoalSchema = signature_schema(GoalEnergy, "GoalSchema", exclude=("w_goal", "eval_weight"))
 DetectionSchema = signature_schema(
     detect, "DetectionSchema", exclude=("cls_logits", "reg", "anchors", "vel_scale")
@@ -127,6 +129,7 @@ ModelSchema = signature_schema(
         "unary": UnarySchema,
         "safety": SafetySchema,
         "interaction": InteractionSchema,
+        "ego_history": EgoHistorySchema,
         "goal": GoalSchema,
         "detection": DetectionSchema,
     },

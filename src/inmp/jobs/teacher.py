@@ -60,6 +60,10 @@ _STUDENT_ONLY = (
 )
 
 
+# model terms only a student has (E_x: inmp.model.interaction, E_h: inmp.model.ego_history)
+STUDENT_ONLY_MODEL = ("interaction", "ego_history")
+
+
 class TeacherError(ValueError):
     """The teacher checkpoint is missing, of the wrong kind or incompatible with the student."""
 
@@ -78,10 +82,11 @@ def teacher_config(cfg: DictConfig) -> DictConfig:
     ]
     tcfg = OmegaConf.merge(cfg, *groups, exp)
     with open_dict(tcfg):
-        # E_x is the student's (inmp.model.interaction): a teacher serves students with and
-        # without it, and the student's E_x starts at zero energy (inmp.model.transfer)
-        if "interaction" in tcfg.model:
-            tcfg.model.interaction.hidden = 0
+        # E_x and E_h are the student's (STUDENT_ONLY_MODEL): a teacher serves students with
+        # and without them, whose E_x / E_h start at zero energy (inmp.model.transfer)
+        for key in STUDENT_ONLY_MODEL:
+            if key in tcfg.model:
+                tcfg.model[key].hidden = 0
         tcfg.seed = int(cfg.teacher.seed)
         tcfg.ckpt_path = "last"
         tcfg.monitor = cfg.monitor
@@ -95,10 +100,10 @@ def teacher_config(cfg: DictConfig) -> DictConfig:
 
 
 def _model_sans_flow(model: dict) -> dict:
-    """The model config less ``bev.use_flow`` and ``interaction`` (the fields teacher and
+    """The model config less ``bev.use_flow`` and ``STUDENT_ONLY_MODEL`` (the fields teacher and
     student differ in) and the eval-only keys (``EVAL_ONLY_KEYS``: no weight depends on them)."""
     eval_only = tuple(k.removeprefix("model.") for k in EVAL_ONLY_KEYS)
-    return without_keys(model, ("bev.use_flow", "interaction", *eval_only))
+    return without_keys(model, ("bev.use_flow", *STUDENT_ONLY_MODEL, *eval_only))
 
 
 def teacher_key(cfg: DictConfig) -> str:

@@ -27,6 +27,7 @@ from inmp.model.detection import (
     shift_velocity,
 )
 from inmp.model.drivable import DrivableEnergy
+from inmp.model.ego_history import EgoHistoryEnergy
 from inmp.model.energy import SafetyEnergy, UnaryEnergy
 from inmp.model.goal import GoalEnergy
 from inmp.model.interaction import InteractionEnergy
@@ -118,7 +119,9 @@ class InmpNet(nn.Module):
     the dense BEV occupancy + velocity head (``inmp.model.occupancy``, beyond the paper; 0:
     none, the paper's network); interaction: keyword arguments of E_x, the learned SDV-actor
     interaction energy added to E_s (``inmp.model.interaction``, beyond the paper; hidden 0:
-    none, the paper's joint); eval_plan_mbr / eval_prediction_mbr: T of the minimum-Bayes-risk
+    none, the paper's joint); ego_history: keyword arguments of E_h, the learned energy of the
+    SDV's candidates given its past poses, added to its E_a (``inmp.model.ego_history``, beyond
+    the paper; hidden 0: none); eval_plan_mbr / eval_prediction_mbr: T of the minimum-Bayes-risk
     decoding of tau_0* / the actors' predictions in eval mode (``inmp.model.planner``, beyond the
     paper; 0: argmin / argmax, the paper's; training always takes those).
     """
@@ -143,6 +146,7 @@ class InmpNet(nn.Module):
         drivable_lane_width: float,
         occupancy_hidden: int,
         interaction: dict,
+        ego_history: dict,
         eval_plan_mbr: float,
         eval_prediction_mbr: float,
     ) -> None:
@@ -159,6 +163,11 @@ class InmpNet(nn.Module):
         self.E_s = SafetyEnergy(dt=sampler.dt, **safety)
         self.E_x = (
             InteractionEnergy(sampler.F, **interaction) if interaction.get("hidden", 0) else None
+        )
+        self.E_h = (
+            EgoHistoryEnergy(sampler.F, bev.num_past, sampler.dt, **ego_history)
+            if ego_history.get("hidden", 0)
+            else None
         )
         self.E_g = GoalEnergy(goal_weight, eval_goal_weight, **goal)
         self.E_r = DrivableEnergy(bev.grid, drivable_weight, drivable_margin, drivable_lane_width)
@@ -402,6 +411,9 @@ class InmpNet(nn.Module):
         if cand is None:
             cand, U_mask = self.candidates(nodes, generator, with_gt=bool(nodes.gt_valid.any()))
         E_a = self.E_a(F_b, cand, nodes.state)
+        if self.E_h is not None:  # the SDV's own past, on node 0's unary
+            E_h = self.E_h(cand[:, 0], batch.ego_past, batch.ego_speed).to(E_a.dtype)
+            E_a = torch.cat([E_a[:, :1] + E_h[:, None], E_a[:, 1:]], 1)
         # ego_speed None: the safety violation scales with each SDV candidate's own speed
         E_s = self.E_s(cand, nodes.size, nodes.valid, nodes.cls, None)
         if self.E_x is not None:

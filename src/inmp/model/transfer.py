@@ -6,8 +6,9 @@ input holds each frame's lifted [f, f'] in the teacher and f alone in the studen
 takes the teacher's columns of f and of F_m (``TemporalFusion.input_index``), i.e. the teacher's
 response with f' = 0. A student started there has the teacher's training steps behind it at no
 cost in wall time; the distillation losses then pull it towards the teacher's outputs as before.
-A student with E_x (``inmp.model.interaction``) from a teacher without one keeps E_x's own
-initialisation (zero energy), so a cached teacher serves a student that adds the term.
+A student with E_x or E_h (``inmp.model.interaction``, ``inmp.model.ego_history``) from a teacher
+without them keeps their own initialisation (zero energy), so a cached teacher serves a student
+that adds the terms.
 """
 
 from __future__ import annotations
@@ -17,12 +18,14 @@ from torch import nn
 
 from inmp.model.temporal import TemporalFusion
 
+STUDENT_TERMS = ("E_x.", "E_h.")  # the student's own energies, zero at init
+
 
 @torch.no_grad()
 def init_from_teacher(student: nn.Module, teacher: nn.Module) -> int:
     """Copy ``teacher``'s weights and buffers into ``student`` (both ``InmpNet``) in place.
 
-    Returns how many tensors were copied (E_x's are not where the teacher has none). Raises
+    Returns how many tensors were copied (E_x's / E_h's not where the teacher has none). Raises
     ValueError naming the first tensor the teacher lacks or cannot supply (another architecture
     than the student's plus flow)."""
     wider = {name: mod for name, mod in teacher.named_modules() if isinstance(mod, TemporalFusion)}
@@ -38,7 +41,12 @@ def init_from_teacher(student: nn.Module, teacher: nn.Module) -> int:
     copied = 0
     for key, v in own.items():
         t = sliced.get(key, theirs.get(key))
-        if t is None and key.startswith("E_x.") and not any(k.startswith("E_x.") for k in theirs):
+        own_term = key.split(".", 1)[0] + "."
+        if (
+            t is None
+            and own_term in STUDENT_TERMS
+            and not any(k.startswith(own_term) for k in theirs)
+        ):
             continue
         if t is None or t.shape != v.shape:
             got = "nothing" if t is None else f"shape {tuple(t.shape)}"

@@ -1,0 +1,109 @@
+"""E_h, the learned energy of the SDV's candidates given its past (inmp.model.ego_history)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from omegaconf import open_dict
+
+from inmp.jobs import teacher as T
+from inmp.jobs.config import group_config
+from inmp.jobs.schema import build_net
+from inmp.losses.planning import planning_loss
+from inmp.model.ego_history import EgoHistoryEnergy, cv_offsets
+from inmp.model.lbp import lbp
+from inmp.model.transfer import init_from_teacher
+from tests.test_inmp_net import PLANNER, _batch
+from tests.test_slurm import minimal_cfg
+
+F, PAST, DT = 4, 3, 0.5
+
+
+def _accelerating(a: float, v0: float, t: torch.Tensor) -> torch.Tensor:
+    """Poses [S, 3] along x at times t of a car at speed v0 at t = 0 and constant acceleration a."""
+    x = v0 * t + 0.5 * a * t**2
+    return torch.stack([x, torch.zeros_like(x), torch.zeros_like(x)], -1)
+
+
+def test_cv_offsets_are_the_lead_over_constant_velocity():
+    t = torch.tensor([-1.0, -0.5, 0.0, 0.5, 1.0])
+    pose = _accelerating(2.0, 10.0, t)
+    pose[:, 1], pose[:, 2] = 0.4, 0.02
+    got = cv_offsets(pose, torch.tensor(10.0), t, (5.0, 2.0, 0.2))
+    want = torch.stack([t**2 / 5.0, torch.full_like(t, 0.2), torch.full_like(t, 0.1)], -1)
+    assert torch.allclose(got, want, atol=1e-6)
+
+
+def test_untrained_e_h_is_zero_and_a_trained_one_reads_the_past():
+    torch.manual_seed(0)
+    eh = EgoHistoryEnergy(F, PAST, DT, hidden=8)
+    cand = torch.randn(2, 5, F, 3)
+    past = torch.randn(2, PAST, 3)
+    speed = torch.tensor([10.0, 12.0])
+    assert torch.equal(eh(cand, past, speed), torch.zeros(2, 5))
+    torch.nn.init.normal_(eh.mlp[-1].weight)
+    e = eh(cand, past, speed)
+    assert e.shape == (2, 5) and e.abs().min() > 0
+    other = past.clone()
+    other[1, 0, 0] -= 3.0  # sample 1 was slower 1 s ago
+    e2 = eh(cand, other, speed)
+    assert torch.equal(e2[0], e[0]) and not torch.allclose(e2[1], e[1])
+    with pytest.raises(ValueError, match="ego_past"):
+        eh(cand, past[:, 1:], speed)
+
+
+def test_l_p_teaches_e_h_to_go_on_as_the_past_went():
+    """Two samples at 10 m/s now, one braking for the last second, one accelerating; the same
+    three SDV candidates (-2 / 0 / +2 m/s^2) and a flat E_a: only E_h can fit the expert going
+    on as it went (targets: the braking candidate, the accelerating one)."""
+    tf = torch.arange(1, F + 1) * DT
+    tp = (torch.arange(PAST) - (PAST - 1)) * DT
+    cand = torch.stack([_accelerating(a, 10.0, tf) for a in (-2.0, 0.0, 2.0)])
+    cand = torch.stack([cand, cand])  # [2, 3, F, 3]
+    past = torch.stack([_accelerating(-2.0, 10.0, tp), _accelerating(2.0, 10.0, tp)])
+    speed = torch.tensor([10.0, 10.0])
+    valid = torch.ones(2, 1, dtype=torch.bool)
+    target = torch.tensor([[0], [2]])
+    torch.manual_seed(0)
+    eh = EgoHistoryEnergy(F, PAST, DT, hidden=16)
+    opt = torch.optim.Adam(eh.parameters(), lr=1e-2)
+    for _ in range(150):
+        marg, pair = lbp(eh(cand, past, speed)[:, None], torch.zeros(2, 1, 1, 3, 3), valid)
+        loss = planning_loss(marg, pair, valid, target)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert marg[0, 0, 0] > 0.9 and marg[1, 0, 2] > 0.9
+
+
+def test_a_tiny_net_adds_e_h_to_the_sdv_unary_only():
+    cfg = group_config("model", "tiny", {})
+    torch.manual_seed(0)
+    net = build_net(cfg, PLANNER).eval()
+    net_h = build_net(group_config("model", "tiny", {"ego_history": {"hidden": 8}}), PLANNER)
+    assert init_from_teacher(net_h.eval(), net) == len(net.state_dict())
+    torch.nn.init.normal_(net_h.E_h.mlp[-1].weight)
+    batch = _batch(cfg)
+    nodes = net.gt_actor_nodes(batch)
+    with torch.no_grad():
+        a = net(batch, nodes=nodes, generator=torch.Generator().manual_seed(0))
+        b = net_h(batch, nodes=nodes, generator=torch.Generator().manual_seed(0))
+        e_h = net_h.E_h(b.cand[:, 0], batch.ego_past, batch.ego_speed)
+    assert torch.equal(a.E_a[:, 1:], b.E_a[:, 1:])
+    assert torch.allclose(b.E_a[:, 0], a.E_a[:, 0] + e_h, atol=1e-6)
+    assert e_h.abs().max() > 0
+
+
+def test_e_h_is_the_students_alone_and_a_bad_config_names_the_field(tmp_path):
+    base = minimal_cfg(tmp_path)
+    with open_dict(base):
+        base.model.ego_history = {"hidden": 0}
+        base.run_info = {"overrides": []}
+    key = T.teacher_key(base)
+    cfg = base.copy()
+    with open_dict(cfg):
+        cfg.model.ego_history.hidden = 32
+    assert T.teacher_key(cfg) == key
+    assert T.teacher_config(cfg).model.ego_history.hidden == 0
+    with pytest.raises(ValueError, match=r"model\.ego_history"):
+        build_net(group_config("model", "tiny", {"ego_history": {"hidden": -2}}), PLANNER)
