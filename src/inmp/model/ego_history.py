@@ -18,6 +18,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from inmp.model.interaction import zero_energy_mlp
+
 
 def cv_offsets(
     xyyaw: torch.Tensor, v0: torch.Tensor, t: torch.Tensor, scales: tuple[float, float, float]
@@ -56,15 +58,7 @@ class EgoHistoryEnergy(nn.Module):
         self.F, self.T, self.scales = F, T, (lon_scale, lat_scale, yaw_scale)
         self.register_buffer("t_future", torch.arange(1, F + 1) * float(dt), persistent=False)
         self.register_buffer("t_past", (torch.arange(T) - (T - 1)) * float(dt), persistent=False)
-        self.mlp = nn.Sequential(
-            nn.Linear(3 * (F + T), hidden),
-            nn.ReLU(inplace=True),
-            nn.Linear(hidden, hidden),
-            nn.ReLU(inplace=True),
-            nn.Linear(hidden, 1),
-        )
-        nn.init.zeros_(self.mlp[-1].weight)
-        nn.init.zeros_(self.mlp[-1].bias)
+        self.mlp = zero_energy_mlp(3 * (F + T), hidden)
 
     def forward(self, cand: torch.Tensor, past: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
         B, K, F, _ = cand.shape

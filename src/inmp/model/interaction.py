@@ -27,6 +27,21 @@ from inmp.model.energy import waypoint_speed
 CLIP = 3.0
 
 
+def zero_energy_mlp(cin: int, hidden: int) -> nn.Sequential:
+    """cin -> hidden -> hidden -> 1 (ReLU) whose last layer starts at zero: a learned energy term
+    that adds nothing until trained (E_x, E_h)."""
+    mlp = nn.Sequential(
+        nn.Linear(cin, hidden),
+        nn.ReLU(inplace=True),
+        nn.Linear(hidden, hidden),
+        nn.ReLU(inplace=True),
+        nn.Linear(hidden, 1),
+    )
+    nn.init.zeros_(mlp[-1].weight)
+    nn.init.zeros_(mlp[-1].bias)
+    return mlp
+
+
 class InteractionEnergy(nn.Module):
     """E_x: cand [B, V, K, F, 3], valid [B, V], cls [B, V] -> [B, V, V, K, K], nonzero only at
     [:, 0, i] (SDV candidate, actor candidate) and its transpose [:, i, 0]. ``F``: the
@@ -51,15 +66,7 @@ class InteractionEnergy(nn.Module):
             )
         self.F, self.reach = F, float(reach)
         self.scales = (lon_scale, lat_scale, speed_scale)
-        self.mlp = nn.Sequential(
-            nn.Linear(3 * F + 1, hidden),
-            nn.ReLU(inplace=True),
-            nn.Linear(hidden, hidden),
-            nn.ReLU(inplace=True),
-            nn.Linear(hidden, 1),
-        )
-        nn.init.zeros_(self.mlp[-1].weight)
-        nn.init.zeros_(self.mlp[-1].bias)
+        self.mlp = zero_energy_mlp(3 * F + 1, hidden)
 
     def features(
         self, cand: torch.Tensor, cls: torch.Tensor, dt: float
