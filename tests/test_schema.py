@@ -151,8 +151,8 @@ def test_build_net_builds_what_the_yaml_says():
 def test_old_layout_configs_upgrade_to_todays_files(case):
     """The resolved model / planner configs of commit 4bdf42d (before this layout) upgrade to
     exactly what today's files compose, for the cpu, tiny and paper presets, except the
-    eval-mode E_s margins, E_r (weight and margin) and E_g's dead-end cost and progress reward
-    that the cpu preset turned on later, and E_a's node features that every preset turned on
+    eval-mode E_s margins, E_r (weight and margin), E_g's dead-end cost and progress reward and
+    the predictions' MBR decoding that the cpu preset turned on later, and E_a's node features that every preset turned on
     later: an old run keeps its own (none), so it evaluates as it did."""
     old = LEGACY[case]
     assert is_legacy(old["model"])
@@ -164,11 +164,13 @@ def test_old_layout_configs_upgrade_to_todays_files(case):
         assert (want["drivable_weight"], want["safety"]["eval_d_safe"]) == (60.0, 2.0)
         assert (want["drivable_margin"], want["drivable_lane_width"]) == (0.95, 0.0)
         assert (want["goal"]["dead_end_cost"], want["goal"]["eval_progress_weight"]) == (8.0, 0.1)
+        assert want["eval_prediction_mbr"] == 1.0
         unset = {"eval_d_safe": None, "eval_d_lon": None, "eval_d_actors": None}
         want = {
             **want,
             "drivable_weight": 0.0,
             "drivable_margin": 0.0,
+            "eval_prediction_mbr": 0.0,
             "safety": {**want["safety"], **unset},
             "goal": {**want["goal"], "dead_end_cost": 0.0, "eval_progress_weight": 0.0},
             # the SDV's prior changed after these configs were written: they keep their own
