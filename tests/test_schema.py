@@ -152,8 +152,9 @@ def test_old_layout_configs_upgrade_to_todays_files(case):
     """The resolved model / planner configs of commit 4bdf42d (before this layout) upgrade to
     exactly what today's files compose, for the cpu, tiny and paper presets, except the
     eval-mode E_s margins, E_r (weight and margin), E_g's dead-end cost and progress reward and
-    the predictions' MBR decoding that the cpu preset turned on later, and E_a's node features that every preset turned on
-    later: an old run keeps its own (none), so it evaluates as it did."""
+    the predictions' MBR decoding that the cpu preset turned on later, and E_a's node features
+    that every preset turned on later: an old run keeps its own (none), so it evaluates as it
+    did."""
     old = LEGACY[case]
     assert is_legacy(old["model"])
     overrides = dict(kv.split("=") for kv in case.split())
