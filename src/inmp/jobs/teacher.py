@@ -28,6 +28,7 @@ from inmp.jobs.checkpoint import CheckpointError, last_or_best, read_checkpoint
 from inmp.jobs.config import EVAL_ONLY_KEYS, conf_dir, config_diff, without_keys
 from inmp.jobs.legacy import upgrade
 from inmp.jobs.record import RECORD_FILE, read_record
+from inmp.model.transfer import STUDENT_TERMS
 
 log = logging.getLogger(__name__)
 
@@ -61,7 +62,7 @@ _STUDENT_ONLY = (
 
 
 # model terms only a student has (E_x: inmp.model.interaction, E_h: inmp.model.ego_history)
-STUDENT_ONLY_MODEL = ("interaction", "ego_history")
+STUDENT_ONLY_MODEL = tuple(STUDENT_TERMS)
 
 
 class TeacherError(ValueError):

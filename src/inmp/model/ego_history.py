@@ -18,17 +18,10 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from inmp.model.energy import cv_offsets
 from inmp.model.interaction import zero_energy_mlp
 
-
-def cv_offsets(
-    xyyaw: torch.Tensor, v0: torch.Tensor, t: torch.Tensor, scales: tuple[float, float, float]
-) -> torch.Tensor:
-    """Poses xyyaw [..., S, 3] in the SDV's t0 frame at times t [S] (s, negative in the past)
-    -> [..., S, 3]: (x - v0 t) / lon, y / lat, yaw / yaw_scale, v0 [...] the present speed."""
-    lon_s, lat_s, yaw_s = scales
-    lon = (xyyaw[..., 0] - v0[..., None] * t) / lon_s
-    return torch.stack([lon, xyyaw[..., 1] / lat_s, xyyaw[..., 2] / yaw_s], -1)
+__all__ = ["EgoHistoryEnergy", "cv_offsets"]
 
 
 class EgoHistoryEnergy(nn.Module):

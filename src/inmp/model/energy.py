@@ -142,15 +142,33 @@ class UnaryEnergy(nn.Module):
         """cand [B, V, K, F, 3], state [B, V, 4] -> per-waypoint (lon lead, lat, dyaw) [B, V, K,
         F, 3] and the node speed [B, V, K, 1], both normalised (see the class docstring)."""
         lon_s, lat_s, yaw_s, v_s = self.scales
-        x0, y0, yaw0, v0 = (state[..., i, None, None] for i in range(4))  # [B, V, 1, 1]
-        dx, dy = cand[..., 0] - x0, cand[..., 1] - y0
-        c, s = torch.cos(yaw0), torch.sin(yaw0)
         t = torch.arange(1, self.F + 1, dtype=cand.dtype, device=cand.device) * self.dt
-        lon = (c * dx + s * dy - v0 * t) / lon_s
-        lat = (-s * dx + c * dy) / lat_s
-        dyaw = torch.remainder(cand[..., 2] - yaw0 + torch.pi, 2 * torch.pi) - torch.pi
+        kin = cv_offsets(cand, state[..., 3, None], t, (lon_s, lat_s, yaw_s), state[..., None, :3])
         speed = (state[..., 3:4, None] / v_s).expand(-1, -1, cand.shape[2], 1)
-        return torch.stack([lon, lat, dyaw / yaw_s], -1), speed
+        return kin, speed
+
+
+def cv_offsets(
+    xyyaw: torch.Tensor,
+    v0: torch.Tensor,
+    t: torch.Tensor,
+    scales: tuple[float, float, float],
+    origin: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Poses xyyaw [..., S, 3] at times t [S] (s; negative in the past) against the constant-
+    velocity motion at speed v0 [...] from ``origin`` [..., 3] (x0, y0, yaw0; None: the frame's
+    own origin) -> [..., S, 3]: the lead along yaw0 over v0 t, the offset across it and the
+    heading change wrapped to [-pi, pi), each divided by its scale (lon, lat, yaw)."""
+    lon_s, lat_s, yaw_s = scales
+    if origin is None:
+        origin = xyyaw.new_zeros(*xyyaw.shape[:-2], 3)
+    x0, y0, yaw0 = (origin[..., i, None] for i in range(3))
+    dx, dy = xyyaw[..., 0] - x0, xyyaw[..., 1] - y0
+    c, s = torch.cos(yaw0), torch.sin(yaw0)
+    lon = (c * dx + s * dy - v0[..., None] * t) / lon_s
+    lat = (-s * dx + c * dy) / lat_s
+    dyaw = torch.remainder(xyyaw[..., 2] - yaw0 + torch.pi, 2 * torch.pi) - torch.pi
+    return torch.stack([lon, lat, dyaw / yaw_s], -1)
 
 
 def sample_bev(F_b: torch.Tensor, grid: BevGrid, xy: torch.Tensor) -> torch.Tensor:

@@ -100,6 +100,10 @@ class InmpOutput:
         return xy * (self.plan.predictions >= 0)[..., None, None]
 
 
+# the paper's decoding: tau_0* = argmin, predictions = argmax (inmp.model.planner)
+ARGMIN_DECODING = {"plan_mbr": 0.0, "prediction_mbr": 0.0}
+
+
 class InmpNet(nn.Module):
     """Paper §3 end to end. Every argument is a key of ``conf/model/*.yaml`` (built there by
     ``inmp.jobs.schema.build_net``), except ``planner``, the planner group.
@@ -173,7 +177,7 @@ class InmpNet(nn.Module):
         self.E_r = DrivableEnergy(bev.grid, drivable_weight, drivable_margin, drivable_lane_width)
         self.max_actors, self.gt_threshold = max_actors, gt_threshold
         self.planner_cfg = dict(planner)
-        self.mbr = {"plan_mbr": 0.0, "prediction_mbr": 0.0}  # eval mode's decoding
+        self.mbr = dict(ARGMIN_DECODING)  # eval mode's decoding
         self.set_mbr("model.eval_", eval_plan_mbr, eval_prediction_mbr)
         self.detection_cfg = dict(detection)
         self.register_buffer("anchors", make_anchors(bev.grid, anchors), persistent=False)
@@ -287,12 +291,12 @@ class InmpNet(nn.Module):
         self.E_g.set_progress(0.0)
         self.E_r.set_weight(0.0)
         self.E_s.clear_eval_margin()
-        self.mbr = {"plan_mbr": 0.0, "prediction_mbr": 0.0}
+        self.mbr = dict(ARGMIN_DECODING)
 
     def set_mbr(self, where: str, plan_mbr: float | None, prediction_mbr: float | None) -> None:
         """Eval mode's decoding temperatures (None leaves one as it is); ``where`` prefixes the
         key that a negative one is refused under."""
-        for key, T in (("plan_mbr", plan_mbr), ("prediction_mbr", prediction_mbr)):
+        for key, T in zip(ARGMIN_DECODING, (plan_mbr, prediction_mbr)):
             if T is not None:
                 if T < 0:
                     raise ValueError(f"{where}{key}={T} must be >= 0 (0: argmin / argmax)")

@@ -18,7 +18,8 @@ from torch import nn
 
 from inmp.model.temporal import TemporalFusion
 
-STUDENT_TERMS = ("E_x.", "E_h.")  # the student's own energies, zero at init
+# the student's own energies, zero at init: model config key -> InmpNet attribute
+STUDENT_TERMS = {"interaction": "E_x", "ego_history": "E_h"}
 
 
 @torch.no_grad()
@@ -38,15 +39,12 @@ def init_from_teacher(student: nn.Module, teacher: nn.Module) -> int:
             sliced[key] = wider[name].net[0].weight[:, mod.input_index(wider[name])]
     theirs = teacher.state_dict()
     own = student.state_dict()
+    # student terms the teacher was trained without: they keep their zero init
+    skip = set(STUDENT_TERMS.values()) - {k.split(".", 1)[0] for k in theirs}
     copied = 0
     for key, v in own.items():
         t = sliced.get(key, theirs.get(key))
-        own_term = key.split(".", 1)[0] + "."
-        if (
-            t is None
-            and own_term in STUDENT_TERMS
-            and not any(k.startswith(own_term) for k in theirs)
-        ):
+        if t is None and key.split(".", 1)[0] in skip:
             continue
         if t is None or t.shape != v.shape:
             got = "nothing" if t is None else f"shape {tuple(t.shape)}"
