@@ -52,6 +52,40 @@ def test_untrained_e_h_is_zero_and_a_trained_one_reads_the_past():
         eh(cand, past[:, 1:], speed)
 
 
+def test_e_h_without_lateral_reads_the_speed_history_alone():
+    """lateral=False: a past or candidate that differs only across the heading or in yaw gives
+    the same energy, one that differs along it does not; the init equals the full E_h's."""
+    torch.manual_seed(0)
+    full = EgoHistoryEnergy(F, PAST, DT, hidden=8)
+    torch.manual_seed(0)
+    lon = EgoHistoryEnergy(F, PAST, DT, hidden=8, lateral=False)
+    pairs = zip(full.state_dict().values(), lon.state_dict().values())
+    assert all(torch.equal(a, b) for a, b in pairs)
+    torch.nn.init.normal_(lon.mlp[-1].weight)
+    cand, past, speed = torch.randn(1, 3, F, 3), torch.randn(1, PAST, 3), torch.tensor([10.0])
+    e = lon(cand, past, speed)
+    side = past.clone()
+    side[..., 1:] += torch.tensor([1.5, 0.3])
+    turned = cand.clone()
+    turned[..., 1:] -= torch.tensor([2.0, 0.1])
+    assert torch.equal(lon(cand, side, speed), e) and torch.equal(lon(turned, past, speed), e)
+    slower = past.clone()
+    slower[:, 0, 0] -= 3.0
+    assert not torch.allclose(lon(cand, slower, speed), e)
+    ref = lon.mlp(
+        torch.cat(
+            [
+                (cv_offsets(cand, speed[:, None], lon.t_future, lon.scales) * lon.keep).flatten(-2),
+                (cv_offsets(past, speed, lon.t_past, lon.scales) * lon.keep)
+                .flatten(-2)[:, None]
+                .expand(1, 3, -1),
+            ],
+            -1,
+        )
+    )[..., 0]
+    assert torch.equal(ref, e) and torch.equal(lon.keep, torch.tensor([1.0, 0.0, 0.0]))
+
+
 def test_l_p_teaches_e_h_to_go_on_as_the_past_went():
     """Two samples at 10 m/s now, one braking for the last second, one accelerating; the same
     three SDV candidates (-2 / 0 / +2 m/s^2) and a flat E_a: only E_h can fit the expert going

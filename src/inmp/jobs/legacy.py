@@ -85,7 +85,13 @@ _OLD_OPTIM = {"weight_decay": 0.0, "scheduler": "none", "warmup_steps": 0}
 _ADDED = {
     "model": {
         "occupancy_hidden": 0,
-        "ego_history": {"hidden": 0, "lon_scale": 5.0, "lat_scale": 2.0, "yaw_scale": 0.2},
+        "ego_history": {
+            "hidden": 0,
+            "lon_scale": 5.0,
+            "lat_scale": 2.0,
+            "yaw_scale": 0.2,
+            "lateral": True,
+        },
         "eval_plan_mbr": 0.0,
         "eval_prediction_mbr": 0.0,
         "interaction": {

@@ -11,6 +11,13 @@ lateral offset and heading change (each / its scale); psi, per past frame (oldes
 apart), the same three of the SDV's past pose against the constant-velocity extrapolation
 backwards, i.e. its speed and turn history. The MLP's last layer starts at zero, so an untrained
 E_h is the paper's E_a.
+
+``lateral=False`` zeroes the offset and heading features of both (the MLP keeps its input width,
+so its initialisation is that of the full E_h): E_h then reads the speed history alone. Measured
+on main job Z's teacher (docs/results.md): the full history buys 0.40 m of plan L2 and costs 22.5
+points of closed-loop SR, all off road (the SDV goes on turning as it turned); the speed history
+alone buys 0.32 m and holds the default merge, but costs 25 points at 32 cars on one seed set
+(it keeps its speed where the expert slows to the stream's).
 """
 
 from __future__ import annotations
@@ -29,7 +36,8 @@ class EgoHistoryEnergy(nn.Module):
 
     ``F`` future steps and ``T`` past frames, both ``dt`` apart (2 Hz in the embedded world and
     nuScenes); ``hidden``: the MLP's width (``model.ego_history.hidden``; the net builds no E_h
-    at 0); ``lon_scale`` / ``lat_scale`` / ``yaw_scale``: the features' units (m, m, rad)."""
+    at 0); ``lon_scale`` / ``lat_scale`` / ``yaw_scale``: the features' units (m, m, rad);
+    ``lateral``: whether E_h reads the lateral and heading features (False: speed history only)."""
 
     def __init__(
         self,
@@ -40,6 +48,7 @@ class EgoHistoryEnergy(nn.Module):
         lon_scale: float = 5.0,
         lat_scale: float = 2.0,
         yaw_scale: float = 0.2,
+        lateral: bool = True,
     ) -> None:
         super().__init__()
         if hidden < 1 or min(lon_scale, lat_scale, yaw_scale) <= 0:
@@ -50,6 +59,8 @@ class EgoHistoryEnergy(nn.Module):
             )
         self.F, self.T, self.scales = F, T, (lon_scale, lat_scale, yaw_scale)
         self.register_buffer("t_future", torch.arange(1, F + 1) * float(dt), persistent=False)
+        keep = torch.tensor([1.0, float(lateral), float(lateral)])
+        self.register_buffer("keep", keep, persistent=False)
         self.register_buffer("t_past", (torch.arange(T) - (T - 1)) * float(dt), persistent=False)
         self.mlp = zero_energy_mlp(3 * (F + T), hidden)
 
@@ -63,5 +74,6 @@ class EgoHistoryEnergy(nn.Module):
         dtype = self.mlp[0].weight.dtype
         phi = cv_offsets(cand.to(dtype), speed[:, None].to(dtype), self.t_future, self.scales)
         psi = cv_offsets(past.to(dtype), speed.to(dtype), self.t_past, self.scales)
+        phi, psi = phi * self.keep.to(dtype), psi * self.keep.to(dtype)
         x = torch.cat([phi.flatten(-2), psi.flatten(-2)[:, None].expand(B, K, -1)], -1)
         return self.mlp(x)[..., 0]
