@@ -16,8 +16,8 @@ E_h is the paper's E_a.
 so its initialisation is that of the full E_h): E_h then reads the speed history alone. Measured
 on main job Z's teacher (docs/results.md): the full history buys 0.40 m of plan L2 and costs 22.5
 points of closed-loop SR, all off road (the SDV goes on turning as it turned); the speed history
-alone buys 0.32 m and holds the default merge, but costs 25 points at 32 cars on one seed set
-(it keeps its speed where the expert slows to the stream's).
+alone buys 0.32 m and holds the default merge; at 32 cars it loses 25 points on one seed set,
+about what another student seed of the same recipe loses there.
 """
 
 from __future__ import annotations
