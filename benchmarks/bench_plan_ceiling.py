@@ -4,12 +4,14 @@ The main job misses plan L2 @4 s <= 3 m (5.33 m; the SDV's constant velocity 6.9
 sampler's best candidate 1.38 m). Is 3 m within reach of *any* model that sees what INMP-S
 could see, or does the expert's future depend on what no observation holds (a car's hidden
 willingness to yield, and how it reacts to the SDV)? This benchmark fits MLPs to the expert's
-future (8 waypoints, t0 ego frame) from *exact* state, with six information sets:
+future (8 waypoints, t0 ego frame) from *exact* state, with seven information sets:
 
 - ``status``: the SDV's past 5 poses, speed and command (the inputs of ``experiment=ego_mlp``);
 - ``route``: its speed, command and route (40 points every 3 m on each of its lanes: where
   the ramp ends), not its past;
 - ``ego``: both (the ego-status floor with the route, exact);
+- ``nodes``: + the 8 nearest agents inside the grid, present state only (what INMP's actor
+  nodes carry: ``model.max_actors``);
 - ``grid``: + every agent inside the BEV grid (+-32 m, what perfect perception could give
   INMP) with its present state and past 1 s;
 - ``wide``: + agents within +-80 m (about what the privileged expert sees);
@@ -58,7 +60,7 @@ from inmp.world.expert import ExpertDriver
 from inmp.world.rollout import to_episode
 from inmp.world.sim import World, WorldConfig
 
-ARMS = ("status", "route", "ego", "grid", "wide", "coop")
+ARMS = ("status", "route", "ego", "nodes", "grid", "wide", "coop")
 PAST, ROUTE = slice(0, 15), slice(19, None)  # columns of the ego features
 GRID_HALF, WIDE_HALF, AGENTS = 32.0, 80.0, 16
 
@@ -123,6 +125,7 @@ def _selected(ep, step: int, grid: BevGrid) -> np.ndarray:
 
 
 VALID, COOP = 13, 14  # columns of an agent slot
+NODES = 8  # model.max_actors: the actor nodes INMP plans with
 
 
 def _agent_slots(g: dict, coop: np.ndarray) -> np.ndarray:
@@ -157,13 +160,16 @@ def arm_inputs(ego: np.ndarray, agents: np.ndarray, arm: str) -> np.ndarray:
     if arm in ("status", "route", "ego"):
         return ego
     a = agents.copy()
-    if arm == "grid":
+    if arm in ("grid", "nodes"):
         inside = (np.abs(a[..., 0]) * 32.0 < GRID_HALF + 2.0) & (
             np.abs(a[..., 1]) * 32.0 < GRID_HALF + 2.0
         )
         a = np.where(inside[..., None] & (a[..., VALID : VALID + 1] > 0), a, 0.0)
         order = np.argsort(~(a[..., VALID] > 0), axis=1, kind="stable")
         a = np.take_along_axis(a, order[..., None], 1)
+    if arm == "nodes":
+        a[:, NODES:] = 0.0
+        a[..., 6:12] = 0.0
     if arm != "coop":
         a[..., COOP] = 0.0
     return np.concatenate([ego, a.reshape(len(a), -1)], 1)
@@ -176,7 +182,10 @@ class Policy(nn.Module):
         super().__init__()
         self.modes = modes
         self.net = nn.Sequential(
-            nn.Linear(d, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+            nn.Linear(d, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, hidden),
+            nn.ReLU(),
             nn.Linear(hidden, modes * 17),
         )
 
@@ -185,9 +194,7 @@ class Policy(nn.Module):
         return out[..., :16].reshape(len(x), self.modes, 8, 2) * 10.0, out[..., 16]
 
 
-def fit(
-    x: np.ndarray, y: np.ndarray, dev: np.ndarray, modes: int, steps: int, seed: int
-) -> Policy:
+def fit(x: np.ndarray, y: np.ndarray, dev: np.ndarray, modes: int, steps: int, seed: int) -> Policy:
     """Adam on the mean waypoint L2 (winner-take-all over modes + CE on the winner), the
     cosine-decayed lr 1e-3; returns the weights of the step with the least dev L2 @4 s."""
     torch.manual_seed(seed)
@@ -274,8 +281,10 @@ def main() -> None:
     t = time.perf_counter()
     val = load(synthetic, split_seeds(synthetic["splits"], "val"), Path(args.cache), args.workers)
     train_all = load(synthetic, base + more, Path(args.cache), args.workers)
-    print(f"rollouts + features {time.perf_counter() - t:.0f} s; val {len(val['target'])} "
-          f"windows of {len(np.unique(val['episode']))} episodes")
+    print(
+        f"rollouts + features {time.perf_counter() - t:.0f} s; val {len(val['target'])} "
+        f"windows of {len(np.unique(val['episode']))} episodes"
+    )
     v0 = val["ego"][:, 15] * 20.0
     cv = np.hypot(val["target"][:, -1, 0] - 4.0 * v0, val["target"][:, -1, 1])
     lo, hi = bootstrap(cv, val["episode"])
@@ -300,8 +309,10 @@ def main() -> None:
                 lo, hi = bootstrap(per, val["episode"])
                 means = [a.mean() for a in arg]
                 name = f"{arm}, {size} ep, M={modes}"
-                line = (f"{name:<34} plan L2 @4 s {np.mean(means):6.3f} m "
-                        f"(seeds {min(means):.3f}-{max(means):.3f}) [{lo:.3f}, {hi:.3f}]")
+                line = (
+                    f"{name:<34} plan L2 @4 s {np.mean(means):6.3f} m "
+                    f"(seeds {min(means):.3f}-{max(means):.3f}) [{lo:.3f}, {hi:.3f}]"
+                )
                 if modes > 1:
                     line += f"; min over modes {np.mean([b.mean() for b in best]):.3f} m"
                 print(line, flush=True)

@@ -1,0 +1,197 @@
+"""A state-only plan prior on a trained INMP checkpoint: does what reaches plan L2 <= 3 m from
+exact state (``bench_plan_ceiling.py``) survive the closed loop?
+
+The prior tau_hat is the ceiling benchmark's unimodal MLP of one information set, ``ego`` (the
+SDV's past 5 poses, speed, command and route) or ``nodes`` (+ the 8 nearest actors' present
+state), fitted to the expert's future on the episodes of its feature cache. In eval mode the
+SDV's unary gets
+
+    E_q(tau_0) = w_q * mean_t || tau_0(t) - tau_hat(t) ||      (beside E_g, as E_r is)
+
+so f_I / f_NI still choose among the sampler's candidates; at ``nodes`` the prior reads the
+planner's own actor nodes (the detections, or the GT agents with ``perception=gt``). No weight
+of the checkpoint changes. An episode's first 2 s have no past: the missing poses repeat the
+first one in the closed-loop observer, and the prior sees them extrapolated backwards at the
+present speed instead (it was never trained on a standing past at speed; without this every
+episode of a 40-episode check left the road within 3 s).
+
+Beyond the paper and not part of the package: a measured prototype (docs/results.md, "A
+state-only plan prior"). ``fit`` writes the prior; ``eval`` runs ``inmp.evaluate`` with it, in
+this process and in its spawn workers (they re-import this module, whose top level installs
+the hook from the environment):
+
+    python benchmarks/bench_plan_ceiling.py --more 720          # the feature cache
+    python benchmarks/bench_plan_prior.py fit --arm ego --episodes 80 --out prior_ego.pt
+    python benchmarks/bench_plan_prior.py eval --prior prior_ego.pt --weight 3 -- \\
+        ckpt=RUN eval=closed_loop inference.drivable_margin=0.95
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as Fn
+
+sys.path.insert(0, str(Path(__file__).parent))
+import bench_plan_ceiling as ceiling  # noqa: E402
+
+ENV_PRIOR, ENV_WEIGHT = "INMP_PLAN_PRIOR", "INMP_PLAN_PRIOR_WEIGHT"
+EGO_DIM = 79
+
+
+def backfill(past: torch.Tensor, speed: torch.Tensor, dt: float = 0.5) -> torch.Tensor:
+    """Past poses [B, T, 3] whose earlier entries repeat the next one (the closed loop's first
+    2 s) -> those entries moved back along x at the present speed [B]."""
+    out = past.clone()
+    for t in range(past.shape[1] - 2, -1, -1):
+        rep = (past[:, t] - past[:, t + 1]).abs().sum(-1) < 1e-4
+        out[rep, t] = out[rep, t + 1]
+        out[rep, t, 0] -= dt * speed[rep]
+    return out
+
+
+def ego_features(batch) -> torch.Tensor:
+    """A Batch -> [B, 79], equal to ``bench_plan_ceiling.window_features``'s ego features."""
+    speed = batch.ego_speed.float()
+    p = backfill(batch.ego_past.float(), speed)
+    r = batch.route.float()[:, :, ::4]
+    B = p.shape[0]
+    return torch.cat(
+        [
+            p[..., 0] / 20.0,
+            p[..., 1] / 5.0,
+            p[..., 2] / 0.2,
+            speed.view(B, 1) / 20.0,
+            Fn.one_hot(batch.command.long(), 3).float(),
+            r[..., 0].reshape(B, -1) / 100.0,
+            r[..., 1].reshape(B, -1) / 10.0,
+        ],
+        1,
+    )
+
+
+def node_features(state: torch.Tensor, valid: torch.Tensor, cls: torch.Tensor) -> torch.Tensor:
+    """Actor nodes state [B, N, 4] (x, y, yaw, speed), valid / cls [B, N] (nearest first) ->
+    [B, AGENTS * 15], the ``nodes`` arm's agent slots (present state only)."""
+    B, N = valid.shape
+    k = min(ceiling.NODES, N)
+    x, y, yaw, v = state[:, :k].float().unbind(-1)
+    out = state.new_zeros(B, ceiling.AGENTS, 15).float()
+    out[:, :k, :6] = torch.stack(
+        [
+            x / 32,
+            y / 32,
+            torch.cos(yaw),
+            torch.sin(yaw),
+            v * torch.cos(yaw) / 20,
+            v * torch.sin(yaw) / 20,
+        ],
+        -1,
+    )
+    out[:, :k, 12] = (cls[:, :k] == ceiling.VEHICLE).float()
+    out[:, :k, ceiling.VALID] = 1.0
+    out[:, :k] *= valid[:, :k, None].float()
+    return out.reshape(B, -1)
+
+
+def install(path: str, weight: float) -> None:
+    """Add E_q to every InmpNet's E_g output in eval mode (forward hooks; see the docstring)."""
+    import inmp.model.inmp as inmp_net
+
+    state = torch.load(path)
+    d_in = state["net.0.weight"].shape[1]
+    with_nodes = d_in != EGO_DIM
+    prior = ceiling.Policy(d_in, 1)
+    prior.load_state_dict(state)
+    prior.eval()
+    seen: dict = {}
+    forward = inmp_net.InmpNet.forward
+
+    def on_nodes(mod, args) -> None:  # E_s(cand, size, valid, cls, ...)
+        seen["valid"], seen["cls"] = args[2], args[3]
+
+    def on_state(mod, args) -> None:  # E_a(F_b, cand, state)
+        seen["state"] = args[2]
+
+    def on_goal(mod, args, E_g: torch.Tensor) -> torch.Tensor:  # E_g(cand[:, 0], route)
+        if mod.training:
+            return E_g
+        with torch.no_grad():
+            f = ego_features(seen["batch"])
+            if with_nodes:
+                f = torch.cat(
+                    [
+                        f,
+                        node_features(
+                            seen["state"][:, 1:], seen["valid"][:, 1:], seen["cls"][:, 1:]
+                        ),
+                    ],
+                    1,
+                )
+            tau = prior(f.cpu())[0][:, 0].to(E_g.device)
+        d = (args[0][..., :2] - tau[:, None]).norm(dim=-1).mean(-1)
+        return E_g + weight * d.to(E_g.dtype)
+
+    def hooked(self, batch, *a, **k):
+        if not getattr(self, "_plan_prior", False):
+            self.E_a.register_forward_pre_hook(on_state)
+            self.E_s.register_forward_pre_hook(on_nodes)
+            self.E_g.register_forward_hook(on_goal)
+            self._plan_prior = True
+        seen["batch"] = batch
+        return forward(self, batch, *a, **k)
+
+    inmp_net.InmpNet.forward = hooked
+
+
+def fit_prior(arm: str, episodes: int, cache: Path, out: Path, steps: int, seed: int) -> None:
+    """Fit the ``arm`` prior on train seeds [0, episodes) of the cache; print its val L2 @4 s."""
+    d = ceiling.load({}, list(range(episodes)), cache, 1)
+    x, y = ceiling.arm_inputs(d["ego"], d["agents"], arm), d["target"]
+    net = ceiling.fit(x, y, np.isin(d["episode"], np.unique(d["episode"])[::10]), 1, steps, seed)
+    torch.save(net.state_dict(), out)
+    v = ceiling.load({}, list(range(10000, 10016)), cache, 1)
+    l2 = ceiling.evaluate(net, ceiling.arm_inputs(v["ego"], v["agents"], arm), v["target"])[0]
+    print(f"{arm} prior, {episodes} episodes: val plan L2 @4 s {l2.mean():.3f} m -> {out}")
+
+
+if os.environ.get(ENV_PRIOR):  # also in the spawn workers of the closed loop
+    install(os.environ[ENV_PRIOR], float(os.environ.get(ENV_WEIGHT, "1")))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    f = sub.add_parser("fit")
+    f.add_argument("--arm", choices=("ego", "nodes"), default="ego")
+    f.add_argument("--episodes", type=int, default=80)
+    f.add_argument("--cache", default=".cache/inmp/plan_ceiling")
+    f.add_argument("--out", required=True)
+    f.add_argument("--steps", type=int, default=3000)
+    f.add_argument("--seed", type=int, default=0)
+    e = sub.add_parser("eval")
+    e.add_argument("--prior", required=True)
+    e.add_argument("--weight", type=float, default=3.0)
+    e.add_argument("overrides", nargs="*", help="inmp.evaluate's Hydra overrides, after --")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    if args.cmd == "fit":
+        fit_prior(args.arm, args.episodes, Path(args.cache), Path(args.out), args.steps, args.seed)
+        return
+    if not Path(args.prior).is_file():
+        raise SystemExit(f"--prior {args.prior}: no such file; write one with `fit --out`")
+    os.environ[ENV_PRIOR], os.environ[ENV_WEIGHT] = args.prior, str(args.weight)
+    install(args.prior, args.weight)
+    from inmp.evaluate import main as evaluate
+
+    sys.argv = [sys.argv[0], *args.overrides]
+    evaluate()
+
+
+if __name__ == "__main__":
+    main()
