@@ -1,0 +1,73 @@
+"""The plan-prior prototype (benchmarks/bench_plan_prior.py) reads what its training saw.
+
+Its torch features of a batch must equal the ceiling benchmark's numpy window features, which
+the prior was fitted on; a mismatch would silently evaluate a different prior.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).parents[1] / "benchmarks"))
+import bench_plan_ceiling as ceiling  # noqa: E402
+import bench_plan_prior as prior  # noqa: E402
+from inmp.core.grid import BevGrid  # noqa: E402
+from inmp.data.windows import WindowConfig, window_geometry  # noqa: E402
+
+SYNTHETIC = {"worlds": [{"scenario": "merge", "route_lanes": True}], "weathers": ["clear_day"]}
+
+
+def test_batch_features_equal_the_window_features_the_prior_was_fitted_on():
+    ep, coop = ceiling.rollout((SYNTHETIC, 3))
+    ego, agents, target = ceiling.window_features(ep, coop)
+    assert len(ego) > 5 and agents.shape[1:] == (ceiling.AGENTS, 15)
+    cfg = WindowConfig(max_agents=ceiling.AGENTS, route_points=40, route_spacing=3.0)
+    grid = BevGrid(-80.0, 80.0, -80.0, 80.0, 1.0)
+    # the first window's t0 is 2 Hz frame 4 = 10 Hz step 20; window w sits 5 steps later
+    for w in (0, len(ego) // 2, len(ego) - 1):
+        g = window_geometry(ep, 20 + 5 * w, cfg, grid)
+        batch = SimpleNamespace(
+            ego_past=torch.tensor(g["ego_past"][None], dtype=torch.float32),
+            ego_speed=torch.tensor([float(g["ego_speed"])]),
+            route=torch.tensor(g["route"][None], dtype=torch.float32),
+            command=torch.tensor([int(g["command"])]),
+        )
+        np.testing.assert_allclose(prior.ego_features(batch)[0].numpy(), ego[w], atol=1e-5)
+        np.testing.assert_allclose(target[w], g["ego_future"][:, :2], atol=1e-5)
+
+
+def test_backfill_extrapolates_a_standing_past_at_the_present_speed():
+    past = torch.tensor([[[-10.0, 0.5, 0.1]] * 4 + [[0.0, 0.0, 0.0]]])
+    out = prior.backfill(past, torch.tensor([20.0]))
+    want = torch.tensor(
+        [
+            [
+                [-40.0, 0.5, 0.1],
+                [-30.0, 0.5, 0.1],
+                [-20.0, 0.5, 0.1],
+                [-10.0, 0.5, 0.1],
+                [0.0, 0.0, 0.0],
+            ]
+        ]
+    )
+    torch.testing.assert_close(out, want)
+    full = torch.tensor([[[-8.0 + 2 * t, 0.0, 0.0] for t in range(5)]])
+    torch.testing.assert_close(prior.backfill(full, torch.tensor([4.0])), full)
+
+
+def test_node_features_match_the_nodes_arm_slots():
+    state = torch.tensor([[[5.0, 2.0, 0.1, 10.0], [-20.0, 4.0, 0.0, 20.0], [0.0, 0.0, 0.0, 0.0]]])
+    valid, cls = torch.tensor([[True, True, False]]), torch.tensor([[1, 2, 0]])
+    f = prior.node_features(state, valid, cls).view(ceiling.AGENTS, 15)
+    np.testing.assert_allclose(
+        f[0, :6],
+        [5 / 32, 2 / 32, np.cos(0.1), np.sin(0.1), np.cos(0.1) / 2, np.sin(0.1) / 2],
+        rtol=1e-6,
+    )
+    assert f[0, 12] == 1 and f[1, 12] == 0 and f[0, ceiling.VALID] == 1
+    assert f[2:].abs().sum() == 0
