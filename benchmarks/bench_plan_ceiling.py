@@ -13,7 +13,7 @@ future (8 waypoints, t0 ego frame) from *exact* state, with seven information se
 - ``nodes``: + the 8 nearest agents inside the grid, present state only (what INMP's actor
   nodes carry: ``model.max_actors``);
 - ``grid``: + every agent inside the BEV grid (+-32 m, what perfect perception could give
-  INMP) with its present state and past 1 s;
+  INMP) with its present state and last 1.5 s;
 - ``wide``: + agents within +-80 m (about what the privileged expert sees);
 - ``coop``: ``wide`` + each car's hidden cooperative flag (what no sensor sees).
 
@@ -57,38 +57,48 @@ from inmp.data.windows import (
 )
 from inmp.jobs.config import conf_dir
 from inmp.world.expert import ExpertDriver
-from inmp.world.rollout import to_episode
+from inmp.world.rollout import run_episode
 from inmp.world.sim import World, WorldConfig
+from inmp.world.types import Episode
 
 ARMS = ("status", "route", "ego", "nodes", "grid", "wide", "coop")
-PAST, ROUTE = slice(0, 15), slice(19, None)  # columns of the ego features
+PAST, SPEED, ROUTE = slice(0, 15), 15, slice(19, None)  # columns of the ego features
 GRID_HALF, WIDE_HALF, AGENTS = 32.0, 80.0, 16
 
 
-def rollout(args: tuple[dict, int]) -> tuple[object, np.ndarray]:
+class _CoopRecorder:
+    """The expert, noting every car's hidden cooperative flag and every agent id it meets."""
+
+    def __init__(self) -> None:
+        self.world: World | None = None
+        self.driver: ExpertDriver | None = None
+        self.coop: dict[int, bool] = {}
+        self.ids: set[int] = set()
+
+    def note(self) -> None:
+        self.coop.update({int(v.agent_id): bool(v.cooperative) for v in self.world.hw.vehicles[1:]})
+        self.ids.update(int(i) for i in self.world.agents()["ids"])
+
+    def __call__(self, world: World) -> tuple[float, float]:
+        if self.driver is None:
+            self.world, self.driver = world, ExpertDriver(world)
+        self.note()
+        return self.driver(world)
+
+
+def rollout(args: tuple[dict, int]) -> tuple[Episode, np.ndarray]:
     """(Episode, cooperative [A] bool per episode column) of seed, state only."""
     synthetic, seed = args
     world_kw, _ = draw_world(synthetic, seed)
     world_kw = {k: tuple(v) if isinstance(v, list) else v for k, v in world_kw.items()}
-    world = World(WorldConfig(**world_kw), seed)
-    driver = ExpertDriver(world)
-    coop: dict[int, bool] = {}
-
-    def record() -> dict:
-        coop.update({int(v.agent_id): bool(v.cooperative) for v in world.hw.vehicles[1:]})
-        return world.agents()
-
-    frames, commands = [record()], [world.command()]
-    while not world.status()["done"]:
-        world.step(*driver(world))
-        frames.append(record())
-        commands.append(world.command())
-    ep = to_episode(world, frames, commands)
-    ids = np.unique(np.concatenate([f["ids"] for f in frames]))
-    return ep, np.array([coop.get(int(i), False) for i in ids])
+    rec = _CoopRecorder()
+    ep = run_episode(WorldConfig(**world_kw), seed, rec)
+    rec.note()  # the last frame, recorded after the last step
+    # to_episode's columns are the sorted unique ids
+    return ep, np.array([rec.coop.get(i, False) for i in sorted(rec.ids)])
 
 
-def window_features(ep, coop: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def window_features(ep: Episode, coop: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Every window of an episode -> ego+route features [W, De], agent slots [W, AGENTS, 15]
     (the last column: cooperative), targets [W, 8, 2] (the expert's future, t0 frame)."""
     cfg = WindowConfig(max_agents=AGENTS, route_points=40, route_spacing=3.0)
@@ -116,7 +126,7 @@ def window_features(ep, coop: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nd
     return np.array(ego_f, np.float32), np.array(agent_f, np.float32), np.array(target, np.float32)
 
 
-def _selected(ep, step: int, grid: BevGrid) -> np.ndarray:
+def _selected(ep: Episode, step: int, grid: BevGrid) -> np.ndarray:
     """The episode columns window_geometry keeps at ``step`` (nearest first), padded to AGENTS."""
     pose = ep.states[step, 0, :3].astype(np.float64)
     xy = to_frame(pose, ep.states[step, :, :2].astype(np.float64))
@@ -124,7 +134,7 @@ def _selected(ep, step: int, grid: BevGrid) -> np.ndarray:
     return np.pad(sel, (0, AGENTS - len(sel)))
 
 
-VALID, COOP = 13, 14  # columns of an agent slot
+IS_VEHICLE, VALID, COOP = 12, 13, 14  # columns of an agent slot
 NODES = 8  # model.max_actors: the actor nodes INMP plans with
 
 
@@ -263,6 +273,11 @@ def load(synthetic: dict, seeds: list[int], cache: Path, workers: int) -> dict[s
     return {k: np.concatenate(v) for k, v in parts.items()}
 
 
+def synthetic_config() -> dict:
+    """``data.synthetic`` of the main job's data config (its worlds, weights and splits)."""
+    return yaml.safe_load((conf_dir() / "data" / "synthetic.yaml").read_text())["synthetic"]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--more", type=int, default=720, help="extra train episodes (seeds 80..)")
@@ -274,8 +289,7 @@ def main() -> None:
     ap.add_argument("--arms", nargs="+", default=list(ARMS), choices=ARMS)
     args = ap.parse_args()
     torch.set_num_threads(1)
-    data_cfg = yaml.safe_load((conf_dir() / "data" / "synthetic.yaml").read_text())
-    synthetic = data_cfg["synthetic"]
+    synthetic = synthetic_config()
     base = split_seeds(synthetic["splits"], "train")
     more = list(range(base[-1] + 1, base[-1] + 1 + args.more))
     t = time.perf_counter()
@@ -285,12 +299,11 @@ def main() -> None:
         f"rollouts + features {time.perf_counter() - t:.0f} s; val {len(val['target'])} "
         f"windows of {len(np.unique(val['episode']))} episodes"
     )
-    v0 = val["ego"][:, 15] * 20.0
+    v0 = val["ego"][:, SPEED] * 20.0
     cv = np.hypot(val["target"][:, -1, 0] - 4.0 * v0, val["target"][:, -1, 1])
     lo, hi = bootstrap(cv, val["episode"])
     print(f"{'SDV constant velocity':<34} plan L2 @4 s {cv.mean():6.3f} m [{lo:.3f}, {hi:.3f}]")
     sizes = {"80": np.isin(train_all["episode"], base), f"{len(base) + len(more)}": None}
-    rows = []
     for arm in args.arms:
         xv = arm_inputs(val["ego"], val["agents"], arm)
         for size, keep in sizes.items():
@@ -316,7 +329,6 @@ def main() -> None:
                 if modes > 1:
                     line += f"; min over modes {np.mean([b.mean() for b in best]):.3f} m"
                 print(line, flush=True)
-                rows.append(line)
 
 
 if __name__ == "__main__":

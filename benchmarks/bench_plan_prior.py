@@ -15,10 +15,10 @@ first one in the closed-loop observer, and the prior sees them extrapolated back
 present speed instead (it was never trained on a standing past at speed; without this every
 episode of a 40-episode check left the road within 3 s).
 
-Beyond the paper and not part of the package: a measured prototype (docs/results.md, "A
-state-only plan prior"). ``fit`` writes the prior; ``eval`` runs ``inmp.evaluate`` with it, in
-this process and in its spawn workers (they re-import this module, whose top level installs
-the hook from the environment):
+Beyond the paper and not part of the package: a measured prototype (docs/results.md, "Plan
+L2 ceilings from exact state, and a state-only plan prior on Z"). ``fit`` writes the prior;
+``eval`` runs ``inmp.evaluate`` with it, in this process and in its spawn workers (they
+re-import this module, whose top level installs the hook from the environment):
 
     python benchmarks/bench_plan_ceiling.py --more 720          # the feature cache
     python benchmarks/bench_plan_prior.py fit --arm ego --episodes 80 --out prior_ego.pt
@@ -93,7 +93,7 @@ def node_features(state: torch.Tensor, valid: torch.Tensor, cls: torch.Tensor) -
         ],
         -1,
     )
-    out[:, :k, 12] = (cls[:, :k] == ceiling.VEHICLE).float()
+    out[:, :k, ceiling.IS_VEHICLE] = (cls[:, :k] == ceiling.VEHICLE).float()
     out[:, :k, ceiling.VALID] = 1.0
     out[:, :k] *= valid[:, :k, None].float()
     return out.reshape(B, -1)
@@ -155,7 +155,7 @@ def fit_prior(arm: str, episodes: int, cache: Path, out: Path, steps: int, seed:
     x, y = ceiling.arm_inputs(d["ego"], d["agents"], arm), d["target"]
     net = ceiling.fit(x, y, np.isin(d["episode"], np.unique(d["episode"])[::10]), 1, steps, seed)
     torch.save(net.state_dict(), out)
-    v = ceiling.load({}, list(range(10000, 10016)), cache, 1)
+    v = ceiling.load({}, ceiling.split_seeds(ceiling.synthetic_config()["splits"], "val"), cache, 1)
     l2 = ceiling.evaluate(net, ceiling.arm_inputs(v["ego"], v["agents"], arm), v["target"])[0]
     print(f"{arm} prior, {episodes} episodes: val plan L2 @4 s {l2.mean():.3f} m -> {out}")
 
