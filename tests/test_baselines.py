@@ -12,8 +12,8 @@ import pytest
 import torch
 
 from inmp.jobs.config import group_config
-from inmp.lit.baselines import BaselineModule
-from inmp.model.baselines import BaselineConfig, build_baseline
+from inmp.lit.baselines import BaselineModule, displacement_loss, padded_frames
+from inmp.model.baselines import BaselineConfig, build_baseline, extrapolate_padded_past
 from tests.helpers.env import clean_env
 from tests.helpers.experiments import experiments
 from tests.helpers.fakes import random_batch
@@ -102,6 +102,70 @@ def test_ego_mlp_shape_and_command_changes_output():
     assert (out - other).abs().amax(dim=(1, 2)).min() > 1e-4
 
 
+def test_ego_mlp_reads_the_route_iff_asked_scaled_by_hand():
+    torch.manual_seed(0)
+    b = commanded_batch(3)  # route [3, 2, 20, 2]: straight ahead and one lane to the left
+    moved = b.route.clone()
+    moved[:, 1, :, 1] += 3.5
+    on = replace(small("ego_mlp"), route=True, route_shape=(2, 20), route_stride=4)
+    nets = {r: build_baseline(replace(on, route=r)).eval() for r in (False, True)}
+    with torch.no_grad():
+        out = {r: net(*net_inputs(b), b.route) for r, net in nets.items()}
+        other = {r: net(*net_inputs(b), moved) for r, net in nets.items()}
+        feats = nets[True].route_features(b.route)
+    torch.testing.assert_close(other[False], out[False], rtol=0, atol=0)
+    assert (other[True] - out[True]).abs().amax(dim=(1, 2)).min() > 1e-4
+    # points 0, 4, .., 16 of each lane, x / 100 and y / 10 (scale 10): [x, y] * 5 then lane 2
+    lane0 = torch.stack([torch.arange(0, 20, 4) * 3.0 / 100.0, torch.zeros(5)], -1)
+    lane1 = torch.stack([torch.arange(0, 20, 4) * 3.0 / 100.0, torch.full((5,), 0.35)], -1)
+    torch.testing.assert_close(feats, torch.cat([lane0, lane1]).flatten().expand(3, -1))
+    assert nets[True].net[0].in_features == nets[False].net[0].in_features + 20
+    with pytest.raises(ValueError, match="route_branches / route_points"):
+        nets[True](*net_inputs(b), b.route[:, :1])
+    with pytest.raises(ValueError, match="Batch.route"):
+        nets[True](*net_inputs(b))
+
+
+def test_the_closed_loops_padded_start_is_extrapolated_back_by_hand():
+    # frame_steps of a window 1 s into an episode (r = 5): two copies of step 0, then 0, 5, 10
+    meta = [{"frame_steps": [0, 0, 0, 5, 10]}, {"frame_steps": [5, 10, 15, 20, 25]}, {}]
+    padded = padded_frames(meta, 3)
+    assert padded.tolist() == [2, 0, 0]
+    past = torch.zeros(3, 5, 3)
+    past[0, :3] = torch.tensor([-10.0, 1.0, 0.5])  # the first real frame, repeated twice
+    past[0, 3] = torch.tensor([-5.0, 0.5, 0.2])
+    out = extrapolate_padded_past(past, torch.tensor([4.0, 9.0, 9.0]), padded, dt=0.5)
+    back = 2.0 * torch.tensor([math.cos(0.5), math.sin(0.5)])  # 0.5 s at 4 m/s along yaw 0.5
+    torch.testing.assert_close(
+        out[0, 1], torch.tensor([-10.0, 1.0, 0.5]) - torch.cat([back, torch.zeros(1)])
+    )
+    torch.testing.assert_close(
+        out[0, 0], torch.tensor([-10.0, 1.0, 0.5]) - torch.cat([2 * back, torch.zeros(1)])
+    )
+    torch.testing.assert_close(out[0, 2:], past[0, 2:], rtol=0, atol=0)
+    torch.testing.assert_close(out[1:], past[1:], rtol=0, atol=0)
+
+
+def test_ego_mlp_plans_from_the_extrapolated_past_in_closed_loop():
+    module = BaselineModule(job_cfg("ego_mlp")).eval()
+    b = commanded_batch(3)
+    b.ego_past[:, :2] = b.ego_past[:, 2:3]  # a static start, as the closed loop pads it
+    b.meta = [{"frame_steps": [0, 0, 0, 5, 10]}] * 3
+    fixed = extrapolate_padded_past(b.ego_past, b.ego_speed, torch.full((3,), 2), module.dt)
+    with torch.no_grad():
+        want = module.net(b.images, fixed, b.ego_speed, b.command)
+        static = module.net(*net_inputs(b))
+    torch.testing.assert_close(module.plan(b)["ego_plan"][..., :2], want)
+    assert (want - static).abs().max() > 1e-4
+
+
+def test_displacement_loss_is_the_mean_waypoint_distance():
+    xy = torch.zeros(2, 4, 2)
+    target = torch.tensor([3.0, 4.0]).expand(2, 4, 2).clone()
+    target[1] = 0.0  # half the samples exact
+    assert float(displacement_loss(xy, target)) == pytest.approx(2.5, abs=1e-5)
+
+
 def test_which_pixels_each_network_reads():
     """ego_mlp reads no image; CIL only the front camera at t0; VTP also the past front frames."""
     torch.manual_seed(0)
@@ -140,6 +204,22 @@ def test_a_few_steps_overfit_a_fixed_batch(name):
         opt.step()
         losses.append(float(loss.detach()))
     assert losses[-1] < 0.4 * losses[0], losses[::8]
+
+
+def test_ego_mlp_with_route_takes_its_shape_from_the_data_and_overfits():
+    cfg = {**job_cfg("ego_mlp", route=True, loss="l2"), "data": {"window": {"route_branches": 2}}}
+    module = BaselineModule(cfg)
+    assert module.bcfg.route_shape == (2, 20)  # route_points: WindowConfig's default
+    torch.manual_seed(0)
+    b = commanded_batch(3)
+    opt = torch.optim.Adam(module.parameters(), lr=3e-3)
+    first = float(module.plan_loss(module(b), b).detach())
+    for _ in range(40):
+        loss = module.plan_loss(module(b), b)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert float(loss) < 0.4 * first
 
 
 def test_plan_returns_waypoints_with_headings_between_them():

@@ -34,6 +34,18 @@ def test_student_without_teacher_is_one_clear_error(tmp_path):
         check_config(cfg)
 
 
+def test_blank_cameras_only_for_the_ego_mlp_and_no_future_route_on_nuscenes(tmp_path):
+    with pytest.raises(ConfigError, match=r"data\.images=false.*experiment=inmp_s reads them"):
+        check_config(compose(["experiment=inmp_s", "+data.images=false"], tmp_path))
+    with pytest.raises(ConfigError, match=r"data\.images=false.*experiment=cil"):
+        check_config(compose(["experiment=cil", "+data.images=false"], tmp_path))
+    check_config(compose(["experiment=ego_mlp", "data.images=false"], tmp_path))
+    nus = ["experiment=ego_mlp", "data=nuscenes", "baseline.route=true"]
+    with pytest.raises(ConfigError, match=r"baseline\.route=false"):
+        check_config(compose(nus, tmp_path))
+    check_config(compose([*nus[:2], "baseline.route=false"], tmp_path))
+
+
 def test_teacher_init_without_a_teacher_is_one_clear_error(tmp_path):
     off = ["loss.do=false", "loss.dp=false", "loss.df=false", "teacher.ckpt=null"]
     cfg = compose(["experiment=inmp_s", *off], tmp_path)

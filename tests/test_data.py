@@ -176,6 +176,15 @@ def test_datamodule_batches_match_contract(tmp_path):
     np.testing.assert_array_equal(s.images[-1].numpy(), ep.frames(k).transpose(0, 3, 1, 2))
 
 
+def test_blank_cameras_change_nothing_else(tmp_path):
+    full, blank = make_dm(tmp_path), make_dm(tmp_path, images=False)
+    full.prepare_data()
+    x, y = next(iter(full.train_dataloader())), next(iter(blank.train_dataloader()))
+    assert x.images.any() and y.images.shape == x.images.shape and not y.images.any()
+    for name in ("ego_past", "ego_future", "route", "agent_boxes", "hd_map", "intrinsics"):
+        assert torch.equal(getattr(x, name), getattr(y, name)), name
+
+
 def _order(dm) -> list:
     return [(m["episode"], m["t0"]) for b in dm.train_dataloader() for m in b.meta]
 

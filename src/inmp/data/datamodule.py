@@ -91,6 +91,8 @@ class InmpDataModule(L.LightningDataModule):
     source: "synthetic" | "nuscenes". cache_dir: root of the episode store.
     image_size: [H, W]. grid: BevGrid kwargs. window: WindowConfig kwargs.
     flow: load backward flow (teacher). flow_preset: DIS preset (ultrafast | fast | medium).
+    images: false serves blank cameras, not decoded (only for planners that read none:
+    ``experiment=ego_mlp``; ``inmp.jobs.config.check_config`` refuses it for any other).
     batch_size: GLOBAL batch size. num_workers, pin_memory, persistent_workers: DataLoader.
     seed: shuffling seed. synthetic: {worlds, world_weights, weathers, codec, jpeg_quality,
     splits: {train: [first_seed, count], val: ..., test: ...}, extra_train: {driver, seeds}
@@ -108,6 +110,7 @@ class InmpDataModule(L.LightningDataModule):
         window: dict | None = None,
         flow: bool = False,
         flow_preset: str = "ultrafast",
+        images: bool = True,
         batch_size: int = 8,
         num_workers: int = 0,
         pin_memory: bool = False,
@@ -129,6 +132,7 @@ class InmpDataModule(L.LightningDataModule):
         BevGrid(**self.grid)  # fail at construction on a bad grid
         self.window = _plain(window) or {}
         self.flow, self.flow_preset = bool(flow), flow_preset
+        self.images = bool(images)
         self.global_batch_size = int(batch_size)
         self.num_workers, self.pin_memory = int(num_workers), bool(pin_memory)
         self.persistent_workers = bool(persistent_workers) and self.num_workers > 0
@@ -261,6 +265,7 @@ def _build_synthetic(dm: InmpDataModule, split: str) -> Dataset:
             flow_preset=dm.flow_preset,
             cache_size=int(dm.synthetic.get("cache_size", 8)),
             ego_label=driver == "expert",
+            images=dm.images,
         )
 
     ds = dataset("expert", split_seeds(dm.synthetic.get("splits", {}), split))
@@ -277,6 +282,7 @@ def _build_nuscenes(dm: InmpDataModule, split: str) -> Dataset:
         "window": dm.window,
         "flow": dm.flow,
         "flow_preset": dm.flow_preset,
+        "images": dm.images,
     }
     return NuScenesDataset(split=split, **{**common, **dm.nuscenes})
 

@@ -147,7 +147,8 @@ class NuScenesDataset(torch.utils.data.Dataset):
     map_layers: hd_map channels (``inmp.data.nuscenes_map``); min_visibility: keep annotations
     whose visibility token is >= this (1 keeps all, FIERY uses 2); window: WindowConfig kwargs
     (the datamodule's ``data.window``), overriding the single arguments; splits: maps the
-    datamodule's split names to devkit ones (e.g. {"test": "val"}; unnamed ones pass through).
+    datamodule's split names to devkit ones (e.g. {"test": "val"}; unnamed ones pass through);
+    images: false serves blank cameras without reading them (planners that read none).
     """
 
     def __init__(
@@ -172,9 +173,11 @@ class NuScenesDataset(torch.utils.data.Dataset):
         min_visibility: int = 1,
         window: dict | None = None,
         splits: dict | None = None,
+        images: bool = True,
     ):
         self.dataroot, self.version = str(dataroot), version
         self.image_size = (int(image_size[0]), int(image_size[1]))
+        self.images = bool(images)
         self.grid = BevGrid(**(grid or {}))
         self.window = WindowConfig(
             **{
@@ -292,6 +295,8 @@ class NuScenesDataset(torch.utils.data.Dataset):
         return images, np.stack(ks), np.stack(ts)
 
     def _image(self, sd_token: str) -> np.ndarray:
+        if not self.images:
+            return np.zeros((3, *self.image_size), np.uint8)
         path = self.nusc.get_sample_data_path(sd_token)
         bgr = cv2.imread(path, cv2.IMREAD_COLOR)
         if bgr is None:

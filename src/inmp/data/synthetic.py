@@ -128,7 +128,9 @@ class SyntheticDataset(torch.utils.data.Dataset):
     (the cache is dropped when the dataset is pickled into a worker). ``flow`` adds the
     teacher's backward flow from the FlowStore of ``flow_preset`` (which must be ensured).
     ``ego_label``: whether the SDV's recorded future is an expert's, i.e. an L_P target
-    (``Sample.ego_future_valid``); False for the episodes of a data driver.
+    (``Sample.ego_future_valid``); False for the episodes of a data driver. ``images=False``
+    serves blank (zero) cameras without decoding them: for planners that read none
+    (``experiment=ego_mlp``), whose large batches are otherwise bound by JPEG decoding.
     """
 
     def __init__(
@@ -140,8 +142,10 @@ class SyntheticDataset(torch.utils.data.Dataset):
         flow_preset: str = "ultrafast",
         cache_size: int = 8,
         ego_label: bool = True,
+        images: bool = True,
     ):
         self.store = store
+        self.images = bool(images)
         self.ego_label = bool(ego_label)
         self.cfg = window if isinstance(window, WindowConfig) else WindowConfig(**(window or {}))
         self.grid = BevGrid(**store.gen_cfg["grid"])
@@ -177,8 +181,8 @@ class SyntheticDataset(torch.utils.data.Dataset):
         ks = list(range(k - self.cfg.past + 1, k + 1))
         d = window_geometry(se.episode, step, self.cfg, self.grid)
         h, w = self.store.gen_cfg["image_size"]
-        imgs = np.empty((len(ks), len(se.intrinsics), h, w, 3), np.uint8)
-        for t, j in enumerate(ks):
+        imgs = np.zeros((len(ks), len(se.intrinsics), h, w, 3), np.uint8)
+        for t, j in enumerate(ks if self.images else ()):
             se.frames(j, out=imgs[t])
         flow = self.flow.load(seed, ks) if self.flow is not None else None
         meta = {

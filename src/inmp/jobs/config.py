@@ -112,6 +112,23 @@ def check_config(cfg: DictConfig) -> None:
         )
     if distills(cfg) and not cfg.data.get("flow", False):
         raise ConfigError("distillation runs the teacher, which needs flow: set data.flow=true")
+    _check_baseline_inputs(cfg)
+
+
+def _check_baseline_inputs(cfg: DictConfig) -> None:
+    """Blank cameras only for a planner that reads none; no route where it is the future."""
+    base = cfg.get("baseline") or {}
+    camera_free = cfg.stage == "baseline" and base.get("name") == "ego_mlp"
+    if not cfg.data.get("images", True) and not camera_free:
+        raise ConfigError(
+            f"data.images=false serves blank cameras, but experiment={cfg.experiment_name} "
+            "reads them; only experiment=ego_mlp reads none: drop data.images=false"
+        )
+    if camera_free and base.get("route") and cfg.data.get("source") == "nuscenes":
+        raise ConfigError(
+            "baseline.route=true on nuScenes: its route is the ego's own future path "
+            "(inmp.data.nuscenes), so the MLP would read its target; set baseline.route=false"
+        )
 
 
 def distills(cfg: DictConfig) -> bool:

@@ -6,11 +6,12 @@ hyper-parameters too), not by ``experiment_name``, so a renamed or derived exper
 network. From the ``model`` group only ``image_size``, ``num_past`` and ``sampler.future`` /
 ``sampler.dt`` are read (so horizons match the main model's); the rest is the InmpNet preset.
 
-Training: L_plan = L1 (or smooth L1, ``baseline.loss``) between the waypoints and
-``Batch.ego_future[..., :2]``, logged as ``train/L_plan`` and ``train/loss``; optimiser and
-schedule are the main model's (``cfg["optim"]``). Validation logs ``val/L_plan``, ``val/loss``
-and the main model's open-loop planning metrics (``PlanningL2``: ``val/plan_L2@4.0s``, ...;
-``PlanCollisionRate`` against the GT agents' futures), so the tables line up.
+Training: L_plan = L1, smooth L1 or the mean waypoint displacement ``l2`` (``baseline.loss``)
+between the waypoints and ``Batch.ego_future[..., :2]``, logged as ``train/L_plan`` and
+``train/loss``; optimiser and schedule are the main model's (``cfg["optim"]``). Validation
+logs ``val/L_plan``, ``val/loss`` and the main model's open-loop planning metrics
+(``PlanningL2``: ``val/plan_L2@4.0s``, ...; ``PlanCollisionRate`` against the GT agents'
+futures), so the tables line up.
 
 Inference, the same API as ``InmpModule.plan``: ``plan(batch) -> {"ego_plan": [B, F, 3]}``,
 (x, y, yaw) in the t0 ego frame, yaw the heading between consecutive waypoints. Baselines have
@@ -18,6 +19,8 @@ no detections or predictions, so those keys are absent.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import lightning as L
 import torch
@@ -28,9 +31,15 @@ from inmp.jobs.legacy import upgrade
 from inmp.lit.modules import check_finite
 from inmp.lit.optim import make_optimizer
 from inmp.metrics import PlanCollisionRate, PlanningL2, headings_from_xy
-from inmp.model.baselines import BaselineConfig, build_baseline
+from inmp.model.baselines import BaselineConfig, build_baseline, extrapolate_padded_past
 
-LOSSES = {"l1": F.l1_loss, "smooth_l1": F.smooth_l1_loss}
+
+def displacement_loss(xy: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """The mean waypoint displacement (m) of [B, F, 2] waypoints: the metric's own L2."""
+    return ((xy - target).square().sum(-1) + 1e-12).sqrt().mean()
+
+
+LOSSES = {"l1": F.l1_loss, "smooth_l1": F.smooth_l1_loss, "l2": displacement_loss}
 
 
 def baseline_config(cfg: dict) -> BaselineConfig:
@@ -42,9 +51,10 @@ def baseline_config(cfg: dict) -> BaselineConfig:
             "experiment=cil, experiment=vtp or experiment=ego_mlp"
         )
     b.pop("loss", None)
-    m = cfg["model"]
+    m, w = cfg["model"], (cfg.get("data") or {}).get("window") or {}
     return BaselineConfig(
         **b,
+        route_shape=(int(w.get("route_branches", 3)), int(w.get("route_points", 20))),
         image_size=tuple(m["bev"]["image_size"]),
         num_past=int(m["bev"]["num_past"]),
         future=int(m["sampler"]["future"]),
@@ -65,14 +75,14 @@ class BaselineModule(L.LightningModule):
             raise ValueError(f"baseline.loss={loss!r} is unknown; use one of {sorted(LOSSES)}")
         self.loss_fn = LOSSES[loss]
         self.net = build_baseline(self.bcfg)
-        dt = float(cfg["model"]["sampler"]["dt"])
+        self.dt = dt = float(cfg["model"]["sampler"]["dt"])
         F_ = self.bcfg.future
         self.plan_l2 = PlanningL2(num_steps=F_, dt=dt)
         self.plan_col = PlanCollisionRate(num_steps=F_, dt=dt)
 
     def forward(self, batch: Batch) -> torch.Tensor:
         """Waypoints [B, F, 2] (x, y) in the t0 ego frame."""
-        return self.net(batch.images, batch.ego_past, batch.ego_speed, batch.command)
+        return self.net(batch.images, batch.ego_past, batch.ego_speed, batch.command, batch.route)
 
     def plan_loss(self, xy: torch.Tensor, batch: Batch) -> torch.Tensor:
         expert = batch.ego_future[..., :2]
@@ -126,11 +136,26 @@ class BaselineModule(L.LightningModule):
         ignored: a baseline plans from cameras and ego state, never from actors."""
         if perception not in ("learned", "gt", "tracked"):
             raise ValueError(f"perception={perception!r} must be learned, gt or tracked")
+        padded = padded_frames(batch.meta, batch.batch_size)
+        if bool(padded.any()):
+            past = extrapolate_padded_past(batch.ego_past, batch.ego_speed, padded, self.dt)
+            batch = dataclasses.replace(batch, ego_past=past)
         return {"ego_plan": with_headings(self(batch))}
 
     # Adam + warm-up / cosine from cfg["optim"], exactly as the main model trains.
     def configure_optimizers(self):
         return make_optimizer(self.cfg, [p for p in self.net.parameters() if p.requires_grad])
+
+
+def padded_frames(meta: list[dict] | None, B: int) -> torch.Tensor:
+    """[B] int64: how many of each sample's first past frames repeat the next one, from the
+    closed loop's ``meta["frame_steps"]`` (the padded start repeats step 0); 0 without it."""
+    out = torch.zeros(B, dtype=torch.long)
+    for b, m in enumerate(meta or []):
+        steps = list((m or {}).get("frame_steps") or [])
+        if steps:
+            out[b] = sum(s == steps[0] for s in steps) - 1
+    return out
 
 
 def with_headings(xy: torch.Tensor) -> torch.Tensor:

@@ -7,7 +7,9 @@
   over the per-frame features, its last state joined with the speed, command branches.
 - ``EgoMlpNet``: an MLP on the ego's past states, its speed and the one-hot command, no
   cameras: the floor that shows whether a camera planner uses its images (on nuScenes such a
-  planner matches camera planners in open-loop L2, arXiv 2312.03031).
+  planner matches camera planners in open-loop L2, arXiv 2312.03031). ``route=True`` adds the
+  route ahead (every ``route_stride``-th point of each of its R lanes), which INMP's E_g reads
+  too: the ego-status floor of a planner that knows where its lanes go.
 
 Every network returns F future waypoints (x, y) [B, F, 2] in the t0 ego frame. The paper's CIL
 outputs controls (steer, throttle, brake); here all planners output waypoints so that one
@@ -45,6 +47,8 @@ class BaselineConfig:
     LSTM / ego MLP width). branch_hidden: the hidden layer of each command branch. future: F.
     num_past: T (the ego MLP's input length). image_size: [H, W] the CNN is built for. scale,
     step_scale: input / output units (module docstring). dropout: inside the output heads.
+    route: the ego MLP also reads ``Batch.route`` [B, R, P, 2]; route_shape: its (R, P) (the
+    data's ``window.route_branches`` / ``route_points``); route_stride: the points it keeps.
     """
 
     name: str = "cil"
@@ -60,9 +64,15 @@ class BaselineConfig:
     scale: float = 10.0
     step_scale: float = 10.0
     dropout: float = 0.0
+    route: bool = False
+    route_shape: tuple[int, int] = (3, 40)
+    route_stride: int = 4
 
     def __post_init__(self) -> None:
         self.image_size = tuple(int(v) for v in self.image_size)
+        self.route_shape = tuple(int(v) for v in self.route_shape)
+        if self.route_stride < 1:
+            raise ValueError(f"baseline.route_stride must be >= 1, got {self.route_stride}")
         if self.name not in BASELINES:
             raise ValueError(
                 f"baseline.name={self.name!r} is unknown; use one of {sorted(BASELINES)}"
@@ -196,7 +206,9 @@ class CilNet(nn.Module):
         ego_past: torch.Tensor,
         ego_speed: torch.Tensor,
         command: torch.Tensor,
+        route: torch.Tensor | None = None,
     ) -> torch.Tensor:
+        """``route`` is accepted for a uniform signature and never read."""
         return self.branches(self.embed(images, ego_past, ego_speed), command)
 
 
@@ -220,12 +232,15 @@ class VtpNet(CilNet):
 
 
 class EgoMlpNet(nn.Module):
-    """Ego status only: [ego_past (x, y, yaw) x T, speed, one-hot command] -> MLP -> [B, F, 2]."""
+    """Ego status: [ego_past (x, y, yaw) x T, speed, one-hot command (, route)] -> MLP ->
+    [B, F, 2]. Route points enter as (x / (10 scale), y / scale): ~100 m ahead, ~10 m across."""
 
     def __init__(self, cfg: BaselineConfig) -> None:
         super().__init__()
         self.cfg = cfg
+        R, P = cfg.route_shape
         cin = cfg.num_past * 3 + 1 + NUM_COMMANDS
+        cin += R * len(range(0, P, cfg.route_stride)) * 2 if cfg.route else 0
         self.net = nn.Sequential(
             nn.Linear(cin, cfg.hidden),
             nn.ReLU(inplace=True),
@@ -238,8 +253,10 @@ class EgoMlpNet(nn.Module):
         ego_past: torch.Tensor,
         ego_speed: torch.Tensor,
         command: torch.Tensor,
+        route: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """``images`` is accepted for a uniform signature and never read."""
+        """``images`` is accepted for a uniform signature and never read; ``route`` [B, R, P, 2]
+        is read iff ``cfg.route``."""
         c = self.cfg
         B = ego_past.shape[0]
         check_input(
@@ -259,12 +276,51 @@ class EgoMlpNet(nn.Module):
             ],
             1,
         )
+        if c.route:
+            x = torch.cat([x, self.route_features(route)], 1)
         return waypoints(self.net(x), c.step_scale)
+
+    def route_features(self, route: torch.Tensor | None) -> torch.Tensor:
+        """route [B, R, P, 2] -> [B, R * ceil(P / route_stride) * 2], scaled."""
+        c = self.cfg
+        if route is None:
+            raise ValueError("baseline.route=true reads Batch.route, but none was given")
+        check_input(
+            "route",
+            route,
+            (None, *c.route_shape, 2),
+            "baseline.route_shape comes from data.window.route_branches / route_points",
+        )
+        pts = route[:, :, :: c.route_stride].float()
+        scale = pts.new_tensor([10.0 * c.scale, c.scale])
+        return (pts / scale).flatten(1)
+
+
+def extrapolate_padded_past(
+    ego_past: torch.Tensor, ego_speed: torch.Tensor, padded: torch.Tensor, dt: float
+) -> torch.Tensor:
+    """ego_past [B, T, 3] whose first ``padded`` [B] frames only repeat the next one -> those
+    frames extrapolated backwards at the present speed [B] along the next frame's heading.
+
+    The closed loop pads an episode's first 2 s by repeating its first frame (a static past,
+    ``inmp.closed_loop.observation``), which no training window shows: a car at 25 m/s that
+    stood still 2 s ago. An ego-status planner reads that as a hard acceleration (it drove off
+    the road in 40 of 40 episodes); extrapolated, its past is what it would have been.
+    """
+    out = ego_past.clone()
+    for t in range(ego_past.shape[1] - 2, -1, -1):
+        m = padded > t
+        yaw = out[m, t + 1, 2]
+        back = dt * ego_speed[m].to(out.dtype)[:, None] * torch.stack([yaw.cos(), yaw.sin()], -1)
+        out[m, t, :2] = out[m, t + 1, :2] - back
+        out[m, t, 2] = yaw
+    return out
 
 
 BASELINES: dict[str, type[nn.Module]] = {"cil": CilNet, "vtp": VtpNet, "ego_mlp": EgoMlpNet}
 
 
 def build_baseline(cfg: BaselineConfig) -> nn.Module:
-    """The network named ``cfg.name``; call it as ``net(images, ego_past, ego_speed, command)``."""
+    """The network named ``cfg.name``; call it as
+    ``net(images, ego_past, ego_speed, command, route)``."""
     return BASELINES[cfg.name](cfg)
