@@ -16,7 +16,9 @@ present speed instead (it was never trained on a standing past at speed; without
 episode of a 40-episode check left the road within 3 s).
 
 Beyond the paper and not part of the package: a measured prototype (docs/results.md, "Plan
-L2 ceilings from exact state, and a state-only plan prior on Z"). ``fit`` writes the prior;
+L2 ceilings from exact state, and a state-only plan prior on Z"). ``fit`` writes the prior
+(or ``--prior`` names a planner checkpoint, ``*.ckpt``: tau_hat is then its plan, e.g. the
+converged ``experiment=ego_mlp baseline.route=true``'s);
 ``eval`` runs ``inmp.evaluate`` with it, in this process and in its spawn workers (they
 re-import this module, whose top level installs the hook from the environment):
 
@@ -39,26 +41,18 @@ import torch.nn.functional as Fn
 
 sys.path.insert(0, str(Path(__file__).parent))
 import bench_plan_ceiling as ceiling  # noqa: E402
+from inmp.lit.baselines import padded_frames  # noqa: E402
+from inmp.model.baselines import extrapolate_padded_past  # noqa: E402
 
 ENV_PRIOR, ENV_WEIGHT = "INMP_PLAN_PRIOR", "INMP_PLAN_PRIOR_WEIGHT"
 EGO_DIM = 79
 
 
-def backfill(past: torch.Tensor, speed: torch.Tensor, dt: float = 0.5) -> torch.Tensor:
-    """Past poses [B, T, 3] whose earlier entries repeat the next one (the closed loop's first
-    2 s) -> those entries moved back along x at the present speed [B]."""
-    out = past.clone()
-    for t in range(past.shape[1] - 2, -1, -1):
-        rep = (past[:, t] - past[:, t + 1]).abs().sum(-1) < 1e-4
-        out[rep, t] = out[rep, t + 1]
-        out[rep, t, 0] -= dt * speed[rep]
-    return out
-
-
 def ego_features(batch) -> torch.Tensor:
     """A Batch -> [B, 79], equal to ``bench_plan_ceiling.window_features``'s ego features."""
     speed = batch.ego_speed.float()
-    p = backfill(batch.ego_past.float(), speed)
+    padded = padded_frames(batch.meta, batch.batch_size)
+    p = extrapolate_padded_past(batch.ego_past.float(), speed, padded, 0.5)
     r = batch.route.float()[:, :, ::4]
     B = p.shape[0]
     return torch.cat(
@@ -103,12 +97,17 @@ def install(path: str, weight: float) -> None:
     """Add E_q to every InmpNet's E_g output in eval mode (forward hooks; see the docstring)."""
     import inmp.model.inmp as inmp_net
 
-    state = torch.load(path)
-    d_in = state["net.0.weight"].shape[1]
-    with_nodes = d_in != EGO_DIM
-    prior = ceiling.Policy(d_in, 1)
-    prior.load_state_dict(state)
-    prior.eval()
+    if path.endswith(".ckpt"):  # a trained planner's plan, e.g. experiment=ego_mlp's
+        from inmp.jobs.checkpoint import load_module
+
+        planner, with_nodes = load_module(path)[0].eval(), False
+    else:
+        state = torch.load(path)
+        d_in = state["net.0.weight"].shape[1]
+        with_nodes, planner = d_in != EGO_DIM, None
+        prior = ceiling.Policy(d_in, 1)
+        prior.load_state_dict(state)
+        prior.eval()
     seen: dict = {}
     forward = inmp_net.InmpNet.forward
 
@@ -122,6 +121,10 @@ def install(path: str, weight: float) -> None:
         if mod.training:
             return E_g
         with torch.no_grad():
+            if planner is not None:
+                tau = planner.plan(seen["batch"].to("cpu"))["ego_plan"][..., :2].to(E_g.device)
+                d = (args[0][..., :2] - tau[:, None]).norm(dim=-1).mean(-1)
+                return E_g + weight * d.to(E_g.dtype)
             f = ego_features(seen["batch"])
             if with_nodes:
                 f = torch.cat(

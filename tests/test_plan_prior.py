@@ -36,28 +36,11 @@ def test_batch_features_equal_the_window_features_the_prior_was_fitted_on():
             ego_speed=torch.tensor([float(g["ego_speed"])]),
             route=torch.tensor(g["route"][None], dtype=torch.float32),
             command=torch.tensor([int(g["command"])]),
+            meta=[{}],
+            batch_size=1,
         )
         np.testing.assert_allclose(prior.ego_features(batch)[0].numpy(), ego[w], atol=1e-5)
         np.testing.assert_allclose(target[w], g["ego_future"][:, :2], atol=1e-5)
-
-
-def test_backfill_extrapolates_a_standing_past_at_the_present_speed():
-    past = torch.tensor([[[-10.0, 0.5, 0.1]] * 4 + [[0.0, 0.0, 0.0]]])
-    out = prior.backfill(past, torch.tensor([20.0]))
-    want = torch.tensor(
-        [
-            [
-                [-40.0, 0.5, 0.1],
-                [-30.0, 0.5, 0.1],
-                [-20.0, 0.5, 0.1],
-                [-10.0, 0.5, 0.1],
-                [0.0, 0.0, 0.0],
-            ]
-        ]
-    )
-    torch.testing.assert_close(out, want)
-    full = torch.tensor([[[-8.0 + 2 * t, 0.0, 0.0] for t in range(5)]])
-    torch.testing.assert_close(prior.backfill(full, torch.tensor([4.0])), full)
 
 
 def test_node_features_match_the_nodes_arm_slots():
