@@ -47,6 +47,7 @@ inference:
   progress_weight: null  # w_p (per m) of E_g's eval-mode progress reward (model.goal.eval_progress_weight; 0: none)
   plan_mbr: null       # T of tau_0*'s minimum-Bayes-risk decoding (model.eval_plan_mbr; 0: argmin)
   prediction_mbr: null  # T of the predictions' minimum-Bayes-risk decoding (model.eval_prediction_mbr; 0: argmax)
+  keep_speed_prob: null  # the actors' sampler keep_speed_prob in eval mode (model.sampler.eval_keep_speed_prob)
 # written in the checkpoint's run dir (references: Hydra's output dir). null: eval<suffix>.json,
 # suffix _gt / _interactive / _non_interactive / _paired for each non-default mode (e.g.
 # eval_gt_paired.json), so modes never overwrite each other; eval.json is the default mode

@@ -318,6 +318,33 @@ def test_a_frozen_teacher_scores_as_in_training_whatever_its_eval_keys(monkeypat
     assert torch.allclose(after.plan.marginals, ref.plan.marginals)
 
 
+def test_the_actors_eval_candidates_change_in_eval_mode_only():
+    """model.sampler.eval_keep_speed_prob: the actors' candidates in eval mode; training and a
+    teacher under use_training_energies sample as training did; the SDV's own prior never
+    changes."""
+    torch.manual_seed(0)
+    base = _model_cfg("tiny")
+    base = {**base, "sampler": {**base["sampler"], "ego": {"keep_speed_prob": 0.8}}}
+    cfg = {**base, "sampler": {**base["sampler"], "eval_keep_speed_prob": 0.0}}
+    net, ref = build_net(cfg, PLANNER), build_net(base, PLANNER)
+    batch = _batch(cfg)
+    batch.ego_speed.fill_(10.0)
+    nodes = net.gt_actor_nodes(batch)
+    gen = lambda: torch.Generator().manual_seed(3)  # noqa: E731
+
+    def cand(n, training: bool) -> torch.Tensor:
+        with torch.no_grad():
+            return n.train(training)(batch, nodes=nodes, generator=gen()).cand
+
+    assert torch.equal(cand(net, True), cand(ref, True))
+    ev, ev_ref = cand(net, False), cand(ref, False)
+    assert torch.equal(ev[:, 0], ev_ref[:, 0]) and not torch.equal(ev[:, 1:], ev_ref[:, 1:])
+    net.use_training_energies()
+    assert torch.equal(cand(net, False), ev_ref)
+    net.set_inference(keep_speed_prob=0.0)
+    assert torch.equal(cand(net, False), ev)
+
+
 def test_mbr_decoding_acts_in_eval_mode_only():
     """model.eval_plan_mbr picks tau_0* by minimum Bayes risk in eval mode; training (and a
     teacher under use_training_energies) keeps the argmin of the same cost."""

@@ -158,6 +158,28 @@ def test_stratified_draws_one_value_per_stratum():
         assert len(set(row.tolist())) == K - 1
 
 
+def test_eval_keep_speed_prob_changes_the_actors_in_eval_only():
+    s = TrajectorySampler(
+        num_candidates=400, eval_keep_speed_prob=0.3, ego={"keep_speed_prob": 0.1}
+    )
+    st = STATE.expand(8, 3, 4)
+
+    def kept(training: bool) -> torch.Tensor:  # [V]: the share of kept speeds per node
+        p = s.sample_params(st, torch.Generator().manual_seed(0), training=training)
+        return (p.accel[..., :-1] == 0).double().mean((0, 2))
+
+    assert torch.allclose(kept(True), torch.tensor(0.8, dtype=torch.float64), atol=0.03)
+    assert torch.allclose(kept(False), torch.tensor(0.3, dtype=torch.float64), atol=0.03)
+    g = lambda: torch.Generator().manual_seed(1)  # noqa: E731
+    train, ev = s.sample(st, g()), s.sample(st, g(), training=False)
+    assert torch.equal(train[:, 0], ev[:, 0])  # the SDV's own prior, in both modes
+    assert not torch.equal(train[:, 1:], ev[:, 1:])
+    s.eval_keep_speed_prob = None
+    assert torch.equal(s.sample(st, g(), training=False), train)
+    with pytest.raises(ValueError, match="eval_keep_speed_prob"):
+        TrajectorySampler(num_candidates=4, eval_keep_speed_prob=1.5)
+
+
 def test_ego_gets_its_own_prior():
     s = TrajectorySampler(
         num_candidates=200,

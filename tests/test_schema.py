@@ -152,7 +152,8 @@ def test_old_layout_configs_upgrade_to_todays_files(case):
     """The resolved model / planner configs of commit 4bdf42d (before this layout) upgrade to
     exactly what today's files compose, for the cpu, tiny and paper presets, except the
     eval-mode E_s margins, E_r (weight and margin), E_g's dead-end cost and progress reward and
-    the predictions' MBR decoding that the cpu preset turned on later, and E_a's node features
+    the predictions' MBR decoding and the actors' eval candidates that the cpu preset turned on
+    later, and E_a's node features
     that every preset turned on later: an old run keeps its own (none), so it evaluates as it
     did."""
     old = LEGACY[case]
@@ -166,6 +167,7 @@ def test_old_layout_configs_upgrade_to_todays_files(case):
         assert (want["drivable_margin"], want["drivable_lane_width"]) == (0.95, 0.0)
         assert (want["goal"]["dead_end_cost"], want["goal"]["eval_progress_weight"]) == (8.0, 0.1)
         assert want["eval_prediction_mbr"] == 1.0
+        assert want["sampler"]["eval_keep_speed_prob"] == 0.5
         unset = {"eval_d_safe": None, "eval_d_lon": None, "eval_d_actors": None}
         want = {
             **want,
@@ -178,6 +180,7 @@ def test_old_layout_configs_upgrade_to_todays_files(case):
             "sampler": {
                 **want["sampler"],
                 "ego": {**want["sampler"]["ego"], "accel_range": [-5.0, 3.0]},
+                "eval_keep_speed_prob": None,
             },
         }
     assert upgrade_model(old["model"]) == want

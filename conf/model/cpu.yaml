@@ -68,6 +68,13 @@ sampler:                # §3.3: inmp.model.sampler.TrajectorySampler
     accel_range: [-4.0, 2.0]
     keep_speed_prob: 0.1
     max_lat_accel: 1.0
+  # the actors' keep_speed_prob in eval mode only (E_a scores any candidate, no weight changes):
+  # their detected velocity is off by ~1.7 m/s, so 80 % kept speeds hold the set at the wrong
+  # one. 0.5 on main job Z (val, 380 windows): matched prediction 7.280 -> 7.025 m (floor 7.187),
+  # GT actors 2.773 -> 2.480 m, plan 5.334 -> 5.233 m (0.2: 7.100 / 2.749 / 5.126 m); closed
+  # loop the same (30000, 46000, 47000 x 40: 90.8 vs 91.7 %, 5 / 6, p = 1.0; docs/results.md,
+  # "The actors' candidates at inference"). null: keep_speed_prob
+  eval_keep_speed_prob: 0.5
 unary: {hidden: 64, rel_scale: 20.0, kinematic: true, lon_scale: 5.0, lat_scale: 2.0, yaw_scale: 0.2, speed_scale: 20.0, context: 0, context_pool: 4, node_feature: false}   # E_a (context, node_feature: beyond the paper, inmp.model.energy.UnaryEnergy)
 # E_s; eval_*: its margins in eval mode (inmp.model.energy.SafetyEnergy, beyond the paper;
 # null: d_safe). Main job F's weights, learned perception, 200 paired closed-loop episodes (seeds

@@ -57,6 +57,7 @@ sampler:                # §3.3: inmp.model.sampler.TrajectorySampler
   substeps: 10
   stratified: false         # true: Latin hypercube over a node's candidates
   ego: null                 # node 0's overrides of the fields above (see cpu.yaml)
+  eval_keep_speed_prob: null   # the actors' keep_speed_prob in eval mode (null: keep_speed_prob; see cpu.yaml)
 unary: {hidden: 128, rel_scale: 20.0, kinematic: true, lon_scale: 5.0, lat_scale: 2.0, yaw_scale: 0.2, speed_scale: 20.0, context: 0, context_pool: 4, node_feature: false}   # E_a (context, node_feature: beyond the paper, inmp.model.energy.UnaryEnergy)
 safety: {d_safe: 1.0, w_collision: 1.0, w_distance: 0.1, n_circles: 3, max_elems: 16777216, eval_d_safe: null, eval_d_lon: null, eval_d_actors: null}   # E_s (eval_*: its margins in eval mode, inmp.model.energy.SafetyEnergy)
 interaction: {hidden: 0, reach: 25.0, lon_scale: 20.0, lat_scale: 4.0, speed_scale: 10.0}   # E_x, learned SDV-actor pairwise energy beside E_s (inmp.model.interaction, beyond the paper; hidden 0: none)

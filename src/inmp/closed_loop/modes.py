@@ -37,8 +37,14 @@ INFERENCE_KEYS = (
     "progress_weight",
     "plan_mbr",
     "prediction_mbr",
+    "keep_speed_prob",
 )
-_IN_RANGE = ("yield_prob", "score_thresh", "dead_end_length")  # checked one by one below
+_IN_RANGE = (
+    "yield_prob",
+    "score_thresh",
+    "dead_end_length",
+    "keep_speed_prob",
+)  # checked one by one below
 _NON_NEGATIVE = tuple(k for k in INFERENCE_KEYS if k not in _IN_RANGE)
 
 
@@ -78,13 +84,13 @@ def check_inference(overrides) -> tuple[tuple[str, float], ...]:
         except (TypeError, ValueError):
             raise ValueError(f"inference.{key}={items[key]!r} must be a number") from None
         if (
-            (key == "yield_prob" and not 0.0 <= value <= 1.0)
+            (key in ("yield_prob", "keep_speed_prob") and not 0.0 <= value <= 1.0)
             or (key == "score_thresh" and not 0.0 <= value < 1.0)
             or (key in _NON_NEGATIVE and value < 0)
             or (key == "dead_end_length" and value <= 0)
         ):
             raise ValueError(
-                f"inference.{key}={value} is out of range (yield_prob and "
+                f"inference.{key}={value} is out of range (yield_prob, keep_speed_prob and "
                 f"score_thresh in [0, 1], dead_end_length > 0, {', '.join(_NON_NEGATIVE)} >= 0)"
             )
         out.append((key, value))

@@ -226,6 +226,7 @@ EVAL_ONLY_KEYS = (
     "model.goal.eval_progress_weight",
     "model.eval_plan_mbr",
     "model.eval_prediction_mbr",
+    "model.sampler.eval_keep_speed_prob",
 )
 
 

@@ -108,6 +108,7 @@ _ADDED = {
         "unary": {"node_feature": False},
         "safety": {"eval_d_safe": None, "eval_d_lon": None, "eval_d_actors": None},
         "goal": {"dead_end_length": 60.0, "dead_end_cost": 0.0, "eval_progress_weight": 0.0},
+        "sampler": {"eval_keep_speed_prob": None},
     },
     "loss": {
         "lambda_occ": 0.0,

@@ -256,12 +256,14 @@ class InmpNet(nn.Module):
         progress_weight: float | None = None,
         plan_mbr: float | None = None,
         prediction_mbr: float | None = None,
+        keep_speed_prob: float | None = None,
     ) -> None:
         """Inference knobs that change no weight (None leaves one as it is): the planner's
         yield_prob, safety_weight and decoding T (``inmp.model.planner``), the detection
         score threshold, E_g's fixed eval-mode weight, its dead-end cost (L, c) and progress
-        reward w_p, E_r's w_r, margin h and lane width W, and E_s's eval-mode margins (the SDV's
-        across and along its heading, the actors')."""
+        reward w_p, E_r's w_r, margin h and lane width W, E_s's eval-mode margins (the SDV's
+        across and along its heading, the actors'), and the actors' eval-mode keep_speed_prob
+        of the sampler."""
         if yield_prob is not None:
             self.planner_cfg["yield_prob"] = float(yield_prob)
         if score_thresh is not None:
@@ -281,17 +283,20 @@ class InmpNet(nn.Module):
         self.E_g.set_dead_end(dead_end_length, dead_end_cost)
         if progress_weight is not None:
             self.E_g.set_progress(progress_weight)
+        if keep_speed_prob is not None:  # range checked by inmp.closed_loop.modes
+            self.sampler.eval_keep_speed_prob = float(keep_speed_prob)
 
     def use_training_energies(self) -> None:
         """Undo the eval-only knobs of ``set_inference`` (learned w_g, no progress reward, E_r
-        off, E_s margins d_safe, argmin decoding), so that eval mode scores and picks candidates
-        as training did: a frozen teacher's marginals and choices are then what it was trained to
-        produce, whatever its eval keys."""
+        off, E_s margins d_safe, argmin decoding, the training candidates), so that eval mode
+        scores and picks candidates as training did: a frozen teacher's marginals and choices
+        are then what it was trained to produce, whatever its eval keys."""
         self.E_g.set_weight(None)
         self.E_g.set_progress(0.0)
         self.E_r.set_weight(0.0)
         self.E_s.clear_eval_margin()
         self.mbr = dict(ARGMIN_DECODING)
+        self.sampler.eval_keep_speed_prob = None
 
     def set_mbr(self, where: str, plan_mbr: float | None, prediction_mbr: float | None) -> None:
         """Eval mode's decoding temperatures (None leaves one as it is); ``where`` prefixes the
@@ -374,14 +379,14 @@ class InmpNet(nn.Module):
             state, cls = nodes.state.to(generator[0].device), nodes.cls.to(generator[0].device)
             cand = torch.cat(
                 [
-                    self.sampler.sample(state[b : b + 1], g, cls[b : b + 1])
+                    self.sampler.sample(state[b : b + 1], g, cls[b : b + 1], self.training)
                     for b, g in enumerate(generator)
                 ]
             )
         else:
             gen_device = generator.device if generator is not None else nodes.state.device
             cand = self.sampler.sample(
-                nodes.state.to(gen_device), generator, nodes.cls.to(gen_device)
+                nodes.state.to(gen_device), generator, nodes.cls.to(gen_device), self.training
             )
         cand = cand.to(nodes.state.device, nodes.state.dtype)
         if not with_gt:

@@ -44,7 +44,12 @@ class TrajectorySampler:
     at index 0 keeps it). ``ego``: overrides of these parameters for node 0, the SDV (whose
     motion, e.g. braking on the ramp and accelerating into a gap, differs from the traffic's);
     None samples the SDV like every actor. ``num_candidates`` is K, ``future`` F (steps of
-    ``dt`` seconds); both are kept as ``self.K`` / ``self.F``.
+    ``dt`` seconds); both are kept as ``self.K`` / ``self.F``. ``eval_keep_speed_prob``: the
+    actors' ``keep_speed_prob`` when ``sample(..., training=False)`` (None: the same as in
+    training; the SDV's own prior ``ego`` never changes, without one it is sampled as an
+    actor): a detected velocity is off by ~1.7 m/s, so the actors' set can spread its speeds
+    wider than training needed without retraining E_a, which scores any candidate
+    (docs/results.md, "The actors' candidates at inference").
     """
 
     def __init__(
@@ -64,6 +69,7 @@ class TrajectorySampler:
         substeps: int = 10,
         stratified: bool = False,
         ego: dict | None = None,
+        eval_keep_speed_prob: float | None = None,
     ) -> None:
         K, F = num_candidates, future
         if K < 1:
@@ -73,16 +79,20 @@ class TrajectorySampler:
                 "TrajectorySampler: need future (F) >= 1, dt > 0, substeps >= 1; "
                 f"got {F}, {dt}, {substeps}"
             )
-        if not 0.0 <= keep_speed_prob <= 1.0:
-            raise ValueError(
-                f"TrajectorySampler.keep_speed_prob must be in [0, 1], got {keep_speed_prob}"
-            )
+        keeps = (
+            ("keep_speed_prob", keep_speed_prob),
+            ("eval_keep_speed_prob", eval_keep_speed_prob),
+        )
+        for key, p in keeps:
+            if p is not None and not 0.0 <= p <= 1.0:
+                raise ValueError(f"TrajectorySampler.{key} must be in [0, 1], got {p}")
         if len(kind_probs) != 3 or min(kind_probs) < 0 or sum(kind_probs) <= 0:
             raise ValueError(
                 f"TrajectorySampler.kind_probs must be 3 non-negative weights, got {kind_probs}"
             )
         self.K, self.F, self.dt, self.substeps = K, F, dt, substeps
         self.accel_range, self.keep_speed_prob = accel_range, keep_speed_prob
+        self.eval_keep_speed_prob = eval_keep_speed_prob
         self.max_curvature, self.max_lat_accel, self.max_speed = (
             max_curvature,
             max_lat_accel,
@@ -113,8 +123,10 @@ class TrajectorySampler:
         state: torch.Tensor,
         generator: torch.Generator | None = None,
         cls: torch.Tensor | None = None,
+        training: bool = True,
     ) -> CandidateParams:
-        """Draw candidate parameters. state [B, V, 4] (x, y, yaw, speed); cls [B, V] optional."""
+        """Draw candidate parameters. state [B, V, 4] (x, y, yaw, speed); cls [B, V] optional;
+        ``training=False`` keeps the speed with ``eval_keep_speed_prob`` (if set)."""
         _check_state(state)
         B, V, _ = state.shape
         shape, dev, dt = (B, V, self.K), state.device, state.dtype
@@ -133,7 +145,10 @@ class TrajectorySampler:
             self.kind_probs.to(dev), B * V * self.K, replacement=True, generator=generator
         )
         kind = kind.view(shape)
-        keep = torch.rand(shape, generator=generator, device=dev, dtype=dt) < self.keep_speed_prob
+        p_keep = self.keep_speed_prob
+        if not training and self.eval_keep_speed_prob is not None:
+            p_keep = self.eval_keep_speed_prob
+        keep = torch.rand(shape, generator=generator, device=dev, dtype=dt) < p_keep
         a_veh = u(*self.accel_range)
         a_ped = u(*self.ped_accel_range)
         accel = torch.where(keep, torch.zeros_like(a_veh), torch.where(ped, a_ped, a_veh))
@@ -200,9 +215,11 @@ class TrajectorySampler:
         state: torch.Tensor,
         generator: torch.Generator | None = None,
         cls: torch.Tensor | None = None,
+        training: bool = True,
     ) -> torch.Tensor:
-        """state [B, V, 4] (x, y, yaw, speed), cls [B, V] optional -> cand [B, V, K, F, 3]."""
-        cand = self.rollout(state, self.sample_params(state, generator, cls), cls)
+        """state [B, V, 4] (x, y, yaw, speed), cls [B, V] optional -> cand [B, V, K, F, 3];
+        ``training``: False in eval mode (``eval_keep_speed_prob``)."""
+        cand = self.rollout(state, self.sample_params(state, generator, cls, training), cls)
         if self.ego is None:
             return cand
         ego = self.ego.sample(state[:, :1], generator, None if cls is None else cls[:, :1])
