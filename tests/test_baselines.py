@@ -219,7 +219,7 @@ def test_ego_mlp_with_route_takes_its_shape_from_the_data_and_overfits():
         opt.zero_grad()
         loss.backward()
         opt.step()
-    assert float(loss) < 0.4 * first
+    assert float(loss.detach()) < 0.4 * first
 
 
 def test_plan_returns_waypoints_with_headings_between_them():

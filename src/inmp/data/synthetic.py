@@ -181,7 +181,8 @@ class SyntheticDataset(torch.utils.data.Dataset):
         ks = list(range(k - self.cfg.past + 1, k + 1))
         d = window_geometry(se.episode, step, self.cfg, self.grid)
         h, w = self.store.gen_cfg["image_size"]
-        imgs = np.zeros((len(ks), len(se.intrinsics), h, w, 3), np.uint8)
+        alloc = np.empty if self.images else np.zeros  # decoded frames fill every pixel
+        imgs = alloc((len(ks), len(se.intrinsics), h, w, 3), np.uint8)
         for t, j in enumerate(ks if self.images else ()):
             se.frames(j, out=imgs[t])
         flow = self.flow.load(seed, ks) if self.flow is not None else None

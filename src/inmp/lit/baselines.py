@@ -27,6 +27,7 @@ import torch
 import torch.nn.functional as F
 
 from inmp.core.sample import Batch
+from inmp.data.windows import WindowConfig
 from inmp.jobs.legacy import upgrade
 from inmp.lit.modules import check_finite
 from inmp.lit.optim import make_optimizer
@@ -52,9 +53,13 @@ def baseline_config(cfg: dict) -> BaselineConfig:
         )
     b.pop("loss", None)
     m, w = cfg["model"], (cfg.get("data") or {}).get("window") or {}
+    d = WindowConfig()  # what the data serves for keys the window leaves out
     return BaselineConfig(
         **b,
-        route_shape=(int(w.get("route_branches", 3)), int(w.get("route_points", 20))),
+        route_shape=(
+            int(w.get("route_branches", d.route_branches)),
+            int(w.get("route_points", d.route_points)),
+        ),
         image_size=tuple(m["bev"]["image_size"]),
         num_past=int(m["bev"]["num_past"]),
         future=int(m["sampler"]["future"]),

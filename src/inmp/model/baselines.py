@@ -65,7 +65,7 @@ class BaselineConfig:
     step_scale: float = 10.0
     dropout: float = 0.0
     route: bool = False
-    route_shape: tuple[int, int] = (3, 40)
+    route_shape: tuple[int, int] = (3, 20)  # the data's WindowConfig defaults
     route_stride: int = 4
 
     def __post_init__(self) -> None:
