@@ -8,7 +8,10 @@ SDV's unary gets
 
     E_q(tau_0) = w_q * mean_t || tau_0(t) - tau_hat(t) ||      (beside E_g, as E_r is)
 
-so f_I / f_NI still choose among the sampler's candidates; at ``nodes`` the prior reads the
+so f_I / f_NI still choose among the sampler's candidates (``--trust`` delta instead adds
+nothing to the cost: tau_0* is the candidate nearest tau_hat among those whose f_I lies within
+delta of the least, ``--safe-eps`` also bounds their expected E_s by the argmin's; a closed
+loop's padded start keeps the argmin); at ``nodes`` the prior reads the
 planner's own actor nodes (the detections, or the GT agents with ``perception=gt``). No weight
 of the checkpoint changes. An episode's first 2 s have no past: the missing poses repeat the
 first one in the closed-loop observer, and the prior sees them extrapolated backwards at the
@@ -43,8 +46,14 @@ sys.path.insert(0, str(Path(__file__).parent))
 import bench_plan_ceiling as ceiling  # noqa: E402
 from inmp.lit.baselines import padded_frames  # noqa: E402
 from inmp.model.baselines import extrapolate_padded_past  # noqa: E402
+from inmp.model.planner import PlanOutput, min_bayes_risk  # noqa: E402
 
-ENV_PRIOR, ENV_WEIGHT = "INMP_PLAN_PRIOR", "INMP_PLAN_PRIOR_WEIGHT"
+ENV_PRIOR, ENV_WEIGHT, ENV_TRUST = (
+    "INMP_PLAN_PRIOR",
+    "INMP_PLAN_PRIOR_WEIGHT",
+    "INMP_PLAN_PRIOR_TRUST",
+)
+ENV_SAFE = "INMP_PLAN_PRIOR_SAFE"
 EGO_DIM = 79
 
 
@@ -93,8 +102,31 @@ def node_features(state: torch.Tensor, valid: torch.Tensor, cls: torch.Tensor) -
     return out.reshape(B, -1)
 
 
-def install(path: str, weight: float) -> None:
-    """Add E_q to every InmpNet's E_g output in eval mode (forward hooks; see the docstring)."""
+def trust_region_choice(
+    cost: torch.Tensor,
+    d: torch.Tensor,
+    argmin: torch.Tensor,
+    trust: float,
+    keep: torch.Tensor,
+    safe: torch.Tensor | None = None,
+    safe_eps: float | None = None,
+) -> torch.Tensor:
+    """cost, d [B, K] (the planner's cost and each candidate's distance to tau_hat), argmin [B]
+    (its own choice), keep [B] bool (rows that keep it) -> [B] int64: the candidate nearest
+    tau_hat among those whose cost lies within ``trust`` of the least and, with ``safe`` [B, K]
+    (each candidate's expected E_s), whose expected E_s exceeds the argmin's by <= ``safe_eps``."""
+    ok = cost <= cost.min(-1, keepdim=True).values + trust
+    if safe is not None:
+        ok = ok & (safe <= safe.gather(1, argmin[:, None]) + (safe_eps or 0.0))
+    ego = torch.where(ok, d.to(cost.dtype), torch.inf).argmin(-1)
+    return torch.where(keep, argmin, ego)
+
+
+def install(path: str, weight: float, trust: float = 0.0) -> None:
+    """Add E_q to every InmpNet's E_g output in eval mode (forward hooks; see the docstring).
+    ``trust`` > 0 adds nothing to the cost: tau_0* is instead the candidate nearest tau_hat
+    among those whose cost lies within ``trust`` of the least (a trust region of the planner's
+    own cost; the marginals and the cost are INMP's)."""
     import inmp.model.inmp as inmp_net
 
     if path.endswith(".ckpt"):  # a trained planner's plan, e.g. experiment=ego_mlp's
@@ -110,6 +142,11 @@ def install(path: str, weight: float) -> None:
         prior.eval()
     seen: dict = {}
     forward = inmp_net.InmpNet.forward
+    safe_eps = float(os.environ[ENV_SAFE]) if os.environ.get(ENV_SAFE) else None
+
+    def distance(cand: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+        """cand [B, K, F, >= 2], tau [B, F, 2] -> [B, K]: the mean waypoint distance."""
+        return (cand[..., :2] - tau[:, None]).norm(dim=-1).mean(-1)
 
     def on_nodes(mod, args) -> None:  # E_s(cand, size, valid, cls, ...)
         seen["valid"], seen["cls"] = args[2], args[3]
@@ -123,7 +160,10 @@ def install(path: str, weight: float) -> None:
         with torch.no_grad():
             if planner is not None:
                 tau = planner.plan(seen["batch"].to("cpu"))["ego_plan"][..., :2].to(E_g.device)
-                d = (args[0][..., :2] - tau[:, None]).norm(dim=-1).mean(-1)
+                d = distance(args[0], tau)
+                if trust > 0:
+                    seen["d"] = d
+                    return E_g
                 return E_g + weight * d.to(E_g.dtype)
             f = ego_features(seen["batch"])
             if with_nodes:
@@ -131,14 +171,63 @@ def install(path: str, weight: float) -> None:
                     [
                         f,
                         node_features(
-                            seen["state"][:, 1:], seen["valid"][:, 1:], seen["cls"][:, 1:]
+                            seen["state"][:, 1:],
+                            seen["valid"][:, 1:],
+                            seen["cls"][:, 1:],
                         ),
                     ],
                     1,
                 )
             tau = prior(f.cpu())[0][:, 0].to(E_g.device)
-        d = (args[0][..., :2] - tau[:, None]).norm(dim=-1).mean(-1)
+        d = distance(args[0], tau)
+        if trust > 0:
+            seen["d"] = d
+            return E_g
         return E_g + weight * d.to(E_g.dtype)
+
+    plan = inmp_net.plan
+
+    def trusted(E_a, E_s, E_g, valid, **kw):
+        out = plan(E_a, E_s, E_g, valid, **kw)
+        d = seen.pop("d", None)
+        if d is None:
+            return out
+        B = out.cost.shape[0]
+        safe = None
+        if safe_eps is not None:
+            p = out.conditionals if out.conditionals is not None else out.marginals[:, None, 1:]
+            safe = (p * E_s[:, 0, 1:].transpose(1, 2)).sum((-1, -2))
+        # the prior never saw a past that the closed loop's first 2 s pad (off road at ~4 s)
+        keep = padded_frames(seen["batch"].meta, B).to(d.device) > 0
+        ego = trust_region_choice(out.cost, d, out.ego_index, trust, keep, safe, safe_eps)
+        probs = out.conditionals[torch.arange(B), ego] if out.conditionals is not None else None
+        if probs is None:
+            return PlanOutput(
+                **{
+                    **out.__dict__,
+                    "ego_index": ego,
+                    "chosen": torch.cat([ego[:, None], out.predictions], 1),
+                }
+            )
+        T = kw.get("prediction_mbr", 0.0)
+        if T > 0:
+            q = torch.softmax(probs.clamp_min(1e-30).log() / T, -1)
+            best = min_bayes_risk(q, kw["cand"][:, 1:, ..., :2])
+        else:
+            best = probs.argmax(-1)
+        pred = torch.where(valid[:, 1:], best, torch.full_like(ego[:, None], -1))
+        return PlanOutput(
+            **{
+                **out.__dict__,
+                "ego_index": ego,
+                "prediction_probs": probs,
+                "predictions": pred,
+                "chosen": torch.cat([ego[:, None], pred], 1),
+            }
+        )
+
+    if trust > 0:
+        inmp_net.plan = trusted
 
     def hooked(self, batch, *a, **k):
         if not getattr(self, "_plan_prior", False):
@@ -164,7 +253,11 @@ def fit_prior(arm: str, episodes: int, cache: Path, out: Path, steps: int, seed:
 
 
 if os.environ.get(ENV_PRIOR):  # also in the spawn workers of the closed loop
-    install(os.environ[ENV_PRIOR], float(os.environ.get(ENV_WEIGHT, "1")))
+    install(
+        os.environ[ENV_PRIOR],
+        float(os.environ.get(ENV_WEIGHT, "1")),
+        float(os.environ.get(ENV_TRUST, "0")),
+    )
 
 
 def main() -> None:
@@ -180,16 +273,33 @@ def main() -> None:
     e = sub.add_parser("eval")
     e.add_argument("--prior", required=True)
     e.add_argument("--weight", type=float, default=3.0)
+    e.add_argument("--trust", type=float, default=0.0, help="> 0: the trust-region decoding")
+    e.add_argument(
+        "--safe-eps",
+        type=float,
+        default=None,
+        help="with --trust: also no more expected E_s than the argmin's plus this",
+    )
     e.add_argument("overrides", nargs="*", help="inmp.evaluate's Hydra overrides, after --")
     args = ap.parse_args()
     torch.set_num_threads(1)
     if args.cmd == "fit":
-        fit_prior(args.arm, args.episodes, Path(args.cache), Path(args.out), args.steps, args.seed)
+        fit_prior(
+            args.arm,
+            args.episodes,
+            Path(args.cache),
+            Path(args.out),
+            args.steps,
+            args.seed,
+        )
         return
     if not Path(args.prior).is_file():
         raise SystemExit(f"--prior {args.prior}: no such file; write one with `fit --out`")
     os.environ[ENV_PRIOR], os.environ[ENV_WEIGHT] = args.prior, str(args.weight)
-    install(args.prior, args.weight)
+    os.environ[ENV_TRUST] = str(args.trust)
+    if args.safe_eps is not None:
+        os.environ[ENV_SAFE] = str(args.safe_eps)
+    install(args.prior, args.weight, args.trust)
     from inmp.evaluate import main as evaluate
 
     sys.argv = [sys.argv[0], *args.overrides]

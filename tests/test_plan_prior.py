@@ -54,3 +54,32 @@ def test_node_features_match_the_nodes_arm_slots():
     )
     assert f[0, 12] == 1 and f[1, 12] == 0 and f[0, ceiling.VALID] == 1
     assert f[2:].abs().sum() == 0
+
+
+def test_trust_region_choice_matches_a_loop_over_candidates():
+    g = torch.Generator().manual_seed(0)
+    B, K, trust, eps = 64, 16, 1.5, 0.05
+    cost = torch.rand(B, K, generator=g) * 4
+    d = torch.rand(B, K, generator=g) * 10
+    safe = (torch.rand(B, K, generator=g) - 0.5).clamp_min(0)
+    argmin = cost.argmin(-1)
+    keep = torch.rand(B, generator=g) < 0.25
+    for s, e in ((None, None), (safe, eps)):
+        got = prior.trust_region_choice(cost, d, argmin, trust, keep, s, e)
+        for b in range(B):
+            if keep[b]:
+                assert got[b] == argmin[b]
+                continue
+            ok = [
+                k
+                for k in range(K)
+                if cost[b, k] <= cost[b].min() + trust
+                and (s is None or s[b, k] <= s[b, argmin[b]] + e)
+            ]
+            assert got[b] == min(ok, key=lambda k: float(d[b, k]))
+    # the argmin itself always qualifies, so a zero trust region returns it
+    zero = prior.trust_region_choice(cost, d, argmin, 0.0, torch.zeros(B, dtype=torch.bool))
+    assert torch.equal(zero, argmin)
+    # and an unbounded one the candidate nearest tau_hat
+    wide = prior.trust_region_choice(cost, d, argmin, 1e9, torch.zeros(B, dtype=torch.bool))
+    assert torch.equal(wide, d.argmin(-1))
