@@ -46,7 +46,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 import bench_plan_ceiling as ceiling  # noqa: E402
 from inmp.lit.baselines import padded_frames  # noqa: E402
 from inmp.model.baselines import extrapolate_padded_past  # noqa: E402
-from inmp.model.planner import PlanOutput, min_bayes_risk  # noqa: E402
+from inmp.model.planner import PlanOutput, point_predictions  # noqa: E402
 
 ENV_PRIOR, ENV_WEIGHT, ENV_TRUST = (
     "INMP_PLAN_PRIOR",
@@ -144,10 +144,6 @@ def install(path: str, weight: float, trust: float = 0.0) -> None:
     forward = inmp_net.InmpNet.forward
     safe_eps = float(os.environ[ENV_SAFE]) if os.environ.get(ENV_SAFE) else None
 
-    def distance(cand: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
-        """cand [B, K, F, >= 2], tau [B, F, 2] -> [B, K]: the mean waypoint distance."""
-        return (cand[..., :2] - tau[:, None]).norm(dim=-1).mean(-1)
-
     def on_nodes(mod, args) -> None:  # E_s(cand, size, valid, cls, ...)
         seen["valid"], seen["cls"] = args[2], args[3]
 
@@ -160,27 +156,14 @@ def install(path: str, weight: float, trust: float = 0.0) -> None:
         with torch.no_grad():
             if planner is not None:
                 tau = planner.plan(seen["batch"].to("cpu"))["ego_plan"][..., :2].to(E_g.device)
-                d = distance(args[0], tau)
-                if trust > 0:
-                    seen["d"] = d
-                    return E_g
-                return E_g + weight * d.to(E_g.dtype)
-            f = ego_features(seen["batch"])
-            if with_nodes:
-                f = torch.cat(
-                    [
-                        f,
-                        node_features(
-                            seen["state"][:, 1:],
-                            seen["valid"][:, 1:],
-                            seen["cls"][:, 1:],
-                        ),
-                    ],
-                    1,
-                )
-            tau = prior(f.cpu())[0][:, 0].to(E_g.device)
-        d = distance(args[0], tau)
-        if trust > 0:
+            else:
+                f = ego_features(seen["batch"])
+                if with_nodes:
+                    nodes = (seen["state"][:, 1:], seen["valid"][:, 1:], seen["cls"][:, 1:])
+                    f = torch.cat([f, node_features(*nodes)], 1)
+                tau = prior(f.cpu())[0][:, 0].to(E_g.device)
+        d = (args[0][..., :2] - tau[:, None]).norm(dim=-1).mean(-1)
+        if trust > 0:  # the cost stays INMP's; ``trusted`` reads d
             seen["d"] = d
             return E_g
         return E_g + weight * d.to(E_g.dtype)
@@ -200,22 +183,11 @@ def install(path: str, weight: float, trust: float = 0.0) -> None:
         # the prior never saw a past that the closed loop's first 2 s pad (off road at ~4 s)
         keep = padded_frames(seen["batch"].meta, B).to(d.device) > 0
         ego = trust_region_choice(out.cost, d, out.ego_index, trust, keep, safe, safe_eps)
-        probs = out.conditionals[torch.arange(B), ego] if out.conditionals is not None else None
-        if probs is None:
-            return PlanOutput(
-                **{
-                    **out.__dict__,
-                    "ego_index": ego,
-                    "chosen": torch.cat([ego[:, None], out.predictions], 1),
-                }
-            )
-        T = kw.get("prediction_mbr", 0.0)
-        if T > 0:
-            q = torch.softmax(probs.clamp_min(1e-30).log() / T, -1)
-            best = min_bayes_risk(q, kw["cand"][:, 1:, ..., :2])
-        else:
-            best = probs.argmax(-1)
-        pred = torch.where(valid[:, 1:], best, torch.full_like(ego[:, None], -1))
+        if out.conditionals is None:  # f_NI: the predictions do not depend on tau_0*
+            chosen = torch.cat([ego[:, None], out.predictions], 1)
+            return PlanOutput(**{**out.__dict__, "ego_index": ego, "chosen": chosen})
+        probs = out.conditionals[torch.arange(B), ego]
+        pred = point_predictions(probs, valid, kw.get("prediction_mbr", 0.0), kw.get("cand"))
         return PlanOutput(
             **{
                 **out.__dict__,
@@ -284,14 +256,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     if args.cmd == "fit":
-        fit_prior(
-            args.arm,
-            args.episodes,
-            Path(args.cache),
-            Path(args.out),
-            args.steps,
-            args.seed,
-        )
+        fit_prior(args.arm, args.episodes, Path(args.cache), Path(args.out), args.steps, args.seed)
         return
     if not Path(args.prior).is_file():
         raise SystemExit(f"--prior {args.prior}: no such file; write one with `fit --out`")

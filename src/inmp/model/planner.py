@@ -121,12 +121,7 @@ def plan(
     else:
         ego = cost.argmin(-1)
     probs = cond[torch.arange(B), ego] if cond is not None else marg[:, 1:]
-    if prediction_mbr > 0:
-        q = torch.softmax(probs.detach().clamp_min(1e-30).log() / prediction_mbr, -1)
-        best = min_bayes_risk(q, cand[:, 1:, ..., :2])
-    else:
-        best = probs.argmax(-1)
-    pred = torch.where(valid[:, 1:], best, torch.full_like(ego[:, None], -1))
+    pred = point_predictions(probs, valid, prediction_mbr, cand)
     return PlanOutput(
         ego_index=ego,
         cost=cost,
@@ -137,6 +132,20 @@ def plan(
         predictions=pred,
         chosen=torch.cat([ego[:, None], pred], 1),
     )
+
+
+def point_predictions(
+    probs: torch.Tensor, valid: torch.Tensor, prediction_mbr: float, cand: torch.Tensor | None
+) -> torch.Tensor:
+    """The actors' distributions probs [B, N, K], valid [B, 1 + N] -> [B, N] int64: each
+    actor's argmax, or at ``prediction_mbr`` T > 0 its minimum-Bayes-risk candidate under
+    q ∝ probs^(1/T) (needs cand [B, 1 + N, K, F, >= 2]); -1 for invalid actors."""
+    if prediction_mbr > 0:
+        q = torch.softmax(probs.detach().clamp_min(1e-30).log() / prediction_mbr, -1)
+        best = min_bayes_risk(q, cand[:, 1:, ..., :2])
+    else:
+        best = probs.argmax(-1)
+    return torch.where(valid[:, 1:], best, torch.full_like(best, -1))
 
 
 @torch.no_grad()
