@@ -75,6 +75,10 @@ closed_loop:
   route_lanes: null
   duration_s: null          # overrides every scenario's time limit (s)
   max_steps: null           # optional cap on simulation steps per episode (a timeout when hit)
+  # seconds the privileged expert drives first while the policy only watches (every driver
+  # alike): 0 = the policy drives from the start, its past padded by repeating the first frame;
+  # 2 = it takes over with a full 2-s window (a past that training windows show)
+  warmup_s: 0.0
   workers: 2                # spawn processes; each loads the checkpoint once
   replan_hz: 2.0            # planning rate; the tracker drives at the simulation rate (10 Hz)
   # INMP networks lift only each planning step's new frame and reuse the episode's earlier

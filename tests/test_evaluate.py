@@ -238,12 +238,15 @@ def test_expert_ni_and_the_paired_experts_on_the_same_seeds(tmp_path):
         "closed_loop.seed_start=30004",
         "wandb=off",
     )
-    (ni,) = evaluate(compose_eval("ckpt=expert_ni", *short), tmp_path / "ni")
+    (ni,) = evaluate(
+        compose_eval("ckpt=expert_ni", *short, "closed_loop.warmup_s=1"), tmp_path / "ni"
+    )
     saved = json.loads((tmp_path / "ni" / "eval.json").read_text())
     assert saved["kind"] == saved["experiment"] == "expert_ni" and saved["status"] == "completed"
     assert saved["planner_mode"] == "non_interactive" and saved["perception"] == "privileged"
     ep = saved["episodes"][0]
     assert ep["policy"] == "expert_ni" and ep["steps"] == 20 and ep["timeout"]
+    assert ep["warmup_s"] == 1.0 and len(ep["plan_times"]) == 10  # the expert drove 10 of them
     m = saved["metrics"]
     assert m["SR"] == 0.0 and m["SR_lo"] == 0.0 and m["SR_hi"] == pytest.approx(3.8416 / 4.8416)
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -228,3 +229,39 @@ def test_the_closed_loop_streams_by_default_and_drives_as_the_full_recompute():
     torch.testing.assert_close(
         policies[True].last["out"]["ego_plan"], policies[False].last["out"]["ego_plan"]
     )
+
+
+@pytest.mark.parametrize("warmup_s, replans", [(2.0, [20, 25]), (1.2, [12, 15, 20, 25])])
+def test_a_warm_start_lets_the_expert_drive_while_the_network_watches(warmup_s, replans):
+    from inmp.closed_loop.policies import WarmStart
+
+    module, seen = tiny_student(), []
+    plan = module.plan
+    module.plan = lambda batch, **kw: seen.append(batch.meta[0]) or plan(batch, **kw)
+    policy = PolicySpec("network", "x.ckpt", warmup_s=warmup_s)
+    assert PolicySpec("network", "x.ckpt").warmup_s == 0.0 and policy != PolicySpec(
+        "network", "x.ckpt"
+    )
+    warm = WarmStart(NetworkPolicy(module, DATA), warmup_s)
+    poses: list = []
+    rec = drive(
+        World(WorldConfig.from_dict(WORLD), 11),
+        warm,
+        max_steps=30,
+        on_step=lambda w, p: poses.append(w.ego_state().copy()),
+    )
+    # the expert's own drive, step for step, until the network takes over
+    world = World(WorldConfig.from_dict(WORLD), 11)
+    expert, ref = ExpertDriver(world), [world.ego_state().copy()]
+    for _ in range(round(warmup_s * 10)):
+        world.step(*expert.act())
+        ref.append(world.ego_state().copy())
+    np.testing.assert_allclose(np.array(poses[: len(ref)]), np.array(ref))
+    assert [m["t0"] for m in seen] == replans and len(rec["net_times"]) == len(replans)
+    assert rec["warmup_s"] == warmup_s and rec["steps"] == 30 and rec["policy"] == warm.name
+    # observed throughout: the first own plan sees a real past (no repeated start frame)
+    assert seen[0]["frame_steps"] == [max(0, replans[0] - 20 + 5 * j) for j in range(5)]
+    assert len(warm.policy.observer.frames) == 30
+    with pytest.raises(ValueError, match="closed_loop.warmup_s=-1"):
+        PolicySpec("expert", warmup_s=-1.0)
+    assert isinstance(PolicySpec("expert", warmup_s=2.0)(), WarmStart)

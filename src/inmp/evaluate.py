@@ -251,6 +251,8 @@ def _closed_loop(
         perception="learned" if reference else st.perception,
         planner_mode=None if reference else st.planner_mode,
         inference=() if reference else st.inference,
+        streaming=bool(cl.get("streaming", True)),
+        warmup_s=float(cl.get("warmup_s") or 0.0),
     )
     max_steps = int(cl.max_steps) if cl.max_steps else None
     if not st.compare:

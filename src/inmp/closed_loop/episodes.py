@@ -78,6 +78,7 @@ def drive(
         "policy": policy.name,
         "perception": policy.perception,
         "planner_mode": policy.planner_mode,
+        "warmup_s": float(getattr(policy, "warmup_s", 0.0)),
         "final_x": float(ego[0]),
         "mean_speed": float(ego[0] - world.layout.ego_start[0]) / max(steps * world.dt, 1e-9),
         "wall_time": time.perf_counter() - t,

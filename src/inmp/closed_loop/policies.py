@@ -75,6 +75,10 @@ class Policy:
     def act(self, world: World) -> tuple[float, float]:
         raise NotImplementedError
 
+    def observe(self, world: World) -> None:
+        """See this step without acting (``WarmStart``: someone else drives); memoryless
+        drivers ignore it."""
+
     def overlay(self) -> dict:
         """What the policy last planned, world frame, for videos: plan [F, 3], predictions
         [N, F, 2] + pred_valid [N], det_boxes [D, 7] (x, y, w, l, yaw, vx, vy). May be empty."""
@@ -195,9 +199,13 @@ class NetworkPolicy(Policy):
             self.stream.reset()  # also keyed by episode; an explicit reset costs nothing
         torch.manual_seed(world.seed)
 
-    def act(self, world: World) -> tuple[float, float]:
+    def observe(self, world: World) -> None:
         self.observer.record(world)
-        if self.observer.step % self.every == 0:
+
+    def act(self, world: World) -> tuple[float, float]:
+        self.observe(world)
+        # after a warm start the first own step may fall between two planning steps
+        if self.observer.step % self.every == 0 or self.tracker.path is None:
             self._replan(world)
         return self.tracker.control(world.ego_state(), world.t)
 
@@ -263,6 +271,40 @@ class NetworkPolicy(Policy):
         return res
 
 
+class WarmStart(Policy):
+    """The privileged expert drives the first ``seconds`` of an episode while ``policy`` only
+    observes (``Policy.observe``), then ``policy`` drives. A learned planner then takes over
+    with a real past (its window of 5 frames over 2 s is full at 2 s) instead of the padded
+    start, whose standing past at speed no training window shows: a common start for every
+    driver, so that a floor fails on its planning, not on that artefact. ``plan_times`` and
+    the rest of the record are ``policy``'s."""
+
+    def __init__(self, policy: Policy, seconds: float):
+        self.policy, self.warmup_s = policy, float(seconds)
+        self.name, self.perception = policy.name, policy.perception
+        self.planner_mode = policy.planner_mode
+
+    def reset(self, world: World) -> None:
+        self.policy.reset(world)
+        self.expert = ExpertDriver(world)
+        self.left = int(round(self.warmup_s * world.cfg.sim_hz))
+
+    def act(self, world: World) -> tuple[float, float]:
+        if self.left <= 0:
+            return self.policy.act(world)
+        self.left -= 1
+        self.policy.observe(world)
+        return self.expert.act()
+
+    def overlay(self) -> dict:
+        return self.policy.overlay()
+
+    def __getattr__(self, name: str):  # plan_times, net_times, ...: the driver's own
+        if name == "policy":
+            raise AttributeError(name)
+        return getattr(self.policy, name)
+
+
 @dataclass(frozen=True)
 class PolicySpec:
     """A picklable recipe for a policy, built inside each worker process (which loads the
@@ -271,7 +313,8 @@ class PolicySpec:
     (``inmp.closed_loop.modes``); the references are privileged and take none. They are
     fields, so the per-process policy cache
     (``inmp.closed_loop.episodes``) never hands one mode's policy to another. streaming: a
-    network's streaming encoder (``NetworkPolicy``); the references ignore it."""
+    network's streaming encoder (``NetworkPolicy``); the references ignore it. warmup_s > 0:
+    the expert drives that long first (``WarmStart``), the same for every kind."""
 
     kind: str
     ckpt: str | None = None
@@ -283,8 +326,14 @@ class PolicySpec:
     planner_mode: str | None = None
     streaming: bool = True
     inference: tuple[tuple[str, float], ...] = field(default_factory=tuple)
+    warmup_s: float = 0.0
 
     def __post_init__(self) -> None:
+        if not self.warmup_s >= 0:
+            raise ValueError(
+                f"closed_loop.warmup_s={self.warmup_s} must be >= 0 (seconds the expert "
+                "drives before the policy; 0: the policy drives from the start)"
+            )
         if self.kind not in POLICY_KINDS:
             raise ValueError(f"policy kind {self.kind!r} is unknown; use one of {POLICY_KINDS}")
         if self.kind == "network" and not self.ckpt:
@@ -303,6 +352,10 @@ class PolicySpec:
         TrackerConfig(**dict(self.tracker))
 
     def __call__(self) -> Policy:
+        policy = self._build()
+        return WarmStart(policy, self.warmup_s) if self.warmup_s > 0 else policy
+
+    def _build(self) -> Policy:
         if self.kind == "expert":
             return ExpertPolicy()
         if self.kind == "expert_ni":
