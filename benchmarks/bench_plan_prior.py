@@ -224,6 +224,59 @@ def fit_prior(arm: str, episodes: int, cache: Path, out: Path, steps: int, seed:
     print(f"{arm} prior, {episodes} episodes: val plan L2 @4 s {l2.mean():.3f} m -> {out}")
 
 
+def record_detected(ckpt: str, out: Path, split: str, batch_size: int) -> None:
+    """The ``nodes`` features of every window of the ``split`` episodes of ``ckpt``'s data config
+    as the planner sees them (the SDV's ego features + its actor nodes, i.e. the checkpoint's own
+    detections), with the expert's future: ``out`` (.npz) to fit a prior on (``fit --features``)."""
+    from hydra.utils import instantiate
+
+    import inmp.model.inmp as inmp_net
+    from inmp.jobs.checkpoint import load_module
+
+    module, cfg = load_module(ckpt)
+    module.eval()
+    syn = cfg["data"]["synthetic"]
+    data = {**cfg["data"], "batch_size": batch_size, "num_workers": 2, "persistent_workers": False}
+    data["synthetic"] = {**syn, "splits": {**syn["splits"], "val": syn["splits"][split]}}
+    dm = instantiate(data, _convert_="all")
+    dm.prepare_data()
+    dm.setup("validate")
+    rows: dict[str, list] = {"x": [], "target": [], "episode": []}
+    seen: dict = {}
+    E_a_pre = lambda mod, args: seen.__setitem__("state", args[2])  # noqa: E731
+    E_s_pre = lambda mod, args: seen.update(valid=args[2], cls=args[3])  # noqa: E731
+    module.net.E_a.register_forward_pre_hook(E_a_pre)
+    module.net.E_s.register_forward_pre_hook(E_s_pre)
+    assert isinstance(module.net, inmp_net.InmpNet)
+    with torch.no_grad():
+        for batch in dm.val_dataloader():
+            module.plan(batch)
+            v = batch.ego_future_valid
+            ok = torch.ones(batch.batch_size, dtype=torch.bool) if v is None else v.bool()
+            nodes = (seen["state"][:, 1:], seen["valid"][:, 1:], seen["cls"][:, 1:])
+            x = torch.cat([ego_features(batch), node_features(*nodes)], 1)
+            rows["x"].append(x[ok].numpy())
+            rows["target"].append(batch.ego_future[ok][..., :2].numpy())
+            ep = np.array([m["episode"] for m in batch.meta])
+            rows["episode"].append(ep[ok.numpy()])
+    arrays = {k: np.concatenate(v) for k, v in rows.items()}
+    np.savez(out, **arrays)
+    print(f"{len(arrays['x'])} windows of {len(np.unique(arrays['episode']))} episodes -> {out}")
+
+
+def fit_on_features(features: Path, out: Path, steps: int, seed: int, val: Path | None) -> None:
+    """Fit the ``nodes`` prior on ``record``'s features (every 10th episode picks the step)."""
+    d = np.load(features)
+    x, y = d["x"].astype(np.float32), d["target"].astype(np.float32)
+    net = ceiling.fit(x, y, np.isin(d["episode"], np.unique(d["episode"])[::10]), 1, steps, seed)
+    torch.save(net.state_dict(), out)
+    if val is not None:
+        v = np.load(val)
+        l2 = ceiling.evaluate(net, v["x"].astype(np.float32), v["target"].astype(np.float32))[0]
+        print(f"nodes prior on {features.name}: {val.name} plan L2 @4 s {l2.mean():.3f} m")
+    print(f"-> {out}")
+
+
 if os.environ.get(ENV_PRIOR):  # also in the spawn workers of the closed loop
     install(
         os.environ[ENV_PRIOR],
@@ -242,6 +295,13 @@ def main() -> None:
     f.add_argument("--out", required=True)
     f.add_argument("--steps", type=int, default=3000)
     f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--features", help="fit the nodes prior on `record`'s .npz instead")
+    f.add_argument("--val-features", help="with --features: also report L2 @4 s on this .npz")
+    r = sub.add_parser("record")
+    r.add_argument("--ckpt", required=True)
+    r.add_argument("--out", required=True)
+    r.add_argument("--split", default="train", choices=("train", "val", "test"))
+    r.add_argument("--batch-size", type=int, default=8)
     e = sub.add_parser("eval")
     e.add_argument("--prior", required=True)
     e.add_argument("--weight", type=float, default=3.0)
@@ -255,6 +315,14 @@ def main() -> None:
     e.add_argument("overrides", nargs="*", help="inmp.evaluate's Hydra overrides, after --")
     args = ap.parse_args()
     torch.set_num_threads(1)
+    if args.cmd == "record":
+        torch.set_num_threads(2)
+        record_detected(args.ckpt, Path(args.out), args.split, args.batch_size)
+        return
+    if args.cmd == "fit" and args.features:
+        val = Path(args.val_features) if args.val_features else None
+        fit_on_features(Path(args.features), Path(args.out), args.steps, args.seed, val)
+        return
     if args.cmd == "fit":
         fit_prior(args.arm, args.episodes, Path(args.cache), Path(args.out), args.steps, args.seed)
         return

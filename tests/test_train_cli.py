@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 import pytest
+import torch
 
 from tests.helpers.cli import TINY, train
 
@@ -44,6 +45,10 @@ def test_teacher_run_writes_a_complete_record(env, tmp_path):
     assert "trainer.max_steps=20" in rec["overrides"]
     assert rec["config"]["model"]["bev"]["use_flow"] is True
     assert rec["versions"]["torch"] and rec["versions"]["lightning"]
+    # the run's CPU kernels (AVX2 / AVX512 ...) are this machine's: the job ran here
+    assert rec["machine"]["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
+    assert rec["machine"]["cpu"] and rec["machine"]["gpu"] == gpu
     assert "val/loss" in rec["metrics"] and "val/mAP@1.0" in rec["metrics"]
     assert (run / "csv" / "metrics.csv").is_file()
     assert (run / "checkpoints" / "last.ckpt").is_file()

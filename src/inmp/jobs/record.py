@@ -2,7 +2,9 @@
 
 Keys: ``status`` (completed | failed), ``error``, ``metrics`` (final validation / test numbers),
 ``world_size``, ``seed``, ``overrides`` (the job's Hydra overrides), ``sweep``, ``job_num``,
-``experiment``, ``stage``, ``config`` (resolved), ``git_commit``, ``git_dirty``, ``versions``.
+``experiment``, ``stage``, ``config`` (resolved), ``git_commit``, ``git_dirty``, ``versions``,
+``machine`` (``machine_info``: the same seed gives the same weights on one kind of CPU, not
+across kinds, whose kernels differ, e.g. AVX2 vs AVX-512).
 """
 
 from __future__ import annotations
@@ -70,6 +72,27 @@ def package_versions() -> dict[str, str | None]:
     return out
 
 
+def machine_info() -> dict[str, str | int | None]:
+    """The CPU (model name, the instruction set torch's kernels use), torch's threads and the
+    GPU if any: what bitwise reproducibility depends on beside the seed and the versions."""
+    import torch
+
+    name = platform.processor() or None
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                name = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {
+        "cpu": name,
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "torch_threads": torch.get_num_threads(),
+        "gpu": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+    }
+
+
 def read_record(run_dir: str | Path, name: str = RECORD_FILE) -> dict:
     """The json record ``run_dir/<name>`` (``metrics.json``, ``eval.json``, ...) written by
     ``write_record``; {} when it is absent, unreadable or not a json object."""
@@ -123,6 +146,7 @@ def write_record(
         "git_commit": sha,
         "git_dirty": dirty,
         "versions": package_versions(),
+        "machine": machine_info(),
         **(extra or {}),
     }
     path = Path(out) / name
