@@ -3,8 +3,9 @@
 Keys: ``status`` (completed | failed), ``error``, ``metrics`` (final validation / test numbers),
 ``world_size``, ``seed``, ``overrides`` (the job's Hydra overrides), ``sweep``, ``job_num``,
 ``experiment``, ``stage``, ``config`` (resolved), ``git_commit``, ``git_dirty``, ``versions``,
-``machine`` (``machine_info``: the same seed gives the same weights on one kind of CPU, not
-across kinds, whose kernels differ, e.g. AVX2 vs AVX-512).
+``machine`` (``machine_info``: a fresh main job on another machine trained other weights from
+the same seed and data, so the CPU and its kernels, AVX2 or AVX-512, are recorded beside the
+versions).
 """
 
 from __future__ import annotations
