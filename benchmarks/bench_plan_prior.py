@@ -29,6 +29,15 @@ re-import this module, whose top level installs the hook from the environment):
     python benchmarks/bench_plan_prior.py fit --arm ego --episodes 80 --out prior_ego.pt
     python benchmarks/bench_plan_prior.py eval --prior prior_ego.pt --weight 3 -- \\
         ckpt=RUN eval=closed_loop inference.drivable_margin=0.95
+
+A ``nodes`` prior fitted on the student's own detections instead of exact states (``record``
+runs the checkpoint over a split's windows and keeps what the prior reads there, its actor
+nodes, with the expert's future; docs/results.md, "Main job AD"):
+
+    python benchmarks/bench_plan_prior.py record --ckpt RUN/checkpoints/last.ckpt --out train.npz
+    python benchmarks/bench_plan_prior.py record --ckpt ... --split val --out val.npz
+    python benchmarks/bench_plan_prior.py fit --features train.npz --val-features val.npz \\
+        --out prior_det.pt
 """
 
 from __future__ import annotations
@@ -243,11 +252,17 @@ def record_detected(ckpt: str, out: Path, split: str, batch_size: int) -> None:
     dm.setup("validate")
     rows: dict[str, list] = {"x": [], "target": [], "episode": []}
     seen: dict = {}
-    E_a_pre = lambda mod, args: seen.__setitem__("state", args[2])  # noqa: E731
-    E_s_pre = lambda mod, args: seen.update(valid=args[2], cls=args[3])  # noqa: E731
-    module.net.E_a.register_forward_pre_hook(E_a_pre)
-    module.net.E_s.register_forward_pre_hook(E_s_pre)
-    assert isinstance(module.net, inmp_net.InmpNet)
+    if not isinstance(module.net, inmp_net.InmpNet):
+        raise SystemExit(f"record --ckpt {ckpt}: an INMP checkpoint is needed (its actor nodes)")
+
+    def on_state(mod, args) -> None:  # E_a(F_b, cand, state)
+        seen["state"] = args[2]
+
+    def on_nodes(mod, args) -> None:  # E_s(cand, size, valid, cls, ...)
+        seen["valid"], seen["cls"] = args[2], args[3]
+
+    module.net.E_a.register_forward_pre_hook(on_state)
+    module.net.E_s.register_forward_pre_hook(on_nodes)
     with torch.no_grad():
         for batch in dm.val_dataloader():
             module.plan(batch)
