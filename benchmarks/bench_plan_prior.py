@@ -111,6 +111,27 @@ def node_features(state: torch.Tensor, valid: torch.Tensor, cls: torch.Tensor) -
     return out.reshape(B, -1)
 
 
+def watch_nodes(net, seen: dict) -> None:
+    """Keep the planner's actor nodes of each forward in ``seen``: ``state`` [B, 1 + N, 4]
+    (E_a's input), ``valid`` / ``cls`` [B, 1 + N] (E_s's); node 0 is the SDV."""
+
+    def on_state(mod, args) -> None:  # E_a(F_b, cand, state)
+        seen["state"] = args[2]
+
+    def on_nodes(mod, args) -> None:  # E_s(cand, size, valid, cls, ...)
+        seen["valid"], seen["cls"] = args[2], args[3]
+
+    net.E_a.register_forward_pre_hook(on_state)
+    net.E_s.register_forward_pre_hook(on_nodes)
+
+
+def nodes_features(batch, seen: dict) -> torch.Tensor:
+    """The ``nodes`` prior's input [B, 79 + AGENTS * 15]: ego features + the actor nodes
+    ``watch_nodes`` kept of the forward on ``batch``."""
+    nodes = (seen["state"][:, 1:], seen["valid"][:, 1:], seen["cls"][:, 1:])
+    return torch.cat([ego_features(batch), node_features(*nodes)], 1)
+
+
 def trust_region_choice(
     cost: torch.Tensor,
     d: torch.Tensor,
@@ -153,12 +174,6 @@ def install(path: str, weight: float, trust: float = 0.0) -> None:
     forward = inmp_net.InmpNet.forward
     safe_eps = float(os.environ[ENV_SAFE]) if os.environ.get(ENV_SAFE) else None
 
-    def on_nodes(mod, args) -> None:  # E_s(cand, size, valid, cls, ...)
-        seen["valid"], seen["cls"] = args[2], args[3]
-
-    def on_state(mod, args) -> None:  # E_a(F_b, cand, state)
-        seen["state"] = args[2]
-
     def on_goal(mod, args, E_g: torch.Tensor) -> torch.Tensor:  # E_g(cand[:, 0], route)
         if mod.training:
             return E_g
@@ -166,10 +181,8 @@ def install(path: str, weight: float, trust: float = 0.0) -> None:
             if planner is not None:
                 tau = planner.plan(seen["batch"].to("cpu"))["ego_plan"][..., :2].to(E_g.device)
             else:
-                f = ego_features(seen["batch"])
-                if with_nodes:
-                    nodes = (seen["state"][:, 1:], seen["valid"][:, 1:], seen["cls"][:, 1:])
-                    f = torch.cat([f, node_features(*nodes)], 1)
+                batch = seen["batch"]
+                f = nodes_features(batch, seen) if with_nodes else ego_features(batch)
                 tau = prior(f.cpu())[0][:, 0].to(E_g.device)
         d = (args[0][..., :2] - tau[:, None]).norm(dim=-1).mean(-1)
         if trust > 0:  # the cost stays INMP's; ``trusted`` reads d
@@ -212,8 +225,7 @@ def install(path: str, weight: float, trust: float = 0.0) -> None:
 
     def hooked(self, batch, *a, **k):
         if not getattr(self, "_plan_prior", False):
-            self.E_a.register_forward_pre_hook(on_state)
-            self.E_s.register_forward_pre_hook(on_nodes)
+            watch_nodes(self, seen)
             self.E_g.register_forward_hook(on_goal)
             self._plan_prior = True
         seen["batch"] = batch
@@ -244,6 +256,8 @@ def record_detected(ckpt: str, out: Path, split: str, batch_size: int) -> None:
 
     module, cfg = load_module(ckpt)
     module.eval()
+    if not isinstance(module.net, inmp_net.InmpNet):
+        raise SystemExit(f"record --ckpt {ckpt}: an INMP checkpoint is needed (its actor nodes)")
     syn = cfg["data"]["synthetic"]
     data = {**cfg["data"], "batch_size": batch_size, "num_workers": 2, "persistent_workers": False}
     data["synthetic"] = {**syn, "splits": {**syn["splits"], "val": syn["splits"][split]}}
@@ -252,25 +266,13 @@ def record_detected(ckpt: str, out: Path, split: str, batch_size: int) -> None:
     dm.setup("validate")
     rows: dict[str, list] = {"x": [], "target": [], "episode": []}
     seen: dict = {}
-    if not isinstance(module.net, inmp_net.InmpNet):
-        raise SystemExit(f"record --ckpt {ckpt}: an INMP checkpoint is needed (its actor nodes)")
-
-    def on_state(mod, args) -> None:  # E_a(F_b, cand, state)
-        seen["state"] = args[2]
-
-    def on_nodes(mod, args) -> None:  # E_s(cand, size, valid, cls, ...)
-        seen["valid"], seen["cls"] = args[2], args[3]
-
-    module.net.E_a.register_forward_pre_hook(on_state)
-    module.net.E_s.register_forward_pre_hook(on_nodes)
+    watch_nodes(module.net, seen)
     with torch.no_grad():
         for batch in dm.val_dataloader():
             module.plan(batch)
             v = batch.ego_future_valid
             ok = torch.ones(batch.batch_size, dtype=torch.bool) if v is None else v.bool()
-            nodes = (seen["state"][:, 1:], seen["valid"][:, 1:], seen["cls"][:, 1:])
-            x = torch.cat([ego_features(batch), node_features(*nodes)], 1)
-            rows["x"].append(x[ok].numpy())
+            rows["x"].append(nodes_features(batch, seen)[ok].numpy())
             rows["target"].append(batch.ego_future[ok][..., :2].numpy())
             ep = np.array([m["episode"] for m in batch.meta])
             rows["episode"].append(ep[ok.numpy()])
