@@ -42,6 +42,7 @@ from inmp.model.goal import GoalEnergy
 from inmp.model.inmp import InmpNet
 from inmp.model.interaction import InteractionEnergy
 from inmp.model.planner import plan
+from inmp.model.route_ahead import RouteAheadEnergy
 from inmp.model.sampler import TrajectorySampler
 
 _PRIMITIVES = (int, float, str, bool)
@@ -108,6 +109,7 @@ UnarySchema = signature_schema(UnaryEnergy, "UnarySchema", exclude=("bev_ch", "g
 SafetySchema = signature_schema(SafetyEnergy, "SafetySchema", exclude=("dt",))
 InteractionSchema = signature_schema(InteractionEnergy, "InteractionSchema", exclude=("F",))
 EgoHistorySchema = signature_schema(EgoHistoryEnergy, "EgoHistorySchema", exclude=("F", "T", "dt"))
+RouteAheadSchema = signature_schema(RouteAheadEnergy, "RouteAheadSchema", exclude=("F", "dt"))
 GoalSchema = signature_schema(GoalEnergy, "GoalSchema", exclude=("w_goal", "eval_weight"))
 DetectionSchema = signature_schema(
     detect, "DetectionSchema", exclude=("cls_logits", "reg", "anchors", "vel_scale")
@@ -130,6 +132,7 @@ ModelSchema = signature_schema(
         "safety": SafetySchema,
         "interaction": InteractionSchema,
         "ego_history": EgoHistorySchema,
+        "route_ahead": RouteAheadSchema,
         "goal": GoalSchema,
         "detection": DetectionSchema,
     },

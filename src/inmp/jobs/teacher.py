@@ -61,7 +61,8 @@ _STUDENT_ONLY = (
 )
 
 
-# model terms only a student has (E_x: inmp.model.interaction, E_h: inmp.model.ego_history)
+# model terms only a student has (E_x: inmp.model.interaction, E_h: inmp.model.ego_history,
+# E_m: inmp.model.route_ahead)
 STUDENT_ONLY_MODEL = tuple(STUDENT_TERMS)
 
 
@@ -83,8 +84,8 @@ def teacher_config(cfg: DictConfig) -> DictConfig:
     ]
     tcfg = OmegaConf.merge(cfg, *groups, exp)
     with open_dict(tcfg):
-        # E_x and E_h are the student's (STUDENT_ONLY_MODEL): a teacher serves students with
-        # and without them, whose E_x / E_h start at zero energy (inmp.model.transfer)
+        # E_x, E_h and E_m are the student's (STUDENT_ONLY_MODEL): a teacher serves students with
+        # and without them, whose E_x / E_h / E_m start at zero energy (inmp.model.transfer)
         for key in STUDENT_ONLY_MODEL:
             if key in tcfg.model:
                 tcfg.model[key].hidden = 0

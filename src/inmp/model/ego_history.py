@@ -65,6 +65,10 @@ class EgoHistoryEnergy(nn.Module):
         self.mlp = zero_energy_mlp(3 * (F + T), hidden)
 
     def forward(self, cand: torch.Tensor, past: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
+        return self.mlp(self.inputs(cand, past, speed))[..., 0]
+
+    def inputs(self, cand: torch.Tensor, past: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
+        """The MLP's input [B, K, 3 (F + T)] (the module docstring's phi and psi)."""
         B, K, F, _ = cand.shape
         if F != self.F or past.shape != (B, self.T, 3) or speed.shape != (B,):
             raise ValueError(
@@ -75,5 +79,4 @@ class EgoHistoryEnergy(nn.Module):
         phi = cv_offsets(cand.to(dtype), speed[:, None].to(dtype), self.t_future, self.scales)
         psi = cv_offsets(past.to(dtype), speed.to(dtype), self.t_past, self.scales)
         phi, psi = phi * self.keep.to(dtype), psi * self.keep.to(dtype)
-        x = torch.cat([phi.flatten(-2), psi.flatten(-2)[:, None].expand(B, K, -1)], -1)
-        return self.mlp(x)[..., 0]
+        return torch.cat([phi.flatten(-2), psi.flatten(-2)[:, None].expand(B, K, -1)], -1)

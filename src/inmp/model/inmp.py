@@ -33,6 +33,7 @@ from inmp.model.goal import GoalEnergy
 from inmp.model.interaction import InteractionEnergy
 from inmp.model.occupancy import OccupancyHead
 from inmp.model.planner import PlanOutput, plan
+from inmp.model.route_ahead import RouteAheadEnergy
 from inmp.model.sampler import TrajectorySampler, insert_ground_truth
 
 
@@ -125,6 +126,8 @@ class InmpNet(nn.Module):
     interaction energy added to E_s (``inmp.model.interaction``, beyond the paper; hidden 0:
     none, the paper's joint); ego_history: keyword arguments of E_h, the learned energy of the
     SDV's candidates given its past poses, added to its E_a (``inmp.model.ego_history``, beyond
+    the paper; hidden 0: none); route_ahead: keyword arguments of E_m, the learned energy of the
+    SDV's candidates given the route ahead, added to its E_a (``inmp.model.route_ahead``, beyond
     the paper; hidden 0: none); eval_plan_mbr / eval_prediction_mbr: T of the minimum-Bayes-risk
     decoding of tau_0* / the actors' predictions in eval mode (``inmp.model.planner``, beyond the
     paper; 0: argmin / argmax, the paper's; training always takes those).
@@ -151,6 +154,7 @@ class InmpNet(nn.Module):
         occupancy_hidden: int,
         interaction: dict,
         ego_history: dict,
+        route_ahead: dict,
         eval_plan_mbr: float,
         eval_prediction_mbr: float,
     ) -> None:
@@ -171,6 +175,11 @@ class InmpNet(nn.Module):
         self.E_h = (
             EgoHistoryEnergy(sampler.F, bev.num_past, sampler.dt, **ego_history)
             if ego_history.get("hidden", 0)
+            else None
+        )
+        self.E_m = (
+            RouteAheadEnergy(sampler.F, sampler.dt, **route_ahead)
+            if route_ahead.get("hidden", 0)
             else None
         )
         self.E_g = GoalEnergy(goal_weight, eval_goal_weight, **goal)
@@ -423,6 +432,9 @@ class InmpNet(nn.Module):
         if self.E_h is not None:  # the SDV's own past, on node 0's unary
             E_h = self.E_h(cand[:, 0], batch.ego_past, batch.ego_speed).to(E_a.dtype)
             E_a = torch.cat([E_a[:, :1] + E_h[:, None], E_a[:, 1:]], 1)
+        if self.E_m is not None:  # the route ahead, on node 0's unary
+            E_m = self.E_m(cand[:, 0], batch.route, batch.ego_speed).to(E_a.dtype)
+            E_a = torch.cat([E_a[:, :1] + E_m[:, None], E_a[:, 1:]], 1)
         # ego_speed None: the safety violation scales with each SDV candidate's own speed
         E_s = self.E_s(cand, nodes.size, nodes.valid, nodes.cls, None)
         if self.E_x is not None:

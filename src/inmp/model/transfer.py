@@ -6,9 +6,9 @@ input holds each frame's lifted [f, f'] in the teacher and f alone in the studen
 takes the teacher's columns of f and of F_m (``TemporalFusion.input_index``), i.e. the teacher's
 response with f' = 0. A student started there has the teacher's training steps behind it at no
 cost in wall time; the distillation losses then pull it towards the teacher's outputs as before.
-A student with E_x or E_h (``inmp.model.interaction``, ``inmp.model.ego_history``) from a teacher
-without them keeps their own initialisation (zero energy), so a cached teacher serves a student
-that adds the terms.
+A student with E_x, E_h or E_m (``inmp.model.interaction``, ``inmp.model.ego_history``,
+``inmp.model.route_ahead``) from a teacher without them keeps their own initialisation (zero
+energy), so a cached teacher serves a student that adds the terms.
 """
 
 from __future__ import annotations
@@ -19,16 +19,16 @@ from torch import nn
 from inmp.model.temporal import TemporalFusion
 
 # the student's own energies, zero at init: model config key -> InmpNet attribute
-STUDENT_TERMS = {"interaction": "E_x", "ego_history": "E_h"}
+STUDENT_TERMS = {"interaction": "E_x", "ego_history": "E_h", "route_ahead": "E_m"}
 
 
 @torch.no_grad()
 def init_from_teacher(student: nn.Module, teacher: nn.Module) -> int:
     """Copy ``teacher``'s weights and buffers into ``student`` (both ``InmpNet``) in place.
 
-    Returns how many tensors were copied (E_x's / E_h's not where the teacher has none). Raises
-    ValueError naming the first tensor the teacher lacks or cannot supply (another architecture
-    than the student's plus flow)."""
+    Returns how many tensors were copied (E_x's / E_h's / E_m's not where the teacher has none).
+    Raises ValueError naming the first tensor the teacher lacks or cannot supply (another
+    architecture than the student's plus flow)."""
     wider = {name: mod for name, mod in teacher.named_modules() if isinstance(mod, TemporalFusion)}
     sliced: dict[str, torch.Tensor] = {}
     for name, mod in student.named_modules():

@@ -1,0 +1,229 @@
+"""The SDV's cheap energies (E_m: the route ahead, E_h: the speed history) pretrained on many
+passes over the train windows, then attached to a trained INMP checkpoint.
+
+Why: INMP-S's learned SDV cost is stuck at ~4.56 m plan L2 @4 s (training energies) whether the
+student trains 500 or 1000 steps (docs/results.md), while an MLP on the SDV's status and route
+reaches 2.82 m from 3000 steps of batch 256, i.e. ~400x the windows the student's 500 steps of
+batch 4 see. E_m and E_h read no camera: their inputs (candidates, route, past poses, speed)
+cost nothing to load next to F_b, so they can be fitted on the same 1792 train windows for as
+many passes as the ceiling MLPs were. Unlike the regression prior E_q (``bench_plan_prior.py``:
+w_q x the distance to one predicted path, which overrode E_s and E_r in dense traffic), a
+pretrained energy is a calibrated log-likelihood over the SDV's own candidates: flat where the
+route and speed do not tell (the merge's brake-or-go), so E_a and E_s keep deciding there.
+
+``collect`` runs a checkpoint's datamodule over a split and keeps the SDV's node (state, class,
+GT future) with the route, past poses and speed of every window (.pt); ``fit`` trains E_m and
+(``--history``) E_h on ``collect``'s train windows with L_P's distance-aware targets
+(``loss.p_temperature``) over freshly sampled SDV candidates each step, and reports the argmin's
+L2 @4 s on the val windows beside the sampler's best and a random candidate; ``attach`` writes a
+copy of a checkpoint with the fitted terms in its net (``--scale`` lambda multiplies them) and its
+config, which ``inmp.evaluate ckpt=...`` then evaluates as any other:
+
+    python benchmarks/bench_route_prior.py collect --ckpt RUN/checkpoints/last.ckpt --out tr.pt
+    python benchmarks/bench_route_prior.py collect --ckpt ... --split val --out va.pt
+    python benchmarks/bench_route_prior.py fit --train tr.pt --val va.pt --history --out em.pt
+    python benchmarks/bench_route_prior.py attach --ckpt ... --prior em.pt --out run_em.ckpt
+
+Beyond the paper and not part of the package: a measured prototype (docs/results.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import torch
+
+from inmp.losses.planning import distance_targets
+from inmp.model.ego_history import EgoHistoryEnergy
+from inmp.model.route_ahead import RouteAheadEnergy
+from inmp.model.sampler import insert_ground_truth
+
+T_TARGET = 0.5  # loss.p_temperature (m); fit --T sets it
+KEYS = ("state", "cls", "gt", "gt_valid", "route", "ego_past", "ego_speed")
+
+
+def collect(ckpt: str, split: str, out: Path, batch_size: int) -> None:
+    """The SDV's node and cheap inputs of every window of ``split`` (a checkpoint's data)."""
+    from hydra.utils import instantiate
+
+    from inmp.jobs.checkpoint import load_module
+
+    module, cfg = load_module(ckpt)
+    syn = cfg["data"]["synthetic"]
+    data = {**cfg["data"], "batch_size": batch_size, "num_workers": 2, "persistent_workers": False}
+    data["synthetic"] = {**syn, "splits": {**syn["splits"], "val": syn["splits"][split]}}
+    dm = instantiate(data, _convert_="all")
+    dm.prepare_data()
+    dm.setup("validate")
+    rows: dict[str, list] = {k: [] for k in (*KEYS, "episode")}
+    for batch in dm.val_dataloader():
+        n = module.net.gt_nodes(batch)
+        rows["state"].append(n.state[:, 0])
+        rows["cls"].append(n.cls[:, 0])
+        rows["gt"].append(n.gt[:, 0])
+        rows["gt_valid"].append(n.gt_valid[:, 0])
+        rows["route"].append(batch.route)
+        rows["ego_past"].append(batch.ego_past)
+        rows["ego_speed"].append(batch.ego_speed)
+        rows["episode"].append(torch.tensor([int(m["episode"]) for m in batch.meta]))
+    d = {k: torch.cat(v) for k, v in rows.items()}
+    model = cfg["model"]
+    d["meta"] = {"sampler": model["sampler"], "num_past": model["bev"]["num_past"]}
+    torch.save(d, out)
+    print(f"{len(d['state'])} windows of {len(d['episode'].unique())} episodes -> {out}")
+
+
+def _sampler(meta: dict):
+    from hydra.utils import instantiate
+
+    return instantiate(meta["sampler"], _convert_="all")
+
+
+def _inputs(terms: dict, cand: torch.Tensor, d: dict, idx: torch.Tensor) -> dict:
+    """Each fitted term's MLP input over SDV candidates cand [b, K, F, 3] of windows idx."""
+    x = {"E_m": terms["E_m"].inputs(cand, d["route"][idx], d["ego_speed"][idx])}
+    if "E_h" in terms:
+        x["E_h"] = terms["E_h"].inputs(cand, d["ego_past"][idx], d["ego_speed"][idx])
+    return x
+
+
+def _energy(terms: dict, x: dict, rows: torch.Tensor | slice = slice(None)) -> torch.Tensor:
+    """sum of the fitted terms' energies [b, K] on cached inputs x (rows of them)."""
+    return sum(terms[k].mlp(v[rows])[..., 0] for k, v in x.items())
+
+
+def _candidates(sampler, d: dict, idx: torch.Tensor, gen: torch.Generator, training: bool):
+    cand = sampler.sample(d["state"][idx, None], gen, d["cls"][idx, None], training)  # [b,1,K,F,3]
+    return cand.to(d["state"].dtype)
+
+
+@torch.no_grad()
+def cache(terms: dict, sampler, d: dict, draws: int, training: bool, seed: int) -> dict:
+    """The terms' inputs over ``draws`` candidate sets of every window with a GT future, the
+    targets (training: the GT inserted, L_P's distance-aware q) and each candidate's L2 @4 s.
+    The candidates change every draw as they do every training step, but the features are
+    computed once: the MLPs then train on them for many passes at no sampling cost."""
+    gen = torch.Generator().manual_seed(seed)
+    ok = torch.nonzero(d["gt_valid"]).flatten()
+    parts: dict[str, list] = {}
+    for _ in range(draws):
+        for idx in ok.split(256):
+            cand = _candidates(sampler, d, idx, gen, training)
+            gt, gv = d["gt"][idx, None], d["gt_valid"][idx, None]
+            if training:
+                cand, _ = insert_ground_truth(cand, gt, gv)
+            row = _inputs(terms, cand[:, 0], d, idx)
+            row["q"] = distance_targets(cand, gt, gv, T_TARGET)[0][:, 0]
+            row["fde"] = (cand[:, 0, :, -1, :2] - gt[:, :, -1, :2]).norm(dim=-1)
+            for k, v in row.items():
+                parts.setdefault(k, []).append(v)
+    return {k: torch.cat(v) for k, v in parts.items()}
+
+
+@torch.no_grad()
+def val_l2(terms: dict, x: dict) -> dict[str, float]:
+    """Plan L2 @4 s of the argmin of the terms over cached eval-mode candidates (no GT), with
+    the sampler's best and a random candidate of the same sets."""
+    fde = x["fde"]
+    feats = {k: v for k, v in x.items() if k.startswith("E_")}
+    pick = _energy(terms, feats).argmin(-1)
+    return {
+        "argmin": float(fde.gather(1, pick[:, None]).mean()),
+        "best": float(fde.min(-1).values.mean()),
+        "random": float(fde[:, 0].mean()),
+    }
+
+
+def fit(args: argparse.Namespace) -> None:
+    global T_TARGET
+    T_TARGET = args.T
+    tr, va = torch.load(args.train, weights_only=False), torch.load(args.val, weights_only=False)
+    meta = tr["meta"]
+    sampler = _sampler(meta)
+    F, dt = sampler.F, sampler.dt
+    torch.manual_seed(args.seed)
+    terms = {"E_m": RouteAheadEnergy(F, dt, hidden=args.hidden)}
+    if args.history:
+        terms["E_h"] = EgoHistoryEnergy(F, meta["num_past"], dt, hidden=args.hidden, lateral=False)
+    xt = cache(terms, sampler, tr, args.draws, True, args.seed)
+    xv = cache(terms, sampler, va, 1, False, args.seed + 1)
+    feats = {k: v for k, v in xt.items() if k.startswith("E_")}
+    params = [p for t in terms.values() for p in t.parameters()]
+    opt = torch.optim.AdamW(params, args.lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, args.steps)
+    gen = torch.Generator().manual_seed(args.seed)
+    n = len(xt["q"])
+    print(f"fit on {n} candidate sets ({args.draws} per window); at init {val_l2(terms, xv)}")
+    for step in range(args.steps):
+        rows = torch.randint(n, (args.batch,), generator=gen)
+        logp = torch.log_softmax(-_energy(terms, feats, rows), -1)
+        loss = -(xt["q"][rows] * logp).sum(-1).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        if step % 250 == 249 or step == args.steps - 1:
+            m = val_l2(terms, xv)  # printed only: the last step's weights are kept
+            print(f"step {step + 1}: L_P {loss.item():.3f}, val {m}", flush=True)
+    state = {k: t.state_dict() for k, t in terms.items()}
+    hp = {"hidden": args.hidden, "history": bool(args.history)}
+    torch.save({"terms": state, "hp": hp, "val": m}, args.out)
+    print(f"val argmin L2 @4 s {m['argmin']:.3f} m -> {args.out}")
+
+
+def attach(args: argparse.Namespace) -> None:
+    """A copy of ``--ckpt`` whose net has the fitted E_m (and E_h) times ``--scale``."""
+    ck = torch.load(args.ckpt, weights_only=False, map_location="cpu")
+    prior = torch.load(args.prior, weights_only=False)
+    model = ck["hyper_parameters"]["cfg"]["model"]
+    hidden = prior["hp"]["hidden"]
+    model["route_ahead"] = {**model.get("route_ahead", {}), "hidden": hidden}
+    if prior["hp"]["history"]:
+        if model.get("ego_history", {}).get("hidden", 0):
+            raise SystemExit(f"attach: {args.ckpt} already has an E_h of its own")
+        model["ego_history"] = {**model["ego_history"], "hidden": hidden, "lateral": False}
+    last = "mlp.4"  # zero_energy_mlp's output layer: lambda scales the energy
+    for name, sd in prior["terms"].items():
+        for k, v in sd.items():
+            ck["state_dict"][f"net.{name}.{k}"] = v * args.scale if k.startswith(last) else v
+    torch.save(ck, args.out)
+    print(f"{args.ckpt} + {sorted(prior['terms'])} x {args.scale} -> {args.out}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    c = sub.add_parser("collect")
+    c.add_argument("--ckpt", required=True)
+    c.add_argument("--split", default="train", choices=("train", "val", "test"))
+    c.add_argument("--out", required=True)
+    c.add_argument("--batch-size", type=int, default=8)
+    f = sub.add_parser("fit")
+    f.add_argument("--train", required=True)
+    f.add_argument("--val", required=True)
+    f.add_argument("--out", required=True)
+    f.add_argument("--history", action="store_true", help="also E_h on the speed history")
+    f.add_argument("--hidden", type=int, default=64)
+    f.add_argument("--steps", type=int, default=3000)
+    f.add_argument("--batch", type=int, default=256)
+    f.add_argument("--lr", type=float, default=1e-3)
+    f.add_argument("--T", type=float, default=0.5, help="loss.p_temperature (m)")
+    f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--draws", type=int, default=8, help="candidate sets per train window")
+    a = sub.add_parser("attach")
+    a.add_argument("--ckpt", required=True)
+    a.add_argument("--prior", required=True)
+    a.add_argument("--out", required=True)
+    a.add_argument("--scale", type=float, default=1.0)
+    args = ap.parse_args()
+    torch.set_num_threads(2)
+    {
+        "collect": lambda: collect(args.ckpt, args.split, Path(args.out), args.batch_size),
+        "fit": lambda: fit(args),
+        "attach": lambda: attach(args),
+    }[args.cmd]()
+
+
+if __name__ == "__main__":
+    main()

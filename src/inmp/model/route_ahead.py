@@ -1,0 +1,112 @@
+"""E_m, a learned energy of the SDV's candidates given the route ahead (beyond the paper).
+
+E_a reads F_b, whose raster ends 32 m ahead, and the SDV's speed; E_g's fixed form charges the
+distance to the nearest lane and a linear dead-end cost. Neither can say *how* the expert's speed
+and lane depend on where its lane ends: it slows to the main lane's speed by x = 180 m and merges
+between 205 and 228 m of a ramp that ends at 230 m (docs/results.md). Fitted on exact state, the
+route ahead carries ~0.9 m of plan L2 @4 s that the ego status lacks (status 3.72 m, status +
+route 2.82 m; benchmarks/bench_plan_ceiling.py). Unlike the SDV's past (E_h, ``ego_history``),
+the route is a cause of the expert's motion, not a correlate of it.
+
+E_m(tau_0) = MLP([phi(tau_0), rho(tau_0), rho(0), v0]) is added to E_a of the SDV (node 0), with
+per future step phi the candidate's lead over the constant-velocity extrapolation, its lateral
+offset and heading change (``inmp.model.energy.cv_offsets``), and rho of a point three route
+features: its distance to the nearest lane and to the nearest lane that goes on (/ ``lat_scale``,
+clipped at ``CLIP``), and how far the nearest dead-end lane (``inmp.model.goal``'s rule) runs on
+past its projection (/ ``length_scale``, ``CLIP`` where no lane ends in view); rho(0) is the
+SDV's own place at t0, v0 its speed (/ ``speed_scale``). The MLP's last layer starts at zero, so
+an untrained E_m is the paper's E_a.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from inmp.model.energy import cv_offsets
+from inmp.model.goal import DEAD_END_TOL, lane_projections
+from inmp.model.interaction import zero_energy_mlp
+
+CLIP = 3.0
+
+
+def route_features(
+    pts: torch.Tensor, route: torch.Tensor, lat_scale: float, length_scale: float
+) -> torch.Tensor:
+    """rho of the module docstring: pts [B, N, 2], route [B, P, 2] or [B, R, P, 2] -> [B, N, 3]
+    (distance to the nearest lane, to the nearest lane that goes on, the nearest dead end's
+    remaining length), each scaled and clipped to [0, CLIP]."""
+    d, s, S = lane_projections(pts, route, where="route_features")  # [B, R, N] x2, [B, R]
+    dead = S < S.amax(1, keepdim=True) - DEAD_END_TOL  # [B, R]
+    inf = torch.full_like(d, float("inf"))
+    d_near = d.amin(1)
+    d_on = torch.where(dead[..., None], inf, d).amin(1)
+    # the dead-end lane nearest to each point, and what is left of it ahead of the projection
+    d_dead = torch.where(dead[..., None], d, inf)
+    r = d_dead.argmin(1, keepdim=True)
+    rem = (S[..., None] - s).gather(1, r)[:, 0]
+    far = torch.full_like(rem, CLIP)
+    rem = torch.where(torch.isfinite(d_dead.amin(1)), rem / length_scale, far)
+    lat = torch.stack([d_near, d_on], -1) / lat_scale
+    lat = torch.where(torch.isfinite(lat), lat, torch.full_like(lat, CLIP))
+    return torch.cat([lat, rem[..., None]], -1).clamp(0.0, CLIP)
+
+
+class RouteAheadEnergy(nn.Module):
+    """E_m: SDV candidates [B, K, F, 3] in its t0 frame, route [B, P, 2] or [B, R, P, 2], speed
+    [B] -> [B, K].
+
+    ``F``: future steps, ``dt`` apart; ``hidden``: the MLP's width (``model.route_ahead.hidden``;
+    the net builds no E_m at 0); ``lat_scale`` / ``length_scale`` (m): rho's units;
+    ``lon_scale`` / ``yaw_scale`` (m, rad): phi's, lateral offsets in ``lat_scale``;
+    ``speed_scale`` (m/s): v0's."""
+
+    def __init__(
+        self,
+        F: int,
+        dt: float,
+        hidden: int = 0,
+        lat_scale: float = 2.0,
+        length_scale: float = 50.0,
+        lon_scale: float = 5.0,
+        yaw_scale: float = 0.2,
+        speed_scale: float = 20.0,
+    ) -> None:
+        super().__init__()
+        if hidden < 1 or min(lat_scale, length_scale, lon_scale, yaw_scale, speed_scale) <= 0:
+            raise ValueError(
+                "RouteAheadEnergy: model.route_ahead needs hidden >= 1 (0 turns E_m off) and "
+                f"positive scales; got hidden={hidden}, lat_scale={lat_scale}, length_scale="
+                f"{length_scale}, lon_scale={lon_scale}, yaw_scale={yaw_scale}, speed_scale="
+                f"{speed_scale}"
+            )
+        self.F = F
+        self.scales = (lon_scale, lat_scale, yaw_scale)
+        self.lat_scale, self.length_scale, self.speed_scale = lat_scale, length_scale, speed_scale
+        self.register_buffer("t_future", torch.arange(1, F + 1) * float(dt), persistent=False)
+        self.mlp = zero_energy_mlp(6 * F + 4, hidden)
+
+    def forward(self, cand: torch.Tensor, route: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
+        return self.mlp(self.inputs(cand, route, speed))[..., 0]
+
+    def inputs(self, cand: torch.Tensor, route: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
+        """The MLP's input [B, K, 6 F + 4] (the module docstring's phi, rho, rho(0), v0)."""
+        B, K, F, _ = cand.shape
+        if F != self.F or speed.shape != (B,):
+            raise ValueError(
+                f"RouteAheadEnergy: built for F = {self.F}; got cand {tuple(cand.shape)}, "
+                f"ego_speed {tuple(speed.shape)}"
+            )
+        dtype = self.mlp[0].weight.dtype
+        cand, v0 = cand.to(dtype), speed.to(dtype)
+        phi = cv_offsets(cand, v0[:, None], self.t_future, self.scales)  # [B, K, F, 3]
+        pts = torch.cat([cand.new_zeros(B, 1, 2), cand[..., :2].reshape(B, K * F, 2)], 1)
+        rho = route_features(pts, route.to(dtype), self.lat_scale, self.length_scale)
+        here = torch.cat([rho[:, 0], (v0 / self.speed_scale)[:, None]], -1)  # [B, 4]
+        return torch.cat(
+            [
+                torch.cat([phi, rho[:, 1:].view(B, K, F, 3)], -1).flatten(-2),
+                here[:, None].expand(B, K, -1),
+            ],
+            -1,
+        )

@@ -1,0 +1,176 @@
+"""E_m, the learned energy of the SDV's candidates given the route ahead (inmp.model.route_ahead)
+and its pretraining prototype (benchmarks/bench_route_prior.py)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+import torch
+from omegaconf import open_dict
+
+sys.path.insert(0, str(Path(__file__).parents[1] / "benchmarks"))
+import bench_route_prior as bench  # noqa: E402
+from inmp.jobs import teacher as T  # noqa: E402
+from inmp.jobs.config import group_config  # noqa: E402
+from inmp.jobs.schema import build_net  # noqa: E402
+from inmp.losses.planning import planning_loss  # noqa: E402
+from inmp.model.ego_history import EgoHistoryEnergy  # noqa: E402
+from inmp.model.lbp import lbp  # noqa: E402
+from inmp.model.route_ahead import CLIP, RouteAheadEnergy, route_features  # noqa: E402
+from inmp.model.transfer import init_from_teacher  # noqa: E402
+from tests.test_inmp_net import PLANNER, _batch  # noqa: E402
+from tests.test_slurm import minimal_cfg  # noqa: E402
+
+F, DT = 4, 0.5
+
+
+def _lane(y: float, x_end: float, P: int = 41) -> torch.Tensor:
+    """A straight lane along x at height y from x = 0 to x_end, P points (the last repeated
+    where it ends early, as the world pads a lane that ends)."""
+    x = torch.linspace(0.0, 120.0, P).clamp(max=x_end)
+    return torch.stack([x, torch.full_like(x, y)], -1)
+
+
+def _merge_route() -> torch.Tensor:
+    """[1, 2, P, 2]: a main lane at y = 4 m that goes on for 120 m, a ramp at y = 0 that ends at
+    x = 60 m."""
+    return torch.stack([_lane(4.0, 120.0), _lane(0.0, 60.0)])[None]
+
+
+def test_route_features_by_hand():
+    pts = torch.tensor([[[10.0, 0.0], [30.0, 3.0], [70.0, 1.0]]])
+    rho = route_features(pts, _merge_route(), lat_scale=2.0, length_scale=50.0)
+    # (10, 0) on the ramp: 0 m from the nearest lane, 4 m from the main lane, 50 m of ramp left;
+    # (30, 3): 1 m from the main lane, 3 m from the ramp, 30 m of it left; (70, 1): past the
+    # ramp's end (the projection is the end itself: 0 m left), 3 m from the main lane
+    want = torch.tensor([[[0.0, 2.0, 1.0], [0.5, 0.5, 0.6], [1.5, 1.5, 0.0]]])
+    assert torch.allclose(rho, want, atol=1e-5)
+
+
+def test_route_features_without_a_dead_end_and_far_from_the_road():
+    lanes = torch.stack([_lane(4.0, 120.0), _lane(0.0, 120.0)])[None]
+    pts = torch.tensor([[[10.0, 1.0], [10.0, -40.0]]])
+    rho = route_features(pts, lanes, lat_scale=2.0, length_scale=50.0)
+    # no lane ends in view: the remaining length reads CLIP; 40 m off road clips at CLIP too
+    assert torch.allclose(rho, torch.tensor([[[0.5, 0.5, CLIP], [CLIP, CLIP, CLIP]]]))
+    one = route_features(pts, lanes[:, 1], lat_scale=2.0, length_scale=50.0)
+    assert torch.allclose(one[0, 0], torch.tensor([0.5, 0.5, CLIP]))
+
+
+def test_e_m_starts_at_zero_and_learns_to_rank_by_where_the_ramp_ends():
+    """Two scenes that differ only in the ramp's end: E_m alone, trained with L_P through LBP,
+    learns to pick the candidate that merges (ramp ends soon) or keeps its lane (it does not)."""
+    t = torch.arange(1, F + 1) * DT
+    keep = torch.stack([10 * t, torch.zeros_like(t), torch.zeros_like(t)], -1)
+    merge = torch.stack([10 * t, 4 * t / t[-1], torch.zeros_like(t)], -1)
+    cand = torch.stack([keep, merge])[None].expand(2, -1, -1, -1)  # [2, 2, F, 3]
+    route = torch.cat([_merge_route(), torch.stack([_lane(4.0, 120.0), _lane(0.0, 120.0)])[None]])
+    speed = torch.tensor([10.0, 10.0])
+    torch.manual_seed(0)
+    em = RouteAheadEnergy(F, DT, hidden=16)
+    assert torch.equal(em(cand, route, speed), torch.zeros(2, 2))
+    target, valid = torch.tensor([[1], [0]]), torch.ones(2, 1, dtype=torch.bool)
+    opt = torch.optim.Adam(em.parameters(), lr=1e-2)
+    for _ in range(150):
+        marg, pair = lbp(em(cand, route, speed)[:, None], torch.zeros(2, 1, 1, 2, 2), valid)
+        loss = planning_loss(marg, pair, valid, target)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert marg[0, 0, 1] > 0.9 and marg[1, 0, 0] > 0.9
+
+
+def test_a_tiny_net_adds_e_m_to_the_sdv_unary_only():
+    cfg = group_config("model", "tiny", {})
+    torch.manual_seed(0)
+    net = build_net(cfg, PLANNER).eval()
+    net_m = build_net(group_config("model", "tiny", {"route_ahead": {"hidden": 8}}), PLANNER)
+    assert init_from_teacher(net_m.eval(), net) == len(net.state_dict())
+    torch.nn.init.normal_(net_m.E_m.mlp[-1].weight)
+    batch = _batch(cfg)
+    nodes = net.gt_actor_nodes(batch)
+    with torch.no_grad():
+        a = net(batch, nodes=nodes, generator=torch.Generator().manual_seed(0))
+        b = net_m(batch, nodes=nodes, generator=torch.Generator().manual_seed(0))
+        e_m = net_m.E_m(b.cand[:, 0], batch.route, batch.ego_speed)
+    assert torch.equal(a.E_a[:, 1:], b.E_a[:, 1:])
+    assert torch.allclose(b.E_a[:, 0], a.E_a[:, 0] + e_m, atol=1e-6)
+    assert e_m.abs().max() > 0
+
+
+def test_e_m_is_the_students_alone_and_a_bad_config_names_the_field(tmp_path):
+    base = minimal_cfg(tmp_path)
+    with open_dict(base):
+        base.model.route_ahead = {"hidden": 0}
+        base.run_info = {"overrides": []}
+    key = T.teacher_key(base)
+    cfg = base.copy()
+    with open_dict(cfg):
+        cfg.model.route_ahead.hidden = 32
+    assert T.teacher_key(cfg) == key
+    assert T.teacher_config(cfg).model.route_ahead.hidden == 0
+    with pytest.raises(ValueError, match=r"model\.route_ahead"):
+        build_net(group_config("model", "tiny", {"route_ahead": {"hidden": -2}}), PLANNER)
+    with pytest.raises(ValueError, match="RouteAheadEnergy: built for F = 4"):
+        RouteAheadEnergy(F, DT, hidden=4)(torch.zeros(1, 2, 3, 3), _merge_route(), torch.ones(1))
+
+
+def test_the_prototype_attaches_its_fitted_terms_scaled_to_a_checkpoint(tmp_path):
+    """bench_route_prior attach: the checkpoint's net then carries E_m and E_h (speed history)
+    whose energies are lambda x the fitted ones, and nothing else of it changes."""
+    cfg = group_config("model", "tiny", {})
+    torch.manual_seed(0)
+    net = build_net(cfg, PLANNER).eval()
+    sd = {f"net.{k}": v for k, v in net.state_dict().items()}
+    torch.save({"state_dict": sd, "hyper_parameters": {"cfg": {"model": cfg}}}, tmp_path / "a.ckpt")
+    F, dt, T = net.sampler.F, net.sampler.dt, cfg["bev"]["num_past"]
+    terms = {"E_m": RouteAheadEnergy(F, dt, hidden=8), "E_h": EgoHistoryEnergy(F, T, dt, 8)}
+    for t in terms.values():
+        torch.nn.init.normal_(t.mlp[-1].weight)
+    prior = {
+        "terms": {k: t.state_dict() for k, t in terms.items()},
+        "hp": {"hidden": 8, "history": True},
+    }
+    torch.save(prior, tmp_path / "p.pt")
+    args = SimpleNamespace(
+        ckpt=str(tmp_path / "a.ckpt"),
+        prior=str(tmp_path / "p.pt"),
+        out=str(tmp_path / "b.ckpt"),
+        scale=0.5,
+    )
+    bench.attach(args)
+    ck = torch.load(tmp_path / "b.ckpt", weights_only=False)
+    model = ck["hyper_parameters"]["cfg"]["model"]
+    assert model["route_ahead"]["hidden"] == 8 and model["ego_history"]["lateral"] is False
+    net_b = build_net(model, PLANNER).eval()
+    net_b.load_state_dict({k.removeprefix("net."): v for k, v in ck["state_dict"].items()})
+    batch = _batch(cfg)
+    cand = net.sampler.sample(net.gt_actor_nodes(batch).state, torch.Generator().manual_seed(0))[
+        :, 0
+    ]
+    with torch.no_grad():
+        want = terms["E_m"](cand, batch.route, batch.ego_speed)
+        assert torch.allclose(net_b.E_m(cand, batch.route, batch.ego_speed), 0.5 * want, atol=1e-5)
+        assert want.abs().max() > 0
+        terms["E_h"].keep[1:] = 0.0  # attach keeps the speed history only
+        want_h = terms["E_h"](cand, batch.ego_past, batch.ego_speed)
+        assert torch.allclose(
+            net_b.E_h(cand, batch.ego_past, batch.ego_speed), 0.5 * want_h, atol=1e-5
+        )
+    for k, v in sd.items():
+        assert torch.equal(ck["state_dict"][k], v)
+    with pytest.raises(SystemExit, match="already has an E_h"):
+        bench.attach(SimpleNamespace(**{**vars(args), "ckpt": args.out}))
+
+
+def test_the_prototype_scores_the_argmin_of_cached_candidates():
+    em = RouteAheadEnergy(F, DT, hidden=4)
+    with torch.no_grad():
+        em.mlp[-1].bias.zero_()
+        em.mlp[-1].weight.zero_()
+    # zero energies: the argmin is candidate 0, which here is also the random one
+    x = {"E_m": torch.randn(3, 5, 6 * F + 4), "fde": torch.tensor([[3.0, 1, 2, 5, 4]] * 3)}
+    assert bench.val_l2({"E_m": em}, x) == {"argmin": 3.0, "best": 1.0, "random": 3.0}
