@@ -41,6 +41,7 @@ from inmp.model.sampler import insert_ground_truth
 
 T_TARGET = 0.5  # loss.p_temperature (m); fit --T sets it
 KEYS = ("state", "cls", "gt", "gt_valid", "route", "ego_past", "ego_speed")
+ACTOR_KEYS = ("actor_state", "actor_valid", "actor_cls")  # the GT actors (E_m's ``stream``)
 
 
 def collect(ckpt: str, split: str, out: Path, batch_size: int) -> None:
@@ -56,13 +57,16 @@ def collect(ckpt: str, split: str, out: Path, batch_size: int) -> None:
     dm = instantiate(data, _convert_="all")
     dm.prepare_data()
     dm.setup("validate")
-    rows: dict[str, list] = {k: [] for k in (*KEYS, "episode")}
+    rows: dict[str, list] = {k: [] for k in (*KEYS, *ACTOR_KEYS, "episode")}
     for batch in dm.val_dataloader():
         n = module.net.gt_nodes(batch)
         rows["state"].append(n.state[:, 0])
         rows["cls"].append(n.cls[:, 0])
         rows["gt"].append(n.gt[:, 0])
         rows["gt_valid"].append(n.gt_valid[:, 0])
+        rows["actor_state"].append(n.state[:, 1:])
+        rows["actor_valid"].append(n.valid[:, 1:])
+        rows["actor_cls"].append(n.cls[:, 1:])
         rows["route"].append(batch.route)
         rows["ego_past"].append(batch.ego_past)
         rows["ego_speed"].append(batch.ego_speed)
@@ -82,7 +86,8 @@ def _sampler(meta: dict):
 
 def _inputs(terms: dict, cand: torch.Tensor, d: dict, idx: torch.Tensor) -> dict:
     """Each fitted term's MLP input over SDV candidates cand [b, K, F, 3] of windows idx."""
-    x = {"E_m": terms["E_m"].inputs(cand, d["route"][idx], d["ego_speed"][idx])}
+    actors = tuple(d[k][idx] for k in ACTOR_KEYS) if terms["E_m"].stream else None
+    x = {"E_m": terms["E_m"].inputs(cand, d["route"][idx], d["ego_speed"][idx], actors)}
     if "E_h" in terms:
         x["E_h"] = terms["E_h"].inputs(cand, d["ego_past"][idx], d["ego_speed"][idx])
     return x
@@ -143,7 +148,7 @@ def fit(args: argparse.Namespace) -> None:
     sampler = _sampler(meta)
     F, dt = sampler.F, sampler.dt
     torch.manual_seed(args.seed)
-    terms = {"E_m": RouteAheadEnergy(F, dt, hidden=args.hidden)}
+    terms = {"E_m": RouteAheadEnergy(F, dt, hidden=args.hidden, stream=args.stream)}
     if args.history:
         terms["E_h"] = EgoHistoryEnergy(F, meta["num_past"], dt, hidden=args.hidden, lateral=False)
     xt = cache(terms, sampler, tr, args.draws, True, args.seed)
@@ -167,7 +172,7 @@ def fit(args: argparse.Namespace) -> None:
             m = val_l2(terms, xv)  # printed only: the last step's weights are kept
             print(f"step {step + 1}: L_P {loss.item():.3f}, val {m}", flush=True)
     state = {k: t.state_dict() for k, t in terms.items()}
-    hp = {"hidden": args.hidden, "history": bool(args.history)}
+    hp = {"hidden": args.hidden, "history": bool(args.history), "stream": bool(args.stream)}
     torch.save({"terms": state, "hp": hp, "val": m}, args.out)
     print(f"val argmin L2 @4 s {m['argmin']:.3f} m -> {args.out}")
 
@@ -178,7 +183,8 @@ def attach(args: argparse.Namespace) -> None:
     prior = torch.load(args.prior, weights_only=False)
     model = ck["hyper_parameters"]["cfg"]["model"]
     hidden = prior["hp"]["hidden"]
-    model["route_ahead"] = {**model.get("route_ahead", {}), "hidden": hidden}
+    stream = bool(prior["hp"].get("stream", False))
+    model["route_ahead"] = {**model.get("route_ahead", {}), "hidden": hidden, "stream": stream}
     if prior["hp"]["history"]:
         if model.get("ego_history", {}).get("hidden", 0):
             raise SystemExit(f"attach: {args.ckpt} already has an E_h of its own")
@@ -204,6 +210,7 @@ def main() -> None:
     f.add_argument("--val", required=True)
     f.add_argument("--out", required=True)
     f.add_argument("--history", action="store_true", help="also E_h on the speed history")
+    f.add_argument("--stream", action="store_true", help="E_m reads the main lane's traffic")
     f.add_argument("--hidden", type=int, default=64)
     f.add_argument("--steps", type=int, default=3000)
     f.add_argument("--batch", type=int, default=256)

@@ -13,13 +13,19 @@ from omegaconf import open_dict
 
 sys.path.insert(0, str(Path(__file__).parents[1] / "benchmarks"))
 import bench_route_prior as bench  # noqa: E402
+from inmp import PEDESTRIAN, VEHICLE  # noqa: E402
 from inmp.jobs import teacher as T  # noqa: E402
 from inmp.jobs.config import group_config  # noqa: E402
 from inmp.jobs.schema import build_net  # noqa: E402
 from inmp.losses.planning import planning_loss  # noqa: E402
 from inmp.model.ego_history import EgoHistoryEnergy  # noqa: E402
 from inmp.model.lbp import lbp  # noqa: E402
-from inmp.model.route_ahead import CLIP, RouteAheadEnergy, route_features  # noqa: E402
+from inmp.model.route_ahead import (  # noqa: E402
+    CLIP,
+    RouteAheadEnergy,
+    route_features,
+    stream_features,
+)
 from inmp.model.transfer import init_from_teacher  # noqa: E402
 from tests.test_inmp_net import PLANNER, _batch  # noqa: E402
 from tests.test_slurm import minimal_cfg  # noqa: E402
@@ -58,6 +64,25 @@ def test_route_features_without_a_dead_end_and_far_from_the_road():
     assert torch.allclose(rho, torch.tensor([[[0.5, 0.5, CLIP], [CLIP, CLIP, CLIP]]]))
     one = route_features(pts, lanes[:, 1], lat_scale=2.0, length_scale=50.0)
     assert torch.allclose(one[0, 0], torch.tensor([0.5, 0.5, CLIP]))
+
+
+def test_stream_features_by_hand():
+    # x, y, yaw, speed: two vehicles in the main lane (y = 4), one on the ramp, a pedestrian in
+    # the main lane, a vehicle beyond STREAM_REACH and an empty slot
+    rows = [[10, 4, 0, 12], [-20, 4.5, 0, 8], [5, 0, 0, 20], [0, 4, 0, 1], [50, 4, 0, 30]]
+    state = torch.tensor([rows + [[0, 4, 0, 9]]]).float()
+    valid = torch.tensor([[True, True, True, True, True, False]])
+    cls = torch.tensor([[VEHICLE, VEHICLE, VEHICLE, PEDESTRIAN, VEHICLE, VEHICLE]])
+    got = stream_features(_merge_route(), state, valid, cls, torch.tensor([6.0]), 20.0)
+    # mean speed (12 + 8) / 2 = 10 against v0 6: 0.2; 2 of them: 0.5; the nearest at x = 10: 0.5
+    assert torch.allclose(got, torch.tensor([[0.2, 0.5, 0.5]]))
+    none = stream_features(_merge_route(), state, valid & False, cls, torch.tensor([6.0]), 20.0)
+    assert torch.equal(none, torch.tensor([[0.0, 0.0, CLIP]]))
+    em = RouteAheadEnergy(F, DT, hidden=4, stream=True)
+    with pytest.raises(ValueError, match="route_ahead.stream needs the actor nodes"):
+        em(torch.zeros(1, 2, F, 3), _merge_route(), torch.ones(1))
+    E = em(torch.zeros(1, 2, F, 3), _merge_route(), torch.ones(1), (state, valid, cls))
+    assert E.shape == (1, 2)
 
 
 def test_e_m_starts_at_zero_and_learns_to_rank_by_where_the_ramp_ends():

@@ -108,6 +108,7 @@ _ADDED = {
             "lon_scale": 5.0,
             "yaw_scale": 0.2,
             "speed_scale": 20.0,
+            "stream": False,
         },
         "drivable_margin": 0.0,
         "drivable_lane_width": 0.0,

@@ -433,7 +433,8 @@ class InmpNet(nn.Module):
             E_h = self.E_h(cand[:, 0], batch.ego_past, batch.ego_speed).to(E_a.dtype)
             E_a = torch.cat([E_a[:, :1] + E_h[:, None], E_a[:, 1:]], 1)
         if self.E_m is not None:  # the route ahead, on node 0's unary
-            E_m = self.E_m(cand[:, 0], batch.route, batch.ego_speed).to(E_a.dtype)
+            actors = (nodes.state[:, 1:], nodes.valid[:, 1:], nodes.cls[:, 1:])
+            E_m = self.E_m(cand[:, 0], batch.route, batch.ego_speed, actors).to(E_a.dtype)
             E_a = torch.cat([E_a[:, :1] + E_m[:, None], E_a[:, 1:]], 1)
         # ego_speed None: the safety violation scales with each SDV candidate's own speed
         E_s = self.E_s(cand, nodes.size, nodes.valid, nodes.cls, None)

@@ -16,6 +16,12 @@ clipped at ``CLIP``), and how far the nearest dead-end lane (``inmp.model.goal``
 past its projection (/ ``length_scale``, ``CLIP`` where no lane ends in view); rho(0) is the
 SDV's own place at t0, v0 its speed (/ ``speed_scale``). The MLP's last layer starts at zero, so
 an untrained E_m is the paper's E_a.
+
+``stream`` adds what the main lane's traffic does (``stream_features``: its mean speed against
+v0, how many actor nodes drive in it, the x of the one nearest to the SDV): the expert slows to
+the stream's speed before it merges, and the route and the SDV's past alone cannot tell that
+speed (a prior on them kept the ramp's speed into the merge and collided there,
+docs/results.md).
 """
 
 from __future__ import annotations
@@ -23,11 +29,14 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from inmp import VEHICLE
 from inmp.model.energy import cv_offsets
 from inmp.model.goal import DEAD_END_TOL, lane_projections
 from inmp.model.interaction import zero_energy_mlp
 
 CLIP = 3.0
+STREAM_LANE = 2.0  # m: an actor this close to a lane that goes on drives in the stream
+STREAM_REACH = 40.0  # m: ... and this far ahead of or behind the SDV at most
 
 
 def route_features(
@@ -52,6 +61,36 @@ def route_features(
     return torch.cat([lat, rem[..., None]], -1).clamp(0.0, CLIP)
 
 
+def stream_features(
+    route: torch.Tensor,
+    state: torch.Tensor,
+    valid: torch.Tensor,
+    cls: torch.Tensor,
+    v0: torch.Tensor,
+    speed_scale: float,
+) -> torch.Tensor:
+    """The main lane's traffic: route [B, (R,) P, 2], the actors' state [B, N, 4] (x, y, yaw,
+    speed in the SDV's t0 frame), valid [B, N] bool, cls [B, N], the SDV's speed v0 [B] ->
+    [B, 3]: the mean speed of the vehicles within STREAM_LANE of a lane that goes on (extended
+    STREAM_REACH behind the SDV) and STREAM_REACH along x, minus v0 (/ speed_scale; 0 without
+    one), their count (/ 4, at most 1) and the x of the one nearest to the SDV (/ 20 m, clipped
+    to +-CLIP; CLIP without one)."""
+    # a route's lanes start at the SDV: extended backwards, they also hold the cars behind it
+    lanes = route if route.dim() == 4 else route[:, None]
+    ahead = lanes[:, :, 1:2] - lanes[:, :, :1]
+    unit = ahead / torch.linalg.vector_norm(ahead, dim=-1, keepdim=True).clamp_min(1e-6)
+    lanes = torch.cat([lanes[:, :, :1] - STREAM_REACH * unit, lanes], 2)
+    rho = route_features(state[..., :2], lanes, 1.0, 1.0)  # [B, N, 3]; rho[..., 1]: d_on in m
+    ins = valid & (cls == VEHICLE) & (rho[..., 1] < STREAM_LANE)
+    ins = ins & (state[..., 0].abs() < STREAM_REACH)
+    n = ins.sum(-1)
+    mean_v = (state[..., 3] * ins).sum(-1) / n.clamp_min(1)
+    dv = torch.where(n > 0, (mean_v - v0) / speed_scale, torch.zeros_like(v0))
+    x = torch.where(ins, state[..., 0], torch.full_like(state[..., 0], 1e6))
+    near = x.gather(-1, x.abs().argmin(-1, keepdim=True))[:, 0] / 20.0
+    return torch.stack([dv, (n / 4.0).clamp(max=1.0), near.clamp(-CLIP, CLIP)], -1)
+
+
 class RouteAheadEnergy(nn.Module):
     """E_m: SDV candidates [B, K, F, 3] in its t0 frame, route [B, P, 2] or [B, R, P, 2], speed
     [B] -> [B, K].
@@ -59,7 +98,8 @@ class RouteAheadEnergy(nn.Module):
     ``F``: future steps, ``dt`` apart; ``hidden``: the MLP's width (``model.route_ahead.hidden``;
     the net builds no E_m at 0); ``lat_scale`` / ``length_scale`` (m): rho's units;
     ``lon_scale`` / ``yaw_scale`` (m, rad): phi's, lateral offsets in ``lat_scale``;
-    ``speed_scale`` (m/s): v0's."""
+    ``speed_scale`` (m/s): v0's; ``stream``: also read the main lane's traffic (the actor
+    nodes, ``stream_features``)."""
 
     def __init__(
         self,
@@ -71,6 +111,7 @@ class RouteAheadEnergy(nn.Module):
         lon_scale: float = 5.0,
         yaw_scale: float = 0.2,
         speed_scale: float = 20.0,
+        stream: bool = False,
     ) -> None:
         super().__init__()
         if hidden < 1 or min(lat_scale, length_scale, lon_scale, yaw_scale, speed_scale) <= 0:
@@ -84,13 +125,27 @@ class RouteAheadEnergy(nn.Module):
         self.scales = (lon_scale, lat_scale, yaw_scale)
         self.lat_scale, self.length_scale, self.speed_scale = lat_scale, length_scale, speed_scale
         self.register_buffer("t_future", torch.arange(1, F + 1) * float(dt), persistent=False)
-        self.mlp = zero_energy_mlp(6 * F + 4, hidden)
+        self.stream = bool(stream)
+        self.mlp = zero_energy_mlp(6 * F + 4 + 3 * self.stream, hidden)
 
-    def forward(self, cand: torch.Tensor, route: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
-        return self.mlp(self.inputs(cand, route, speed))[..., 0]
+    def forward(
+        self,
+        cand: torch.Tensor,
+        route: torch.Tensor,
+        speed: torch.Tensor,
+        actors: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
+    ) -> torch.Tensor:
+        return self.mlp(self.inputs(cand, route, speed, actors))[..., 0]
 
-    def inputs(self, cand: torch.Tensor, route: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
-        """The MLP's input [B, K, 6 F + 4] (the module docstring's phi, rho, rho(0), v0)."""
+    def inputs(
+        self,
+        cand: torch.Tensor,
+        route: torch.Tensor,
+        speed: torch.Tensor,
+        actors: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
+    ) -> torch.Tensor:
+        """The MLP's input [B, K, 6 F + 4 (+ 3)] (the module docstring's phi, rho, rho(0), v0;
+        with ``stream`` the actors' (state, valid, cls) give ``stream_features``)."""
         B, K, F, _ = cand.shape
         if F != self.F or speed.shape != (B,):
             raise ValueError(
@@ -102,7 +157,15 @@ class RouteAheadEnergy(nn.Module):
         phi = cv_offsets(cand, v0[:, None], self.t_future, self.scales)  # [B, K, F, 3]
         pts = torch.cat([cand.new_zeros(B, 1, 2), cand[..., :2].reshape(B, K * F, 2)], 1)
         rho = route_features(pts, route.to(dtype), self.lat_scale, self.length_scale)
-        here = torch.cat([rho[:, 0], (v0 / self.speed_scale)[:, None]], -1)  # [B, 4]
+        here = [rho[:, 0], (v0 / self.speed_scale)[:, None]]
+        if self.stream:
+            if actors is None:
+                raise ValueError("RouteAheadEnergy: model.route_ahead.stream needs the actor nodes")
+            st, ok, cls = actors
+            here.append(
+                stream_features(route.to(dtype), st.to(dtype), ok, cls, v0, self.speed_scale)
+            )
+        here = torch.cat(here, -1)  # [B, 4 (+ 3)]
         return torch.cat(
             [
                 torch.cat([phi, rho[:, 1:].view(B, K, F, 3)], -1).flatten(-2),
