@@ -245,12 +245,24 @@ def fit_prior(arm: str, episodes: int, cache: Path, out: Path, steps: int, seed:
     print(f"{arm} prior, {episodes} episodes: val plan L2 @4 s {l2.mean():.3f} m -> {out}")
 
 
+def split_datamodule(cfg: dict, split: str, batch_size: int):
+    """A checkpoint's datamodule (its training ``cfg``) set up to serve the ``split`` episodes as
+    its val loader, in order."""
+    from hydra.utils import instantiate
+
+    syn = cfg["data"]["synthetic"]
+    data = {**cfg["data"], "batch_size": batch_size, "num_workers": 2, "persistent_workers": False}
+    data["synthetic"] = {**syn, "splits": {**syn["splits"], "val": syn["splits"][split]}}
+    dm = instantiate(data, _convert_="all")
+    dm.prepare_data()
+    dm.setup("validate")
+    return dm
+
+
 def record_detected(ckpt: str, out: Path, split: str, batch_size: int) -> None:
     """The ``nodes`` features of every window of the ``split`` episodes of ``ckpt``'s data config
     as the planner sees them (the SDV's ego features + its actor nodes, i.e. the checkpoint's own
     detections), with the expert's future: ``out`` (.npz) to fit a prior on (``fit --features``)."""
-    from hydra.utils import instantiate
-
     import inmp.model.inmp as inmp_net
     from inmp.jobs.checkpoint import load_module
 
@@ -258,12 +270,7 @@ def record_detected(ckpt: str, out: Path, split: str, batch_size: int) -> None:
     module.eval()
     if not isinstance(module.net, inmp_net.InmpNet):
         raise SystemExit(f"record --ckpt {ckpt}: an INMP checkpoint is needed (its actor nodes)")
-    syn = cfg["data"]["synthetic"]
-    data = {**cfg["data"], "batch_size": batch_size, "num_workers": 2, "persistent_workers": False}
-    data["synthetic"] = {**syn, "splits": {**syn["splits"], "val": syn["splits"][split]}}
-    dm = instantiate(data, _convert_="all")
-    dm.prepare_data()
-    dm.setup("validate")
+    dm = split_datamodule(cfg, split, batch_size)
     rows: dict[str, list] = {"x": [], "target": [], "episode": []}
     seen: dict = {}
     watch_nodes(module.net, seen)

@@ -46,17 +46,11 @@ ACTOR_KEYS = ("actor_state", "actor_valid", "actor_cls")  # the GT actors (E_m's
 
 def collect(ckpt: str, split: str, out: Path, batch_size: int) -> None:
     """The SDV's node and cheap inputs of every window of ``split`` (a checkpoint's data)."""
-    from hydra.utils import instantiate
-
+    from bench_plan_prior import split_datamodule
     from inmp.jobs.checkpoint import load_module
 
     module, cfg = load_module(ckpt)
-    syn = cfg["data"]["synthetic"]
-    data = {**cfg["data"], "batch_size": batch_size, "num_workers": 2, "persistent_workers": False}
-    data["synthetic"] = {**syn, "splits": {**syn["splits"], "val": syn["splits"][split]}}
-    dm = instantiate(data, _convert_="all")
-    dm.prepare_data()
-    dm.setup("validate")
+    dm = split_datamodule(cfg, split, batch_size)
     rows: dict[str, list] = {k: [] for k in (*KEYS, *ACTOR_KEYS, "episode")}
     for batch in dm.val_dataloader():
         n = module.net.gt_nodes(batch)

@@ -4,17 +4,13 @@ from __future__ import annotations
 
 import pytest
 import torch
-from omegaconf import open_dict
 
-from inmp.jobs import teacher as T
-from inmp.jobs.config import group_config
-from inmp.jobs.schema import build_net
-from inmp.losses.planning import planning_loss
 from inmp.model.ego_history import EgoHistoryEnergy, cv_offsets
-from inmp.model.lbp import lbp
-from inmp.model.transfer import init_from_teacher
-from tests.test_inmp_net import PLANNER, _batch
-from tests.test_slurm import minimal_cfg
+from tests.helpers.student_terms import (
+    assert_adds_to_the_sdv_unary_only,
+    assert_student_only,
+    ranks_after_training,
+)
 
 F, PAST, DT = 4, 3, 0.5
 
@@ -96,48 +92,18 @@ def test_l_p_teaches_e_h_to_go_on_as_the_past_went():
     cand = torch.stack([cand, cand])  # [2, 3, F, 3]
     past = torch.stack([_accelerating(-2.0, 10.0, tp), _accelerating(2.0, 10.0, tp)])
     speed = torch.tensor([10.0, 10.0])
-    valid = torch.ones(2, 1, dtype=torch.bool)
     target = torch.tensor([[0], [2]])
     torch.manual_seed(0)
     eh = EgoHistoryEnergy(F, PAST, DT, hidden=16)
-    opt = torch.optim.Adam(eh.parameters(), lr=1e-2)
-    for _ in range(150):
-        marg, pair = lbp(eh(cand, past, speed)[:, None], torch.zeros(2, 1, 1, 3, 3), valid)
-        loss = planning_loss(marg, pair, valid, target)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    marg = ranks_after_training(lambda: eh(cand, past, speed), eh.parameters(), target)
     assert marg[0, 0, 0] > 0.9 and marg[1, 0, 2] > 0.9
 
 
 def test_a_tiny_net_adds_e_h_to_the_sdv_unary_only():
-    cfg = group_config("model", "tiny", {})
-    torch.manual_seed(0)
-    net = build_net(cfg, PLANNER).eval()
-    net_h = build_net(group_config("model", "tiny", {"ego_history": {"hidden": 8}}), PLANNER)
-    assert init_from_teacher(net_h.eval(), net) == len(net.state_dict())
-    torch.nn.init.normal_(net_h.E_h.mlp[-1].weight)
-    batch = _batch(cfg)
-    nodes = net.gt_actor_nodes(batch)
-    with torch.no_grad():
-        a = net(batch, nodes=nodes, generator=torch.Generator().manual_seed(0))
-        b = net_h(batch, nodes=nodes, generator=torch.Generator().manual_seed(0))
-        e_h = net_h.E_h(b.cand[:, 0], batch.ego_past, batch.ego_speed)
-    assert torch.equal(a.E_a[:, 1:], b.E_a[:, 1:])
-    assert torch.allclose(b.E_a[:, 0], a.E_a[:, 0] + e_h, atol=1e-6)
-    assert e_h.abs().max() > 0
+    assert_adds_to_the_sdv_unary_only(
+        "ego_history", "E_h", lambda net, out, b: net.E_h(out.cand[:, 0], b.ego_past, b.ego_speed)
+    )
 
 
 def test_e_h_is_the_students_alone_and_a_bad_config_names_the_field(tmp_path):
-    base = minimal_cfg(tmp_path)
-    with open_dict(base):
-        base.model.ego_history = {"hidden": 0}
-        base.run_info = {"overrides": []}
-    key = T.teacher_key(base)
-    cfg = base.copy()
-    with open_dict(cfg):
-        cfg.model.ego_history.hidden = 32
-    assert T.teacher_key(cfg) == key
-    assert T.teacher_config(cfg).model.ego_history.hidden == 0
-    with pytest.raises(ValueError, match=r"model\.ego_history"):
-        build_net(group_config("model", "tiny", {"ego_history": {"hidden": -2}}), PLANNER)
+    assert_student_only(tmp_path, "ego_history")

@@ -9,26 +9,25 @@ from types import SimpleNamespace
 
 import pytest
 import torch
-from omegaconf import open_dict
 
 sys.path.insert(0, str(Path(__file__).parents[1] / "benchmarks"))
 import bench_route_prior as bench  # noqa: E402
 from inmp import PEDESTRIAN, VEHICLE  # noqa: E402
-from inmp.jobs import teacher as T  # noqa: E402
 from inmp.jobs.config import group_config  # noqa: E402
 from inmp.jobs.schema import build_net  # noqa: E402
-from inmp.losses.planning import planning_loss  # noqa: E402
 from inmp.model.ego_history import EgoHistoryEnergy  # noqa: E402
-from inmp.model.lbp import lbp  # noqa: E402
 from inmp.model.route_ahead import (  # noqa: E402
     CLIP,
     RouteAheadEnergy,
     route_features,
     stream_features,
 )
-from inmp.model.transfer import init_from_teacher  # noqa: E402
+from tests.helpers.student_terms import (  # noqa: E402
+    assert_adds_to_the_sdv_unary_only,
+    assert_student_only,
+    ranks_after_training,
+)
 from tests.test_inmp_net import PLANNER, _batch  # noqa: E402
-from tests.test_slurm import minimal_cfg  # noqa: E402
 
 F, DT = 4, 0.5
 
@@ -97,48 +96,19 @@ def test_e_m_starts_at_zero_and_learns_to_rank_by_where_the_ramp_ends():
     torch.manual_seed(0)
     em = RouteAheadEnergy(F, DT, hidden=16)
     assert torch.equal(em(cand, route, speed), torch.zeros(2, 2))
-    target, valid = torch.tensor([[1], [0]]), torch.ones(2, 1, dtype=torch.bool)
-    opt = torch.optim.Adam(em.parameters(), lr=1e-2)
-    for _ in range(150):
-        marg, pair = lbp(em(cand, route, speed)[:, None], torch.zeros(2, 1, 1, 2, 2), valid)
-        loss = planning_loss(marg, pair, valid, target)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    target = torch.tensor([[1], [0]])
+    marg = ranks_after_training(lambda: em(cand, route, speed), em.parameters(), target)
     assert marg[0, 0, 1] > 0.9 and marg[1, 0, 0] > 0.9
 
 
 def test_a_tiny_net_adds_e_m_to_the_sdv_unary_only():
-    cfg = group_config("model", "tiny", {})
-    torch.manual_seed(0)
-    net = build_net(cfg, PLANNER).eval()
-    net_m = build_net(group_config("model", "tiny", {"route_ahead": {"hidden": 8}}), PLANNER)
-    assert init_from_teacher(net_m.eval(), net) == len(net.state_dict())
-    torch.nn.init.normal_(net_m.E_m.mlp[-1].weight)
-    batch = _batch(cfg)
-    nodes = net.gt_actor_nodes(batch)
-    with torch.no_grad():
-        a = net(batch, nodes=nodes, generator=torch.Generator().manual_seed(0))
-        b = net_m(batch, nodes=nodes, generator=torch.Generator().manual_seed(0))
-        e_m = net_m.E_m(b.cand[:, 0], batch.route, batch.ego_speed)
-    assert torch.equal(a.E_a[:, 1:], b.E_a[:, 1:])
-    assert torch.allclose(b.E_a[:, 0], a.E_a[:, 0] + e_m, atol=1e-6)
-    assert e_m.abs().max() > 0
+    assert_adds_to_the_sdv_unary_only(
+        "route_ahead", "E_m", lambda net, out, b: net.E_m(out.cand[:, 0], b.route, b.ego_speed)
+    )
 
 
 def test_e_m_is_the_students_alone_and_a_bad_config_names_the_field(tmp_path):
-    base = minimal_cfg(tmp_path)
-    with open_dict(base):
-        base.model.route_ahead = {"hidden": 0}
-        base.run_info = {"overrides": []}
-    key = T.teacher_key(base)
-    cfg = base.copy()
-    with open_dict(cfg):
-        cfg.model.route_ahead.hidden = 32
-    assert T.teacher_key(cfg) == key
-    assert T.teacher_config(cfg).model.route_ahead.hidden == 0
-    with pytest.raises(ValueError, match=r"model\.route_ahead"):
-        build_net(group_config("model", "tiny", {"route_ahead": {"hidden": -2}}), PLANNER)
+    assert_student_only(tmp_path, "route_ahead")
     with pytest.raises(ValueError, match="RouteAheadEnergy: built for F = 4"):
         RouteAheadEnergy(F, DT, hidden=4)(torch.zeros(1, 2, 3, 3), _merge_route(), torch.ones(1))
 

@@ -37,6 +37,8 @@ from inmp.model.interaction import zero_energy_mlp
 CLIP = 3.0
 STREAM_LANE = 2.0  # m: an actor this close to a lane that goes on drives in the stream
 STREAM_REACH = 40.0  # m: ... and this far ahead of or behind the SDV at most
+# the actor nodes E_m's ``stream`` reads: state [B, N, 4], valid [B, N], cls [B, N]; or None
+Actors = tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None
 
 
 def route_features(
@@ -129,20 +131,12 @@ class RouteAheadEnergy(nn.Module):
         self.mlp = zero_energy_mlp(6 * F + 4 + 3 * self.stream, hidden)
 
     def forward(
-        self,
-        cand: torch.Tensor,
-        route: torch.Tensor,
-        speed: torch.Tensor,
-        actors: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
+        self, cand: torch.Tensor, route: torch.Tensor, speed: torch.Tensor, actors: Actors = None
     ) -> torch.Tensor:
         return self.mlp(self.inputs(cand, route, speed, actors))[..., 0]
 
     def inputs(
-        self,
-        cand: torch.Tensor,
-        route: torch.Tensor,
-        speed: torch.Tensor,
-        actors: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
+        self, cand: torch.Tensor, route: torch.Tensor, speed: torch.Tensor, actors: Actors
     ) -> torch.Tensor:
         """The MLP's input [B, K, 6 F + 4 (+ 3)] (the module docstring's phi, rho, rho(0), v0;
         with ``stream`` the actors' (state, valid, cls) give ``stream_features``)."""
