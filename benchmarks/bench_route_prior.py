@@ -8,23 +8,29 @@ batch 4 see. E_m and E_h read no camera: their inputs (candidates, route, past p
 cost nothing to load next to F_b, so they can be fitted on the same 1792 train windows for as
 many passes as the ceiling MLPs were. Unlike the regression prior E_q (``bench_plan_prior.py``:
 w_q x the distance to one predicted path, which overrode E_s and E_r in dense traffic), a
-pretrained energy is a calibrated log-likelihood over the SDV's own candidates: flat where the
-route and speed do not tell (the merge's brake-or-go), so E_a and E_s keep deciding there.
+pretrained energy is a calibrated log-likelihood over the SDV's own candidates, expected to be
+flat where the route and speed do not tell (the merge's brake-or-go) and to leave the decision
+there to E_a and E_s (measured: it is not; docs/results.md).
 
 ``collect`` runs a checkpoint's datamodule over a split and keeps the SDV's node (state, class,
-GT future) with the route, past poses and speed of every window (.pt); ``fit`` trains E_m and
-(``--history``) E_h on ``collect``'s train windows with L_P's distance-aware targets
-(``loss.p_temperature``) over freshly sampled SDV candidates each step, and reports the argmin's
-L2 @4 s on the val windows beside the sampler's best and a random candidate; ``attach`` writes a
-copy of a checkpoint with the fitted terms in its net (``--scale`` lambda multiplies them) and its
-config, which ``inmp.evaluate ckpt=...`` then evaluates as any other:
+GT future) with the route, past poses and speed of every window and its GT actor nodes (.pt).
+``fit`` trains E_m (``--stream``: reading the main lane's traffic from those GT actors; at
+inference it reads the checkpoint's own actor nodes, i.e. its detections) and (``--history``)
+E_h on ``collect``'s train windows with L_P's distance-aware targets (``loss.p_temperature``):
+the MLP inputs of ``--draws`` training-mode candidate sets per window (the GT inserted) are
+computed once, then 3000 AdamW steps of batch 256 pass over them; it prints the argmin's L2 @4 s
+on eval-mode candidates of the val windows beside the sampler's best and a random candidate,
+and keeps the last step's weights. ``attach`` writes a copy of a checkpoint with the fitted
+terms in its net (``--scale`` lambda multiplies them) and its config, which ``inmp.evaluate
+ckpt=...`` then evaluates as any other:
 
     python benchmarks/bench_route_prior.py collect --ckpt RUN/checkpoints/last.ckpt --out tr.pt
     python benchmarks/bench_route_prior.py collect --ckpt ... --split val --out va.pt
     python benchmarks/bench_route_prior.py fit --train tr.pt --val va.pt --history --out em.pt
     python benchmarks/bench_route_prior.py attach --ckpt ... --prior em.pt --out run_em.ckpt
 
-Beyond the paper and not part of the package: a measured prototype (docs/results.md).
+Beyond the paper and not part of the package: a measured prototype (docs/results.md, "E_m, the
+route ahead"; every variant bought plan L2 and lost the closed loop at 32 cars).
 """
 
 from __future__ import annotations
