@@ -45,7 +45,6 @@ from inmp.model.ego_history import EgoHistoryEnergy
 from inmp.model.route_ahead import RouteAheadEnergy
 from inmp.model.sampler import insert_ground_truth
 
-T_TARGET = 0.5  # loss.p_temperature (m); fit --T sets it
 KEYS = ("state", "cls", "gt", "gt_valid", "route", "ego_past", "ego_speed")
 ACTOR_KEYS = ("actor_state", "actor_valid", "actor_cls")  # the GT actors (E_m's ``stream``)
 
@@ -104,9 +103,12 @@ def _candidates(sampler, d: dict, idx: torch.Tensor, gen: torch.Generator, train
 
 
 @torch.no_grad()
-def cache(terms: dict, sampler, d: dict, draws: int, training: bool, seed: int) -> dict:
+def cache(
+    terms: dict, sampler, d: dict, draws: int, training: bool, seed: int, T: float = 0.5
+) -> dict:
     """The terms' inputs over ``draws`` candidate sets of every window with a GT future, the
-    targets (training: the GT inserted, L_P's distance-aware q) and each candidate's L2 @4 s.
+    targets (training: the GT inserted, L_P's distance-aware q at temperature T, m) and each
+    candidate's L2 @4 s.
     The candidates change every draw as they do every training step, but the features are
     computed once: the MLPs then train on them for many passes at no sampling cost."""
     gen = torch.Generator().manual_seed(seed)
@@ -119,7 +121,7 @@ def cache(terms: dict, sampler, d: dict, draws: int, training: bool, seed: int) 
             if training:
                 cand, _ = insert_ground_truth(cand, gt, gv)
             row = _inputs(terms, cand[:, 0], d, idx)
-            row["q"] = distance_targets(cand, gt, gv, T_TARGET)[0][:, 0]
+            row["q"] = distance_targets(cand, gt, gv, T)[0][:, 0]
             row["fde"] = (cand[:, 0, :, -1, :2] - gt[:, :, -1, :2]).norm(dim=-1)
             for k, v in row.items():
                 parts.setdefault(k, []).append(v)
@@ -141,8 +143,6 @@ def val_l2(terms: dict, x: dict) -> dict[str, float]:
 
 
 def fit(args: argparse.Namespace) -> None:
-    global T_TARGET
-    T_TARGET = args.T
     tr, va = torch.load(args.train, weights_only=False), torch.load(args.val, weights_only=False)
     meta = tr["meta"]
     sampler = _sampler(meta)
@@ -151,7 +151,7 @@ def fit(args: argparse.Namespace) -> None:
     terms = {"E_m": RouteAheadEnergy(F, dt, hidden=args.hidden, stream=args.stream)}
     if args.history:
         terms["E_h"] = EgoHistoryEnergy(F, meta["num_past"], dt, hidden=args.hidden, lateral=False)
-    xt = cache(terms, sampler, tr, args.draws, True, args.seed)
+    xt = cache(terms, sampler, tr, args.draws, True, args.seed, args.T)
     xv = cache(terms, sampler, va, 1, False, args.seed + 1)
     feats = {k: v for k, v in xt.items() if k.startswith("E_")}
     params = [p for t in terms.values() for p in t.parameters()]

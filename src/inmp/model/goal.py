@@ -35,6 +35,12 @@ def inv_softplus(x: float) -> float:
     return float(torch.log(torch.expm1(torch.tensor(float(x)))))
 
 
+def dead_end_lanes(S: torch.Tensor) -> torch.Tensor:
+    """The module docstring's dead ends: lane lengths S [B, R] -> [B, R] bool, the lanes more
+    than DEAD_END_TOL shorter than the longest of their route (none where R = 1)."""
+    return S < S.amax(1, keepdim=True) - DEAD_END_TOL
+
+
 def _has_valid_neighbour(valid: torch.Tensor) -> torch.Tensor:
     prev = torch.zeros_like(valid)
     nxt = torch.zeros_like(valid)
@@ -129,7 +135,7 @@ def goal_energy(
     R = d.shape[1]
     if dead_end is not None and dead_end[1] > 0 and R > 1:
         L, c = dead_end
-        dead = S < S.amax(1, keepdim=True) - DEAD_END_TOL
+        dead = dead_end_lanes(S)
         into = ((s - (S - L)[..., None]) / L).clamp(0.0, 1.0)
         d = d + c * into * dead[..., None]
     d = d.amin(1)

@@ -429,13 +429,15 @@ class InmpNet(nn.Module):
         if cand is None:
             cand, U_mask = self.candidates(nodes, generator, with_gt=bool(nodes.gt_valid.any()))
         E_a = self.E_a(F_b, cand, nodes.state)
-        if self.E_h is not None:  # the SDV's own past, on node 0's unary
-            E_h = self.E_h(cand[:, 0], batch.ego_past, batch.ego_speed).to(E_a.dtype)
-            E_a = torch.cat([E_a[:, :1] + E_h[:, None], E_a[:, 1:]], 1)
-        if self.E_m is not None:  # the route ahead, on node 0's unary
+        sdv = []  # the student's own terms on node 0's unary: its past (E_h), the route (E_m)
+        if self.E_h is not None:
+            sdv.append(self.E_h(cand[:, 0], batch.ego_past, batch.ego_speed))
+        if self.E_m is not None:
             actors = (nodes.state[:, 1:], nodes.valid[:, 1:], nodes.cls[:, 1:])
-            E_m = self.E_m(cand[:, 0], batch.route, batch.ego_speed, actors).to(E_a.dtype)
-            E_a = torch.cat([E_a[:, :1] + E_m[:, None], E_a[:, 1:]], 1)
+            sdv.append(self.E_m(cand[:, 0], batch.route, batch.ego_speed, actors))
+        if sdv:
+            E_0 = E_a[:, :1] + sum(sdv).to(E_a.dtype)[:, None]
+            E_a = torch.cat([E_0, E_a[:, 1:]], 1)
         # ego_speed None: the safety violation scales with each SDV candidate's own speed
         E_s = self.E_s(cand, nodes.size, nodes.valid, nodes.cls, None)
         if self.E_x is not None:

@@ -31,7 +31,7 @@ from torch import nn
 
 from inmp import VEHICLE
 from inmp.model.energy import cv_offsets
-from inmp.model.goal import DEAD_END_TOL, lane_projections
+from inmp.model.goal import dead_end_lanes, lane_projections
 from inmp.model.interaction import zero_energy_mlp
 
 CLIP = 3.0
@@ -48,18 +48,14 @@ def route_features(
     (distance to the nearest lane, to the nearest lane that goes on, the nearest dead end's
     remaining length), each scaled and clipped to [0, CLIP]."""
     d, s, S = lane_projections(pts, route, where="route_features")  # [B, R, N] x2, [B, R]
-    dead = S < S.amax(1, keepdim=True) - DEAD_END_TOL  # [B, R]
+    dead = dead_end_lanes(S)[..., None]  # [B, R, 1]
     inf = torch.full_like(d, float("inf"))
-    d_near = d.amin(1)
-    d_on = torch.where(dead[..., None], inf, d).amin(1)
+    d_on = torch.where(dead, inf, d).amin(1)
     # the dead-end lane nearest to each point, and what is left of it ahead of the projection
-    d_dead = torch.where(dead[..., None], d, inf)
-    r = d_dead.argmin(1, keepdim=True)
-    rem = (S[..., None] - s).gather(1, r)[:, 0]
-    far = torch.full_like(rem, CLIP)
-    rem = torch.where(torch.isfinite(d_dead.amin(1)), rem / length_scale, far)
-    lat = torch.stack([d_near, d_on], -1) / lat_scale
-    lat = torch.where(torch.isfinite(lat), lat, torch.full_like(lat, CLIP))
+    d_dead, r = torch.where(dead, d, inf).min(1, keepdim=True)
+    rem = (S[..., None] - s).gather(1, r)[:, 0] / length_scale
+    rem = torch.where(torch.isfinite(d_dead[:, 0]), rem, torch.full_like(rem, CLIP))
+    lat = torch.stack([d.amin(1), d_on], -1) / lat_scale  # inf (no such lane) clamps to CLIP
     return torch.cat([lat, rem[..., None]], -1).clamp(0.0, CLIP)
 
 
