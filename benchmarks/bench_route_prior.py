@@ -85,7 +85,8 @@ def _sampler(meta: dict):
 
 def _inputs(terms: dict, cand: torch.Tensor, d: dict, idx: torch.Tensor) -> dict:
     """Each fitted term's MLP input over SDV candidates cand [b, K, F, 3] of windows idx."""
-    actors = tuple(d[k][idx] for k in ACTOR_KEYS) if terms["E_m"].stream else None
+    em = terms["E_m"]
+    actors = tuple(d[k][idx] for k in ACTOR_KEYS) if em.stream or em.gaps else None
     x = {"E_m": terms["E_m"].inputs(cand, d["route"][idx], d["ego_speed"][idx], actors)}
     if "E_h" in terms:
         x["E_h"] = terms["E_h"].inputs(cand, d["ego_past"][idx], d["ego_speed"][idx])
@@ -148,7 +149,7 @@ def fit(args: argparse.Namespace) -> None:
     sampler = _sampler(meta)
     F, dt = sampler.F, sampler.dt
     torch.manual_seed(args.seed)
-    terms = {"E_m": RouteAheadEnergy(F, dt, hidden=args.hidden, stream=args.stream)}
+    terms = {"E_m": RouteAheadEnergy(F, dt, hidden=args.hidden, stream=args.stream, gaps=args.gaps)}
     if args.history:
         terms["E_h"] = EgoHistoryEnergy(F, meta["num_past"], dt, hidden=args.hidden, lateral=False)
     xt = cache(terms, sampler, tr, args.draws, True, args.seed, args.T)
@@ -172,7 +173,8 @@ def fit(args: argparse.Namespace) -> None:
             m = val_l2(terms, xv)  # printed only: the last step's weights are kept
             print(f"step {step + 1}: L_P {loss.item():.3f}, val {m}", flush=True)
     state = {k: t.state_dict() for k, t in terms.items()}
-    hp = {"hidden": args.hidden, "history": bool(args.history), "stream": bool(args.stream)}
+    hp = {"hidden": args.hidden, "history": bool(args.history)}
+    hp |= {"stream": bool(args.stream), "gaps": bool(args.gaps)}
     torch.save({"terms": state, "hp": hp, "val": m}, args.out)
     print(f"val argmin L2 @4 s {m['argmin']:.3f} m -> {args.out}")
 
@@ -183,8 +185,8 @@ def attach(args: argparse.Namespace) -> None:
     prior = torch.load(args.prior, weights_only=False)
     model = ck["hyper_parameters"]["cfg"]["model"]
     hidden = prior["hp"]["hidden"]
-    stream = bool(prior["hp"].get("stream", False))
-    model["route_ahead"] = {**model.get("route_ahead", {}), "hidden": hidden, "stream": stream}
+    flags = {k: bool(prior["hp"].get(k, False)) for k in ("stream", "gaps")}
+    model["route_ahead"] = {**model.get("route_ahead", {}), "hidden": hidden, **flags}
     if prior["hp"]["history"]:
         if model.get("ego_history", {}).get("hidden", 0):
             raise SystemExit(f"attach: {args.ckpt} already has an E_h of its own")
@@ -211,6 +213,7 @@ def main() -> None:
     f.add_argument("--out", required=True)
     f.add_argument("--history", action="store_true", help="also E_h on the speed history")
     f.add_argument("--stream", action="store_true", help="E_m reads the main lane's traffic")
+    f.add_argument("--gaps", action="store_true", help="E_m reads each candidate's gap")
     f.add_argument("--hidden", type=int, default=64)
     f.add_argument("--steps", type=int, default=3000)
     f.add_argument("--batch", type=int, default=256)

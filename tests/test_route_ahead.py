@@ -19,6 +19,7 @@ from inmp.model.ego_history import EgoHistoryEnergy  # noqa: E402
 from inmp.model.route_ahead import (  # noqa: E402
     CLIP,
     RouteAheadEnergy,
+    gap_features,
     route_features,
     stream_features,
 )
@@ -78,10 +79,37 @@ def test_stream_features_by_hand():
     none = stream_features(_merge_route(), state, valid & False, cls, torch.tensor([6.0]), 20.0)
     assert torch.equal(none, torch.tensor([[0.0, 0.0, CLIP]]))
     em = RouteAheadEnergy(F, DT, hidden=4, stream=True)
-    with pytest.raises(ValueError, match="route_ahead.stream needs the actor nodes"):
+    with pytest.raises(ValueError, match="route_ahead.stream / gaps need the actor nodes"):
         em(torch.zeros(1, 2, F, 3), _merge_route(), torch.ones(1))
     E = em(torch.zeros(1, 2, F, 3), _merge_route(), torch.ones(1), (state, valid, cls))
     assert E.shape == (1, 2)
+
+
+def test_gap_features_by_hand():
+    # a leader at x = 10 (12 m/s), a follower at x = -20 (8 m/s), a nearer car off the stream
+    # (on the ramp) and one beyond STREAM_REACH, which neither counts; F = 4 steps of 0.5 s
+    rows = [[10, 4, 0, 12], [-20, 4.5, 0, 8], [5, 0, 0, 20], [-50, 4, 0, 30]]
+    state = torch.tensor([rows]).float()
+    valid, cls = torch.ones(1, 4, dtype=torch.bool), torch.full((1, 4), VEHICLE)
+    t = torch.arange(1, F + 1) * DT
+    stop = torch.zeros(F, 3)
+    go = torch.stack([16 * t, torch.zeros_like(t), torch.zeros_like(t)], -1)
+    got = gap_features(_merge_route(), state, valid, cls, torch.stack([stop, go])[None], t)
+    assert got.shape == (1, 2, 2 * F)
+    lead_f = torch.stack([(10 + 12 * t) - 0, (10 + 12 * t) - 16 * t]) / 20
+    lead_r = torch.stack([0 - (-20 + 8 * t), 16 * t - (-20 + 8 * t)]) / 20
+    assert torch.allclose(got[0], torch.cat([lead_f, lead_r], -1), atol=1e-6)
+    # no stream: CLIP; a leader that moves away at its heading's speed only (yaw pi / 2: 0 m/s)
+    empty = gap_features(_merge_route(), state, valid & False, cls, stop[None, None], t)
+    assert torch.equal(empty, torch.full((1, 1, 2 * F), CLIP))
+    side = state.clone()
+    side[0, 0, 2] = torch.pi / 2
+    lead = gap_features(_merge_route(), side, valid, cls, stop[None, None], t)[0, 0, :F]
+    assert torch.allclose(lead, torch.full((F,), 0.5), atol=1e-5)
+    em = RouteAheadEnergy(F, DT, hidden=4, gaps=True)
+    x = em.inputs(torch.stack([stop, go])[None], _merge_route(), torch.ones(1), (state, valid, cls))
+    assert x.shape == (1, 2, 6 * F + 4 + 2 * F)
+    assert torch.equal(x[..., 6 * F : 8 * F], got)
 
 
 def test_e_m_starts_at_zero_and_learns_to_rank_by_where_the_ramp_ends():

@@ -86,7 +86,7 @@ unary: {hidden: 64, rel_scale: 20.0, kinematic: true, lon_scale: 5.0, lat_scale:
 safety: {d_safe: 1.0, w_collision: 1.0, w_distance: 0.1, n_circles: 3, max_elems: 16777216, eval_d_safe: 2.0, eval_d_lon: null, eval_d_actors: 2.0}
 interaction: {hidden: 0, reach: 25.0, lon_scale: 20.0, lat_scale: 4.0, speed_scale: 10.0}   # E_x, learned SDV-actor pairwise energy beside E_s (inmp.model.interaction, beyond the paper; hidden 0: none)
 ego_history: {hidden: 0, lon_scale: 5.0, lat_scale: 2.0, yaw_scale: 0.2, lateral: true}   # E_h, learned energy of the SDV's candidates given its past poses (inmp.model.ego_history, beyond the paper; hidden 0: none); lateral false: speed history only
-route_ahead: {hidden: 0, lat_scale: 2.0, length_scale: 50.0, lon_scale: 5.0, yaw_scale: 0.2, speed_scale: 20.0, stream: false}   # E_m, learned energy of the SDV's candidates given the route ahead (inmp.model.route_ahead, beyond the paper; hidden 0: none); stream: also the main lane's traffic
+route_ahead: {hidden: 0, lat_scale: 2.0, length_scale: 50.0, lon_scale: 5.0, yaw_scale: 0.2, speed_scale: 20.0, stream: false, gaps: false}   # E_m, learned energy of the SDV's candidates given the route ahead (inmp.model.route_ahead, beyond the paper; hidden 0: none); stream: also the main lane's traffic; gaps: where each candidate sits in its gap
 # tau_0* by minimum Bayes risk in eval mode (beyond the paper; 0: argmin). Z at T 2: open-loop
 # plan L2 @4 s 5.334 -> 4.909 m, but closed loop (30000 / 46000 at 28 cars, 47000 at 32, n = 120
 # paired) 91.7 -> 79.2 % SR (only argmin 20, only T 2 5, McNemar p = 0.004): a plan that averages

@@ -61,7 +61,7 @@ unary: {hidden: 32, rel_scale: 20.0, kinematic: true, lon_scale: 5.0, lat_scale:
 safety: {d_safe: 1.0, w_collision: 1.0, w_distance: 0.1, n_circles: 3, max_elems: 16777216, eval_d_safe: null, eval_d_lon: null, eval_d_actors: null}   # E_s (eval_*: its margins in eval mode, inmp.model.energy.SafetyEnergy)
 interaction: {hidden: 0, reach: 25.0, lon_scale: 20.0, lat_scale: 4.0, speed_scale: 10.0}   # E_x, learned SDV-actor pairwise energy beside E_s (inmp.model.interaction, beyond the paper; hidden 0: none)
 ego_history: {hidden: 0, lon_scale: 5.0, lat_scale: 2.0, yaw_scale: 0.2, lateral: true}   # E_h, learned energy of the SDV's candidates given its past poses (inmp.model.ego_history, beyond the paper; hidden 0: none)
-route_ahead: {hidden: 0, lat_scale: 2.0, length_scale: 50.0, lon_scale: 5.0, yaw_scale: 0.2, speed_scale: 20.0, stream: false}   # E_m, learned energy of the SDV's candidates given the route ahead (inmp.model.route_ahead, beyond the paper; hidden 0: none); stream: also the main lane's traffic
+route_ahead: {hidden: 0, lat_scale: 2.0, length_scale: 50.0, lon_scale: 5.0, yaw_scale: 0.2, speed_scale: 20.0, stream: false, gaps: false}   # E_m, learned energy of the SDV's candidates given the route ahead (inmp.model.route_ahead, beyond the paper; hidden 0: none); stream: also the main lane's traffic; gaps: where each candidate sits in its gap
 eval_plan_mbr: 0.0         # T > 0: tau_0* by minimum Bayes risk in eval mode (inmp.model.planner, beyond the paper; 0: argmin)
 eval_prediction_mbr: 0.0   # T > 0: the actors' predictions by minimum Bayes risk in eval mode (0: argmax)
 detection: {score_thresh: 0.2, nms_iou: 0.2, max_det: 32, pre_nms_topk: 1000}   # inference decoding

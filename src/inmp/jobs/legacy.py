@@ -109,6 +109,7 @@ _ADDED = {
             "yaw_scale": 0.2,
             "speed_scale": 20.0,
             "stream": False,
+            "gaps": False,
         },
         "drivable_margin": 0.0,
         "drivable_lane_width": 0.0,

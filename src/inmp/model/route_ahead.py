@@ -21,7 +21,9 @@ an untrained E_m is the paper's E_a.
 v0, how many actor nodes drive in it, the x of the one nearest to the SDV): the expert slows to
 the stream's speed before it merges, and the route and the SDV's past alone cannot tell that
 speed (a prior on them kept the ramp's speed into the merge and collided there,
-docs/results.md).
+docs/results.md). ``gaps`` adds, per candidate and future step, where it sits between the
+stream's leader and follower extrapolated at constant velocity (``gap_features``): what the
+expert's gap acceptance reads.
 """
 
 from __future__ import annotations
@@ -59,6 +61,22 @@ def route_features(
     return torch.cat([lat, rem[..., None]], -1).clamp(0.0, CLIP)
 
 
+def stream_mask(
+    route: torch.Tensor, state: torch.Tensor, valid: torch.Tensor, cls: torch.Tensor
+) -> torch.Tensor:
+    """[B, N] bool: the vehicles of actor nodes state [B, N, 4] (valid, cls [B, N]) within
+    STREAM_LANE of a lane of route [B, (R,) P, 2] that goes on (extended STREAM_REACH behind the
+    SDV) and within STREAM_REACH of the SDV along x."""
+    # a route's lanes start at the SDV: extended backwards, they also hold the cars behind it
+    lanes = route if route.dim() == 4 else route[:, None]
+    ahead = lanes[:, :, 1:2] - lanes[:, :, :1]
+    unit = ahead / torch.linalg.vector_norm(ahead, dim=-1, keepdim=True).clamp_min(1e-6)
+    lanes = torch.cat([lanes[:, :, :1] - STREAM_REACH * unit, lanes], 2)
+    rho = route_features(state[..., :2], lanes, 1.0, 1.0)  # [B, N, 3]; rho[..., 1]: d_on in m
+    ins = valid & (cls == VEHICLE) & (rho[..., 1] < STREAM_LANE)
+    return ins & (state[..., 0].abs() < STREAM_REACH)
+
+
 def stream_features(
     route: torch.Tensor,
     state: torch.Tensor,
@@ -69,24 +87,43 @@ def stream_features(
 ) -> torch.Tensor:
     """The main lane's traffic: route [B, (R,) P, 2], the actors' state [B, N, 4] (x, y, yaw,
     speed in the SDV's t0 frame), valid [B, N] bool, cls [B, N], the SDV's speed v0 [B] ->
-    [B, 3]: the mean speed of the vehicles within STREAM_LANE of a lane that goes on (extended
-    STREAM_REACH behind the SDV) and STREAM_REACH along x, minus v0 (/ speed_scale; 0 without
-    one), their count (/ 4, at most 1) and the x of the one nearest to the SDV (/ 20 m, clipped
-    to +-CLIP; CLIP without one)."""
-    # a route's lanes start at the SDV: extended backwards, they also hold the cars behind it
-    lanes = route if route.dim() == 4 else route[:, None]
-    ahead = lanes[:, :, 1:2] - lanes[:, :, :1]
-    unit = ahead / torch.linalg.vector_norm(ahead, dim=-1, keepdim=True).clamp_min(1e-6)
-    lanes = torch.cat([lanes[:, :, :1] - STREAM_REACH * unit, lanes], 2)
-    rho = route_features(state[..., :2], lanes, 1.0, 1.0)  # [B, N, 3]; rho[..., 1]: d_on in m
-    ins = valid & (cls == VEHICLE) & (rho[..., 1] < STREAM_LANE)
-    ins = ins & (state[..., 0].abs() < STREAM_REACH)
+    [B, 3]: the mean speed of the stream's vehicles (``stream_mask``) minus v0 (/ speed_scale;
+    0 without one), their count (/ 4, at most 1) and the x of the one nearest to the SDV (/ 20 m,
+    clipped to +-CLIP; CLIP without one)."""
+    ins = stream_mask(route, state, valid, cls)
     n = ins.sum(-1)
     mean_v = (state[..., 3] * ins).sum(-1) / n.clamp_min(1)
     dv = torch.where(n > 0, (mean_v - v0) / speed_scale, torch.zeros_like(v0))
     x = torch.where(ins, state[..., 0], torch.full_like(state[..., 0], 1e6))
     near = x.gather(-1, x.abs().argmin(-1, keepdim=True))[:, 0] / 20.0
     return torch.stack([dv, (n / 4.0).clamp(max=1.0), near.clamp(-CLIP, CLIP)], -1)
+
+
+def gap_features(
+    route: torch.Tensor,
+    state: torch.Tensor,
+    valid: torch.Tensor,
+    cls: torch.Tensor,
+    cand: torch.Tensor,
+    t: torch.Tensor,
+) -> torch.Tensor:
+    """Where each candidate sits in the stream's gap: cand [B, K, F, 3] (SDV t0 frame), t [F]
+    (s) and the actors as in ``stream_features`` -> [B, K, 2 F]: per future step the lead of
+    the stream's leader (the nearest stream vehicle with x > 0, ``stream_mask``) over the
+    candidate, then the candidate's over the follower (x <= 0), both along x with the two at
+    constant velocity (speed x cos yaw), / 20 m and clipped to +-CLIP (CLIP without one)."""
+    ins = stream_mask(route, state, valid, cls)
+    x, vx = state[..., 0], state[..., 3] * torch.cos(state[..., 2])
+    big = torch.full_like(x, 1e6)
+    f = torch.where(ins & (x > 0), x, big).argmin(-1, keepdim=True)  # [B, 1]
+    r = torch.where(ins & (x <= 0), -x, big).argmin(-1, keepdim=True)
+    has_f, has_r = (ins & (x > 0)).any(-1), (ins & (x <= 0)).any(-1)
+    ext = {k: x.gather(-1, i) + vx.gather(-1, i) * t for k, i in (("f", f), ("r", r))}  # [B, F]
+    lead_f = (ext["f"][:, None] - cand[..., 0]) / 20.0  # [B, K, F]
+    lead_r = (cand[..., 0] - ext["r"][:, None]) / 20.0
+    lead_f = torch.where(has_f[:, None, None], lead_f, torch.full_like(lead_f, CLIP))
+    lead_r = torch.where(has_r[:, None, None], lead_r, torch.full_like(lead_r, CLIP))
+    return torch.cat([lead_f, lead_r], -1).clamp(-CLIP, CLIP)
 
 
 class RouteAheadEnergy(nn.Module):
@@ -110,6 +147,7 @@ class RouteAheadEnergy(nn.Module):
         yaw_scale: float = 0.2,
         speed_scale: float = 20.0,
         stream: bool = False,
+        gaps: bool = False,
     ) -> None:
         super().__init__()
         if hidden < 1 or min(lat_scale, length_scale, lon_scale, yaw_scale, speed_scale) <= 0:
@@ -123,8 +161,8 @@ class RouteAheadEnergy(nn.Module):
         self.scales = (lon_scale, lat_scale, yaw_scale)
         self.lat_scale, self.length_scale, self.speed_scale = lat_scale, length_scale, speed_scale
         self.register_buffer("t_future", torch.arange(1, F + 1) * float(dt), persistent=False)
-        self.stream = bool(stream)
-        self.mlp = zero_energy_mlp(6 * F + 4 + 3 * self.stream, hidden)
+        self.stream, self.gaps = bool(stream), bool(gaps)
+        self.mlp = zero_energy_mlp(6 * F + 4 + 3 * self.stream + 2 * F * self.gaps, hidden)
 
     def forward(
         self, cand: torch.Tensor, route: torch.Tensor, speed: torch.Tensor, actors: Actors = None
@@ -134,8 +172,9 @@ class RouteAheadEnergy(nn.Module):
     def inputs(
         self, cand: torch.Tensor, route: torch.Tensor, speed: torch.Tensor, actors: Actors
     ) -> torch.Tensor:
-        """The MLP's input [B, K, 6 F + 4 (+ 3)] (the module docstring's phi, rho, rho(0), v0;
-        with ``stream`` the actors' (state, valid, cls) give ``stream_features``)."""
+        """The MLP's input [B, K, 6 F + 4 (+ 3) (+ 2 F)] (the module docstring's phi, rho,
+        rho(0), v0; with ``stream`` the actors' (state, valid, cls) give ``stream_features``,
+        with ``gaps`` ``gap_features``)."""
         B, K, F, _ = cand.shape
         if F != self.F or speed.shape != (B,):
             raise ValueError(
@@ -148,18 +187,17 @@ class RouteAheadEnergy(nn.Module):
         pts = torch.cat([cand.new_zeros(B, 1, 2), cand[..., :2].reshape(B, K * F, 2)], 1)
         rho = route_features(pts, route.to(dtype), self.lat_scale, self.length_scale)
         here = [rho[:, 0], (v0 / self.speed_scale)[:, None]]
-        if self.stream:
+        per = [torch.cat([phi, rho[:, 1:].view(B, K, F, 3)], -1).flatten(-2)]
+        if self.stream or self.gaps:
             if actors is None:
-                raise ValueError("RouteAheadEnergy: model.route_ahead.stream needs the actor nodes")
+                raise ValueError(
+                    "RouteAheadEnergy: model.route_ahead.stream / gaps need the actor nodes"
+                )
             st, ok, cls = actors
-            here.append(
-                stream_features(route.to(dtype), st.to(dtype), ok, cls, v0, self.speed_scale)
-            )
+            st, rt = st.to(dtype), route.to(dtype)
+            if self.stream:
+                here.append(stream_features(rt, st, ok, cls, v0, self.speed_scale))
+            if self.gaps:
+                per.append(gap_features(rt, st, ok, cls, cand, self.t_future.to(dtype)))
         here = torch.cat(here, -1)  # [B, 4 (+ 3)]
-        return torch.cat(
-            [
-                torch.cat([phi, rho[:, 1:].view(B, K, F, 3)], -1).flatten(-2),
-                here[:, None].expand(B, K, -1),
-            ],
-            -1,
-        )
+        return torch.cat([*per, here[:, None].expand(B, K, -1)], -1)

@@ -1,0 +1,199 @@
+"""DAgger for the SDV's cheap energies: windows of the SDV's own closed-loop states, labelled
+with the privileged expert's future from each of them.
+
+Why: fitted on the expert's windows, E_m + E_h (``bench_route_prior.py``) reach 3.2 m plan L2
+@4 s alone and buy 0.5-1.8 m in INMP-S's cost, but every variant costs 17-28 points of
+closed-loop SR at 32 cars, as collisions in the merge zone: the terms learned the speed the
+expert keeps on the ramp, and the expert's windows never show the states a faster SDV reaches
+(closing on a main-lane car it cannot merge in front of). DAgger (Ross et al., AISTATS 2011)
+aggregates exactly those states: the SDV with the terms drives, and at every planning step a
+copy of the world is handed to the expert for the window's future (4 s), which is the label.
+The SDV's node, route, past and GT actors then come from ``window_geometry`` as in a stored
+window, so ``bench_route_prior.py fit`` trains on the aggregate unchanged:
+
+    python benchmarks/bench_dagger.py rollout --ckpt run_em.ckpt --seeds 52000 40 --out dag.pt
+    python benchmarks/bench_dagger.py merge tr.pt dag.pt --out tr_dag.pt
+    python benchmarks/bench_route_prior.py fit --train tr_dag.pt --val va.pt --history \\
+        --stream --out em_dag.pt
+
+``--vehicles`` cycles the traffic density over the episodes (default 28 32: the closed loop's
+default and its dense setting). The seeds must be held out of the checkpoint's data splits and
+of every evaluation seed set (checked against the splits; the evaluation sets are yours).
+Beyond the paper and not part of the package: a measured prototype (docs/results.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+
+import numpy as np
+import torch
+
+from bench_route_prior import ACTOR_KEYS, KEYS
+from inmp.core.grid import BevGrid
+from inmp.core.rig import CameraRig
+from inmp.core.sample import collate
+from inmp.data.synthetic import assemble_sample
+from inmp.data.windows import WindowConfig, step_ratio, window_geometry
+from inmp.world.expert import ON_LANE, ExpertDriver
+from inmp.world.hdmap import render_hdmap
+from inmp.world.rollout import to_episode
+from inmp.world.sim import World
+
+
+def expert_future(world: World, steps: int) -> tuple[list[dict], list[int]]:
+    """The agents' frames and commands of the next ``steps`` sim steps with the expert
+    driving a copy of ``world`` (the world itself is untouched). The expert starts on the lane
+    of its plan the SDV occupies: the main lane once the SDV is within ON_LANE of it."""
+    w = copy.deepcopy(world)
+    expert = ExpertDriver(w)
+    ego = w.ego_state()[None, :2]
+    for k in range(len(expert.plan) - 1, 0, -1):
+        if abs(float(expert.plan[k].project(ego)[1][0])) < ON_LANE / 2:
+            expert.k = k
+            break
+    frames, cmds = [], []
+    for _ in range(steps):
+        w.step(*expert.act())
+        frames.append(w.agents())
+        cmds.append(w.command())
+    return frames, cmds
+
+
+class Labeller:
+    """``drive``'s on_step hook: records every frame and, at planning steps with a full past,
+    one labelled window of the SDV's node and cheap inputs (``bench_route_prior.collect``'s
+    keys) from the network policy's own ``gt_nodes``."""
+
+    def __init__(self, data_cfg: dict, every: int):
+        self.window = WindowConfig(**(data_cfg.get("window") or {}))
+        self.grid = BevGrid(**data_cfg["grid"])
+        h, w = (int(s) for s in data_cfg["image_size"])
+        self.rig = CameraRig.nuscenes_like(h, w)
+        self.every = every
+        self.frames: list[dict] = []
+        self.cmds: list[int] = []
+        self.rows: dict[str, list] = {k: [] for k in (*KEYS, *ACTOR_KEYS, "episode", "t0")}
+
+    def __call__(self, world: World, policy) -> None:
+        self.frames.append(world.agents())
+        self.cmds.append(world.command())
+        cfg, t0 = self.window, len(self.frames) - 1
+        r = step_ratio(world.dt, cfg.frame_dt)
+        span = (cfg.past - 1) * r
+        if t0 < span or t0 % self.every or world.status()["done"]:
+            return
+        fut, fut_cmds = expert_future(world, cfg.future * r)
+        frames = self.frames[t0 - span :] + fut
+        cmds = self.cmds[t0 - span :] + fut_cmds
+        geom = window_geometry(to_episode(world, frames, cmds), span, cfg, self.grid)
+        # the cheap terms read no sensor: blank cameras keep the Sample's contract
+        c, (h, w) = self.rig.num_cameras, (self.rig.height, self.rig.width)
+        images = np.zeros((cfg.past, c, h, w, 3), np.uint8)
+        hd_map = render_hdmap(world.road, self.frames[t0]["states"][0], self.grid)
+        s = assemble_sample(
+            geom, images, hd_map, self.rig.intrinsics, self.rig.cam_to_ego, None, {}
+        )
+        batch = collate([s])
+        n = policy.module.net.gt_nodes(batch)
+        for k, v in (
+            ("state", n.state[:, 0]),
+            ("cls", n.cls[:, 0]),
+            ("gt", n.gt[:, 0]),
+            ("gt_valid", n.gt_valid[:, 0]),
+            ("actor_state", n.state[:, 1:]),
+            ("actor_valid", n.valid[:, 1:]),
+            ("actor_cls", n.cls[:, 1:]),
+            ("route", batch.route),
+            ("ego_past", batch.ego_past),
+            ("ego_speed", batch.ego_speed),
+            ("episode", torch.tensor([world.seed])),
+            ("t0", torch.tensor([t0])),
+        ):
+            self.rows[k].append(v.detach().float() if v.is_floating_point() else v)
+
+
+def _episode(ckpt: str, world_cfg, seed: int, replan_hz: float) -> tuple[dict, dict]:
+    """One closed-loop episode of the checkpoint's SDV with its labelled windows."""
+    from inmp.closed_loop.episodes import _policy, drive
+    from inmp.closed_loop.policies import PolicySpec
+
+    policy = _policy(PolicySpec(kind="network", ckpt=ckpt, replan_hz=replan_hz))
+    world = World(world_cfg, seed)
+    hook = Labeller(policy.data_cfg, int(round(world.cfg.sim_hz / replan_hz)))
+    rec = drive(world, policy, on_step=hook)
+    rows = {k: torch.cat(v) for k, v in hook.rows.items() if v}
+    return {k: rec[k] for k in ("success", "collision", "timeout", "seed")}, rows
+
+
+def rollout(args: argparse.Namespace) -> None:
+    from omegaconf import OmegaConf
+
+    from inmp.closed_loop.episodes import _init_worker
+    from inmp.jobs.checkpoint import load_module
+    from inmp.jobs.eval_config import episode_seeds, world_configs
+
+    _, cfg = load_module(args.ckpt)
+    first, count = args.seeds
+    cl = OmegaConf.create(
+        {
+            "scenarios": [{"scenario": "merge", "vehicles": v} for v in args.vehicles],
+            "duration_s": None,
+            "replan_hz": args.replan_hz,
+            "route_lanes": None,
+            "episodes": count,
+            "seed_start": first,
+        }
+    )
+    worlds, seeds = world_configs(cl, cfg), episode_seeds(cl, cfg)
+    jobs = [(args.ckpt, worlds[i % len(worlds)], s, args.replan_hz) for i, s in enumerate(seeds)]
+    ctx = get_context("spawn")
+    with ProcessPoolExecutor(args.workers, mp_context=ctx, initializer=_init_worker) as pool:
+        results = list(pool.map(_episode, *zip(*jobs)))
+    recs = [r for r, _ in results]
+    parts = [rows for _, rows in results if rows]
+    d = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+    model = cfg["model"]
+    d["meta"] = {"sampler": model["sampler"], "num_past": model["bev"]["num_past"]}
+    torch.save(d, args.out)
+    sr = np.mean([r["success"] for r in recs])
+    coll = np.mean([r["collision"] for r in recs])
+    print(f"{len(recs)} episodes: SR {sr:.3f}, collisions {coll:.3f}")
+    print(f"{len(d['state'])} labelled windows -> {args.out}")
+
+
+def merge(args: argparse.Namespace) -> None:
+    """The windows of several collect / rollout files in one (their samplers must agree)."""
+    ds = [torch.load(p, weights_only=False) for p in args.parts]
+    if any(d["meta"] != ds[0]["meta"] for d in ds):
+        raise SystemExit(f"merge: {args.parts} come from different sampler / past configs")
+    keys = [k for k in ds[0] if k != "meta" and all(k in d for d in ds)]
+    out = {k: torch.cat([d[k].to(ds[0][k].dtype) for d in ds]) for k in keys}
+    out["meta"] = ds[0]["meta"]
+    torch.save(out, args.out)
+    print(f"{[len(d['state']) for d in ds]} windows -> {len(out['state'])} in {args.out}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("rollout")
+    r.add_argument("--ckpt", required=True)
+    r.add_argument("--seeds", type=int, nargs=2, metavar=("FIRST", "COUNT"), required=True)
+    r.add_argument("--vehicles", type=int, nargs="+", default=[28, 32])
+    r.add_argument("--replan-hz", type=float, default=2.0)
+    r.add_argument("--workers", type=int, default=2)
+    r.add_argument("--out", required=True)
+    m = sub.add_parser("merge")
+    m.add_argument("parts", nargs="+")
+    m.add_argument("--out", required=True)
+    args = ap.parse_args()
+    torch.set_num_threads(2)
+    {"rollout": rollout, "merge": merge}[args.cmd](args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,69 @@
+"""The DAgger prototype's labeller (benchmarks/bench_dagger.py): the expert's future from a copy
+of a live world, and windows built from it exactly as a stored window is."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).parents[1] / "benchmarks"))
+import bench_dagger as dagger  # noqa: E402
+from inmp.core.grid import BevGrid  # noqa: E402
+from inmp.data.windows import WindowConfig, window_geometry  # noqa: E402
+from inmp.jobs.config import group_config  # noqa: E402
+from inmp.jobs.schema import build_net  # noqa: E402
+from inmp.world.expert import ExpertDriver  # noqa: E402
+from inmp.world.rollout import to_episode  # noqa: E402
+from inmp.world.sim import World, WorldConfig  # noqa: E402
+from tests.test_inmp_net import PLANNER  # noqa: E402
+
+WORLD = WorldConfig(scenario="merge", duration_s=12.0, vehicles=16)
+
+
+def test_expert_future_leaves_the_world_alone_and_is_the_experts_continuation():
+    w = World(WORLD, 7)
+    expert = ExpertDriver(w)
+    for _ in range(20):
+        w.step(*expert.act())
+    before = w.agents()["states"].copy()
+    frames, cmds = dagger.expert_future(w, 15)
+    assert np.array_equal(w.agents()["states"], before) and len(frames) == len(cmds) == 15
+    for f in frames:  # the expert on the ramp, not changing lanes: a fresh one drives alike
+        w.step(*expert.act())
+        assert np.allclose(f["states"][0], w.agents()["states"][0])
+
+
+def test_labelled_windows_equal_the_stored_windows_of_an_expert_episode():
+    """With the expert itself driving, each labelled window is the one window_geometry cuts
+    from the recorded episode: the SDV's GT future, route, past and speed alike."""
+    model = group_config("model", "tiny", {})
+    net = build_net(model, PLANNER)
+    data = {  # the parts of a checkpoint's data config the labeller reads
+        "window": {"max_agents": 8, "route_points": 20, "route_branches": 3},
+        "grid": {k: v for k, v in model["bev"]["grid"].items() if k != "_target_"},
+        "image_size": model["bev"]["image_size"],
+    }
+    policy = SimpleNamespace(module=SimpleNamespace(net=net))
+    w = World(WORLD, 7)
+    expert, hook = ExpertDriver(w), dagger.Labeller(data, every=5)
+    frames, cmds = [], []
+    for _ in range(80):
+        frames.append(w.agents())
+        cmds.append(w.command())
+        hook(w, policy)
+        w.step(*expert.act())
+    rows = {k: torch.cat(v) for k, v in hook.rows.items()}
+    assert rows["t0"].tolist() == list(range(20, 80, 5))  # a full 2-s past, at 2 Hz
+    cfg, grid = WindowConfig(**data["window"]), BevGrid(**data["grid"])
+    ep = to_episode(w, frames, cmds)
+    for i, t0 in enumerate(rows["t0"].tolist()[:4]):  # the recorded 8 s hold their 4-s future
+        geom = window_geometry(ep, t0, cfg, grid)
+        assert torch.allclose(rows["gt"][i], torch.from_numpy(geom["ego_future"]).float())
+        assert torch.allclose(rows["route"][i], torch.from_numpy(geom["route"]).float())
+        assert torch.allclose(rows["ego_past"][i], torch.from_numpy(geom["ego_past"]).float())
+        assert float(rows["ego_speed"][i]) == float(np.float32(geom["ego_speed"]))
+    assert rows["gt_valid"].all() and (rows["episode"] == 7).all()
