@@ -32,12 +32,13 @@ from multiprocessing import get_context
 import numpy as np
 import torch
 
-from bench_route_prior import ACTOR_KEYS, KEYS
+from bench_route_prior import ACTOR_KEYS, DET_KEYS, KEYS
 from inmp.core.grid import BevGrid
 from inmp.core.rig import CameraRig
 from inmp.core.sample import collate
 from inmp.data.synthetic import assemble_sample
 from inmp.data.windows import WindowConfig, step_ratio, window_geometry
+from inmp.model.inmp import box_state
 from inmp.world.expert import ON_LANE, ExpertDriver
 from inmp.world.hdmap import render_hdmap
 from inmp.world.rollout import to_episode
@@ -68,17 +69,25 @@ class Labeller:
     one labelled window of the SDV's node and cheap inputs (``bench_route_prior.collect``'s
     keys) from the network policy's own ``gt_nodes``."""
 
-    def __init__(self, data_cfg: dict, every: int):
+    def __init__(self, data_cfg: dict, every: int, detections: bool = False):
         self.window = WindowConfig(**(data_cfg.get("window") or {}))
         self.grid = BevGrid(**data_cfg["grid"])
         h, w = (int(s) for s in data_cfg["image_size"])
         self.rig = CameraRig.nuscenes_like(h, w)
-        self.every = every
+        self.every, self.detections = every, detections
         self.frames: list[dict] = []
         self.cmds: list[int] = []
-        self.rows: dict[str, list] = {k: [] for k in (*KEYS, *ACTOR_KEYS, "episode", "t0")}
+        keys = (*KEYS, *ACTOR_KEYS, *(DET_KEYS if detections else ()), "episode", "t0")
+        self.rows: dict[str, list] = {k: [] for k in keys}
+        self._pending: dict | None = None
 
     def __call__(self, world: World, policy) -> None:
+        if self._pending is not None:  # the policy has planned at its t0 since: its actors
+            out = policy.last["out"]
+            row, self._pending = self._pending, None
+            row["det_state"] = box_state(out["actor_boxes"])[None].float()
+            row["det_valid"], row["det_cls"] = out["actor_valid"][None], out["actor_cls"][None]
+            self._append(row)
         self.frames.append(world.agents())
         self.cmds.append(world.command())
         cfg, t0 = self.window, len(self.frames) - 1
@@ -99,20 +108,27 @@ class Labeller:
         )
         batch = collate([s])
         n = policy.module.net.gt_nodes(batch)
-        for k, v in (
-            ("state", n.state[:, 0]),
-            ("cls", n.cls[:, 0]),
-            ("gt", n.gt[:, 0]),
-            ("gt_valid", n.gt_valid[:, 0]),
-            ("actor_state", n.state[:, 1:]),
-            ("actor_valid", n.valid[:, 1:]),
-            ("actor_cls", n.cls[:, 1:]),
-            ("route", batch.route),
-            ("ego_past", batch.ego_past),
-            ("ego_speed", batch.ego_speed),
-            ("episode", torch.tensor([world.seed])),
-            ("t0", torch.tensor([t0])),
-        ):
+        row = {
+            "state": n.state[:, 0],
+            "cls": n.cls[:, 0],
+            "gt": n.gt[:, 0],
+            "gt_valid": n.gt_valid[:, 0],
+            "actor_state": n.state[:, 1:],
+            "actor_valid": n.valid[:, 1:],
+            "actor_cls": n.cls[:, 1:],
+            "route": batch.route,
+            "ego_past": batch.ego_past,
+            "ego_speed": batch.ego_speed,
+            "episode": torch.tensor([world.seed]),
+            "t0": torch.tensor([t0]),
+        }
+        if self.detections:  # completed at the next step, after the policy's plan at t0
+            self._pending = row
+        else:
+            self._append(row)
+
+    def _append(self, row: dict) -> None:
+        for k, v in row.items():
             self.rows[k].append(v.detach().float() if v.is_floating_point() else v)
 
 
@@ -123,7 +139,7 @@ def _episode(ckpt: str, world_cfg, seed: int, replan_hz: float) -> tuple[dict, d
 
     policy = _policy(PolicySpec(kind="network", ckpt=ckpt, replan_hz=replan_hz))
     world = World(world_cfg, seed)
-    hook = Labeller(policy.data_cfg, int(round(world.cfg.sim_hz / replan_hz)))
+    hook = Labeller(policy.data_cfg, int(round(world.cfg.sim_hz / replan_hz)), detections=True)
     rec = drive(world, policy, on_step=hook)
     rows = {k: torch.cat(v) for k, v in hook.rows.items() if v}
     return {k: rec[k] for k in ("success", "collision", "timeout", "seed")}, rows

@@ -13,7 +13,9 @@ flat where the route and speed do not tell (the merge's brake-or-go) and to leav
 there to E_a and E_s (measured: it is not; docs/results.md).
 
 ``collect`` runs a checkpoint's datamodule over a split and keeps the SDV's node (state, class,
-GT future) with the route, past poses and speed of every window and its GT actor nodes (.pt).
+GT future) with the route, past poses and speed of every window and its GT actor nodes (.pt;
+``--detections``: also the actor nodes of the checkpoint's own detections, a full forward per
+window, which ``fit --actors det`` reads as E_m does at inference).
 ``fit`` trains E_m (``--stream``: reading the main lane's traffic from those GT actors; at
 inference it reads the checkpoint's own actor nodes, i.e. its detections) and (``--history``)
 E_h on ``collect``'s train windows with L_P's distance-aware targets (``loss.p_temperature``):
@@ -47,18 +49,30 @@ from inmp.model.sampler import insert_ground_truth
 
 KEYS = ("state", "cls", "gt", "gt_valid", "route", "ego_past", "ego_speed")
 ACTOR_KEYS = ("actor_state", "actor_valid", "actor_cls")  # the GT actors (E_m's ``stream``)
+DET_KEYS = ("det_state", "det_valid", "det_cls")  # the checkpoint's detection nodes
 
 
-def collect(ckpt: str, split: str, out: Path, batch_size: int) -> None:
-    """The SDV's node and cheap inputs of every window of ``split`` (a checkpoint's data)."""
+@torch.no_grad()
+def collect(ckpt: str, split: str, out: Path, batch_size: int, detections: bool) -> None:
+    """The SDV's node and cheap inputs of every window of ``split`` (a checkpoint's data);
+    ``detections``: also the actor nodes of the checkpoint's own detections (a full forward)."""
     from bench_plan_prior import split_datamodule
     from inmp.jobs.checkpoint import load_module
 
     module, cfg = load_module(ckpt)
+    net = module.net.eval()
     dm = split_datamodule(cfg, split, batch_size)
-    rows: dict[str, list] = {k: [] for k in (*KEYS, *ACTOR_KEYS, "episode")}
+    keys = (*KEYS, *ACTOR_KEYS, *(DET_KEYS if detections else ()), "episode")
+    rows: dict[str, list] = {k: [] for k in keys}
     for batch in dm.val_dataloader():
-        n = module.net.gt_nodes(batch)
+        if detections:
+            dn = net.detection_nodes(
+                batch, net.detect(*net.heads(net.encode(batch), batch.ego_speed), batch.ego_speed)
+            )
+            rows["det_state"].append(dn.state[:, 1:])
+            rows["det_valid"].append(dn.valid[:, 1:])
+            rows["det_cls"].append(dn.cls[:, 1:])
+        n = net.gt_nodes(batch)
         rows["state"].append(n.state[:, 0])
         rows["cls"].append(n.cls[:, 0])
         rows["gt"].append(n.gt[:, 0])
@@ -83,10 +97,13 @@ def _sampler(meta: dict):
     return instantiate(meta["sampler"], _convert_="all")
 
 
-def _inputs(terms: dict, cand: torch.Tensor, d: dict, idx: torch.Tensor) -> dict:
-    """Each fitted term's MLP input over SDV candidates cand [b, K, F, 3] of windows idx."""
+def _inputs(
+    terms: dict, cand: torch.Tensor, d: dict, idx: torch.Tensor, actor_keys: tuple[str, ...]
+) -> dict:
+    """Each fitted term's MLP input over SDV candidates cand [b, K, F, 3] of windows idx; E_m's
+    stream / gaps read the actor nodes of ``actor_keys`` (ACTOR_KEYS or DET_KEYS)."""
     em = terms["E_m"]
-    actors = tuple(d[k][idx] for k in ACTOR_KEYS) if em.stream or em.gaps else None
+    actors = tuple(d[k][idx] for k in actor_keys) if em.stream or em.gaps else None
     x = {"E_m": terms["E_m"].inputs(cand, d["route"][idx], d["ego_speed"][idx], actors)}
     if "E_h" in terms:
         x["E_h"] = terms["E_h"].inputs(cand, d["ego_past"][idx], d["ego_speed"][idx])
@@ -105,7 +122,14 @@ def _candidates(sampler, d: dict, idx: torch.Tensor, gen: torch.Generator, train
 
 @torch.no_grad()
 def cache(
-    terms: dict, sampler, d: dict, draws: int, training: bool, seed: int, T: float = 0.5
+    terms: dict,
+    sampler,
+    d: dict,
+    draws: int,
+    training: bool,
+    seed: int,
+    T: float = 0.5,
+    actor_keys: tuple[str, ...] = ACTOR_KEYS,
 ) -> dict:
     """The terms' inputs over ``draws`` candidate sets of every window with a GT future, the
     targets (training: the GT inserted, L_P's distance-aware q at temperature T, m) and each
@@ -121,7 +145,7 @@ def cache(
             gt, gv = d["gt"][idx, None], d["gt_valid"][idx, None]
             if training:
                 cand, _ = insert_ground_truth(cand, gt, gv)
-            row = _inputs(terms, cand[:, 0], d, idx)
+            row = _inputs(terms, cand[:, 0], d, idx, actor_keys)
             row["q"] = distance_targets(cand, gt, gv, T)[0][:, 0]
             row["fde"] = (cand[:, 0, :, -1, :2] - gt[:, :, -1, :2]).norm(dim=-1)
             for k, v in row.items():
@@ -152,8 +176,9 @@ def fit(args: argparse.Namespace) -> None:
     terms = {"E_m": RouteAheadEnergy(F, dt, hidden=args.hidden, stream=args.stream, gaps=args.gaps)}
     if args.history:
         terms["E_h"] = EgoHistoryEnergy(F, meta["num_past"], dt, hidden=args.hidden, lateral=False)
-    xt = cache(terms, sampler, tr, args.draws, True, args.seed, args.T)
-    xv = cache(terms, sampler, va, 1, False, args.seed + 1)
+    keys = DET_KEYS if args.actors == "det" else ACTOR_KEYS
+    xt = cache(terms, sampler, tr, args.draws, True, args.seed, args.T, keys)
+    xv = cache(terms, sampler, va, 1, False, args.seed + 1, actor_keys=keys)
     feats = {k: v for k, v in xt.items() if k.startswith("E_")}
     params = [p for t in terms.values() for p in t.parameters()]
     opt = torch.optim.AdamW(params, args.lr, weight_decay=1e-4)
@@ -174,7 +199,7 @@ def fit(args: argparse.Namespace) -> None:
             print(f"step {step + 1}: L_P {loss.item():.3f}, val {m}", flush=True)
     state = {k: t.state_dict() for k, t in terms.items()}
     hp = {"hidden": args.hidden, "history": bool(args.history)}
-    hp |= {"stream": bool(args.stream), "gaps": bool(args.gaps)}
+    hp |= {"stream": bool(args.stream), "gaps": bool(args.gaps), "actors": args.actors}
     torch.save({"terms": state, "hp": hp, "val": m}, args.out)
     print(f"val argmin L2 @4 s {m['argmin']:.3f} m -> {args.out}")
 
@@ -207,6 +232,7 @@ def main() -> None:
     c.add_argument("--split", default="train", choices=("train", "val", "test"))
     c.add_argument("--out", required=True)
     c.add_argument("--batch-size", type=int, default=8)
+    c.add_argument("--detections", action="store_true", help="also the detection nodes")
     f = sub.add_parser("fit")
     f.add_argument("--train", required=True)
     f.add_argument("--val", required=True)
@@ -214,6 +240,7 @@ def main() -> None:
     f.add_argument("--history", action="store_true", help="also E_h on the speed history")
     f.add_argument("--stream", action="store_true", help="E_m reads the main lane's traffic")
     f.add_argument("--gaps", action="store_true", help="E_m reads each candidate's gap")
+    f.add_argument("--actors", default="gt", choices=("gt", "det"), help="what E_m reads")
     f.add_argument("--hidden", type=int, default=64)
     f.add_argument("--steps", type=int, default=3000)
     f.add_argument("--batch", type=int, default=256)
@@ -229,7 +256,9 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(2)
     {
-        "collect": lambda: collect(args.ckpt, args.split, Path(args.out), args.batch_size),
+        "collect": lambda: collect(
+            args.ckpt, args.split, Path(args.out), args.batch_size, args.detections
+        ),
         "fit": lambda: fit(args),
         "attach": lambda: attach(args),
     }[args.cmd]()

@@ -67,3 +67,28 @@ def test_labelled_windows_equal_the_stored_windows_of_an_expert_episode():
         assert torch.allclose(rows["ego_past"][i], torch.from_numpy(geom["ego_past"]).float())
         assert float(rows["ego_speed"][i]) == float(np.float32(geom["ego_speed"]))
     assert rows["gt_valid"].all() and (rows["episode"] == 7).all()
+
+
+def test_detection_nodes_are_those_the_policy_planned_against_at_the_same_t0():
+    """The policy plans at t0 in its act after the hook's t0 call: the row waits one step and
+    takes the actors of that plan (box (x, y, w, l, yaw, vx, vy) -> node (x, y, yaw, speed))."""
+    model = group_config("model", "tiny", {})
+    data = {
+        "window": {"max_agents": 8, "route_points": 20, "route_branches": 3},
+        "grid": {k: v for k, v in model["bev"]["grid"].items() if k != "_target_"},
+        "image_size": model["bev"]["image_size"],
+    }
+    policy = SimpleNamespace(module=SimpleNamespace(net=build_net(model, PLANNER)), last={})
+    w = World(WORLD, 7)
+    expert, hook = ExpertDriver(w), dagger.Labeller(data, every=5, detections=True)
+    for step in range(32):  # t0 = 30's row completes at the 32nd call
+        hook(w, policy)
+        box = torch.tensor([[float(step), 1.0, 2.0, 4.0, 0.1, 3.0, 4.0]])  # "planned" at step
+        out = {"actor_boxes": box, "actor_valid": torch.ones(1, dtype=torch.bool)}
+        policy.last = {"out": {**out, "actor_cls": torch.ones(1, dtype=torch.long)}}
+        w.step(*expert.act())
+    rows = {k: torch.cat(v) for k, v in hook.rows.items()}
+    assert rows["t0"].tolist() == [20, 25, 30]
+    want = torch.tensor([[t, 1.0, 0.1, 5.0] for t in (20.0, 25.0, 30.0)])
+    assert torch.allclose(rows["det_state"][:, 0], want)
+    assert rows["det_valid"].all() and (rows["det_cls"] == 1).all()

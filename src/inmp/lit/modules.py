@@ -227,7 +227,8 @@ class InmpModule(L.LightningModule):
     ) -> dict[str, torch.Tensor]:
         """One planning step at inference: ``ego_plan`` [B, F, 3] (tau_0*, t0 ego frame) plus
         ``boxes`` / ``scores`` / ``cls`` / ``valid`` of the detections and ``predictions``
-        [B, N, F, 3] of the actors planned against (``actor_boxes`` [B, N, 7]). The candidates
+        [B, N, F, 3] of the actors planned against (``actor_boxes`` [B, N, 7], ``actor_cls``,
+        ``actor_valid`` [B, N]). The candidates
         come from a generator seeded with the run's seed: the same input gives the same plan.
 
         perception: ``learned`` plans against the network's own detections; ``gt`` against
@@ -262,7 +263,8 @@ class InmpModule(L.LightningModule):
             boxes, scores, cls, valid = d.boxes, d.scores, d.cls, d.valid
         else:
             raise ValueError(f"perception={perception!r} must be learned, gt or tracked")
-        actor_boxes = gather_rows(boxes, out.nodes.source.clamp_min(0))
+        take = out.nodes.source.clamp_min(0)
+        actor_boxes = gather_rows(boxes, take)
         return {
             "ego_plan": out.ego_plan,
             "boxes": boxes,
@@ -271,6 +273,7 @@ class InmpModule(L.LightningModule):
             "valid": valid,
             "predictions": out.actor_predictions,
             "actor_boxes": actor_boxes,
+            "actor_cls": gather_rows(cls, take),
             "actor_valid": out.nodes.valid[:, 1:],
         }
 

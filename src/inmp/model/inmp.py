@@ -472,7 +472,7 @@ def _nodes(
     ones = torch.ones(B, 1, dtype=torch.bool, device=dev)
     ego = torch.stack([torch.zeros_like(batch.ego_speed)] * 3 + [batch.ego_speed], -1)
     return Nodes(
-        state=torch.cat([ego[:, None], _box_state(boxes)], 1),
+        state=torch.cat([ego[:, None], box_state(boxes)], 1),
         size=torch.cat([batch.ego_size[:, None], boxes[..., 2:4]], 1),
         cls=torch.cat(
             [
@@ -488,7 +488,7 @@ def _nodes(
     )
 
 
-def _box_state(boxes: torch.Tensor) -> torch.Tensor:
+def box_state(boxes: torch.Tensor) -> torch.Tensor:
     """(x, y, w, l, yaw, vx, vy) [..., 7] -> (x, y, yaw, speed) [..., 4]."""
     return torch.stack(
         [boxes[..., 0], boxes[..., 1], boxes[..., 4], torch.hypot(boxes[..., 5], boxes[..., 6])], -1
