@@ -11,15 +11,19 @@ copy of the world is handed to the expert for the window's future (4 s), which i
 The SDV's node, route, past and GT actors then come from ``window_geometry`` as in a stored
 window, so ``bench_route_prior.py fit`` trains on the aggregate unchanged:
 
-    python benchmarks/bench_dagger.py rollout --ckpt run_em.ckpt --seeds 52000 40 --out dag.pt
+    python benchmarks/bench_dagger.py rollout --ckpt run_em.ckpt --seeds 52000 80 --out dag.pt
     python benchmarks/bench_dagger.py merge tr.pt dag.pt --out tr_dag.pt
     python benchmarks/bench_route_prior.py fit --train tr_dag.pt --val va.pt --history \\
-        --stream --out em_dag.pt
+        --stream --gaps --out em_dag.pt
+
+(the measured variants, with ``collect --detections`` / ``fit --actors det``, are in
+docs/results.md, "DAgger for the SDV's cheap energies"). The rollout also keeps, per window,
+the actor nodes the SDV planned against (``det_*``: its detections).
 
 ``--vehicles`` cycles the traffic density over the episodes (default 28 32: the closed loop's
 default and its dense setting). The seeds must be held out of the checkpoint's data splits and
 of every evaluation seed set (checked against the splits; the evaluation sets are yours).
-Beyond the paper and not part of the package: a measured prototype (docs/results.md).
+Beyond the paper and not part of the package: a measured prototype.
 """
 
 from __future__ import annotations
