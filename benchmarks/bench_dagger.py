@@ -36,7 +36,7 @@ from multiprocessing import get_context
 import numpy as np
 import torch
 
-from bench_route_prior import ACTOR_KEYS, DET_KEYS, KEYS
+from bench_route_prior import ACTOR_KEYS, DET_KEYS, KEYS, window_rows
 from inmp.core.grid import BevGrid
 from inmp.core.rig import CameraRig
 from inmp.core.sample import collate
@@ -89,8 +89,8 @@ class Labeller:
         if self._pending is not None:  # the policy has planned at its t0 since: its actors
             out = policy.last["out"]
             row, self._pending = self._pending, None
-            row["det_state"] = box_state(out["actor_boxes"])[None].float()
-            row["det_valid"], row["det_cls"] = out["actor_valid"][None], out["actor_cls"][None]
+            planned = (box_state(out["actor_boxes"])[None], out["actor_valid"][None])
+            row |= dict(zip(DET_KEYS, (*planned, out["actor_cls"][None]), strict=True))
             self._append(row)
         self.frames.append(world.agents())
         self.cmds.append(world.command())
@@ -113,16 +113,7 @@ class Labeller:
         batch = collate([s])
         n = policy.module.net.gt_nodes(batch)
         row = {
-            "state": n.state[:, 0],
-            "cls": n.cls[:, 0],
-            "gt": n.gt[:, 0],
-            "gt_valid": n.gt_valid[:, 0],
-            "actor_state": n.state[:, 1:],
-            "actor_valid": n.valid[:, 1:],
-            "actor_cls": n.cls[:, 1:],
-            "route": batch.route,
-            "ego_past": batch.ego_past,
-            "ego_speed": batch.ego_speed,
+            **window_rows(n, batch),
             "episode": torch.tensor([world.seed]),
             "t0": torch.tensor([t0]),
         }

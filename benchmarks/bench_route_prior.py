@@ -52,6 +52,25 @@ ACTOR_KEYS = ("actor_state", "actor_valid", "actor_cls")  # the GT actors (E_m's
 DET_KEYS = ("det_state", "det_valid", "det_cls")  # the checkpoint's detection nodes
 
 
+def actor_rows(n, keys: tuple[str, ...] = ACTOR_KEYS) -> dict:
+    """The actor nodes of Nodes n (state, valid, cls; node 0, the SDV, dropped) under ``keys``."""
+    return dict(zip(keys, (n.state[:, 1:], n.valid[:, 1:], n.cls[:, 1:]), strict=True))
+
+
+def window_rows(n, batch) -> dict:
+    """KEYS and ACTOR_KEYS of a batch and its ``gt_nodes`` n: what ``fit`` reads per window."""
+    return {
+        "state": n.state[:, 0],
+        "cls": n.cls[:, 0],
+        "gt": n.gt[:, 0],
+        "gt_valid": n.gt_valid[:, 0],
+        **actor_rows(n),
+        "route": batch.route,
+        "ego_past": batch.ego_past,
+        "ego_speed": batch.ego_speed,
+    }
+
+
 @torch.no_grad()
 def collect(ckpt: str, split: str, out: Path, batch_size: int, detections: bool) -> None:
     """The SDV's node and cheap inputs of every window of ``split`` (a checkpoint's data);
@@ -65,24 +84,13 @@ def collect(ckpt: str, split: str, out: Path, batch_size: int, detections: bool)
     keys = (*KEYS, *ACTOR_KEYS, *(DET_KEYS if detections else ()), "episode")
     rows: dict[str, list] = {k: [] for k in keys}
     for batch in dm.val_dataloader():
+        row = window_rows(net.gt_nodes(batch), batch)
         if detections:
-            dn = net.detection_nodes(
-                batch, net.detect(*net.heads(net.encode(batch), batch.ego_speed), batch.ego_speed)
-            )
-            rows["det_state"].append(dn.state[:, 1:])
-            rows["det_valid"].append(dn.valid[:, 1:])
-            rows["det_cls"].append(dn.cls[:, 1:])
-        n = net.gt_nodes(batch)
-        rows["state"].append(n.state[:, 0])
-        rows["cls"].append(n.cls[:, 0])
-        rows["gt"].append(n.gt[:, 0])
-        rows["gt_valid"].append(n.gt_valid[:, 0])
-        rows["actor_state"].append(n.state[:, 1:])
-        rows["actor_valid"].append(n.valid[:, 1:])
-        rows["actor_cls"].append(n.cls[:, 1:])
-        rows["route"].append(batch.route)
-        rows["ego_past"].append(batch.ego_past)
-        rows["ego_speed"].append(batch.ego_speed)
+            F_b = net.encode(batch)
+            dets = net.detect(*net.heads(F_b, batch.ego_speed), batch.ego_speed)
+            row |= actor_rows(net.detection_nodes(batch, dets), DET_KEYS)
+        for k, v in row.items():
+            rows[k].append(v)
         rows["episode"].append(torch.tensor([int(m["episode"]) for m in batch.meta]))
     d = {k: torch.cat(v) for k, v in rows.items()}
     model = cfg["model"]

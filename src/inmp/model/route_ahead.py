@@ -115,9 +115,10 @@ def gap_features(
     ins = stream_mask(route, state, valid, cls)
     x, vx = state[..., 0], state[..., 3] * torch.cos(state[..., 2])
     big = torch.full_like(x, 1e6)
-    f = torch.where(ins & (x > 0), x, big).argmin(-1, keepdim=True)  # [B, 1]
-    r = torch.where(ins & (x <= 0), -x, big).argmin(-1, keepdim=True)
-    has_f, has_r = (ins & (x > 0)).any(-1), (ins & (x <= 0)).any(-1)
+    ahead, behind = ins & (x > 0), ins & (x <= 0)
+    f = torch.where(ahead, x, big).argmin(-1, keepdim=True)  # [B, 1]
+    r = torch.where(behind, -x, big).argmin(-1, keepdim=True)
+    has_f, has_r = ahead.any(-1), behind.any(-1)
     ext = {k: x.gather(-1, i) + vx.gather(-1, i) * t for k, i in (("f", f), ("r", r))}  # [B, F]
     lead_f = (ext["f"][:, None] - cand[..., 0]) / 20.0  # [B, K, F]
     lead_r = (cand[..., 0] - ext["r"][:, None]) / 20.0
