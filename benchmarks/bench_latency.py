@@ -167,7 +167,7 @@ def split_forward(net, batch) -> dict[str, float]:
     nodes = net.detection_nodes(batch, dets)
     sync()
     t2 = time.perf_counter()
-    cand, _ = net.candidates(nodes, with_gt=False)
+    cand, _ = net.candidates(nodes, with_gt=False, route=batch.route)
     E_a = net.E_a(F_b, cand, nodes.state)  # as InmpNet.forward (kinematic unary needs the state)
     E_s = net.E_s(cand, nodes.size, nodes.valid, nodes.cls, None)
     E_g = net.E_g(cand[:, 0], batch.route)

@@ -124,7 +124,8 @@ def _energy(terms: dict, x: dict, rows: torch.Tensor | slice = slice(None)) -> t
 
 
 def _candidates(sampler, d: dict, idx: torch.Tensor, gen: torch.Generator, training: bool):
-    cand = sampler.sample(d["state"][idx, None], gen, d["cls"][idx, None], training)  # [b,1,K,F,3]
+    route = d["route"][idx, 0]  # the SDV's reference lane (model.sampler.ego.follow_route)
+    cand = sampler.sample(d["state"][idx, None], gen, d["cls"][idx, None], training, route)
     return cand.to(d["state"].dtype)
 
 
@@ -178,6 +179,11 @@ def val_l2(terms: dict, x: dict) -> dict[str, float]:
 def fit(args: argparse.Namespace) -> None:
     tr, va = torch.load(args.train, weights_only=False), torch.load(args.val, weights_only=False)
     meta = tr["meta"]
+    if args.follow_route:  # the SDV's candidates along its route, as attach then sets
+        meta["sampler"] = {
+            **meta["sampler"],
+            "ego": {**meta["sampler"]["ego"], "follow_route": True},
+        }
     sampler = _sampler(meta)
     F, dt = sampler.F, sampler.dt
     torch.manual_seed(args.seed)
@@ -208,6 +214,7 @@ def fit(args: argparse.Namespace) -> None:
     state = {k: t.state_dict() for k, t in terms.items()}
     hp = {"hidden": args.hidden, "history": bool(args.history)}
     hp |= {"stream": bool(args.stream), "gaps": bool(args.gaps), "actors": args.actors}
+    hp["follow_route"] = bool(args.follow_route)
     torch.save({"terms": state, "hp": hp, "val": m}, args.out)
     print(f"val argmin L2 @4 s {m['argmin']:.3f} m -> {args.out}")
 
@@ -224,6 +231,8 @@ def attach(args: argparse.Namespace) -> None:
         if model.get("ego_history", {}).get("hidden", 0):
             raise SystemExit(f"attach: {args.ckpt} already has an E_h of its own")
         model["ego_history"] = {**model["ego_history"], "hidden": hidden, "lateral": False}
+    if prior["hp"].get("follow_route"):  # the candidates the terms were fitted on
+        model["sampler"]["ego"] = {**model["sampler"].get("ego", {}), "follow_route": True}
     last = "mlp.4"  # zero_energy_mlp's output layer: lambda scales the energy
     for name, sd in prior["terms"].items():
         for k, v in sd.items():
@@ -256,6 +265,9 @@ def main() -> None:
     f.add_argument("--T", type=float, default=0.5, help="loss.p_temperature (m)")
     f.add_argument("--seed", type=int, default=0)
     f.add_argument("--draws", type=int, default=8, help="candidate sets per train window")
+    f.add_argument(
+        "--follow-route", action="store_true", help="model.sampler.ego.follow_route candidates"
+    )
     a = sub.add_parser("attach")
     a.add_argument("--ckpt", required=True)
     a.add_argument("--prior", required=True)

@@ -90,7 +90,7 @@ def main() -> None:
             module.zero_grad()
             nodes = module.net.gt_nodes(batch)
             cand, U = module.net.candidates(
-                nodes, module._generator(batch, train=True), with_gt=False
+                nodes, module._generator(batch, train=True), with_gt=False, route=batch.route
             )
             out = module.net(
                 batch, nodes=nodes, cand=cand, U_mask=U, run_detection=False, need_choice=choice
@@ -111,7 +111,8 @@ def main() -> None:
 
     with torch.no_grad():
         nodes = module.net.gt_nodes(batch)
-        cand, _ = module.net.candidates(nodes, module._generator(batch, train=True), with_gt=False)
+        gens = module._generator(batch, train=True)
+        cand, _ = module.net.candidates(nodes, gens, with_gt=False, route=batch.route)
         out = module.net(batch, nodes=nodes, cand=cand, run_detection=False, need_choice=False)
     unary = out.E_a.detach().clone().requires_grad_(True)
     E_s, valid = out.E_s.detach(), nodes.valid

@@ -384,3 +384,36 @@ def test_mbr_decoding_acts_in_eval_mode_only():
         net.set_inference(plan_mbr=-1.0)
     with pytest.raises(ValueError, match="model.eval_prediction_mbr"):
         build_net(_model_cfg("tiny", eval_prediction_mbr=-1.0), PLANNER)
+
+
+def test_follow_route_samples_the_sdv_along_the_batch_route():
+    """With ``sampler.ego.follow_route`` the net passes the batch's first route lane to the
+    sampler (candidates, and forward without them): the SDV's constant-velocity slot then runs on
+    a curved route; without the route the call is refused."""
+    import math
+
+    torch.manual_seed(0)
+    cfg = _model_cfg("tiny")
+    ego = {**(cfg["sampler"].get("ego") or {}), "follow_route": True}
+    cfg["sampler"] = {**cfg["sampler"], "ego": ego}
+    net = build_net(cfg, PLANNER).eval()
+    batch = _batch(cfg, B=1)
+    R, P = 60.0, batch.route.shape[2]
+    th = torch.arange(P, dtype=batch.route.dtype) * 3.0 / R
+    batch.route[:] = torch.stack([R * torch.sin(th), R * (1 - torch.cos(th))], -1)
+    nodes = net.gt_actor_nodes(batch)
+    batch.ego_speed[:] = 10.0
+    nodes.state[:, 0] = torch.tensor([0.0, 0.0, 0.0, 10.0])
+    cand, _ = net.candidates(nodes, torch.Generator().manual_seed(3), False, batch.route)
+    xy = cand[0, 0, -1, :, :2]
+    reach = min(40.0, 3.0 * (P - 2))  # 4 s at 10 m/s, inside the route's curvature table
+    assert reach > 10.0 and math.isclose(
+        float(xy[-1].norm()), 2 * R * math.sin(reach / (2 * R)), rel_tol=1e-2
+    )
+    torch.testing.assert_close(
+        torch.hypot(xy[:, 0], xy[:, 1] - R), torch.full((xy.shape[0],), R), atol=1e-2, rtol=0
+    )
+    out = net(batch, nodes=nodes, generator=torch.Generator().manual_seed(3), run_detection=False)
+    assert out.plan.marginals.shape[1] == nodes.state.shape[1]
+    with pytest.raises(ValueError, match="follow_route"):
+        net.candidates(nodes, torch.Generator().manual_seed(3), False)

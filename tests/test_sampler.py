@@ -12,7 +12,9 @@ from inmp.model.sampler import (
     STRAIGHT,
     CandidateParams,
     TrajectorySampler,
+    curvature_at,
     insert_ground_truth,
+    path_curvature,
 )
 
 STATE = torch.tensor(
@@ -196,3 +198,55 @@ def test_ego_gets_its_own_prior():
     assert (x_end[1] - 5.0 <= 48.0 + 1e-3).all() and (x_end[1] - 5.0 >= 32.0 - 1e-3).all()
     with pytest.raises(ValueError, match="model.sampler.ego"):
         TrajectorySampler(num_candidates=4, ego={"acel_range": (0, 1)})
+
+
+def _arc_route(radius: float, points: int = 40, spacing: float = 3.0) -> torch.Tensor:
+    """[1, P, 2]: a left arc of ``radius`` from the origin, heading +x, a point every spacing."""
+    th = torch.arange(points, dtype=torch.float64) * spacing / radius
+    return torch.stack([radius * torch.sin(th), radius * (1 - torch.cos(th))], -1)[None]
+
+
+def test_path_curvature_of_an_arc_a_line_and_a_clamped_end():
+    s, k = path_curvature(_arc_route(50.0))
+    # chord spacing 2 R sin(3 / 2R): the arc length of point i is i chords
+    chord = 2 * 50.0 * math.sin(1.5 / 50.0)
+    assert torch.allclose(s[0], chord * torch.arange(1, 39, dtype=torch.float64))
+    assert torch.allclose(k, torch.full_like(k, 1 / 50.0), rtol=1e-3)
+    line = torch.cat([torch.zeros(10), torch.full((5,), 27.0)])  # a route that ends at x = 27
+    route = torch.stack([torch.minimum(torch.arange(15.0) * 3, line.max()), torch.zeros(15)], -1)
+    s, k = path_curvature(route[None])
+    assert (k == 0).all() and s[0, -1] == 27.0
+
+
+def test_curvature_at_interpolates_and_is_zero_past_the_table():
+    s_tab = torch.tensor([[[3.0, 6.0, 9.0]]])
+    k_tab = torch.tensor([[[0.1, 0.2, 0.4]]])
+    s = torch.tensor([0.0, 3.0, 4.5, 7.5, 9.0, 9.5]).view(1, 1, 1, -1)
+    out = curvature_at(s_tab, k_tab, s)[0, 0, 0]
+    assert torch.allclose(out, torch.tensor([0.1, 0.1, 0.15, 0.3, 0.4, 0.0]))
+
+
+def test_the_ego_follows_its_route_only_with_follow_route():
+    kw = dict(num_candidates=32, accel_range=(-2.0, 2.0), max_lat_accel=1.0, stratified=True)
+    ego = {"accel_range": (-4.0, 2.0), "keep_speed_prob": 0.1}
+    plain = TrajectorySampler(**kw, ego=ego)
+    along = TrajectorySampler(**kw, ego={**ego, "follow_route": True})
+    assert along.follows_route and not plain.follows_route
+    state = torch.tensor([[[0.0, 0.0, 0.0, 15.0], [10.0, 3.0, 0.1, 20.0]]], dtype=torch.float64)
+    run = lambda s, route=None: s.sample(state, torch.Generator().manual_seed(0), route=route)  # noqa: E731
+    straight = torch.stack([torch.arange(40.0) * 3, torch.zeros(40)], -1)[None].double()
+    assert torch.allclose(run(along, straight), run(plain), atol=1e-9)
+    curved, ref = run(along, _arc_route(100.0)), run(plain)
+    assert torch.equal(curved[:, 1:], ref[:, 1:])  # the actors' candidates do not change
+    # the constant-velocity slot (no own curvature) runs on the route's circle
+    xy = curved[0, 0, -1, :, :2]
+    radius = torch.hypot(xy[:, 0], xy[:, 1] - 100.0)
+    assert torch.allclose(radius, torch.full_like(radius, 100.0), atol=1e-3)
+    # every candidate keeps its own curvature on top of the route's: its heading at 4 s is its
+    # own turn plus (arc length travelled) / R; the arc length from its plain polyline
+    pts = torch.cat([torch.zeros(32, 1, 2, dtype=torch.float64), ref[0, 0, :, :, :2]], 1)
+    travelled = (pts[:, 1:] - pts[:, :-1]).norm(dim=-1).sum(-1)
+    turn = curved[0, 0, :, -1, 2] - ref[0, 0, :, -1, 2]
+    assert torch.allclose(turn, travelled / 100.0, atol=2e-3)
+    with pytest.raises(ValueError, match="follow_route"):
+        along.sample(state, torch.Generator().manual_seed(0))

@@ -153,7 +153,7 @@ class InmpModule(L.LightningModule):
         # Soft targets need no GT among the candidates: training then sees the candidate set
         # that inference sees (the GT is never sampled).
         hard = self.loss_cfg.p_target == "hard"
-        cand, U = self.net.candidates(nodes, gens, with_gt=hard)
+        cand, U = self.net.candidates(nodes, gens, with_gt=hard, route=batch.route)
         out = self.net(
             batch,
             nodes=nodes,

@@ -374,11 +374,15 @@ class InmpNet(nn.Module):
         nodes: Nodes,
         generator: torch.Generator | Sequence[torch.Generator] | None = None,
         with_gt: bool = True,
+        route: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """cand [B, V, K, F, 3] and U(tau_hat) [B, V, K] (GT at index 0) or None.
 
         ``generator``: one for the whole batch, or one per sample (B of them), so that a
-        sample's candidates do not depend on its position in the batch."""
+        sample's candidates do not depend on its position in the batch. ``route``: the batch's
+        route [B, R, P, 2]; its first lane is the SDV's reference with
+        ``model.sampler.ego.follow_route`` (required then)."""
+        path = None if route is None else route[:, 0]
         if isinstance(generator, Sequence):
             if len(generator) != nodes.state.shape[0]:
                 raise ValueError(
@@ -388,14 +392,24 @@ class InmpNet(nn.Module):
             state, cls = nodes.state.to(generator[0].device), nodes.cls.to(generator[0].device)
             cand = torch.cat(
                 [
-                    self.sampler.sample(state[b : b + 1], g, cls[b : b + 1], self.training)
+                    self.sampler.sample(
+                        state[b : b + 1],
+                        g,
+                        cls[b : b + 1],
+                        self.training,
+                        None if path is None else path[b : b + 1].to(g.device),
+                    )
                     for b, g in enumerate(generator)
                 ]
             )
         else:
             gen_device = generator.device if generator is not None else nodes.state.device
             cand = self.sampler.sample(
-                nodes.state.to(gen_device), generator, nodes.cls.to(gen_device), self.training
+                nodes.state.to(gen_device),
+                generator,
+                nodes.cls.to(gen_device),
+                self.training,
+                None if path is None else path.to(gen_device),
             )
         cand = cand.to(nodes.state.device, nodes.state.dtype)
         if not with_gt:
@@ -427,7 +441,9 @@ class InmpNet(nn.Module):
         if nodes is None:
             nodes = self.detection_nodes(batch, dets)
         if cand is None:
-            cand, U_mask = self.candidates(nodes, generator, with_gt=bool(nodes.gt_valid.any()))
+            cand, U_mask = self.candidates(
+                nodes, generator, with_gt=bool(nodes.gt_valid.any()), route=batch.route
+            )
         E_a = self.E_a(F_b, cand, nodes.state)
         sdv = []  # the student's own terms on node 0's unary: its past (E_h), the route (E_m)
         if self.E_h is not None:

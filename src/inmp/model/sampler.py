@@ -6,6 +6,13 @@ curvature) and Euler spirals (curvature linear in arc length), each with a sampl
 acceleration (NMP / ST-P3 practice: the speed is kept with probability ``keep_speed_prob``, else
 a ~ U(accel_range)). Heading and position are integrated numerically in torch on fine sub-steps.
 
+With ``ego.follow_route`` the SDV's curvatures are sampled around its route's own curvature
+(``path_curvature``): kappa(s) = kappa_route(s) + the sampled line / arc / spiral, s the arc
+length travelled (a Frenet-style prior, Werling et al. 2010). The lateral-acceleration bound
+then limits only the deviation from the route, so a fast SDV keeps candidates that follow a bend
+its bound alone could not (the ramp's S-bend needs up to v^2 * 0.0128 m/s^2; docs/results.md,
+"The SDV's candidates along its route").
+
 For training the ground truth is inserted as candidate 0 (``insert_ground_truth``) and
 U(tau_hat), the candidates close to it, is returned so the planning loss can skip them.
 """
@@ -102,6 +109,7 @@ class TrajectorySampler:
         self.ped_accel_range, self.ped_max_curvature = ped_accel_range, ped_max_curvature
         self.ped_max_speed = ped_max_speed
         self.stratified = bool(stratified)
+        self.follow_route = False  # only node 0's sampler (``ego``) may follow the route
         self.ego = None
         if ego:
             own = dict(
@@ -113,10 +121,14 @@ class TrajectorySampler:
                 kind_probs=kind_probs,
                 stratified=stratified,
             )
+            ego = dict(ego)
+            follow = bool(ego.pop("follow_route", False))
             bad = sorted(set(ego) - set(own))
             if bad:
-                raise ValueError(f"model.sampler.ego: unknown key(s) {bad}; valid: {sorted(own)}")
-            self.ego = TrajectorySampler(K, F, dt, substeps=substeps, **{**own, **dict(ego)})
+                valid = sorted([*own, "follow_route"])
+                raise ValueError(f"model.sampler.ego: unknown key(s) {bad}; valid: {valid}")
+            self.ego = TrajectorySampler(K, F, dt, substeps=substeps, **{**own, **ego})
+            self.ego.follow_route = follow
 
     def sample_params(
         self,
@@ -179,7 +191,11 @@ class TrajectorySampler:
         )
 
     def rollout(
-        self, state: torch.Tensor, params: CandidateParams, cls: torch.Tensor | None = None
+        self,
+        state: torch.Tensor,
+        params: CandidateParams,
+        cls: torch.Tensor | None = None,
+        path: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> torch.Tensor:
         """Integrate the candidates. state [B, V, 4] -> cand [B, V, K, F, 3] (x, y, yaw).
 
@@ -187,6 +203,9 @@ class TrajectorySampler:
         the arc length ds is the trapezoid of the speeds, the curvature is evaluated at the
         sub-step's mid arc length, yaw advances by dyaw = kappa ds and the position by the
         chord ds * sinc(dyaw / 2) along the mid-step heading (exact for lines and arcs).
+        ``path``: (s, kappa), each [B, V, Q], a reference curvature by arc length
+        (``path_curvature``) added to every candidate's own; the total is clipped to
+        +-``max_curvature``.
         """
         _check_state(state)
         B, V, _ = state.shape
@@ -201,6 +220,10 @@ class TrajectorySampler:
         s = torch.cumsum(ds, -1)
         s_mid = s - 0.5 * ds
         kappa = params.kappa0[..., None] + params.dkappa[..., None] * s_mid
+        if path is not None:
+            kappa = (kappa + curvature_at(*path, s_mid)).clamp(
+                -self.max_curvature, self.max_curvature
+            )
         dyaw = kappa * ds
         yaw = state[..., 2][..., None, None] + torch.cumsum(dyaw, -1)
         yaw_mid = yaw - 0.5 * dyaw
@@ -210,20 +233,76 @@ class TrajectorySampler:
         idx = torch.arange(1, self.F + 1, device=state.device) * self.substeps - 1
         return torch.stack([x[..., idx], y[..., idx], yaw[..., idx]], -1)
 
+    @property
+    def follows_route(self) -> bool:
+        """Whether ``sample`` needs the SDV's route (``ego.follow_route``)."""
+        return self.ego is not None and self.ego.follow_route
+
     def sample(
         self,
         state: torch.Tensor,
         generator: torch.Generator | None = None,
         cls: torch.Tensor | None = None,
         training: bool = True,
+        route: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """state [B, V, 4] (x, y, yaw, speed), cls [B, V] optional -> cand [B, V, K, F, 3];
-        ``training``: False in eval mode (``eval_keep_speed_prob``)."""
+        ``training``: False in eval mode (``eval_keep_speed_prob``); ``route`` [B, P, 2]: the
+        SDV's route from its projection on, ego frame (``Batch.route[:, 0]``), needed and used
+        only with ``ego.follow_route``."""
         cand = self.rollout(state, self.sample_params(state, generator, cls, training), cls)
         if self.ego is None:
             return cand
-        ego = self.ego.sample(state[:, :1], generator, None if cls is None else cls[:, :1])
+        path = None
+        if self.ego.follow_route:
+            if route is None:
+                raise ValueError(
+                    "model.sampler.ego.follow_route=true samples the SDV along its route: pass "
+                    "route= (Batch.route[:, 0]) to TrajectorySampler.sample"
+                )
+            path = tuple(t[:, None] for t in path_curvature(route.to(state.dtype)))
+        ego_cls = None if cls is None else cls[:, :1]
+        e = self.ego
+        ego = e.rollout(
+            state[:, :1], e.sample_params(state[:, :1], generator, ego_cls), ego_cls, path
+        )
         return torch.cat([ego, cand[:, 1:]], 1)
+
+
+def path_curvature(path: torch.Tensor, eps: float = 1e-3) -> tuple[torch.Tensor, torch.Tensor]:
+    """A polyline's curvature by arc length. path [B, P, 2] (e.g. a resampled route, which may
+    repeat its last point where the route ends) -> (s, kappa), each [B, P - 2]: at every inner
+    point its arc length from point 0 and the heading change of its two segments over their mean
+    length; 0 where either segment is shorter than ``eps`` m (the route's end)."""
+    seg = path[:, 1:] - path[:, :-1]
+    length = seg.norm(dim=-1)  # [B, P-1]
+    heading = torch.atan2(seg[..., 1], seg[..., 0])
+    turn = torch.remainder(heading[:, 1:] - heading[:, :-1] + torch.pi, 2 * torch.pi) - torch.pi
+    mean = 0.5 * (length[:, 1:] + length[:, :-1])
+    ok = (length[:, 1:] > eps) & (length[:, :-1] > eps)
+    kappa = torch.where(ok, turn / mean.clamp_min(eps), torch.zeros_like(turn))
+    return torch.cumsum(length, -1)[:, :-1], kappa
+
+
+def curvature_at(s_tab: torch.Tensor, k_tab: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+    """Linear interpolation of a curvature table: s_tab, k_tab [B, V, Q] (s non-decreasing),
+    s [B, V, K, n] arc lengths -> kappa [B, V, K, n]; the first value before the table, 0 past
+    its end (beyond a route nothing is known, so a straight line)."""
+    B, V, K, n = s.shape
+    Q = s_tab.shape[-1]
+    flat_tab = s_tab.reshape(B * V, Q).contiguous()
+    flat_s = s.reshape(B * V, K * n).contiguous()
+    i = torch.searchsorted(flat_tab, flat_s).clamp(1, Q - 1) if Q > 1 else None
+    if i is None:
+        out = k_tab.reshape(B * V, 1).expand(-1, K * n)
+    else:
+        s0, s1 = flat_tab.gather(1, i - 1), flat_tab.gather(1, i)
+        k = k_tab.reshape(B * V, Q)
+        k0, k1 = k.gather(1, i - 1), k.gather(1, i)
+        w = ((flat_s - s0) / (s1 - s0).clamp_min(1e-9)).clamp(0.0, 1.0)
+        out = k0 + w * (k1 - k0)
+    out = torch.where(flat_s > flat_tab[:, -1:], torch.zeros_like(out), out)
+    return out.reshape(B, V, K, n)
 
 
 def insert_ground_truth(
