@@ -176,9 +176,16 @@ def rollout(args: argparse.Namespace) -> None:
     print(f"{len(d['state'])} labelled windows -> {args.out}")
 
 
+def _sdv_prior(meta: dict) -> dict:
+    """The SDV's sampler overrides of a windows file without ``follow_route``."""
+    return {k: v for k, v in (meta["sampler"].get("ego") or {}).items() if k != "follow_route"}
+
+
 def merge(args: argparse.Namespace) -> None:
     """The windows of several collect / rollout files in one (their samplers must agree)."""
     ds = [torch.load(p, weights_only=False) for p in args.parts]
+    for d in ds:  # a fit's choice (bench_route_prior fit --follow-route), not the windows'
+        d["meta"]["sampler"] = {**d["meta"]["sampler"], "ego": _sdv_prior(d["meta"])}
     if any(d["meta"] != ds[0]["meta"] for d in ds):
         raise SystemExit(f"merge: {args.parts} come from different sampler / past configs")
     keys = [k for k in ds[0] if k != "meta" and all(k in d for d in ds)]

@@ -179,11 +179,11 @@ def val_l2(terms: dict, x: dict) -> dict[str, float]:
 def fit(args: argparse.Namespace) -> None:
     tr, va = torch.load(args.train, weights_only=False), torch.load(args.val, weights_only=False)
     meta = tr["meta"]
-    if args.follow_route:  # the SDV's candidates along its route, as attach then sets
-        meta["sampler"] = {
-            **meta["sampler"],
-            "ego": {**meta["sampler"]["ego"], "follow_route": True},
-        }
+    # the SDV's candidates along its route or not, whatever the windows' policy sampled: attach
+    # then gives the checkpoint the same
+    if args.follow_route or meta["sampler"].get("ego"):
+        ego = {**(meta["sampler"].get("ego") or {}), "follow_route": bool(args.follow_route)}
+        meta["sampler"] = {**meta["sampler"], "ego": ego}
     sampler = _sampler(meta)
     F, dt = sampler.F, sampler.dt
     torch.manual_seed(args.seed)
@@ -231,8 +231,10 @@ def attach(args: argparse.Namespace) -> None:
         if model.get("ego_history", {}).get("hidden", 0):
             raise SystemExit(f"attach: {args.ckpt} already has an E_h of its own")
         model["ego_history"] = {**model["ego_history"], "hidden": hidden, "lateral": False}
-    if prior["hp"].get("follow_route"):  # the candidates the terms were fitted on
-        model["sampler"]["ego"] = {**model["sampler"].get("ego", {}), "follow_route": True}
+    # the candidates the terms were fitted on
+    follow = bool(prior["hp"].get("follow_route", False))
+    if follow or model["sampler"].get("ego"):
+        model["sampler"]["ego"] = {**(model["sampler"].get("ego") or {}), "follow_route": follow}
     last = "mlp.4"  # zero_energy_mlp's output layer: lambda scales the energy
     for name, sd in prior["terms"].items():
         for k, v in sd.items():

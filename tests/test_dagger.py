@@ -8,6 +8,7 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 import torch
 
 sys.path.insert(0, str(Path(__file__).parents[1] / "benchmarks"))
@@ -92,3 +93,46 @@ def test_detection_nodes_are_those_the_policy_planned_against_at_the_same_t0():
     want = torch.tensor([[t, 1.0, 0.1, 5.0] for t in (20.0, 25.0, 30.0)])
     assert torch.allclose(rows["det_state"][:, 0], want)
     assert rows["det_valid"].all() and (rows["det_cls"] == 1).all()
+
+
+def test_merge_ignores_follow_route_and_refuses_another_prior(tmp_path):
+    """follow_route is the fit's choice (bench_route_prior fit --follow-route), so windows driven
+    by a route-following SDV merge with plain ones; another SDV prior is refused."""
+    sampler = {"num_candidates": 4, "ego": {"accel_range": [-4.0, 2.0]}}
+
+    def part(name, n, **ego):
+        meta = {"sampler": {**sampler, "ego": {**sampler["ego"], **ego}}, "num_past": 5}
+        torch.save({"state": torch.full((n, 4), float(n)), "meta": meta}, tmp_path / name)
+        return str(tmp_path / name)
+
+    a, b = part("a.pt", 2), part("b.pt", 3, follow_route=True)
+    out = tmp_path / "m.pt"
+    dagger.merge(SimpleNamespace(parts=[a, b], out=str(out)))
+    m = torch.load(out, weights_only=False)
+    assert m["state"][:, 0].tolist() == [2.0, 2.0, 3.0, 3.0, 3.0]
+    assert m["meta"]["sampler"]["ego"] == {"accel_range": [-4.0, 2.0]}
+    c = part("c.pt", 1, accel_range=[-5.0, 3.0])
+    with pytest.raises(SystemExit, match="different sampler"):
+        dagger.merge(SimpleNamespace(parts=[a, c], out=str(out)))
+
+
+def test_attach_gives_the_checkpoint_the_candidates_the_terms_were_fitted_on(tmp_path):
+    import bench_route_prior as prior_bench
+
+    def attach(follow: bool) -> dict:
+        model = {"sampler": {"ego": {"accel_range": [-4.0, 2.0]}}, "route_ahead": {}}
+        torch.save(
+            {"hyper_parameters": {"cfg": {"model": model}}, "state_dict": {}}, tmp_path / "a.ckpt"
+        )
+        hp = {"hidden": 8, "history": False, "stream": True, "gaps": True, "follow_route": follow}
+        torch.save({"terms": {}, "hp": hp}, tmp_path / "p.pt")
+        args = SimpleNamespace(ckpt=str(tmp_path / "a.ckpt"), prior=str(tmp_path / "p.pt"))
+        prior_bench.attach(SimpleNamespace(**vars(args), out=str(tmp_path / "b.ckpt"), scale=2.0))
+        return torch.load(tmp_path / "b.ckpt", weights_only=False)["hyper_parameters"]["cfg"][
+            "model"
+        ]
+
+    on, off = attach(True), attach(False)
+    assert on["sampler"]["ego"] == {"accel_range": [-4.0, 2.0], "follow_route": True}
+    assert off["sampler"]["ego"]["follow_route"] is False
+    assert on["route_ahead"] == {"hidden": 8, "stream": True, "gaps": True}
