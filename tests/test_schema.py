@@ -177,9 +177,13 @@ def test_old_layout_configs_upgrade_to_todays_files(case):
             "safety": {**want["safety"], **unset},
             "goal": {**want["goal"], "dead_end_cost": 0.0, "eval_progress_weight": 0.0},
             # the SDV's prior changed after these configs were written: they keep their own
+            # (and follow_route, added later, is absent there: false, the same candidates)
             "sampler": {
                 **want["sampler"],
-                "ego": {**want["sampler"]["ego"], "accel_range": [-5.0, 3.0]},
+                "ego": {
+                    **{k: v for k, v in want["sampler"]["ego"].items() if k != "follow_route"},
+                    "accel_range": [-5.0, 3.0],
+                },
                 "eval_keep_speed_prob": None,
             },
         }

@@ -68,6 +68,9 @@ sampler:                # §3.3: inmp.model.sampler.TrajectorySampler
     accel_range: [-4.0, 2.0]
     keep_speed_prob: 0.1
     max_lat_accel: 1.0
+    # true: curvatures sampled around the route's own (beyond the paper; needed by a fast SDV in
+    # the ramp's bend, docs/results.md "The SDV's candidates along its route"; off: not adopted)
+    follow_route: false
   # the actors' keep_speed_prob in eval mode only (E_a scores any candidate, no weight changes):
   # their detected velocity is off by ~1.7 m/s, so 80 % kept speeds hold the set at the wrong
   # one. 0.5 on main job Z (val, 380 windows): matched prediction 7.280 -> 7.025 m (floor 7.187),
