@@ -17,8 +17,11 @@ window, so ``bench_route_prior.py fit`` trains on the aggregate unchanged:
         --stream --gaps --out em_dag.pt
 
 (the measured variants, with ``collect --detections`` / ``fit --actors det``, are in
-docs/results.md, "DAgger for the SDV's cheap energies"). The rollout also keeps, per window,
-the actor nodes the SDV planned against (``det_*``: its detections).
+docs/results.md, "DAgger for the SDV's cheap energies"; the best, ``fit --actors det --hidden
+128 --steps 6000 --follow-route`` with the SDV's candidates along its route, in "The SDV's
+candidates along its route"). The rollout also keeps, per window, the actor nodes the SDV
+planned against (``det_*``: its detections). ``merge`` ignores ``follow_route`` in the parts'
+sampler configs (the fit chooses it); any other difference of the SDV's prior is refused.
 
 ``--vehicles`` cycles the traffic density over the episodes (default 28 32: the closed loop's
 default and its dense setting). The seeds must be held out of the checkpoint's data splits and
