@@ -413,6 +413,8 @@ def test_follow_route_samples_the_sdv_along_the_batch_route():
     torch.testing.assert_close(
         torch.hypot(xy[:, 0], xy[:, 1] - R), torch.full((xy.shape[0],), R), atol=1e-2, rtol=0
     )
+    per_sample, _ = net.candidates(nodes, [torch.Generator().manual_seed(3)], False, batch.route)
+    torch.testing.assert_close(per_sample, cand)  # the training path (one generator per sample)
     out = net(batch, nodes=nodes, generator=torch.Generator().manual_seed(3), run_detection=False)
     assert out.plan.marginals.shape[1] == nodes.state.shape[1]
     with pytest.raises(ValueError, match="follow_route"):
