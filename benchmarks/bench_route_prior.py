@@ -219,6 +219,30 @@ def fit(args: argparse.Namespace) -> None:
     print(f"val argmin L2 @4 s {m['argmin']:.3f} m -> {args.out}")
 
 
+def ensemble(args: argparse.Namespace) -> None:
+    """Several fits of the same terms (other ``--seed``) as one: each MLP of width h becomes a
+    block of one of width n h (block-diagonal hidden layer, the output layer's weights / n), so
+    the energy is exactly the fits' mean and ``attach`` takes it as any prior."""
+    priors = [torch.load(p, weights_only=False) for p in args.parts]
+    hp = {k: v for k, v in priors[0]["hp"].items() if k != "hidden"}
+    if any({k: v for k, v in p["hp"].items() if k != "hidden"} != hp for p in priors):
+        raise SystemExit(f"ensemble: {args.parts} are fits of different terms or inputs")
+    n, terms = len(priors), {}
+    for name in priors[0]["terms"]:
+        sds = [p["terms"][name] for p in priors]
+        terms[name] = {
+            "mlp.0.weight": torch.cat([sd["mlp.0.weight"] for sd in sds]),
+            "mlp.0.bias": torch.cat([sd["mlp.0.bias"] for sd in sds]),
+            "mlp.2.weight": torch.block_diag(*[sd["mlp.2.weight"] for sd in sds]),
+            "mlp.2.bias": torch.cat([sd["mlp.2.bias"] for sd in sds]),
+            "mlp.4.weight": torch.cat([sd["mlp.4.weight"] for sd in sds], 1) / n,
+            "mlp.4.bias": sum(sd["mlp.4.bias"] for sd in sds) / n,
+        }
+    hidden = sum(p["hp"]["hidden"] for p in priors)
+    torch.save({"terms": terms, "hp": {**hp, "hidden": hidden}, "parts": args.parts}, args.out)
+    print(f"{n} fits -> hidden {hidden} in {args.out}")
+
+
 def attach(args: argparse.Namespace) -> None:
     """A copy of ``--ckpt`` whose net has the fitted E_m (and E_h) times ``--scale``."""
     ck = torch.load(args.ckpt, weights_only=False, map_location="cpu")
@@ -270,6 +294,9 @@ def main() -> None:
     f.add_argument(
         "--follow-route", action="store_true", help="model.sampler.ego.follow_route candidates"
     )
+    e = sub.add_parser("ensemble")
+    e.add_argument("parts", nargs="+")
+    e.add_argument("--out", required=True)
     a = sub.add_parser("attach")
     a.add_argument("--ckpt", required=True)
     a.add_argument("--prior", required=True)
@@ -282,6 +309,7 @@ def main() -> None:
             args.ckpt, args.split, Path(args.out), args.batch_size, args.detections
         ),
         "fit": lambda: fit(args),
+        "ensemble": lambda: ensemble(args),
         "attach": lambda: attach(args),
     }[args.cmd]()
 

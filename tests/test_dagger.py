@@ -136,3 +136,32 @@ def test_attach_gives_the_checkpoint_the_candidates_the_terms_were_fitted_on(tmp
     assert on["sampler"]["ego"] == {"accel_range": [-4.0, 2.0], "follow_route": True}
     assert off["sampler"]["ego"]["follow_route"] is False
     assert on["route_ahead"] == {"hidden": 8, "stream": True, "gaps": True}
+
+
+def test_an_ensemble_of_fits_is_one_wider_mlp_with_their_mean_energy(tmp_path):
+    import bench_route_prior as prior_bench
+    from inmp.model.interaction import zero_energy_mlp
+
+    torch.manual_seed(0)
+    mlps, paths = [], []
+    for i, h in enumerate((4, 6)):
+        m = zero_energy_mlp(5, h)
+        torch.nn.init.normal_(m[-1].weight)
+        mlps.append(m)
+        hp = {"hidden": h, "history": False, "stream": True}
+        sd = {f"mlp.{k}": v for k, v in m.state_dict().items()}  # as RouteAheadEnergy's
+        torch.save({"terms": {"E_m": sd}, "hp": hp}, tmp_path / f"{i}.pt")
+        paths.append(str(tmp_path / f"{i}.pt"))
+    prior_bench.ensemble(SimpleNamespace(parts=paths, out=str(tmp_path / "e.pt")))
+    e = torch.load(tmp_path / "e.pt", weights_only=False)
+    assert e["hp"] == {"hidden": 10, "history": False, "stream": True}
+    wide = zero_energy_mlp(5, 10)
+    wide.load_state_dict({k.removeprefix("mlp."): v for k, v in e["terms"]["E_m"].items()})
+    x = torch.randn(7, 5)
+    with torch.no_grad():
+        torch.testing.assert_close(wide(x), (mlps[0](x) + mlps[1](x)) / 2)
+    torch.save(
+        {"terms": {}, "hp": {"hidden": 4, "history": True, "stream": True}}, tmp_path / "o.pt"
+    )
+    with pytest.raises(SystemExit, match="different terms"):
+        prior_bench.ensemble(SimpleNamespace(parts=[paths[0], str(tmp_path / "o.pt")], out="x"))
