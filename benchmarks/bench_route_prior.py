@@ -99,6 +99,14 @@ def collect(ckpt: str, split: str, out: Path, batch_size: int, detections: bool)
     print(f"{len(d['state'])} windows of {len(d['episode'].unique())} episodes -> {out}")
 
 
+def with_follow_route(sampler: dict, follow: bool) -> dict:
+    """A sampler config whose SDV prior follows its route or not (a config without an SDV prior
+    of its own gets one only to follow the route)."""
+    if not (follow or sampler.get("ego")):
+        return sampler
+    return {**sampler, "ego": {**(sampler.get("ego") or {}), "follow_route": bool(follow)}}
+
+
 def _sampler(meta: dict):
     from hydra.utils import instantiate
 
@@ -181,9 +189,7 @@ def fit(args: argparse.Namespace) -> None:
     meta = tr["meta"]
     # the SDV's candidates along its route or not, whatever the windows' policy sampled: attach
     # then gives the checkpoint the same
-    if args.follow_route or meta["sampler"].get("ego"):
-        ego = {**(meta["sampler"].get("ego") or {}), "follow_route": bool(args.follow_route)}
-        meta["sampler"] = {**meta["sampler"], "ego": ego}
+    meta["sampler"] = with_follow_route(meta["sampler"], args.follow_route)
     sampler = _sampler(meta)
     F, dt = sampler.F, sampler.dt
     torch.manual_seed(args.seed)
@@ -256,9 +262,7 @@ def attach(args: argparse.Namespace) -> None:
             raise SystemExit(f"attach: {args.ckpt} already has an E_h of its own")
         model["ego_history"] = {**model["ego_history"], "hidden": hidden, "lateral": False}
     # the candidates the terms were fitted on
-    follow = bool(prior["hp"].get("follow_route", False))
-    if follow or model["sampler"].get("ego"):
-        model["sampler"]["ego"] = {**(model["sampler"].get("ego") or {}), "follow_route": follow}
+    model["sampler"] = with_follow_route(model["sampler"], prior["hp"].get("follow_route", False))
     last = "mlp.4"  # zero_energy_mlp's output layer: lambda scales the energy
     for name, sd in prior["terms"].items():
         for k, v in sd.items():

@@ -289,18 +289,17 @@ def curvature_at(s_tab: torch.Tensor, k_tab: torch.Tensor, s: torch.Tensor) -> t
     s [B, V, K, n] arc lengths -> kappa [B, V, K, n]; the first value before the table, 0 past
     its end (beyond a route nothing is known, so a straight line)."""
     B, V, K, n = s.shape
-    Q = s_tab.shape[-1]
-    flat_tab = s_tab.reshape(B * V, Q).contiguous()
+    # the first entry repeated in front: one interpolation for any Q >= 1, the first value before
+    flat_tab = s_tab.reshape(B * V, -1)
+    flat_tab = torch.cat([flat_tab[:, :1], flat_tab], 1)
+    k = k_tab.reshape(B * V, -1)
+    k = torch.cat([k[:, :1], k], 1)
     flat_s = s.reshape(B * V, K * n).contiguous()
-    i = torch.searchsorted(flat_tab, flat_s).clamp(1, Q - 1) if Q > 1 else None
-    if i is None:
-        out = k_tab.reshape(B * V, 1).expand(-1, K * n)
-    else:
-        s0, s1 = flat_tab.gather(1, i - 1), flat_tab.gather(1, i)
-        k = k_tab.reshape(B * V, Q)
-        k0, k1 = k.gather(1, i - 1), k.gather(1, i)
-        w = ((flat_s - s0) / (s1 - s0).clamp_min(1e-9)).clamp(0.0, 1.0)
-        out = k0 + w * (k1 - k0)
+    i = torch.searchsorted(flat_tab, flat_s).clamp(1, flat_tab.shape[1] - 1)
+    s0, s1 = flat_tab.gather(1, i - 1), flat_tab.gather(1, i)
+    k0, k1 = k.gather(1, i - 1), k.gather(1, i)
+    w = ((flat_s - s0) / (s1 - s0).clamp_min(1e-9)).clamp(0.0, 1.0)
+    out = k0 + w * (k1 - k0)
     out = torch.where(flat_s > flat_tab[:, -1:], torch.zeros_like(out), out)
     return out.reshape(B, V, K, n)
 
