@@ -33,13 +33,15 @@ from __future__ import annotations
 
 import argparse
 import copy
+import functools
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 
 import numpy as np
 import torch
 
-from bench_route_prior import ACTOR_KEYS, DET_KEYS, KEYS, window_rows
+from bench_route_prior import ACTOR_KEYS, DET_KEYS, KEYS, actor_rows, window_rows
+from inmp.closed_loop.policies import Policy
 from inmp.core.grid import BevGrid
 from inmp.core.rig import CameraRig
 from inmp.core.sample import collate
@@ -71,20 +73,70 @@ def expert_future(world: World, steps: int) -> tuple[list[dict], list[int]]:
     return frames, cmds
 
 
+class NoisyExpert(Policy):
+    """DART (Laskey et al., CoRL 2017): the expert drives with AR(1) noise on its actions
+    (acceleration [m/s^2], steering [rad]; correlation time ``tau`` [s], drawn from the
+    episode's seed; ``speed``: its desired speed offset by U(-speed, speed) m/s per episode),
+    so the SDV visits the states around the expert's path that a learned
+    policy drifts into (faster, slower, off centre) without a learned policy in the loop; the
+    labels are the clean expert's futures from those states (``expert_future``). ``module`` /
+    ``data_cfg``: a checkpoint's, for the ``Labeller``'s ``gt_nodes`` only."""
+
+    name = "dart"
+
+    def __init__(
+        self,
+        sigma: tuple[float, float],
+        tau: float,
+        speed: float = 0.0,
+        module=None,
+        data_cfg: dict | None = None,
+    ):
+        self.sigma, self.tau, self.speed = np.asarray(sigma, float), float(tau), float(speed)
+        self.module, self.data_cfg = module, data_cfg
+
+    def reset(self, world: World) -> None:
+        super().reset(world)
+        self.driver = ExpertDriver(world)
+        self.rng = np.random.default_rng([int(world.seed), 5107])
+        self.driver.v0 += self.rng.uniform(-self.speed, self.speed)
+        self.rho = float(np.exp(-world.dt / self.tau))
+        self.noise = self.rng.normal(size=2) * self.sigma  # stationary from the first step
+
+    def act(self, world: World) -> tuple[float, float]:
+        acc, steer = self.driver.act()
+        kick = self.rng.normal(size=2) * self.sigma * np.sqrt(1.0 - self.rho**2)
+        self.noise = self.rho * self.noise + kick
+        return acc + float(self.noise[0]), steer + float(self.noise[1])
+
+
+@functools.cache
+def _noisy_expert(ckpt: str, dart: tuple[float, ...]) -> NoisyExpert:
+    """One ``NoisyExpert`` per worker process (the checkpoint loaded once)."""
+    from inmp.jobs.checkpoint import load_module
+
+    module, cfg = load_module(ckpt)
+    return NoisyExpert(dart[:2], *dart[2:], module=module, data_cfg=cfg["data"])
+
+
 class Labeller:
     """``drive``'s on_step hook: records every frame and, at planning steps with a full past,
     one labelled window of the SDV's node and cheap inputs (``bench_route_prior.collect``'s
-    keys) from the network policy's own ``gt_nodes``."""
+    keys) from the network policy's own ``gt_nodes``. ``privileged``: the windows' ``det_*``
+    nodes are the GT actors (a ``NoisyExpert`` plans against the truth)."""
 
-    def __init__(self, data_cfg: dict, every: int, detections: bool = False):
+    def __init__(
+        self, data_cfg: dict, every: int, detections: bool = False, privileged: bool = False
+    ):
         self.window = WindowConfig(**(data_cfg.get("window") or {}))
         self.grid = BevGrid(**data_cfg["grid"])
         h, w = (int(s) for s in data_cfg["image_size"])
         self.rig = CameraRig.nuscenes_like(h, w)
-        self.every, self.detections = every, detections
+        self.every, self.detections, self.privileged = every, detections, privileged
         self.frames: list[dict] = []
         self.cmds: list[int] = []
-        keys = (*KEYS, *ACTOR_KEYS, *(DET_KEYS if detections else ()), "episode", "t0")
+        det = detections or privileged
+        keys = (*KEYS, *ACTOR_KEYS, *(DET_KEYS if det else ()), "episode", "t0")
         self.rows: dict[str, list] = {k: [] for k in keys}
         self._pending: dict | None = None
 
@@ -122,6 +174,8 @@ class Labeller:
         }
         if self.detections:  # completed at the next step, after the policy's plan at t0
             self._pending = row
+        elif self.privileged:
+            self._append(row | actor_rows(n, DET_KEYS))
         else:
             self._append(row)
 
@@ -130,14 +184,21 @@ class Labeller:
             self.rows[k].append(v.detach().float() if v.is_floating_point() else v)
 
 
-def _episode(ckpt: str, world_cfg, seed: int, replan_hz: float) -> tuple[dict, dict]:
-    """One closed-loop episode of the checkpoint's SDV with its labelled windows."""
+def _episode(
+    ckpt: str, world_cfg, seed: int, replan_hz: float, dart: tuple[float, ...] | None
+) -> tuple[dict, dict]:
+    """One closed-loop episode of the checkpoint's SDV (``dart`` = (sigma_acc, sigma_steer,
+    tau, speed): of a ``NoisyExpert``) with its labelled windows."""
     from inmp.closed_loop.episodes import _policy, drive
     from inmp.closed_loop.policies import PolicySpec
 
-    policy = _policy(PolicySpec(kind="network", ckpt=ckpt, replan_hz=replan_hz))
+    if dart is None:
+        policy = _policy(PolicySpec(kind="network", ckpt=ckpt, replan_hz=replan_hz))
+    else:
+        policy = _noisy_expert(ckpt, dart)
     world = World(world_cfg, seed)
-    hook = Labeller(policy.data_cfg, int(round(world.cfg.sim_hz / replan_hz)), detections=True)
+    every = int(round(world.cfg.sim_hz / replan_hz))
+    hook = Labeller(policy.data_cfg, every, detections=dart is None, privileged=dart is not None)
     rec = drive(world, policy, on_step=hook)
     rows = {k: torch.cat(v) for k, v in hook.rows.items() if v}
     return {k: rec[k] for k in ("success", "collision", "timeout", "seed")}, rows
@@ -163,7 +224,10 @@ def rollout(args: argparse.Namespace) -> None:
         }
     )
     worlds, seeds = world_configs(cl, cfg), episode_seeds(cl, cfg)
-    jobs = [(args.ckpt, worlds[i % len(worlds)], s, args.replan_hz) for i, s in enumerate(seeds)]
+    dart = tuple(args.dart) if args.dart else None
+    jobs = [
+        (args.ckpt, worlds[i % len(worlds)], s, args.replan_hz, dart) for i, s in enumerate(seeds)
+    ]
     ctx = get_context("spawn")
     with ProcessPoolExecutor(args.workers, mp_context=ctx, initializer=_init_worker) as pool:
         results = list(pool.map(_episode, *zip(*jobs)))
@@ -207,6 +271,13 @@ def main() -> None:
     r.add_argument("--vehicles", type=int, nargs="+", default=[28, 32])
     r.add_argument("--replan-hz", type=float, default=2.0)
     r.add_argument("--workers", type=int, default=2)
+    r.add_argument(
+        "--dart",
+        type=float,
+        nargs=4,
+        metavar=("SIGMA_ACC", "SIGMA_STEER", "TAU", "SPEED"),
+        help="the expert with AR(1) action noise drives instead of --ckpt's SDV (DART)",
+    )
     r.add_argument("--out", required=True)
     m = sub.add_parser("merge")
     m.add_argument("parts", nargs="+")

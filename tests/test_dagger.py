@@ -95,6 +95,66 @@ def test_detection_nodes_are_those_the_policy_planned_against_at_the_same_t0():
     assert rows["det_valid"].all() and (rows["det_cls"] == 1).all()
 
 
+def test_a_noiseless_noisy_expert_drives_exactly_as_the_expert():
+    w1, w2 = World(WORLD, 7), World(WORLD, 7)
+    policy, expert = dagger.NoisyExpert((0.0, 0.0), tau=2.0), ExpertDriver(w2)
+    policy.reset(w1)
+    for _ in range(60):
+        a, b = policy.act(w1), expert.act()
+        assert a == b
+        w1.step(*a)
+        w2.step(*b)
+
+
+def test_the_noisy_experts_noise_is_the_stated_ar1_process_seeded_by_the_episode():
+    """Stationary std sigma per channel, lag-1 correlation exp(-dt / tau), added to the
+    expert's own action; the same episode seed draws the same noise and speed offset."""
+    sigma, tau = np.array([1.5, 0.02]), 2.0
+    w = World(WORLD, 7)
+    policy = dagger.NoisyExpert(tuple(sigma), tau=tau, speed=4.0)
+    policy.reset(w)
+    v0 = ExpertDriver(w).v0
+    assert 0.0 < abs(policy.driver.v0 - v0) <= 4.0
+    clean = policy.driver.act()  # the world does not move: the expert's action is fixed
+    noise = []
+    for _ in range(20000):
+        acc, steer = policy.act(w)
+        assert np.allclose((acc - clean[0], steer - clean[1]), policy.noise)
+        noise.append(policy.noise.copy())
+    x = np.array(noise)
+    assert np.allclose(x.std(0), sigma, rtol=0.1)
+    lag1 = [np.corrcoef(x[1:, i], x[:-1, i])[0, 1] for i in range(2)]
+    assert np.allclose(lag1, np.exp(-w.dt / tau), atol=0.02)
+    again = dagger.NoisyExpert(tuple(sigma), tau=tau, speed=4.0)
+    again.reset(World(WORLD, 7))
+    assert again.driver.v0 == policy.driver.v0
+    first = [again.act(w) for _ in range(3)]
+    policy.reset(World(WORLD, 7))
+    assert [policy.act(w) for _ in range(3)] == first
+    policy.reset(World(WORLD, 8))
+    assert policy.driver.v0 != again.driver.v0
+
+
+def test_privileged_windows_take_the_gt_actors_as_their_detection_nodes():
+    model = group_config("model", "tiny", {})
+    data = {
+        "window": {"max_agents": 8, "route_points": 20, "route_branches": 3},
+        "grid": {k: v for k, v in model["bev"]["grid"].items() if k != "_target_"},
+        "image_size": model["bev"]["image_size"],
+    }
+    policy = SimpleNamespace(module=SimpleNamespace(net=build_net(model, PLANNER)))
+    w = World(WORLD, 7)
+    expert, hook = ExpertDriver(w), dagger.Labeller(data, every=5, privileged=True)
+    for _ in range(31):
+        hook(w, policy)
+        w.step(*expert.act())
+    rows = {k: torch.cat(v) for k, v in hook.rows.items()}
+    assert rows["t0"].tolist() == [20, 25, 30]
+    for det, gt in zip(dagger.DET_KEYS, dagger.ACTOR_KEYS, strict=True):
+        assert torch.equal(rows[det], rows[gt])
+    assert rows["actor_valid"].any()
+
+
 def test_merge_ignores_follow_route_and_refuses_another_prior(tmp_path):
     """follow_route is the fit's choice (bench_route_prior fit --follow-route), so windows driven
     by a route-following SDV merge with plain ones; another SDV prior is refused."""
