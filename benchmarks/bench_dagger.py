@@ -33,14 +33,13 @@ from __future__ import annotations
 
 import argparse
 import copy
-import functools
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 
 import numpy as np
 import torch
 
-from bench_route_prior import ACTOR_KEYS, DET_KEYS, KEYS, actor_rows, window_rows
+from bench_route_prior import ACTOR_KEYS, DET_KEYS, KEYS, window_rows
 from inmp.closed_loop.policies import Policy
 from inmp.core.grid import BevGrid
 from inmp.core.rig import CameraRig
@@ -77,26 +76,27 @@ class NoisyExpert(Policy):
     """DART (Laskey et al., CoRL 2017): the expert drives with AR(1) noise on its actions
     (acceleration [m/s^2], steering [rad]; correlation time ``tau`` [s], drawn from the
     episode's seed; ``speed``: its desired speed offset by U(-speed, speed) m/s per episode),
-    so the SDV visits the states around the expert's path that a learned
-    policy drifts into (faster, slower, off centre) without a learned policy in the loop; the
-    labels are the clean expert's futures from those states (``expert_future``). ``module`` /
-    ``data_cfg``: a checkpoint's, for the ``Labeller``'s ``gt_nodes`` only."""
+    so the SDV visits the states around the expert's path that a learned policy drifts into
+    (faster, slower, off centre) without a learned policy in control; the labels are the clean
+    expert's futures from those states (``expert_future``). ``perceiver``: a network policy run
+    beside it at every step, its plan discarded, for the detections (``last``) and ``module``
+    the ``Labeller`` reads."""
 
     name = "dart"
 
-    def __init__(
-        self,
-        sigma: tuple[float, float],
-        tau: float,
-        speed: float = 0.0,
-        module=None,
-        data_cfg: dict | None = None,
-    ):
+    def __init__(self, sigma: tuple[float, float], tau: float, speed: float = 0.0, perceiver=None):
         self.sigma, self.tau, self.speed = np.asarray(sigma, float), float(tau), float(speed)
-        self.module, self.data_cfg = module, data_cfg
+        self.perceiver = perceiver
+
+    def __getattr__(self, name: str):  # module, data_cfg, last: the perceiver's
+        if name == "perceiver":
+            raise AttributeError(name)
+        return getattr(self.perceiver, name)
 
     def reset(self, world: World) -> None:
         super().reset(world)
+        if self.perceiver is not None:
+            self.perceiver.reset(world)
         self.driver = ExpertDriver(world)
         self.rng = np.random.default_rng([int(world.seed), 5107])
         self.driver.v0 += self.rng.uniform(-self.speed, self.speed)
@@ -104,39 +104,28 @@ class NoisyExpert(Policy):
         self.noise = self.rng.normal(size=2) * self.sigma  # stationary from the first step
 
     def act(self, world: World) -> tuple[float, float]:
+        if self.perceiver is not None:
+            self.perceiver.act(world)
         acc, steer = self.driver.act()
         kick = self.rng.normal(size=2) * self.sigma * np.sqrt(1.0 - self.rho**2)
         self.noise = self.rho * self.noise + kick
         return acc + float(self.noise[0]), steer + float(self.noise[1])
 
 
-@functools.cache
-def _noisy_expert(ckpt: str, dart: tuple[float, ...]) -> NoisyExpert:
-    """One ``NoisyExpert`` per worker process (the checkpoint loaded once)."""
-    from inmp.jobs.checkpoint import load_module
-
-    module, cfg = load_module(ckpt)
-    return NoisyExpert(dart[:2], *dart[2:], module=module, data_cfg=cfg["data"])
-
-
 class Labeller:
     """``drive``'s on_step hook: records every frame and, at planning steps with a full past,
     one labelled window of the SDV's node and cheap inputs (``bench_route_prior.collect``'s
-    keys) from the network policy's own ``gt_nodes``. ``privileged``: the windows' ``det_*``
-    nodes are the GT actors (a ``NoisyExpert`` plans against the truth)."""
+    keys) from the network policy's own ``gt_nodes``."""
 
-    def __init__(
-        self, data_cfg: dict, every: int, detections: bool = False, privileged: bool = False
-    ):
+    def __init__(self, data_cfg: dict, every: int, detections: bool = False):
         self.window = WindowConfig(**(data_cfg.get("window") or {}))
         self.grid = BevGrid(**data_cfg["grid"])
         h, w = (int(s) for s in data_cfg["image_size"])
         self.rig = CameraRig.nuscenes_like(h, w)
-        self.every, self.detections, self.privileged = every, detections, privileged
+        self.every, self.detections = every, detections
         self.frames: list[dict] = []
         self.cmds: list[int] = []
-        det = detections or privileged
-        keys = (*KEYS, *ACTOR_KEYS, *(DET_KEYS if det else ()), "episode", "t0")
+        keys = (*KEYS, *ACTOR_KEYS, *(DET_KEYS if detections else ()), "episode", "t0")
         self.rows: dict[str, list] = {k: [] for k in keys}
         self._pending: dict | None = None
 
@@ -174,8 +163,6 @@ class Labeller:
         }
         if self.detections:  # completed at the next step, after the policy's plan at t0
             self._pending = row
-        elif self.privileged:
-            self._append(row | actor_rows(n, DET_KEYS))
         else:
             self._append(row)
 
@@ -188,17 +175,15 @@ def _episode(
     ckpt: str, world_cfg, seed: int, replan_hz: float, dart: tuple[float, ...] | None
 ) -> tuple[dict, dict]:
     """One closed-loop episode of the checkpoint's SDV (``dart`` = (sigma_acc, sigma_steer,
-    tau, speed): of a ``NoisyExpert``) with its labelled windows."""
+    tau, speed): of a ``NoisyExpert`` with the SDV's perception) with its labelled windows."""
     from inmp.closed_loop.episodes import _policy, drive
     from inmp.closed_loop.policies import PolicySpec
 
-    if dart is None:
-        policy = _policy(PolicySpec(kind="network", ckpt=ckpt, replan_hz=replan_hz))
-    else:
-        policy = _noisy_expert(ckpt, dart)
+    policy = _policy(PolicySpec(kind="network", ckpt=ckpt, replan_hz=replan_hz))
+    if dart is not None:
+        policy = NoisyExpert(dart[:2], *dart[2:], perceiver=policy)
     world = World(world_cfg, seed)
-    every = int(round(world.cfg.sim_hz / replan_hz))
-    hook = Labeller(policy.data_cfg, every, detections=dart is None, privileged=dart is not None)
+    hook = Labeller(policy.data_cfg, int(round(world.cfg.sim_hz / replan_hz)), detections=True)
     rec = drive(world, policy, on_step=hook)
     rows = {k: torch.cat(v) for k, v in hook.rows.items() if v}
     return {k: rec[k] for k in ("success", "collision", "timeout", "seed")}, rows
@@ -276,7 +261,7 @@ def main() -> None:
         type=float,
         nargs=4,
         metavar=("SIGMA_ACC", "SIGMA_STEER", "TAU", "SPEED"),
-        help="the expert with AR(1) action noise drives instead of --ckpt's SDV (DART)",
+        help="the expert with AR(1) action noise drives, --ckpt's SDV only perceives (DART)",
     )
     r.add_argument("--out", required=True)
     m = sub.add_parser("merge")

@@ -135,24 +135,29 @@ def test_the_noisy_experts_noise_is_the_stated_ar1_process_seeded_by_the_episode
     assert policy.driver.v0 != again.driver.v0
 
 
-def test_privileged_windows_take_the_gt_actors_as_their_detection_nodes():
-    model = group_config("model", "tiny", {})
-    data = {
-        "window": {"max_agents": 8, "route_points": 20, "route_branches": 3},
-        "grid": {k: v for k, v in model["bev"]["grid"].items() if k != "_target_"},
-        "image_size": model["bev"]["image_size"],
-    }
-    policy = SimpleNamespace(module=SimpleNamespace(net=build_net(model, PLANNER)))
-    w = World(WORLD, 7)
-    expert, hook = ExpertDriver(w), dagger.Labeller(data, every=5, privileged=True)
-    for _ in range(31):
-        hook(w, policy)
-        w.step(*expert.act())
-    rows = {k: torch.cat(v) for k, v in hook.rows.items()}
-    assert rows["t0"].tolist() == [20, 25, 30]
-    for det, gt in zip(dagger.DET_KEYS, dagger.ACTOR_KEYS, strict=True):
-        assert torch.equal(rows[det], rows[gt])
-    assert rows["actor_valid"].any()
+def test_the_perceiver_runs_beside_the_noisy_expert_and_only_its_detections_are_read():
+    class Perceiver:  # records its calls; its action must not reach the world
+        module, data_cfg = "net", {"grid": 1}
+
+        def reset(self, world):
+            self.calls, self.last = 0, {}
+
+        def act(self, world):
+            self.calls += 1
+            self.last = {"out": self.calls}
+            return 99.0, 99.0
+
+    w1, w2 = World(WORLD, 7), World(WORLD, 7)
+    policy = dagger.NoisyExpert((0.0, 0.0), tau=2.0, perceiver=Perceiver())
+    policy.reset(w1)
+    expert = ExpertDriver(w2)
+    for step in range(1, 11):
+        a, b = policy.act(w1), expert.act()
+        assert a == b
+        assert policy.perceiver.calls == step and policy.last == {"out": step}
+        w1.step(*a)
+        w2.step(*b)
+    assert (policy.module, policy.data_cfg) == ("net", {"grid": 1})
 
 
 def test_merge_ignores_follow_route_and_refuses_another_prior(tmp_path):
