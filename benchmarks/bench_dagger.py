@@ -75,7 +75,7 @@ def expert_future(world: World, steps: int) -> tuple[list[dict], list[int]]:
 class NoisyExpert(Policy):
     """DART (Laskey et al., CoRL 2017): the expert drives with AR(1) noise on its actions
     (acceleration [m/s^2], steering [rad]; correlation time ``tau`` [s], drawn from the
-    episode's seed; ``speed``: its desired speed offset by U(-speed, speed) m/s per episode),
+    episode's seed; ``speed`` (lo, hi): its desired speed offset by U(lo, hi) m/s per episode),
     so the SDV visits the states around the expert's path that a learned policy drifts into
     (faster, slower, off centre) without a learned policy in control; the labels are the clean
     expert's futures from those states (``expert_future``). ``perceiver``: a network policy run
@@ -84,8 +84,14 @@ class NoisyExpert(Policy):
 
     name = "dart"
 
-    def __init__(self, sigma: tuple[float, float], tau: float, speed: float = 0.0, perceiver=None):
-        self.sigma, self.tau, self.speed = np.asarray(sigma, float), float(tau), float(speed)
+    def __init__(
+        self,
+        sigma: tuple[float, float],
+        tau: float,
+        speed: tuple[float, float] = (0.0, 0.0),
+        perceiver=None,
+    ):
+        self.sigma, self.tau, self.speed = np.asarray(sigma, float), float(tau), speed
         self.perceiver = perceiver
 
     def __getattr__(self, name: str):  # module, data_cfg, last: the perceiver's
@@ -99,7 +105,7 @@ class NoisyExpert(Policy):
             self.perceiver.reset(world)
         self.driver = ExpertDriver(world)
         self.rng = np.random.default_rng([int(world.seed), 5107])
-        self.driver.v0 += self.rng.uniform(-self.speed, self.speed)
+        self.driver.v0 += self.rng.uniform(*self.speed)
         self.rho = float(np.exp(-world.dt / self.tau))
         self.noise = self.rng.normal(size=2) * self.sigma  # stationary from the first step
 
@@ -175,13 +181,14 @@ def _episode(
     ckpt: str, world_cfg, seed: int, replan_hz: float, dart: tuple[float, ...] | None
 ) -> tuple[dict, dict]:
     """One closed-loop episode of the checkpoint's SDV (``dart`` = (sigma_acc, sigma_steer,
-    tau, speed): of a ``NoisyExpert`` with the SDV's perception) with its labelled windows."""
+    tau, speed_lo, speed_hi): of a ``NoisyExpert`` with the SDV's perception) with its labelled
+    windows."""
     from inmp.closed_loop.episodes import _policy, drive
     from inmp.closed_loop.policies import PolicySpec
 
     policy = _policy(PolicySpec(kind="network", ckpt=ckpt, replan_hz=replan_hz))
     if dart is not None:
-        policy = NoisyExpert(dart[:2], *dart[2:], perceiver=policy)
+        policy = NoisyExpert(dart[:2], dart[2], dart[3:], perceiver=policy)
     world = World(world_cfg, seed)
     hook = Labeller(policy.data_cfg, int(round(world.cfg.sim_hz / replan_hz)), detections=True)
     rec = drive(world, policy, on_step=hook)
@@ -259,9 +266,10 @@ def main() -> None:
     r.add_argument(
         "--dart",
         type=float,
-        nargs=4,
-        metavar=("SIGMA_ACC", "SIGMA_STEER", "TAU", "SPEED"),
-        help="the expert with AR(1) action noise drives, --ckpt's SDV only perceives (DART)",
+        nargs=5,
+        metavar=("SIGMA_ACC", "SIGMA_STEER", "TAU", "SPEED_LO", "SPEED_HI"),
+        help="the expert with AR(1) action noise and its desired speed offset by U(lo, hi) "
+        "drives, --ckpt's SDV only perceives (DART)",
     )
     r.add_argument("--out", required=True)
     m = sub.add_parser("merge")

@@ -111,10 +111,10 @@ def test_the_noisy_experts_noise_is_the_stated_ar1_process_seeded_by_the_episode
     expert's own action; the same episode seed draws the same noise and speed offset."""
     sigma, tau = np.array([1.5, 0.02]), 2.0
     w = World(WORLD, 7)
-    policy = dagger.NoisyExpert(tuple(sigma), tau=tau, speed=4.0)
+    policy = dagger.NoisyExpert(tuple(sigma), tau=tau, speed=(1.0, 4.0))
     policy.reset(w)
     v0 = ExpertDriver(w).v0
-    assert 0.0 < abs(policy.driver.v0 - v0) <= 4.0
+    assert 1.0 <= policy.driver.v0 - v0 <= 4.0
     clean = policy.driver.act()  # the world does not move: the expert's action is fixed
     noise = []
     for _ in range(20000):
@@ -125,7 +125,7 @@ def test_the_noisy_experts_noise_is_the_stated_ar1_process_seeded_by_the_episode
     assert np.allclose(x.std(0), sigma, rtol=0.1)
     lag1 = [np.corrcoef(x[1:, i], x[:-1, i])[0, 1] for i in range(2)]
     assert np.allclose(lag1, np.exp(-w.dt / tau), atol=0.02)
-    again = dagger.NoisyExpert(tuple(sigma), tau=tau, speed=4.0)
+    again = dagger.NoisyExpert(tuple(sigma), tau=tau, speed=(1.0, 4.0))
     again.reset(World(WORLD, 7))
     assert again.driver.v0 == policy.driver.v0
     first = [again.act(w) for _ in range(3)]
