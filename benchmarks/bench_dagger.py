@@ -23,6 +23,11 @@ candidates along its route"). The rollout also keeps, per window, the actor node
 planned against (``det_*``: its detections). ``merge`` ignores ``follow_route`` in the parts'
 sampler configs (the fit chooses it); any other difference of the SDV's prior is refused.
 
+``--dart SIGMA_ACC SIGMA_STEER TAU LO HI`` collects DART windows instead (``NoisyExpert``: the
+expert in control with noisy actions and a desired speed offset by U(LO, HI), the checkpoint's
+SDV beside it for its detections only; measured: they do not replace the learner's windows,
+docs/results.md, "DART windows").
+
 ``--vehicles`` cycles the traffic density over the episodes (default 28 32: the closed loop's
 default and its dense setting). The seeds must be held out of the checkpoint's data splits and
 of every evaluation seed set (checked against the splits; the evaluation sets are yours).
