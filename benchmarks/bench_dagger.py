@@ -77,13 +77,19 @@ def expert_future(world: World, steps: int) -> tuple[list[dict], list[int]]:
     return frames, cmds
 
 
+# the expert's gap acceptance (``ExpertDriver``), which ``NoisyExpert``'s ``gaps`` scales
+GAP_KEYS = ("min_gap", "front_headway", "rear_headway", "coop_rear_headway", "ttc_min")
+
+
 class NoisyExpert(Policy):
     """DART (Laskey et al., CoRL 2017): the expert drives with AR(1) noise on its actions
     (acceleration [m/s^2], steering [rad]; correlation time ``tau`` [s], drawn from the
     episode's seed; ``speed`` (lo, hi): its desired speed offset by U(lo, hi) m/s per episode),
     so the SDV visits the states around the expert's path that a learned policy drifts into
     (faster, slower, off centre) without a learned policy in control; the labels are the clean
-    expert's futures from those states (``expert_future``). ``perceiver``: a network policy run
+    expert's futures from those states (``expert_future``). ``gaps`` (lo, hi): the gap
+    acceptance's minimum gap, headways and time-to-collision scaled by U(lo, hi) per episode (a
+    DART of the merge decision: the careless merger is 0). ``perceiver``: a network policy run
     beside it at every step, its plan discarded, for the detections (``last``) and ``module``
     the ``Labeller`` reads."""
 
@@ -95,8 +101,10 @@ class NoisyExpert(Policy):
         tau: float,
         speed: tuple[float, float] = (0.0, 0.0),
         perceiver=None,
+        gaps: tuple[float, float] = (1.0, 1.0),
     ):
         self.sigma, self.tau, self.speed = np.asarray(sigma, float), float(tau), speed
+        self.gaps = gaps
         self.perceiver = perceiver
 
     def __getattr__(self, name: str):  # module, data_cfg, last: the perceiver's
@@ -111,6 +119,10 @@ class NoisyExpert(Policy):
         self.driver = ExpertDriver(world)
         self.rng = np.random.default_rng([int(world.seed), 5107])
         self.driver.v0 += self.rng.uniform(*self.speed)
+        # a stream of its own: the action noise of a seed does not depend on ``gaps``
+        f = np.random.default_rng([int(world.seed), 5108]).uniform(*self.gaps)
+        for k in GAP_KEYS:
+            setattr(self.driver, k, f * getattr(self.driver, k))
         self.rho = float(np.exp(-world.dt / self.tau))
         self.noise = self.rng.normal(size=2) * self.sigma  # stationary from the first step
 
@@ -183,17 +195,22 @@ class Labeller:
 
 
 def _episode(
-    ckpt: str, world_cfg, seed: int, replan_hz: float, dart: tuple[float, ...] | None
+    ckpt: str,
+    world_cfg,
+    seed: int,
+    replan_hz: float,
+    dart: tuple[float, ...] | None,
+    gaps: tuple[float, float] = (1.0, 1.0),
 ) -> tuple[dict, dict]:
     """One closed-loop episode of the checkpoint's SDV (``dart`` = (sigma_acc, sigma_steer,
-    tau, speed_lo, speed_hi): of a ``NoisyExpert`` with the SDV's perception) with its labelled
-    windows."""
+    tau, speed_lo, speed_hi): of a ``NoisyExpert`` with the SDV's perception, its gap
+    acceptance scaled by U(``gaps``)) with its labelled windows."""
     from inmp.closed_loop.episodes import _policy, drive
     from inmp.closed_loop.policies import PolicySpec
 
     policy = _policy(PolicySpec(kind="network", ckpt=ckpt, replan_hz=replan_hz))
     if dart is not None:
-        policy = NoisyExpert(dart[:2], dart[2], dart[3:], perceiver=policy)
+        policy = NoisyExpert(dart[:2], dart[2], dart[3:], perceiver=policy, gaps=gaps)
     world = World(world_cfg, seed)
     hook = Labeller(policy.data_cfg, int(round(world.cfg.sim_hz / replan_hz)), detections=True)
     rec = drive(world, policy, on_step=hook)
@@ -223,7 +240,8 @@ def rollout(args: argparse.Namespace) -> None:
     worlds, seeds = world_configs(cl, cfg), episode_seeds(cl, cfg)
     dart = tuple(args.dart) if args.dart else None
     jobs = [
-        (args.ckpt, worlds[i % len(worlds)], s, args.replan_hz, dart) for i, s in enumerate(seeds)
+        (args.ckpt, worlds[i % len(worlds)], s, args.replan_hz, dart, tuple(args.dart_gaps))
+        for i, s in enumerate(seeds)
     ]
     ctx = get_context("spawn")
     with ProcessPoolExecutor(args.workers, mp_context=ctx, initializer=_init_worker) as pool:
@@ -275,6 +293,14 @@ def main() -> None:
         metavar=("SIGMA_ACC", "SIGMA_STEER", "TAU", "SPEED_LO", "SPEED_HI"),
         help="the expert with AR(1) action noise and its desired speed offset by U(lo, hi) "
         "drives, --ckpt's SDV only perceives (DART)",
+    )
+    r.add_argument(
+        "--dart-gaps",
+        type=float,
+        nargs=2,
+        default=(1.0, 1.0),
+        metavar=("LO", "HI"),
+        help="--dart: the expert's gap acceptance scaled by U(LO, HI) per episode",
     )
     r.add_argument("--out", required=True)
     m = sub.add_parser("merge")

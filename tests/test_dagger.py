@@ -135,6 +135,19 @@ def test_the_noisy_experts_noise_is_the_stated_ar1_process_seeded_by_the_episode
     assert policy.driver.v0 != again.driver.v0
 
 
+def test_the_noisy_experts_gap_acceptance_is_scaled_per_episode():
+    w = World(WORLD, 7)
+    policy = dagger.NoisyExpert((0.0, 0.0), tau=2.0, gaps=(0.2, 0.6))
+    policy.reset(w)
+    expert = ExpertDriver(w)
+    ratios = {k: getattr(policy.driver, k) / getattr(expert, k) for k in dagger.GAP_KEYS}
+    f = ratios["min_gap"]
+    assert 0.2 <= f <= 0.6 and np.allclose(list(ratios.values()), f)
+    assert policy.driver.v0 == expert.v0 and policy.driver.follow_headway == expert.follow_headway
+    policy.reset(World(WORLD, 8))
+    assert policy.driver.min_gap / expert.min_gap != f
+
+
 def test_the_perceiver_runs_beside_the_noisy_expert_and_only_its_detections_are_read():
     class Perceiver:  # records its calls; its action must not reach the world
         module, data_cfg = "net", {"grid": 1}
