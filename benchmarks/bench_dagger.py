@@ -194,6 +194,19 @@ class Labeller:
             self.rows[k].append(v.detach().float() if v.is_floating_point() else v)
 
 
+def label_every(sim_hz: float, replan_hz: float, label_hz: float) -> int:
+    """Sim steps between labelled windows. A window keeps the actor nodes the SDV planned
+    against at its t0, so labels fall on planning steps: label_hz must divide replan_hz."""
+    replan = round(sim_hz / replan_hz)
+    every = round(sim_hz / label_hz)
+    if label_hz > replan_hz or every % replan:
+        raise SystemExit(
+            f"rollout: --label-hz {label_hz} must divide --replan-hz {replan_hz} "
+            f"(labels fall on planning steps), e.g. --label-hz {replan_hz / 2:g}"
+        )
+    return every
+
+
 def _episode(
     ckpt: str,
     world_cfg,
@@ -201,10 +214,12 @@ def _episode(
     replan_hz: float,
     dart: tuple[float, ...] | None,
     gaps: tuple[float, float] = (1.0, 1.0),
+    label_hz: float | None = None,
 ) -> tuple[dict, dict]:
     """One closed-loop episode of the checkpoint's SDV (``dart`` = (sigma_acc, sigma_steer,
     tau, speed_lo, speed_hi): of a ``NoisyExpert`` with the SDV's perception, its gap
-    acceptance scaled by U(``gaps``)) with its labelled windows."""
+    acceptance scaled by U(``gaps``)) with its windows labelled at ``label_hz`` (default:
+    every planning step)."""
     from inmp.closed_loop.episodes import _policy, drive
     from inmp.closed_loop.policies import PolicySpec
 
@@ -212,7 +227,8 @@ def _episode(
     if dart is not None:
         policy = NoisyExpert(dart[:2], dart[2], dart[3:], perceiver=policy, gaps=gaps)
     world = World(world_cfg, seed)
-    hook = Labeller(policy.data_cfg, int(round(world.cfg.sim_hz / replan_hz)), detections=True)
+    every = label_every(world.cfg.sim_hz, replan_hz, label_hz or replan_hz)
+    hook = Labeller(policy.data_cfg, every, detections=True)
     rec = drive(world, policy, on_step=hook)
     rows = {k: torch.cat(v) for k, v in hook.rows.items() if v}
     return {k: rec[k] for k in ("success", "collision", "timeout", "seed")}, rows
@@ -239,8 +255,12 @@ def rollout(args: argparse.Namespace) -> None:
     )
     worlds, seeds = world_configs(cl, cfg), episode_seeds(cl, cfg)
     dart = tuple(args.dart) if args.dart else None
+    if dart is None and tuple(args.dart_gaps) != (1.0, 1.0):
+        raise SystemExit("rollout: --dart-gaps scales the noisy expert's gaps: add --dart")
+    label_every(float(worlds[0].sim_hz), args.replan_hz, args.label_hz or args.replan_hz)
+    gaps = tuple(args.dart_gaps)
     jobs = [
-        (args.ckpt, worlds[i % len(worlds)], s, args.replan_hz, dart, tuple(args.dart_gaps))
+        (args.ckpt, worlds[i % len(worlds)], s, args.replan_hz, dart, gaps, args.label_hz)
         for i, s in enumerate(seeds)
     ]
     ctx = get_context("spawn")
@@ -285,6 +305,12 @@ def main() -> None:
     r.add_argument("--seeds", type=int, nargs=2, metavar=("FIRST", "COUNT"), required=True)
     r.add_argument("--vehicles", type=int, nargs="+", default=[28, 32])
     r.add_argument("--replan-hz", type=float, default=2.0)
+    r.add_argument(
+        "--label-hz",
+        type=float,
+        default=None,
+        help="labelled windows per second (a divisor of --replan-hz; default: every plan)",
+    )
     r.add_argument("--workers", type=int, default=2)
     r.add_argument(
         "--dart",

@@ -243,3 +243,12 @@ def test_an_ensemble_of_fits_is_one_wider_mlp_with_their_mean_energy(tmp_path):
     )
     with pytest.raises(SystemExit, match="different terms"):
         prior_bench.ensemble(SimpleNamespace(parts=[paths[0], str(tmp_path / "o.pt")], out="x"))
+
+
+def test_labels_fall_on_planning_steps_at_a_divisor_of_the_replan_rate():
+    assert dagger.label_every(10, 2.0, 2.0) == 5  # every plan
+    assert dagger.label_every(10, 2.0, 1.0) == 10  # every second plan
+    assert dagger.label_every(10, 2.0, 0.5) == 20
+    for bad in (4.0, 1.5):  # faster than planning; between two plans
+        with pytest.raises(SystemExit, match="--label-hz"):
+            dagger.label_every(10, 2.0, bad)
