@@ -37,45 +37,20 @@ Beyond the paper and not part of the package: a measured prototype.
 from __future__ import annotations
 
 import argparse
-import copy
-from concurrent.futures import ProcessPoolExecutor
-from multiprocessing import get_context
 
 import numpy as np
 import torch
 
-from bench_route_prior import ACTOR_KEYS, DET_KEYS, KEYS, window_rows
+from inmp.closed_loop.dagger import (
+    label_every,
+    labelled_episode,
+    merge_windows,
+    network_episode,
+    rollout_windows,
+)
 from inmp.closed_loop.policies import Policy
-from inmp.core.grid import BevGrid
-from inmp.core.rig import CameraRig
-from inmp.core.sample import collate
-from inmp.data.synthetic import assemble_sample
-from inmp.data.windows import WindowConfig, step_ratio, window_geometry
-from inmp.model.inmp import box_state
-from inmp.world.expert import ON_LANE, ExpertDriver
-from inmp.world.hdmap import render_hdmap
-from inmp.world.rollout import to_episode
+from inmp.world.expert import ExpertDriver
 from inmp.world.sim import World
-
-
-def expert_future(world: World, steps: int) -> tuple[list[dict], list[int]]:
-    """The agents' frames and commands of the next ``steps`` sim steps with the expert
-    driving a copy of ``world`` (the world itself is untouched). The expert starts on the lane
-    of its plan the SDV occupies: the main lane once the SDV is within ON_LANE of it."""
-    w = copy.deepcopy(world)
-    expert = ExpertDriver(w)
-    ego = w.ego_state()[None, :2]
-    for k in range(len(expert.plan) - 1, 0, -1):
-        if abs(float(expert.plan[k].project(ego)[1][0])) < ON_LANE / 2:
-            expert.k = k
-            break
-    frames, cmds = [], []
-    for _ in range(steps):
-        w.step(*expert.act())
-        frames.append(w.agents())
-        cmds.append(w.command())
-    return frames, cmds
-
 
 # the expert's gap acceptance (``ExpertDriver``), which ``NoisyExpert``'s ``gaps`` scales
 GAP_KEYS = ("min_gap", "front_headway", "rear_headway", "coop_rear_headway", "ttc_min")
@@ -135,109 +110,28 @@ class NoisyExpert(Policy):
         return acc + float(self.noise[0]), steer + float(self.noise[1])
 
 
-class Labeller:
-    """``drive``'s on_step hook: records every frame and, at planning steps with a full past,
-    one labelled window of the SDV's node and cheap inputs (``bench_route_prior.collect``'s
-    keys) from the network policy's own ``gt_nodes``."""
-
-    def __init__(self, data_cfg: dict, every: int, detections: bool = False):
-        self.window = WindowConfig(**(data_cfg.get("window") or {}))
-        self.grid = BevGrid(**data_cfg["grid"])
-        h, w = (int(s) for s in data_cfg["image_size"])
-        self.rig = CameraRig.nuscenes_like(h, w)
-        self.every, self.detections = every, detections
-        self.frames: list[dict] = []
-        self.cmds: list[int] = []
-        keys = (*KEYS, *ACTOR_KEYS, *(DET_KEYS if detections else ()), "episode", "t0")
-        self.rows: dict[str, list] = {k: [] for k in keys}
-        self._pending: dict | None = None
-
-    def __call__(self, world: World, policy) -> None:
-        if self._pending is not None:  # the policy has planned at its t0 since: its actors
-            out = policy.last["out"]
-            row, self._pending = self._pending, None
-            planned = (box_state(out["actor_boxes"])[None], out["actor_valid"][None])
-            row |= dict(zip(DET_KEYS, (*planned, out["actor_cls"][None]), strict=True))
-            self._append(row)
-        self.frames.append(world.agents())
-        self.cmds.append(world.command())
-        cfg, t0 = self.window, len(self.frames) - 1
-        r = step_ratio(world.dt, cfg.frame_dt)
-        span = (cfg.past - 1) * r
-        if t0 < span or t0 % self.every or world.status()["done"]:
-            return
-        fut, fut_cmds = expert_future(world, cfg.future * r)
-        frames = self.frames[t0 - span :] + fut
-        cmds = self.cmds[t0 - span :] + fut_cmds
-        geom = window_geometry(to_episode(world, frames, cmds), span, cfg, self.grid)
-        # the cheap terms read no sensor: blank cameras keep the Sample's contract
-        c, (h, w) = self.rig.num_cameras, (self.rig.height, self.rig.width)
-        images = np.zeros((cfg.past, c, h, w, 3), np.uint8)
-        hd_map = render_hdmap(world.road, self.frames[t0]["states"][0], self.grid)
-        s = assemble_sample(
-            geom, images, hd_map, self.rig.intrinsics, self.rig.cam_to_ego, None, {}
-        )
-        batch = collate([s])
-        n = policy.module.net.gt_nodes(batch)
-        row = {
-            **window_rows(n, batch),
-            "episode": torch.tensor([world.seed]),
-            "t0": torch.tensor([t0]),
-        }
-        if self.detections:  # completed at the next step, after the policy's plan at t0
-            self._pending = row
-        else:
-            self._append(row)
-
-    def _append(self, row: dict) -> None:
-        for k, v in row.items():
-            self.rows[k].append(v.detach().float() if v.is_floating_point() else v)
-
-
-def label_every(sim_hz: float, replan_hz: float, label_hz: float) -> int:
-    """Sim steps between labelled windows. A window keeps the actor nodes the SDV planned
-    against at its t0, so labels fall on planning steps: label_hz must divide replan_hz."""
-    replan = round(sim_hz / replan_hz)
-    every = round(sim_hz / label_hz)
-    if label_hz > replan_hz or every % replan:
-        raise SystemExit(
-            f"rollout: --label-hz {label_hz} must divide --replan-hz {replan_hz} "
-            f"(labels fall on planning steps), e.g. --label-hz {replan_hz / 2:g}"
-        )
-    return every
-
-
-def _episode(
+def _dart_episode(
     ckpt: str,
     world_cfg,
     seed: int,
     replan_hz: float,
-    dart: tuple[float, ...] | None,
+    label_hz: float,
+    dart: tuple[float, ...],
     gaps: tuple[float, float] = (1.0, 1.0),
-    label_hz: float | None = None,
 ) -> tuple[dict, dict]:
-    """One closed-loop episode of the checkpoint's SDV (``dart`` = (sigma_acc, sigma_steer,
-    tau, speed_lo, speed_hi): of a ``NoisyExpert`` with the SDV's perception, its gap
-    acceptance scaled by U(``gaps``)) with its windows labelled at ``label_hz`` (default:
-    every planning step)."""
-    from inmp.closed_loop.episodes import _policy, drive
+    """One episode of a ``NoisyExpert`` (``dart`` = (sigma_acc, sigma_steer, tau, speed_lo,
+    speed_hi), its gap acceptance scaled by U(``gaps``)) with the checkpoint's SDV perceiving."""
+    from inmp.closed_loop.episodes import _policy
     from inmp.closed_loop.policies import PolicySpec
 
-    policy = _policy(PolicySpec(kind="network", ckpt=ckpt, replan_hz=replan_hz))
-    if dart is not None:
-        policy = NoisyExpert(dart[:2], dart[2], dart[3:], perceiver=policy, gaps=gaps)
-    world = World(world_cfg, seed)
-    every = label_every(world.cfg.sim_hz, replan_hz, label_hz or replan_hz)
-    hook = Labeller(policy.data_cfg, every, detections=True)
-    rec = drive(world, policy, on_step=hook)
-    rows = {k: torch.cat(v) for k, v in hook.rows.items() if v}
-    return {k: rec[k] for k in ("success", "collision", "timeout", "seed")}, rows
+    net = _policy(PolicySpec(kind="network", ckpt=ckpt, replan_hz=replan_hz))
+    policy = NoisyExpert(dart[:2], dart[2], dart[3:], perceiver=net, gaps=gaps)
+    return labelled_episode(policy, world_cfg, seed, replan_hz, label_hz)
 
 
 def rollout(args: argparse.Namespace) -> None:
     from omegaconf import OmegaConf
 
-    from inmp.closed_loop.episodes import _init_worker
     from inmp.jobs.checkpoint import load_module
     from inmp.jobs.eval_config import episode_seeds, world_configs
 
@@ -254,21 +148,22 @@ def rollout(args: argparse.Namespace) -> None:
         }
     )
     worlds, seeds = world_configs(cl, cfg), episode_seeds(cl, cfg)
-    dart = tuple(args.dart) if args.dart else None
-    if dart is None and tuple(args.dart_gaps) != (1.0, 1.0):
+    if not args.dart and tuple(args.dart_gaps) != (1.0, 1.0):
         raise SystemExit("rollout: --dart-gaps scales the noisy expert's gaps: add --dart")
-    label_every(float(worlds[0].sim_hz), args.replan_hz, args.label_hz or args.replan_hz)
-    gaps = tuple(args.dart_gaps)
-    jobs = [
-        (args.ckpt, worlds[i % len(worlds)], s, args.replan_hz, dart, gaps, args.label_hz)
+    label_hz = args.label_hz or args.replan_hz
+    try:
+        label_every(float(worlds[0].sim_hz), args.replan_hz, label_hz)
+    except ValueError as err:
+        raise SystemExit(f"rollout: --label-hz / --replan-hz: {err}") from None
+    base = [
+        (args.ckpt, worlds[i % len(worlds)], s, args.replan_hz, label_hz)
         for i, s in enumerate(seeds)
     ]
-    ctx = get_context("spawn")
-    with ProcessPoolExecutor(args.workers, mp_context=ctx, initializer=_init_worker) as pool:
-        results = list(pool.map(_episode, *zip(*jobs)))
-    recs = [r for r, _ in results]
-    parts = [rows for _, rows in results if rows]
-    d = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+    if args.dart:
+        dart, gaps = tuple(args.dart), tuple(args.dart_gaps)
+        recs, d = rollout_windows([(*j, dart, gaps) for j in base], args.workers, _dart_episode)
+    else:
+        recs, d = rollout_windows(base, args.workers, network_episode)
     model = cfg["model"]
     d["meta"] = {"sampler": model["sampler"], "num_past": model["bev"]["num_past"]}
     torch.save(d, args.out)
@@ -278,21 +173,13 @@ def rollout(args: argparse.Namespace) -> None:
     print(f"{len(d['state'])} labelled windows -> {args.out}")
 
 
-def _sdv_prior(meta: dict) -> dict:
-    """The SDV's sampler overrides of a windows file without ``follow_route``."""
-    return {k: v for k, v in (meta["sampler"].get("ego") or {}).items() if k != "follow_route"}
-
-
 def merge(args: argparse.Namespace) -> None:
     """The windows of several collect / rollout files in one (their samplers must agree)."""
     ds = [torch.load(p, weights_only=False) for p in args.parts]
-    for d in ds:  # a fit's choice (bench_route_prior fit --follow-route), not the windows'
-        d["meta"]["sampler"] = {**d["meta"]["sampler"], "ego": _sdv_prior(d["meta"])}
-    if any(d["meta"] != ds[0]["meta"] for d in ds):
-        raise SystemExit(f"merge: {args.parts} come from different sampler / past configs")
-    keys = [k for k in ds[0] if k != "meta" and all(k in d for d in ds)]
-    out = {k: torch.cat([d[k].to(ds[0][k].dtype) for d in ds]) for k in keys}
-    out["meta"] = ds[0]["meta"]
+    try:
+        out = merge_windows(ds)
+    except ValueError as err:
+        raise SystemExit(f"merge: {args.parts}: {err}") from None
     torch.save(out, args.out)
     print(f"{[len(d['state']) for d in ds]} windows -> {len(out['state'])} in {args.out}")
 

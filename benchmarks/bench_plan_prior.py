@@ -53,6 +53,7 @@ import torch.nn.functional as Fn
 
 sys.path.insert(0, str(Path(__file__).parent))
 import bench_plan_ceiling as ceiling  # noqa: E402
+from inmp.jobs.sdv_prior import split_datamodule  # noqa: E402
 from inmp.lit.baselines import padded_frames  # noqa: E402
 from inmp.model.baselines import extrapolate_padded_past  # noqa: E402
 from inmp.model.planner import PlanOutput, point_predictions  # noqa: E402
@@ -243,20 +244,6 @@ def fit_prior(arm: str, episodes: int, cache: Path, out: Path, steps: int, seed:
     v = ceiling.load({}, ceiling.split_seeds(ceiling.synthetic_config()["splits"], "val"), cache, 1)
     l2 = ceiling.evaluate(net, ceiling.arm_inputs(v["ego"], v["agents"], arm), v["target"])[0]
     print(f"{arm} prior, {episodes} episodes: val plan L2 @4 s {l2.mean():.3f} m -> {out}")
-
-
-def split_datamodule(cfg: dict, split: str, batch_size: int):
-    """A checkpoint's datamodule (its training ``cfg``) set up to serve the ``split`` episodes as
-    its val loader, in order."""
-    from hydra.utils import instantiate
-
-    syn = cfg["data"]["synthetic"]
-    data = {**cfg["data"], "batch_size": batch_size, "num_workers": 2, "persistent_workers": False}
-    data["synthetic"] = {**syn, "splits": {**syn["splits"], "val": syn["splits"][split]}}
-    dm = instantiate(data, _convert_="all")
-    dm.prepare_data()
-    dm.setup("validate")
-    return dm
 
 
 def record_detected(ckpt: str, out: Path, split: str, batch_size: int) -> None:

@@ -31,8 +31,9 @@ ckpt=...`` then evaluates as any other:
     python benchmarks/bench_route_prior.py fit --train tr.pt --val va.pt --history --out em.pt
     python benchmarks/bench_route_prior.py attach --ckpt ... --prior em.pt --out run_em.ckpt
 
-Beyond the paper and not part of the package: a measured prototype (docs/results.md, "E_m, the
-route ahead"; every variant bought plan L2 and lost the closed loop at 32 cars).
+The fit, the windows and the attach are the package's (``inmp.jobs.sdv_fit``, which the
+training job's ``sdv_prior`` stage runs after a student); this is their command line over window
+files (docs/results.md, "E_m, the route ahead" and the sections after it).
 """
 
 from __future__ import annotations
@@ -42,187 +43,43 @@ from pathlib import Path
 
 import torch
 
-from inmp.losses.planning import distance_targets
-from inmp.model.ego_history import EgoHistoryEnergy
-from inmp.model.route_ahead import RouteAheadEnergy
-from inmp.model.sampler import insert_ground_truth
-
-KEYS = ("state", "cls", "gt", "gt_valid", "route", "ego_past", "ego_speed")
-ACTOR_KEYS = ("actor_state", "actor_valid", "actor_cls")  # the GT actors (E_m's ``stream``)
-DET_KEYS = ("det_state", "det_valid", "det_cls")  # the checkpoint's detection nodes
+from inmp.jobs import sdv_fit
+from inmp.jobs.sdv_fit import val_l2  # noqa: F401 (tests/test_route_ahead.py)
 
 
-def actor_rows(n, keys: tuple[str, ...] = ACTOR_KEYS) -> dict:
-    """The actor nodes of Nodes n (state, valid, cls; node 0, the SDV, dropped) under ``keys``."""
-    return dict(zip(keys, (n.state[:, 1:], n.valid[:, 1:], n.cls[:, 1:]), strict=True))
-
-
-def window_rows(n, batch) -> dict:
-    """KEYS and ACTOR_KEYS of a batch and its ``gt_nodes`` n: what ``fit`` reads per window."""
-    return {
-        "state": n.state[:, 0],
-        "cls": n.cls[:, 0],
-        "gt": n.gt[:, 0],
-        "gt_valid": n.gt_valid[:, 0],
-        **actor_rows(n),
-        "route": batch.route,
-        "ego_past": batch.ego_past,
-        "ego_speed": batch.ego_speed,
-    }
-
-
-@torch.no_grad()
 def collect(ckpt: str, split: str, out: Path, batch_size: int, detections: bool) -> None:
     """The SDV's node and cheap inputs of every window of ``split`` (a checkpoint's data);
     ``detections``: also the actor nodes of the checkpoint's own detections (a full forward)."""
-    from bench_plan_prior import split_datamodule
     from inmp.jobs.checkpoint import load_module
+    from inmp.jobs.sdv_prior import split_datamodule
 
     module, cfg = load_module(ckpt)
-    net = module.net.eval()
-    dm = split_datamodule(cfg, split, batch_size)
-    keys = (*KEYS, *ACTOR_KEYS, *(DET_KEYS if detections else ()), "episode")
-    rows: dict[str, list] = {k: [] for k in keys}
-    for batch in dm.val_dataloader():
-        row = window_rows(net.gt_nodes(batch), batch)
-        if detections:
-            F_b = net.encode(batch)
-            dets = net.detect(*net.heads(F_b, batch.ego_speed), batch.ego_speed)
-            row |= actor_rows(net.detection_nodes(batch, dets), DET_KEYS)
-        for k, v in row.items():
-            rows[k].append(v)
-        rows["episode"].append(torch.tensor([int(m["episode"]) for m in batch.meta]))
-    d = {k: torch.cat(v) for k, v in rows.items()}
-    model = cfg["model"]
-    d["meta"] = {"sampler": model["sampler"], "num_past": model["bev"]["num_past"]}
+    d = sdv_fit.collect(module, split_datamodule(cfg, split, batch_size), detections)
+    d["meta"] = sdv_fit.windows_meta(cfg)
     torch.save(d, out)
     print(f"{len(d['state'])} windows of {len(d['episode'].unique())} episodes -> {out}")
 
 
-def with_follow_route(sampler: dict, follow: bool) -> dict:
-    """A sampler config whose SDV prior follows its route or not (a config without an SDV prior
-    of its own gets one only to follow the route)."""
-    if not (follow or sampler.get("ego")):
-        return sampler
-    return {**sampler, "ego": {**(sampler.get("ego") or {}), "follow_route": bool(follow)}}
-
-
-def _sampler(meta: dict):
-    from hydra.utils import instantiate
-
-    return instantiate(meta["sampler"], _convert_="all")
-
-
-def _inputs(
-    terms: dict, cand: torch.Tensor, d: dict, idx: torch.Tensor, actor_keys: tuple[str, ...]
-) -> dict:
-    """Each fitted term's MLP input over SDV candidates cand [b, K, F, 3] of windows idx; E_m's
-    stream / gaps read the actor nodes of ``actor_keys`` (ACTOR_KEYS or DET_KEYS)."""
-    em = terms["E_m"]
-    actors = tuple(d[k][idx] for k in actor_keys) if em.stream or em.gaps else None
-    x = {"E_m": terms["E_m"].inputs(cand, d["route"][idx], d["ego_speed"][idx], actors)}
-    if "E_h" in terms:
-        x["E_h"] = terms["E_h"].inputs(cand, d["ego_past"][idx], d["ego_speed"][idx])
-    return x
-
-
-def _energy(terms: dict, x: dict, rows: torch.Tensor | slice = slice(None)) -> torch.Tensor:
-    """sum of the fitted terms' energies [b, K] on cached inputs x (rows of them)."""
-    return sum(terms[k].mlp(v[rows])[..., 0] for k, v in x.items())
-
-
-def _candidates(sampler, d: dict, idx: torch.Tensor, gen: torch.Generator, training: bool):
-    route = d["route"][idx, 0]  # the SDV's reference lane (model.sampler.ego.follow_route)
-    cand = sampler.sample(d["state"][idx, None], gen, d["cls"][idx, None], training, route)
-    return cand.to(d["state"].dtype)
-
-
-@torch.no_grad()
-def cache(
-    terms: dict,
-    sampler,
-    d: dict,
-    draws: int,
-    training: bool,
-    seed: int,
-    T: float = 0.5,
-    actor_keys: tuple[str, ...] = ACTOR_KEYS,
-) -> dict:
-    """The terms' inputs over ``draws`` candidate sets of every window with a GT future, the
-    targets (training: the GT inserted, L_P's distance-aware q at temperature T, m) and each
-    candidate's L2 @4 s.
-    The candidates change every draw as they do every training step, but the features are
-    computed once: the MLPs then train on them for many passes at no sampling cost."""
-    gen = torch.Generator().manual_seed(seed)
-    ok = torch.nonzero(d["gt_valid"]).flatten()
-    parts: dict[str, list] = {}
-    for _ in range(draws):
-        for idx in ok.split(256):
-            cand = _candidates(sampler, d, idx, gen, training)
-            gt, gv = d["gt"][idx, None], d["gt_valid"][idx, None]
-            if training:
-                cand, _ = insert_ground_truth(cand, gt, gv)
-            row = _inputs(terms, cand[:, 0], d, idx, actor_keys)
-            row["q"] = distance_targets(cand, gt, gv, T)[0][:, 0]
-            row["fde"] = (cand[:, 0, :, -1, :2] - gt[:, :, -1, :2]).norm(dim=-1)
-            for k, v in row.items():
-                parts.setdefault(k, []).append(v)
-    return {k: torch.cat(v) for k, v in parts.items()}
-
-
-@torch.no_grad()
-def val_l2(terms: dict, x: dict) -> dict[str, float]:
-    """Plan L2 @4 s of the argmin of the terms over cached eval-mode candidates (no GT), with
-    the sampler's best and a random candidate of the same sets."""
-    fde = x["fde"]
-    feats = {k: v for k, v in x.items() if k.startswith("E_")}
-    pick = _energy(terms, feats).argmin(-1)
-    return {
-        "argmin": float(fde.gather(1, pick[:, None]).mean()),
-        "best": float(fde.min(-1).values.mean()),
-        "random": float(fde[:, 0].mean()),
-    }
-
-
 def fit(args: argparse.Namespace) -> None:
     tr, va = torch.load(args.train, weights_only=False), torch.load(args.val, weights_only=False)
-    meta = tr["meta"]
-    # the SDV's candidates along its route or not, whatever the windows' policy sampled: attach
-    # then gives the checkpoint the same
-    meta["sampler"] = with_follow_route(meta["sampler"], args.follow_route)
-    sampler = _sampler(meta)
-    F, dt = sampler.F, sampler.dt
-    torch.manual_seed(args.seed)
-    terms = {"E_m": RouteAheadEnergy(F, dt, hidden=args.hidden, stream=args.stream, gaps=args.gaps)}
-    if args.history:
-        terms["E_h"] = EgoHistoryEnergy(F, meta["num_past"], dt, hidden=args.hidden, lateral=False)
-    keys = DET_KEYS if args.actors == "det" else ACTOR_KEYS
-    xt = cache(terms, sampler, tr, args.draws, True, args.seed, args.T, keys)
-    xv = cache(terms, sampler, va, 1, False, args.seed + 1, actor_keys=keys)
-    feats = {k: v for k, v in xt.items() if k.startswith("E_")}
-    params = [p for t in terms.values() for p in t.parameters()]
-    opt = torch.optim.AdamW(params, args.lr, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, args.steps)
-    gen = torch.Generator().manual_seed(args.seed)
-    n = len(xt["q"])
-    print(f"fit on {n} candidate sets ({args.draws} per window); at init {val_l2(terms, xv)}")
-    for step in range(args.steps):
-        rows = torch.randint(n, (args.batch,), generator=gen)
-        logp = torch.log_softmax(-_energy(terms, feats, rows), -1)
-        loss = -(xt["q"][rows] * logp).sum(-1).mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
-        if step % 250 == 249 or step == args.steps - 1:
-            m = val_l2(terms, xv)  # printed only: the last step's weights are kept
-            print(f"step {step + 1}: L_P {loss.item():.3f}, val {m}", flush=True)
-    state = {k: t.state_dict() for k, t in terms.items()}
-    hp = {"hidden": args.hidden, "history": bool(args.history)}
-    hp |= {"stream": bool(args.stream), "gaps": bool(args.gaps), "actors": args.actors}
-    hp["follow_route"] = bool(args.follow_route)
-    torch.save({"terms": state, "hp": hp, "val": m}, args.out)
-    print(f"val argmin L2 @4 s {m['argmin']:.3f} m -> {args.out}")
+    fc = sdv_fit.FitConfig(
+        hidden=args.hidden,
+        history=args.history,
+        stream=args.stream,
+        gaps=args.gaps,
+        actors=args.actors,
+        follow_route=args.follow_route,
+        steps=args.steps,
+        batch=args.batch,
+        lr=args.lr,
+        T=args.T,
+        draws=args.draws,
+        seed=args.seed,
+        log_every=250,
+    )
+    prior = sdv_fit.fit(fc, tr, va, log=lambda m: print(m, flush=True))
+    torch.save(prior, args.out)
+    print(f"val argmin L2 @4 s {prior['val']['argmin']:.3f} m -> {args.out}")
 
 
 def ensemble(args: argparse.Namespace) -> None:
@@ -253,20 +110,10 @@ def attach(args: argparse.Namespace) -> None:
     """A copy of ``--ckpt`` whose net has the fitted E_m (and E_h) times ``--scale``."""
     ck = torch.load(args.ckpt, weights_only=False, map_location="cpu")
     prior = torch.load(args.prior, weights_only=False)
-    model = ck["hyper_parameters"]["cfg"]["model"]
-    hidden = prior["hp"]["hidden"]
-    flags = {k: bool(prior["hp"].get(k, False)) for k in ("stream", "gaps")}
-    model["route_ahead"] = {**model.get("route_ahead", {}), "hidden": hidden, **flags}
-    if prior["hp"]["history"]:
-        if model.get("ego_history", {}).get("hidden", 0):
-            raise SystemExit(f"attach: {args.ckpt} already has an E_h of its own")
-        model["ego_history"] = {**model["ego_history"], "hidden": hidden, "lateral": False}
-    # the candidates the terms were fitted on
-    model["sampler"] = with_follow_route(model["sampler"], prior["hp"].get("follow_route", False))
-    last = "mlp.4"  # zero_energy_mlp's output layer: lambda scales the energy
-    for name, sd in prior["terms"].items():
-        for k, v in sd.items():
-            ck["state_dict"][f"net.{name}.{k}"] = v * args.scale if k.startswith(last) else v
+    try:
+        sdv_fit.attach(ck, prior, args.scale)
+    except ValueError as err:
+        raise SystemExit(f"attach: {args.ckpt}: {err}") from None
     torch.save(ck, args.out)
     print(f"{args.ckpt} + {sorted(prior['terms'])} x {args.scale} -> {args.out}")
 

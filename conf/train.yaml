@@ -8,6 +8,7 @@ defaults:
   - optim: adam
   - planner: interactive
   - distill: teacher
+  - sdv_prior: dagger
   - trainer: cpu
   - logger: wandb
   - callbacks: default

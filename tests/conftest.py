@@ -1,5 +1,5 @@
-"""Shared fixtures. Single training runs in the tests skip the main job's final closed-loop
-evaluation."""
+"""Shared fixtures. Single training runs in the tests skip the main job's sdv_prior stage and
+its final closed-loop evaluation."""
 
 import os
 
@@ -8,6 +8,7 @@ import pytest
 from tests.helpers.env import clean_env
 
 os.environ.setdefault("INMP_FINAL_EVAL_EPISODES", "0")
+os.environ.setdefault("INMP_SDV_PRIOR", "false")  # the sdv_prior stage after a single run
 
 
 @pytest.fixture(scope="module")

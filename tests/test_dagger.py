@@ -1,5 +1,6 @@
-"""The DAgger prototype's labeller (benchmarks/bench_dagger.py): the expert's future from a copy
-of a live world, and windows built from it exactly as a stored window is."""
+"""The DAgger labeller (inmp.closed_loop.dagger) and its DART prototype
+(benchmarks/bench_dagger.py): the expert's future from a copy of a live world, and windows
+built from it exactly as a stored window is."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).parents[1] / "benchmarks"))
 import bench_dagger as dagger  # noqa: E402
+from inmp.closed_loop import dagger as labels  # noqa: E402
 from inmp.core.grid import BevGrid  # noqa: E402
 from inmp.data.windows import WindowConfig, window_geometry  # noqa: E402
 from inmp.jobs.config import group_config  # noqa: E402
@@ -31,7 +33,7 @@ def test_expert_future_leaves_the_world_alone_and_is_the_experts_continuation():
     for _ in range(20):
         w.step(*expert.act())
     before = w.agents()["states"].copy()
-    frames, cmds = dagger.expert_future(w, 15)
+    frames, cmds = labels.expert_future(w, 15)
     assert np.array_equal(w.agents()["states"], before) and len(frames) == len(cmds) == 15
     for f in frames:  # the expert on the ramp, not changing lanes: a fresh one drives alike
         w.step(*expert.act())
@@ -50,7 +52,7 @@ def test_labelled_windows_equal_the_stored_windows_of_an_expert_episode():
     }
     policy = SimpleNamespace(module=SimpleNamespace(net=net))
     w = World(WORLD, 7)
-    expert, hook = ExpertDriver(w), dagger.Labeller(data, every=5)
+    expert, hook = ExpertDriver(w), labels.Labeller(data, every=5)
     frames, cmds = [], []
     for _ in range(80):
         frames.append(w.agents())
@@ -81,7 +83,7 @@ def test_detection_nodes_are_those_the_policy_planned_against_at_the_same_t0():
     }
     policy = SimpleNamespace(module=SimpleNamespace(net=build_net(model, PLANNER)), last={})
     w = World(WORLD, 7)
-    expert, hook = ExpertDriver(w), dagger.Labeller(data, every=5, detections=True)
+    expert, hook = ExpertDriver(w), labels.Labeller(data, every=5, detections=True)
     for step in range(32):  # t0 = 30's row completes at the 32nd call
         hook(w, policy)
         box = torch.tensor([[float(step), 1.0, 2.0, 4.0, 0.1, 3.0, 4.0]])  # "planned" at step
@@ -246,9 +248,9 @@ def test_an_ensemble_of_fits_is_one_wider_mlp_with_their_mean_energy(tmp_path):
 
 
 def test_labels_fall_on_planning_steps_at_a_divisor_of_the_replan_rate():
-    assert dagger.label_every(10, 2.0, 2.0) == 5  # every plan
-    assert dagger.label_every(10, 2.0, 1.0) == 10  # every second plan
-    assert dagger.label_every(10, 2.0, 0.5) == 20
+    assert labels.label_every(10, 2.0, 2.0) == 5  # every plan
+    assert labels.label_every(10, 2.0, 1.0) == 10  # every second plan
+    assert labels.label_every(10, 2.0, 0.5) == 20
     for bad in (4.0, 1.5):  # faster than planning; between two plans
-        with pytest.raises(SystemExit, match="--label-hz"):
-            dagger.label_every(10, 2.0, bad)
+        with pytest.raises(ValueError, match="label_hz"):
+            labels.label_every(10, 2.0, bad)

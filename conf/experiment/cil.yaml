@@ -5,6 +5,7 @@
 # bev.num_past and sampler.future / dt are read.
 defaults:
   - override /distill: no_teacher
+  - override /sdv_prior: none
 stage: baseline
 # checkpoint selection: baselines have no detection AP; lower planning L2 is better
 monitor: val/plan_L2@4.0s

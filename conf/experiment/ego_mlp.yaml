@@ -6,6 +6,7 @@
 # whose 2000 windows leave this MLP under-trained (docs/results.md, "An ego-status floor").
 defaults:
   - override /distill: no_teacher
+  - override /sdv_prior: none
 stage: baseline
 # checkpoint selection: baselines have no detection AP; lower planning L2 is better
 monitor: val/plan_L2@4.0s

@@ -2,6 +2,7 @@
 # INMP-T: the teacher, with the optical-flow branch (paper §3.1), trained with L^T (§3.5).
 defaults:
   - override /distill: no_teacher
+  - override /sdv_prior: none
 stage: teacher
 experiment_name: inmp_t
 model:

@@ -3,6 +3,7 @@
 # T past front frames, an LSTM over time, + speed, command branches regressing F waypoints.
 defaults:
   - override /distill: no_teacher
+  - override /sdv_prior: none
 stage: baseline
 # checkpoint selection: baselines have no detection AP; lower planning L2 is better
 monitor: val/plan_L2@4.0s

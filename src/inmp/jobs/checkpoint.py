@@ -69,12 +69,16 @@ def run_dir_of(ckpt: Path) -> Path:
 
 
 def last_or_best(ckpt_dir: Path) -> Path:
-    """``last.ckpt`` in ``ckpt_dir`` (the run's final weights, which its final evaluation and
-    targets report on), else the newest ``best-*.ckpt``; CheckpointError if neither exists
+    """``sdv_prior.ckpt`` in ``ckpt_dir`` where it is newer than ``last.ckpt`` (the student with
+    the SDV energies its ``sdv_prior`` stage fitted: the job's final model), else ``last.ckpt``
+    (the run's final weights, which its final evaluation and targets report on), else the
+    newest ``best-*.ckpt``; CheckpointError if none exists
     (never ``crash.ckpt``). Not best-by-monitor first: the main job validates twice, on 48
     windows, and its monitor (the plan L2) picked a half-trained step-250 checkpoint whose AP
     was half the final one's (docs/results.md)."""
-    last = ckpt_dir / "last.ckpt"
+    last, prior = ckpt_dir / "last.ckpt", ckpt_dir / "sdv_prior.ckpt"
+    if prior.is_file() and (not last.is_file() or prior.stat().st_mtime >= last.stat().st_mtime):
+        return prior
     if last.is_file():
         return last
     best = sorted(ckpt_dir.glob("best-*.ckpt"), key=lambda p: p.stat().st_mtime)

@@ -113,6 +113,9 @@ def check_config(cfg: DictConfig) -> None:
     if distills(cfg) and not cfg.data.get("flow", False):
         raise ConfigError("distillation runs the teacher, which needs flow: set data.flow=true")
     _check_baseline_inputs(cfg)
+    from inmp.jobs.sdv_prior import check_sdv_prior
+
+    check_sdv_prior(cfg, ConfigError)
 
 
 def _check_baseline_inputs(cfg: DictConfig) -> None:

@@ -56,13 +56,17 @@ def run_from_hydra(cfg: DictConfig) -> float | None:
     # paths.output_dir, and its checkpoint / logger dirs must follow.
     metrics = run_job(cfg)
     if not multirun and metrics:
-        final_report(cfg, Path(hc.runtime.output_dir), metrics)
+        from inmp.jobs.sdv_prior import run_sdv_prior
+
+        out = Path(hc.runtime.output_dir)
+        final_report(cfg, out, metrics, run_sdv_prior(cfg, out))
     value = metrics.get(str(cfg.monitor)) if metrics else None
     return float(value) if value is not None else None
 
 
-def final_report(cfg: DictConfig, out: Path, metrics: dict) -> None:
-    """A single run (e.g. the main job) ends with an evaluation of its checkpoint (``final_eval``;
+def final_report(cfg: DictConfig, out: Path, metrics: dict, ckpt: Path | None = None) -> None:
+    """A single run (e.g. the main job) ends with an evaluation of its checkpoint (``ckpt``: the
+    ``sdv_prior`` stage's, else ``last.ckpt``; ``final_eval``;
     ``inmp.evaluate`` writes ``eval.json``): open loop on the whole val split (an INMP network;
     training's validation sees only ``trainer.limit_val_batches`` batches of it) and closed
     loop on held-out seeds, then the targets
@@ -80,7 +84,7 @@ def final_report(cfg: DictConfig, out: Path, metrics: dict) -> None:
             sys.executable,
             "-m",
             "inmp.evaluate",
-            f"ckpt={out / 'checkpoints' / 'last.ckpt'}",
+            f"ckpt={ckpt or out / 'checkpoints' / 'last.ckpt'}",
             "eval=closed_loop" if cfg.stage == "baseline" else "eval=all",
             f"closed_loop.episodes={episodes}",
             f"closed_loop.seed_start={int(fe.seed_start)}",
