@@ -44,6 +44,7 @@ from pathlib import Path
 import torch
 
 from inmp.jobs import sdv_fit
+from inmp.jobs.sdv_config import FitConfig
 from inmp.jobs.sdv_fit import val_l2  # noqa: F401 (tests/test_route_ahead.py)
 
 
@@ -62,7 +63,7 @@ def collect(ckpt: str, split: str, out: Path, batch_size: int, detections: bool)
 
 def fit(args: argparse.Namespace) -> None:
     tr, va = torch.load(args.train, weights_only=False), torch.load(args.val, weights_only=False)
-    fc = sdv_fit.FitConfig(
+    fc = FitConfig(
         hidden=args.hidden,
         history=args.history,
         stream=args.stream,

@@ -20,6 +20,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from inmp.jobs.legacy import upgrade
 from inmp.jobs.schema import SCHEMAS, typed
+from inmp.jobs.sdv_config import check_sdv_prior
 from inmp.lit import STAGES
 from inmp.lit.optim import OptimConfig
 from inmp.losses.config import LossConfig
@@ -113,8 +114,6 @@ def check_config(cfg: DictConfig) -> None:
     if distills(cfg) and not cfg.data.get("flow", False):
         raise ConfigError("distillation runs the teacher, which needs flow: set data.flow=true")
     _check_baseline_inputs(cfg)
-    from inmp.jobs.sdv_prior import check_sdv_prior
-
     check_sdv_prior(cfg, ConfigError)
 
 

@@ -20,42 +20,16 @@ Beyond the paper (which trains every energy jointly on its logged windows).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 
 from inmp.closed_loop.dagger import ACTOR_KEYS, DET_KEYS, KEYS, actor_rows, window_rows
+from inmp.jobs.sdv_config import FitConfig
 from inmp.losses.planning import distance_targets
 from inmp.model.ego_history import EgoHistoryEnergy
 from inmp.model.route_ahead import RouteAheadEnergy
 from inmp.model.sampler import insert_ground_truth
 
 LAST = "mlp.4"  # zero_energy_mlp's output layer: lambda scales the energy
-
-
-@dataclass(frozen=True)
-class FitConfig:
-    """What is fitted and how (``conf/sdv_prior``'s ``fit``)."""
-
-    hidden: int = 128
-    history: bool = True  # also E_h on the speed history
-    stream: bool = True  # E_m reads the main lane's traffic
-    gaps: bool = True  # E_m reads each candidate's gap
-    actors: str = "det"  # the actor nodes E_m reads: "det" (the SDV's detections) | "gt"
-    follow_route: bool = True  # the SDV's candidates along its route (model.sampler.ego)
-    steps: int = 6000
-    batch: int = 256
-    lr: float = 1e-3
-    T: float = 0.5  # loss.p_temperature (m)
-    draws: int = 8  # candidate sets per train window
-    seed: int = 0
-    log_every: int = 1000
-
-    def __post_init__(self):
-        if self.actors not in ("det", "gt"):
-            raise ValueError(f"fit.actors={self.actors!r}: use 'det' or 'gt'")
-        if self.hidden <= 0 or self.steps <= 0 or self.batch <= 0 or self.draws <= 0:
-            raise ValueError("fit.hidden / steps / batch / draws must be positive")
 
 
 @torch.no_grad()

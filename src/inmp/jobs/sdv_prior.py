@@ -24,6 +24,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from inmp.jobs import sdv_fit
+from inmp.jobs.sdv_config import FitConfig, check_sdv_prior, embedded
 
 FILE = "sdv_prior.ckpt"
 RECORD = "sdv_prior.json"
@@ -42,35 +43,6 @@ def split_datamodule(cfg: dict, split: str, batch_size: int, num_workers: int = 
     dm.prepare_data()
     dm.setup("validate")
     return dm
-
-
-def check_sdv_prior(cfg: DictConfig, error: type[Exception]) -> None:
-    """What an enabled stage cannot do, before any training starts."""
-    sp = cfg.get("sdv_prior") or {}
-    if not sp.get("enabled") or not embedded(cfg):
-        return
-    if cfg.stage != "student":
-        raise error(
-            f"sdv_prior=dagger fits the SDV's energies of an INMP student, but experiment="
-            f"{cfg.experiment_name} trains a {cfg.stage}: set sdv_prior=none"
-        )
-    fe = cfg.get("final_eval") or {}
-    first, n = int(sp.rollout.seed_start), int(sp.rollout.episodes)
-    start, m = int(fe.get("seed_start", 0)), int(fe.get("closed_loop_episodes", 0) or 0)
-    if n < 1 or (m and first < start + m and start < first + n):
-        raise error(
-            f"sdv_prior.rollout seeds {first}..{first + n - 1} must be >= 1 episode and held "
-            f"out of final_eval's {start}..{start + m - 1}: e.g. sdv_prior.rollout.seed_start=54100"
-        )
-    try:
-        sdv_fit.FitConfig(**OmegaConf.to_container(sp.fit, resolve=True))
-    except (TypeError, ValueError) as err:
-        raise error(f"sdv_prior.fit: {err}") from None
-
-
-def embedded(cfg: DictConfig) -> bool:
-    """Whether the run's data is the embedded world, whose closed loop the rollouts drive."""
-    return cfg.data.get("source", "synthetic") == "synthetic"
 
 
 def _rollout_jobs(sp: DictConfig, ckpt: Path, train_cfg: dict) -> list[tuple]:
@@ -144,7 +116,7 @@ def run_sdv_prior(cfg: DictConfig, out: Path) -> Path | None:
     )
 
     t = time.perf_counter()
-    fc = sdv_fit.FitConfig(**OmegaConf.to_container(sp.fit, resolve=True))
+    fc = FitConfig(**OmegaConf.to_container(sp.fit, resolve=True))
     prior = sdv_fit.fit(fc, merge_windows([windows["train"], dag]), windows.get("val"), log=say)
     times["fit"] = time.perf_counter() - t
     rec["fit_val"] = prior["val"]
