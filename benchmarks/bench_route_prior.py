@@ -39,6 +39,7 @@ files (docs/results.md, "E_m, the route ahead" and the sections after it).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 
 import torch
@@ -63,21 +64,8 @@ def collect(ckpt: str, split: str, out: Path, batch_size: int, detections: bool)
 
 def fit(args: argparse.Namespace) -> None:
     tr, va = torch.load(args.train, weights_only=False), torch.load(args.val, weights_only=False)
-    fc = FitConfig(
-        hidden=args.hidden,
-        history=args.history,
-        stream=args.stream,
-        gaps=args.gaps,
-        actors=args.actors,
-        follow_route=args.follow_route,
-        steps=args.steps,
-        batch=args.batch,
-        lr=args.lr,
-        T=args.T,
-        draws=args.draws,
-        seed=args.seed,
-        log_every=250,
-    )
+    names = [f.name for f in dataclasses.fields(FitConfig) if f.name != "log_every"]
+    fc = FitConfig(**{k: getattr(args, k) for k in names}, log_every=250)
     prior = sdv_fit.fit(fc, tr, va, log=lambda m: print(m, flush=True))
     torch.save(prior, args.out)
     print(f"val argmin L2 @4 s {prior['val']['argmin']:.3f} m -> {args.out}")
