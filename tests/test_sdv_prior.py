@@ -16,7 +16,7 @@ from hydra import compose, initialize_config_dir
 
 from inmp.jobs.checkpoint import last_or_best, run_checkpoint
 from inmp.jobs.config import ConfigError, check_config, conf_dir
-from inmp.jobs.sdv_prior import check_sdv_prior, run_sdv_prior
+from inmp.jobs.sdv_prior import check_sdv_prior, run_sdv_prior, stage_config
 
 TINY = ["data=synthetic_tiny", "model=tiny", "logger=csv", "data.batch_size=2"]
 STAGE = [
@@ -99,6 +99,19 @@ def test_the_stage_attaches_energies_fitted_on_train_and_dagger_windows(trained,
     assert run_checkpoint(trained) == dest
     os.utime(trained / "checkpoints" / "last.ckpt")
     assert last_or_best(trained / "checkpoints") == trained / "checkpoints" / "last.ckpt"
+
+
+def test_the_stage_alone_reads_the_runs_config_and_typed_overrides(trained):
+    cfg = stage_config(trained, ["sdv_prior.scale=3", "sdv_prior.fit.steps=7"])
+    assert (
+        cfg.sdv_prior.enabled is True and cfg.sdv_prior.scale == 3 and cfg.sdv_prior.fit.steps == 7
+    )
+    assert cfg.stage == "student" and cfg.data.synthetic.splits.train == [0, 3]
+    for bad in ("scale=3", "sdv_prior.fit.stepz=7", "sdv_prior.scale"):
+        with pytest.raises(SystemExit, match="override"):
+            stage_config(trained, [bad])
+    with pytest.raises(SystemExit, match="no checkpoints/last.ckpt"):
+        stage_config(trained / "nowhere", [])
 
 
 def test_the_stage_refuses_what_it_cannot_do(capsys):

@@ -68,7 +68,22 @@ def _rollout_jobs(sp: DictConfig, ckpt: Path, train_cfg: dict) -> list[tuple]:
 
 def run_sdv_prior(cfg: DictConfig, out: Path) -> Path | None:
     """The stage on run dir ``out`` (its ``checkpoints/last.ckpt``); the attached checkpoint, or
-    None when ``sdv_prior.enabled`` is false. Prints and records each step's time."""
+    None when ``sdv_prior.enabled`` is false. Prints and records each step's time; a failure is
+    recorded in ``sdv_prior.json`` and raised as one error that says how to rerun the stage (the
+    student's checkpoint is untouched)."""
+    try:
+        return _run(cfg, out)
+    except Exception as exc:
+        (out / RECORD).write_text(json.dumps({"status": "failed", "error": repr(exc)}, indent=1))
+        raise RuntimeError(
+            f"sdv_prior failed ({type(exc).__name__}: {exc}); the student's "
+            f"checkpoints/last.ckpt is complete: rerun the stage alone with `python -m "
+            f"inmp.sdv_prior {out}`, or evaluate the student with `python -m inmp.evaluate "
+            f"ckpt={out / 'checkpoints' / 'last.ckpt'}`"
+        ) from exc
+
+
+def _run(cfg: DictConfig, out: Path) -> Path | None:
     from inmp.closed_loop.dagger import merge_windows, rollout_windows
     from inmp.jobs.checkpoint import load_module
 
@@ -130,3 +145,49 @@ def run_sdv_prior(cfg: DictConfig, out: Path) -> Path | None:
     (out / RECORD).write_text(json.dumps(rec, indent=1, default=str))
     say(f"-> {dest} ({', '.join(f'{k} {v:.0f} s' for k, v in times.items())})")
     return dest
+
+
+def stage_config(run_dir: Path, overrides: list[str]) -> DictConfig:
+    """The training config of run dir ``run_dir``'s ``last.ckpt`` with ``conf/sdv_prior/dagger``
+    enabled (its own ``sdv_prior`` where it has one), then ``overrides`` (``key=value``, dotted
+    under ``sdv_prior.``)."""
+    from inmp.jobs.checkpoint import read_checkpoint
+    from inmp.jobs.config import conf_dir
+
+    last = run_dir / "checkpoints" / "last.ckpt"
+    if not last.is_file():
+        raise SystemExit(f"{run_dir} has no checkpoints/last.ckpt: give a finished run dir")
+    cfg = OmegaConf.create(read_checkpoint(last)["hyper_parameters"]["cfg"])
+    group = OmegaConf.load(conf_dir() / "sdv_prior" / "dagger.yaml")
+    own = cfg.get("sdv_prior") if (cfg.get("sdv_prior") or {}).get("rollout") else {}
+    cfg.sdv_prior = OmegaConf.merge(group, own or {}, {"enabled": True})
+    for o in overrides:
+        key, sep, value = o.partition("=")
+        if not sep or not key.startswith("sdv_prior."):
+            raise SystemExit(
+                f"override {o!r}: give sdv_prior.<key>=<value>, e.g. sdv_prior.scale=3"
+            )
+        if OmegaConf.select(cfg, key) is None:
+            raise SystemExit(f"override {o!r}: {key} is not a key of conf/sdv_prior/dagger.yaml")
+        OmegaConf.update(cfg, key, OmegaConf.create(f"v: {value}").v)  # YAML-typed
+    return cfg
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``python -m inmp.sdv_prior RUN_DIR [sdv_prior.key=value ...]``: the stage on a finished
+    run (e.g. one trained with ``sdv_prior=none``, or a sweep's job); then evaluate the run dir
+    with ``inmp.evaluate``, which now stands for the attached checkpoint."""
+    import argparse
+
+    from inmp.jobs.config import ConfigError
+
+    ap = argparse.ArgumentParser(prog="python -m inmp.sdv_prior", description=main.__doc__)
+    ap.add_argument("run_dir", type=Path)
+    ap.add_argument("overrides", nargs="*")
+    args = ap.parse_args(argv)
+    cfg = stage_config(args.run_dir, args.overrides)
+    try:
+        check_sdv_prior(cfg, ConfigError)
+    except ConfigError as err:
+        raise SystemExit(str(err)) from None
+    run_sdv_prior(cfg, args.run_dir)
