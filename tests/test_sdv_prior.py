@@ -114,6 +114,22 @@ def test_the_stage_alone_reads_the_runs_config_and_typed_overrides(trained):
         stage_config(trained / "nowhere", [])
 
 
+def test_a_students_teacher_runs_without_the_stage():
+    """The teacher a student with the stage trains (teacher.ckpt=auto) gets experiment/inmp_t's
+    sdv_prior=none under its group's key, so its own config checks pass."""
+    from omegaconf import open_dict
+
+    from inmp.jobs.teacher import teacher_config
+
+    cfg = compose_train(*TINY, "sdv_prior.enabled=true")
+    with open_dict(cfg):
+        cfg.run_info = {"overrides": []}
+    teacher = teacher_config(cfg)
+    assert teacher.stage == "teacher" and teacher.sdv_prior.enabled is False
+    assert "enabled" not in teacher and cfg.sdv_prior.enabled is True
+    check_config(teacher)
+
+
 def test_the_stage_refuses_what_it_cannot_do(capsys):
     base = ["experiment=inmp_s_nd", *TINY, "sdv_prior=dagger", "sdv_prior.enabled=true"]
     check_config(compose_train(*base))

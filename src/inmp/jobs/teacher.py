@@ -70,6 +70,16 @@ class TeacherError(ValueError):
     """The teacher checkpoint is missing, of the wrong kind or incompatible with the student."""
 
 
+def _group_node(group: str, name: str) -> DictConfig:
+    """conf/<group>/<name>.yaml where Hydra puts it: at the root (``# @package _global_``) or
+    under its group's key."""
+    path = conf_dir() / group / f"{name}.yaml"
+    node = OmegaConf.load(path)
+    if path.read_text().lstrip().startswith("# @package _global_"):
+        return node
+    return OmegaConf.create({group: node})
+
+
 def teacher_config(cfg: DictConfig) -> DictConfig:
     """The INMP-T config matching a student config: the student's, plus experiment/inmp_t."""
     # experiment/inmp_t.yaml as Hydra would apply it on top of this config: its defaults list
@@ -78,9 +88,7 @@ def teacher_config(cfg: DictConfig) -> DictConfig:
     with open_dict(exp):
         defaults = exp.pop("defaults", [])
     groups = [
-        OmegaConf.load(conf_dir() / k.removeprefix("override /") / f"{v}.yaml")
-        for d in defaults
-        for k, v in dict(d).items()
+        _group_node(k.removeprefix("override /"), v) for d in defaults for k, v in dict(d).items()
     ]
     tcfg = OmegaConf.merge(cfg, *groups, exp)
     with open_dict(tcfg):
