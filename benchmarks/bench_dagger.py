@@ -29,9 +29,13 @@ SDV beside it for its detections only; measured: they do not replace the learner
 docs/results.md, "DART windows").
 
 ``--vehicles`` cycles the traffic density over the episodes (default 28 32: the closed loop's
-default and its dense setting). The seeds must be held out of the checkpoint's data splits and
-of every evaluation seed set (checked against the splits; the evaluation sets are yours).
-Beyond the paper and not part of the package: a measured prototype.
+default and its dense setting); ``--label-hz`` labels every n-th plan only (the expert's 4-s
+world copy is the rollout's cost). The seeds must be held out of the checkpoint's data splits
+and of every evaluation seed set (checked against the splits; the evaluation sets are yours).
+The labeller, the rollout and the merge are the package's (``inmp.closed_loop.dagger``), which
+the training job's ``sdv_prior`` stage runs once per main job with the student itself driving
+(docs/results.md, "One DAgger iteration of the student itself"); this is their command line,
+with DART beside them (beyond the paper).
 """
 
 from __future__ import annotations
