@@ -8,7 +8,7 @@ defaults:
   - optim: adam
   - planner: interactive
   - distill: teacher
-  - sdv_prior: dagger
+  - sdv_prior: none   # dagger: the SDV energies fitted after the student (+~11 min; README)
   - trainer: cpu
   - logger: wandb
   - callbacks: default

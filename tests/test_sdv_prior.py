@@ -60,9 +60,10 @@ def trained(env) -> Path:
     return run_dir
 
 
-def test_the_main_job_has_the_stage_and_the_tests_switch_it_off():
+def test_the_stage_is_opt_in_and_the_tests_switch_it_off():
+    assert compose_train().sdv_prior == {"enabled": False}  # the main job: off (its 40 min)
     assert os.environ["INMP_SDV_PRIOR"] == "false"  # tests/conftest.py
-    cfg = compose_train()
+    cfg = compose_train("sdv_prior=dagger")
     assert cfg.sdv_prior.rollout.episodes == 40 and cfg.sdv_prior.enabled is False
     for exp in ("inmp_t", "ego_mlp", "cil", "vtp"):  # not INMP students: none
         assert compose_train(f"experiment={exp}").sdv_prior == {"enabled": False}
@@ -121,7 +122,7 @@ def test_a_students_teacher_runs_without_the_stage():
 
     from inmp.jobs.teacher import teacher_config
 
-    cfg = compose_train(*TINY, "sdv_prior.enabled=true")
+    cfg = compose_train(*TINY, "sdv_prior=dagger", "sdv_prior.enabled=true")
     with open_dict(cfg):
         cfg.run_info = {"overrides": []}
     teacher = teacher_config(cfg)
@@ -138,6 +139,8 @@ def test_the_stage_refuses_what_it_cannot_do(capsys):
     )
     with pytest.raises(ConfigError, match="held out of final_eval's 30000..30039"):
         check_sdv_prior(clash, ConfigError)
+    with pytest.raises(ConfigError, match="choose the stage with sdv_prior=dagger"):
+        check_config(compose_train(*TINY, "sdv_prior.enabled=true"))
     bad = compose_train(*base, "sdv_prior.fit.actors=both")
     with pytest.raises(ConfigError, match="sdv_prior.fit: fit.actors='both'"):
         check_config(bad)

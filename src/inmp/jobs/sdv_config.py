@@ -44,6 +44,11 @@ def check_sdv_prior(cfg: DictConfig, error: type[Exception]) -> None:
     sp = cfg.get("sdv_prior") or {}
     if not sp.get("enabled") or not embedded(cfg):
         return
+    if "rollout" not in sp or "fit" not in sp:
+        raise error(
+            "sdv_prior.enabled=true on a config without the stage's settings: choose the stage "
+            "with sdv_prior=dagger (conf/sdv_prior/dagger.yaml)"
+        )
     if cfg.stage != "student":
         raise error(
             f"sdv_prior=dagger fits the SDV's energies of an INMP student, but experiment="
