@@ -23,10 +23,10 @@ fit:
   gaps: true
   actors: det
   follow_route: true
-  steps: 3000        # 6000: -0.08 m own val L2, +3 min (docs/results.md)
+  steps: 6000        # 3000 x 4 draws (main job AE): plan 3.38 m, SR 83.3 % vs 3.18 m, 90.0 % (docs/results.md)
   batch: 256
   lr: 1.0e-3
   T: 0.5
-  draws: 4           # candidate sets per train window
+  draws: 8           # candidate sets per train window
   seed: 0
   log_every: 1000
