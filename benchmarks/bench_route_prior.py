@@ -46,7 +46,6 @@ import torch
 
 from inmp.jobs import sdv_fit
 from inmp.jobs.sdv_config import FitConfig
-from inmp.jobs.sdv_fit import val_l2  # noqa: F401 (tests/test_route_ahead.py)
 
 
 def collect(ckpt: str, split: str, out: Path, batch_size: int, detections: bool) -> None:

@@ -13,6 +13,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).parents[1] / "benchmarks"))
 import bench_route_prior as bench  # noqa: E402
 from inmp import PEDESTRIAN, VEHICLE  # noqa: E402
+from inmp.jobs import sdv_fit  # noqa: E402
 from inmp.jobs.config import group_config  # noqa: E402
 from inmp.jobs.schema import build_net  # noqa: E402
 from inmp.model.ego_history import EgoHistoryEnergy  # noqa: E402
@@ -196,4 +197,4 @@ def test_the_prototype_scores_the_argmin_of_cached_candidates():
         em.mlp[-1].weight.zero_()
     # zero energies: the argmin is candidate 0, which here is also the random one
     x = {"E_m": torch.randn(3, 5, 6 * F + 4), "fde": torch.tensor([[3.0, 1, 2, 5, 4]] * 3)}
-    assert bench.val_l2({"E_m": em}, x) == {"argmin": 3.0, "best": 1.0, "random": 3.0}
+    assert sdv_fit.val_l2({"E_m": em}, x) == {"argmin": 3.0, "best": 1.0, "random": 3.0}

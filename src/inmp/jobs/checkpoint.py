@@ -15,6 +15,9 @@ import torch
 from inmp.jobs.record import RECORD_FILE, read_record
 from inmp.lit import STAGES, module_class
 
+# the sdv_prior stage's attached checkpoint (inmp.jobs.sdv_prior), the run's final model
+SDV_PRIOR_CKPT = "sdv_prior.ckpt"
+
 
 class CheckpointError(ValueError):
     """A checkpoint argument that cannot be evaluated; the message names the fix."""
@@ -76,7 +79,7 @@ def last_or_best(ckpt_dir: Path) -> Path:
     (never ``crash.ckpt``). Not best-by-monitor first: the main job validates twice, on 48
     windows, and its monitor (the plan L2) picked a half-trained step-250 checkpoint whose AP
     was half the final one's (docs/results.md)."""
-    last, prior = ckpt_dir / "last.ckpt", ckpt_dir / "sdv_prior.ckpt"
+    last, prior = ckpt_dir / "last.ckpt", ckpt_dir / SDV_PRIOR_CKPT
     if prior.is_file() and (not last.is_file() or prior.stat().st_mtime >= last.stat().st_mtime):
         return prior
     if last.is_file():

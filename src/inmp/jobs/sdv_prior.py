@@ -24,9 +24,9 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from inmp.jobs import sdv_fit
+from inmp.jobs.checkpoint import SDV_PRIOR_CKPT, load_module, read_checkpoint
 from inmp.jobs.sdv_config import FitConfig, check_sdv_prior, embedded
 
-FILE = "sdv_prior.ckpt"
 RECORD = "sdv_prior.json"
 
 
@@ -85,7 +85,6 @@ def run_sdv_prior(cfg: DictConfig, out: Path) -> Path | None:
 
 def _run(cfg: DictConfig, out: Path) -> Path | None:
     from inmp.closed_loop.dagger import merge_windows, rollout_windows
-    from inmp.jobs.checkpoint import load_module
 
     sp = cfg.get("sdv_prior") or {}
     if not sp.get("enabled"):
@@ -138,7 +137,7 @@ def _run(cfg: DictConfig, out: Path) -> Path | None:
 
     ck = torch.load(last, weights_only=False, map_location="cpu")
     sdv_fit.attach(ck, prior, float(sp.scale))
-    dest = out / "checkpoints" / FILE
+    dest = out / "checkpoints" / SDV_PRIOR_CKPT
     torch.save(ck, dest)
     torch.save(prior, out / "checkpoints" / "sdv_prior_terms.pt")
     rec |= {"out": str(dest), "seconds": times}
@@ -151,7 +150,6 @@ def stage_config(run_dir: Path, overrides: list[str]) -> DictConfig:
     """The training config of run dir ``run_dir``'s ``last.ckpt`` with ``conf/sdv_prior/dagger``
     enabled (its own ``sdv_prior`` where it has one), then ``overrides`` (``key=value``, dotted
     under ``sdv_prior.``)."""
-    from inmp.jobs.checkpoint import read_checkpoint
     from inmp.jobs.config import conf_dir
 
     last = run_dir / "checkpoints" / "last.ckpt"

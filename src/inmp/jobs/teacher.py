@@ -73,9 +73,9 @@ class TeacherError(ValueError):
 def _group_node(group: str, name: str) -> DictConfig:
     """conf/<group>/<name>.yaml where Hydra puts it: at the root (``# @package _global_``) or
     under its group's key."""
-    path = conf_dir() / group / f"{name}.yaml"
-    node = OmegaConf.load(path)
-    if path.read_text().lstrip().startswith("# @package _global_"):
+    text = (conf_dir() / group / f"{name}.yaml").read_text()
+    node = OmegaConf.create(text)
+    if text.lstrip().startswith("# @package _global_"):
         return node
     return OmegaConf.create({group: node})
 
